@@ -1,0 +1,238 @@
+"""SO(3) helpers, vectorized over any leading axes.
+
+Conventions used across `controllers` (written once here):
+- A rotation matrix `R` maps body (FRD) coordinates to world (local NED) coordinates:
+  `x_world = R @ x_body`. Shape `(..., 3, 3)`.
+- Tangent vectors / rotation vectors are body-frame: `R_new = R @ exp(hat(w))`. Shape `(..., 3)`.
+- Quaternions in `controllers` are scalar-first **w, x, y, z** (MAVLink's order), body -> world.
+  scipy and rerun use x, y, z, w: convert with `quat_wxyz_to_xyzw` / `quat_xyzw_to_wxyz`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "hat",
+    "vee",
+    "exp",
+    "log",
+    "orthonormalize",
+    "quat_wxyz_to_matrix",
+    "matrix_to_quat_wxyz",
+    "quat_wxyz_to_xyzw",
+    "quat_xyzw_to_wxyz",
+    "euler_zyx_to_matrix",
+    "matrix_to_euler_zyx",
+    "yaw_matrix",
+]
+
+# Below this angle the Taylor series of sin(t)/t and (1-cos t)/t^2 is exact to float64
+# round-off (next terms ~t^4/120 < 1e-17), and it avoids the 0/0 of the closed forms.
+_SMALL_ANGLE = 1e-4
+
+
+def hat(w: np.ndarray) -> np.ndarray:
+    """Skew matrix: `hat(w) @ x = w x x`. w: (..., 3) -> (..., 3, 3)."""
+    w = np.asarray(w, dtype=float)
+    out = np.zeros(w.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -w[..., 2]
+    out[..., 0, 2] = w[..., 1]
+    out[..., 1, 0] = w[..., 2]
+    out[..., 1, 2] = -w[..., 0]
+    out[..., 2, 0] = -w[..., 1]
+    out[..., 2, 1] = w[..., 0]
+    return out
+
+
+def vee(W: np.ndarray) -> np.ndarray:
+    """Inverse of `hat` (of the skew part): (..., 3, 3) -> (..., 3)."""
+    W = np.asarray(W, dtype=float)
+    return 0.5 * np.stack(
+        [W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0], W[..., 1, 0] - W[..., 0, 1]],
+        axis=-1,
+    )
+
+
+def exp(w: np.ndarray) -> np.ndarray:
+    """Exact SO(3) exponential (Rodrigues). w: (..., 3) rotation vectors -> (..., 3, 3).
+
+    exp(hat(w)) = I + (sin t / t) hat(w) + ((1 - cos t) / t^2) hat(w)^2,  t = |w|.
+    """
+    w = np.asarray(w, dtype=float)
+    t2 = np.sum(w * w, axis=-1)
+    t = np.sqrt(t2)
+    small = t < _SMALL_ANGLE
+    # Safe denominators: the untaken branch must not divide 0 by 0.
+    t_safe = np.where(small, 1.0, t)
+    a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(t_safe) / t_safe)
+    b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(t_safe)) / (t_safe * t_safe))
+    W = hat(w)
+    WW = W @ W
+    I = np.broadcast_to(np.eye(3), W.shape)
+    return I + a[..., None, None] * W + b[..., None, None] * WW
+
+
+def log(R: np.ndarray) -> np.ndarray:
+    """Exact SO(3) logarithm: (..., 3, 3) -> rotation vectors (..., 3) with |w| in [0, pi].
+
+    Near 0: w = vee(R - R^T) / 2 * t / sin t (series). Near pi, sin t -> 0 and the skew part
+    carries no information, so the axis is read from the symmetric part
+    R + R^T = 2 cos t I + 2 (1 - cos t) a a^T, from its largest diagonal column.
+    """
+    R = np.asarray(R, dtype=float)
+    tr = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
+    c = np.clip(0.5 * (tr - 1.0), -1.0, 1.0)
+    s = vee(R)  # = sin(t) * axis
+    # atan2 rather than arccos: arccos loses half the digits near t = 0 and t = pi.
+    sin_t = np.linalg.norm(s, axis=-1)
+    t = np.arctan2(sin_t, c)
+    small = t < _SMALL_ANGLE
+    near_pi = t > np.pi - 1e-3
+    sin_safe = np.where(small | near_pi, 1.0, sin_t)
+    t2 = t * t
+    scale = np.where(small, 1.0 + t2 / 6.0 + 7.0 * t2 * t2 / 360.0, t / sin_safe)
+    w = scale[..., None] * s
+
+    if np.any(near_pi):
+        # a a^T = (R + R^T - 2 c I) / (2 (1 - c)); pick the column with the largest diagonal.
+        S = 0.5 * (R + np.swapaxes(R, -1, -2))
+        one_minus_c = np.where(near_pi, 1.0 - c, 1.0)
+        A = (S - c[..., None, None] * np.eye(3)) / one_minus_c[..., None, None]
+        diag = np.diagonal(A, axis1=-2, axis2=-1)
+        k = np.argmax(diag, axis=-1)
+        col = np.take_along_axis(A, k[..., None, None].repeat(3, axis=-1), axis=-2)[..., 0, :]
+        dk = np.sqrt(np.maximum(np.take_along_axis(diag, k[..., None], axis=-1), 1e-300))
+        axis = col / dk
+        # Sign of the axis from the (small but nonzero) skew part, when it has any.
+        sign = np.where(np.sum(axis * s, axis=-1) < 0.0, -1.0, 1.0)
+        w_pi = (sign * t)[..., None] * axis
+        w = np.where(near_pi[..., None], w_pi, w)
+    return w
+
+
+def orthonormalize(R: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrix (polar decomposition via SVD), (..., 3, 3) -> (..., 3, 3)."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=float))
+    d = np.sign(np.linalg.det(U @ Vt))
+    U = U.copy()
+    U[..., :, 2] *= d[..., None]
+    return U @ Vt
+
+
+def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion w, x, y, z (body -> world) -> rotation matrix. (..., 4) -> (..., 3, 3).
+
+    The quaternion is normalized first; a zero quaternion raises ValueError.
+    """
+    q = np.asarray(q, dtype=float)
+    nrm = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(nrm < 1e-12) or not np.all(np.isfinite(q)):
+        raise ValueError("quaternion must be finite and non-zero")
+    w, x, y, z = np.moveaxis(q / nrm, -1, 0)
+    out = np.empty(q.shape[:-1] + (3, 3))
+    out[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    out[..., 0, 1] = 2 * (x * y - w * z)
+    out[..., 0, 2] = 2 * (x * z + w * y)
+    out[..., 1, 0] = 2 * (x * y + w * z)
+    out[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    out[..., 1, 2] = 2 * (y * z - w * x)
+    out[..., 2, 0] = 2 * (x * z - w * y)
+    out[..., 2, 1] = 2 * (y * z + w * x)
+    out[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return out
+
+
+def matrix_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> unit quaternion w, x, y, z with w >= 0. (..., 3, 3) -> (..., 4).
+
+    Shepperd's method: branch on the largest of (trace, R00, R11, R22) so the divisor is
+    never small.
+    """
+    R = np.asarray(R, dtype=float)
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    tr = m00 + m11 + m22
+    cand = np.stack([tr, m00, m11, m22], axis=-1)
+    k = np.argmax(cand, axis=-1)
+    q = np.empty(R.shape[:-2] + (4,))
+    # k == 0
+    s0 = np.sqrt(np.maximum(1.0 + tr, 1e-300)) * 2.0
+    q0 = np.stack([0.25 * s0, (R[..., 2, 1] - R[..., 1, 2]) / s0, (R[..., 0, 2] - R[..., 2, 0]) / s0,
+                   (R[..., 1, 0] - R[..., 0, 1]) / s0], axis=-1)
+    s1 = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 1e-300)) * 2.0
+    q1 = np.stack([(R[..., 2, 1] - R[..., 1, 2]) / s1, 0.25 * s1, (R[..., 0, 1] + R[..., 1, 0]) / s1,
+                   (R[..., 0, 2] + R[..., 2, 0]) / s1], axis=-1)
+    s2 = np.sqrt(np.maximum(1.0 + m11 - m00 - m22, 1e-300)) * 2.0
+    q2 = np.stack([(R[..., 0, 2] - R[..., 2, 0]) / s2, (R[..., 0, 1] + R[..., 1, 0]) / s2, 0.25 * s2,
+                   (R[..., 1, 2] + R[..., 2, 1]) / s2], axis=-1)
+    s3 = np.sqrt(np.maximum(1.0 + m22 - m00 - m11, 1e-300)) * 2.0
+    q3 = np.stack([(R[..., 1, 0] - R[..., 0, 1]) / s3, (R[..., 0, 2] + R[..., 2, 0]) / s3,
+                   (R[..., 1, 2] + R[..., 2, 1]) / s3, 0.25 * s3], axis=-1)
+    q = np.where((k == 0)[..., None], q0, q)
+    q = np.where((k == 1)[..., None], q1, q)
+    q = np.where((k == 2)[..., None], q2, q)
+    q = np.where((k == 3)[..., None], q3, q)
+    q = q * np.where(q[..., :1] < 0.0, -1.0, 1.0)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def quat_wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
+    """MAVLink order (w, x, y, z) -> scipy/rerun order (x, y, z, w)."""
+    q = np.asarray(q, dtype=float)
+    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+
+
+def quat_xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
+    """scipy/rerun order (x, y, z, w) -> MAVLink order (w, x, y, z)."""
+    q = np.asarray(q, dtype=float)
+    return np.concatenate([q[..., 3:], q[..., :3]], axis=-1)
+
+
+def euler_zyx_to_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Aerospace Z-Y-X Euler angles (yaw, then pitch, then roll; radians) -> R body->NED."""
+    roll, pitch, yaw = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (roll, pitch, yaw)))
+    return yaw_matrix(yaw) @ _rot_y(pitch) @ _rot_x(roll)
+
+
+def matrix_to_euler_zyx(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """R body->NED -> (roll, pitch, yaw) in radians, Z-Y-X aerospace convention."""
+    R = np.asarray(R, dtype=float)
+    pitch = -np.arcsin(np.clip(R[..., 2, 0], -1.0, 1.0))
+    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
+    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    return roll, pitch, yaw
+
+
+def yaw_matrix(yaw: np.ndarray) -> np.ndarray:
+    """Rotation about the NED down axis by `yaw` radians: (...,) -> (..., 3, 3)."""
+    yaw = np.asarray(yaw, dtype=float)
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = np.zeros(yaw.shape + (3, 3))
+    out[..., 0, 0] = c
+    out[..., 0, 1] = -s
+    out[..., 1, 0] = s
+    out[..., 1, 1] = c
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def _rot_x(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    out = np.zeros(np.shape(a) + (3, 3))
+    out[..., 0, 0] = 1.0
+    out[..., 1, 1] = c
+    out[..., 1, 2] = -s
+    out[..., 2, 1] = s
+    out[..., 2, 2] = c
+    return out
+
+
+def _rot_y(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    out = np.zeros(np.shape(a) + (3, 3))
+    out[..., 0, 0] = c
+    out[..., 0, 2] = s
+    out[..., 1, 1] = 1.0
+    out[..., 2, 0] = -s
+    out[..., 2, 2] = c
+    return out
