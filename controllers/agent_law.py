@@ -1,0 +1,332 @@
+"""Per-agent form of the formation laws: agent i's velocity from what agent i can actually have.
+
+Agent i has
+- its own attitude R_i (body FRD -> world NED), from its autopilot;
+- its own measurements, in its body frame, of every j it measures: bearings b_ij (camera) and
+  ranges r_ij (range sensor), on bearing edges (i, j) in E_B and distance edges (i, j) in E_D;
+- what each in-neighbour j shares on the bus (j's `share` message) about the edge (j, i):
+  j's bearing b_ji in the body frame of j, j's range r_ji, and j's attitude R_j (from which i
+  forms the relative attitude R_i^T R_j);
+- the targets b*, d* of its edges, known from the scenario every agent loads.
+Positions are never needed.
+
+The laws (see controllers/laws.py and docs/theory.md), in the body frame of i:
+    w_i = -k_b sum_{(i,j) in E_B} b_ij x b*_ij
+    v_i =  k_b [ sum_{(i,j) in E_B} s_ij P(b_ij) b*_ij - sum_{(j,i) in E_B} s_ji (R_i^T R_j) P(b_ji) b*_ji ]
+         - k_d [ sum_{(i,j) in E_D} c_ij r_ij b_ij   - sum_{(j,i) in E_D} c_ji (R_i^T R_j) r_ji b_ji ]
+with s = 1/r for `gradient`, s = 1 for `bearing_only`, c = r^2/2 - d*^2/2, and
+R_i^T (p_i - p_j) = r_ij b_ij on an edge measured by i, R_i^T (p_i - p_j) = -R_i^T R_j r_ji b_ji on
+an edge measured by j. `paper_literal` is the seed's printed Eq. (4)/(20) (tail edges only, see
+`controllers.laws.paper_literal`). Each result equals row i of the stacked law to round-off.
+
+All inputs are flat arrays over agent i's own edges, so they map 1:1 onto bus messages; the
+computation is vectorized over those edges (no Python loop), and `agent_velocity` does no
+validation (it runs at the control rate): build inputs with `AgentInputs.checked(...)` when they
+come from outside, or trust the producer on the hot path. An edge whose measurement is missing
+this cycle (dropout, stale share) is simply left out of the arrays.
+
+R^3 x S^1 (multirotors): the same inputs in the yaw-aligned level frame (`level_inputs` converts
+full-attitude inputs), and `agent_velocity_r3s1` returns (v_level, yaw_rate).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+__all__ = [
+    "AgentInputs",
+    "AGENT_LAWS",
+    "agent_velocity",
+    "agent_velocity_r3s1",
+    "agent_inputs_from_state",
+    "level_inputs",
+]
+
+AGENT_LAWS = ("gradient", "bearing_only", "paper_literal")
+
+_EMPTY_IDS = np.zeros(0, dtype=np.intp)
+_EMPTY_1 = np.zeros(0)
+_EMPTY_3 = np.zeros((0, 3))
+_EMPTY_33 = np.zeros((0, 3, 3))
+for _a in (_EMPTY_IDS, _EMPTY_1, _EMPTY_3, _EMPTY_33):
+    _a.flags.writeable = False  # shared defaults: never mutated
+
+
+def _ids():
+    return _EMPTY_IDS
+
+
+def _e1():
+    return _EMPTY_1
+
+
+def _e3():
+    return _EMPTY_3
+
+
+def _e33():
+    return _EMPTY_33
+
+
+@dataclass(slots=True)
+class AgentInputs:
+    """Everything agent i uses in one control step (frames and shapes per field).
+
+    i: agent id. R_i (3, 3): own attitude, body FRD -> world NED.
+    Out bearing edges (i, j) in E_B, a of them (own measurements):
+      out_ids (a,) j; b_out (a, 3) unit b_ij [body of i]; r_out (a,) range r_ij [m] (NaN if no
+      range: only `bearing_only` tolerates that); bstar_out (a, 3) target b*_ij [body of i].
+    Out distance edges (i, j) in E_D, c of them (own measurements):
+      dist_out_ids (c,); b_dist_out (c, 3) unit bearing to j [body of i]; r_dist_out (c,) [m];
+      dstar_out (c,) target distance d*_ij [m].
+    In bearing edges (j, i) in E_B, h of them (from j's share):
+      in_ids (h,) j; b_in (h, 3) unit b_ji [body of j]; r_in (h,) r_ji [m] (NaN allowed for
+      `bearing_only`); bstar_in (h, 3) b*_ji [body of j]; R_in (h, 3, 3) R_j body -> NED.
+    In distance edges (j, i) in E_D, g of them (from j's share):
+      dist_in_ids (g,); b_dist_in (g, 3) [body of j]; r_dist_in (g,) [m]; dstar_in (g,) [m];
+      R_dist_in (g, 3, 3) R_j.
+    """
+
+    i: int
+    R_i: np.ndarray
+    out_ids: np.ndarray = field(default_factory=_ids)
+    b_out: np.ndarray = field(default_factory=_e3)
+    r_out: np.ndarray = field(default_factory=_e1)
+    bstar_out: np.ndarray = field(default_factory=_e3)
+    dist_out_ids: np.ndarray = field(default_factory=_ids)
+    b_dist_out: np.ndarray = field(default_factory=_e3)
+    r_dist_out: np.ndarray = field(default_factory=_e1)
+    dstar_out: np.ndarray = field(default_factory=_e1)
+    in_ids: np.ndarray = field(default_factory=_ids)
+    b_in: np.ndarray = field(default_factory=_e3)
+    r_in: np.ndarray = field(default_factory=_e1)
+    bstar_in: np.ndarray = field(default_factory=_e3)
+    R_in: np.ndarray = field(default_factory=_e33)
+    dist_in_ids: np.ndarray = field(default_factory=_ids)
+    b_dist_in: np.ndarray = field(default_factory=_e3)
+    r_dist_in: np.ndarray = field(default_factory=_e1)
+    dstar_in: np.ndarray = field(default_factory=_e1)
+    R_dist_in: np.ndarray = field(default_factory=_e33)
+
+    @classmethod
+    def checked(cls, i: int, R_i, **arrays) -> "AgentInputs":
+        """Validated constructor: converts to float/int arrays, checks shapes and finiteness.
+
+        Raises ValueError naming the field. Ranges may be NaN (no range sensor on that edge);
+        everything else must be finite; R matrices must be rotations to 1e-6.
+        """
+        unknown = set(arrays) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"AgentInputs: unknown field(s) {sorted(unknown)}")
+        out: dict[str, np.ndarray] = {}
+        R_i = np.asarray(R_i, dtype=float)
+        _check_rot("R_i", R_i.reshape(1, 3, 3) if R_i.shape == (3, 3) else R_i, single=True)
+        groups = {
+            "out": ("out_ids", "b_out", "r_out", "bstar_out"),
+            "dist_out": ("dist_out_ids", "b_dist_out", "r_dist_out", "dstar_out"),
+            "in": ("in_ids", "b_in", "r_in", "bstar_in", "R_in"),
+            "dist_in": ("dist_in_ids", "b_dist_in", "r_dist_in", "dstar_in", "R_dist_in"),
+        }
+        for group, names in groups.items():
+            ids = np.asarray(arrays.get(names[0], _EMPTY_IDS))
+            if ids.ndim != 1 or (ids.size and not np.issubdtype(ids.dtype, np.integer)):
+                raise ValueError(f"AgentInputs.{names[0]}: expected a 1-D integer array, got shape {ids.shape} dtype {ids.dtype}")
+            k = ids.shape[0]
+            out[names[0]] = ids.astype(np.intp)
+            for name in names[1:]:
+                if name not in arrays and k:
+                    raise ValueError(f"AgentInputs.{name}: missing ({group} has {k} edges)")
+                want = (k, 3, 3) if name.startswith("R_") else (k, 3) if name.startswith("b") else (k,)
+                a = np.asarray(arrays[name], dtype=float) if name in arrays else np.zeros(want)
+                if a.shape != want:
+                    raise ValueError(f"AgentInputs.{name}: expected shape {want}, got {a.shape}")
+                if name.startswith("r_"):
+                    if np.any(a[~np.isnan(a)] <= 0) or np.any(np.isinf(a)):
+                        raise ValueError(f"AgentInputs.{name}: ranges must be > 0 and finite (or NaN)")
+                elif not np.all(np.isfinite(a)):
+                    raise ValueError(f"AgentInputs.{name}: non-finite value")
+                if name.startswith("b") and k and np.max(np.abs(np.linalg.norm(a, axis=1) - 1.0)) > 1e-6:
+                    raise ValueError(f"AgentInputs.{name}: bearings must be unit vectors")
+                if name.startswith("R_") and k:
+                    _check_rot(name, a)
+                out[name] = a
+        return cls(int(i), R_i, **out)
+
+
+def _check_rot(name: str, R: np.ndarray, single: bool = False) -> None:
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise ValueError(f"AgentInputs.{name}: expected shape (3, 3){'' if single else ' per edge'}, got {R.shape}")
+    if not np.all(np.isfinite(R)):
+        raise ValueError(f"AgentInputs.{name}: non-finite value")
+    err = np.abs(np.einsum("kji,kjl->kil", R, R) - np.eye(3)).max()
+    if err > 1e-6 or np.any(np.linalg.det(R) < 0):
+        raise ValueError(f"AgentInputs.{name}: not a rotation matrix (|R^T R - I| = {err:.2g})")
+
+
+def _sum_cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """sum_k a_k x b_k for (k, 3) arrays, via M = a^T b: (sum a x b)_0 = M12 - M21, etc."""
+    M = a.T @ b
+    return np.array([M[1, 2] - M[2, 1], M[2, 0] - M[0, 2], M[0, 1] - M[1, 0]])
+
+
+def agent_velocity(inputs: AgentInputs, law: str = "gradient", k_bearing: float = 1.0,
+                   k_distance: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Agent i's body-frame command (v_body (3,), w_body (3,)) for `law` (see module docstring).
+
+    No validation (hot path): `inputs` must have consistent shapes (see AgentInputs.checked).
+    """
+    x = inputs
+    R_i = x.R_i
+    b, bs = x.b_out, x.bstar_out
+    if law == "paper_literal":
+        return _paper_literal(x, k_bearing, k_distance)
+    if law == "gradient":
+        s_out, s_in = 1.0 / x.r_out, 1.0 / x.r_in
+    elif law == "bearing_only":
+        s_out, s_in = None, None
+    else:
+        raise ValueError(f"unknown law {law!r}; expected one of {AGENT_LAWS}")
+    v_body = np.zeros(3)
+    v_world = np.zeros(3)
+    if len(b):
+        # tail: sum s P(b) b* = sum s b* - sum s (b . b*) b
+        dot = np.einsum("ak,ak->a", b, bs)
+        if s_out is None:
+            v_body = bs.sum(axis=0) - dot @ b
+        else:
+            v_body = s_out @ bs - (s_out * dot) @ b
+        v_body *= k_bearing
+        w_body = -k_bearing * _sum_cross(b, bs)  # w_i = -k_b sum b_ij x b*_ij
+    else:
+        w_body = np.zeros(3)
+    bj = x.b_in
+    if len(bj):
+        # head: -k_b sum s_ji R_j P(b_ji) b*_ji (world), rotated by R_i^T at the end
+        bsj = x.bstar_in
+        g = bsj - bj * np.einsum("hk,hk->h", bj, bsj)[:, None]
+        if s_in is not None:
+            g *= s_in[:, None]
+        v_world -= k_bearing * np.einsum("hab,hb->a", x.R_in, g)
+    if len(x.b_dist_out):
+        # tail distance: -k_d c r b_ij  with  c = r^2/2 - d*^2/2  (R_i^T (p_i - p_j) = r b_ij)
+        r = x.r_dist_out
+        cr = (0.5 * (r * r - x.dstar_out * x.dstar_out)) * r
+        v_body = v_body - k_distance * (cr @ x.b_dist_out)
+    if len(x.b_dist_in):
+        # head distance: -k_d c (p_i - p_j) = +k_d c R_j r_ji b_ji (world)
+        r = x.r_dist_in
+        cr = (0.5 * (r * r - x.dstar_in * x.dstar_in)) * r
+        v_world += k_distance * np.einsum("gab,gb->a", x.R_dist_in, cr[:, None] * x.b_dist_in)
+    return v_body + R_i.T @ v_world, w_body
+
+
+def _paper_literal(x: AgentInputs, k_bearing: float, k_distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """The seed's Eq. (4) + Eq. (20) as printed, agent i's row (tail edges only, frames mixed):
+        v_i = sum_{(i,j)} -(1/r) R_i^T P(pbar_ij) b*_ij + sum_{E_D at i} c (p_i - p_other) [world!]
+        w_i = sum_{(i,j)} -R_i^T hat(pbar_ij) b*_ij,   pbar_ij = R_i b_ij.
+    """
+    R_i = x.R_i
+    v_body = np.zeros(3)
+    w_body = np.zeros(3)
+    if len(x.b_out):
+        pbar = x.b_out @ R_i.T  # world unit vectors p_i - p_j
+        bs = x.bstar_out
+        g = bs - pbar * np.einsum("ak,ak->a", pbar, bs)[:, None]
+        v_body = -k_bearing * (R_i.T @ ((1.0 / x.r_out) @ g))
+        w_body = -k_bearing * (R_i.T @ _sum_cross(pbar, bs))
+    if len(x.b_dist_out):
+        r = x.r_dist_out
+        cr = (0.5 * (r * r - x.dstar_out * x.dstar_out)) * r
+        v_body = v_body + k_distance * (R_i @ (cr @ x.b_dist_out))
+    if len(x.b_dist_in):
+        r = x.r_dist_in
+        cr = (0.5 * (r * r - x.dstar_in * x.dstar_in)) * r
+        v_body = v_body - k_distance * np.einsum("gab,gb->a", x.R_dist_in, cr[:, None] * x.b_dist_in)
+    return v_body, w_body
+
+
+def agent_velocity_r3s1(inputs: AgentInputs, law: str = "gradient", k_bearing: float = 1.0,
+                        k_distance: float = 1.0) -> tuple[np.ndarray, float]:
+    """R^3 x S^1 reduction: (v_level (3,) [level frame of i], yaw_rate [rad/s, about NED down]).
+
+    `inputs` must be level-frame inputs: R_i, R_in, R_dist_in yaw-only (Rz(psi)), bearings and
+    targets in the yaw-aligned level frames (see `level_inputs`; targets from
+    `controllers.laws.level_bearing_targets`). The yaw rate is the e3 component of the SE(3)
+    rotation term at yaw-only attitudes, d phi / d psi_i = e3 . grad_eps_i phi.
+    """
+    v_level, w_level = agent_velocity(inputs, law, k_bearing, k_distance)
+    return v_level, float(w_level[2])
+
+
+def _yaw_only(R: np.ndarray) -> np.ndarray:
+    """Rz(psi) with psi the yaw (ZYX) of R: (..., 3, 3) -> (..., 3, 3)."""
+    psi = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    c, s = np.cos(psi), np.sin(psi)
+    out = np.zeros(R.shape)
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1], out[..., 2, 2] = c, -s, s, c, 1.0
+    return out
+
+
+def level_inputs(inputs: AgentInputs, bstar_out_level: np.ndarray | None = None,
+                 bstar_in_level: np.ndarray | None = None) -> AgentInputs:
+    """De-rotate full-attitude body-frame inputs into yaw-aligned level frames (multirotor mode).
+
+    b_level = Rz(psi)^T R b_body for each measurer's own attitude R; attitudes become Rz(psi).
+    Targets: pass level-frame targets (from `level_bearing_targets`); by default the body-frame
+    targets are kept (right when the target attitudes are yaw-only).
+    """
+    x = inputs
+
+    def lev(R, b):  # (k,3,3), (k,3) -> Rz^T R b
+        Rz = _yaw_only(R)
+        return np.einsum("kba,kb->ka", Rz, np.einsum("kab,kb->ka", R, b)), Rz
+
+    Ri = x.R_i[None]
+    Rz_i = _yaw_only(Ri)
+    M_i = Rz_i[0].T @ x.R_i
+    b_in, Rz_in = lev(x.R_in, x.b_in)
+    b_din, Rz_din = lev(x.R_dist_in, x.b_dist_in)
+    return AgentInputs(
+        x.i, Rz_i[0],
+        x.out_ids, x.b_out @ M_i.T, x.r_out, x.bstar_out if bstar_out_level is None else np.asarray(bstar_out_level, float),
+        x.dist_out_ids, x.b_dist_out @ M_i.T, x.r_dist_out, x.dstar_out,
+        x.in_ids, b_in, x.r_in, x.bstar_in if bstar_in_level is None else np.asarray(bstar_in_level, float), Rz_in,
+        x.dist_in_ids, b_din, x.r_dist_in, x.dstar_in, Rz_din,
+    )
+
+
+def agent_inputs_from_state(p, R, bearing_edges, bearing_targets, distance_edges=None,
+                            distance_targets=None, i: int = 0) -> AgentInputs:
+    """Agent i's exact inputs from the true state (reference and tests).
+
+    p (n, 3) NED, R (n, 3, 3) body -> NED, bearing_edges (m, 2), bearing_targets (m, 3) [body of
+    the tail], distance_edges (k, 2), distance_targets (k,) metres. For R^3 x S^1 pass yaw-only
+    R and level-frame targets: the result is then agent i's level-frame inputs.
+    """
+    p = np.asarray(p, dtype=float)
+    R = np.asarray(R, dtype=float)
+    be = np.asarray(bearing_edges, dtype=np.intp).reshape(-1, 2)
+    bt = np.asarray(bearing_targets, dtype=float).reshape(-1, 3)
+    de = np.zeros((0, 2), np.intp) if distance_edges is None else np.asarray(distance_edges, np.intp).reshape(-1, 2)
+    dt = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
+
+    def meas(e):  # b_ab = R_a^T (p_a - p_b)/r in the body of a, r
+        u = p[e[:, 0]] - p[e[:, 1]]
+        r = np.linalg.norm(u, axis=1)
+        return np.einsum("kba,kb->ka", R[e[:, 0]], u / r[:, None]), r
+
+    out, inn = be[:, 0] == i, be[:, 1] == i
+    dout, din = de[:, 0] == i, de[:, 1] == i
+    b_o, r_o = meas(be[out])
+    b_i, r_i = meas(be[inn])
+    b_do, r_do = meas(de[dout])
+    b_di, r_di = meas(de[din])
+    return AgentInputs(
+        int(i), R[i].copy(),
+        be[out, 1], b_o, r_o, bt[out],
+        de[dout, 1], b_do, r_do, dt[dout],
+        be[inn, 0], b_i, r_i, bt[inn], R[be[inn, 0]],
+        de[din, 0], b_di, r_di, dt[din], R[de[din, 0]],
+    )
