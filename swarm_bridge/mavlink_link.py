@@ -1,0 +1,307 @@
+"""The one adapter around pymavlink: MAVLink 2, the `common` dialect, a vehicle link.
+
+pymavlink picks its wire protocol from the environment at import time and keeps the dialect in
+a module global; this module sets both exactly once (MAVLINK20=1, dialect `common`) before
+anything imports `mavutil`, and everything else in swarm_bridge goes through it:
+`from swarm_bridge.mavlink_link import mavlink` for message classes and constants,
+`VehicleLink` for a connection.
+
+VehicleLink(url): any pymavlink connection string (`udpout:127.0.0.1:14540` to a SITL vehicle,
+`udpin:0.0.0.0:14540`, `/dev/ttyACM0` or `serial:/dev/ttyUSB0:921600`). Our identity is an
+onboard controller: HEARTBEAT type MAV_TYPE_ONBOARD_CONTROLLER (18), autopilot INVALID (8),
+component MAV_COMP_ID_ONBOARD_COMPUTER (191), system id = the vehicle's once its HEARTBEAT is
+seen. Timing is kept twice: the process's own monotonic clock (`time.monotonic()`, used for
+timeouts; never `time.time()`) and the vehicle's `time_boot_ms` from its telemetry.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ["MAVLINK20"] = "1"  # before the first import of mavutil: MAVLink 2 framing
+
+from pymavlink import mavutil  # noqa: E402
+
+mavutil.set_dialect("common")
+mavlink = mavutil.mavlink  # the dialect module: message classes, MAV_* constants
+
+from swarm_bridge.errors import UserError  # noqa: E402
+
+__all__ = [
+    "mavlink",
+    "mavutil",
+    "VehicleLink",
+    "Telemetry",
+    "LinkError",
+    "read_signing_key",
+    "PX4_MAIN_MODE_OFFBOARD",
+    "ARDUPILOT_MODE_GUIDED",
+    "px4_main_mode",
+]
+
+COMP_ID_ONBOARD_COMPUTER = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+PX4_MAIN_MODE_OFFBOARD = 6
+ARDUPILOT_MODE_GUIDED = 4
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+
+
+class LinkError(Exception):
+    """A MAVLink operation failed (no heartbeat, command refused, mode not confirmed)."""
+
+
+def px4_main_mode(custom_mode: int) -> int:
+    """PX4 packs the main mode in bits 16-23 of HEARTBEAT.custom_mode (sub mode in 24-31)."""
+    return (int(custom_mode) >> 16) & 0xFF
+
+
+def read_signing_key(path: str | Path) -> bytes:
+    """A MAVLink 2 signing key file: 32 raw bytes, or 64 hex characters (whitespace ignored)."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        raise UserError(f"--signing-key-file {path}: cannot read: {e.strerror or e}") from None
+    if len(data) == 32:
+        return data
+    try:
+        text = data.decode("ascii").strip()
+        if len(text) == 64:
+            return bytes.fromhex(text)
+    except (UnicodeDecodeError, ValueError):
+        pass
+    raise UserError(f"--signing-key-file {path}: must hold 32 raw bytes or 64 hex characters, got {len(data)} bytes")
+
+
+@dataclass
+class Telemetry:
+    """Latest vehicle state, updated by `VehicleLink.poll()`. Times: monotonic seconds (ours)."""
+
+    q_ned_body: tuple[float, float, float, float] | None = None  # w, x, y, z; body FRD -> NED
+    w_body: tuple[float, float, float] | None = None  # rollspeed, pitchspeed, yawspeed rad/s, FRD
+    t_attitude: float = -math.inf  # our monotonic receive time
+    attitude_boot_ms: int = -1  # vehicle's time_boot_ms of that sample
+    p_ned: tuple[float, float, float] | None = None  # LOCAL_POSITION_NED x, y, z metres
+    v_ned: tuple[float, float, float] | None = None
+    t_position: float = -math.inf
+    position_boot_ms: int = -1
+    t_heartbeat: float = -math.inf
+    heartbeats: int = 0
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    autopilot_type: int | None = None  # MAV_AUTOPILOT_* from the vehicle's HEARTBEAT
+    acks: dict[int, tuple[int, float]] = field(default_factory=dict)  # command -> (result, t)
+    received: int = 0
+    bad_data: int = 0
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+class VehicleLink:
+    """One MAVLink connection to one vehicle, used from one thread.
+
+    Context manager: `with VehicleLink(url) as link: link.wait_heartbeat(); ...`. `poll()` is
+    non-blocking and drains everything pending, keeping the latest attitude, position and
+    heartbeat; `fileno()` exposes the socket for `select` (None on links without one).
+    """
+
+    def __init__(self, url: str, source_system: int = 1, signing_key: bytes | None = None,
+                 heartbeat_period_s: float = 1.0) -> None:
+        self.url = url
+        try:
+            self.conn = mavutil.mavlink_connection(url, source_system=source_system,
+                                                   source_component=COMP_ID_ONBOARD_COMPUTER,
+                                                   dialect="common", autoreconnect=False)
+        except Exception as e:  # pymavlink raises bare OSError/SerialException/ValueError on bad URLs
+            raise UserError(f"--mavlink {url}: cannot open: {e}") from None
+        self.mav = self.conn.mav
+        self.signing = signing_key is not None
+        if signing_key is not None:
+            # link_id 0, timestamps from our wall clock (pymavlink's default); unsigned input refused
+            self.mav.signing.sign_outgoing = True
+            self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+        self.tel = Telemetry()
+        self.target_system = 0
+        self.target_component = 0
+        self.heartbeat_period_s = heartbeat_period_s
+        self._t_hb_sent = -math.inf
+        self.t_open = time.monotonic()
+        self.sent = 0
+        self.autopilot: str | None = None  # "px4" | "ardupilot" | "generic"
+
+    # ------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> "VehicleLink":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except Exception:
+            pass
+
+    def fileno(self) -> int | None:
+        fd = getattr(self.conn, "fd", None)
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
+    def time_boot_ms(self) -> int:
+        """Our own boot time for outgoing time_boot_ms fields (u32 wrap)."""
+        return int((time.monotonic() - self.t_open) * 1000.0) & 0xFFFFFFFF
+
+    # ------------------------------------------------------------------ sending
+    def send(self, msg) -> None:
+        self.mav.send(msg)
+        self.sent += 1
+
+    def send_heartbeat(self) -> None:
+        self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                mavlink.MAV_STATE_ACTIVE)
+        self._t_hb_sent = time.monotonic()
+
+    def heartbeat_due(self, now: float | None = None) -> None:
+        """Send our 1 Hz HEARTBEAT if its period has elapsed."""
+        now = time.monotonic() if now is None else now
+        if now - self._t_hb_sent >= self.heartbeat_period_s:
+            self.send_heartbeat()
+
+    def command_long(self, command: int, params: tuple[float, ...] = (), timeout_s: float = 1.5,
+                     retries: int = 3) -> int:
+        """COMMAND_LONG with COMMAND_ACK wait (confirmation counter increments on retry).
+
+        Returns MAV_RESULT; raises LinkError when no ACK arrives after all retries.
+        """
+        p = list(params) + [0.0] * (7 - len(params))
+        for attempt in range(retries):
+            t_sent = time.monotonic()
+            self.mav.command_long_send(self.target_system, self.target_component, command, attempt, *p)
+            while time.monotonic() - t_sent < timeout_s:
+                self.poll(wait_s=0.02)
+                ack = self.tel.acks.get(command)
+                if ack is not None and ack[1] >= t_sent:
+                    return ack[0]
+                self.heartbeat_due()
+        raise LinkError(f"command {command}: no COMMAND_ACK after {retries} tries")
+
+    def request_message_interval(self, msg_id: int, rate_hz: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL (511): param1 message id, param2 interval in us."""
+        return self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate_hz))
+
+    # ------------------------------------------------------------------ receiving
+    def poll(self, wait_s: float = 0.0) -> int:
+        """Drain pending messages (after waiting up to wait_s for the first). -> count handled."""
+        n = 0
+        if wait_s > 0:
+            self.conn.select(wait_s)
+        while True:
+            try:
+                msg = self.conn.recv_msg()
+            except (OSError, ConnectionError):
+                break
+            if msg is None:
+                break
+            n += 1
+            self._handle(msg)
+        return n
+
+    def _handle(self, msg) -> None:
+        t = time.monotonic()
+        tel = self.tel
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            tel.bad_data += 1
+            return
+        tel.received += 1
+        src_sys = msg.get_srcSystem()
+        if self.target_system and src_sys != self.target_system:
+            return  # another system on a shared link
+        if mtype == "ATTITUDE_QUATERNION":
+            tel.q_ned_body = (msg.q1, msg.q2, msg.q3, msg.q4)
+            tel.w_body = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+            tel.t_attitude = t
+            tel.attitude_boot_ms = msg.time_boot_ms
+        elif mtype == "LOCAL_POSITION_NED":
+            tel.p_ned = (msg.x, msg.y, msg.z)
+            tel.v_ned = (msg.vx, msg.vy, msg.vz)
+            tel.t_position = t
+            tel.position_boot_ms = msg.time_boot_ms
+        elif mtype == "HEARTBEAT":
+            if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID or msg.type == mavlink.MAV_TYPE_GCS:
+                return  # not a vehicle (a GCS or another companion)
+            if not self.target_system:
+                self.target_system = src_sys
+                self.target_component = msg.get_srcComponent()
+                self.mav.srcSystem = src_sys  # a companion computer shares its vehicle's system id
+            if msg.get_srcComponent() != self.target_component:
+                return
+            tel.t_heartbeat = t
+            tel.heartbeats += 1
+            tel.base_mode = msg.base_mode
+            tel.custom_mode = msg.custom_mode
+            tel.system_status = msg.system_status
+            tel.autopilot_type = msg.autopilot
+            self.autopilot = {mavlink.MAV_AUTOPILOT_PX4: "px4",
+                              mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}.get(msg.autopilot, "generic")
+        elif mtype == "COMMAND_ACK":
+            tel.acks[msg.command] = (msg.result, t)
+
+    def wait_heartbeat(self, timeout_s: float = 10.0, stop=None) -> str:
+        """Send our HEARTBEAT (so a udpin peer learns our address) until the vehicle's arrives.
+
+        -> autopilot name ("px4", "ardupilot", "generic"). `stop()` -> True aborts (LinkError).
+        """
+        t0 = time.monotonic()
+        while self.tel.heartbeats == 0:
+            if time.monotonic() - t0 > timeout_s:
+                raise LinkError(f"{self.url}: no vehicle HEARTBEAT within {timeout_s:g} s")
+            if stop is not None and stop():
+                raise LinkError("stopped while waiting for the vehicle's HEARTBEAT")
+            if time.monotonic() - self._t_hb_sent >= 0.25:  # faster than 1 Hz until found
+                self.send_heartbeat()
+            self.poll(wait_s=0.05)
+        return self.autopilot or "generic"
+
+    # ------------------------------------------------------------------ modes and arming
+    def mode_is_offboard(self) -> bool:
+        """PX4 OFFBOARD or ArduPilot GUIDED, from the latest HEARTBEAT.custom_mode."""
+        if self.autopilot == "ardupilot":
+            return self.tel.custom_mode == ARDUPILOT_MODE_GUIDED
+        return px4_main_mode(self.tel.custom_mode) == PX4_MAIN_MODE_OFFBOARD
+
+    def mode_name(self) -> str:
+        if self.autopilot == "ardupilot":
+            return {ARDUPILOT_MODE_GUIDED: "GUIDED", 20: "GUIDED_NOGPS", 0: "STABILIZE", 5: "LOITER",
+                    9: "LAND"}.get(self.tel.custom_mode, f"MODE{self.tel.custom_mode}")
+        main = px4_main_mode(self.tel.custom_mode)
+        return {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+                7: "STABILIZED"}.get(main, f"MODE{main}")
+
+    def request_offboard(self) -> int:
+        """DO_SET_MODE (176): PX4 param1=1 (custom mode enabled), param2=6 OFFBOARD;
+        ArduPilot param1=1, param2=4 GUIDED. -> MAV_RESULT of the ACK."""
+        mode = ARDUPILOT_MODE_GUIDED if self.autopilot == "ardupilot" else PX4_MAIN_MODE_OFFBOARD
+        return self.command_long(mavlink.MAV_CMD_DO_SET_MODE, (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(mode)))
+
+    def arm(self, arm: bool = True) -> int:
+        """MAV_CMD_COMPONENT_ARM_DISARM (400), param1 1 arm / 0 disarm. -> MAV_RESULT."""
+        return self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0,))
+
+    def wait_heartbeat_state(self, predicate, timeout_s: float = 3.0, between=None) -> bool:
+        """Poll until predicate(self) holds on a HEARTBEAT received after now. `between()` runs
+        each iteration (e.g. to keep streaming hold setpoints)."""
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout_s:
+            self.poll(wait_s=0.02)
+            if between is not None:
+                between()
+            if self.tel.t_heartbeat >= t0 and predicate(self):
+                return True
+        return False

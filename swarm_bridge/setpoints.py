@@ -1,0 +1,280 @@
+"""Setpoint generation: the law's body-frame command -> limits -> MAVLink #84 / #82.
+
+Frames: world = local NED, body = FRD, R_ned_body maps body -> NED (MAVLink quaternion w, x, y, z
+from ATTITUDE_QUATERNION). The level frame of an agent is its yaw-aligned frame:
+    R_ned_body = Rz(psi) R_tilt,   R_tilt = Ry(theta) Rx(phi)     (Z-Y-X Euler)
+so a bearing b_body measured in the tilted body frame is b_level = R_tilt b_body in the level
+frame, and a level-frame vector v_level is v_ned = Rz(psi) v_level in NED.
+
+Two modes (see /work/shared/reference/mavlink.md for what the autopilots accept):
+- rigid-body: v_ned = R_ned_body v_body sent as SET_POSITION_TARGET_LOCAL_NED (#84), frame 1
+  (LOCAL_NED), type_mask 3527 (velocity only); body rates as SET_ATTITUDE_TARGET (#82) with
+  type_mask 128 (ATTITUDE_IGNORE: rates + thrust), q = identity (ignored but unit length, which
+  ArduCopter requires), thrust = `HOLD_THRUST[autopilot]`:
+    ardupilot: 0.5 = zero climb rate (thrust is a climb-rate demand unless GUID_OPTIONS bit 3);
+    px4: 0.5 = normalized collective thrust at MPC_THR_HOVER's default (a fully actuated airframe
+    takes its translation from #84; the value only matters to a real multirotor, which should
+    use multirotor mode instead).
+- multirotor (R^3 x S^1): v_ned = Rz(psi) v_level plus an earth-frame yaw rate psi_dot in one
+  #84, frame 1, type_mask 1479 (velocity + yaw rate). ArduPilot needs the yaw rate present to
+  keep its heading (it otherwise turns into the direction of travel).
+
+Limits (applied in this order by `apply_limits`): norm saturation of the command (speed, rate),
+then min-separation (no velocity component toward a neighbour nearer than min_separation_m),
+then the geofence box (no component leaving the box at/over its boundary). Both filters only
+remove components; if after both the min-separation constraint is still violated the result is
+zero velocity (always safe). Hold = zero velocity, zero rates, zero yaw rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controllers import so3
+
+from .mavlink_link import mavlink
+
+__all__ = [
+    "MAV_FRAME_LOCAL_NED",
+    "TYPE_MASK_VELOCITY",
+    "TYPE_MASK_VELOCITY_YAW_RATE",
+    "ATTITUDE_IGNORE",
+    "HOLD_THRUST",
+    "Setpoint",
+    "velocity_ned_from_body",
+    "level_frame",
+    "level_bearings",
+    "earth_yaw_rate",
+    "saturate_norm",
+    "min_separation_filter",
+    "geofence_filter",
+    "apply_limits",
+    "rigid_body_setpoint",
+    "multirotor_setpoint",
+    "hold_setpoint",
+    "position_target_message",
+    "attitude_target_message",
+    "setpoint_messages",
+]
+
+MAV_FRAME_LOCAL_NED = 1
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits are IGNORE flags.
+_X, _Y, _Z, _VX, _VY, _VZ, _AX, _AY, _AZ, _FORCE, _YAW, _YAW_RATE = (1 << k for k in range(12))
+TYPE_MASK_VELOCITY = _X | _Y | _Z | _AX | _AY | _AZ | _YAW | _YAW_RATE  # 3527 = 0x0DC7 (FORCE bit clear)
+TYPE_MASK_VELOCITY_YAW_RATE = _X | _Y | _Z | _AX | _AY | _AZ | _YAW  # 1479 = 0x05C7
+assert TYPE_MASK_VELOCITY == 3527 and TYPE_MASK_VELOCITY_YAW_RATE == 1479
+ATTITUDE_IGNORE = 128  # SET_ATTITUDE_TARGET: body rates + thrust, attitude ignored
+HOLD_THRUST = {"px4": 0.5, "ardupilot": 0.5, "generic": 0.5}
+_Q_IDENTITY = (1.0, 0.0, 0.0, 0.0)
+
+# flags (the bus State bitfield uses the same names; see swarm_bridge.bus.schema)
+FLAG_HOLD = 1 << 0
+FLAG_STALE = 1 << 1
+FLAG_HEARTBEAT_LOST = 1 << 2
+FLAG_MIN_SEPARATION = 1 << 3
+FLAG_GEOFENCE = 1 << 4
+FLAG_SATURATED = 1 << 5
+FLAG_OFFBOARD = 1 << 6
+FLAG_ARMED = 1 << 7
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """What one tick sends.
+
+    v_ned (3,) m/s, local NED. yaw_rate: earth-frame psi_dot rad/s (multirotor) or None
+    (rigid-body: not sent in #84). w_body (3,) body FRD rates rad/s (rigid-body) or None.
+    flags: FLAG_* bits raised by the limits (SATURATED, MIN_SEPARATION, GEOFENCE, HOLD).
+    """
+
+    v_ned: np.ndarray
+    yaw_rate: float | None
+    w_body: np.ndarray | None
+    flags: int = 0
+
+    @property
+    def is_hold(self) -> bool:
+        return bool(self.flags & FLAG_HOLD)
+
+
+# ------------------------------------------------------------------ frame kernels
+
+def velocity_ned_from_body(R_ned_body: np.ndarray, v_body: np.ndarray) -> np.ndarray:
+    """v_ned = R_ned_body v_body. (..., 3, 3), (..., 3) -> (..., 3)."""
+    return np.einsum("...ij,...j->...i", R_ned_body, v_body)
+
+
+def level_frame(R_ned_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split R_ned_body = Rz(psi) R_tilt. -> (psi (...,) rad, R_tilt (..., 3, 3)).
+
+    psi = atan2(R[1,0], R[0,0]) is well defined unless the body x axis is vertical
+    (|theta| = 90 deg), where the Z-Y-X split itself is singular; atan2(0, 0) = 0 there.
+    """
+    R = np.asarray(R_ned_body, dtype=float)
+    psi = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    R_tilt = np.einsum("...ji,...jk->...ik", so3.yaw_matrix(psi), R)  # Rz(psi)^T R
+    return psi, R_tilt
+
+
+def level_bearings(R_ned_body: np.ndarray, b_body: np.ndarray) -> np.ndarray:
+    """Bearings de-rotated by roll and pitch: b_level = R_tilt b_body. R (3,3), b (m,3) -> (m,3)."""
+    _, R_tilt = level_frame(R_ned_body)
+    return np.asarray(b_body, dtype=float) @ R_tilt.T
+
+
+def earth_yaw_rate(R_ned_body: np.ndarray, w_body: np.ndarray) -> float:
+    """psi_dot = (q sin(phi) + r cos(phi)) / cos(theta) from body rates w_body = (p, q, r).
+
+    Z-Y-X kinematics; singular at |theta| = 90 deg, where cos(theta) is clamped to 1e-9 in
+    magnitude (a finite, large value instead of inf: the saturation that follows bounds it).
+    """
+    roll, pitch, _ = so3.matrix_to_euler_zyx(np.asarray(R_ned_body, dtype=float))
+    c = math.cos(float(pitch))
+    c = math.copysign(max(abs(c), 1e-9), c)
+    _, q, r = (float(x) for x in w_body)
+    return (q * math.sin(float(roll)) + r * math.cos(float(roll))) / c
+
+
+# ------------------------------------------------------------------ limits
+
+def saturate_norm(x: np.ndarray, limit: float) -> tuple[np.ndarray, bool]:
+    """x * min(1, limit / |x|): direction kept. -> (x_sat, saturated). limit may be inf."""
+    x = np.asarray(x, dtype=float)
+    nrm = float(np.sqrt(np.sum(x * x)))
+    if not math.isfinite(nrm):
+        return np.zeros_like(x), True  # a NaN/inf command never reaches the wire
+    if nrm > limit:
+        return x * (limit / nrm), True
+    return x, False
+
+
+def min_separation_filter(v_ned: np.ndarray, dir_ned: np.ndarray, r: np.ndarray,
+                          min_separation_m: float) -> tuple[np.ndarray, bool]:
+    """Remove the closing component toward every neighbour nearer than min_separation_m.
+
+    dir_ned (k, 3): unit vectors from this agent toward each neighbour (NED); r (k,) ranges
+    (NaN = unknown: ignored). For an active neighbour d with v . d > 0: v <- v - (v . d) d.
+    Sequential projections onto several half-spaces can re-open an earlier one; after a few
+    passes a still-violated set gives v = 0. -> (v, active).
+    """
+    v = np.asarray(v_ned, dtype=float).copy()
+    d = np.asarray(dir_ned, dtype=float).reshape(-1, 3)
+    r = np.asarray(r, dtype=float).reshape(-1)
+    near = d[np.nan_to_num(r, nan=np.inf) < min_separation_m]
+    if len(near) == 0:
+        return v, False
+    for _ in range(4):  # passes over the (few) near neighbours
+        closing = near @ v
+        if np.all(closing <= 1e-12):
+            return v, True
+        for dk in near[closing > 1e-12]:
+            c = float(dk @ v)
+            if c > 0:
+                v = v - c * dk
+    if np.any(near @ v > 1e-12):
+        v = np.zeros(3)
+    return v, True
+
+
+def geofence_filter(v_ned: np.ndarray, p_ned: np.ndarray | None, box_min, box_max) -> tuple[np.ndarray, bool]:
+    """Zero each velocity component that would leave the box [box_min, box_max] (NED metres)
+    while at or beyond that face: (p >= max and v > 0) or (p <= min and v < 0). -> (v, active).
+    No box or unknown position -> unchanged."""
+    v = np.asarray(v_ned, dtype=float)
+    if box_min is None or box_max is None or p_ned is None:
+        return v, False
+    p = np.asarray(p_ned, dtype=float)
+    out = ((p >= np.asarray(box_max, dtype=float)) & (v > 0)) | ((p <= np.asarray(box_min, dtype=float)) & (v < 0))
+    if not np.any(out):
+        return v, False
+    return np.where(out, 0.0, v), True
+
+
+def apply_limits(v_ned: np.ndarray, p_ned, dir_ned, r, min_separation_m: float, box_min, box_max) -> tuple[np.ndarray, int]:
+    """min-separation, then geofence, then a final min-separation check. -> (v_ned, flags)."""
+    flags = 0
+    v, sep = min_separation_filter(v_ned, dir_ned, r, min_separation_m)
+    if sep:
+        flags |= FLAG_MIN_SEPARATION
+    v, fence = geofence_filter(v, p_ned, box_min, box_max)
+    if fence:
+        flags |= FLAG_GEOFENCE
+        if sep:
+            v2, _ = min_separation_filter(v, dir_ned, r, min_separation_m)
+            if not np.allclose(v2, v, rtol=0.0, atol=1e-12):
+                v = np.zeros(3)  # the two filters disagree: stop (satisfies both)
+    return v, flags
+
+
+# ------------------------------------------------------------------ setpoints
+
+def rigid_body_setpoint(R_ned_body: np.ndarray, v_body: np.ndarray, w_body: np.ndarray, max_speed: float,
+                        max_rate: float, p_ned=None, dir_ned=np.zeros((0, 3)), r=np.zeros(0),
+                        min_separation_m: float = 0.0, box_min=None, box_max=None) -> Setpoint:
+    """Rigid-body mode: saturate |v_body|, |w_body|; v_ned = R v_body; limits on v_ned."""
+    v_b, sat_v = saturate_norm(v_body, max_speed)
+    w_b, sat_w = saturate_norm(w_body, max_rate)
+    v_ned, flags = apply_limits(velocity_ned_from_body(np.asarray(R_ned_body, float), v_b), p_ned, dir_ned, r,
+                                min_separation_m, box_min, box_max)
+    if sat_v or sat_w:
+        flags |= FLAG_SATURATED
+    return Setpoint(v_ned=v_ned, yaw_rate=None, w_body=w_b, flags=flags)
+
+
+def multirotor_setpoint(psi: float, v_level: np.ndarray, yaw_rate: float, max_speed: float, max_rate: float,
+                        p_ned=None, dir_ned=np.zeros((0, 3)), r=np.zeros(0), min_separation_m: float = 0.0,
+                        box_min=None, box_max=None) -> Setpoint:
+    """Multirotor mode: saturate |v_level| and |psi_dot|; v_ned = Rz(psi) v_level; limits on v_ned."""
+    v_l, sat_v = saturate_norm(v_level, max_speed)
+    yr = float(yaw_rate)
+    sat_w = False
+    if not math.isfinite(yr):
+        yr, sat_w = 0.0, True
+    elif abs(yr) > max_rate:
+        yr, sat_w = math.copysign(max_rate, yr), True
+    v_ned, flags = apply_limits(so3.yaw_matrix(float(psi)) @ v_l, p_ned, dir_ned, r, min_separation_m, box_min, box_max)
+    if sat_v or sat_w:
+        flags |= FLAG_SATURATED
+    return Setpoint(v_ned=v_ned, yaw_rate=yr, w_body=None, flags=flags)
+
+
+def hold_setpoint(mode: str, flags: int = 0) -> Setpoint:
+    """Zero velocity, zero body rates (rigid-body) or zero yaw rate (multirotor)."""
+    if mode == "multirotor":
+        return Setpoint(v_ned=np.zeros(3), yaw_rate=0.0, w_body=None, flags=flags | FLAG_HOLD)
+    return Setpoint(v_ned=np.zeros(3), yaw_rate=None, w_body=np.zeros(3), flags=flags | FLAG_HOLD)
+
+
+# ------------------------------------------------------------------ MAVLink messages
+
+def position_target_message(time_boot_ms: int, target_system: int, target_component: int, v_ned,
+                            yaw_rate: float | None = None):
+    """#84 SET_POSITION_TARGET_LOCAL_NED, frame 1: velocity only (type_mask 3527) or velocity +
+    earth-frame yaw rate (type_mask 1479). Ignored fields are sent as 0."""
+    vx, vy, vz = (float(x) for x in v_ned)
+    mask = TYPE_MASK_VELOCITY if yaw_rate is None else TYPE_MASK_VELOCITY_YAW_RATE
+    return mavlink.MAVLink_set_position_target_local_ned_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, MAV_FRAME_LOCAL_NED, mask,
+        0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, 0.0 if yaw_rate is None else float(yaw_rate))
+
+
+def attitude_target_message(time_boot_ms: int, target_system: int, target_component: int, w_body,
+                            thrust: float = 0.5):
+    """#82 SET_ATTITUDE_TARGET with ATTITUDE_IGNORE (128): body rates (FRD, rad/s) + thrust."""
+    p, q, r = (float(x) for x in w_body)
+    return mavlink.MAVLink_set_attitude_target_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, ATTITUDE_IGNORE, list(_Q_IDENTITY),
+        p, q, r, float(thrust))
+
+
+def setpoint_messages(sp: Setpoint, time_boot_ms: int, target_system: int, target_component: int,
+                      autopilot: str = "px4") -> list:
+    """The messages one tick sends: [#84] (multirotor) or [#84, #82] (rigid-body)."""
+    msgs = [position_target_message(time_boot_ms, target_system, target_component, sp.v_ned, sp.yaw_rate)]
+    if sp.w_body is not None:
+        msgs.append(attitude_target_message(time_boot_ms, target_system, target_component, sp.w_body,
+                                            HOLD_THRUST.get(autopilot, 0.5)))
+    return msgs
