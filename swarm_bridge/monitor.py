@@ -1,0 +1,432 @@
+"""The rehearsal's monitor: formation metrics on a fixed sim-time grid, link figures, the live table.
+
+Inputs are the agents' State messages (poses as their autopilots report them, counters, loop
+latency, flags) and Event messages. `MonitorCore` is pure: feed it states with `on_state`, it
+returns the grid rows that became complete, computed with `controllers.metrics` from the latest
+state of every agent at or before each grid time t_k = k * grid_dt (sim seconds). The runtime
+(`swarm_bridge.rehearsal`) publishes every row as a Metrics message on `sb/<run>/metrics`, so
+`controllers.metrics.summarize` over exactly the published series is the rehearsal's summary, and
+the recorder/review can reproduce it from the .rrd.
+
+Grid rule (deterministic given the states): row k is emitted once every agent that has ever
+reported has a state with t_sim >= t_k, or once the newest t_sim seen passes t_k + wait_s (an agent
+that stopped reporting, e.g. killed, then contributes its last pose and is not counted in
+n_reporting, which counts samples at most fresh_s older than t_k). Rows start at the first grid time at which all n agents have reported.
+
+Link figures: counters are summed over agents, with a per-agent offset so a restarted agent
+(whose counters restart at 0) does not lower the totals. Failsafe events are the rising edges of
+the failsafe flags in State (STALE, HEARTBEAT_LOST, MIN_SEPARATION, GEOFENCE; HOLD is their
+consequence and is also set while stopping, so it is not counted), from each agent's second state
+on (the flags of an agent's first state are its start-up condition, e.g. STALE before the first
+measurement); Events of level >= warning are counted separately. Latency percentiles are over
+every State's loop latency (setpoint send wall time - publish wall time of the newest camera
+message used), in ms.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, TextIO
+
+import numpy as np
+
+__all__ = [
+    "AgentSample",
+    "MetricsRow",
+    "LinkFigures",
+    "MonitorCore",
+    "LiveTable",
+    "FAILSAFE_FLAGS",
+    "FLAG_NAMES",
+]
+
+from swarm_bridge.bus import schema as S
+
+# State flag bits are the bus schema's; failsafes are counted on their rising edges
+FLAG_NAMES = tuple(S.STATE_FLAG_NAMES[b] for b in sorted(S.STATE_FLAG_NAMES))
+FLAGS = {name: bit for bit, name in S.STATE_FLAG_NAMES.items()}
+FAILSAFE_FLAGS = ("STALE", "HEARTBEAT_LOST", "MIN_SEPARATION", "GEOFENCE")
+
+
+@dataclass(frozen=True)
+class AgentSample:
+    """What the monitor keeps of one State message.
+
+    p_ned (3,) metres, world NED; R_ned_body (3, 3) body FRD -> NED; counters cumulative since the
+    agent process started; latency_s / loop_period_s in seconds (NaN if unknown).
+    """
+
+    agent: int
+    t_sim: float
+    p_ned: np.ndarray
+    R_ned_body: np.ndarray
+    setpoints_sent: int = 0
+    payloads_rejected: int = 0
+    measurements_dropped: int = 0
+    stale_count: int = 0
+    flags: int = 0
+    latency_s: float = math.nan
+    loop_period_s: float = math.nan
+    own_bearing_error: float = math.nan
+    setpoint_finite: bool = True
+
+
+@dataclass
+class MetricsRow:
+    """One grid row: what a Metrics message carries."""
+
+    t_sim: float
+    bearing_error: float
+    distance_error: float
+    cost: float
+    shape_error: float
+    scale: float
+    centroid: np.ndarray
+    n_reporting: int
+    worst_agent: int
+
+
+@dataclass
+class LinkFigures:
+    setpoints_sent: int = 0
+    measurements_dropped: int = 0
+    payloads_rejected: int = 0
+    stale_count: int = 0
+    failsafe_events: int = 0
+    event_warnings: int = 0
+    latency_p50_ms: float = math.nan
+    latency_p99_ms: float = math.nan
+    loop_period_p50_ms: float = math.nan
+    states_received: int = 0
+    states_rejected: int = 0
+
+    def as_dict(self) -> dict:
+        return {
+            "setpoints_sent": self.setpoints_sent,
+            "measurements_dropped": self.measurements_dropped,
+            "payloads_rejected": self.payloads_rejected,
+            "failsafe_events": self.failsafe_events,
+            "latency_p50_ms": _json_float(self.latency_p50_ms),
+            "latency_p99_ms": _json_float(self.latency_p99_ms),
+        }
+
+
+def _json_float(x: float):
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+MetricsFn = Callable[[np.ndarray, np.ndarray], dict]
+
+
+def default_metrics_fn(scenario) -> MetricsFn:
+    """Per-step metrics from controllers.metrics for `scenario`: (p (n,3), R (n,3,3)) -> dict.
+
+    Keys: bearing_error, distance_error, cost, shape_error, scale, centroid (3,).
+    """
+    from controllers import metrics as M
+
+    be, bt = scenario.bearing_edges, scenario.bearing_targets
+    de, dt, p_target = scenario.distance_edges, scenario.distance_targets, scenario.p_target
+
+    def fn(p: np.ndarray, R: np.ndarray) -> dict:
+        return M.evaluate(p, R, be, bt, de, dt, p_target)
+
+    return fn
+
+
+def per_agent_bearing_error(p: np.ndarray, R: np.ndarray, bearing_edges: np.ndarray,
+                            bearing_targets: np.ndarray, n: int) -> np.ndarray:
+    """e_i = max_{j: (i,j) in E_B} |b_ij - b*_ij| (body frame of i); 0 for agents with no out-edge. -> (n,)"""
+    from controllers.metrics import bearing_errors
+
+    e = np.zeros(n)
+    if len(bearing_edges) == 0:
+        return e
+    err = bearing_errors(p, R, bearing_edges, bearing_targets)  # |b_ij - b*_ij| per edge
+    np.maximum.at(e, np.asarray(bearing_edges)[:, 0], err)
+    return e
+
+
+class MonitorCore:
+    """Pure grid sampler and link accounting. No I/O, no clocks: everything comes in as samples."""
+
+    def __init__(self, scenario, grid_dt: float = 0.1, wait_s: float = 0.5, fresh_s: float = 0.25,
+                 metrics_fn: MetricsFn | None = None, history_s: float = 3.0):
+        self.scenario = scenario
+        self.n = int(scenario.n)
+        self.grid_dt = float(grid_dt)
+        self.wait_s = float(wait_s)
+        self.fresh_s = float(fresh_s)
+        self.metrics_fn = metrics_fn if metrics_fn is not None else default_metrics_fn(scenario)
+        self.history_s = float(history_s)
+        self._be = np.asarray(scenario.bearing_edges)
+        self._bt = np.asarray(scenario.bearing_targets)
+        self._hist: list[deque[AgentSample]] = [deque() for _ in range(self.n)]
+        self._ever = np.zeros(self.n, dtype=bool)
+        self._k_next: int | None = None  # next grid index to emit
+        self.t_newest = -math.inf
+        self.rows: list[MetricsRow] = []
+        # link accounting
+        self._counter_names = ("setpoints_sent", "payloads_rejected", "measurements_dropped", "stale_count")
+        self._last_counters = np.zeros((self.n, 4), dtype=np.int64)
+        self._offset = np.zeros((self.n, 4), dtype=np.int64)
+        self._last_flags = np.zeros(self.n, dtype=np.int64)
+        self._first_state = np.ones(self.n, dtype=bool)
+        self._failsafe_mask = sum(FLAGS[f] for f in FAILSAFE_FLAGS)
+        self.failsafe_events = 0
+        self.failsafe_by_agent = np.zeros(self.n, dtype=np.int64)
+        self.event_warnings = 0
+        self.latencies_s: list[float] = []
+        self.periods_s: list[float] = []
+        self.states_received = 0
+        self.states_rejected = 0
+        self.nonfinite_setpoints = 0
+        self.last_wall_seen = np.full(self.n, -math.inf)
+
+    # ------------------------------------------------------------ input
+
+    def on_state(self, s: AgentSample, wall: float | None = None) -> list[MetricsRow]:
+        """Take one State sample; return the grid rows it completed (possibly none)."""
+        i = int(s.agent)
+        if not (0 <= i < self.n) or not np.all(np.isfinite(s.p_ned)) or not np.all(np.isfinite(s.R_ned_body)):
+            self.states_rejected += 1
+            return []
+        self.states_received += 1
+        if wall is not None:
+            self.last_wall_seen[i] = wall
+        h = self._hist[i]
+        if h and s.t_sim < h[-1].t_sim - 1e-9:
+            # a restarted agent or SITL clock reset: keep only what is consistent (monotone per agent)
+            h.clear()
+        h.append(s)
+        while len(h) > 2 and h[1].t_sim < s.t_sim - self.history_s:
+            h.popleft()
+        self._ever[i] = True
+        self.t_newest = max(self.t_newest, s.t_sim)
+        self._account(i, s)
+        return self._emit_ready()
+
+    def on_event(self, level: int, warning_level: int = 30) -> None:
+        """Count an Event at `level` (logging levels: 30 warning, 40 error)."""
+        if level >= warning_level:
+            self.event_warnings += 1
+
+    def _account(self, i: int, s: AgentSample) -> None:
+        c = np.array([s.setpoints_sent, s.payloads_rejected, s.measurements_dropped, s.stale_count], dtype=np.int64)
+        back = c < self._last_counters[i]  # counter went backwards: a new incarnation of the agent
+        self._offset[i][back] += self._last_counters[i][back]
+        self._last_counters[i] = c
+        first = self._first_state[i]
+        self._first_state[i] = False
+        rising = int(s.flags) & ~int(self._last_flags[i]) & self._failsafe_mask
+        if rising and not first:
+            k = bin(rising).count("1")
+            self.failsafe_events += k
+            self.failsafe_by_agent[i] += k
+        self._last_flags[i] = int(s.flags)
+        if math.isfinite(s.latency_s):
+            self.latencies_s.append(float(s.latency_s))
+        if math.isfinite(s.loop_period_s):
+            self.periods_s.append(float(s.loop_period_s))
+        if not s.setpoint_finite:
+            self.nonfinite_setpoints += 1
+
+    # ------------------------------------------------------------ grid
+
+    def _sample_at(self, i: int, t: float) -> AgentSample | None:
+        """Agent i's latest sample with t_sim <= t (+ tiny slack), else its oldest kept one."""
+        h = self._hist[i]
+        best = None
+        for s in reversed(h):
+            if s.t_sim <= t + 1e-9:
+                best = s
+                break
+        return best
+
+    def _emit_ready(self) -> list[MetricsRow]:
+        out: list[MetricsRow] = []
+        if not self._ever.all():
+            return out
+        if self._k_next is None:
+            # first grid time at which every agent has a sample at or before it
+            t_first = max(h[0].t_sim for h in self._hist)
+            self._k_next = int(math.ceil(t_first / self.grid_dt - 1e-9))
+        while True:
+            t_k = self._k_next * self.grid_dt
+            latest = np.array([h[-1].t_sim if h else -math.inf for h in self._hist])
+            all_past = bool(np.all(latest >= t_k - 1e-9))
+            timed_out = self.t_newest >= t_k + self.wait_s
+            if not (all_past or timed_out):
+                break
+            row = self._row(t_k)
+            if row is not None:
+                out.append(row)
+                self.rows.append(row)
+            self._k_next += 1
+        return out
+
+    def _row(self, t_k: float) -> MetricsRow | None:
+        samples = [self._sample_at(i, t_k) for i in range(self.n)]
+        if any(s is None for s in samples):
+            return None
+        p = np.stack([s.p_ned for s in samples])
+        R = np.stack([s.R_ned_body for s in samples])
+        # reporting: a sample within fresh_s of t_k (an agent that stopped keeps its last pose)
+        n_rep = int(sum(1 for s in samples if s.t_sim >= t_k - self.fresh_s))
+        m = self.metrics_fn(p, R)
+        e_i = per_agent_bearing_error(p, R, self._be, self._bt, self.n)
+        return MetricsRow(
+            t_sim=float(t_k), bearing_error=float(m["bearing_error"]), distance_error=float(m["distance_error"]),
+            cost=float(m["cost"]), shape_error=float(m["shape_error"]), scale=float(m["scale"]),
+            centroid=np.asarray(m["centroid"], dtype=float).reshape(3), n_reporting=n_rep,
+            worst_agent=int(np.argmax(e_i)) if len(self._be) else -1,
+        )
+
+    # ------------------------------------------------------------ outputs
+
+    def latest(self) -> list[AgentSample | None]:
+        return [h[-1] if h else None for h in self._hist]
+
+    def link(self) -> LinkFigures:
+        tot = self._offset.sum(axis=0) + self._last_counters.sum(axis=0)
+        lat = np.asarray(self.latencies_s)
+        per = np.asarray(self.periods_s)
+        return LinkFigures(
+            setpoints_sent=int(tot[0]), payloads_rejected=int(tot[1]), measurements_dropped=int(tot[2]),
+            stale_count=int(tot[3]), failsafe_events=int(self.failsafe_events), event_warnings=self.event_warnings,
+            latency_p50_ms=float(np.percentile(lat, 50) * 1e3) if lat.size else math.nan,
+            latency_p99_ms=float(np.percentile(lat, 99) * 1e3) if lat.size else math.nan,
+            loop_period_p50_ms=float(np.percentile(per, 50) * 1e3) if per.size else math.nan,
+            states_received=self.states_received, states_rejected=self.states_rejected,
+        )
+
+    def series(self) -> dict[str, np.ndarray]:
+        """The published series as arrays (t, bearing_error, distance_error, cost, shape_error, scale, centroid (T,3))."""
+        r = self.rows
+        return {
+            "t": np.array([x.t_sim for x in r]),
+            "bearing_error": np.array([x.bearing_error for x in r]),
+            "distance_error": np.array([x.distance_error for x in r]),
+            "cost": np.array([x.cost for x in r]),
+            "shape_error": np.array([x.shape_error for x in r]),
+            "scale": np.array([x.scale for x in r]),
+            "centroid": np.array([x.centroid for x in r]).reshape(-1, 3),
+        }
+
+
+# ---------------------------------------------------------------- live table
+
+class LiveTable:
+    """Render the monitor ~2 Hz: redraws in place on a TTY, plain lines otherwise.
+
+    TTY: a header line, one line per agent (t_sim, own bearing error, flags, counters, latency)
+    and a link-health footer, redrawn with cursor-up escapes. Not a TTY: one summary line per
+    refresh (sim time, max bearing error, worst agent, n reporting, link health).
+    """
+
+    def __init__(self, stream: TextIO | None = None, period_s: float = 0.5, tty: bool | None = None,
+                 clock: Callable[[], float] = time.monotonic):
+        self.stream = stream if stream is not None else sys.stderr
+        self.period_s = period_s
+        self.tty = bool(tty if tty is not None else getattr(self.stream, "isatty", lambda: False)())
+        self.clock = clock
+        self._next = -math.inf
+        self._drawn_lines = 0
+
+    def maybe_render(self, core: MonitorCore, t_sim: float | None = None, force: bool = False) -> bool:
+        now = self.clock()
+        if not force and now < self._next:
+            return False
+        self._next = now + self.period_s
+        text = self.render_tty(core) if self.tty else self.render_line(core, t_sim)
+        try:
+            if self.tty and self._drawn_lines:
+                self.stream.write(f"\x1b[{self._drawn_lines}F\x1b[J")
+            self.stream.write(text + "\n")
+            self.stream.flush()
+        except (BrokenPipeError, ValueError):
+            return False
+        self._drawn_lines = text.count("\n") + 1 if self.tty else 0
+        return True
+
+    @staticmethod
+    def _health(lf: LinkFigures) -> str:
+        lat = (f"lat p50 {lf.latency_p50_ms:.1f} p99 {lf.latency_p99_ms:.1f} ms"
+               if math.isfinite(lf.latency_p50_ms) else "lat -")
+        return (f"sp {lf.setpoints_sent} drop {lf.measurements_dropped} rej {lf.payloads_rejected} "
+                f"failsafe {lf.failsafe_events} {lat}")
+
+    def render_line(self, core: MonitorCore, t_sim: float | None = None) -> str:
+        lf = core.link()
+        row = core.rows[-1] if core.rows else None
+        t = row.t_sim if row else (t_sim if t_sim is not None and math.isfinite(t_sim) else float("nan"))
+        if row is None:
+            got = int(core._ever.sum())
+            return f"t={t:7.2f}s  waiting for agents ({got}/{core.n} reporting)  {self._health(lf)}"
+        return (f"t={row.t_sim:7.2f}s  max bearing err {row.bearing_error:.4f}  worst agent {row.worst_agent}  "
+                f"shape {row.shape_error:.4f}  scale {row.scale:.3f}  agents {row.n_reporting}/{core.n}  "
+                f"{self._health(lf)}")
+
+    def render_tty(self, core: MonitorCore) -> str:
+        buf = io.StringIO()
+        buf.write(self.render_line(core) + "\n")
+        buf.write(f"{'agent':>5} {'t_sim':>8} {'own err':>8} {'sp sent':>8} {'drop':>6} {'rej':>5} "
+                  f"{'lat ms':>7}  flags\n")
+        for i, s in enumerate(core.latest()):
+            if s is None:
+                buf.write(f"{i:>5} {'-':>8}\n")
+                continue
+            flags = ",".join(n for n in FLAG_NAMES if s.flags & FLAGS[n]) or "-"
+            lat = f"{s.latency_s * 1e3:7.2f}" if math.isfinite(s.latency_s) else f"{'-':>7}"
+            err = f"{s.own_bearing_error:8.4f}" if math.isfinite(s.own_bearing_error) else f"{'-':>8}"
+            buf.write(f"{i:>5} {s.t_sim:8.2f} {err} {s.setpoints_sent:8d} {s.measurements_dropped:6d} "
+                      f"{s.payloads_rejected:5d} {lat}  {flags}\n")
+        return buf.getvalue().rstrip("\n")
+
+
+def sample_from_state(st: "S.State") -> AgentSample:
+    """A decoded bus State -> AgentSample (R from the autopilot quaternion, w,x,y,z)."""
+    from controllers.so3 import quat_wxyz_to_matrix
+
+    q = np.asarray(st.q_ned_body, dtype=float)
+    R = quat_wxyz_to_matrix(q) if np.all(np.isfinite(q)) else np.full((3, 3), np.nan)
+    sp = np.concatenate([np.asarray(st.sp_v_ned, dtype=float).reshape(-1), [st.sp_yaw_rate]])
+    return AgentSample(
+        agent=int(st.agent), t_sim=float(st.t_sim), p_ned=np.asarray(st.p_ned, dtype=float), R_ned_body=R,
+        setpoints_sent=int(st.setpoints_sent), payloads_rejected=int(st.rejected),
+        measurements_dropped=int(st.dropped), stale_count=int(st.stale), flags=int(st.flags),
+        latency_s=float(st.loop_latency), loop_period_s=float(st.loop_period),
+        own_bearing_error=float(st.max_bearing_error),
+        setpoint_finite=bool(np.all(np.isfinite(sp[~np.isnan(sp)]))),
+    )
+
+
+def metrics_message(row: MetricsRow, seq: int) -> "S.Metrics":
+    return S.Metrics(t_sim=row.t_sim, bearing_error=row.bearing_error, distance_error=row.distance_error,
+                     cost=row.cost, shape_error=row.shape_error, scale=row.scale, centroid=row.centroid,
+                     n_reporting=row.n_reporting, worst_agent=row.worst_agent, seq=seq)
+
+
+def samples_from(items: Iterable[AgentSample], core: MonitorCore) -> list[MetricsRow]:
+    """Feed many samples; return every row they completed (tests, offline replays)."""
+    out: list[MetricsRow] = []
+    for s in items:
+        out.extend(core.on_state(s))
+    return out
+
+
+def summarize_rows(core: MonitorCore, tolerance: float | None = None) -> dict:
+    """controllers.metrics.summarize over exactly the rows the monitor emitted (= published)."""
+    from controllers import metrics as M
+
+    ser = core.series()
+    if len(ser["t"]) == 0:
+        raise ValueError("no metrics rows: no agent state was received on a full grid point")
+    tol = core.scenario.sim.tolerance if tolerance is None else tolerance
+    return M.summarize(ser["t"], ser["bearing_error"], ser["distance_error"], ser["cost"], ser["shape_error"],
+                       ser["scale"], ser["centroid"], tolerance=tol)
