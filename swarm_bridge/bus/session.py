@@ -1,0 +1,375 @@
+"""Zenoh sessions for the bus: explicit endpoints, scouting always off, decoding subscribers.
+
+- `zenoh_config(mode, listen, connect, config_file, fast_lease)` builds a `zenoh.Config`; a json5
+  file (TLS, `transport/auth/usrpwd`, `access_control`, ...) is passed through, then multicast
+  and gossip scouting are forced off (discovery never leaves the given endpoints).
+- `open_session(...)` opens it; failures (port in use, bad endpoint, no router) become one-line
+  `BusError`s (a `UserError`: the CLI prints the line and exits 2).
+- `BusSubscriber` decodes every sample with the schema in the zenoh callback thread, counts
+  payloads it rejects, and hands messages to a callback or a bounded FIFO; it never raises
+  into zenoh.
+- `declare_token` / `LivelinessWatcher` for liveliness, `serve` / `serve_formation` /
+  `query_formation` for the formation queryable, `declare_publisher` with
+  CongestionControl.BLOCK (reliable: nothing dropped silently) by default.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import os
+import re
+import socket
+import threading
+import time
+from typing import Callable, Iterable, Sequence
+
+import zenoh
+
+from swarm_bridge.errors import UserError
+
+from . import keys
+from .schema import Formation, Message, SchemaError, decode
+
+__all__ = [
+    "BusError", "zenoh_config", "open_session", "free_tcp_endpoint", "check_endpoint",
+    "BusSubscriber", "declare_publisher", "declare_token", "LivelinessWatcher",
+    "serve", "serve_formation", "query_formation", "FAST_LEASE_MS", "FAST_KEEP_ALIVE",
+]
+
+FAST_LEASE_MS = 1000  # transport/link/tx/lease: a hung peer is declared gone after ~0.8 s
+FAST_KEEP_ALIVE = 4
+
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|unixpipe|serial|vsock)/[^\s]+$")
+
+
+class BusError(UserError):
+    """A bus setup problem a user can fix (port in use, bad config file, unreachable router)."""
+
+
+def _zerr_line(e: BaseException) -> str:
+    """zenoh's error text without its Rust source location, on one line."""
+    s = str(e)
+    s = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", s)
+    s = " ".join(s.split())
+    return s.strip(" '\"") or type(e).__name__
+
+
+def check_endpoint(ep: str) -> str:
+    """Return ep if it looks like `<protocol>/<address>` (e.g. tcp/127.0.0.1:7447), else BusError."""
+    if not isinstance(ep, str) or not _ENDPOINT.match(ep):
+        raise BusError(f"endpoint {ep!r}: expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+    return ep
+
+
+def zenoh_config(
+    mode: str | None = None,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    config_file: str | os.PathLike | None = None,
+    fast_lease: bool = False,
+    connect_timeout_s: float | None = None,
+) -> zenoh.Config:
+    """A zenoh.Config with explicit endpoints and multicast + gossip scouting off.
+
+    mode: "peer" | "client" | "router"; None = the file's mode, else "peer". listen/connect: endpoints like "tcp/127.0.0.1:7447";
+    given ones replace the file's. config_file: a zenoh json5 config (TLS, auth, ACL ...),
+    loaded first; a bad file raises BusError naming the file. fast_lease: transport lease 1 s,
+    keep_alive 4 (a hung peer is detected in ~1 s instead of ~10 s). connect_timeout_s: how
+    long a client keeps trying to reach its router when opening (default: zenoh's, fails fast).
+    """
+    if mode is not None and mode not in ("peer", "client", "router"):
+        raise BusError(f"zenoh mode {mode!r}: one of peer, client, router")
+    if config_file is not None:
+        path = os.fspath(config_file)
+        if not os.path.isfile(path):
+            raise BusError(f"zenoh config {path}: file not found")
+        try:
+            conf = zenoh.Config.from_file(path)
+        except Exception as e:  # zenoh.ZError: json5 syntax, unknown key, bad value
+            raise BusError(f"zenoh config {path}: {_zerr_line(e)}") from None
+    else:
+        conf = zenoh.Config()
+    listen = [check_endpoint(ep) for ep in listen]
+    connect = [check_endpoint(ep) for ep in connect]
+    try:
+        if mode is not None or _file_mode(conf) is None:
+            conf.insert_json5("mode", json.dumps(mode or "peer"))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
+        elif config_file is None:
+            # no implicit tcp/[::]:0 listener on every interface: a peer/client listens nowhere
+            # unless asked (it still reaches others through its connect endpoints)
+            conf.insert_json5("listen/endpoints", json.dumps([]))
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(connect))
+        if connect_timeout_s is not None:
+            conf.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_s * 1000)))
+        if fast_lease:
+            conf.insert_json5("transport/link/tx/lease", str(FAST_LEASE_MS))
+            conf.insert_json5("transport/link/tx/keep_alive", str(FAST_KEEP_ALIVE))
+    except Exception as e:
+        raise BusError(f"zenoh config: {_zerr_line(e)}") from None
+    return conf
+
+
+def _file_mode(conf: zenoh.Config) -> str | None:
+    try:
+        return json.loads(conf.get_json("mode"))
+    except Exception:
+        return None
+
+
+def open_session(
+    mode: str | None = None,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    config_file: str | os.PathLike | None = None,
+    fast_lease: bool = False,
+    connect_timeout_s: float | None = None,
+) -> zenoh.Session:
+    """Open a zenoh session (see `zenoh_config`); one-line BusError on failure."""
+    conf = zenoh_config(mode, listen, connect, config_file, fast_lease, connect_timeout_s)
+    try:
+        return zenoh.open(conf)
+    except Exception as e:
+        msg = _zerr_line(e)
+        where = ", ".join(list(listen) + list(connect)) or "(config file endpoints)"
+        if "Address already in use" in msg or "address already in use" in msg.lower():
+            raise BusError(f"cannot listen on {', '.join(listen) or where}: address already in use") from None
+        raise BusError(f"zenoh {mode or 'session'} ({where}): {msg}") from None
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """`tcp/127.0.0.1:PORT` with a port that was free a moment ago (bound to 0, then closed)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        port = s.getsockname()[1]
+    return f"tcp/{host}:{port}"
+
+
+# ------------------------------------------------------------------ publishing
+
+def declare_publisher(session: zenoh.Session, key_expr: str, block: bool = True, express: bool = True):
+    """A publisher; block=True uses CongestionControl.BLOCK (state, commands, measurements:
+    nothing is silently dropped). express=True sends each message without batching delay."""
+    cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+    return session.declare_publisher(key_expr, congestion_control=cc, express=express)
+
+
+# ------------------------------------------------------------------ subscribing
+
+class BusSubscriber:
+    """Subscribe to `key_expr`, decode each payload with the schema, count what is rejected.
+
+    Decoded messages go to `callback(msg, key)` if given (called in zenoh's thread: keep it
+    short, copy data), else into a bounded FIFO read with `get(timeout)` / `drain()` (when it is
+    full the oldest message is dropped and counted in `overflow`). `expect` (a message class or
+    tuple of classes) rejects other types. `n` bounds agent ids. Nothing raised in the callback
+    thread escapes: schema errors count in `rejected` (last one in `last_error`), exceptions from
+    `callback` in `callback_errors`. Use as a context manager or call `close()`.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        callback: Callable[[Message, str], None] | None = None,
+        *,
+        expect: type | tuple[type, ...] | None = None,
+        n: int | None = None,
+        maxlen: int = 10000,
+    ) -> None:
+        self.key_expr = key_expr
+        self.n = n
+        self.expect = expect
+        self.received = 0
+        self.rejected = 0
+        self.overflow = 0
+        self.callback_errors = 0
+        self.last_error: str | None = None
+        self._callback = callback
+        self._queue: collections.deque = collections.deque()
+        self._maxlen = maxlen
+        self._cond = threading.Condition()
+        self._sub = session.declare_subscriber(key_expr, self._on_sample)
+
+    # zenoh thread
+    def _on_sample(self, sample) -> None:
+        try:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            key = str(sample.key_expr)
+            try:
+                msg = decode(sample.payload.to_bytes(), self.n)
+                if self.expect is not None and not isinstance(msg, self.expect):
+                    raise SchemaError(f"{type(msg).__name__}: unexpected message type on {key}")
+            except SchemaError as e:
+                with self._cond:
+                    self.rejected += 1
+                    self.last_error = f"{key}: {e}"
+                return
+            if self._callback is not None:
+                with self._cond:
+                    self.received += 1
+                try:
+                    self._callback(msg, key)
+                except Exception as e:  # a consumer bug must not kill zenoh's thread
+                    with self._cond:
+                        self.callback_errors += 1
+                        self.last_error = f"callback: {type(e).__name__}: {e}"
+                return
+            with self._cond:
+                self.received += 1
+                if len(self._queue) >= self._maxlen:
+                    self._queue.popleft()
+                    self.overflow += 1
+                self._queue.append((msg, key))
+                self._cond.notify()
+        except Exception as e:  # pragma: no cover - belt and braces
+            self.last_error = f"internal: {type(e).__name__}: {e}"
+
+    def get(self, timeout: float | None = None) -> tuple[Message, str] | None:
+        """Next (msg, key) from the FIFO, waiting up to `timeout` s; None on timeout."""
+        with self._cond:
+            if not self._queue:
+                if timeout == 0:
+                    return None
+                self._cond.wait_for(lambda: self._queue, timeout)
+            return self._queue.popleft() if self._queue else None
+
+    def drain(self) -> list[tuple[Message, str]]:
+        """Everything queued so far, oldest first."""
+        with self._cond:
+            out = list(self._queue)
+            self._queue.clear()
+        return out
+
+    def wait_for(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        """Poll `predicate()` (e.g. on counters) until true or `timeout` s; returns its value."""
+        deadline = time.monotonic() + timeout
+        while True:
+            if predicate():
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+
+    def close(self) -> None:
+        sub, self._sub = self._sub, None
+        if sub is not None:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+
+    def __enter__(self) -> "BusSubscriber":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------ liveliness
+
+def declare_token(session: zenoh.Session, key_expr: str):
+    """A liveliness token alive while the session (process) is; `undeclare()` to drop it."""
+    return session.liveliness().declare_token(key_expr)
+
+
+class LivelinessWatcher:
+    """Watch liveliness tokens matching `key_expr` (e.g. keys.alive_all(run)).
+
+    on_put(key) / on_delete(key) are called in zenoh's thread (exceptions are swallowed and
+    counted in `callback_errors`). `alive` is the current set of keys; history=True also
+    reports tokens that existed before the watcher was declared.
+    """
+
+    def __init__(self, session: zenoh.Session, key_expr: str,
+                 on_put: Callable[[str], None] | None = None,
+                 on_delete: Callable[[str], None] | None = None,
+                 history: bool = True) -> None:
+        self.alive: set[str] = set()
+        self.events: list[tuple[str, str, float]] = []  # (kind "put"/"delete", key, monotonic time)
+        self.callback_errors = 0
+        self._on_put, self._on_delete = on_put, on_delete
+        self._cond = threading.Condition()
+        self._sub = session.liveliness().declare_subscriber(key_expr, self._on_sample, history=history)
+
+    def _on_sample(self, sample) -> None:
+        try:
+            key = str(sample.key_expr)
+            put = sample.kind == zenoh.SampleKind.PUT
+            with self._cond:
+                (self.alive.add if put else self.alive.discard)(key)
+                self.events.append(("put" if put else "delete", key, time.monotonic()))
+                self._cond.notify_all()
+            cb = self._on_put if put else self._on_delete
+            if cb is not None:
+                cb(key)
+        except Exception:
+            self.callback_errors += 1
+
+    def wait(self, predicate: Callable[[set[str]], bool], timeout: float) -> bool:
+        """Block until predicate(alive) is true or timeout s passed; returns its value."""
+        with self._cond:
+            return bool(self._cond.wait_for(lambda: predicate(self.alive), timeout))
+
+    def close(self) -> None:
+        sub, self._sub = self._sub, None
+        if sub is not None:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+
+    def __enter__(self) -> "LivelinessWatcher":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------ queryables
+
+def serve(session: zenoh.Session, key_expr: str, payload: bytes | Callable[[], bytes]):
+    """A queryable on `key_expr` replying `payload` (bytes, or a function returning bytes) with
+    its own key (not the query's wildcard). Returns the zenoh Queryable (`undeclare()`)."""
+
+    def on_query(query) -> None:
+        try:
+            body = payload() if callable(payload) else payload
+            query.reply(key_expr, body)
+        except Exception:
+            pass  # never raise into zenoh; the querier times out
+
+    return session.declare_queryable(key_expr, on_query)
+
+
+def serve_formation(session: zenoh.Session, run_id: str, formation: Formation):
+    """Serve `formation` on `sb/<run>/formation`."""
+    return serve(session, keys.formation(run_id), formation.encode())
+
+
+def query_formation(session: zenoh.Session, run_id: str, timeout: float = 5.0, n: int | None = None) -> Formation:
+    """Ask the bus for the target formation; BusError if nobody answers a valid one in time."""
+    key = keys.formation(run_id)
+    deadline = time.monotonic() + timeout
+    last = "no reply"
+    while True:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise BusError(f"formation query {key}: {last} within {timeout:g} s")
+        replies = session.get(key, timeout=min(remaining, 1.0))
+        for reply in replies:
+            ok = reply.ok
+            if ok is None:
+                last = "error reply"
+                continue
+            try:
+                return Formation.decode(ok.payload.to_bytes(), n)
+            except SchemaError as e:
+                last = f"malformed reply ({e})"
+        time.sleep(0.05)

@@ -1,0 +1,51 @@
+"""`swarm-bridge router --listen ENDPOINT [--listen ...] [--config FILE] [--fast-lease]`
+
+A router-mode Zenoh session (no zenohd is installable here): agents, the SITL world and the
+recorder on other machines connect to it as clients. Scouting is off; it routes only between
+the sessions that connect to its endpoints. SIGINT and SIGTERM stop it the same way; a port
+already in use is one line on stderr and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from swarm_bridge.bus.session import open_session
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm-bridge router", description=__doc__.split("\n\n")[1])
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default tcp/127.0.0.1:7447 "
+                        "unless the config file has listen endpoints)")
+    p.add_argument("--config", metavar="FILE", help="zenoh json5 config (TLS, user/password auth, access control)")
+    p.add_argument("--fast-lease", action="store_true", help="1 s transport lease: a hung client is dropped in ~1 s")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    listen = args.listen or ([] if args.config else ["tcp/127.0.0.1:7447"])
+    stop = threading.Event()
+
+    def on_signal(signum, frame) -> None:  # SIGINT and SIGTERM: one stop path
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    session = None
+    try:
+        session = open_session("router", listen=listen, config_file=args.config, fast_lease=args.fast_lease)
+        where = ", ".join(listen) if listen else f"the endpoints of {args.config}"
+        print(f"swarm-bridge router: listening on {where}", flush=True)
+        while not stop.wait(0.5):
+            pass
+        print("swarm-bridge router: stopping", file=sys.stderr, flush=True)
+        return 0
+    finally:
+        if session is not None:
+            session.close()
+        for s, h in old.items():
+            signal.signal(s, h)

@@ -1,0 +1,297 @@
+"""Bus schema: exact round trips for random valid messages, and every malformed class rejected."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from controllers.scenario import load_scenario
+from swarm_bridge.bus import keys
+from swarm_bridge.bus.schema import (
+    EDGE_BEARING, EDGE_DISTANCE, HEADER_SIZE, SCHEMA_VERSION, STATE_ARMED, STATE_HOLD, Camera, Clock,
+    Event, EventCode, Formation, Level, Metrics, Range, SchemaError, Share, State, decode, peek_type,
+)
+
+N = 12  # agent ids in [0, N)
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+pos = st.floats(min_value=1e-6, max_value=1e6, allow_nan=False)
+nonneg = st.floats(min_value=0.0, max_value=10.0, allow_nan=False)
+u64 = st.integers(0, 2**64 - 1)
+
+
+def unit_rows(seed: int, k: int) -> np.ndarray:
+    v = np.random.default_rng(seed).normal(size=(k, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def unit_quat(seed: int) -> np.ndarray:
+    q = np.random.default_rng(seed).normal(size=4)
+    return q / np.linalg.norm(q)
+
+
+@st.composite
+def cameras(draw):
+    agent = draw(st.integers(0, N - 1))
+    others = [j for j in range(N) if j != agent]
+    ids = draw(st.lists(st.sampled_from(others), unique=True, max_size=N - 1))
+    k = len(ids)
+    std = draw(st.lists(nonneg, min_size=k, max_size=k))
+    return Camera(agent, draw(u64), draw(finite), draw(finite), np.array(ids, dtype=np.int64),
+                  unit_rows(draw(st.integers(0, 2**32)), k), np.array(std, dtype=float).reshape(k))
+
+
+@st.composite
+def ranges(draw):
+    agent = draw(st.integers(0, N - 1))
+    ids = draw(st.lists(st.sampled_from([j for j in range(N) if j != agent]), unique=True, max_size=N - 1))
+    k = len(ids)
+    r = draw(st.lists(pos, min_size=k, max_size=k))
+    std = draw(st.lists(nonneg, min_size=k, max_size=k))
+    return Range(agent, draw(u64), draw(finite), draw(finite), np.array(ids, dtype=np.int64),
+                 np.array(r, dtype=float).reshape(k), np.array(std, dtype=float).reshape(k))
+
+
+@st.composite
+def shares(draw):
+    agent = draw(st.integers(0, N - 1))
+    ids = draw(st.lists(st.sampled_from([j for j in range(N) if j != agent]), unique=True, max_size=N - 1))
+    k = len(ids)
+    flags = np.array(draw(st.lists(st.sampled_from([1, 2, 3]), min_size=k, max_size=k)), dtype=np.int64).reshape(k)
+    r = np.array(draw(st.lists(st.one_of(pos, st.just(math.nan)), min_size=k, max_size=k)), dtype=float).reshape(k)
+    dstar = np.array(draw(st.lists(pos, min_size=k, max_size=k)), dtype=float).reshape(k)
+    dstar[(flags & EDGE_DISTANCE) == 0] = np.nan
+    seed = draw(st.integers(0, 2**32))
+    return Share(agent, draw(u64), draw(finite), draw(finite), unit_quat(seed), np.array(ids, dtype=np.int64),
+                 flags, unit_rows(seed + 1, k), r, unit_rows(seed + 2, k), dstar)
+
+
+nan_or_finite = st.one_of(finite, st.just(math.nan))
+
+
+@st.composite
+def states(draw):
+    vec = lambda d: np.array(draw(st.lists(nan_or_finite, min_size=d, max_size=d)))  # noqa: E731
+    q = unit_quat(draw(st.integers(0, 2**32))) if draw(st.booleans()) else np.full(4, np.nan)
+    return State(
+        agent=draw(st.integers(0, N - 1)), seq=draw(u64), t_sim=draw(finite), t_wall=draw(finite),
+        t_meas=draw(nan_or_finite), p_ned=vec(3), q_ned_body=q, v_body_cmd=vec(3), w_body_cmd=vec(3),
+        sp_v_ned=vec(3), sp_yaw_rate=draw(nan_or_finite), sp_body_rates=vec(3),
+        max_bearing_error=draw(nan_or_finite), loop_latency=draw(nan_or_finite), loop_period=draw(nan_or_finite),
+        setpoints_sent=draw(u64), rejected=draw(u64), stale=draw(u64), dropped=draw(u64),
+        flags=draw(st.integers(0, 511)), control_mode=draw(st.integers(0, 2)), flight_mode=draw(st.text(max_size=40)),
+    )
+
+
+@st.composite
+def events(draw):
+    return Event(draw(st.integers(-3, N - 1)), draw(nan_or_finite), draw(st.sampled_from(list(Level))),
+                 draw(st.integers(0, 65535)), draw(st.text(max_size=200)), draw(finite))
+
+
+@st.composite
+def metrics(draw):
+    return Metrics(draw(finite), draw(nan_or_finite), draw(nan_or_finite), draw(nan_or_finite), draw(nan_or_finite),
+                   draw(nan_or_finite), np.array(draw(st.lists(nan_or_finite, min_size=3, max_size=3))),
+                   draw(st.integers(0, N)), draw(st.integers(-1, N - 1)), draw(u64))
+
+
+clocks = st.builds(Clock, finite, st.floats(min_value=1e-3, max_value=1e3), u64, finite)
+
+
+def same(a, b) -> None:
+    """Field-by-field bit-exact equality (NaN == NaN), including array dtypes' values and shapes."""
+    assert type(a) is type(b)
+    for name in a.__dataclass_fields__:
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            x, y = np.asarray(x), np.asarray(y)
+            assert x.shape == y.shape, name
+            if x.dtype.kind == "f" or y.dtype.kind == "f":
+                assert np.array_equal(x.astype(float).view(np.int64), y.astype(float).view(np.int64)), name
+            else:
+                assert np.array_equal(x, y), name
+        elif isinstance(x, float) or isinstance(y, float):
+            assert struct.pack("<d", x) == struct.pack("<d", y), name
+        else:
+            assert x == y, name
+
+
+SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@SETTINGS
+@given(st.one_of(cameras(), ranges(), shares(), states(), events(), metrics(), clocks))
+def test_round_trip_exact(msg):
+    buf = msg.encode()
+    same(decode(buf, N), msg)
+    same(type(msg).decode(buf), msg)
+    assert peek_type(buf) == msg.TYPE
+
+
+def test_formation_round_trip_from_scenario():
+    sc = load_scenario("cube8")
+    f = Formation.from_scenario(sc)
+    g = decode(f.encode(), sc.n)
+    same(g, f)
+    assert g.n == 8 and g.name == "cube8" and g.law == sc.control.law
+    assert np.array_equal(g.bearing_targets, sc.bearing_targets)
+
+
+# ------------------------------------------------------------------ malformed payloads
+
+def samples() -> list:
+    b = unit_rows(1, 3)
+    return [
+        Clock(1.5, 2.0, 3, 4.0),
+        Camera(1, 2, 0.5, 10.0, np.array([0, 2, 3]), b, np.full(3, 0.01)),
+        Range(1, 2, 0.5, 10.0, np.array([0, 2]), np.array([1.0, 2.0]), np.array([0.1, 0.1])),
+        Share(1, 2, 0.5, 0.4, unit_quat(0), np.array([0, 2, 3]), np.array([1, 2, 3]), b,
+              np.array([1.0, np.nan, 2.0]), unit_rows(2, 3), np.array([np.nan, 1.5, 2.5])),
+        State(agent=2, t_sim=1.0, t_wall=2.0, q_ned_body=unit_quat(3), flags=STATE_HOLD | STATE_ARMED, flight_mode="OFFBOARD"),
+        Event(-1, 1.0, Level.WARNING, EventCode.STALE, "stale measurements", 3.0),
+        Metrics(1.0, 0.1, 0.2, 0.3, 0.4, 1.0, np.zeros(3), 8, 3, 5),
+        Formation.from_scenario(load_scenario("cube8")),
+    ]
+
+
+@pytest.mark.parametrize("msg", samples(), ids=lambda m: type(m).__name__)
+def test_truncated_at_every_byte_rejected(msg):
+    buf = msg.encode()
+    decode(buf)  # the full payload is valid
+    for cut in range(len(buf)):
+        with pytest.raises(SchemaError):
+            decode(buf[:cut])
+    with pytest.raises(SchemaError):
+        decode(buf + b"\x00")  # trailing garbage
+
+
+@pytest.mark.parametrize("msg", samples(), ids=lambda m: type(m).__name__)
+def test_header_corruptions_rejected(msg):
+    buf = bytearray(msg.encode())
+    for patch, what in (((0, b"XB"), "magic"), ((2, bytes([SCHEMA_VERSION + 1])), "version"),
+                        ((2, bytes([0])), "version"), ((3, bytes([0])), "msg_type"), ((3, bytes([99])), "msg_type")):
+        bad = bytearray(buf)
+        off, data = patch
+        bad[off:off + len(data)] = data
+        with pytest.raises(SchemaError, match=what):
+            decode(bytes(bad))
+    # right header, wrong class asked for
+    other = Clock if not isinstance(msg, Clock) else Camera
+    with pytest.raises(SchemaError):
+        other.decode(bytes(buf))
+    # body_len lying about the length
+    bad = bytearray(buf)
+    bad[4:8] = struct.pack("<I", len(buf) - HEADER_SIZE + 1)
+    with pytest.raises(SchemaError, match="body_len"):
+        decode(bytes(bad))
+
+
+def _f64_offsets(msg) -> list[int]:
+    """Offsets of every f64 in msg's payload that must be finite, found by flipping one at a time."""
+    buf = msg.encode()
+    out = []
+    for off in range(HEADER_SIZE, len(buf) - 7):
+        (v,) = struct.unpack_from("<d", buf, off)
+        if math.isfinite(v) and v != 0.0 and abs(v) < 1e12 and abs(v) > 1e-12:
+            out.append(off)
+    return out
+
+
+@pytest.mark.parametrize("msg", samples()[:4] + samples()[7:], ids=lambda m: type(m).__name__)
+def test_nan_and_inf_rejected_where_finite_is_required(msg):
+    buf = msg.encode()
+    offsets = _f64_offsets(msg)
+    assert offsets
+    for off in offsets:
+        for bad_value in (math.nan, math.inf):
+            bad = bytearray(buf)
+            struct.pack_into("<d", bad, off, bad_value)
+            if isinstance(msg, Share) and bad_value != bad_value:
+                # r / dstar accept NaN (no range / not a distance edge) except dstar of distance edges
+                try:
+                    decode(bytes(bad))
+                    continue
+                except SchemaError:
+                    continue
+            with pytest.raises(SchemaError):
+                decode(bytes(bad))
+
+
+def test_field_validation():
+    cam, rng_, share, state, event, met = samples()[1:7]
+    b = cam.b_body.copy()
+    cases = [
+        (Camera(1, 0, 0.0, 0.0, cam.ids, b * 1.01, cam.std_rad), "not unit"),
+        (Camera(1, 0, 0.0, 0.0, np.array([0, 0, 2]), b, cam.std_rad), "duplicate"),
+        (Camera(1, 0, 0.0, 0.0, np.array([1, 0, 2]), b, cam.std_rad), "sender itself"),
+        (Camera(1, 0, 0.0, 0.0, np.array([0, 2, N]), b, cam.std_rad), "out of range"),
+        (Camera(N, 0, 0.0, 0.0, cam.ids, b, cam.std_rad), "out of range"),
+        (Camera(1, 0, 0.0, 0.0, cam.ids, b, -cam.std_rad), "negative"),
+        (Camera(1, 0, math.nan, 0.0, cam.ids, b, cam.std_rad), "finite"),
+        (Range(1, 0, 0.0, 0.0, rng_.ids, -rng_.r_m, rng_.std_m), "> 0"),
+        (Share(1, 0, 0.0, 0.0, share.q_ned_body * 2, share.ids, share.flags, share.b_body, share.r_m, share.bstar_body, share.dstar_m), "quaternion"),
+        (Share(1, 0, 0.0, 0.0, share.q_ned_body, share.ids, np.array([1, 0, 3]), share.b_body, share.r_m, share.bstar_body, share.dstar_m), "flags"),
+        (Share(1, 0, 0.0, 0.0, share.q_ned_body, share.ids, np.array([1, 4, 3]), share.b_body, share.r_m, share.bstar_body, share.dstar_m), "flags"),
+        (Share(1, 0, 0.0, 0.0, share.q_ned_body, share.ids, np.array([1, 2, 3]), share.b_body, share.r_m, share.bstar_body, np.array([1.0, np.nan, 2.0])), "d\\*"),
+        (Share(1, 0, 0.0, 0.0, share.q_ned_body, share.ids, share.flags, share.b_body, share.r_m, share.bstar_body * 0.5, share.dstar_m), "not unit"),
+        (State(agent=1, t_sim=0.0, q_ned_body=np.array([1.0, 0.1, 0.0, 0.0])), "quaternion"),
+        (State(agent=1, t_sim=0.0, flags=1 << 20), "flags"),
+        (State(agent=1, t_sim=0.0, control_mode=7), "control_mode"),
+        (State(agent=1, t_sim=math.nan), "finite"),
+        (State(agent=1, t_sim=0.0, loop_latency=math.inf), "infinite"),
+        (Event(-4, 0.0), "out of range"),
+        (Event(0, 0.0, level=11), "level"),
+        (Metrics(0.0, worst_agent=N), "out of range"),
+        (Metrics(0.0, n_reporting=N + 1), "n_reporting"),
+        (Metrics(0.0, cost=math.inf), "infinite"),
+        (Clock(0.0, speedup=0.0), "speedup"),
+    ]
+    for msg, pattern in cases:
+        with pytest.raises(SchemaError, match=pattern):
+            decode(msg.encode(), N)
+    # without n the id bound is not known: the same agent id N is accepted
+    decode(Camera(N, 0, 0.0, 0.0, cam.ids, b, cam.std_rad).encode())
+
+
+def test_bad_counts_and_text_rejected():
+    cam = samples()[1]
+    buf = bytearray(cam.encode())
+    for count in (0, 2, 4, 65535):  # count field disagreeing with the body
+        bad = bytearray(buf)
+        struct.pack_into("<H", bad, HEADER_SIZE + 2, count)
+        with pytest.raises(SchemaError, match="count"):
+            decode(bytes(bad))
+    ev = bytearray(Event(0, 0.0, text="abc").encode())
+    ev[-1] = 0xFF  # invalid utf-8
+    with pytest.raises(SchemaError, match="utf-8"):
+        decode(bytes(ev))
+    st_ = bytearray(State(agent=0, t_sim=0.0, flight_mode="X").encode())
+    st_[HEADER_SIZE + 3] = 5  # text length beyond the payload
+    with pytest.raises(SchemaError):
+        decode(bytes(st_))
+    f = Formation.from_scenario(load_scenario("cube8"))
+    f2 = Formation(f.name, f.law, f.p_target, f.q_target, f.bearing_edges.copy(), f.distance_edges, f.bearing_targets, f.distance_targets)
+    f2.bearing_edges[0] = (3, 3)
+    with pytest.raises(SchemaError, match="self-loop"):
+        decode(f2.encode())
+    with pytest.raises(SchemaError, match="expected 9"):
+        decode(f.encode(), n=9)
+    for junk in (b"", b"SB", b"\x00" * 100, "not bytes"):
+        with pytest.raises(SchemaError):
+            decode(junk)
+
+
+def test_keys():
+    assert keys.camera("r1", 3) == "sb/r1/agent/3/camera"
+    assert keys.alive_agent("r1", 3) == "sb/r1/alive/agent/3"
+    assert keys.agent_from_key(keys.state("r1", 12)) == 12
+    assert keys.agent_from_key(keys.alive_agent("r1", 5)) == 5
+    assert keys.agent_from_key(keys.clock("r1")) is None
+    for bad in ("", "a/b", "a*", "x" * 65, "a b"):
+        with pytest.raises(ValueError):
+            keys.prefix(bad)
