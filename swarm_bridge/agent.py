@@ -1,0 +1,846 @@
+"""The per-vehicle controller process: bus measurements -> per-agent law -> limits -> MAVLink.
+
+Two layers:
+- `AgentCore` (pure, no I/O): agent i's edge tables from the scenario and `tick(...)`, which
+  maps the bus messages it holds (its own Camera and Range, its in-neighbours' Shares) onto
+  `controllers.agent_law.AgentInputs`, runs the law and the limits, and returns the setpoint.
+  In rigid-body mode the law's (v_body, w_body) becomes v_ned = R_i v_body plus body rates; in
+  multirotor mode the inputs are de-rotated into the level frames (R^3 x S^1) and the result is
+  v_ned = Rz(psi_i) v_level plus the earth-frame yaw rate.
+- `Agent` (I/O): a zenoh session (swarm_bridge.bus), a MAVLink link (swarm_bridge.mavlink_link)
+  and the lifecycle: heartbeat, telemetry rates, fresh measurements, hold setpoints streamed
+  before OFFBOARD/GUIDED, arm, mode/arm confirmed from HEARTBEAT, then the control loop.
+
+Pacing: ticks at rate_hz in sim time (the bus Clock); a fresh camera message triggers a tick at
+once (latency). When the camera runs at least as fast as the loop, clock ticks only fill gaps
+longer than 1.5 periods, so the loop runs at the camera's rate instead of doubling. Without a
+sim clock on the bus (the field) the loop paces itself on the wall clock.
+
+Safety (each raises a State flag and an Event on transitions): stale measurements (own camera
+older than stale_after_s in sim time, or the sim clock stalled for 1 s of wall time) -> hold;
+vehicle HEARTBEAT silent for heartbeat_timeout_s (wall) -> hold, report, exit code 3; range to
+a neighbour below min_separation_m -> no closing velocity; geofence box; speed and rate limits.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import select
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controllers import so3
+from controllers.agent_law import AgentInputs, agent_velocity, agent_velocity_r3s1, level_inputs
+from controllers.laws import level_bearing_targets
+from controllers.scenario import Scenario
+
+from . import setpoints as sp
+from .bus import keys
+from .bus.schema import (
+    EDGE_BEARING, EDGE_DISTANCE, MODE_MULTIROTOR, MODE_RIGID_BODY, STATE_ARMED, STATE_HEARTBEAT_LOST,
+    STATE_OFFBOARD, STATE_STALE, STATE_STOPPING, Camera, Clock, Event, EventCode, Level, Range, Share, State,
+)
+
+__all__ = ["MODES", "AgentTables", "AgentCore", "TickResult", "AgentOptions", "Agent", "HeartbeatLost"]
+
+MODES = ("rigid-body", "multirotor")
+EXIT_OK, EXIT_FAILED, EXIT_HEARTBEAT_LOST = 0, 1, 3
+
+
+# ====================================================================== pure core
+
+@dataclass(frozen=True)
+class AgentTables:
+    """Agent i's edges and targets, from the scenario (every agent loads the same one).
+
+    out_ids (a,) j of (i, j) in E_B; bstar_out (a, 3) b*_ij [body of i]; bstar_out_level (a, 3)
+    [level frame of i]. dist_out_ids (c,), dstar_out (c,) m. in_ids (h,) j of (j, i) in E_B,
+    bstar_in (h, 3) [body of j], bstar_in_level. dist_in_ids (g,), dstar_in (g,).
+    Share entries (what i publishes): share_ids (s,) = out bearing ids then distance-only ids,
+    share_flags (s,), share_bstar (s, 3) unit target direction [body of i], share_dstar (s,) (NaN
+    unless a distance edge). neighbours: every j whose Share i needs.
+    """
+
+    i: int
+    n: int
+    out_ids: np.ndarray
+    bstar_out: np.ndarray
+    bstar_out_level: np.ndarray
+    dist_out_ids: np.ndarray
+    dstar_out: np.ndarray
+    in_ids: np.ndarray
+    bstar_in: np.ndarray
+    bstar_in_level: np.ndarray
+    dist_in_ids: np.ndarray
+    dstar_in: np.ndarray
+    share_ids: np.ndarray
+    share_flags: np.ndarray
+    share_bstar: np.ndarray
+    share_dstar: np.ndarray
+    neighbours: tuple[int, ...]
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario, i: int) -> "AgentTables":
+        be, de = sc.bearing_edges.astype(np.intp), sc.distance_edges.astype(np.intp).reshape(-1, 2)
+        bt = sc.bearing_targets
+        yaw_t = so3.matrix_to_euler_zyx(sc.R_target)[2]
+        bt_level = level_bearing_targets(sc.p_target, yaw_t, be)
+        dt = sc.distance_targets
+        out, inn = be[:, 0] == i, be[:, 1] == i
+        dout, din = de[:, 0] == i, de[:, 1] == i
+        out_ids = be[out, 1]
+        dist_out_ids = de[dout, 1]
+        extra = np.array([j for j in dist_out_ids if j not in set(out_ids.tolist())], dtype=np.intp)
+        share_ids = np.concatenate([out_ids, extra]).astype(np.intp)
+        flags = np.where(np.isin(share_ids, out_ids), EDGE_BEARING, 0) | np.where(np.isin(share_ids, dist_out_ids), EDGE_DISTANCE, 0)
+        u = sc.p_target[i] - sc.p_target[share_ids]
+        share_bstar = (u / np.linalg.norm(u, axis=1, keepdims=True)) @ sc.R_target[i]  # R*_i^T u / |u|
+        share_dstar = np.full(len(share_ids), np.nan)
+        if len(dist_out_ids):
+            pos = {int(j): k for k, j in enumerate(share_ids)}
+            share_dstar[[pos[int(j)] for j in dist_out_ids]] = dt[dout]
+        neighbours = tuple(sorted(set(be[inn, 0].tolist()) | set(de[din, 0].tolist())))
+        return cls(i=int(i), n=sc.n, out_ids=out_ids, bstar_out=bt[out], bstar_out_level=bt_level[out],
+                   dist_out_ids=dist_out_ids, dstar_out=dt[dout], in_ids=be[inn, 0], bstar_in=bt[inn],
+                   bstar_in_level=bt_level[inn], dist_in_ids=de[din, 0], dstar_in=dt[din], share_ids=share_ids,
+                   share_flags=flags.astype(np.int64), share_bstar=share_bstar, share_dstar=share_dstar,
+                   neighbours=neighbours)
+
+
+@dataclass
+class TickResult:
+    """One tick: the setpoint and what produced it (for State, tests and events)."""
+
+    setpoint: sp.Setpoint
+    inputs: AgentInputs | None
+    v_body_cmd: np.ndarray  # law after limits, body FRD of i (NaN when held without attitude)
+    w_body_cmd: np.ndarray
+    max_bearing_error: float
+    dropped: int  # expected measurements missing this tick
+    hold_reason: str = ""  # "" | "stale" | "no attitude" | ...
+
+
+def _lookup(n: int, ids: np.ndarray) -> np.ndarray:
+    """idx[j] = position of j in ids, -1 if absent. (n,) int."""
+    idx = np.full(n, -1, dtype=np.intp)
+    ok = (ids >= 0) & (ids < n)
+    idx[ids[ok]] = np.flatnonzero(ok)
+    return idx
+
+
+_NAN3 = np.full(3, np.nan)
+
+
+class AgentCore:
+    """Agent i's per-tick computation, no I/O. `tick(...)` is what the control loop calls."""
+
+    def __init__(self, sc: Scenario, i: int, mode: str = "rigid-body", law: str | None = None,
+                 max_speed: float | None = None, max_rate: float | None = None,
+                 min_separation_m: float | None = None, geofence: bool = True) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode {mode!r}: one of {', '.join(MODES)}")
+        self.sc = sc
+        self.i = int(i)
+        self.mode = mode
+        self.law = law or sc.control.law
+        self.k_bearing = sc.control.k_bearing
+        self.k_distance = sc.control.k_distance
+        self.max_speed = sc.control.max_speed if max_speed is None else max_speed
+        self.max_rate = sc.control.max_rate if max_rate is None else max_rate
+        self.min_separation_m = sc.safety.min_separation_m if min_separation_m is None else min_separation_m
+        self.box_min = sc.safety.geofence_min if geofence else None
+        self.box_max = sc.safety.geofence_max if geofence else None
+        self.tab = AgentTables.from_scenario(sc, i)
+        self.needs_range = self.law != "bearing_only"  # 1/r in gradient and paper_literal
+
+    # ------------------------------------------------------------------ inputs
+    def build_inputs(self, R_i: np.ndarray, camera: Camera | None, rng: Range | None,
+                     shares: dict[int, Share]) -> tuple[AgentInputs, int, np.ndarray, np.ndarray]:
+        """Map bus messages onto AgentInputs (full attitude, body frames).
+
+        Missing measurements drop their edge (counted). -> (inputs, dropped, dir_ned (k,3)
+        unit vectors toward neighbours with a known range, r (k,)) for min-separation.
+        """
+        tab, n, i = self.tab, self.tab.n, self.i
+        dropped = 0
+        if camera is not None and len(camera.ids):
+            cidx = _lookup(n, camera.ids)
+            cam_b = camera.b_body
+        else:
+            cidx, cam_b = np.full(n, -1, np.intp), np.zeros((0, 3))
+        if rng is not None and len(rng.ids):
+            ridx = _lookup(n, rng.ids)
+            rng_r = rng.r_m
+        else:
+            ridx, rng_r = np.full(n, -1, np.intp), np.zeros(0)
+
+        def own(ids):  # -> (have (k,) bool, b (k,3), r (k,) NaN where no range)
+            pc = cidx[ids]
+            pr = ridx[ids]
+            have = pc >= 0
+            b = cam_b[np.where(have, pc, 0)] if len(cam_b) else np.zeros((len(ids), 3))
+            r = np.where(pr >= 0, rng_r[np.where(pr >= 0, pr, 0)] if len(rng_r) else np.nan, np.nan)
+            return have, b, r
+
+        have, b_out, r_out = own(tab.out_ids)
+        if self.needs_range:
+            have &= np.isfinite(r_out)
+        dropped += int(len(have) - have.sum())
+        hd, b_do, r_do = own(tab.dist_out_ids)
+        hd &= np.isfinite(r_do)
+        dropped += int(len(hd) - hd.sum())
+
+        # in-edges from the neighbours' shares: j's entry about i
+        b_in, r_in, R_in, h_in = [], [], [], []
+        b_din, r_din, R_din, h_din = [], [], [], []
+        sep_dir, sep_r = [], []
+        for j in tab.neighbours:
+            s = shares.get(j)
+            if s is None:
+                continue
+            rows = np.flatnonzero(s.ids == i)
+            if not len(rows):
+                continue
+            k = int(rows[0])
+            R_j = so3.quat_wxyz_to_matrix(s.q_ned_body)
+            b, r, f = s.b_body[k], float(s.r_m[k]), int(s.flags[k])
+            if f & EDGE_BEARING:
+                b_in.append(b); r_in.append(r); R_in.append(R_j); h_in.append(j)
+            if f & EDGE_DISTANCE and math.isfinite(r):
+                b_din.append(b); r_din.append(r); R_din.append(R_j); h_din.append(j)
+            if math.isfinite(r):
+                sep_dir.append(R_j @ b); sep_r.append(r)  # R_j b_ji: unit vector from i toward j
+        in_pos = _lookup(n, np.array(h_in, dtype=np.intp))[tab.in_ids]
+        hi = in_pos >= 0
+        if self.needs_range and hi.any():
+            rr = np.array(r_in)[in_pos[hi]]
+            hi[np.flatnonzero(hi)[~np.isfinite(rr)]] = False
+        dropped += int(len(hi) - hi.sum())
+        din_pos = _lookup(n, np.array(h_din, dtype=np.intp))[tab.dist_in_ids]
+        hdi = din_pos >= 0
+        dropped += int(len(hdi) - hdi.sum())
+
+        def take(lst, pos, shape):
+            return np.asarray(lst, dtype=float).reshape((-1,) + shape)[pos] if len(pos) else np.zeros((0,) + shape)
+
+        p_in, p_din = in_pos[hi], din_pos[hdi]
+        inputs = AgentInputs(
+            i, R_i,
+            tab.out_ids[have], b_out[have], r_out[have], tab.bstar_out[have],
+            tab.dist_out_ids[hd], b_do[hd], r_do[hd], tab.dstar_out[hd],
+            tab.in_ids[hi], take(b_in, p_in, (3,)), take(r_in, p_in, ()), tab.bstar_in[hi], take(R_in, p_in, (3, 3)),
+            tab.dist_in_ids[hdi], take(b_din, p_din, (3,)), take(r_din, p_din, ()), tab.dstar_in[hdi],
+            take(R_din, p_din, (3, 3)),
+        )
+        self._level_masks = (have, hi)
+        # min-separation: own ranges (direction -R_i b_ij toward j) and ranges shared by heads
+        if len(rng_r) and len(cam_b):
+            pc = cidx[rng.ids]
+            ok = pc >= 0
+            d_own = -(cam_b[pc[ok]] @ R_i.T)
+            r_own = rng_r[ok]
+        else:
+            d_own, r_own = np.zeros((0, 3)), np.zeros(0)
+        dir_ned = np.concatenate([d_own, np.asarray(sep_dir, dtype=float).reshape(-1, 3)])
+        r_sep = np.concatenate([r_own, np.asarray(sep_r, dtype=float)])
+        return inputs, dropped, dir_ned, r_sep
+
+    # ------------------------------------------------------------------ the tick
+    def tick(self, R_i: np.ndarray | None, p_ned, camera: Camera | None, rng: Range | None,
+             shares: dict[int, Share], stale: bool = False) -> TickResult:
+        """One control step. R_i (3, 3) body FRD -> NED from the autopilot (None: unknown yet),
+        p_ned (3,) or None. Held (zero setpoint) when stale or without attitude."""
+        if R_i is None or stale:
+            reason = "no attitude" if R_i is None else "stale"
+            flags = sp.FLAG_HOLD | (sp.FLAG_STALE if stale else 0)
+            return TickResult(sp.hold_setpoint(self.mode, flags), None, np.zeros(3), np.zeros(3), math.nan, 0, reason)
+        R_i = np.asarray(R_i, dtype=float)
+        inputs, dropped, dir_ned, r_sep = self.build_inputs(R_i, camera, rng, shares)
+        lim = dict(p_ned=p_ned, dir_ned=dir_ned, r=r_sep, min_separation_m=self.min_separation_m,
+                   box_min=self.box_min, box_max=self.box_max)
+        if self.mode == "rigid-body":
+            v_body, w_body = agent_velocity(inputs, self.law, self.k_bearing, self.k_distance)
+            setp = sp.rigid_body_setpoint(R_i, v_body, w_body, self.max_speed, self.max_rate, **lim)
+            w_cmd = setp.w_body
+            err_b, err_t = inputs.b_out, inputs.bstar_out
+        else:
+            have, hi = self._level_masks
+            lev = level_inputs(inputs, self.tab.bstar_out_level[have], self.tab.bstar_in_level[hi])
+            v_level, yaw_rate = agent_velocity_r3s1(lev, self.law, self.k_bearing, self.k_distance)
+            psi = math.atan2(R_i[1, 0], R_i[0, 0])
+            setp = sp.multirotor_setpoint(psi, v_level, yaw_rate, self.max_speed, self.max_rate, **lim)
+            w_cmd = R_i[2] * setp.yaw_rate  # R_i^T e3 psi_dot: body rates of a pure yaw motion
+            err_b, err_t = lev.b_out, lev.bstar_out
+        err = float(np.sqrt(np.max(np.sum((err_b - err_t) ** 2, axis=1)))) if len(err_b) else math.nan
+        return TickResult(setp, inputs, R_i.T @ setp.v_ned, w_cmd, err, dropped)
+
+    def share_message(self, seq: int, t_sim: float, q_ned_body, camera: Camera | None, rng: Range | None) -> Share | None:
+        """What i shares: its attitude and its latest measurement of each out-edge neighbour."""
+        tab = self.tab
+        if camera is None or q_ned_body is None:
+            return None
+        cidx = _lookup(tab.n, camera.ids)
+        pc = cidx[tab.share_ids]
+        have = pc >= 0
+        r = np.full(len(tab.share_ids), np.nan)
+        if rng is not None and len(rng.ids):
+            pr = _lookup(tab.n, rng.ids)[tab.share_ids]
+            ok = pr >= 0
+            r[ok] = rng.r_m[pr[ok]]
+        return Share(agent=self.i, seq=seq, t_sim=t_sim, t_meas=camera.t_sim, q_ned_body=np.asarray(q_ned_body, float),
+                     ids=tab.share_ids[have], flags=tab.share_flags[have], b_body=camera.b_body[pc[have]],
+                     r_m=r[have], bstar_body=tab.share_bstar[have], dstar_m=tab.share_dstar[have])
+
+
+# ====================================================================== the process
+
+class HeartbeatLost(Exception):
+    pass
+
+
+class _Stopped(Exception):
+    pass
+
+
+@dataclass
+class AgentOptions:
+    """Everything `swarm-bridge agent` takes (see swarm_bridge.commands.agent)."""
+
+    scenario: Scenario
+    agent_id: int
+    mavlink_url: str
+    zenoh_connect: list[str] = field(default_factory=list)
+    zenoh_config: str | None = None
+    run_id: str = "default"
+    mode: str = "rigid-body"
+    law: str | None = None
+    arm: bool = False
+    signing_key: bytes | None = None
+    heartbeat_timeout_s: float = 4.0
+    connect_timeout_s: float = 30.0
+    stale_after_s: float | None = None
+    hold_before_mode_s: float = 1.0
+    hold_min_messages: int = 10
+
+
+class Agent:
+    """One vehicle's controller. `with Agent(opts) as a: code = a.run()`; `request_stop()` (signal
+    handlers) ends `run()` through the same path as a normal stop: hold setpoints, close."""
+
+    def __init__(self, opts: AgentOptions) -> None:
+        self.opts = opts
+        sc = opts.scenario
+        if not 0 <= opts.agent_id < sc.n:
+            from .errors import UserError
+            raise UserError(f"--id {opts.agent_id}: scenario {sc.name} has agents 0..{sc.n - 1}")
+        self.i = opts.agent_id
+        self.core = AgentCore(sc, self.i, opts.mode, opts.law)
+        self.period = 1.0 / sc.control.rate_hz
+        self.stale_after = (opts.stale_after_s or sc.safety.stale_after_s
+                            or (5.0 / sc.sensors.rate_hz + sc.sensors.latency_s))
+        self._stop = threading.Event()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
+        self._lock = threading.Lock()
+        self.session = None
+        self.link = None
+        self._subs: list = []
+        self._pubs: dict = {}
+        self._token = None
+        # latest bus data (written by zenoh callbacks under _lock)
+        self.camera: Camera | None = None
+        self.rng: Range | None = None
+        self.shares: dict[int, Share] = {}
+        self.t_clock = -math.inf  # latest sim time from Clock
+        self.t_clock_wall = -math.inf  # monotonic receipt of it
+        self.clock_seen = False
+        self._next_tick_sim = -math.inf
+        self._cam_period = math.inf
+        # counters / state
+        self.seq_state = 0
+        self.seq_share = 0
+        self.setpoints_sent = 0
+        self.stale_ticks = 0
+        self.dropped = 0
+        self.flags = 0
+        self.latencies: deque = deque(maxlen=100000)
+        self._used_cam_seq = -1
+        self._last_tick_mono = -math.inf
+        self._cam_recv_mono = -math.inf
+        self._last_tick_sim = -math.inf
+        self._active: dict[str, bool] = {}
+        self.exit_code = EXIT_OK
+        self.ready = False
+
+    # ------------------------------------------------------------------ context
+    def __enter__(self) -> "Agent":
+        try:
+            self.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def request_stop(self) -> None:
+        """Async-signal-safe enough: sets a flag and writes one byte to the wake pipe."""
+        self._stop.set()
+        self._wake()
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except (BlockingIOError, OSError):
+            pass
+
+    # ------------------------------------------------------------------ bus
+    def start(self) -> None:
+        from .bus.session import BusSubscriber, declare_publisher, declare_token, open_session
+        from .mavlink_link import VehicleLink
+
+        o = self.opts
+        run, i, n = o.run_id, self.i, o.scenario.n
+        keys.check_run_id(run)
+        mode = "client" if o.zenoh_connect and o.zenoh_config is None else None
+        self.session = open_session(mode=mode, connect=o.zenoh_connect, config_file=o.zenoh_config,
+                                    connect_timeout_s=10.0 if mode == "client" else None)
+        self._pubs = {k: declare_publisher(self.session, key) for k, key in
+                      (("share", keys.share(run, i)), ("state", keys.state(run, i)), ("event", keys.event(run, i)))}
+        self._subs = [
+            BusSubscriber(self.session, keys.camera(run, i), self._on_camera, expect=Camera, n=n),
+            BusSubscriber(self.session, keys.range_(run, i), self._on_range, expect=Range, n=n),
+            BusSubscriber(self.session, keys.clock(run), self._on_clock, expect=Clock, n=n),
+        ] + [BusSubscriber(self.session, keys.share(run, j), self._on_share, expect=Share, n=n)
+             for j in self.core.tab.neighbours]
+        self._token = declare_token(self.session, keys.alive_agent(run, i))
+        self.link = VehicleLink(o.mavlink_url, source_system=i + 1, signing_key=o.signing_key)
+        self.event(EventCode.STARTED, f"agent {i} started ({o.mode}, law {self.core.law}, {o.mavlink_url})")
+
+    @property
+    def rejected(self) -> int:
+        return sum(s.rejected for s in self._subs)
+
+    # zenoh threads: copy and wake only
+    def _on_camera(self, msg: Camera, key: str) -> None:
+        if msg.agent != self.i:
+            return
+        with self._lock:
+            prev = self.camera
+            self.camera = msg
+            self._cam_recv_mono = time.monotonic()
+            if prev is not None and msg.t_sim > prev.t_sim:
+                dt = msg.t_sim - prev.t_sim
+                self._cam_period = dt if not math.isfinite(self._cam_period) else 0.8 * self._cam_period + 0.2 * dt
+        self._wake()
+
+    def _on_range(self, msg: Range, key: str) -> None:
+        if msg.agent == self.i:
+            with self._lock:
+                self.rng = msg
+
+    def _on_share(self, msg: Share, key: str) -> None:
+        if keys.agent_from_key(key) == msg.agent:
+            with self._lock:
+                self.shares[msg.agent] = msg
+
+    def _on_clock(self, msg: Clock, key: str) -> None:
+        with self._lock:
+            self.t_clock = max(self.t_clock, msg.t_sim)
+            self.t_clock_wall = time.monotonic()
+            self.clock_seen = True
+            due = msg.t_sim >= self._next_tick_sim
+        if due:
+            self._wake()
+
+    def event(self, code: int, text: str, level: int = Level.INFO) -> None:
+        t = self.t_clock if math.isfinite(self.t_clock) else math.nan
+        try:
+            self._pubs["event"].put(Event(self.i, t, int(level), int(code), text, time.time()).encode())
+        except Exception:
+            pass
+        if level >= Level.WARNING:
+            print(f"swarm-bridge agent {self.i}: {text}", file=sys.stderr, flush=True)
+
+    # ------------------------------------------------------------------ time
+    def now_sim(self) -> float:
+        """Sim time: the bus clock (or, in the field, the wall clock's monotonic seconds)."""
+        if self.clock_seen:
+            cam = self.camera
+            return max(self.t_clock, cam.t_sim if cam is not None else -math.inf)
+        return time.monotonic()
+
+    def measurements_stale(self) -> bool:
+        cam = self.camera
+        tab = self.core.tab
+        if len(tab.share_ids) == 0:  # a pure head: judge by its neighbours' shares
+            newest = max((s.t_meas for s in self.shares.values()), default=-math.inf) if self.shares else -math.inf
+            return self.clock_seen and self.t_clock - newest > self.stale_after
+        if cam is None:
+            return True
+        if self.clock_seen:
+            if time.monotonic() - self.t_clock_wall > 1.0:
+                return True  # the sim clock stalled (SITL paused or gone)
+            return self.t_clock - cam.t_sim > self.stale_after
+        return time.monotonic() - self._cam_recv_mono > self.stale_after  # no sim clock (field): wall time
+
+    def _fresh_shares(self, t_now: float) -> dict[int, Share]:
+        return {j: s for j, s in self.shares.items() if t_now - s.t_meas <= self.stale_after}
+
+    # ------------------------------------------------------------------ MAVLink helpers
+    def _service(self, wait_s: float = 0.0) -> None:
+        """Wait for MAVLink or a wake-up, drain both, keep our heartbeat, check for loss/stop."""
+        link = self.link
+        fd = link.fileno()
+        if wait_s > 0:
+            rl = [self._wake_r] + ([fd] if fd is not None else [])
+            try:
+                select.select(rl, [], [], wait_s if fd is not None else min(wait_s, 0.005))
+            except (InterruptedError, ValueError):
+                pass
+        try:
+            os.read(self._wake_r, 4096)
+        except (BlockingIOError, OSError):
+            pass
+        link.poll()
+        link.heartbeat_due()
+        if self._stop.is_set():
+            raise _Stopped()
+        if link.tel.heartbeats and time.monotonic() - link.tel.t_heartbeat > self.opts.heartbeat_timeout_s:
+            raise HeartbeatLost()
+
+    def _send(self, setp: sp.Setpoint) -> None:
+        link = self.link
+        for m in sp.setpoint_messages(setp, link.time_boot_ms(), link.target_system, link.target_component,
+                                      link.autopilot or "px4"):
+            link.send(m)
+        self.setpoints_sent += 1
+
+    def _attitude(self) -> np.ndarray | None:
+        q = self.link.tel.q_ned_body
+        if q is None:
+            return None
+        qa = np.asarray(q, dtype=float)
+        nrm = float(np.linalg.norm(qa))
+        if not (math.isfinite(nrm) and nrm > 0.5):
+            return None
+        return so3.quat_wxyz_to_matrix(qa / nrm)
+
+    def _stream_hold(self, duration_s: float, min_msgs: int) -> None:
+        t0 = time.monotonic()
+        sent = 0
+        gap = min(0.05, duration_s / max(min_msgs, 1))
+        while sent < min_msgs or time.monotonic() - t0 < duration_s:
+            self._send(sp.hold_setpoint(self.opts.mode))
+            self._publish_share()
+            sent += 1
+            t_next = time.monotonic() + gap
+            while time.monotonic() < t_next:
+                self._service(wait_s=max(0.0, t_next - time.monotonic()))
+
+    def _command(self, fn, what: str) -> int:
+        """Run a COMMAND_LONG while hold setpoints keep streaming (PX4 drops offboard otherwise)."""
+        link = self.link
+        t_hold = [time.monotonic()]
+
+        def between():
+            if time.monotonic() - t_hold[0] >= 0.05:
+                self._send(sp.hold_setpoint(self.opts.mode))
+                t_hold[0] = time.monotonic()
+
+        orig_poll = link.poll
+
+        def poll(wait_s=0.0):
+            n = orig_poll(wait_s)
+            between()
+            if self._stop.is_set():
+                raise _Stopped()
+            return n
+
+        link.poll = poll
+        try:
+            return fn()
+        finally:
+            link.poll = orig_poll
+
+    # ------------------------------------------------------------------ lifecycle
+    def run(self) -> int:
+        try:
+            self._lifecycle()
+            return EXIT_OK
+        except _Stopped:
+            return EXIT_OK
+        except HeartbeatLost:
+            self.flags |= STATE_HEARTBEAT_LOST | sp.FLAG_HOLD
+            self.event(EventCode.HEARTBEAT_LOST,
+                       f"vehicle HEARTBEAT lost for > {self.opts.heartbeat_timeout_s:g} s: stopping", Level.ERROR)
+            self._publish_state(None)
+            self.exit_code = EXIT_HEARTBEAT_LOST
+            return EXIT_HEARTBEAT_LOST
+        except Exception as e:  # LinkError and friends: report on the bus, then the same teardown
+            from .mavlink_link import LinkError
+            if not isinstance(e, LinkError):
+                raise
+            self.event(EventCode.GENERIC, f"MAVLink: {e}", Level.ERROR)
+            self.exit_code = EXIT_FAILED
+            return EXIT_FAILED
+
+    def _lifecycle(self) -> None:
+        from .mavlink_link import LinkError, mavlink
+
+        o, link = self.opts, self.link
+        # 1. the vehicle's heartbeat
+        autopilot = link.wait_heartbeat(o.connect_timeout_s, stop=self._stop.is_set)
+        self.event(EventCode.GENERIC, f"vehicle sysid {link.target_system} autopilot {autopilot} mode {link.mode_name()}")
+        # 2. telemetry rates (a refusal is reported, not fatal: the vehicle may stream anyway)
+        rate = max(50.0, 1.0 / self.period)
+        for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
+            try:
+                res = link.request_message_interval(msg_id, rate)
+                if res != mavlink.MAV_RESULT_ACCEPTED:
+                    self.event(EventCode.GENERIC, f"SET_MESSAGE_INTERVAL {msg_id}: result {res}", Level.WARNING)
+            except LinkError as e:
+                self.event(EventCode.GENERIC, str(e), Level.WARNING)
+            self._service()
+        # 3. fresh measurements (own camera + attitude; neighbours' shares, up to a grace period)
+        t0 = time.monotonic()
+        t_own = None
+        while True:
+            self._service(wait_s=0.05)
+            self._publish_share()
+            own_ok = self._attitude() is not None and not self.measurements_stale()
+            if own_ok and t_own is None:
+                t_own = time.monotonic()
+            if own_ok:
+                fresh = self._fresh_shares(self.now_sim())
+                if all(j in fresh for j in self.core.tab.neighbours) or time.monotonic() - t_own > 3.0:
+                    break
+            if time.monotonic() - t0 > o.connect_timeout_s and t_own is None:
+                raise LinkError(f"no fresh measurements / attitude within {o.connect_timeout_s:g} s")
+        # 4. hold setpoints before the mode switch, then OFFBOARD / GUIDED, then arm
+        self._stream_hold(o.hold_before_mode_s, o.hold_min_messages)
+        if not link.mode_is_offboard():
+            res = self._command(link.request_offboard, "mode")
+            if res != mavlink.MAV_RESULT_ACCEPTED:
+                raise LinkError(f"DO_SET_MODE refused (result {res})")
+        if not self._confirm(link.mode_is_offboard):
+            raise LinkError(f"mode not confirmed by HEARTBEAT (custom_mode {link.tel.custom_mode})")
+        self.event(EventCode.MODE_CHANGE, f"mode {link.mode_name()} confirmed")
+        if o.arm and not link.tel.armed:
+            res = self._command(link.arm, "arm")
+            if res != mavlink.MAV_RESULT_ACCEPTED:
+                raise LinkError(f"arm refused (result {res})")
+            if not self._confirm(lambda: link.tel.armed):
+                raise LinkError("arming not confirmed by HEARTBEAT")
+            self.event(EventCode.ARMED, "armed (confirmed by HEARTBEAT)")
+        # 5. the control loop
+        self._control_loop()
+
+    def _confirm(self, pred, timeout_s: float = 5.0) -> bool:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout_s:
+            if self.link.tel.t_heartbeat >= t0 - 1e-9 and pred():
+                return True
+            self._send(sp.hold_setpoint(self.opts.mode))
+            t_next = time.monotonic() + 0.05
+            while time.monotonic() < t_next:
+                self._service(wait_s=max(0.0, t_next - time.monotonic()))
+        return False
+
+    def _control_loop(self) -> None:
+        while True:
+            reason = self._due()
+            if reason:
+                self._tick()
+                if not self.ready:
+                    self.ready = True
+                    print(f"swarm-bridge agent {self.i}: ready", flush=True)
+                    self.event(EventCode.READY, "control loop running")
+            self._service(wait_s=self._wait_time())
+
+    def _due(self) -> str:
+        cam = self.camera
+        if cam is not None and cam.seq != self._used_cam_seq and not self.measurements_stale():
+            return "camera"
+        if self.clock_seen:
+            t = self.t_clock
+            gap = 1.5 if self._cam_period <= 1.05 * self.period and not self.measurements_stale() else 1.0
+            if t >= self._last_tick_sim + gap * self.period - 1e-9:
+                return "clock"
+            # the sim clock stalled: keep ticking on the wall clock (hold setpoints) for the offboard timeout
+            if time.monotonic() - self.t_clock_wall > 0.5 and time.monotonic() - self._last_tick_mono >= self.period:
+                return "wall"
+            return ""
+        if time.monotonic() - self._last_tick_mono >= self.period:
+            return "wall"
+        return ""
+
+    def _wait_time(self) -> float:
+        if self.clock_seen and time.monotonic() - self.t_clock_wall <= 0.5:
+            with self._lock:
+                gap = 1.5 if self._cam_period <= 1.05 * self.period else 1.0
+                self._next_tick_sim = self._last_tick_sim + gap * self.period
+            return 0.25  # woken by the clock / camera callbacks; a timeout only to keep the heartbeat
+        return max(0.0, min(0.25, self._last_tick_mono + self.period - time.monotonic()))
+
+    def _tick(self) -> None:
+        link = self.link
+        with self._lock:
+            cam, rng = self.camera, self.rng
+        t_now = self.now_sim()
+        stale = self.measurements_stale()
+        R_i = self._attitude()
+        p = link.tel.p_ned
+        res = self.core.tick(R_i, p, cam, rng, self._fresh_shares(t_now), stale=stale)
+        self._send(res.setpoint)
+        t_sent = time.time()
+        latency = math.nan
+        if cam is not None and cam.seq != self._used_cam_seq and not stale:
+            latency = t_sent - cam.t_wall_pub
+            self.latencies.append(latency)
+            self._used_cam_seq = cam.seq
+        mono = time.monotonic()
+        period = mono - self._last_tick_mono if math.isfinite(self._last_tick_mono) else math.nan
+        self._last_tick_mono = mono
+        self._last_tick_sim = self.t_clock if self.clock_seen else mono
+        self.dropped += res.dropped
+        if stale:
+            self.stale_ticks += 1
+        self._flags_and_events(res.setpoint.flags, stale)
+        self._publish_share()
+        self._publish_state(res, latency, period, cam)
+
+    def _flags_and_events(self, sp_flags: int, stale: bool) -> None:
+        link = self.link
+        f = sp_flags & (sp.FLAG_HOLD | sp.FLAG_STALE | sp.FLAG_MIN_SEPARATION | sp.FLAG_GEOFENCE | sp.FLAG_SATURATED)
+        if stale:
+            f |= STATE_STALE
+        if link.mode_is_offboard():
+            f |= STATE_OFFBOARD
+        if link.tel.armed:
+            f |= STATE_ARMED
+        self.flags = f
+        for name, bit, code, level in (("stale", STATE_STALE, EventCode.STALE, Level.WARNING),
+                                       ("min_separation", sp.FLAG_MIN_SEPARATION, EventCode.MIN_SEPARATION, Level.WARNING),
+                                       ("geofence", sp.FLAG_GEOFENCE, EventCode.GEOFENCE, Level.WARNING),
+                                       ("offboard", STATE_OFFBOARD, EventCode.MODE_CHANGE, Level.INFO)):
+            on = bool(f & bit)
+            if on != self._active.get(name, name == "offboard"):
+                self._active[name] = on
+                if name == "stale":
+                    self.event(EventCode.STALE if on else EventCode.RESUMED,
+                               "measurements stale: holding" if on else "measurements fresh: resumed", level)
+                elif name == "offboard":
+                    self.event(code, f"mode {link.mode_name()}", Level.WARNING if not on else Level.INFO)
+                else:
+                    self.event(code, f"{name} {'active' if on else 'cleared'}", level if on else Level.INFO)
+
+    def _publish_share(self) -> None:
+        with self._lock:
+            cam, rng = self.camera, self.rng
+        q = self.link.tel.q_ned_body if self.link is not None else None
+        if cam is None or q is None:
+            return
+        qa = np.asarray(q, dtype=float)
+        qa = qa / np.linalg.norm(qa)  # float32 on the MAVLink wire: renormalize to the schema's 1e-6
+        msg = self.core.share_message(self.seq_share, self.now_sim(), qa, cam, rng)
+        if msg is None:
+            return
+        self.seq_share += 1
+        try:
+            self._pubs["share"].put(msg.encode())
+        except Exception:
+            pass
+
+    def _publish_state(self, res: TickResult | None, latency: float = math.nan, period: float = math.nan,
+                       cam: Camera | None = None) -> None:
+        link = self.link
+        tel = link.tel if link is not None else None
+        q = np.full(4, np.nan)
+        if tel is not None and tel.q_ned_body is not None:
+            q = np.asarray(tel.q_ned_body, float)
+            q = q / np.linalg.norm(q)
+        st = State(agent=self.i, seq=self.seq_state, t_sim=self.now_sim() if self.clock_seen else 0.0, t_wall=time.time(),
+                   t_meas=cam.t_sim if cam is not None else math.nan,
+                   p_ned=np.asarray(tel.p_ned if tel is not None and tel.p_ned is not None else (math.nan,) * 3, float),
+                   q_ned_body=q, setpoints_sent=self.setpoints_sent, rejected=self.rejected,
+                   stale=self.stale_ticks, dropped=self.dropped, flags=self.flags,
+                   control_mode=MODE_MULTIROTOR if self.opts.mode == "multirotor" else MODE_RIGID_BODY,
+                   flight_mode=link.mode_name() if link is not None and link.tel.heartbeats else "",
+                   loop_latency=latency, loop_period=period)
+        if res is not None:
+            s = res.setpoint
+            st.v_body_cmd, st.w_body_cmd = res.v_body_cmd, res.w_body_cmd
+            st.sp_v_ned = s.v_ned
+            st.sp_yaw_rate = s.yaw_rate if s.yaw_rate is not None else math.nan
+            st.sp_body_rates = s.w_body if s.w_body is not None else np.full(3, np.nan)
+            st.max_bearing_error = res.max_bearing_error
+        self.seq_state += 1
+        try:
+            self._pubs["state"].put(st.encode())
+        except Exception:
+            pass
+
+    # ------------------------------------------------------------------ teardown
+    def close(self) -> None:
+        """Hold setpoints (a few, 50 ms apart), final state and event, then close bus and link."""
+        link = self.link
+        try:
+            if link is not None and link.target_system:
+                self.flags |= sp.FLAG_HOLD | STATE_STOPPING
+                for _ in range(5):
+                    try:
+                        self._send(sp.hold_setpoint(self.opts.mode))
+                    except OSError:
+                        break
+                    time.sleep(0.02)
+                if self._pubs:
+                    self._publish_state(TickResult(sp.hold_setpoint(self.opts.mode), None, np.zeros(3),
+                                                   np.zeros(3), math.nan, 0, "stopping"))
+            if self._pubs:
+                lat = np.array(self.latencies)
+                summary = ""
+                if len(lat):
+                    summary = (f"; latency p50 {np.percentile(lat, 50) * 1e3:.2f} ms p99 "
+                               f"{np.percentile(lat, 99) * 1e3:.2f} ms over {len(lat)}")
+                self.event(EventCode.STOPPED, f"stopped: {self.setpoints_sent} setpoints, {self.rejected} rejected, "
+                                              f"{self.stale_ticks} stale ticks{summary}")
+        finally:
+            for s in self._subs:
+                s.close()
+            self._subs = []
+            for p in self._pubs.values():
+                try:
+                    p.undeclare()
+                except Exception:
+                    pass
+            self._pubs = {}
+            if self._token is not None:
+                try:
+                    self._token.undeclare()
+                except Exception:
+                    pass
+                self._token = None
+            if self.session is not None:
+                try:
+                    self.session.close()
+                except Exception:
+                    pass
+                self.session = None
+            if link is not None:
+                link.close()
+                self.link = None
+            for fd in (self._wake_r, self._wake_w):
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+            self._wake_r = self._wake_w = -1

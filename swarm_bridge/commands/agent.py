@@ -1,0 +1,74 @@
+"""`swarm-bridge agent`: one vehicle's controller process (runs on its companion computer).
+
+    swarm-bridge agent --scenario S --id I --mavlink URL [--zenoh-connect EP ...] [--zenoh-config F]
+        [--run-id ID] [--mode rigid-body|multirotor] [--signing-key-file F] [--arm] [--law L]
+
+Exit codes: 0 after SIGINT/SIGTERM (hold setpoints sent, closed cleanly); 3 when the vehicle's
+HEARTBEAT was lost (reported on the bus first); 1 when the vehicle refused the mode or arming;
+2 for bad input (one line on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+
+from controllers.agent_law import AGENT_LAWS
+from controllers.scenario import load_scenario
+
+from ..errors import UserError
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm-bridge agent", description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenario", required=True, help="built-in scenario name or TOML path (same as every agent)")
+    p.add_argument("--id", type=int, required=True, dest="agent_id", help="this agent's id (0-based)")
+    p.add_argument("--mavlink", required=True,
+                   help="pymavlink connection string: udpout:127.0.0.1:14540 (SITL), udpin:0.0.0.0:14540, /dev/ttyACM0, ...")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="EP",
+                   help="zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--zenoh-config", metavar="FILE", help="zenoh json5 config (TLS, auth, ACL)")
+    p.add_argument("--run-id", default="default", help="bus key prefix sb/<run-id>/")
+    p.add_argument("--mode", choices=("rigid-body", "multirotor"), default="rigid-body")
+    p.add_argument("--signing-key-file", metavar="F", help="MAVLink 2 signing key: 32 raw bytes or 64 hex chars")
+    p.add_argument("--arm", action="store_true", help="arm after the mode switch")
+    p.add_argument("--law", choices=AGENT_LAWS, help="override the scenario's control.law")
+    p.add_argument("--heartbeat-timeout", type=float, default=4.0, metavar="S",
+                   help="vehicle HEARTBEAT silence (wall s) that stops the agent with exit 3 (default 4)")
+    p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+                   help="how long to wait for the vehicle and the first measurements (default 30)")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    args = _parser().parse_args(argv)
+    sc = load_scenario(args.scenario)
+    from ..agent import Agent, AgentOptions
+    from ..bus.keys import check_run_id
+    from ..mavlink_link import read_signing_key
+
+    try:
+        check_run_id(args.run_id)
+    except ValueError as e:
+        raise UserError(f"--run-id: {e}") from None
+    if args.heartbeat_timeout <= 0 or args.connect_timeout <= 0:
+        raise UserError("--heartbeat-timeout and --connect-timeout must be > 0")
+    key = read_signing_key(args.signing_key_file) if args.signing_key_file else None
+    opts = AgentOptions(scenario=sc, agent_id=args.agent_id, mavlink_url=args.mavlink,
+                        zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, run_id=args.run_id,
+                        mode=args.mode, law=args.law, arm=args.arm, signing_key=key,
+                        heartbeat_timeout_s=args.heartbeat_timeout, connect_timeout_s=args.connect_timeout)
+    agent = Agent(opts)
+    previous = {}
+
+    def on_signal(signum, frame):
+        agent.request_stop()
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        previous[s] = signal.signal(s, on_signal)
+    try:
+        with agent:
+            return agent.run()
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
