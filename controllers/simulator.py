@@ -1,0 +1,445 @@
+"""Batch simulator of the formation kinematics, many initial conditions in one call.
+
+Kinematics (body-frame inputs, the seed's):  dp_i/dt = R_i v_i,  dR_i/dt = R_i hat(w_i).
+Integration, fixed step dt, exact on the group for the rotation:
+    p_{k+1} = p_k + R_k v_k dt              (explicit Euler in R^3)
+    R_{k+1} = R_k exp(hat(w_k dt))          (exact for w constant over the step)
+Saturation before integrating (see `_saturate`): by default "uniform", one factor for all
+agents, alpha = min(1, max_speed / max_i |v_i|, max_rate / max_i |w_i|), v <- alpha v, w <- alpha w:
+a time rescaling of the law's vector field, so the saturated trajectories are the unsaturated
+ones (same invariants: centroid, and scale up to O(dt)) and every |v_i| <= max_speed,
+|w_i| <= max_rate. "per_agent": v_i <- v_i min(1, max_speed / |v_i|), w_i likewise, what a
+vehicle's own limiter does; it breaks the exact centroid invariance.
+
+R^3 x S^1 mode (multirotors): R_i = Rz(psi_i); the law (`laws.LAWS_R3S1`) returns the level-frame
+velocity v_level and the yaw rate; p_{k+1} = p_k + Rz(psi_k) v_level dt, psi_{k+1} = psi_k + psi_dot dt
+(exact on S^1). Bearings and their targets are then level-frame ones.
+
+Vectorization over runs: `runs` copies of the n-agent formation are ONE disjoint graph of
+runs * n agents (edges of run r offset by r * n), so the stacked law is called once per step
+for all runs. No Python loop over agents, edges or runs inside a step.
+
+Sensors (optional, from a seeded generator): each bearing b_ij is perturbed in its tangent
+plane, b~ = normalize(b + sigma (I - b b^T) xi), xi ~ N(0, I) (sigma = angular std per axis,
+rad); each range r~ = r + N(0, range_noise); each measurement is dropped with probability
+`dropout`; an edge is unseen when j is outside the camera cone (half angle fov/2 about body +x)
+or beyond max_range. The law then runs on the measurements (`laws.from_measurements`, 0/1
+weights). Distance edges use the tail's measured relative position r~ b~.
+
+Metrics are recorded every `record_every` steps (and at the final step) for every run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from . import laws, metrics, so3
+
+__all__ = ["SimResult", "simulate", "simulate_scenario", "default_record_every", "MODES"]
+
+MODES = ("se3", "r3s1")
+SATURATIONS = ("uniform", "per_agent", "none")
+
+
+@dataclass
+class SimResult:
+    """Output of `simulate`. Series are per run: (runs, T) over the recorded times (T,).
+
+    times (T,) s; bearing_error, distance_error, cost, shape_error, scale (runs, T);
+    centroid (runs, T, 3) NED m; p0 / p (runs, n, 3) initial / final positions NED m;
+    R0 / R (runs, n, 3, 3) initial / final attitudes body->NED (yaw-only in r3s1 mode);
+    trajectory_p (runs, T, n, 3) and trajectory_R (runs, T, n, 3, 3) when requested, else None.
+    """
+
+    law: str
+    mode: str
+    dt: float
+    steps: int
+    record_every: int
+    tolerance: float
+    times: np.ndarray
+    bearing_error: np.ndarray
+    distance_error: np.ndarray
+    cost: np.ndarray
+    shape_error: np.ndarray
+    scale: np.ndarray
+    centroid: np.ndarray
+    p0: np.ndarray
+    R0: np.ndarray
+    p: np.ndarray
+    R: np.ndarray
+    p_target: np.ndarray | None = None
+    trajectory_p: np.ndarray | None = None
+    trajectory_R: np.ndarray | None = None
+    wall_time_s: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def runs(self) -> int:
+        return int(self.p.shape[0])
+
+    @property
+    def scale_target(self) -> float | None:
+        return None if self.p_target is None else float(metrics.scale(self.p_target))
+
+    def summary(self, run: int | None = None) -> dict[str, Any]:
+        """`metrics.summarize` of one run (run index), or `metrics.summarize_runs` of all
+        (run=None and runs > 1), plus wall_time_s."""
+        if run is None and self.runs == 1:
+            run = 0
+        args = (self.times,)
+        if run is not None:
+            out = metrics.summarize(self.times, self.bearing_error[run], self.distance_error[run],
+                                    self.cost[run], self.shape_error[run], self.scale[run],
+                                    self.centroid[run], self.tolerance, self.steps, self.scale_target)
+        else:
+            out = metrics.summarize_runs(*args, self.bearing_error, self.distance_error, self.cost,
+                                         self.shape_error, self.scale, self.centroid, self.tolerance,
+                                         self.steps, self.scale_target)
+        out["wall_time_s"] = float(self.wall_time_s)
+        return out
+
+
+def default_record_every(dt: float, interval: float = 0.05) -> int:
+    """Steps between metric samples for a sampling interval of about `interval` seconds."""
+    return max(1, int(round(interval / dt)))
+
+
+def _saturate(v: np.ndarray, w: np.ndarray, runs: int, max_speed: float, max_rate: float,
+              per_agent: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Speed and rate limits. v (N, 3), w (N, 3) or (N,) yaw rates, N = runs * n; in place.
+
+    per_agent: each agent's v is scaled to |v_i| <= max_speed and its w to |w_i| <= max_rate
+    independently (what a vehicle does; breaks the exact centroid invariance of the laws).
+    Otherwise (uniform): v and w of all agents OF ONE RUN are scaled by one factor
+    alpha = min(1, max_speed / max_i |v_i|, max_rate / max_i |w_i|) > 0: a time rescaling of
+    the vector field, so trajectories, centroid and scale invariants are those of the
+    unsaturated law while every agent still respects both limits. Runs stay independent.
+    """
+    if not (math.isfinite(max_speed) or math.isfinite(max_rate)):
+        return v, w
+    v2 = np.einsum("nk,nk->n", v, v)
+    w2 = np.einsum("nk,nk->n", w, w) if w.ndim == 2 else w * w
+    if per_agent:
+        for x, x2, lim in ((v, v2, max_speed), (w, w2, max_rate)):
+            if math.isfinite(lim):
+                over = x2 > lim * lim
+                if over.any():
+                    f = lim / np.sqrt(x2[over])
+                    x[over] *= f[:, None] if x.ndim == 2 else f
+        return v, w
+    # alpha^2 per run = min(1, lim_v^2 / max |v|^2, lim_w^2 / max |w|^2); 1/0 -> inf is fine
+    with np.errstate(divide="ignore"):
+        alpha2 = np.ones(runs)
+        if math.isfinite(max_speed):
+            alpha2 = np.minimum(alpha2, max_speed * max_speed / v2.reshape(runs, -1).max(axis=1))
+        if math.isfinite(max_rate):
+            alpha2 = np.minimum(alpha2, max_rate * max_rate / w2.reshape(runs, -1).max(axis=1))
+    if alpha2.min() < 1.0:
+        alpha = np.repeat(np.sqrt(alpha2), v.shape[0] // runs)
+        v *= alpha[:, None]
+        w *= alpha[:, None] if w.ndim == 2 else alpha
+    return v, w
+
+
+# Rodrigues in the form exp(hat(w)) = (1 - b t^2) I + a hat(w) + b w w^T (hat(w)^2 = w w^T - t^2 I),
+# written on the flattened 3x3 entries to keep the per-step op count low (so3.exp is the
+# reference implementation; tests check this one against it).
+_DIAG = np.array([0, 4, 8])
+_SKEW = np.array([1, 2, 3, 5, 6, 7])  # entries (0,1) (0,2) (1,0) (1,2) (2,0) (2,1)
+_SKEW_SRC = np.array([2, 1, 2, 0, 1, 0])
+_SKEW_SIGN = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
+_SMALL2 = 1e-8  # t < 1e-4: the same cut-off as so3.exp; series exact to round-off below it
+
+
+def _exp_so3(phi: np.ndarray) -> np.ndarray:
+    """exp(hat(phi)) for phi (N, 3) rotation vectors -> (N, 3, 3). Same values as so3.exp."""
+    N = phi.shape[0]
+    t2 = np.einsum("nk,nk->n", phi, phi)
+    if N and t2.max() < _SMALL2:
+        a = 1.0 - t2 / 6.0 + t2 * t2 / 120.0  # sin t / t
+        b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0  # (1 - cos t) / t^2
+    else:
+        small = t2 < _SMALL2
+        t = np.sqrt(np.where(small, 1.0, t2))  # safe: the untaken branch never divides 0/0
+        a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(t) / t)
+        b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(t)) / (t * t))
+    E = b[:, None, None] * (phi[:, :, None] * phi[:, None, :])
+    Ef = E.reshape(N, 9)
+    Ef[:, _DIAG] += (1.0 - b * t2)[:, None]
+    Ef[:, _SKEW] += a[:, None] * phi[:, _SKEW_SRC] * _SKEW_SIGN
+    return E
+
+
+def _offset_edges(e: np.ndarray, runs: int, n: int) -> np.ndarray:
+    """Edges of run r shifted by r * n: the disjoint union of `runs` copies. (runs*m, 2) intp."""
+    e = np.asarray(e, dtype=np.intp).reshape(-1, 2)
+    return (e[None, :, :] + (n * np.arange(runs, dtype=np.intp))[:, None, None]).reshape(-1, 2)
+
+
+class _Sensors:
+    """Noisy / partial measurements for the stacked graph, from one seeded generator."""
+
+    def __init__(self, rng: np.random.Generator, bearing_noise_rad: float, range_noise_m: float,
+                 dropout: float, fov_deg: float, max_range_m: float):
+        self.rng = rng
+        self.sigma_b = float(bearing_noise_rad)
+        self.sigma_r = float(range_noise_m)
+        self.dropout = float(dropout)
+        self.cos_half_fov = math.cos(math.radians(fov_deg) / 2.0) if fov_deg < 360.0 else None
+        self.max_range = float(max_range_m)
+
+    @property
+    def active(self) -> bool:
+        return (self.sigma_b > 0 or self.sigma_r > 0 or self.dropout > 0 or self.cos_half_fov is not None
+                or math.isfinite(self.max_range))
+
+    def measure(self, p: np.ndarray, R: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """-> (b~ (m, 3) body of the tail, r~ (m,), weight (m,) 0/1 or None if all seen)."""
+        b, r = laws.bearing_measurements(p, R, edges)
+        m = len(r)
+        weight = None
+        if self.cos_half_fov is not None or math.isfinite(self.max_range) or self.dropout > 0:
+            seen = np.ones(m, dtype=bool)
+            if self.cos_half_fov is not None:
+                # the direction from i to j in the body of i is -b_ij; the camera looks along +x
+                seen &= -b[:, 0] >= self.cos_half_fov
+            if math.isfinite(self.max_range):
+                seen &= r <= self.max_range
+            if self.dropout > 0:
+                seen &= self.rng.random(m) >= self.dropout
+            if not seen.all():
+                weight = seen.astype(float)
+        if self.sigma_b > 0:
+            xi = self.rng.normal(0.0, self.sigma_b, (m, 3))
+            xi -= b * np.einsum("mk,mk->m", b, xi)[:, None]  # tangent plane of b
+            b = b + xi
+            b /= np.sqrt(np.einsum("mk,mk->m", b, b))[:, None]
+        if self.sigma_r > 0:
+            # a range sensor never reports a non-positive range; keep 1/r finite
+            r = np.maximum(r + self.rng.normal(0.0, self.sigma_r, m), 1e-6)
+        return b, r, weight
+
+
+def default_chunk_runs(n: int, agents_per_chunk: int = 1000) -> int:
+    """Runs integrated together: about 1000 agents keeps every per-edge array in cache
+    (measured: the stacked law at 1000 x cube8 is 2.5x faster in chunks of 125 runs)."""
+    return max(1, agents_per_chunk // max(1, n))
+
+
+def simulate(
+    p0: np.ndarray,
+    R0: np.ndarray,
+    bearing_edges: np.ndarray,
+    bearing_targets: np.ndarray,
+    distance_edges: np.ndarray | None = None,
+    distance_targets: np.ndarray | None = None,
+    *,
+    law: str = "gradient",
+    duration: float = 60.0,
+    dt: float = 0.005,
+    k_bearing: float = 1.0,
+    k_distance: float = 1.0,
+    max_speed: float = math.inf,
+    max_rate: float = math.inf,
+    per_agent_saturation: bool = False,
+    tolerance: float = 1e-3,
+    p_target: np.ndarray | None = None,
+    mode: str = "se3",
+    bearing_noise_rad: float = 0.0,
+    range_noise_m: float = 0.0,
+    dropout: float = 0.0,
+    fov_deg: float = 360.0,
+    max_range_m: float = math.inf,
+    seed: int = 0,
+    record_every: int | None = None,
+    trajectory: bool = False,
+    chunk_runs: int | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> SimResult:
+    """Integrate `runs` initial conditions of one formation together.
+
+    p0 (runs, n, 3) or (n, 3) NED m; R0 (runs, n, 3, 3) or (n, 3, 3) body->NED;
+    bearing_edges (m, 2), bearing_targets (m, 3) b*_ij in the body frame of i (in r3s1 mode:
+    in the yaw-aligned level frame, see `laws.level_bearing_targets`); distance_edges (k, 2),
+    distance_targets (k,) m. law: a key of `laws.LAWS`. mode: "se3" or "r3s1" (R0 is reduced
+    to its yaw). steps = round(duration / dt). Metrics every `record_every` steps (default:
+    every 0.05 s, 0.25 s when runs * n > 512) and at the last step. Runs are integrated in
+    chunks of `chunk_runs` (default `default_chunk_runs(n)`), each chunk one stacked graph;
+    runs never interact, so results do not depend on the chunking (noise aside: chunk c draws
+    from default_rng([seed, c])). progress(fraction) is called about 100 times.
+    """
+    if law not in laws.LAWS:
+        raise ValueError(f"unknown law {law!r} (one of: {', '.join(laws.LAWS)})")
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r} (one of: {', '.join(MODES)})")
+    if not (dt > 0 and duration > 0):
+        raise ValueError("dt and duration must be > 0")
+    p0 = np.asarray(p0, dtype=float)
+    R0 = np.asarray(R0, dtype=float)
+    if p0.ndim == 2:
+        p0, R0 = p0[None], R0[None]
+    runs, n = p0.shape[0], p0.shape[1]
+    if p0.shape != (runs, n, 3) or R0.shape != (runs, n, 3, 3):
+        raise ValueError(f"p0 / R0 must have shapes (runs, n, 3) / (runs, n, 3, 3), got {p0.shape} / {R0.shape}")
+    if mode == "r3s1":
+        R0 = so3.yaw_matrix(np.arctan2(R0[..., 1, 0], R0[..., 0, 0]))
+    steps = max(1, int(round(duration / dt)))
+    if record_every is None:
+        k_rec = default_record_every(dt, 0.05 if runs * n <= 512 else 0.25)
+    else:
+        k_rec = max(1, int(record_every))
+    rec_steps = list(range(0, steps + 1, k_rec))
+    if rec_steps[-1] != steps:
+        rec_steps.append(steps)
+    T = len(rec_steps)
+    cr = default_chunk_runs(n) if chunk_runs is None else max(1, int(chunk_runs))
+    chunks = [(a, min(runs, a + cr)) for a in range(0, runs, cr)]
+
+    series = {k: np.empty((runs, T)) for k in ("bearing_error", "distance_error", "cost", "shape_error", "scale")}
+    series["centroid"] = np.empty((runs, T, 3))
+    if trajectory:
+        series["trajectory_p"] = np.empty((runs, T, n, 3))
+        series["trajectory_R"] = np.empty((runs, T, n, 3, 3))
+    p_final = np.empty((runs, n, 3))
+    R_final = np.empty((runs, n, 3, 3))
+    common = dict(
+        be=np.asarray(bearing_edges, dtype=np.intp).reshape(-1, 2),
+        bt=np.asarray(bearing_targets, dtype=float).reshape(-1, 3),
+        de=np.zeros((0, 2), dtype=np.intp) if distance_edges is None else np.asarray(distance_edges, dtype=np.intp).reshape(-1, 2),
+        dtg=np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1),
+        law=law, mode=mode, dt=float(dt), steps=steps, rec_steps=rec_steps, k_bearing=k_bearing,
+        k_distance=k_distance, max_speed=max_speed, max_rate=max_rate, per_agent=per_agent_saturation,
+        p_target=None if p_target is None else np.asarray(p_target, dtype=float), trajectory=trajectory,
+    )
+    t_wall = time.perf_counter()
+    for c, (a, b) in enumerate(chunks):
+        sensors = _Sensors(np.random.default_rng([seed, c]), bearing_noise_rad, range_noise_m, dropout,
+                           fov_deg, max_range_m)
+        sub = None
+        if progress is not None:
+            def sub(f, a=a, b=b):
+                progress((a + f * (b - a)) / runs)
+        _integrate(p0[a:b], R0[a:b], sensors, {k: v[a:b] for k, v in series.items()}, p_final[a:b],
+                   R_final[a:b], progress=sub, **common)
+    wall = time.perf_counter() - t_wall
+    if progress is not None:
+        progress(1.0)
+    return SimResult(
+        law=law, mode=mode, dt=float(dt), steps=steps, record_every=k_rec, tolerance=float(tolerance),
+        times=np.asarray(rec_steps, dtype=float) * dt, p0=p0.copy(), R0=R0.copy(), p=p_final, R=R_final,
+        p_target=common["p_target"], wall_time_s=wall,
+        info={"chunk_runs": cr}, **series,
+    )
+
+
+def _integrate(p0, R0, sensors, out, p_final, R_final, *, be, bt, de, dtg, law, mode, dt, steps, rec_steps,
+               k_bearing, k_distance, max_speed, max_rate, per_agent, p_target, trajectory, progress) -> None:
+    """One chunk of runs as one stacked disjoint graph; writes into the views in `out`."""
+    runs, n = p0.shape[0], p0.shape[1]
+    E = _offset_edges(be, runs, n)
+    BT = np.tile(bt, (runs, 1))
+    DE = _offset_edges(de, runs, n)
+    DT = np.tile(dtg, runs)
+    N = runs * n
+    P = p0.reshape(N, 3).copy()
+    RR = R0.reshape(N, 3, 3).copy()
+    if mode == "se3":
+        law_fn = laws.LAWS[law]
+        yaw = None
+    else:
+        law_fn = laws.LAWS_R3S1[law]
+        yaw = np.arctan2(RR[:, 1, 0], RR[:, 0, 0])
+    # Only a range limit (no noise, dropout or cone): the exact law applies whenever every
+    # edge is provably in range, |p_i - p_j| <= 2 max_i |p_i - c_run|; checked every step.
+    range_only = (sensors.active and sensors.sigma_b == 0 and sensors.sigma_r == 0 and sensors.dropout == 0
+                  and sensors.cos_half_fov is None)
+    prog_every = max(1, steps // 100)
+    next_rec = 0
+    for k in range(steps + 1):
+        if k == rec_steps[next_rec]:
+            pv, Rv = P.reshape(runs, n, 3), RR.reshape(runs, n, 3, 3)
+            m = metrics.evaluate(pv, Rv, be, bt, de, dtg, p_target)
+            for key in ("bearing_error", "distance_error", "cost", "shape_error", "scale", "centroid"):
+                out[key][:, next_rec] = m[key]
+            if trajectory:
+                out["trajectory_p"][:, next_rec] = pv
+                out["trajectory_R"][:, next_rec] = Rv
+            next_rec += 1
+        if k == steps:
+            break
+        measured = sensors.active
+        if range_only:
+            pv = P.reshape(runs, n, 3)
+            x = pv - pv.mean(axis=1, keepdims=True)
+            measured = 4.0 * float(np.einsum("rnk,rnk->rn", x, x).max()) > sensors.max_range ** 2
+        if measured:
+            b, r, wb = sensors.measure(P, RR, E)
+            if len(DE):
+                bd, rd, wd = sensors.measure(P, RR, DE)
+                ud = bd * rd[:, None]
+            else:
+                ud, wd = None, None
+            v, w = laws.from_measurements(law, RR, E, b, r, BT, DE, ud, DT, k_bearing, k_distance, wb, wd)
+            if mode == "r3s1":
+                w = w[:, 2]
+        else:
+            v, w = law_fn(P, RR, E, BT, DE, DT, k_bearing, k_distance)
+        v, w = _saturate(v, w, runs, max_speed, max_rate, per_agent)
+        P += np.einsum("nij,nj->ni", RR, v) * dt  # p <- p + R v dt (R = Rz(psi) in r3s1 mode)
+        if mode == "se3":
+            RR = RR @ _exp_so3(w * dt)  # R <- R exp(hat(w dt))
+            if k % 2000 == 1999:
+                RR = so3.orthonormalize(RR)  # round-off only (~1e-13); keeps R in SO(3) forever
+        else:
+            yaw += w * dt  # psi <- psi + psi_dot dt
+            RR = so3.yaw_matrix(yaw)
+        if progress is not None and k % prog_every == 0:
+            progress(k / steps)
+    p_final[:] = P.reshape(runs, n, 3)
+    R_final[:] = RR.reshape(runs, n, 3, 3)
+
+
+def simulate_scenario(scenario, *, law: str | None = None, duration: float | None = None, dt: float | None = None,
+                      runs: int = 1, first_run: int = 0, seed: int | None = None, mode: str = "se3",
+                      ideal_sensors: bool = False, saturation: str = "uniform", record_every: int | None = None,
+                      trajectory: bool = False, progress: Callable[[float], None] | None = None) -> SimResult:
+    """`simulate` a `controllers.scenario.Scenario` with its control, sensors and sim settings.
+
+    Overrides: law, duration, dt. Runs r = first_run .. first_run + runs - 1 start from
+    `scenario.initial_states` (seeded per run). seed: the sensor-noise generator's seed
+    (default: the scenario's initial seed). ideal_sensors: ignore [sensors] (exact, full
+    measurements). saturation: "uniform" (default), "per_agent" or "none": how
+control.max_speed / max_rate are applied (see `_saturate`).
+    """
+    if saturation not in SATURATIONS:
+        raise ValueError(f"unknown saturation {saturation!r} (one of: {', '.join(SATURATIONS)})")
+    c, s = scenario.control, scenario.sensors
+    p0, R0 = scenario.initial_states(runs, first_run=first_run)
+    if mode == "r3s1":
+        yaw_t = np.arctan2(scenario.R_target[:, 1, 0], scenario.R_target[:, 0, 0])
+        bt = laws.level_bearing_targets(scenario.p_target, yaw_t, scenario.bearing_edges)
+    else:
+        bt = scenario.bearing_targets
+    sensor_kw: dict[str, Any] = {}
+    if not ideal_sensors:
+        sensor_kw = dict(bearing_noise_rad=math.radians(s.bearing_noise_deg), range_noise_m=s.range_noise_m,
+                         dropout=s.dropout, fov_deg=s.fov_deg, max_range_m=s.max_range_m)
+    result = simulate(
+        p0, R0, scenario.bearing_edges, bt, scenario.distance_edges, scenario.distance_targets,
+        law=law or c.law, duration=duration or scenario.sim.duration, dt=dt or scenario.sim.dt,
+        k_bearing=c.k_bearing, k_distance=c.k_distance,
+        max_speed=c.max_speed if saturation != "none" else math.inf,
+        max_rate=c.max_rate if saturation != "none" else math.inf,
+        per_agent_saturation=saturation == "per_agent",
+        tolerance=scenario.sim.tolerance, p_target=scenario.p_target, mode=mode,
+        seed=scenario.initial_seed if seed is None else seed, record_every=record_every,
+        trajectory=trajectory, progress=progress, **sensor_kw,
+    )
+    result.info.update(scenario=scenario.name, runs_first=first_run)
+    return result
