@@ -1,0 +1,121 @@
+"""`swarm-bridge rehearse [SCENARIO]`: rehearse a formation with the SITL, one agent process per
+vehicle, the bus and the recorder; live table; summary; exit 0 only if the formation converged.
+
+Exit codes: 0 converged, 1 not converged or the rehearsal failed (a child died, ...), 2 user error,
+130 interrupted before any metrics. SIGINT and SIGTERM share one stop path (agents hold first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import threading
+
+from swarm_bridge.errors import UserError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="swarm-bridge rehearse",
+        description="Rehearse a scenario: SITL world with its sensors, one `swarm-bridge agent` process per "
+                    "vehicle over zenoh + MAVLink, the recorder, a live table and a summary. "
+                    "Exit 0 only if the formation converged.")
+    ap.add_argument("scenario", nargs="?", default="cube8", help="built-in name or TOML path (default cube8)")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="sim seconds to fly once every agent reports (default: the scenario's [sim] duration)")
+    ap.add_argument("--speedup", type=float, default=1.0, help="sim seconds per wall second (default 1)")
+    ap.add_argument("--rrd", default=None, help="write the recording to this .rrd file (default: in the run dir)")
+    ap.add_argument("--no-record", action="store_true", help="do not start the recorder")
+    ap.add_argument("--json", action="store_true",
+                    help="print one JSON summary as the last line of stdout (the live table goes to stderr)")
+    ap.add_argument("--autopilot", default="px4", choices=("px4", "ardupilot"))
+    ap.add_argument("--airframe", default="rigid-body", choices=("rigid-body", "multirotor"),
+                    help="SITL airframe; the agents use the matching --mode")
+    ap.add_argument("--law", "--agents-law", dest="law", default=None,
+                    choices=("gradient", "bearing_only", "paper_literal"),
+                    help="override the scenario's control law")
+    ap.add_argument("--run-dir", default=None, help="directory for per-process logs (default: a new temp dir)")
+    ap.add_argument("--seed", type=int, default=0, help="sensor noise seed passed to the SITL")
+    ap.add_argument("--quiet", action="store_true", help="no live table")
+    return ap
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def print_summary(summary: dict, stream) -> None:
+    keys = ("converged", "time_to_converge", "bearing_error", "distance_error", "shape_error", "cost",
+            "scale_initial", "scale_final", "centroid_drift", "steps", "wall_time_s", "setpoints_sent",
+            "measurements_dropped", "payloads_rejected", "failsafe_events", "latency_p50_ms", "latency_p99_ms")
+    print(f"rehearsal {summary.get('scenario')} (n={summary.get('n')}, law {summary.get('law')}, "
+          f"{summary.get('autopilot')}, {summary.get('airframe')}, speedup {summary.get('speedup')}):", file=stream)
+    for k in keys:
+        print(f"  {k:22s} {_fmt(summary.get(k))}", file=stream)
+    for k, v in summary.items():
+        if k.startswith("recorder_"):
+            print(f"  {k:22s} {_fmt(v)}", file=stream)
+    if summary.get("rrd"):
+        print(f"  {'rrd':22s} {summary['rrd']}", file=stream)
+    print(f"  {'logs':22s} {summary.get('run_dir')}", file=stream)
+    if summary.get("error"):
+        print(f"  {'error':22s} {summary['error']}", file=stream)
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    from swarm_bridge.rehearsal import Rehearsal, RehearsalConfig, RehearsalError
+
+    table_stream = None if args.quiet else (sys.stderr if args.json else sys.stdout)
+    cfg = RehearsalConfig(
+        scenario=args.scenario, duration=args.duration, speedup=args.speedup, rrd=args.rrd,
+        record=not args.no_record, autopilot=args.autopilot, airframe=args.airframe, law=args.law,
+        run_dir=args.run_dir, seed=args.seed, table_stream=table_stream)
+    stop = threading.Event()
+
+    def on_signal(signum, frame):  # SIGINT and SIGTERM: one stop path
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    rh = None
+    failure = None
+    try:
+        rh = Rehearsal(cfg, stop_event=stop)  # UserError / ScenarioError -> exit 2 (dispatcher)
+        try:
+            rh.start()
+            rh.run()
+        except RehearsalError as e:
+            failure = str(e)
+        finally:
+            rh.stop()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    summary = rh.summary()
+    if failure and "error" not in summary:
+        summary["error"] = failure.splitlines()[0]
+        summary["converged"] = False
+    out = sys.stderr if args.json else sys.stdout
+    if failure or rh.error:
+        print(f"swarm-bridge rehearse: {failure or rh.error}", file=sys.stderr)
+    print_summary(summary, out)
+    if args.json:
+        print(json.dumps(summary, allow_nan=False, default=_json_default), flush=True)
+    if rh.interrupted and not rh.core.rows:
+        return 130
+    return 0 if summary.get("converged") else 1
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(type(o).__name__)

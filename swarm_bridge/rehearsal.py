@@ -1,0 +1,543 @@
+"""The rehearsal: bus hub + SITL world + one agent process per vehicle + recorder + monitor.
+
+    with Rehearsal(RehearsalConfig("cube8", speedup=5)) as rh:   # starts everything
+        rh.run()                                                 # monitor until the duration
+    summary = rh.summary()                                       # after the stop path
+
+Topology (one machine): this process hosts an in-process router-mode zenoh session (the hub) on a
+free `tcp/127.0.0.1` port; `swarm-sitl`, every `swarm-bridge agent` and `swarm-bridge record`
+connect to it as clients. Vehicle i of the SITL listens on UDP 127.0.0.1:(base+i); agent i talks
+to it with `udpout:127.0.0.1:(base+i)`. Agents talk to each other only over zenoh.
+
+Start order: recorder (so it sees everything), SITL (waits for `swarm-sitl: ready`), agents
+(started together, then each waited for `swarm-bridge agent <i>: ready`). Stop order, on the
+normal end, on Ctrl-C / SIGTERM (the same path) and on errors: agents first (SIGINT: each sends
+hold setpoints and exits), then the SITL, then the recorder last so it logs the end. Every
+child runs in its own process group (swarm_bridge.procs) and is stopped in `finally`.
+
+Time: `duration` is in sim seconds counted from the first monitor row, i.e. from the moment every
+agent reports state (start-up time is not counted against the formation). The monitor's rows
+carry absolute sim time, so time_to_converge in the summary is the SITL's sim clock.
+
+Summary = controllers.metrics.summarize over exactly the Metrics rows published on
+`sb/<run>/metrics` (what the recorder logs and review reads back), plus link figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import re
+import signal
+import sys
+import tempfile
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from controllers.scenario import Scenario, ScenarioError, load_scenario
+from swarm_bridge import procs
+from swarm_bridge.bus import keys
+from swarm_bridge.bus import schema as S
+from swarm_bridge.errors import UserError
+from swarm_bridge.monitor import LiveTable, MonitorCore, metrics_message, sample_from_state, summarize_rows
+
+__all__ = ["RehearsalConfig", "Rehearsal", "RehearsalError", "scenario_toml", "child_argv"]
+
+AUTOPILOTS = ("px4", "ardupilot")
+AIRFRAMES = ("rigid-body", "multirotor")
+LAWS = ("gradient", "bearing_only", "paper_literal")
+
+SITL_READY = "swarm-sitl: ready"
+RECORDER_READY = "ready"  # `swarm-bridge record: ready ...`
+
+
+def agent_ready_line(i: int) -> str:
+    return f"swarm-bridge agent {i}: ready"
+
+
+class RehearsalError(RuntimeError):
+    """The rehearsal could not run (a child failed to start, the SITL died, ...). One message,
+    possibly followed by the failing child's log tail."""
+
+
+@dataclass
+class RehearsalConfig:
+    """Everything `swarm-bridge rehearse` takes. duration None = the scenario's [sim] duration."""
+
+    scenario: str = "cube8"
+    duration: float | None = None
+    speedup: float = 1.0
+    rrd: str | None = None
+    record: bool = True
+    autopilot: str = "px4"
+    airframe: str = "rigid-body"
+    law: str | None = None
+    run_dir: str | None = None
+    run_id: str | None = None
+    seed: int = 0
+    grid_dt: float = 0.1
+    ready_timeout: float = 60.0
+    stop_grace: float = 5.0
+    table_stream: Any = None  # None: no live table; else a text stream
+    table_period_s: float = 0.5
+    extra_agent_args: tuple[str, ...] = ()
+    extra_sitl_args: tuple[str, ...] = ()
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dump_toml(doc: dict) -> str:
+    """A scenario dict (scalars at the top, one level of tables of scalars/arrays) as TOML text."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict)]
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            lines.append(f"\n[{k}]")
+            lines += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+    return "\n".join(lines) + "\n"
+
+
+def scenario_toml(scn: Scenario) -> str:
+    """The TOML text the scenario was loaded from."""
+    if scn.source.startswith("<builtin "):
+        name = scn.source[len("<builtin "):-1]
+        return (resources.files("controllers") / "scenarios" / f"{name}.toml").read_text()
+    return Path(scn.source).read_text()
+
+
+def child_argv(program: str, *args: str) -> list[str]:
+    """argv running a console script's entry point with this interpreter (no PATH lookup)."""
+    if program == "swarm-sitl":
+        boot = "import sys; from sitl.cli import main; sys.exit(main(sys.argv[1:]))"
+    elif program == "swarm-bridge":
+        boot = "import sys; from swarm_bridge.cli import main; sys.exit(main(sys.argv[1:]))"
+    else:
+        raise ValueError(program)
+    return [sys.executable, "-c", boot, *args]
+
+
+class Rehearsal:
+    """One rehearsal's processes, hub and monitor. Use as a context manager (stop in __exit__)."""
+
+    def __init__(self, cfg: RehearsalConfig, stop_event: threading.Event | None = None):
+        if cfg.autopilot not in AUTOPILOTS:
+            raise UserError(f"--autopilot {cfg.autopilot!r}: one of {', '.join(AUTOPILOTS)}")
+        if cfg.airframe not in AIRFRAMES:
+            raise UserError(f"--airframe {cfg.airframe!r}: one of {', '.join(AIRFRAMES)}")
+        if cfg.law is not None and cfg.law not in LAWS:
+            raise UserError(f"--law {cfg.law!r}: one of {', '.join(LAWS)}")
+        if not (cfg.speedup > 0 and math.isfinite(cfg.speedup)):
+            raise UserError(f"--speedup {cfg.speedup!r}: must be a positive number")
+        if cfg.duration is not None and not (cfg.duration > 0 and math.isfinite(cfg.duration)):
+            raise UserError(f"--duration {cfg.duration!r}: must be a positive number of sim seconds")
+        self.cfg = cfg
+        self.stop_event = stop_event or threading.Event()
+        self.scenario = load_scenario(cfg.scenario)
+        if cfg.law is not None:
+            self.scenario = self.scenario.with_overrides(
+                control=dataclasses.replace(self.scenario.control, law=cfg.law))
+        self.duration = float(cfg.duration if cfg.duration is not None else self.scenario.sim.duration)
+        self.run_id = cfg.run_id or f"rh{os.getpid()}-{int(time.time() * 1000) % 100000000}"
+        keys.check_run_id(self.run_id)
+        self._own_run_dir = cfg.run_dir is None
+        self.run_dir = Path(cfg.run_dir) if cfg.run_dir else Path(tempfile.mkdtemp(prefix="swarm-rehearse-"))
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.scenario_arg = self._scenario_file()
+        self.core = MonitorCore(self.scenario, grid_dt=cfg.grid_dt)
+        self.table = LiveTable(cfg.table_stream, period_s=cfg.table_period_s) if cfg.table_stream is not None else None
+        self.sup: procs.Supervisor | None = None
+        self.hub = None
+        self.hub_endpoint: str | None = None
+        self.base_port: int | None = None
+        self._inbox: deque = deque()
+        self._subs: list = []
+        self._pub_metrics = None
+        self._pub_event = None
+        self.events: list[S.Event] = []
+        self.last_state: dict[int, S.State] = {}
+        # (receipt wall time, agent, setpoints_sent) and (state t_wall, loop_latency) per State (bench)
+        self.state_log: deque = deque(maxlen=2_000_000)
+        self.all_states: deque = deque(maxlen=2_000_000)
+        self.rejected_at_monitor = 0
+        self.metrics_published = 0
+        self.t_first_row: float | None = None
+        self.t_sim_clock = -math.inf
+        self.wall_start = time.monotonic()
+        self.wall_control_start: float | None = None
+        self.stopped_codes: dict[str, int | None] = {}
+        self.recorder_counts: dict[str, Any] | None = None
+        self.error: str | None = None
+        self.interrupted = False
+        self._stopped = False
+
+    # ------------------------------------------------------------ setup
+
+    def _scenario_file(self) -> str:
+        """The scenario argument for children: as given, or a TOML with the overrides applied."""
+        if self.cfg.law is None:
+            return self.cfg.scenario
+        import tomllib
+
+        doc = tomllib.loads(scenario_toml(self.scenario))
+        doc.setdefault("control", {})["law"] = self.cfg.law
+        path = self.run_dir / f"{self.scenario.name}-{self.cfg.law}.toml"
+        path.write_text(dump_toml(doc))
+        load_scenario(path)  # the children must parse it exactly as we do
+        return str(path)
+
+    def _open_hub(self) -> None:
+        from swarm_bridge.bus.session import BusError, open_session
+
+        last: Exception | None = None
+        for _ in range(5):
+            ep = procs.free_tcp_endpoint()
+            try:
+                self.hub = open_session(mode="router", listen=[ep], fast_lease=True)
+                self.hub_endpoint = ep
+                break
+            except BusError as e:  # the port was taken between probe and bind: try another
+                last = e
+        if self.hub is None:
+            raise RehearsalError(f"cannot open the zenoh hub: {last}")
+        # callbacks only copy bytes; decoding happens in the monitor loop
+        push = self._inbox.append
+        for key in (keys.all_agents(self.run_id, "state"), keys.all_agents(self.run_id, "event"),
+                    keys.source_event(self.run_id, "*"), keys.clock(self.run_id)):
+            self._subs.append(self.hub.declare_subscriber(
+                key, lambda sample, _push=push: _push((str(sample.key_expr), sample.payload.to_bytes()))))
+        from swarm_bridge.bus.session import declare_publisher
+
+        self._pub_metrics = declare_publisher(self.hub, keys.metrics(self.run_id))
+        self._pub_event = declare_publisher(self.hub, keys.source_event(self.run_id, "rehearsal"))
+
+    def _common_bus_args(self) -> list[str]:
+        return ["--zenoh-connect", self.hub_endpoint, "--run-id", self.run_id]
+
+    def agent_argv(self, i: int) -> list[str]:
+        return child_argv("swarm-bridge", "agent", "--scenario", self.scenario_arg, "--id", str(i),
+                          "--mavlink", self.mavlink_url(i), *self._common_bus_args(),
+                          "--mode", self.cfg.airframe, "--arm", *self.cfg.extra_agent_args)
+
+    def sitl_argv(self) -> list[str]:
+        return child_argv("swarm-sitl", self.scenario_arg, "--base-port", str(self.base_port),
+                          "--autopilot", self.cfg.autopilot, "--airframe", self.cfg.airframe,
+                          "--speedup", repr(float(self.cfg.speedup)), "--seed", str(self.cfg.seed),
+                          *self._common_bus_args(), *self.cfg.extra_sitl_args)
+
+    def recorder_argv(self) -> list[str]:
+        return child_argv("swarm-bridge", "record", "--rrd", str(self.rrd_path), *self._common_bus_args(),
+                          "--scenario", self.scenario_arg)
+
+    @property
+    def rrd_path(self) -> Path:
+        return Path(self.cfg.rrd) if self.cfg.rrd else self.run_dir / "rehearsal.rrd"
+
+    def start(self) -> "Rehearsal":
+        """Open the hub and start recorder, SITL and agents. RehearsalError on any failure."""
+        self.start_world()
+        self.start_agents()
+        return self
+
+    def start_world(self) -> None:
+        """Hub, recorder and SITL (phase 1 of `start`)."""
+        self.sup = procs.Supervisor(self.run_dir, grace=self.cfg.stop_grace)
+        try:
+            self._open_hub()
+            self.emit(S.Level.INFO, S.EventCode.STARTED,
+                      f"rehearsal {self.scenario.name} n={self.scenario.n} hub={self.hub_endpoint} run={self.run_id}")
+            if self.cfg.record:
+                self.sup.start("recorder", self.recorder_argv(), ready=RECORDER_READY,
+                               ready_timeout=self.cfg.ready_timeout)
+            n = self.scenario.n
+            for attempt in range(3):
+                self.base_port = procs.free_udp_block(n)
+                try:
+                    self.sup.start("sitl", self.sitl_argv(), ready=SITL_READY, ready_timeout=self.cfg.ready_timeout)
+                    break
+                except procs.ChildError as e:
+                    if "in use" not in str(e).lower() or attempt == 2:
+                        raise
+        except procs.ChildError as e:
+            self.error = str(e)
+            raise RehearsalError(str(e)) from None
+
+    def start_agents(self) -> None:
+        """One agent process per vehicle, started together, then each waited for (phase 2)."""
+        n = self.scenario.n
+        try:
+            for i in range(n):
+                self.start_agent(i, wait=False)
+            deadline = time.monotonic() + self.cfg.ready_timeout
+            for i in range(n):
+                child = self.sup.get(f"agent{i}")
+                while True:  # keep the monitor pumping while agents come up
+                    self.pump(0.0)
+                    try:
+                        child.wait_ready(agent_ready_line(i), timeout=0.05)
+                        break
+                    except procs.ChildError as e:
+                        if child.poll() is not None or time.monotonic() > deadline:
+                            raise procs.ChildError(e.name, e.problem if child.poll() is not None else
+                                                   f"not ready after {self.cfg.ready_timeout:g} s", e.log_tail) from None
+                    self.sup.check(["sitl", "recorder"])
+                    if self.stop_event.is_set():
+                        self.interrupted = True
+                        return
+        except procs.ChildError as e:
+            self.error = str(e)
+            raise RehearsalError(str(e)) from None
+
+    def mavlink_url(self, i: int) -> str:
+        """Agent i's MAVLink connection string (the bench overrides it to put a tap in between)."""
+        return f"udpout:127.0.0.1:{self.base_port + i}"
+
+    def start_agent(self, i: int, wait: bool = True, timeout: float | None = None) -> procs.Child:
+        """(Re)start agent i's process; wait for its ready line if `wait`."""
+        ready = agent_ready_line(i) if wait else None
+        return self.sup.start(f"agent{i}", self.agent_argv(i), ready=ready,
+                              ready_timeout=timeout or self.cfg.ready_timeout)
+
+    def agent(self, i: int) -> procs.Child:
+        return self.sup.get(f"agent{i}")
+
+    # ------------------------------------------------------------ bus I/O
+
+    def emit(self, level: int, code: int, text: str) -> None:
+        """Publish a rehearsal Event (source -2)."""
+        if self._pub_event is None:
+            return
+        t = self.t_sim_clock if math.isfinite(self.t_sim_clock) else math.nan
+        try:
+            self._pub_event.put(S.Event(S.SOURCE_REHEARSAL, t, int(level), int(code), text, time.time()).encode())
+        except Exception:
+            pass
+
+    def publish_raw(self, key: str, payload: bytes) -> None:
+        """Put raw bytes on the bus through the hub (fault injection in tests)."""
+        self.hub.put(key, payload)
+
+    def pump(self, timeout: float = 0.0) -> int:
+        """Decode what arrived, feed the monitor, publish completed rows; returns messages handled."""
+        if not self._inbox and timeout > 0:
+            time.sleep(timeout)
+        handled = 0
+        n = self.scenario.n
+        while self._inbox:
+            key, payload = self._inbox.popleft()
+            handled += 1
+            try:
+                msg = S.decode(payload, n)
+            except S.SchemaError:
+                self.rejected_at_monitor += 1
+                continue
+            if isinstance(msg, S.State):
+                if keys.agent_from_key(key) != msg.agent:
+                    self.rejected_at_monitor += 1
+                    continue
+                self.last_state[msg.agent] = msg
+                self.state_log.append((time.time(), msg.agent, msg.setpoints_sent))
+                self.all_states.append((msg.t_wall, msg.loop_latency))
+                for row in self.core.on_state(sample_from_state(msg), wall=time.monotonic()):
+                    self._publish_row(row)
+            elif isinstance(msg, S.Event):
+                self.events.append(msg)
+                self.core.on_event(msg.level)
+            elif isinstance(msg, S.Clock):
+                self.t_sim_clock = max(self.t_sim_clock, msg.t_sim)
+        if self.table is not None:
+            self.table.maybe_render(self.core, self.t_sim_clock)
+        return handled
+
+    def _publish_row(self, row) -> None:
+        if self.t_first_row is None:
+            self.t_first_row = row.t_sim
+            self.wall_control_start = time.monotonic()
+        try:
+            self._pub_metrics.put(metrics_message(row, self.metrics_published).encode())
+        except Exception:
+            pass
+        self.metrics_published += 1
+
+    # ------------------------------------------------------------ running
+
+    def wait_until(self, predicate: Callable[[], bool], timeout: float, poll: float = 0.01,
+                   watch: tuple[str, ...] = ("sitl",)) -> bool:
+        """Pump the monitor until predicate() or `timeout` wall seconds; raise if a watched child died."""
+        deadline = time.monotonic() + timeout
+        while True:
+            self.pump(0.0)
+            if predicate():
+                return True
+            if self.stop_event.is_set() or time.monotonic() >= deadline:
+                return False
+            if watch:
+                self.sup.check(watch)
+            time.sleep(poll)
+
+    def sim_elapsed(self) -> float:
+        """Sim seconds since the first monitor row (0 before it)."""
+        if self.t_first_row is None or not self.core.rows:
+            return 0.0
+        return self.core.rows[-1].t_sim - self.t_first_row
+
+    def run(self, duration: float | None = None) -> None:
+        """Monitor until `duration` sim seconds after the first row (or a stop request).
+
+        A wall-clock guard (3x the expected wall time + 60 s) ends a run whose sim clock stalls.
+        An agent that exits on its own is reported as an event and the run goes on; a SITL exit
+        ends the run (RehearsalError after the stop path).
+        """
+        duration = self.duration if duration is None else duration
+        wall_guard = time.monotonic() + 3.0 * duration / self.cfg.speedup + 60.0
+        reported: set[str] = set()
+        while not self.stop_event.is_set():
+            self.pump(0.0)
+            if self.t_first_row is not None and self.sim_elapsed() >= duration - 1e-9:
+                break
+            for c in self.sup.exited_unexpectedly():
+                if c.name in reported:
+                    continue
+                reported.add(c.name)
+                self.emit(S.Level.ERROR, S.EventCode.STOPPED, f"{c.name} exited unexpectedly with code {c.poll()}")
+                if c.name in ("sitl", "recorder") or all(
+                        not x.running for x in self.sup.children if x.name.startswith("agent")):
+                    self.error = f"{c.name}: exited unexpectedly with code {c.poll()}\n{c.tail(15)}"
+                    return
+                if self.table is not None:
+                    print(f"rehearse: {c.name} exited unexpectedly with code {c.poll()}", file=self.table.stream)
+            if time.monotonic() > wall_guard:
+                self.error = (f"sim clock stalled: {self.sim_elapsed():.1f} of {duration:g} sim s after "
+                              f"{time.monotonic() - self.wall_start:.0f} s wall")
+                return
+            time.sleep(0.01)
+        if self.stop_event.is_set():
+            self.interrupted = True
+
+    # ------------------------------------------------------------ stopping
+
+    def stop(self) -> None:
+        """The one stop path: agents (hold) -> SITL -> recorder; then the hub. Idempotent."""
+        if self._stopped:
+            return
+        self._stopped = True
+        try:
+            if self.sup is not None:
+                agents = [c for c in self.sup.children if c.name.startswith("agent")]
+                self.emit(S.Level.INFO, S.EventCode.STOPPING, "stopping agents")
+                self.stopped_codes.update(self.sup.stop(agents))
+                self.pump(0.0)
+                self.stopped_codes.update(self.sup.stop([c for c in self.sup.children if c.name == "sitl"]))
+                self.emit(S.Level.INFO, S.EventCode.STOPPED, "rehearsal stopped")
+                time.sleep(0.2)  # let the last events reach the recorder before it stops
+                self.pump(0.0)
+                rec = [c for c in self.sup.children if c.name == "recorder"]
+                self.stopped_codes.update(self.sup.stop(rec, grace=max(self.cfg.stop_grace, 10.0)))
+                if rec:
+                    self.recorder_counts = parse_recorder_counts(rec[-1].log_path)
+                self.sup.stop_all()  # anything else, never leaves a child behind
+        finally:
+            for s in self._subs:
+                try:
+                    s.undeclare()
+                except Exception:
+                    pass
+            self._subs.clear()
+            if self.hub is not None:
+                try:
+                    self.hub.close()
+                except Exception:
+                    pass
+                self.hub = None
+
+    def __enter__(self) -> "Rehearsal":
+        try:
+            return self.start()
+        except BaseException:
+            self.stop()
+            raise
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------ results
+
+    def summary(self) -> dict[str, Any]:
+        """simulate's keys (over the published metrics series) + link figures + recorder counts."""
+        out: dict[str, Any]
+        if self.core.rows:
+            out = summarize_rows(self.core)
+        else:
+            out = {"converged": False, "time_to_converge": None, "bearing_error": None, "distance_error": None,
+                   "cost": None, "shape_error": None, "scale_initial": None, "scale_final": None,
+                   "centroid_drift": None, "steps": 0}
+        lf = self.core.link()
+        out["wall_time_s"] = round(time.monotonic() - self.wall_start, 3)
+        out.update(lf.as_dict())
+        out["payloads_rejected"] += self.rejected_at_monitor
+        out["scenario"] = self.scenario.name
+        out["n"] = self.scenario.n
+        out["law"] = self.scenario.control.law
+        out["autopilot"] = self.cfg.autopilot
+        out["airframe"] = self.cfg.airframe
+        out["speedup"] = self.cfg.speedup
+        out["t_control_start"] = self.t_first_row
+        out["sim_duration"] = round(self.sim_elapsed(), 6)
+        out["metrics_published"] = self.metrics_published
+        out["states_received"] = lf.states_received
+        out["loop_period_p50_ms"] = lf.loop_period_p50_ms if math.isfinite(lf.loop_period_p50_ms) else None
+        out["failsafe_by_agent"] = [int(x) for x in self.core.failsafe_by_agent]
+        if self.recorder_counts is not None:
+            out.update({f"recorder_{k}": v for k, v in self.recorder_counts.items()})
+        if self.cfg.record:
+            out["rrd"] = str(self.rrd_path)
+        out["run_dir"] = str(self.run_dir)
+        out["exit_codes"] = dict(self.stopped_codes)
+        out["interrupted"] = self.interrupted
+        if self.error:
+            out["error"] = self.error.splitlines()[0]
+            out["converged"] = False
+        return out
+
+
+def parse_recorder_counts(log_path: Path) -> dict[str, Any] | None:
+    """The recorder's final counts from its log: the last JSON object line with `received`/`logged`."""
+    try:
+        lines = Path(log_path).read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        line = line.strip()
+        start = line.find("{")
+        if start < 0:
+            continue
+        try:
+            doc = json.loads(line[start:])
+        except ValueError:
+            continue
+        if isinstance(doc, dict) and ("received" in doc or "logged" in doc):
+            return {k: v for k, v in doc.items() if k in ("received", "logged", "lost", "states_received",
+                                                           "states_logged", "metrics_received", "metrics_logged")
+                    or k.startswith(("received", "logged"))}
+    return None

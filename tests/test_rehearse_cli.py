@@ -1,0 +1,52 @@
+"""`swarm-bridge rehearse` argument handling (no processes started) and the scenario override file."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers.scenario import load_scenario
+from swarm_bridge.cli import main as cli_main
+from swarm_bridge.rehearsal import Rehearsal, RehearsalConfig, dump_toml, scenario_toml
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["rehearse", "no-such-scenario", "--no-record"], "no such built-in scenario"),
+    (["rehearse", "cube8", "--speedup", "0", "--no-record"], "--speedup"),
+    (["rehearse", "cube8", "--duration", "-1", "--no-record"], "--duration"),
+])
+def test_user_errors_exit_2_with_one_line(argv, needle, capsys, tmp_path):
+    code = cli_main(argv + ["--run-dir", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and needle in err[0] and err[0].startswith("swarm-bridge rehearse: error:")
+
+
+def test_bad_choice_is_argparse_exit_2(capsys):
+    with pytest.raises(SystemExit) as ei:
+        cli_main(["rehearse", "--autopilot", "inav"])
+    assert ei.value.code == 2
+    assert "--autopilot" in capsys.readouterr().err
+
+
+def test_law_override_writes_an_equivalent_scenario(tmp_path):
+    rh = Rehearsal(RehearsalConfig("cube8", law="gradient", record=False, run_dir=str(tmp_path)))
+    path = rh.scenario_arg
+    assert path.endswith(".toml") and path.startswith(str(tmp_path))
+    a, b = load_scenario("cube8"), load_scenario(path)
+    assert b.control.law == "gradient" and a.control.law == "bearing_only"
+    for f in ("p_target", "R_target", "bearing_edges", "distance_edges"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    assert (a.sensors, a.safety, a.sim, a.initial_seed, a.initial_scale) == (b.sensors, b.safety, b.sim, b.initial_seed, b.initial_scale)
+    np.testing.assert_array_equal(a.initial_state()[0], b.initial_state()[0])
+    # without an override the children get the name itself
+    assert Rehearsal(RehearsalConfig("cube8", record=False, run_dir=str(tmp_path))).scenario_arg == "cube8"
+
+
+def test_dump_toml_roundtrips_every_value_kind(tmp_path):
+    import tomllib
+
+    doc = {"name": "x", "description": "a \"quoted\" text", "formation": {"positions": [[0.0, 1.5, -2.0], [1e-3, 2, 3]]},
+           "sensors": {"max_range_m": float("inf"), "rate_hz": 30}, "flags": {"on": True}}
+    assert tomllib.loads(dump_toml(doc)) == doc
+    assert "formation" in tomllib.loads(scenario_toml(load_scenario("cube8")))

@@ -1,0 +1,186 @@
+"""swarm_bridge.monitor: the pure grid sampler, link accounting and the live table, on synthetic states."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import pytest
+
+from controllers import metrics as M
+from controllers import so3
+from controllers.scenario import load_scenario
+from swarm_bridge.bus import schema as S
+from swarm_bridge.monitor import (FLAGS, AgentSample, LiveTable, MonitorCore, metrics_message,
+                                  sample_from_state, summarize_rows)
+
+
+@pytest.fixture(scope="module")
+def cube8():
+    return load_scenario("cube8")
+
+
+def _samples(scn, p, R, t, **kw):
+    return [AgentSample(agent=i, t_sim=t, p_ned=p[i], R_ned_body=R[i], **kw) for i in range(scn.n)]
+
+
+def _trajectory(scn, T=2.0, rate=50.0, seed=3):
+    """Poses interpolated from the perturbed start to the target; agents stamped with jitter."""
+    p0, R0 = scn.initial_state()
+    rng = np.random.default_rng(seed)
+    ts = np.arange(0.0, T + 0.5, 1.0 / rate)  # then 0.5 s on the target
+    out = []
+    for t in ts:
+        a = min(t / T, 1.0)
+        p = (1 - a) * p0 + a * scn.p_target
+        # attitude: R0 -> R* along the geodesic
+        dR = np.stack([so3.log(R0[i].T @ scn.R_target[i]) for i in range(scn.n)])
+        R = np.stack([R0[i] @ so3.exp(a * dR[i]) for i in range(scn.n)])
+        jitter = rng.uniform(0, 0.3 / rate, scn.n)
+        out.append((t, p, R, jitter))
+    return out
+
+
+def test_rows_equal_metrics_evaluate_at_grid_times(cube8):
+    core = MonitorCore(cube8, grid_dt=0.1)
+    traj = _trajectory(cube8)
+    # remember the pose each agent had at each of its stamps, to rebuild "latest at or before t_k"
+    stamped = []
+    for t, p, R, jit in traj:
+        for i in np.random.default_rng(int(t * 1000)).permutation(cube8.n):  # arrival order shuffled
+            ti = t + jit[i]
+            stamped.append((i, ti, p[i], R[i]))
+            core.on_state(AgentSample(agent=int(i), t_sim=ti, p_ned=p[i], R_ned_body=R[i]))
+    rows = core.rows
+    assert len(rows) >= 19
+    dts = np.diff([r.t_sim for r in rows])
+    np.testing.assert_allclose(dts, 0.1, atol=1e-12)  # a fixed grid, no gaps
+    for r in rows:
+        p = np.empty((cube8.n, 3))
+        R = np.empty((cube8.n, 3, 3))
+        for i in range(cube8.n):
+            cand = [(ti, pi, Ri) for (j, ti, pi, Ri) in stamped if j == i and ti <= r.t_sim + 1e-9]
+            _, p[i], R[i] = max(cand, key=lambda c: c[0])
+        ref = M.evaluate(p, R, cube8.bearing_edges, cube8.bearing_targets, cube8.distance_edges,
+                         cube8.distance_targets, cube8.p_target)
+        for k in ("bearing_error", "distance_error", "cost", "shape_error", "scale"):
+            assert getattr(r, k) == pytest.approx(float(ref[k]), rel=1e-12, abs=1e-15), k
+        np.testing.assert_allclose(r.centroid, ref["centroid"], rtol=0, atol=1e-12)
+        e = M.bearing_errors(p, R, cube8.bearing_edges, cube8.bearing_targets)
+        assert r.worst_agent == int(cube8.bearing_edges[int(np.argmax(e)), 0])
+        assert r.n_reporting == cube8.n
+    # the last grid row sits on the target: errors ~ 0
+    assert rows[-1].bearing_error < 1e-9 and rows[-1].shape_error < 1e-9
+
+
+def test_summary_is_summarize_over_the_rows(cube8):
+    core = MonitorCore(cube8, grid_dt=0.1)
+    for t, p, R, _ in _trajectory(cube8):
+        for s in _samples(cube8, p, R, t):
+            core.on_state(s)
+    ser = core.series()
+    got = summarize_rows(core)
+    want = M.summarize(ser["t"], ser["bearing_error"], ser["distance_error"], ser["cost"], ser["shape_error"],
+                       ser["scale"], ser["centroid"], tolerance=cube8.sim.tolerance)
+    assert got == want
+    assert got["converged"] is True
+    assert 1.8 < got["time_to_converge"] <= 2.0 + 1e-9
+    # the Metrics messages round-trip bit-exactly, so review sees the same series
+    for k, r in enumerate(core.rows):
+        m = S.Metrics.decode(metrics_message(r, k).encode(), n=cube8.n)
+        assert (m.t_sim, m.bearing_error, m.shape_error, m.worst_agent) == (r.t_sim, r.bearing_error, r.shape_error, r.worst_agent)
+
+
+def test_no_rows_until_everyone_reported_then_timeout_for_a_silent_agent(cube8):
+    core = MonitorCore(cube8, grid_dt=0.1, wait_s=0.5)
+    p, R = cube8.p_target, cube8.R_target
+    for t in np.arange(0.0, 1.0, 0.02):  # agent 7 silent
+        for s in _samples(cube8, p, R, t)[:-1]:
+            assert core.on_state(s) == []
+    assert core.rows == []
+    core.on_state(AgentSample(agent=7, t_sim=1.0, p_ned=p[7], R_ned_body=R[7]))
+    # first grid time at which all agents had a sample: ceil(max first stamp) = 1.0
+    assert [r.t_sim for r in core.rows] == []  # agents 0..6 are still at 0.98 < 1.0
+    for s in _samples(cube8, p, R, 1.0)[:-1]:
+        core.on_state(s)
+    assert [round(r.t_sim, 9) for r in core.rows] == [1.0]
+    # now agent 3 stops reporting: rows continue once the newest time passes t_k + wait_s
+    for t in np.arange(1.02, 2.0, 0.02):
+        for s in _samples(cube8, p, R, t):
+            if s.agent != 3:
+                core.on_state(s)
+    ts = [r.t_sim for r in core.rows]
+    assert ts[-1] == pytest.approx(1.4, abs=1e-9)  # newest 1.98 >= 1.4 + 0.5, not 1.5 + 0.5
+    assert core.rows[-1].n_reporting == cube8.n - 1  # agent 3's last pose is 1.0 s old
+    assert core.rows[1].n_reporting == cube8.n
+
+
+def test_link_counters_survive_a_restart_and_failsafes_count_rising_edges(cube8):
+    core = MonitorCore(cube8, grid_dt=0.1)
+    p, R = cube8.p_target, cube8.R_target
+
+    def feed(i, t, sent, flags=0, lat=math.nan, rej=0):
+        core.on_state(AgentSample(agent=i, t_sim=t, p_ned=p[i], R_ned_body=R[i], setpoints_sent=sent,
+                                  flags=flags, latency_s=lat, payloads_rejected=rej))
+
+    stale = FLAGS["STALE"] | FLAGS["HOLD"]
+    feed(0, 0.0, 10, flags=stale)  # start-up STALE: not a failsafe event
+    feed(0, 0.1, 20, lat=0.001)
+    feed(0, 0.2, 30, flags=stale, lat=0.002)  # rising STALE: 1
+    feed(0, 0.3, 40, flags=stale)  # still stale: no new event
+    feed(0, 0.4, 50, lat=0.003, rej=2)
+    feed(0, 0.5, 60, flags=FLAGS["HOLD"] | FLAGS["STOPPING"])  # stopping hold: not a failsafe
+    feed(0, 0.6, 5, lat=0.004)  # restarted process: counters from 0 again
+    feed(1, 0.1, 7, flags=FLAGS["MIN_SEPARATION"])  # first state of agent 1: start-up
+    feed(1, 0.2, 8, flags=FLAGS["MIN_SEPARATION"] | FLAGS["GEOFENCE"])  # rising GEOFENCE: 1
+    lf = core.link()
+    assert lf.setpoints_sent == 60 + 5 + 8
+    assert lf.payloads_rejected == 2
+    assert lf.failsafe_events == 2
+    assert list(core.failsafe_by_agent[:2]) == [1, 1]
+    assert lf.latency_p50_ms == pytest.approx(2.5)
+    assert lf.latency_p99_ms == pytest.approx(np.percentile([1, 2, 3, 4], 99))
+
+
+def test_nonfinite_or_foreign_states_are_rejected(cube8):
+    core = MonitorCore(cube8)
+    p, R = cube8.p_target, cube8.R_target
+    core.on_state(AgentSample(agent=99, t_sim=0.0, p_ned=p[0], R_ned_body=R[0]))
+    core.on_state(AgentSample(agent=0, t_sim=0.0, p_ned=np.full(3, np.nan), R_ned_body=R[0]))
+    assert core.states_rejected == 2 and core.states_received == 0
+
+
+def test_sample_from_state_roundtrip(cube8):
+    q = so3.matrix_to_quat_wxyz(cube8.R_target[2])
+    st = S.State(agent=2, seq=4, t_sim=1.5, t_wall=1e9, p_ned=np.array([1.0, 2.0, -3.0]), q_ned_body=q,
+                 sp_v_ned=np.array([0.1, 0.2, 0.3]), sp_yaw_rate=0.0, loop_latency=0.002, loop_period=0.02,
+                 setpoints_sent=11, rejected=1, stale=2, dropped=3, flags=S.STATE_OFFBOARD | S.STATE_ARMED)
+    s = sample_from_state(S.State.decode(st.encode(), n=cube8.n))
+    assert (s.agent, s.t_sim, s.setpoints_sent, s.payloads_rejected, s.stale_count, s.measurements_dropped) == (2, 1.5, 11, 1, 2, 3)
+    np.testing.assert_allclose(s.R_ned_body, cube8.R_target[2], atol=1e-12)
+    assert s.latency_s == 0.002 and s.setpoint_finite
+
+
+def test_live_table_plain_lines_and_tty_redraw(cube8):
+    core = MonitorCore(cube8)
+    clock = [0.0]
+    out = io.StringIO()
+    table = LiveTable(out, period_s=0.5, tty=False, clock=lambda: clock[0])
+    assert table.maybe_render(core, t_sim=0.0)
+    assert "waiting for agents (0/8 reporting)" in out.getvalue()
+    for t in (0.0, 0.1):
+        for s in _samples(cube8, *cube8.initial_state(), t):
+            core.on_state(s)
+    assert not table.maybe_render(core)  # rate limited to period_s
+    clock[0] = 0.6
+    assert table.maybe_render(core)
+    last = out.getvalue().splitlines()[-1]
+    assert "max bearing err" in last and "worst agent" in last and "agents 8/8" in last
+    assert "\x1b" not in out.getvalue()
+    tty_out = io.StringIO()
+    tt = LiveTable(tty_out, tty=True, clock=lambda: clock[0])
+    tt.maybe_render(core, force=True)
+    tt.maybe_render(core, force=True)
+    text = tty_out.getvalue()
+    assert f"\x1b[{cube8.n + 2}F" in text  # second draw moves up over the first (header+columns+8 rows)
