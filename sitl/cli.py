@@ -1,0 +1,158 @@
+"""`swarm-sitl`: one process hosting every vehicle of a scenario as a MAVLink 2 endpoint.
+
+    swarm-sitl SCENARIO [--base-port 14540] [--autopilot px4|ardupilot]
+               [--airframe rigid-body|multirotor] [--speedup X] [--signing-key-file F] [--seed N]
+               [--zenoh-connect EP ...] [--zenoh-config F] [--run-id ID] [--physics-hz 200]
+               [--push HOST:PORT] [--max-speed M/S] [--max-rate RAD/S] [--response-time S]
+               [--duration S] [--stats]
+
+Vehicle i listens on UDP 127.0.0.1:(base + i) as system i + 1, component 1. `--push H:P` also
+sends vehicle i's traffic to H:(P + i). Prints `swarm-sitl: ready n=<n> ports=<a>..<b>` once
+bound. User errors (missing scenario, port in use, bad key file, bad flag): one line on stderr,
+exit 2. SIGINT/SIGTERM: clean stop, exit 0. `--stats`: a JSON line of loop statistics on stderr
+at exit. Signing key file: 32 raw bytes or 64 hex characters.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+from dataclasses import asdict
+
+__all__ = ["main", "build_parser"]
+
+
+class _ArgError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse would print the usage too)
+        raise _ArgError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="swarm-sitl", description="Multi-vehicle kinematic SITL speaking MAVLink 2 (PX4 / ArduCopter flavour).")
+    p.add_argument("scenario", help="built-in scenario name or TOML path")
+    p.add_argument("--base-port", type=int, default=14540, help="vehicle i listens on base+i (default 14540)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
+    p.add_argument("--airframe", choices=("rigid-body", "multirotor"), default="rigid-body")
+    p.add_argument("--speedup", type=float, default=1.0, help="sim seconds per wall second (default 1.0)")
+    p.add_argument("--physics-hz", type=float, default=200.0)
+    p.add_argument("--signing-key-file", help="MAVLink 2 signing key: 32 raw bytes or 64 hex chars; signing then required")
+    p.add_argument("--seed", type=int, default=0, help="seed for the sensor publisher's noise")
+    p.add_argument("--push", metavar="HOST:PORT", help="also send vehicle i's traffic to HOST:(PORT+i)")
+    p.add_argument("--max-speed", type=float, help="vehicle speed limit m/s (default: scenario control.max_speed)")
+    p.add_argument("--max-rate", type=float, help="vehicle rate limit rad/s (default: scenario control.max_rate)")
+    p.add_argument("--response-time", type=float, help="first-order lag s (default 0 rigid-body, 0.3 multirotor)")
+    p.add_argument("--duration", type=float, help="stop after this many sim seconds")
+    p.add_argument("--stats", action="store_true", help="print loop statistics as JSON on stderr at exit")
+    p.add_argument("--zenoh-connect", nargs="+", action="extend", default=[], metavar="ENDPOINT")
+    p.add_argument("--zenoh-config", metavar="FILE")
+    p.add_argument("--run-id", default="run")
+    return p
+
+
+def _positive(name: str, v: float | None, allow_zero: bool = False) -> None:
+    if v is None:
+        return
+    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        raise _ArgError(f"{name} must be {'>= 0' if allow_zero else '> 0'} and finite, got {v}")
+
+
+def _parse_push(text: str | None) -> tuple[str, int] | None:
+    if text is None:
+        return None
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise _ArgError(f"--push must be HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        return _main(argv)
+    except _ArgError as e:
+        print(f"swarm-sitl: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 0
+
+
+def _main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    _positive("--speedup", args.speedup)
+    _positive("--physics-hz", args.physics_hz)
+    _positive("--max-speed", args.max_speed)
+    _positive("--max-rate", args.max_rate)
+    _positive("--response-time", args.response_time, allow_zero=True)
+    _positive("--duration", args.duration)
+    if not 0 < args.base_port < 65536:
+        raise _ArgError(f"--base-port must be in 1..65535, got {args.base_port}")
+    push = _parse_push(args.push)
+
+    from controllers.scenario import ScenarioError, load_scenario
+
+    from .mav import SigningKeyError, load_signing_key
+    from .server import PortInUse, Sitl
+
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as e:
+        raise _ArgError(str(e)) from None
+    if args.base_port + scenario.n - 1 > 65535:
+        raise _ArgError(f"--base-port {args.base_port} + {scenario.n} vehicles exceeds port 65535")
+    key = None
+    if args.signing_key_file:
+        try:
+            key = load_signing_key(args.signing_key_file)
+        except SigningKeyError as e:
+            raise _ArgError(str(e)) from None
+    p0, R0 = scenario.initial_state(0)
+    sitl = Sitl.create(
+        p0, R0, autopilot=args.autopilot, airframe=args.airframe, physics_hz=args.physics_hz,
+        max_speed=args.max_speed if args.max_speed is not None else scenario.control.max_speed,
+        max_rate=args.max_rate if args.max_rate is not None else scenario.control.max_rate,
+        response_time=args.response_time, secret_key=key,
+        host=args.host, base_port=args.base_port, push=push, speedup=args.speedup,
+    )
+    try:
+        sitl.bind()
+    except PortInUse as e:
+        raise _ArgError(str(e)) from None
+
+    def _on_signal(signum, frame):
+        sitl.stop()
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    pub = None
+    try:
+        if args.zenoh_connect or args.zenoh_config:
+            from .sensors import SensorPublisher  # lazily: zenoh only when asked for
+
+            pub = SensorPublisher.open(scenario, connect=list(args.zenoh_connect), config_file=args.zenoh_config,
+                                       run_id=args.run_id, seed=args.seed)
+            sitl.world.tick_hooks.append(pub.on_tick)
+        a, b = sitl.ports
+        print(f"swarm-sitl: ready n={scenario.n} ports={a}..{b}", flush=True)
+        stats = sitl.run(duration=args.duration)
+        if args.stats:
+            print(json.dumps(asdict(stats)), file=sys.stderr, flush=True)
+    finally:
+        try:
+            if pub is not None:
+                pub.close()
+        finally:
+            sitl.close()
+            for s, h in old.items():
+                signal.signal(s, h)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

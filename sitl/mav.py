@@ -1,0 +1,147 @@
+"""The one place pymavlink is imported: MAVLink 2, `common` dialect, set once.
+
+Everything in `sitl/` talks MAVLink through this module. It uses the generated dialect directly
+(a `MAVLink` codec object per vehicle over raw sockets), never `mavutil` connections: they set
+environment variables at import, sniff protocol versions and time out on the wall clock.
+
+Per-datagram parsing: MAVLink over UDP carries whole frames, so each datagram is parsed on its
+own (`Codec.parse_datagram`). A truncated frame or random bytes therefore cannot swallow the
+next datagram's messages, as a stream parser's leftover partial header would.
+
+Signing key file format (`load_signing_key`): either exactly 32 raw bytes, or 64 hexadecimal
+characters (optionally surrounded by whitespace / a trailing newline). Anything else is an error.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+__all__ = ["mavlink", "Codec", "ParseStats", "load_signing_key", "SigningKeyError", "signing_timestamp_now"]
+
+# 2015-01-01T00:00:00Z in Unix seconds: the MAVLink signing epoch (timestamps in 10 us units).
+_SIGNING_EPOCH_UNIX = 1420070400
+
+
+class SigningKeyError(ValueError):
+    """The signing key file is unreadable or not 32 bytes / 64 hex characters (one-line message)."""
+
+
+def load_signing_key(path: str | os.PathLike) -> bytes:
+    """Read a 32-byte MAVLink 2 signing key: raw 32 bytes, or 64 hex characters (+ whitespace)."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        raise SigningKeyError(f"{p}: cannot read signing key: {e.strerror or e}") from None
+    if len(data) == 32:
+        return bytes(data)
+    text = data.strip()
+    if len(text) == 64 and re.fullmatch(rb"[0-9a-fA-F]{64}", text):
+        return bytes.fromhex(text.decode())
+    raise SigningKeyError(
+        f"{p}: signing key must be 32 raw bytes or 64 hex characters, got {len(data)} bytes"
+    )
+
+
+def signing_timestamp_now() -> int:
+    """Current MAVLink signing timestamp: 10 us units since 2015-01-01 (wall clock, monotone use only)."""
+    return int((time.time() - _SIGNING_EPOCH_UNIX) * 100_000)
+
+
+@dataclass
+class ParseStats:
+    """Counters of what a codec dropped. `bad` by reason: 'crc', 'signature', 'prefix', 'length',
+    'truncated', 'other'."""
+
+    messages: int = 0
+    datagrams: int = 0
+    bad: dict[str, int] = field(default_factory=dict)
+
+    def count_bad(self, reason: str) -> None:
+        self.bad[reason] = self.bad.get(reason, 0) + 1
+
+    @property
+    def bad_total(self) -> int:
+        return sum(self.bad.values())
+
+
+def _classify(reason: str) -> str:
+    r = reason.lower()
+    if "signature" in r:
+        return "signature"
+    if "crc" in r:
+        return "crc"
+    if "prefix" in r:
+        return "prefix"
+    if "length" in r or "unpack" in r:
+        return "length"
+    return "other"
+
+
+class Codec:
+    """MAVLink 2 encoder/decoder of one vehicle (or one client): own sequence numbers and signing.
+
+    `secret_key`: 32 bytes -> outgoing messages are signed and incoming messages must carry a
+    valid signature (unsigned or wrongly signed ones are dropped and counted as 'signature').
+    """
+
+    def __init__(self, system_id: int, component_id: int = 1, secret_key: bytes | None = None, link_id: int = 0):
+        self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
+        self.stats = ParseStats()
+        if secret_key is not None:
+            if len(secret_key) != 32:
+                raise SigningKeyError("signing key must be 32 bytes")
+            s = self.mav.signing
+            s.secret_key = bytes(secret_key)
+            s.sign_outgoing = True
+            s.link_id = link_id
+            s.timestamp = signing_timestamp_now()
+            s.allow_unsigned_callback = None  # nothing unsigned is accepted
+
+    @property
+    def system_id(self) -> int:
+        return self.mav.srcSystem
+
+    def encode(self, msg) -> bytes:
+        """Pack one message (advancing this codec's sequence number)."""
+        mav = self.mav
+        buf = msg.pack(mav)
+        mav.seq = (mav.seq + 1) & 0xFF
+        return buf
+
+    def parse_datagram(self, data: bytes) -> list:
+        """Decode every whole frame of one datagram; drop and count the rest. Never raises."""
+        mav = self.mav
+        st = self.stats
+        st.datagrams += 1
+        # fresh parser state per datagram (see module docstring)
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
+        out = []
+        try:
+            msgs = mav.parse_buffer(data) or []
+        except Exception as e:  # robust_parsing should prevent this; a malformed frame must never crash
+            st.count_bad(_classify(str(e)))
+            return out
+        for m in msgs:
+            if isinstance(m, mavlink.MAVLink_bad_data):
+                st.count_bad(_classify(getattr(m, "reason", "")))
+            elif isinstance(m, mavlink.MAVLink_unknown):
+                st.count_bad("unknown_id")
+            else:
+                out.append(m)
+        if mav.buf_len() > 0:
+            st.count_bad("truncated")
+        st.messages += len(out)
+        return out

@@ -1,0 +1,262 @@
+"""The SITL process core: n UDP endpoints over one epoll selector, a paced sim clock, the fleet.
+
+`Sitl` ties a `World` (physics), a `Fleet` (autopilots, telemetry) and the sockets together:
+
+- vehicle i: UDP socket bound to host:(base_port + i), non-blocking; it answers every client
+  address that sends it a valid MAVLink frame (remembered for `client_timeout` wall seconds, a
+  transport matter, not a vehicle timeout) and, with `push=(host, port)`, also sends to
+  (host, port + i) for clients that listen (MAVSDK `udpin://`).
+- Clock: tick k happens at wall time t0 + k dt / speedup (deadline pacing against the absolute
+  start, so 1.0 is real time without drift); if the loop falls behind it runs ticks back to back
+  and `lag` reports 1 - sim_elapsed / (wall_elapsed * speedup).
+- Each loop: wait for datagrams until the next deadline, handle them (replies flushed at once),
+  then `Fleet.tick_checks()`, `World.step()` (tick hooks, e.g. the sensor publisher), telemetry.
+  Frames due in one tick for one vehicle go out together in one datagram (<= 1400 bytes each),
+  as PX4 packs its UDP sends.
+"""
+
+from __future__ import annotations
+
+import errno
+import selectors
+import socket
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .autopilot import Fleet, GeoOrigin
+from .world import World, WorldConfig
+
+__all__ = ["Sitl", "SitlStats", "PortInUse", "MAX_DATAGRAM"]
+
+MAX_DATAGRAM = 1400  # bytes per telemetry datagram
+_DRAIN_MAX = 64  # datagrams read from one socket per wake-up (fairness across vehicles)
+
+
+class PortInUse(OSError):
+    """A vehicle port could not be bound. str() is one line naming the port."""
+
+
+@dataclass
+class SitlStats:
+    ticks: int = 0
+    wall_s: float = 0.0
+    sim_s: float = 0.0
+    lag: float = 0.0  # 1 - sim_elapsed / (wall_elapsed * speedup) at the end
+    max_behind_s: float = 0.0  # worst (wall * speedup - sim) seen, seconds of sim time
+    rx_datagrams: int = 0
+    tx_datagrams: int = 0
+    bad_frames: int = 0
+    setpoints_accepted: int = 0
+    setpoints_rejected: int = 0
+
+
+class Sitl:
+    """All vehicles of one process. Build with `Sitl.create(...)`, then `bind()`, then `run()`
+    (blocking until `stop()` or `duration`), or drive it by hand with `step()` (tests)."""
+
+    def __init__(self, world: World, fleet: Fleet, host: str = "127.0.0.1", base_port: int = 14540,
+                 push: tuple[str, int] | None = None, speedup: float = 1.0, client_timeout: float = 10.0):
+        if not speedup > 0:
+            raise ValueError("speedup must be > 0")
+        self.world = world
+        self.fleet = fleet
+        self.host = host
+        self.base_port = int(base_port)
+        self.push = push
+        self.speedup = float(speedup)
+        self.client_timeout = float(client_timeout)
+        self.socks: list[socket.socket] = []
+        self.sel: selectors.BaseSelector | None = None
+        self._stop = False
+        self.stats = SitlStats()
+
+    @classmethod
+    def create(cls, p0_ned, R0_ned_body, *, autopilot: str = "px4", airframe: str = "rigid-body",
+               physics_hz: float = 200.0, max_speed: float = 10.0, max_rate: float = 3.0,
+               response_time: float | None = None, secret_key: bytes | None = None,
+               origin: GeoOrigin = GeoOrigin(), **kw) -> "Sitl":
+        if response_time is None:
+            response_time = 0.3 if airframe == "multirotor" else 0.0
+        cfg = WorldConfig(airframe=airframe, dt=1.0 / physics_hz, max_speed=max_speed, max_rate=max_rate,
+                          response_time=response_time)
+        world = World(p0_ned, R0_ned_body, cfg)
+        fleet = Fleet(world, autopilot, secret_key, origin, unix_start=time.time())
+        return cls(world, fleet, **kw)
+
+    # -- sockets ----------------------------------------------------------------------------------
+    @property
+    def ports(self) -> tuple[int, int]:
+        return self.base_port, self.base_port + self.world.n - 1
+
+    def bind(self) -> None:
+        """Bind every vehicle's socket; on any failure close what was opened and raise PortInUse."""
+        sel = selectors.DefaultSelector()
+        socks = []
+        try:
+            for i in range(self.world.n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                port = self.base_port + i
+                try:
+                    s.bind((self.host, port))
+                except OSError as e:
+                    if e.errno in (errno.EADDRINUSE, errno.EACCES):
+                        raise PortInUse(f"UDP port {self.host}:{port} (vehicle {i}) is in use") from None
+                    raise PortInUse(f"cannot bind UDP {self.host}:{port} (vehicle {i}): {e.strerror}") from None
+                s.setblocking(False)
+                try:
+                    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+                except OSError:
+                    pass
+                sel.register(s, selectors.EVENT_READ, i)
+        except BaseException:
+            for s in socks:
+                s.close()
+            sel.close()
+            raise
+        self.socks, self.sel = socks, sel
+
+    def close(self) -> None:
+        if self.sel is not None:
+            self.sel.close()
+            self.sel = None
+        for s in self.socks:
+            s.close()
+        self.socks = []
+
+    def __enter__(self):
+        if not self.socks:
+            self.bind()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- I/O --------------------------------------------------------------------------------------
+    def poll(self, timeout: float) -> None:
+        """Wait up to `timeout` s for datagrams, handle all that arrived, flush replies."""
+        events = self.sel.select(max(0.0, timeout))
+        if not events:
+            return
+        now = time.monotonic()
+        vehicles = self.fleet.vehicles
+        touched = []
+        for key, _ in events:
+            i = key.data
+            s = key.fileobj
+            v = vehicles[i]
+            for _ in range(_DRAIN_MAX):
+                try:
+                    data, addr = s.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    break  # e.g. ICMP error reported on the socket: nothing to read
+                self.stats.rx_datagrams += 1
+                v.handle_datagram(data, addr, now)
+            if v.outbox:
+                touched.append(i)
+        for i in touched:
+            self._flush(i, now)
+
+    def _flush(self, i: int, now: float) -> None:
+        v = self.fleet.vehicles[i]
+        out = v.outbox
+        if not out:
+            return
+        v.outbox = []
+        dests = [a for a, seen in v.clients.items() if now - seen <= self.client_timeout]
+        if len(dests) != len(v.clients):
+            v.clients = {a: seen for a, seen in v.clients.items() if now - seen <= self.client_timeout}
+        if self.push is not None:
+            dests.append((self.push[0], self.push[1] + i))
+        if not dests:
+            return
+        if sum(map(len, out)) <= MAX_DATAGRAM:
+            chunks = [b"".join(out)]
+        else:
+            chunks, cur, size = [], [], 0
+            for f in out:
+                if cur and size + len(f) > MAX_DATAGRAM:
+                    chunks.append(b"".join(cur))
+                    cur, size = [], 0
+                cur.append(f)
+                size += len(f)
+            if cur:
+                chunks.append(b"".join(cur))
+        s = self.socks[i]
+        for d in dests:
+            for c in chunks:
+                try:
+                    s.sendto(c, d)
+                    self.stats.tx_datagrams += 1
+                except OSError:
+                    pass  # full buffer / unreachable peer: telemetry is best effort
+
+    def flush_all(self) -> None:
+        now = time.monotonic()
+        for v in self.fleet.vehicles:
+            if v.outbox:
+                self._flush(v.i, now)
+
+    # -- clock ------------------------------------------------------------------------------------
+    def step(self) -> None:
+        """One physics tick: timers, physics (+ tick hooks), telemetry due at the new tick."""
+        self.fleet.tick_checks()
+        self.world.step()
+        self.fleet.telemetry()
+        if self.socks:
+            self.flush_all()
+        else:
+            for v in self.fleet.vehicles:
+                v.outbox.clear()
+
+    def stop(self) -> None:
+        """Ask `run()` to return (safe from a signal handler or another thread)."""
+        self._stop = True
+
+    def run(self, duration: float | None = None) -> SitlStats:
+        """Paced loop until stop() or `duration` sim seconds elapsed. Returns the stats."""
+        if not self.socks:
+            self.bind()
+        world = self.world
+        period = world.dt / self.speedup
+        k0 = world.tick
+        end_tick = None if duration is None else k0 + int(round(duration / world.dt))
+        t0 = time.monotonic()
+        st = self.stats
+        k = 0
+        self._stop = False
+        while not self._stop:
+            if end_tick is not None and world.tick >= end_tick:
+                break
+            deadline = t0 + (k + 1) * period
+            while True:
+                timeout = deadline - time.monotonic()
+                self.poll(timeout)
+                if timeout <= 0 or self._stop:
+                    break
+            if self._stop:
+                break
+            self.step()
+            k += 1
+            if (k & 63) == 0:
+                behind = (time.monotonic() - t0) * self.speedup - k * world.dt
+                if behind > st.max_behind_s:
+                    st.max_behind_s = behind
+        wall = time.monotonic() - t0
+        st.ticks = k
+        st.wall_s = wall
+        st.sim_s = k * world.dt
+        st.lag = 1.0 - st.sim_s / (wall * self.speedup) if wall > 0 else 0.0
+        st.bad_frames = sum(v.codec.stats.bad_total for v in self.fleet.vehicles)
+        st.setpoints_accepted = self.fleet.setpoints_accepted
+        st.setpoints_rejected = sum(sum(v.bad_setpoints.values()) for v in self.fleet.vehicles)
+        return st
+
+
+def poses_array(sitl: Sitl) -> tuple[np.ndarray, np.ndarray]:
+    """Convenience: copies of the true poses (p_ned (n,3), R_ned_body (n,3,3))."""
+    return sitl.world.poses()
