@@ -24,6 +24,7 @@ agent's body frame once at the end. No Python loop over agents or edges.
 
 from __future__ import annotations
 
+import threading
 from typing import Callable
 
 import numpy as np
@@ -43,13 +44,41 @@ __all__ = [
     "paper_literal_r3s1",
     "LAWS_R3S1",
     "level_bearing_targets",
+    "gradient_loop_reference",
 ]
 
 
 # ------------------------------------------------------------------ small array kernels
+#
+# Performance notes (measured with tests/bench, n = 1000, m = 10,000 + 1,000):
+# - Per-edge arithmetic runs on component-major arrays (3, m), one contiguous row per x, y, z,
+#   where every numpy operation is a plain 1-D loop; rows are gathered with np.take on (n, 3) /
+#   (n, 9) stacks using contiguous index arrays (a strided index makes np.take ~5x slower).
+# - The per-agent sums are one np.bincount per component over the concatenation of every edge
+#   term (tail, head, rotation, distance) into disjoint bins, and one einsum rotates all sums
+#   into the body frames.
+# - Edge-sized temporaries (80-800 kB) live in a per-thread scratch workspace: freshly allocated
+#   arrays of that size come from mmap / a trimmed heap and cost a page fault per 4 kB on every
+#   call, which was half of the run time. The workspace is internal scratch only: every result
+#   returned is a fresh array, and the functions stay pure.
+
+_TLS = threading.local()
+
+
+def _buf(name: str, shape: tuple[int, ...], dtype=float) -> np.ndarray:
+    """Per-thread scratch array `name` of `shape` (contents undefined). Grows, never shrinks."""
+    pool = getattr(_TLS, "pool", None)
+    if pool is None:
+        pool = _TLS.pool = {}
+    size = int(np.prod(shape))
+    a = pool.get(name)
+    if a is None or a.size < size or a.dtype != dtype:
+        a = pool[name] = np.empty(max(size, 1), dtype=dtype)
+    return a[:size].reshape(shape)
+
 
 def _matvec(M: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) @ (..., 3) -> (..., 3). einsum beats batched matmul for 3x3 stacks."""
+    """(..., 3, 3) @ (..., 3) -> (..., 3)."""
     return np.einsum("...ij,...j->...i", M, x)
 
 
@@ -70,14 +99,6 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
 
 
-def _scatter(n: int, idx: np.ndarray, vec: np.ndarray) -> np.ndarray:
-    """out[a] = sum_{k: idx[k] = a} vec[k]; idx (m,), vec (m, 3) -> (n, 3)."""
-    out = np.empty((n, 3))
-    for c in range(3):  # 3 components, not a loop over edges
-        out[:, c] = np.bincount(idx, weights=vec[:, c], minlength=n)
-    return out
-
-
 def _edges(e: np.ndarray | None) -> np.ndarray:
     if e is None:
         return np.zeros((0, 2), dtype=np.intp)
@@ -87,12 +108,41 @@ def _edges(e: np.ndarray | None) -> np.ndarray:
     return e.reshape(-1, 2)
 
 
+def _ends(e: np.ndarray | None, n: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """Contiguous tail and head index arrays, checked to lie in [0, n) (the gathers below use
+    mode="clip", which would otherwise clamp a bad id silently)."""
+    e = _edges(e)
+    if len(e) and (int(e.min()) < 0 or int(e.max()) >= n):
+        raise IndexError(f"{what}: agent id out of range [0, {n})")
+    return np.ascontiguousarray(e[:, 0]), np.ascontiguousarray(e[:, 1])
+
+
+def _rows(name: str, x: np.ndarray, idx: np.ndarray, width: int) -> np.ndarray:
+    """x[idx] for an (n, width) float array into scratch `name`: (len(idx), width)."""
+    return np.take(x, idx, axis=0, out=_buf(name, (idx.shape[0], width)), mode="clip")
+
+
+def _transpose(name: str, x: np.ndarray) -> np.ndarray:
+    """(m, c) -> contiguous (c, m) in scratch `name`."""
+    out = _buf(name, x.shape[::-1])
+    np.copyto(out, x.T)
+    return out
+
+
+def _rel(name: str, p: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """u = p_i - p_j per edge, component-major (3, m), in scratch `name`."""
+    pi = _rows("rel_i", p, i, 3)
+    np.subtract(pi, _rows("rel_j", p, j, 3), out=pi)
+    return _transpose(name, pi)
+
+
 def bearing_measurements(p: np.ndarray, R: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """b_ij = R_i^T (p_i - p_j) / r_ij and r_ij for each edge. -> (b (m, 3) body of i, r (m,))."""
     e = _edges(edges)
+    p = np.asarray(p, dtype=float)
     u = p[e[:, 0]] - p[e[:, 1]]
     r = np.sqrt(np.einsum("mk,mk->m", u, u))
-    return _matTvec(_gather(R, e[:, 0]), u / r[:, None]), r
+    return _matTvec(_gather(np.asarray(R, dtype=float), e[:, 0]), u / r[:, None]), r
 
 
 def cost(p, R, bearing_edges, bearing_targets, distance_edges=None, distance_targets=None) -> float:
@@ -101,6 +151,7 @@ def cost(p, R, bearing_edges, bearing_targets, distance_edges=None, distance_tar
     phi = 0.5 * float(np.sum((b - np.asarray(bearing_targets)) ** 2))
     de = _edges(distance_edges)
     if len(de):
+        p = np.asarray(p, dtype=float)
         u = p[de[:, 0]] - p[de[:, 1]]
         d = np.asarray(distance_targets, dtype=float)
         phi += 0.5 * float(np.sum((0.5 * np.sum(u * u, axis=1) - 0.5 * d * d) ** 2))
@@ -112,11 +163,14 @@ def cost(p, R, bearing_edges, bearing_targets, distance_edges=None, distance_tar
 def _kernel(
     law: str,
     R: np.ndarray,
-    be: np.ndarray,
+    i: np.ndarray,
+    j: np.ndarray,
     pbar_w: np.ndarray,
-    r: np.ndarray,
+    s: np.ndarray | None,
     bstar_body: np.ndarray,
-    de: np.ndarray,
+    RiT: np.ndarray | None,
+    di: np.ndarray,
+    dj: np.ndarray,
     u_dist_w: np.ndarray,
     d_star: np.ndarray,
     k_bearing: float,
@@ -124,63 +178,104 @@ def _kernel(
     w_bearing: np.ndarray | None,
     w_distance: np.ndarray | None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-edge world-frame terms -> per-agent body velocities.
+    """Per-edge world-frame terms -> per-agent body velocities (v_body (n, 3), w_body (n, 3)).
 
-    pbar_w (m, 3): world unit vector p_i - p_j (measured: R_i b_ij); r (m,) ranges;
-    u_dist_w (k, 3): world p_i - p_j on distance edges; weights (m,) / (k,) 0..1 (dropout).
+    i, j (m,) contiguous tails/heads; pbar_w (3, m) world unit vectors p_i - p_j (measured:
+    R_i b_ij); s (m,) 1/r for `gradient` and `paper_literal`, None for `bearing_only`;
+    bstar_body (3, m) b*_ij in the body of i; RiT (9, m) entries of R_i (row-major), or None
+    to gather here; di, dj (k,); u_dist_w (3, k) world p_i - p_j on distance edges; d_star (k,);
+    weights (m,) / (k,) in 0..1 (dropout) or None. May overwrite s, pbar_w and u_dist_w.
     """
     n = R.shape[0]
-    i, j = be[:, 0], be[:, 1]
-    Ri = _gather(R, i)
-    # b*_ij expressed in the world frame: R_i b*_ij  (so that R_i P(b) b* = P(pbar) R_i b*).
-    bstar_w = _matvec(Ri, bstar_body)
-    v_world = np.zeros((n, 3))
-    w_world = np.zeros((n, 3))
-    if len(be):
-        if law == "paper_literal":
+    m = i.shape[0]
+    k = di.shape[0]
+    if law not in LAWS:
+        raise ValueError(f"unknown law {law!r}")
+    literal = law == "paper_literal"
+    # W[c] holds every edge's component c: [tail v | head v | rotation | dist tail | dist head]
+    # (paper_literal: [tail v | rotation]); bins: [0, n) tail v, [n, 2n) head v (subtracted),
+    # [2n, 3n) rotation sums.
+    nb = 1 if literal else 2  # number of v blocks before the rotation block
+    L = (nb + 1) * m + (0 if literal else 2 * k)
+    W = _buf("W", (3, L))
+    base = _buf("base", (L,), np.intp)
+    if m:
+        if literal:
             # Eq. (4) as printed, tail edges only, frames mixed as in the seed:
             #   v_i = sum -(1/r) R_i^T P(pbar_ij) b*_ij,  w_i = sum -R_i^T hat(pbar_ij) b*_ij
-            # with b*_ij (body) fed to world-frame matrices. Returned directly in body coords.
-            g = bstar_body - pbar_w * np.einsum("mk,mk->m", pbar_w, bstar_body)[:, None]
-            g = -k_bearing * _matTvec(Ri, g / r[:, None])
-            h = -k_bearing * _matTvec(Ri, _cross(pbar_w, bstar_body))
+            # with b*_ij (body) fed to world-frame matrices. R_i^T is common to all of i's tail
+            # edges, so it is applied once to the per-agent sums (the rotation below).
+            bstar = bstar_body
+        else:
+            if RiT is None:
+                RiT = _transpose("RiT", _rows("Ri", R.reshape(n, 9), i, 9))
+            # b*_ij in the world frame: R_i b*_ij (so that R_i P(b) b* = P(pbar) R_i b*)
+            bstar = np.einsum("abm,bm->am", RiT.reshape(3, 3, m), bstar_body, out=_buf("bstar_w", (3, m)))
+        # P(pbar) b* = b* - pbar (pbar . b*): the world image of P(b_ij) b*_ij, times the edge
+        # scale sg = k (1/r for the gradient: d b / d p_i = R_i^T P(pbar) / r) (weight).
+        dot = np.einsum("km,km->m", pbar_w, bstar, out=_buf("dot", (m,)))
+        gain = -k_bearing if literal else k_bearing  # paper_literal: the seed's sign
+        if s is None:
+            sg = np.full(m, float(gain)) if w_bearing is None else gain * w_bearing
+        else:
+            sg = np.multiply(s, gain, out=s)
             if w_bearing is not None:
-                g, h = g * w_bearing[:, None], h * w_bearing[:, None]
-            v_body = _scatter(n, i, g)
-            w_body = _scatter(n, i, h)
-            if len(de):
-                # Eq. (20)'s distance term as printed: + E^T J(e)^T (d - d*), sign of ascent,
-                # world-frame vector added to the body-frame velocity.
-                c = k_distance * (0.5 * np.sum(u_dist_w * u_dist_w, axis=1) - 0.5 * d_star * d_star)
-                t = c[:, None] * u_dist_w
-                if w_distance is not None:
-                    t = t * w_distance[:, None]
-                v_body += _scatter(n, de[:, 0], t) - _scatter(n, de[:, 1], t)
-            return v_body, w_body
-        # P(pbar) R_i b*: the world-frame image of P(b_ij) b*_ij.
-        g = bstar_w - pbar_w * np.einsum("mk,mk->m", pbar_w, bstar_w)[:, None]
-        if law == "gradient":
-            g = g / r[:, None]  # d b / d p_i = R_i^T P(pbar) / r
-        elif law != "bearing_only":
-            raise ValueError(f"unknown law {law!r}")
-        g = k_bearing * g
-        # w_i = -k sum b_ij x b*_ij  <=>  R_i w_i = -k sum pbar_ij x (R_i b*_ij)
-        h = -k_bearing * _cross(pbar_w, bstar_w)
-        if w_bearing is not None:
-            g, h = g * w_bearing[:, None], h * w_bearing[:, None]
-        # tail term +g at i, head term -g at j (the head's velocity is the opposite world vector)
-        v_world = _scatter(n, np.concatenate([i, j]), np.concatenate([g, -g]))
-        w_world = _scatter(n, i, h)
-    elif law not in LAWS:
-        raise ValueError(f"unknown law {law!r}")
-    if len(de):
+                sg *= w_bearing
+        g = W[:, :m]
+        np.multiply(bstar, sg, out=g)
+        dot *= sg
+        pbar_dot = np.multiply(pbar_w, dot, out=_buf("tmp3", (3, m)))
+        g -= pbar_dot
+        base[:m] = i
+        if not literal:
+            W[:, m : 2 * m] = g  # head term: the opposite world vector at j (bins subtracted)
+            np.add(j, n, out=base[m : 2 * m])
+        # rotation: w_i = -k sum b_ij x b*_ij  <=>  R_i w_i = -k sum pbar_ij x (R_i b*_ij)
+        a0, a1, a2 = pbar_w
+        b0, b1, b2 = bstar
+        h = W[:, nb * m : (nb + 1) * m]
+        t = _buf("tmp1", (m,))
+        for (x1, y1, x2, y2), hc in zip(((a1, b2, a2, b1), (a2, b0, a0, b2), (a0, b1, a1, b0)), h):
+            np.multiply(x1, y1, out=hc)  # 3 components, not a loop over edges
+            hc -= np.multiply(x2, y2, out=t)
+        if w_bearing is None:
+            h *= -k_bearing
+        else:
+            h *= -k_bearing * w_bearing
+        np.add(i, 2 * n, out=base[nb * m : (nb + 1) * m])
+    dist_lit = None
+    if k:
         # -grad_{p_i} 1/2 (z^2/2 - d*^2/2)^2 = -(z^2/2 - d*^2/2) (p_i - p_j), opposite at j.
-        c = -k_distance * (0.5 * np.sum(u_dist_w * u_dist_w, axis=1) - 0.5 * d_star * d_star)
-        t = c[:, None] * u_dist_w
+        c = -k_distance * (0.5 * np.einsum("km,km->m", u_dist_w, u_dist_w) - 0.5 * d_star * d_star)
         if w_distance is not None:
-            t = t * w_distance[:, None]
-        v_world += _scatter(n, np.concatenate([de[:, 0], de[:, 1]]), np.concatenate([t, -t]))
-    return _matTvec(R, v_world), _matTvec(R, w_world)
+            c = c * w_distance
+        if literal:
+            # Eq. (20)'s distance term as printed: + E^T J(e)^T (d - d*), the sign of ascent, a
+            # world-frame vector added to the body-frame velocity (so not rotated below).
+            t = -c * u_dist_w
+            dist_lit = np.empty((3, n))
+            dbase = np.concatenate([di, dj + n])
+            for comp in range(3):  # 3 components, not a loop over edges
+                S = np.bincount(dbase, np.concatenate([t[comp], t[comp]]), minlength=2 * n)
+                np.subtract(S[:n], S[n:], out=dist_lit[comp])
+        else:
+            o = 3 * m
+            np.multiply(u_dist_w, c, out=W[:, o : o + k])
+            W[:, o + k :] = W[:, o : o + k]
+            base[o : o + k] = di
+            np.add(dj, n, out=base[o + k :])
+    # VW[0] = world v sums (tail - head), VW[1] = world rotation sums; component-major (2, 3, n)
+    VW = np.empty((2, 3, n))
+    for comp in range(3):  # 3 components, not a loop over edges
+        S = np.bincount(base, W[comp], minlength=3 * n)
+        np.subtract(S[:n], S[n : 2 * n], out=VW[0, comp])
+        VW[1, comp] = S[2 * n :]
+    # body = R^T world, for both at once: out[q, a, :] = R_a^T VW[q, :, a]
+    out = np.einsum("nba,qbn->qna", R, VW, optimize=True)
+    v_body, w_body = out[0], out[1]
+    if dist_lit is not None:
+        v_body += dist_lit.T
+    return v_body, w_body
 
 
 def _law(name: str):
@@ -188,15 +283,19 @@ def _law(name: str):
             k_bearing=1.0, k_distance=1.0):
         p = np.asarray(p, dtype=float)
         R = np.asarray(R, dtype=float)
-        be = _edges(bearing_edges)
-        de = _edges(distance_edges)
-        u = p[be[:, 0]] - p[be[:, 1]]
-        r = np.sqrt(np.einsum("mk,mk->m", u, u))
-        pbar_w = u / r[:, None]
-        u_d = p[de[:, 0]] - p[de[:, 1]]
-        d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float)
-        return _kernel(name, R, be, pbar_w, r, np.asarray(bearing_targets, dtype=float).reshape(-1, 3),
-                       de, u_d, d_star, k_bearing, k_distance, None, None)
+        n = p.shape[0]
+        i, j = _ends(bearing_edges, n, "bearing_edges")
+        di, dj = _ends(distance_edges, n, "distance_edges")
+        u = _rel("u", p, i, j)  # (3, m) world p_i - p_j
+        m = i.shape[0]
+        inv_r = np.einsum("km,km->m", u, u, out=_buf("inv_r", (m,)))
+        np.sqrt(inv_r, out=inv_r)
+        np.divide(1.0, inv_r, out=inv_r)
+        pbar_w = np.multiply(u, inv_r, out=u)
+        bt = _transpose("bstar_body", np.asarray(bearing_targets, dtype=float).reshape(-1, 3))
+        d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
+        return _kernel(name, R, i, j, pbar_w, None if name == "bearing_only" else inv_r, bt,
+                       None, di, dj, _rel("u_dist", p, di, dj), d_star, k_bearing, k_distance, None, None)
 
     law.__name__ = name
     law.__qualname__ = name
@@ -256,17 +355,59 @@ def from_measurements(
     bearing_weight / distance_weight: per-edge 0/1 (dropout) or None. R (n, 3, 3).
     With exact measurements this equals `LAWS[law](p, R, ...)` to round-off.
     """
+    if law not in LAWS:
+        raise ValueError(f"unknown law {law!r}")
     R = np.asarray(R, dtype=float)
-    be = _edges(bearing_edges)
-    de = _edges(distance_edges)
-    pbar_w = _matvec(_gather(R, be[:, 0]), np.asarray(b_body, dtype=float))
-    r = np.asarray(r, dtype=float)
-    if law == "bearing_only":
-        r = np.ones(len(be))
-    u_d = np.zeros((0, 3)) if u_dist_body is None else _matvec(_gather(R, de[:, 0]), np.asarray(u_dist_body, dtype=float))
-    d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float)
-    return _kernel(law, R, be, pbar_w, r, np.asarray(bearing_targets, dtype=float).reshape(-1, 3),
-                   de, u_d, d_star, k_bearing, k_distance, bearing_weight, distance_weight)
+    n = R.shape[0]
+    i, j = _ends(bearing_edges, n, "bearing_edges")
+    di, dj = _ends(distance_edges, n, "distance_edges")
+    m, k = i.shape[0], di.shape[0]
+    R9 = R.reshape(n, 9)
+    RiT = _transpose("RiT", _rows("Ri", R9, i, 9))
+    b_cm = _transpose("b_body", np.asarray(b_body, dtype=float).reshape(-1, 3))
+    pbar_w = np.einsum("abm,bm->am", RiT.reshape(3, 3, m), b_cm, out=_buf("pbar", (3, m)))  # R_i b_ij
+    s = None if law == "bearing_only" else 1.0 / np.asarray(r, dtype=float).reshape(-1)
+    if u_dist_body is None or k == 0:
+        u_d = np.zeros((3, k))
+    else:
+        Rd = np.ascontiguousarray(np.take(R9, di, axis=0).T).reshape(3, 3, k)
+        u_d = np.einsum("abk,bk->ak", Rd, np.asarray(u_dist_body, dtype=float).reshape(-1, 3).T)
+    d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
+    wb = None if bearing_weight is None else np.asarray(bearing_weight, dtype=float).reshape(-1)
+    wd = None if distance_weight is None else np.asarray(distance_weight, dtype=float).reshape(-1)
+    bt = _transpose("bstar_body", np.asarray(bearing_targets, dtype=float).reshape(-1, 3))
+    return _kernel(law, R, i, j, pbar_w, s, bt, RiT, di, dj, u_d, d_star, k_bearing, k_distance, wb, wd)
+
+
+def gradient_loop_reference(p, R, bearing_edges, bearing_targets, distance_edges=None, distance_targets=None,
+                            k_bearing=1.0, k_distance=1.0) -> tuple[np.ndarray, np.ndarray]:
+    """`gradient` as a plain per-edge Python loop: the reference and benchmark baseline.
+
+    Deliberately straightforward (one edge at a time, body-frame formulas of the docstring of
+    `gradient`, relative attitude R_i^T R_j formed per head edge): used by tests to check the
+    stacked kernel and by `swarm-bridge bench` as the "per-edge loop" side of the comparison.
+    Same signature and result as `gradient`.
+    """
+    p = np.asarray(p, dtype=float)
+    R = np.asarray(R, dtype=float)
+    n = p.shape[0]
+    v = np.zeros((n, 3))
+    w = np.zeros((n, 3))
+    for (a, c), bstar in zip(_edges(bearing_edges), np.asarray(bearing_targets, dtype=float).reshape(-1, 3)):
+        u = p[a] - p[c]
+        r = float(np.sqrt(u @ u))
+        b = R[a].T @ (u / r)  # b_ac in the body of a
+        g = (bstar - b * (b @ bstar)) / r  # (1/r) P(b) b*
+        v[a] += k_bearing * g  # tail term
+        v[c] -= k_bearing * (R[c].T @ R[a]) @ g  # head term: -(R_c^T R_a) (1/r) P(b_ac) b*_ac
+        w[a] -= k_bearing * np.cross(b, bstar)  # w_a = -k sum b x b*
+    if distance_edges is not None:
+        for (a, c), d in zip(_edges(distance_edges), np.asarray(distance_targets, dtype=float).reshape(-1)):
+            u = p[a] - p[c]
+            e = 0.5 * (u @ u) - 0.5 * d * d  # z^2/2 - d*^2/2
+            v[a] -= k_distance * e * (R[a].T @ u)
+            v[c] += k_distance * e * (R[c].T @ u)
+    return v, w
 
 
 # ------------------------------------------------------------------ R^3 x S^1 (multirotors)
