@@ -811,8 +811,10 @@ class Agent:
                 if len(lat):
                     summary = (f"; latency p50 {np.percentile(lat, 50) * 1e3:.2f} ms p99 "
                                f"{np.percentile(lat, 99) * 1e3:.2f} ms over {len(lat)}")
-                self.event(EventCode.STOPPED, f"stopped: {self.setpoints_sent} setpoints, {self.rejected} rejected, "
-                                              f"{self.stale_ticks} stale ticks{summary}")
+                text = (f"stopped: {self.setpoints_sent} setpoints, {self.rejected} rejected, "
+                        f"{self.stale_ticks} stale ticks{summary}")
+                self.event(EventCode.STOPPED, text)
+                print(f"swarm-bridge agent {self.i}: {text}", file=sys.stderr, flush=True)
         finally:
             for s in self._subs:
                 s.close()

@@ -141,3 +141,278 @@ def test_share_message_round_trip_and_contents():
     assert flags == {3: 1, 4: 1, 1: 2}
     k = s.ids.tolist().index(1)
     assert s.dstar_m[k] == pytest.approx(np.linalg.norm(sc.p_target[2] - sc.p_target[1]), abs=1e-12)
+
+
+# ====================================================================== process tests
+# A real pymavlink udpin endpoint acts as the vehicle (PX4-like modes and acks) and a real
+# zenoh peer session publishes the clock and the measurements; the agent is a separate process.
+
+import os  # noqa: E402
+import signal  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+
+from swarm_bridge.bus import keys  # noqa: E402
+from swarm_bridge.bus.schema import (  # noqa: E402
+    STATE_OFFBOARD, STATE_STALE, Clock, Event, EventCode, State,
+)
+from swarm_bridge.mavlink_link import mavlink, mavutil  # noqa: E402
+
+PAIR = """
+name = "pair2"
+[formation]
+positions = [[0, 0, -10], [2, 0, -10]]
+bearing_edges = [[0, 1], [1, 0]]
+[control]
+law = "bearing_only"
+rate_hz = 50.0
+[sensors]
+rate_hz = 30.0
+[safety]
+stale_after_s = 0.2
+"""
+
+PX4_LOITER = (4 << 16) | (3 << 24)
+PX4_OFFBOARD = 6 << 16
+
+
+class UdpinVehicle:
+    """A pymavlink `udpin` endpoint answering like a PX4 vehicle: HEARTBEAT, telemetry at 50 Hz,
+    COMMAND_ACK addressed to the sender, DO_SET_MODE / ARM applied to its HEARTBEAT."""
+
+    def __init__(self):
+        self.conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=1, source_component=1)
+        self.port = self.conn.port.getsockname()[1]
+        self.custom_mode = PX4_LOITER
+        self.armed = False
+        self.heartbeat = True
+        self.log: list[tuple[float, str, object]] = []  # (monotonic, type, msg)
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self):
+        t_tel = t_hb = 0.0
+        t0 = time.monotonic()
+        while not self._stop.is_set():
+            self.conn.select(0.005)
+            while True:
+                m = self.conn.recv_msg()
+                if m is None:
+                    break
+                self._handle(m)
+            now = time.monotonic()
+            if not self.conn.clients:
+                continue
+            ms = int((now - t0) * 1000)
+            if now - t_tel >= 0.02:
+                t_tel = now
+                self.conn.mav.attitude_quaternion_send(ms, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                self.conn.mav.local_position_ned_send(ms, 0.0, 0.0, -10.0, 0.0, 0.0, 0.0)
+            if self.heartbeat and now - t_hb >= 0.25:
+                t_hb = now
+                base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+                self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base,
+                                             self.custom_mode, mavlink.MAV_STATE_ACTIVE)
+
+    def _handle(self, m):
+        t = m.get_type()
+        if t in ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET", "COMMAND_LONG"):
+            self.log.append((time.monotonic(), t, m))
+        if t == "COMMAND_LONG":
+            result = mavlink.MAV_RESULT_ACCEPTED
+            if m.command == mavlink.MAV_CMD_DO_SET_MODE:
+                if int(m.param1) & 1 and int(m.param2) == 6:
+                    self.custom_mode = PX4_OFFBOARD
+                else:
+                    result = mavlink.MAV_RESULT_DENIED
+            elif m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+                self.armed = m.param1 >= 0.5
+            self.conn.mav.command_ack_send(m.command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
+
+    def setpoints(self, since=0.0):
+        return [(t, m) for t, k, m in list(self.log) if k == "SET_POSITION_TARGET_LOCAL_NED" and t >= since]
+
+    def commands(self, cmd):
+        return [(t, m) for t, k, m in list(self.log) if k == "COMMAND_LONG" and m.command == cmd]
+
+    def close(self):
+        self._stop.set()
+        self._t.join(2.0)
+        self.conn.close()
+
+
+class BusFeed:
+    """A zenoh peer (listening on a free port) publishing the sim clock (100 Hz, real time),
+    agent 0's camera and range (30 Hz) and agent 1's share; collects agent 0's state and events."""
+
+    def __init__(self, sc, run_id):
+        from swarm_bridge.bus.session import BusSubscriber, declare_publisher, free_tcp_endpoint, open_session
+
+        self.endpoint = free_tcp_endpoint()
+        self.session = open_session(mode="peer", listen=[self.endpoint])
+        self.sc, self.run = sc, run_id
+        self.pub = {k: declare_publisher(self.session, key) for k, key in
+                    (("clock", keys.clock(run_id)), ("cam", keys.camera(run_id, 0)), ("rng", keys.range_(run_id, 0)),
+                     ("share", keys.share(run_id, 1)))}
+        self.states: list[State] = []
+        self.events: list[Event] = []
+        self.subs = [BusSubscriber(self.session, keys.state(run_id, 0), lambda m, k: self.states.append(m)),
+                     BusSubscriber(self.session, keys.event(run_id, 0), lambda m, k: self.events.append(m))]
+        self.camera_on = True
+        p = np.array([[0.0, 0.0, -10.0], [2.5, 0.5, -10.0]])  # off target: nonzero law output
+        self.R = np.broadcast_to(np.eye(3), (2, 3, 3)).copy()
+        self.p = p
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self):
+        t0 = time.monotonic()
+        k = 0
+        seq = 0
+        while not self._stop.is_set():
+            k += 1
+            t_next = t0 + k * 0.01
+            time.sleep(max(0.0, t_next - time.monotonic()))
+            t_sim = k * 0.01
+            self.pub["clock"].put(Clock(seq=k, t_sim=t_sim, t_wall=time.time(), speedup=1.0).encode())
+            if k % 3 == 0 and self.camera_on:
+                seq += 1
+                cam, rng = _messages(self.sc, self.p, self.R, 0, t=t_sim)
+                cam.seq = rng.seq = seq
+                cam.t_wall_pub = time.time()
+                self.pub["cam"].put(cam.encode())
+                self.pub["rng"].put(rng.encode())
+                c1, r1 = _messages(self.sc, self.p, self.R, 1, t=t_sim)
+                s = AgentCore(self.sc, 1).share_message(seq, t_sim, np.array([1.0, 0, 0, 0]), c1, r1)
+                self.pub["share"].put(s.encode())
+
+    def garbage(self):
+        self.pub["cam"].put(b"not a bus message")
+        self.pub["cam"].put(Camera(0, 1, 0.0, 0.0, np.array([1]), np.array([[1.0, 0, 0]]), np.zeros(1)).encode()[:-3])
+
+    def close(self):
+        self._stop.set()
+        self._t.join(2.0)
+        for s in self.subs:
+            s.close()
+        self.session.close()
+
+
+def _wait(pred, timeout, what):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if pred():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def _start_agent(tmp_path, scenario_file, vehicle, feed, run_id, *extra):
+    env = dict(os.environ, HOME=str(tmp_path))
+    out = open(tmp_path / "agent.log", "w")
+    cmd = [sys.executable, "-m", "swarm_bridge.cli", "agent", "--scenario", str(scenario_file), "--id", "0",
+           "--mavlink", f"udpout:127.0.0.1:{vehicle.port}", "--zenoh-connect", feed.endpoint, "--run-id", run_id,
+           "--connect-timeout", "20", *extra]
+    proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    out.close()
+    return proc
+
+
+def _stop(proc):
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait(5)
+
+
+def _log(tmp_path):
+    return (tmp_path / "agent.log").read_text()
+
+
+@pytest.fixture
+def rig(tmp_path):
+    f = tmp_path / "pair2.toml"
+    f.write_text(PAIR)
+    sc = parse_scenario(PAIR)
+    run_id = f"t{os.getpid()}"
+    vehicle = UdpinVehicle()
+    feed = BusFeed(sc, run_id)
+    procs = []
+    try:
+        yield tmp_path, f, vehicle, feed, run_id, procs
+    finally:
+        for p in procs:
+            _stop(p)
+        feed.close()
+        vehicle.close()
+
+
+@pytest.mark.timeout(60)
+def test_agent_process_lifecycle_stale_malformed_sigterm(rig):
+    tmp_path, f, vehicle, feed, run_id, procs = rig
+    proc = _start_agent(tmp_path, f, vehicle, feed, run_id, "--arm")
+    procs.append(proc)
+    _wait(lambda: "swarm-bridge agent 0: ready" in _log(tmp_path) or proc.poll() is not None, 30, "ready line")
+    assert proc.poll() is None, _log(tmp_path)
+
+    # hold setpoints streamed for >= 1 s (>= 10 messages) before the mode request
+    (t_mode, m_mode), = vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE)[:1]
+    assert (m_mode.param1, m_mode.param2) == (1.0, 6.0)
+    before = [m for t, m in vehicle.setpoints() if t < t_mode]
+    assert len(before) >= 10
+    assert all((m.vx, m.vy, m.vz) == (0.0, 0.0, 0.0) and m.type_mask == 3527 and m.coordinate_frame == 1 for m in before)
+    assert t_mode - vehicle.setpoints()[0][0] >= 0.95
+    arm = vehicle.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+    assert arm and arm[0][0] > t_mode and vehicle.armed
+
+    # mode confirmed, setpoints flowing from the law (nonzero: the pair is off target)
+    _wait(lambda: any(s.flags & STATE_OFFBOARD for s in feed.states), 5, "OFFBOARD in State flags")
+    _wait(lambda: len(vehicle.setpoints(time.monotonic() - 0.2)) >= 5, 5, "setpoints flowing")
+    recent = vehicle.setpoints(time.monotonic() - 0.3)
+    assert any(abs(m.vy) > 1e-3 for _, m in recent)
+    assert any(e.code == EventCode.MODE_CHANGE for e in feed.events)
+
+    # malformed payloads on its camera key: dropped and counted
+    feed.garbage()
+    _wait(lambda: feed.states and feed.states[-1].rejected >= 2, 5, "rejected count in State")
+    assert proc.poll() is None
+
+    # stale measurements -> hold (zero setpoints), STALE flag and event
+    feed.camera_on = False
+    _wait(lambda: feed.states and feed.states[-1].flags & STATE_STALE, 5, "STALE flag")
+    t_stale = time.monotonic()
+    time.sleep(0.2)
+    held = vehicle.setpoints(t_stale)
+    assert len(held) >= 5 and all((m.vx, m.vy, m.vz) == (0.0, 0.0, 0.0) for _, m in held)
+    assert any(e.code == EventCode.STALE for e in feed.events)
+    feed.camera_on = True
+    _wait(lambda: feed.states and not feed.states[-1].flags & STATE_STALE, 5, "resume")
+
+    # SIGTERM -> hold setpoints, then exit 0
+    t_term = time.monotonic()
+    os.killpg(proc.pid, signal.SIGTERM)
+    assert proc.wait(10) == 0, _log(tmp_path)
+    last = vehicle.setpoints(t_term)
+    assert last and all((m.vx, m.vy, m.vz) == (0.0, 0.0, 0.0) for _, m in last[-3:])
+    assert any(e.code == EventCode.STOPPED for e in feed.events)
+
+
+@pytest.mark.timeout(60)
+def test_agent_process_heartbeat_loss_exits_3(rig):
+    tmp_path, f, vehicle, feed, run_id, procs = rig
+    proc = _start_agent(tmp_path, f, vehicle, feed, run_id, "--heartbeat-timeout", "1.0")
+    procs.append(proc)
+    _wait(lambda: "swarm-bridge agent 0: ready" in _log(tmp_path) or proc.poll() is not None, 30, "ready line")
+    assert proc.poll() is None, _log(tmp_path)
+    vehicle.heartbeat = False
+    t0 = time.monotonic()
+    assert proc.wait(10) == 3, _log(tmp_path)
+    assert 0.9 < time.monotonic() - t0 < 4.0
+    assert any(e.code == EventCode.HEARTBEAT_LOST for e in feed.events)
+    assert any(s.flags & 4 for s in feed.states)  # STATE_HEARTBEAT_LOST reported before exit
