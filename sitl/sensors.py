@@ -1,0 +1,291 @@
+"""Simulated cameras and range sensors: what each vehicle would measure, published on the bus.
+
+From the true poses (p_ned (n, 3), R_ned_body (n, 3, 3) body FRD -> NED) the SITL world hands to
+`SensorPublisher.on_tick` after every physics step, for every observer i and every pair (i, j)
+with (i, j) in E_B or (i, j) in E_D (the sensor rule of docs/bus.md):
+
+    u_ij = p_i - p_j [NED],  r_ij = |u_ij|,  b_ij = R_i^T u_ij / r_ij   [unit, body FRD of i]
+
+b_ij points from j to i (the laws' sign); the camera looks along body +x, so j is in view when
+the direction to it, -b_ij, lies in the cone of full angle fov_deg about +x:
+    -b_ij . e_x >= cos(fov / 2)           (fov_deg = 360: omnidirectional)
+and r_ij <= max_range_m. Range sensors are omnidirectional (max range only).
+
+Noise (sigma = radians(bearing_noise_deg)): b_ij is rotated on the sphere by the exponential map
+of a tangent vector t = sigma P(b_ij) n, n ~ N(0, I3):
+    b' = cos|t| b + sin|t| t / |t|        (angle(b', b) = |t|, E[angle^2] = 2 sigma^2)
+then renormalized; ranges r' = max(r + range_noise_m n, 1e-6). Each measurement is dropped
+independently with probability `dropout`. Camera and range messages are sampled every
+1 / rate_hz sim seconds (a fixed grid in sim time), stamped with the sampling time t_sim, and
+delivered when the sim clock reaches t_sim + latency_s. Random draws come from one
+`numpy.random.default_rng(seed)` in a fixed order, so a run repeats exactly.
+
+The publisher also sends the sim `Clock` (at most `clock_hz` per sim second), declares the
+liveliness token `alive/sitl`, serves the `formation` queryable and publishes SITL events.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import time
+from typing import Callable, Sequence
+
+import numpy as np
+
+from swarm_bridge.bus import keys
+from swarm_bridge.bus.schema import (
+    SOURCE_SITL, Camera, Clock, Event, EventCode, Formation, Level, Range,
+)
+
+__all__ = ["SensorModel", "SensorPublisher", "sensor_pairs"]
+
+_MIN_RANGE_M = 1e-6  # keeps noisy ranges > 0 (the schema rejects r <= 0)
+
+
+def sensor_pairs(bearing_edges: np.ndarray, distance_edges: np.ndarray) -> np.ndarray:
+    """Observed pairs (i, j): the union of E_B and E_D, sorted by (i, j). -> (P, 2) int."""
+    e = np.concatenate([np.asarray(bearing_edges).reshape(-1, 2), np.asarray(distance_edges).reshape(-1, 2)])
+    return np.unique(e.astype(np.int64), axis=0) if len(e) else np.zeros((0, 2), dtype=np.int64)
+
+
+class SensorModel:
+    """Stateless-per-call camera/range model for all vehicles (only the RNG advances).
+
+    `sample(t_sim, p_ned, R_ned_body)` -> (cameras, ranges): one Camera and one Range message
+    per agent (entries possibly empty), seq set by the caller. Vectorized over all pairs.
+    """
+
+    def __init__(self, scenario, seed: int = 0) -> None:
+        s = scenario.sensors
+        self.n = scenario.n
+        self.pairs = sensor_pairs(scenario.bearing_edges, scenario.distance_edges)
+        self.i, self.j = self.pairs[:, 0], self.pairs[:, 1]
+        self.sigma_rad = math.radians(s.bearing_noise_deg)
+        self.sigma_m = float(s.range_noise_m)
+        self.cos_half_fov = -1.0 if s.fov_deg >= 360.0 else math.cos(math.radians(s.fov_deg) / 2.0)
+        self.max_range_m = float(s.max_range_m)
+        self.dropout = float(s.dropout)
+        self.rng = np.random.default_rng(seed)
+        # pairs are sorted by observer: agent a's pairs are the slice bounds[a]:bounds[a + 1]
+        self.bounds = np.searchsorted(self.i, np.arange(self.n + 1))
+        self.counts = {"samples": 0, "camera_out_of_view": 0, "out_of_range": 0, "camera_dropped": 0, "range_dropped": 0}
+
+    def measure(self, p_ned: np.ndarray, R_ned_body: np.ndarray):
+        """Noisy bearings and ranges for every pair and the masks of what is delivered.
+
+        -> (b_body (P, 3), r_m (P,), camera_ok (P,) bool, range_ok (P,) bool)
+        """
+        P = len(self.i)
+        u_ned = p_ned[self.i] - p_ned[self.j]  # u_ij = p_i - p_j
+        r = np.sqrt(np.einsum("pk,pk->p", u_ned, u_ned))
+        # guard coincident agents: their bearing is undefined; mark them out of view
+        coincident = r < 1e-12
+        r_safe = np.where(coincident, 1.0, r)
+        b = np.einsum("pki,pk->pi", R_ned_body[self.i], u_ned / r_safe[:, None])  # b_ij = R_i^T u_ij / r_ij
+        # random draws: always the same amount in the same order (determinism under a seed)
+        n_b = self.rng.standard_normal((P, 3))
+        drop_b = self.rng.random(P)
+        n_r = self.rng.standard_normal(P)
+        drop_r = self.rng.random(P)
+        if self.sigma_rad > 0.0:
+            t = self.sigma_rad * (n_b - np.einsum("pk,pk->p", n_b, b)[:, None] * b)  # sigma P(b) n
+            ang = np.sqrt(np.einsum("pk,pk->p", t, t))
+            # sin|t| / |t| -> 1 as |t| -> 0 (np.sinc(x/pi) = sin x / x, finite at 0)
+            b = np.cos(ang)[:, None] * b + np.sinc(ang / np.pi)[:, None] * t
+            b /= np.sqrt(np.einsum("pk,pk->p", b, b))[:, None]
+        r_meas = np.maximum(r + self.sigma_m * n_r, _MIN_RANGE_M) if self.sigma_m > 0.0 else r
+        in_range = (r <= self.max_range_m) & ~coincident
+        in_view = -b[:, 0] >= self.cos_half_fov  # direction to j is -b_ij
+        cam_ok = in_range & in_view & (drop_b >= self.dropout)
+        rng_ok = in_range & (drop_r >= self.dropout)
+        c = self.counts
+        c["samples"] += 1
+        c["out_of_range"] += int(P - np.count_nonzero(in_range))
+        c["camera_out_of_view"] += int(np.count_nonzero(in_range & ~in_view))
+        c["camera_dropped"] += int(np.count_nonzero(in_range & in_view & (drop_b < self.dropout)))
+        c["range_dropped"] += int(np.count_nonzero(in_range & (drop_r < self.dropout)))
+        return b, r_meas, cam_ok, rng_ok
+
+    def sample(self, t_sim: float, p_ned: np.ndarray, R_ned_body: np.ndarray, seq: int = 0):
+        """Camera and Range messages (t_wall_pub = 0, set at publish) for every agent."""
+        b, r, cam_ok, rng_ok = self.measure(np.asarray(p_ned, dtype=float), np.asarray(R_ned_body, dtype=float))
+        std_b, std_r = self.sigma_rad, self.sigma_m
+        cams, rngs = [], []
+        bounds = self.bounds
+        for a in range(self.n):  # one message per agent: building messages, not math
+            lo, hi = bounds[a], bounds[a + 1]
+            j = self.j[lo:hi]
+            mc, mr = cam_ok[lo:hi], rng_ok[lo:hi]
+            jc, jr = j[mc], j[mr]
+            cams.append(Camera(a, seq, t_sim, 0.0, jc, b[lo:hi][mc], np.full(len(jc), std_b)))
+            rngs.append(Range(a, seq, t_sim, 0.0, jr, r[lo:hi][mr], np.full(len(jr), std_r)))
+        return cams, rngs
+
+
+class SensorPublisher:
+    """Publishes the simulated sensors, the sim clock and SITL liveliness on the bus.
+
+    `on_tick(t_sim, p_ned, R_ned_body)` after every physics step; it costs a few comparisons
+    when nothing is due. Messages go to zenoh publishers of `session`, or to `sink(key, payload)`
+    when given (tests, offline use). Use `SensorPublisher.open(...)` to get one with its own
+    session; `close()` (or `with`) undeclares everything and closes an owned session.
+    """
+
+    def __init__(self, scenario, session=None, run_id: str = "default", seed: int = 0, *,
+                 speedup: float = 1.0, clock_hz: float = 200.0,
+                 sink: Callable[[str, bytes], None] | None = None, own_session: bool = False) -> None:
+        if session is None and sink is None:
+            raise ValueError("SensorPublisher needs a zenoh session or a sink")
+        self.scenario = scenario
+        self.run_id = keys.check_run_id(run_id)
+        self.model = SensorModel(scenario, seed)
+        self.n = scenario.n
+        self.period = 1.0 / float(scenario.sensors.rate_hz)
+        self.latency = float(scenario.sensors.latency_s)
+        self.clock_period = 1.0 / float(clock_hz)
+        self.speedup = float(speedup)
+        self._session = session
+        self._own_session = own_session
+        self._sink = sink
+        self._next_sample = None  # sim time of the next sensor sample (grid k * period)
+        self._k_sample = 0
+        self._next_clock = -math.inf
+        self._clock_seq = 0
+        self._queue: collections.deque = collections.deque()  # (deliver_at, cams, rngs)
+        self.published = 0
+        self.missed_samples = 0  # grid points skipped because a physics step spanned several
+        self._closed = False
+        self._cam_keys = [keys.camera(run_id, a) for a in range(self.n)]
+        self._rng_keys = [keys.range_(run_id, a) for a in range(self.n)]
+        self._clock_key = keys.clock(run_id)
+        self._event_key = keys.source_event(run_id, "sitl")
+        self._pubs: dict[str, object] = {}
+        self._token = self._queryable = None
+        self._started = False
+        if session is not None:
+            import zenoh
+
+            from swarm_bridge.bus.session import declare_publisher, declare_token, serve_formation
+
+            try:
+                for k in self._cam_keys + self._rng_keys + [self._event_key]:
+                    self._pubs[k] = declare_publisher(session, k)
+                self._pubs[self._clock_key] = session.declare_publisher(
+                    self._clock_key, congestion_control=zenoh.CongestionControl.DROP, express=True)
+                self._queryable = serve_formation(session, run_id, Formation.from_scenario(scenario))
+                self._token = declare_token(session, keys.alive_sitl(run_id))
+            except BaseException:
+                self.close()
+                raise
+
+    @classmethod
+    def open(cls, scenario, connect: Sequence[str] = (), config_file=None, run_id: str = "default",
+             seed: int = 0, *, mode: str | None = None, listen: Sequence[str] = (), speedup: float = 1.0,
+             clock_hz: float = 200.0, fast_lease: bool = False) -> "SensorPublisher":
+        """Open an own zenoh session (client mode when `connect` is given and no mode/file says
+        otherwise) and return a publisher that closes it on `close()`. BusError on failure."""
+        from swarm_bridge.bus.session import open_session
+
+        if mode is None and config_file is None:
+            mode = "client" if connect and not listen else "peer"
+        session = open_session(mode, listen=listen, connect=connect, config_file=config_file, fast_lease=fast_lease)
+        try:
+            return cls(scenario, session, run_id, seed, speedup=speedup, clock_hz=clock_hz, own_session=True)
+        except BaseException:
+            session.close()
+            raise
+
+    # ---------------------------------------------------------------- hot path
+
+    def on_tick(self, t_sim: float, p_ned: np.ndarray, R_ned_body: np.ndarray) -> None:
+        """Call after every physics step with the true poses at sim time t_sim."""
+        if t_sim >= self._next_clock:
+            self._publish_clock(t_sim)
+        nxt = self._next_sample
+        if nxt is None:  # first tick: the grid starts here
+            nxt = self._next_sample = t_sim
+            self._start(t_sim)
+        if t_sim >= nxt:
+            self._sample(t_sim, p_ned, R_ned_body)
+        q = self._queue
+        if q and t_sim >= q[0][0]:
+            self._deliver(t_sim)
+
+    def _publish_clock(self, t_sim: float) -> None:
+        self._put(self._clock_key, Clock(t_sim, self.speedup, self._clock_seq, time.time()).encode())
+        self._clock_seq += 1
+        # next clock on the grid of clock_period after t_sim (no burst after a long step)
+        self._next_clock = (math.floor(t_sim / self.clock_period + 1e-9) + 1) * self.clock_period
+
+    def _sample(self, t_sim: float, p_ned, R_ned_body) -> None:
+        seq = self._k_sample
+        cams, rngs = self.model.sample(t_sim, p_ned, R_ned_body, seq)
+        # advance the grid past t_sim; grid points skipped within one step are counted
+        k_next = math.floor((t_sim - self._t0) / self.period + 1e-9) + 1
+        self.missed_samples += max(0, k_next - self._k_grid - 1)
+        self._k_grid = k_next
+        self._next_sample = self._t0 + k_next * self.period
+        self._k_sample += 1
+        self._queue.append((t_sim + self.latency, cams, rngs))
+
+    def _deliver(self, t_sim: float) -> None:
+        q = self._queue
+        while q and t_sim >= q[0][0]:
+            _, cams, rngs = q.popleft()
+            t_wall = time.time()
+            for a in range(self.n):
+                c, r = cams[a], rngs[a]
+                c.t_wall_pub = t_wall
+                r.t_wall_pub = t_wall
+                self._put(self._cam_keys[a], c.encode())
+                self._put(self._rng_keys[a], r.encode())
+
+    def _start(self, t_sim: float) -> None:
+        self._t0 = t_sim
+        self._k_grid = 0
+        self.event(t_sim, EventCode.STARTED, f"sensors: n={self.n} rate={1 / self.period:g} Hz latency={self.latency:g} s")
+
+    def _put(self, key: str, payload: bytes) -> None:
+        if self._sink is not None:
+            self._sink(key, payload)
+        else:
+            self._pubs[key].put(payload)
+        self.published += 1
+
+    # ---------------------------------------------------------------- misc
+
+    def event(self, t_sim: float, code: int, text: str, level: int = Level.INFO) -> None:
+        """Publish a SITL event (source SOURCE_SITL) on sb/<run>/event/sitl."""
+        self._put(self._event_key, Event(SOURCE_SITL, t_sim, level, code, text, time.time()).encode())
+
+    def set_speedup(self, speedup: float) -> None:
+        self.speedup = float(speedup)
+
+    @property
+    def stats(self) -> dict:
+        return {**self.model.counts, "published": self.published, "missed_samples": self.missed_samples,
+                "queued": len(self._queue)}
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for obj in [self._token, self._queryable, *self._pubs.values()]:
+            if obj is not None:
+                try:
+                    obj.undeclare()
+                except Exception:
+                    pass
+        self._pubs.clear()
+        if self._own_session and self._session is not None:
+            try:
+                self._session.close()
+            except Exception:
+                pass
+
+    def __enter__(self) -> "SensorPublisher":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
