@@ -242,10 +242,9 @@ class Sitl:
                 break
             self.step()
             k += 1
-            if (k & 63) == 0:
-                behind = (time.monotonic() - t0) * self.speedup - k * world.dt
-                if behind > st.max_behind_s:
-                    st.max_behind_s = behind
+            behind = (time.monotonic() - t0) * self.speedup - k * world.dt
+            if behind > st.max_behind_s:
+                st.max_behind_s = behind
         wall = time.monotonic() - t0
         st.ticks = k
         st.wall_s = wall
