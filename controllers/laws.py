@@ -63,17 +63,25 @@ __all__ = [
 #   returned is a fresh array, and the functions stay pure.
 
 _TLS = threading.local()
+_NO_IDS = np.zeros(0, dtype=np.intp)
+_NO_VEC = np.zeros((3, 0))
 
 
 def _buf(name: str, shape: tuple[int, ...], dtype=float) -> np.ndarray:
-    """Per-thread scratch array `name` of `shape` (contents undefined). Grows, never shrinks."""
-    pool = getattr(_TLS, "pool", None)
-    if pool is None:
+    """Per-thread scratch array `name` of `shape` (contents undefined). Grows, never shrinks.
+    Small requests (< 16k elements, which malloc serves without page faults) get np.empty."""
+    size = 1
+    for d in shape:
+        size *= d
+    if size < 16384:
+        return np.empty(shape, dtype=dtype)
+    try:
+        pool = _TLS.pool
+    except AttributeError:
         pool = _TLS.pool = {}
-    size = int(np.prod(shape))
     a = pool.get(name)
     if a is None or a.size < size or a.dtype != dtype:
-        a = pool[name] = np.empty(max(size, 1), dtype=dtype)
+        a = pool[name] = np.empty(size, dtype=dtype)
     return a[:size].reshape(shape)
 
 
@@ -119,7 +127,7 @@ def _ends(e: np.ndarray | None, n: int, what: str) -> tuple[np.ndarray, np.ndarr
 
 def _rows(name: str, x: np.ndarray, idx: np.ndarray, width: int) -> np.ndarray:
     """x[idx] for an (n, width) float array into scratch `name`: (len(idx), width)."""
-    return np.take(x, idx, axis=0, out=_buf(name, (idx.shape[0], width)), mode="clip")
+    return x.take(idx, axis=0, out=_buf(name, (idx.shape[0], width)), mode="clip")
 
 
 def _transpose(name: str, x: np.ndarray) -> np.ndarray:
@@ -270,9 +278,9 @@ def _kernel(
         S = np.bincount(base, W[comp], minlength=3 * n)
         np.subtract(S[:n], S[n : 2 * n], out=VW[0, comp])
         VW[1, comp] = S[2 * n :]
-    # body = R^T world, for both at once: out[q, a, :] = R_a^T VW[q, :, a]
-    out = np.einsum("nba,qbn->qna", R, VW, optimize=True)
-    v_body, w_body = out[0], out[1]
+    # body = R^T world, for both at once: out[a, q, :] = (R_a^T VW[q, :, a])^T = VW[q, :, a]^T R_a
+    out = np.matmul(VW.transpose(2, 0, 1), R)
+    v_body, w_body = out[:, 0], out[:, 1]
     if dist_lit is not None:
         v_body += dist_lit.T
     return v_body, w_body
@@ -285,7 +293,12 @@ def _law(name: str):
         R = np.asarray(R, dtype=float)
         n = p.shape[0]
         i, j = _ends(bearing_edges, n, "bearing_edges")
-        di, dj = _ends(distance_edges, n, "distance_edges")
+        if distance_edges is None:
+            di = dj = _NO_IDS
+            u_dist = _NO_VEC
+        else:
+            di, dj = _ends(distance_edges, n, "distance_edges")
+            u_dist = _rel("u_dist", p, di, dj)
         u = _rel("u", p, i, j)  # (3, m) world p_i - p_j
         m = i.shape[0]
         inv_r = np.einsum("km,km->m", u, u, out=_buf("inv_r", (m,)))
@@ -295,7 +308,7 @@ def _law(name: str):
         bt = _transpose("bstar_body", np.asarray(bearing_targets, dtype=float).reshape(-1, 3))
         d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
         return _kernel(name, R, i, j, pbar_w, None if name == "bearing_only" else inv_r, bt,
-                       None, di, dj, _rel("u_dist", p, di, dj), d_star, k_bearing, k_distance, None, None)
+                       None, di, dj, u_dist, d_star, k_bearing, k_distance, None, None)
 
     law.__name__ = name
     law.__qualname__ = name
