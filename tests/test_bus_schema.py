@@ -295,3 +295,48 @@ def test_keys():
     for bad in ("", "a/b", "a*", "x" * 65, "a b"):
         with pytest.raises(ValueError):
             keys.prefix(bad)
+
+
+def test_documented_offsets_match_the_encoder():
+    """The layout tables of docs/bus.md, checked against bytes a writer without this package would read."""
+    H = HEADER_SIZE
+    k = 3
+    b, bs = unit_rows(4, k), unit_rows(5, k)
+    cam = Camera(5, 77, 1.5, 2.5, np.array([1, 2, 3]), b, np.array([0.1, 0.2, 0.3])).encode()
+    assert struct.unpack_from("<2sBBI", cam, 0) == (b"SB", 1, 2, 28 + 34 * k)
+    assert struct.unpack_from("<HHQdd", cam, H) == (5, k, 77, 1.5, 2.5)
+    assert np.array_equal(np.frombuffer(cam, "<f8", 3 * k, H + 28).reshape(k, 3), b)
+    assert np.frombuffer(cam, "<f8", k, H + 28 + 24 * k).tolist() == [0.1, 0.2, 0.3]
+    assert np.frombuffer(cam, "<u2", k, H + 28 + 32 * k).tolist() == [1, 2, 3]
+    rg = Range(5, 1, 1.0, 2.0, np.array([1, 2, 3]), np.array([4.0, 5.0, 6.0]), np.array([0.1, 0.2, 0.3])).encode()
+    assert np.frombuffer(rg, "<f8", k, H + 28).tolist() == [4.0, 5.0, 6.0]
+    assert np.frombuffer(rg, "<f8", k, H + 28 + 8 * k).tolist() == [0.1, 0.2, 0.3]
+    assert np.frombuffer(rg, "<u2", k, H + 28 + 16 * k).tolist() == [1, 2, 3]
+    q = unit_quat(6)
+    sh = Share(4, 9, 1.0, 0.5, q, np.array([1, 2, 3]), np.array([1, 2, 3]), b, np.array([7.0, np.nan, 8.0]), bs,
+               np.array([np.nan, 2.0, 3.0])).encode()
+    assert struct.unpack_from("<HHQdd4d", sh, H)[:5] == (4, k, 9, 1.0, 0.5)
+    assert np.array_equal(struct.unpack_from("<4d", sh, H + 28), q)
+    assert np.array_equal(np.frombuffer(sh, "<f8", 3 * k, H + 60).reshape(k, 3), b)
+    assert np.array_equal(np.frombuffer(sh, "<f8", 3 * k, H + 60 + 24 * k).reshape(k, 3), bs)
+    assert np.frombuffer(sh, "<f8", k, H + 60 + 48 * k)[[0, 2]].tolist() == [7.0, 8.0]
+    assert np.frombuffer(sh, "<f8", k, H + 60 + 56 * k)[1:].tolist() == [2.0, 3.0]
+    assert np.frombuffer(sh, "<u2", 2 * k, H + 60 + 64 * k).tolist() == [1, 2, 3, 1, 2, 3]
+    s = State(agent=3, seq=4, t_sim=5.0, t_wall=6.0, t_meas=7.0, p_ned=np.array([8.0, 9, 10]), q_ned_body=q,
+              v_body_cmd=np.array([11.0, 12, 13]), w_body_cmd=np.array([14.0, 15, 16]), sp_v_ned=np.array([17.0, 18, 19]),
+              sp_yaw_rate=20.0, sp_body_rates=np.array([21.0, 22, 23]), max_bearing_error=24.0, loop_latency=25.0,
+              loop_period=26.0, setpoints_sent=27, rejected=28, stale=29, dropped=30, flags=STATE_ARMED,
+              control_mode=2, flight_mode="GUIDED").encode()
+    assert struct.unpack_from("<HBBIQQQQQ", s, H) == (3, 2, 6, STATE_ARMED, 4, 27, 28, 29, 30)
+    doc = {48: 5.0, 56: 6.0, 64: 7.0, 72: 8.0, 128: 11.0, 152: 14.0, 176: 17.0, 200: 20.0, 208: 21.0,
+           232: 24.0, 240: 25.0, 248: 26.0}
+    for off, v in doc.items():
+        assert struct.unpack_from("<d", s, H + off)[0] == v, off
+    assert struct.unpack_from("<d", s, H + 96)[0] == q[0]
+    assert s[H + 256:] == b"GUIDED"
+    ev = Event(-2, 1.0, Level.ERROR, EventCode.HEARTBEAT_LOST, "x", 2.0).encode()
+    assert struct.unpack_from("<hBBHHdd", ev, H) == (-2, 40, 0, 13, 1, 1.0, 2.0)
+    mt = Metrics(1.0, 2.0, 3.0, 4.0, 5.0, 6.0, np.array([7.0, 8, 9]), 8, 3, 11).encode()
+    assert struct.unpack_from("<QhH9d", mt, H) == (11, 3, 8, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0)
+    ck = Clock(1.0, 2.0, 3, 4.0).encode()
+    assert struct.unpack_from("<Qddd", ck, H) == (3, 1.0, 4.0, 2.0)
