@@ -388,8 +388,10 @@ def _integrate(p0, R0, sensors, out, p_final, R_final, *, be, bt, de, dtg, law, 
             v, w = laws.from_measurements(law, RR, E, b, r, BT, DE, ud, DT, k_bearing, k_distance, wb, wd)
             if mode == "r3s1":
                 w = w[:, 2]
-        else:
+        elif mode == "se3":
             v, w = law_fn(P, RR, E, BT, DE, DT, k_bearing, k_distance)
+        else:
+            v, w = law_fn(P, yaw, E, BT, DE, DT, k_bearing, k_distance)  # (v_level, yaw_rate)
         v, w = _saturate(v, w, runs, max_speed, max_rate, per_agent)
         P += np.einsum("nij,nj->ni", RR, v) * dt  # p <- p + R v dt (R = Rz(psi) in r3s1 mode)
         if mode == "se3":
