@@ -110,8 +110,8 @@ def _params(autopilot: str, sysid: int, max_speed: float) -> dict[str, Param]:
 _BAD_TEXT = {
     "nan": "setpoint ignored: NaN/inf in a used field",
     "frame": "setpoint ignored: unsupported coordinate_frame",
-    "type_mask": "setpoint ignored: type_mask not supported by this airframe",
-    "quaternion": "setpoint ignored: attitude quaternion not unit length",
+    "type_mask": "setpoint ignored: unsupported type_mask",
+    "quaternion": "setpoint ignored: quaternion not unit length",
 }
 
 
@@ -654,7 +654,7 @@ class Fleet:
                     w.cmd_v_body[i] = False
                     w.follow[i] = bool(w.armed[i])
             else:
-                if z[i] >= -0.01:
+                if z[i] >= 0.0:  # the world clamps at the ground z = 0
                     self.auto_kind[i] = 0
                     w.hold(i)
                     w.armed[i] = False  # landed: auto-disarm

@@ -1,0 +1,232 @@
+"""Bad input and security, each with a real UDP peer: NaN/inf, unknown frames and type masks
+are ignored, counted and reported once; random bytes, truncated frames and bad CRCs change
+nothing; MAVLink 2 signing required with a key; user errors exit 2 with one line; SIGTERM and
+SIGINT stop the process within a second."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from sitl.mav import SigningKeyError, load_signing_key
+from sitl.testing import SitlProcess, free_udp_base, sitl_command
+from sitl_peer import Peer, command, make_sitl, mavlink, offboard, pump, rates_sp, settle, velocity_sp
+
+DT = 0.005
+KEY = bytes(range(32))
+
+
+def _run(sitl, seconds):
+    for _ in range(int(round(seconds / sitl.world.dt))):
+        sitl.step()
+
+
+def test_nan_inf_frame_and_mask_rejected_counted_reported_once():
+    sitl = make_sitl(2)
+    peer = Peer(sitl.base_port)
+    try:
+        v_ok = (0.5, 0.25, -0.125)  # exact in float32
+        velocity_sp(peer, 1, v_ok)
+        pump(sitl)
+        offboard(peer, sitl)
+        peer.got.clear()
+        for v in [(math.nan, 0, 0), (0, math.inf, 0), (0, 0, -math.inf)]:
+            velocity_sp(peer, 1, v)
+        velocity_sp(peer, 1, (1, 0, 0), yaw_rate=math.nan)
+        rates_sp(peer, (0.1, math.nan, 0.0))
+        for frame in (9, 20, 21, 99):  # PX4: only 1, 8, 12 (rigid-body)
+            velocity_sp(peer, frame, (1, 0, 0))
+        for mask in (0b110111111000, 0b110000000000, 3527 & ~0x38 | 0x8, 3527 & ~0x1C0, 3527 | 0x200):
+            velocity_sp(peer, 1, (1, 0, 0), mask=mask)  # position / all / partial velocity / accel / force
+        rates_sp(peer, (0.1, 0.1, 0.1), mask=0)  # attitude not ignored
+        rates_sp(peer, (0.1, 0.1, 0.1), mask=128 | 1)  # a rate ignored
+        settle(peer, sitl)
+        veh = sitl.fleet.vehicles[0]
+        assert veh.bad_setpoints == {"nan": 5, "frame": 4, "type_mask": 7}
+        np.testing.assert_array_equal(sitl.world.cmd_v[0], v_ok)  # last valid command kept
+        assert sitl.world.cmd_w_mode[0] == 0
+        _run(sitl, 0.5)
+        texts = [m.text for m in peer.of_type("STATUSTEXT")]
+        assert sorted(texts) == sorted(["setpoint ignored: NaN/inf in a used field",
+                                        "setpoint ignored: unsupported coordinate_frame",
+                                        "setpoint ignored: unsupported type_mask"])
+        np.testing.assert_allclose(sitl.world.v_ned[0], v_ok)
+        # NaN in ignored fields is fine (velocity-only: position and yaw are ignored)
+        peer.mav.set_position_target_local_ned_send(0, 1, 1, 1, 3527, math.nan, math.nan, math.nan, 0.25, 0, 0,
+                                                    math.nan, math.nan, math.nan, math.nan, math.nan)
+        pump(sitl)
+        assert sum(veh.bad_setpoints.values()) == 16
+        np.testing.assert_array_equal(sitl.world.cmd_v[0], [0.25, 0, 0])
+    finally:
+        peer.close()
+        sitl.close()
+
+
+def _frames(peer: Peer, rng) -> list[bytes]:
+    """Valid setpoint frames, then corrupted variants of them."""
+    mav = peer.mav
+    good = mav.set_position_target_local_ned_encode(0, 1, 1, 1, 3527, 0, 0, 0, 0.5, -0.25, 0, 0, 0, 0, 0, 0).pack(mav)
+    bad_crc = bytearray(good)
+    bad_crc[-1] ^= 0x5A
+    bad_payload = bytearray(good)
+    bad_payload[12] ^= 0x01  # a bit flipped in the payload: CRC no longer matches
+    truncated = good[: len(good) // 2]
+    long_header = bytes([0xFD, 250, 0, 0, 0, 255, 190, 84, 0, 0]) + bytes(20)  # claims 250 bytes
+    garbage = [rng.integers(0, 256, size=int(rng.integers(1, 300)), dtype=np.uint8).tobytes() for _ in range(60)]
+    return [bytes(bad_crc), bytes(bad_payload), truncated, long_header] + garbage
+
+
+def test_random_bytes_truncated_and_bad_crc_change_nothing():
+    rng = np.random.default_rng(7)
+    sitl = make_sitl(2, p0=np.array([[0.0, 0.0, -10.0]] * 2))  # same start: same float rounding
+    p0 = Peer(sitl.base_port)
+    p1 = Peer(sitl.base_port + 1)
+    try:
+        for peer in (p0, p1):
+            peer.mav.set_position_target_local_ned_send(0, peer is p0 and 1 or 2, 1, 1, 3527, 0, 0, 0, 0.5, -0.25, 0, 0, 0, 0, 0, 0)
+        pump(sitl)
+        offboard(p0, sitl)
+        p1.mav.command_long_send(2, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+        p1.mav.command_long_send(2, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0)
+        pump(sitl)
+        bad = _frames(p0, rng)
+        for k in range(40):
+            for f in bad[k % 4: k % 4 + 1] + bad[4 + k: 5 + k]:
+                p0.raw(f)
+            # the long header must not swallow the next datagram's frame
+            p0.mav.set_position_target_local_ned_send(0, 1, 1, 1, 3527, 0, 0, 0, 0.5, -0.25, 0, 0, 0, 0, 0, 0)
+            p1.mav.set_position_target_local_ned_send(0, 2, 1, 1, 3527, 0, 0, 0, 0.5, -0.25, 0, 0, 0, 0, 0, 0)
+            pump(sitl, quiet=0.005)
+            sitl.step()
+        w = sitl.world
+        np.testing.assert_array_equal(w.p_ned[0], w.p_ned[1])  # the vehicle under attack moved exactly like the other
+        assert w.p_ned[0, 0] > 0.09
+        assert sitl.fleet.vehicles[0].mode == sitl.fleet.vehicles[1].mode == "OFFBOARD"
+        st = sitl.fleet.vehicles[0].codec.stats
+        assert st.bad.get("crc", 0) >= 20 and st.bad.get("truncated", 0) >= 10 and st.bad_total >= 40
+        assert sitl.fleet.vehicles[1].codec.stats.bad_total == 0
+        assert sitl.fleet.vehicles[0].bad_setpoints == {}
+        # a valid frame after junk in the same datagram still counts
+        p0.raw(b"\x00\x01\x02junk" + p0.mav.command_long_encode(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0).pack(p0.mav))
+        msgs = settle(p0, sitl)
+        assert any(m.get_type() == "COMMAND_ACK" and m.command == 400 for m in msgs)
+        assert not w.armed[0]
+    finally:
+        p0.close()
+        p1.close()
+        sitl.close()
+
+
+def test_signing_required_signed_accepted_unsigned_and_wrong_key_dropped():
+    sitl = make_sitl(2, secret_key=KEY)
+    good = Peer(sitl.base_port, key=KEY)
+    unsigned = Peer(sitl.base_port)
+    wrong = Peer(sitl.base_port, key=bytes(32))
+    try:
+        for p in (unsigned, wrong):
+            p.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+            p.mav.set_position_target_local_ned_send(0, 1, 1, 1, 3527, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0)
+        pump(sitl)
+        _run(sitl, 1.1)
+        assert not sitl.world.armed[0] and sitl.fleet.setpoints_accepted == 0
+        st = sitl.fleet.vehicles[0].codec.stats
+        assert st.bad.get("signature") == 4
+        assert unsigned.drain() == [] and wrong.drain() == []  # rejected senders are not clients
+        assert command(good, sitl, 400, 1) == 0
+        assert sitl.world.armed[0]
+        _run(sitl, 1.0)
+        msgs = good.drain()
+        assert len(msgs) > 20  # telemetry accepted by a verifying receiver: it is signed
+        assert good.c.mav.signing.goodsig_count >= len(msgs) and good.c.mav.signing.badsig_count == 0
+        # a replayed signed frame (same timestamp) is dropped too
+        frame = good.mav.command_long_encode(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0).pack(good.mav)
+        good.raw(frame)
+        pump(sitl)
+        good.raw(frame)
+        pump(sitl)
+        assert st.bad.get("signature") == 5 and not sitl.world.armed[0]
+    finally:
+        for p in (good, unsigned, wrong):
+            p.close()
+        sitl.close()
+
+
+def test_signing_key_file_formats(tmp_path):
+    raw = tmp_path / "raw.key"
+    raw.write_bytes(KEY)
+    hexf = tmp_path / "hex.key"
+    hexf.write_text(KEY.hex() + "\n")
+    assert load_signing_key(raw) == KEY == load_signing_key(hexf)
+    for bad in (b"short", KEY + b"x", b"zz" * 32):
+        f = tmp_path / "bad.key"
+        f.write_bytes(bad)
+        with pytest.raises(SigningKeyError):
+            load_signing_key(f)
+    with pytest.raises(SigningKeyError):
+        load_signing_key(tmp_path / "missing.key")
+
+
+def _run_cli(*args, timeout=30):
+    p = subprocess.run(sitl_command(*args), capture_output=True, text=True, timeout=timeout,
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    return p.returncode, p.stdout, p.stderr
+
+
+def test_user_errors_exit_2_with_one_line(tmp_path):
+    base = free_udp_base(8)
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    blocker.bind(("127.0.0.1", base + 3))
+    try:
+        rc, out, err = _run_cli("cube8", "--base-port", str(base))
+        assert rc == 2 and err.count("\n") == 1 and f"{base + 3}" in err and "in use" in err and out == ""
+    finally:
+        blocker.close()
+    bad_key = tmp_path / "k"
+    bad_key.write_bytes(b"123")
+    cases = [
+        (("no_such_scenario",), "no_such_scenario"),
+        ((str(tmp_path / "missing.toml"),), "missing.toml"),
+        (("cube8", "--signing-key-file", str(bad_key)), "signing key"),
+        (("cube8", "--signing-key-file", str(tmp_path / "nokey")), "nokey"),
+        (("cube8", "--speedup", "0"), "--speedup"),
+        (("cube8", "--push", "nohostport"), "--push"),
+    ]
+    for args, needle in cases:
+        rc, out, err = _run_cli(*args, "--base-port", str(base))
+        assert rc == 2, (args, err)
+        assert err.count("\n") == 1 and needle in err and "Traceback" not in err, (args, err)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_stops_cleanly_within_a_second(sig):
+    base = free_udp_base(8)
+    with SitlProcess("cube8", "--base-port", str(base), "--stats") as sp:
+        assert sp.ready_line == f"swarm-sitl: ready n=8 ports={base}..{base + 7}"
+        peer = Peer(base + 2)
+        try:
+            peer.mav.heartbeat_send(6, 8, 0, 0, 0)
+            t_end = time.monotonic() + 3.0
+            while time.monotonic() < t_end and not peer.of_type("HEARTBEAT"):
+                time.sleep(0.05)
+            assert peer.of_type("HEARTBEAT")[-1].get_srcSystem() == 3
+        finally:
+            peer.close()
+        t0 = time.monotonic()
+        os.killpg(sp.proc.pid, sig)
+        rc = sp.proc.wait(5.0)
+        elapsed = time.monotonic() - t0
+        sp.stop()
+        assert rc == 0 and elapsed < 1.0, (rc, elapsed, sp.stderr_text)
+        assert '"ticks"' in sp.stderr_text and "Traceback" not in sp.stderr_text
+    # its ports are free again
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", base))
+    s.close()

@@ -1,0 +1,212 @@
+"""MAVLink protocol behaviour of the SITL against a real pymavlink peer over UDP: command acks
+addressed to the sender, modes in HEARTBEAT, message intervals, REQUEST_MESSAGE, parameters,
+PING / TIMESYNC / SYSTEM_TIME in sim time, geodetic position, multirotor takeoff and land."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+
+from sitl.autopilot import GeoOrigin, R_EARTH, px4_custom_mode
+from sitl_peer import Peer, command, make_sitl, pump, settle, velocity_sp
+
+DT = 0.005
+
+
+def _run(sitl, seconds):
+    for _ in range(int(round(seconds / sitl.world.dt))):
+        sitl.step()
+
+
+@pytest.fixture
+def px4():
+    sitl = make_sitl(3)
+    peer = Peer(sitl.base_port + 1)  # vehicle 1: sysid 2
+    try:
+        yield sitl, peer
+    finally:
+        peer.close()
+        sitl.close()
+
+
+def test_default_telemetry_rates_and_identity(px4):
+    sitl, peer = px4
+    _run(sitl, 0.01)  # becomes a client only after sending something valid
+    assert peer.drain() == []
+    peer.mav.heartbeat_send(6, 8, 0, 0, 0)
+    pump(sitl)
+    _run(sitl, 2.0)
+    msgs = peer.drain()
+    count = {}
+    for m in msgs:
+        count[m.get_type()] = count.get(m.get_type(), 0) + 1
+        assert m.get_srcSystem() == 2 and m.get_srcComponent() == 1
+    assert count["HEARTBEAT"] == 2 and count["ATTITUDE"] == 40 and count["ATTITUDE_QUATERNION"] == 20
+    assert count["LOCAL_POSITION_NED"] == 20 and count["GLOBAL_POSITION_INT"] == 10
+    assert count["SYS_STATUS"] == 2 and count["EXTENDED_SYS_STATE"] == 2 and count["SYSTEM_TIME"] == 2
+    assert count["HOME_POSITION"] == 1
+    hb = [m for m in msgs if m.get_type() == "HEARTBEAT"][-1]
+    assert hb.autopilot == 12 and hb.type == 2 and hb.custom_mode == px4_custom_mode(4, 3)
+    assert hb.custom_mode == (4 << 16) | (3 << 24) and not hb.base_mode & 128
+    st = [m for m in msgs if m.get_type() == "SYSTEM_TIME"][-1]
+    # sim time, not wall time: 1 Hz streams go out at ticks 1, 201, 401 (402 ticks run)
+    assert sitl.world.tick == 402 and st.time_boot_ms == 401 * 5
+
+
+def test_command_acks_go_to_the_sender_with_truthful_results(px4):
+    sitl, peer = px4
+    assert command(peer, sitl, 400, 1, target=2) == 0  # ACCEPTED
+    assert sitl.world.armed.tolist() == [False, True, False]
+    assert command(peer, sitl, 22, 0, 0, 0, 0, 0, 0, 10, target=2) == 3  # takeoff: UNSUPPORTED on rigid-body
+    assert command(peer, sitl, 31000, target=2) == 3  # unknown command: UNSUPPORTED
+    assert command(peer, sitl, 176, 1, 1, 0, target=2) == 2  # MANUAL: DENIED (no RC)
+    assert command(peer, sitl, 176, 0, 3, 0, target=2) == 2  # custom-mode flag missing: DENIED
+    assert command(peer, sitl, 176, 1, 3, 0, target=2) == 0  # POSCTL
+    _run(sitl, 1.0)
+    hb = peer.of_type("HEARTBEAT")[-1]
+    assert hb.custom_mode == 3 << 16 and hb.base_mode & 128
+    assert command(peer, sitl, 400, 0, target=2) == 0  # disarm
+    assert not sitl.world.armed[1]
+    # commands for another system are not answered by this vehicle
+    assert command(peer, sitl, 400, 1, target=3) == -1
+    assert sitl.fleet.vehicles[1].not_for_me == 1
+
+
+def test_other_sender_ids_get_their_own_acks(px4):
+    sitl, _ = px4
+    other = Peer(sitl.base_port + 1, sysid=17, compid=42)
+    try:
+        assert command(other, sitl, 400, 1, target=2) == 0  # asserts the ack targets 17/42
+    finally:
+        other.close()
+
+
+def test_set_message_interval_and_request_message(px4):
+    sitl, peer = px4
+    assert command(peer, sitl, 511, 32, 20000, target=2) == 0  # LOCAL_POSITION_NED at 50 Hz
+    assert command(peer, sitl, 511, 30, -1, target=2) == 0  # ATTITUDE off
+    assert command(peer, sitl, 511, 9999, 1000, target=2) == 3  # unknown message: UNSUPPORTED
+    peer.drain()
+    peer.got.clear()
+    _run(sitl, 1.0)
+    assert len(peer.of_type("LOCAL_POSITION_NED")) == 50
+    assert peer.of_type("ATTITUDE") == []
+    assert command(peer, sitl, 511, 32, 0, target=2) == 0  # back to the default 10 Hz
+    peer.got.clear()
+    _run(sitl, 1.0)
+    assert len(peer.of_type("LOCAL_POSITION_NED")) == 10
+    assert command(peer, sitl, 512, 148, target=2) == 0
+    av = peer.of_type("AUTOPILOT_VERSION")
+    assert av and av[-1].capabilities & 8192 and av[-1].capabilities & 128
+    assert command(peer, sitl, 512, 242, target=2) == 0
+    hp = peer.of_type("HOME_POSITION")[-1]
+    o = GeoOrigin()
+    assert hp.latitude == round(o.lat_deg * 1e7) and hp.altitude == round(o.alt_m * 1000)
+    assert command(peer, sitl, 512, 12345, target=2) == 3
+
+
+def test_params_list_read_set(px4):
+    sitl, peer = px4
+    peer.mav.param_request_list_send(2, 1)
+    pv = [m for m in settle(peer, sitl) if m.get_type() == "PARAM_VALUE"]
+    names = {m.param_id: m for m in pv}
+    assert {"COM_OF_LOSS_T", "COM_OBL_RC_ACT", "MIS_TAKEOFF_ALT"} <= set(names)
+    assert all(m.param_count == len(pv) for m in pv)
+    assert names["COM_OF_LOSS_T"].param_value == 1.0
+    # PX4 INT32 params are bytewise-encoded in the float field
+    raw = struct.unpack("<i", struct.pack("<f", names["COM_OBL_RC_ACT"].param_value))[0]
+    assert raw == 0 and names["COM_OBL_RC_ACT"].param_type == 6
+    peer.mav.param_set_send(2, 1, b"COM_OF_LOSS_T", 0.5, 9)
+    pv = [m for m in settle(peer, sitl) if m.get_type() == "PARAM_VALUE"]
+    assert pv[-1].param_id == "COM_OF_LOSS_T" and pv[-1].param_value == 0.5
+    assert sitl.fleet.timeout.tolist() == [1.0, 0.5, 1.0]
+    peer.mav.param_set_send(2, 1, b"COM_OF_LOSS_T", 99.0, 9)  # out of range 0..60: unchanged
+    pv = [m for m in settle(peer, sitl) if m.get_type() == "PARAM_VALUE"]
+    assert pv[-1].param_value == 0.5
+    peer.mav.param_request_read_send(2, 1, b"COM_OF_LOSS_T", -1)
+    pv = [m for m in settle(peer, sitl) if m.get_type() == "PARAM_VALUE"]
+    assert pv[-1].param_value == 0.5
+
+
+def test_ping_timesync_in_sim_time(px4):
+    sitl, peer = px4
+    _run(sitl, 0.25)
+    peer.mav.ping_send(123456, 7, 0, 0)
+    peer.mav.timesync_send(0, 987654321)
+    msgs = settle(peer, sitl)
+    ping = [m for m in msgs if m.get_type() == "PING"][-1]
+    assert (ping.time_usec, ping.seq, ping.target_system, ping.target_component) == (123456, 7, 255, 190)
+    ts = [m for m in msgs if m.get_type() == "TIMESYNC"][-1]
+    assert ts.ts1 == 987654321 and ts.tc1 == 250_000_000  # ns of sim time
+
+
+def test_global_position_from_the_geodetic_origin(px4):
+    sitl, peer = px4
+    peer.mav.heartbeat_send(6, 8, 0, 0, 0)
+    pump(sitl)
+    _run(sitl, 0.2)
+    g = peer.of_type("GLOBAL_POSITION_INT")[-1]
+    o = GeoOrigin()
+    p = sitl.world.p_ned[1]
+    lat = o.lat_deg + math.degrees(p[0] / R_EARTH)
+    lon = o.lon_deg + math.degrees(p[1] / (R_EARTH * math.cos(math.radians(o.lat_deg))))
+    assert abs(g.lat - lat * 1e7) <= 1 and abs(g.lon - lon * 1e7) <= 1
+    assert g.relative_alt == round(-p[2] * 1000) and g.alt == round((o.alt_m - p[2]) * 1000)
+    assert p[1] == 0.0 and p[0] == 3.0 and g.lon == round(o.lon_deg * 1e7)
+
+
+def test_multirotor_takeoff_and_land():
+    n = 2
+    p0 = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])  # on the ground
+    sitl = make_sitl(n, p0=p0, airframe="multirotor", response_time=0.1)
+    peer = Peer(sitl.base_port)
+    try:
+        assert command(peer, sitl, 22, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 2  # disarmed: DENIED
+        assert command(peer, sitl, 400, 1) == 0
+        assert command(peer, sitl, 22, 0, 0, 0, math.nan, math.nan, math.nan, 488.0 + 4.0) == 0  # AMSL
+        assert sitl.fleet.vehicles[0].mode == "AUTO.TAKEOFF"
+        _run(sitl, 1.0)
+        es = peer.of_type("EXTENDED_SYS_STATE")[-1]
+        assert es.landed_state == 3  # TAKEOFF
+        _run(sitl, 5.0)
+        assert abs(sitl.world.p_ned[0, 2] + 4.0) < 0.1
+        assert sitl.fleet.vehicles[0].mode == "AUTO.LOITER"
+        assert command(peer, sitl, 400, 0) == 2  # disarm in the air: DENIED
+        assert command(peer, sitl, 21) == 0  # land
+        _run(sitl, 1.0)
+        assert peer.of_type("EXTENDED_SYS_STATE")[-1].landed_state == 4  # LANDING
+        _run(sitl, 7.0)
+        assert sitl.world.p_ned[0, 2] == 0.0 and not sitl.world.armed[0]
+        _run(sitl, 1.0)
+        assert peer.of_type("EXTENDED_SYS_STATE")[-1].landed_state == 1  # ON_GROUND
+        assert sitl.world.p_ned[1].tolist() == [5.0, 0.0, 0.0]
+    finally:
+        peer.close()
+        sitl.close()
+
+
+def test_ardupilot_modes_and_setpoints_only_in_guided():
+    sitl = make_sitl(2, autopilot="ardupilot")
+    peer = Peer(sitl.base_port)
+    try:
+        assert command(peer, sitl, 400, 1) == 0
+        velocity_sp(peer, 1, (1.0, 0, 0))  # STABILIZE: ignored, not an error
+        pump(sitl)
+        assert sitl.fleet.setpoints_accepted == 0 and sitl.fleet.vehicles[0].bad_setpoints == {}
+        assert command(peer, sitl, 176, 1, 4) == 0  # GUIDED without prior setpoints is fine
+        assert command(peer, sitl, 176, 1, 77) == 2  # no such mode
+        assert command(peer, sitl, 176, 1, 3) == 4  # AUTO: FAILED (no mission)
+        velocity_sp(peer, 1, (1.0, 0, 0))
+        pump(sitl)
+        _run(sitl, 1.0)
+        assert abs(sitl.world.p_ned[0, 0] - 1.0) < 1e-9
+        peer.mav.param_request_list_send(1, 1)
+        names = {m.param_id for m in settle(peer, sitl) if m.get_type() == "PARAM_VALUE"}
+        assert "GUID_TIMEOUT" in names and "COM_OF_LOSS_T" not in names
+        assert peer.of_type("HEARTBEAT")[-1].custom_mode == 4
+    finally:
+        peer.close()
+        sitl.close()
