@@ -135,6 +135,32 @@ def _lookup(n: int, ids: np.ndarray) -> np.ndarray:
 
 
 _NAN3 = np.full(3, np.nan)
+_EMPTY_DIR = np.zeros((0, 3))
+_EMPTY_R = np.zeros(0)
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    """Unit quaternion w, x, y, z (body -> NED, normalized here) -> R (3, 3). Scalar fast path of
+    controllers.so3.quat_wxyz_to_matrix (same formulas) for one quaternion per message."""
+    w, x, y, z = (float(c) for c in q)
+    s = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w * s, x * s, y * s, z * s
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+@dataclass(frozen=True)
+class ShareEntry:
+    """Neighbour j's Share reduced to its edge toward i: R_j (3, 3) body -> NED, b = b_ji
+    [body of j], r = r_ji (NaN: none), flags EDGE_BEARING | EDGE_DISTANCE, t_meas sim s."""
+
+    j: int
+    t_meas: float
+    R_j: np.ndarray
+    b: np.ndarray
+    r: float
+    flags: int
 
 
 class AgentCore:
@@ -160,12 +186,23 @@ class AgentCore:
         self.needs_range = self.law != "bearing_only"  # 1/r in gradient and paper_literal
 
     # ------------------------------------------------------------------ inputs
+    def share_entry(self, share: Share) -> "ShareEntry | None":
+        """What agent i needs from neighbour j's Share, extracted once per message (the
+        agent's zenoh callback does this, off the latency path). None if j says nothing of i."""
+        rows = np.flatnonzero(share.ids == self.i)
+        if not len(rows):
+            return None
+        k = int(rows[0])
+        return ShareEntry(j=int(share.agent), t_meas=float(share.t_meas), R_j=quat_to_matrix(share.q_ned_body),
+                          b=share.b_body[k].copy(), r=float(share.r_m[k]), flags=int(share.flags[k]))
+
     def build_inputs(self, R_i: np.ndarray, camera: Camera | None, rng: Range | None,
-                     shares: dict[int, Share]) -> tuple[AgentInputs, int, np.ndarray, np.ndarray]:
+                     shares: dict) -> tuple[AgentInputs, int, np.ndarray, np.ndarray]:
         """Map bus messages onto AgentInputs (full attitude, body frames).
 
-        Missing measurements drop their edge (counted). -> (inputs, dropped, dir_ned (k,3)
-        unit vectors toward neighbours with a known range, r (k,)) for min-separation.
+        shares: j -> Share (or its `share_entry`). Missing measurements drop their edge
+        (counted). -> (inputs, dropped, dir_ned (k,3) unit vectors toward neighbours with a
+        known range, r (k,)) for min-separation.
         """
         tab, n, i = self.tab, self.tab.n, self.i
         dropped = 0
@@ -173,84 +210,57 @@ class AgentCore:
             cidx = _lookup(n, camera.ids)
             cam_b = camera.b_body
         else:
-            cidx, cam_b = np.full(n, -1, np.intp), np.zeros((0, 3))
+            cidx, cam_b = np.full(n, -1, np.intp), np.zeros((1, 3))
+        r_of = np.full(n + 1, np.nan)  # r_of[j]: own range to j (NaN: none); r_of[n] stays NaN
         if rng is not None and len(rng.ids):
-            ridx = _lookup(n, rng.ids)
-            rng_r = rng.r_m
-        else:
-            ridx, rng_r = np.full(n, -1, np.intp), np.zeros(0)
+            ok = (rng.ids >= 0) & (rng.ids < n)
+            r_of[rng.ids[ok]] = rng.r_m[ok]
 
-        def own(ids):  # -> (have (k,) bool, b (k,3), r (k,) NaN where no range)
-            pc = cidx[ids]
-            pr = ridx[ids]
-            have = pc >= 0
-            b = cam_b[np.where(have, pc, 0)] if len(cam_b) else np.zeros((len(ids), 3))
-            r = np.where(pr >= 0, rng_r[np.where(pr >= 0, pr, 0)] if len(rng_r) else np.nan, np.nan)
-            return have, b, r
-
-        have, b_out, r_out = own(tab.out_ids)
+        pc = cidx[tab.out_ids]
+        have = pc >= 0
+        b_out = cam_b[np.maximum(pc, 0)]
+        r_out = r_of[tab.out_ids]
         if self.needs_range:
-            have &= np.isfinite(r_out)
-        dropped += int(len(have) - have.sum())
-        hd, b_do, r_do = own(tab.dist_out_ids)
-        hd &= np.isfinite(r_do)
-        dropped += int(len(hd) - hd.sum())
+            have &= ~np.isnan(r_out)
+        pd = cidx[tab.dist_out_ids]
+        hd = (pd >= 0) & ~np.isnan(r_of[tab.dist_out_ids])
+        dropped += int(len(have) - np.count_nonzero(have) + len(hd) - np.count_nonzero(hd))
 
         # in-edges from the neighbours' shares: j's entry about i
-        b_in, r_in, R_in, h_in = [], [], [], []
-        b_din, r_din, R_din, h_din = [], [], [], []
-        sep_dir, sep_r = [], []
+        ent = []
         for j in tab.neighbours:
-            s = shares.get(j)
-            if s is None:
-                continue
-            rows = np.flatnonzero(s.ids == i)
-            if not len(rows):
-                continue
-            k = int(rows[0])
-            R_j = so3.quat_wxyz_to_matrix(s.q_ned_body)
-            b, r, f = s.b_body[k], float(s.r_m[k]), int(s.flags[k])
-            if f & EDGE_BEARING:
-                b_in.append(b); r_in.append(r); R_in.append(R_j); h_in.append(j)
-            if f & EDGE_DISTANCE and math.isfinite(r):
-                b_din.append(b); r_din.append(r); R_din.append(R_j); h_din.append(j)
-            if math.isfinite(r):
-                sep_dir.append(R_j @ b); sep_r.append(r)  # R_j b_ji: unit vector from i toward j
-        in_pos = _lookup(n, np.array(h_in, dtype=np.intp))[tab.in_ids]
-        hi = in_pos >= 0
-        if self.needs_range and hi.any():
-            rr = np.array(r_in)[in_pos[hi]]
-            hi[np.flatnonzero(hi)[~np.isfinite(rr)]] = False
-        dropped += int(len(hi) - hi.sum())
-        din_pos = _lookup(n, np.array(h_din, dtype=np.intp))[tab.dist_in_ids]
-        hdi = din_pos >= 0
-        dropped += int(len(hdi) - hdi.sum())
-
-        def take(lst, pos, shape):
-            return np.asarray(lst, dtype=float).reshape((-1,) + shape)[pos] if len(pos) else np.zeros((0,) + shape)
-
-        p_in, p_din = in_pos[hi], din_pos[hdi]
+            e = shares.get(j)
+            if e is not None and not isinstance(e, ShareEntry):
+                e = self.share_entry(e)
+            if e is not None:
+                ent.append(e)
+        by_bear = {e.j: e for e in ent if e.flags & EDGE_BEARING and (not self.needs_range or e.r == e.r)}
+        by_dist = {e.j: e for e in ent if e.flags & EDGE_DISTANCE and e.r == e.r}
+        hi = np.array([int(j) in by_bear for j in tab.in_ids], dtype=bool)
+        hdi = np.array([int(j) in by_dist for j in tab.dist_in_ids], dtype=bool)
+        dropped += int(len(hi) - np.count_nonzero(hi) + len(hdi) - np.count_nonzero(hdi))
+        eb = [by_bear[int(j)] for j in tab.in_ids[hi]]
+        ed = [by_dist[int(j)] for j in tab.dist_in_ids[hdi]]
         inputs = AgentInputs(
             i, R_i,
             tab.out_ids[have], b_out[have], r_out[have], tab.bstar_out[have],
-            tab.dist_out_ids[hd], b_do[hd], r_do[hd], tab.dstar_out[hd],
-            tab.in_ids[hi], take(b_in, p_in, (3,)), take(r_in, p_in, ()), tab.bstar_in[hi], take(R_in, p_in, (3, 3)),
-            tab.dist_in_ids[hdi], take(b_din, p_din, (3,)), take(r_din, p_din, ()), tab.dstar_in[hdi],
-            take(R_din, p_din, (3, 3)),
+            tab.dist_out_ids[hd], cam_b[pd[hd]], r_of[tab.dist_out_ids[hd]], tab.dstar_out[hd],
+            tab.in_ids[hi], np.array([e.b for e in eb]).reshape(-1, 3), np.array([e.r for e in eb]),
+            tab.bstar_in[hi], np.array([e.R_j for e in eb]).reshape(-1, 3, 3),
+            tab.dist_in_ids[hdi], np.array([e.b for e in ed]).reshape(-1, 3), np.array([e.r for e in ed]),
+            tab.dstar_in[hdi], np.array([e.R_j for e in ed]).reshape(-1, 3, 3),
         )
         self._level_masks = (have, hi)
         # min-separation: own ranges (direction -R_i b_ij toward j) and ranges shared by heads
-        if len(rng_r) and len(cam_b):
-            pc = cidx[rng.ids]
-            ok = pc >= 0
-            d_own = -(cam_b[pc[ok]] @ R_i.T)
-            r_own = rng_r[ok]
+        near_own = np.flatnonzero((r_of[:n] < self.min_separation_m) & (cidx >= 0))
+        es = [e for e in ent if e.r < self.min_separation_m]
+        if len(near_own) or es:
+            dir_ned = np.concatenate([-(cam_b[cidx[near_own]] @ R_i.T),
+                                      np.array([e.R_j @ e.b for e in es]).reshape(-1, 3)])  # R_j b_ji: i -> j
+            r_sep = np.concatenate([r_of[near_own], np.array([e.r for e in es])])
         else:
-            d_own, r_own = np.zeros((0, 3)), np.zeros(0)
-        dir_ned = np.concatenate([d_own, np.asarray(sep_dir, dtype=float).reshape(-1, 3)])
-        r_sep = np.concatenate([r_own, np.asarray(sep_r, dtype=float)])
+            dir_ned, r_sep = _EMPTY_DIR, _EMPTY_R
         return inputs, dropped, dir_ned, r_sep
-
     # ------------------------------------------------------------------ the tick
     def tick(self, R_i: np.ndarray | None, p_ned, camera: Camera | None, rng: Range | None,
              shares: dict[int, Share], stale: bool = False) -> TickResult:
@@ -357,7 +367,7 @@ class Agent:
         # latest bus data (written by zenoh callbacks under _lock)
         self.camera: Camera | None = None
         self.rng: Range | None = None
-        self.shares: dict[int, Share] = {}
+        self.shares: dict[int, ShareEntry] = {}
         self.t_clock = -math.inf  # latest sim time from Clock
         self.t_clock_wall = -math.inf  # monotonic receipt of it
         self.clock_seen = False
@@ -449,8 +459,10 @@ class Agent:
 
     def _on_share(self, msg: Share, key: str) -> None:
         if keys.agent_from_key(key) == msg.agent:
-            with self._lock:
-                self.shares[msg.agent] = msg
+            entry = self.core.share_entry(msg)  # reduced here, off the tick's latency path
+            if entry is not None:
+                with self._lock:
+                    self.shares[msg.agent] = entry
 
     def _on_clock(self, msg: Clock, key: str) -> None:
         with self._lock:
@@ -492,7 +504,7 @@ class Agent:
             return self.t_clock - cam.t_sim > self.stale_after
         return time.monotonic() - self._cam_recv_mono > self.stale_after  # no sim clock (field): wall time
 
-    def _fresh_shares(self, t_now: float) -> dict[int, Share]:
+    def _fresh_shares(self, t_now: float) -> dict[int, ShareEntry]:
         return {j: s for j, s in self.shares.items() if t_now - s.t_meas <= self.stale_after}
 
     # ------------------------------------------------------------------ MAVLink helpers
@@ -532,7 +544,7 @@ class Agent:
         nrm = float(np.linalg.norm(qa))
         if not (math.isfinite(nrm) and nrm > 0.5):
             return None
-        return so3.quat_wxyz_to_matrix(qa / nrm)
+        return quat_to_matrix(qa)
 
     def _stream_hold(self, duration_s: float, min_msgs: int) -> None:
         t0 = time.monotonic()

@@ -143,7 +143,7 @@ def earth_yaw_rate(R_ned_body: np.ndarray, w_body: np.ndarray) -> float:
 def saturate_norm(x: np.ndarray, limit: float) -> tuple[np.ndarray, bool]:
     """x * min(1, limit / |x|): direction kept. -> (x_sat, saturated). limit may be inf."""
     x = np.asarray(x, dtype=float)
-    nrm = float(np.sqrt(np.sum(x * x)))
+    nrm = math.sqrt(float(x @ x))
     if not math.isfinite(nrm):
         return np.zeros_like(x), True  # a NaN/inf command never reaches the wire
     if nrm > limit:
@@ -163,7 +163,9 @@ def min_separation_filter(v_ned: np.ndarray, dir_ned: np.ndarray, r: np.ndarray,
     v = np.asarray(v_ned, dtype=float).copy()
     d = np.asarray(dir_ned, dtype=float).reshape(-1, 3)
     r = np.asarray(r, dtype=float).reshape(-1)
-    near = d[np.nan_to_num(r, nan=np.inf) < min_separation_m]
+    if len(r) == 0:
+        return v, False
+    near = d[r < min_separation_m]  # NaN compares False: unknown ranges are ignored
     if len(near) == 0:
         return v, False
     for _ in range(4):  # passes over the (few) near neighbours
