@@ -133,7 +133,7 @@ class SensorPublisher:
     """
 
     def __init__(self, scenario, session=None, run_id: str = "default", seed: int = 0, *,
-                 speedup: float = 1.0, clock_hz: float = 200.0,
+                 speedup: float = 1.0, clock_hz: float = 100.0,
                  sink: Callable[[str, bytes], None] | None = None, own_session: bool = False) -> None:
         if session is None and sink is None:
             raise ValueError("SensorPublisher needs a zenoh session or a sink")
@@ -182,7 +182,7 @@ class SensorPublisher:
     @classmethod
     def open(cls, scenario, connect: Sequence[str] = (), config_file=None, run_id: str = "default",
              seed: int = 0, *, mode: str | None = None, listen: Sequence[str] = (), speedup: float = 1.0,
-             clock_hz: float = 200.0, fast_lease: bool = False) -> "SensorPublisher":
+             clock_hz: float = 100.0, fast_lease: bool = False) -> "SensorPublisher":
         """Open an own zenoh session (client mode when `connect` is given and no mode/file says
         otherwise) and return a publisher that closes it on `close()`. BusError on failure."""
         from swarm_bridge.bus.session import open_session

@@ -57,6 +57,17 @@ def _wait_matched(sub: BusSubscriber, pub, make, timeout: float = 5.0) -> int:
     return k
 
 
+def _collect_until(sub: BusSubscriber, done, timeout: float = 5.0) -> list:
+    """Messages from sub's FIFO until done(msg) is true for one of them (probes included)."""
+    out, deadline = [], time.monotonic() + timeout
+    while True:
+        item = sub.get(max(0.0, deadline - time.monotonic()))
+        assert item is not None, f"timed out after {len(out)} messages"
+        out.append(item[0])
+        if done(item[0]):
+            return out
+
+
 def test_config_forces_scouting_off_and_explicit_endpoints(tmp_path):
     conf = zenoh_config("client", connect=["tcp/127.0.0.1:1234"], fast_lease=True)
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
@@ -110,10 +121,10 @@ def test_two_peers_exchange_and_malformed_payloads_are_counted(pair):
             pub.put(payload)
         for k in range(50):
             pub.put(cam(1000 + k).encode())
-        assert sub.wait_for(lambda: sub.received >= probes + 50, 5.0)
+        msgs = _collect_until(sub, lambda m: m.seq == 1049)
+        assert [m.seq for m in msgs if m.seq >= 1000] == list(range(1000, 1050))  # BLOCK + reliable: all, in order
         assert sub.rejected == len(bad)
-        got = [m.seq for m, _ in sub.drain() if m.seq >= 1000]
-        assert got == list(range(1000, 1050))  # BLOCK + reliable: all of them, in order
+        assert probes >= 1
         assert sub.callback_errors == 0
 
 
@@ -218,8 +229,9 @@ def test_router_relays_between_two_clients(sig):
             probes = _wait_matched(sub, pub, lambda k: Event(-1, float(k), text="probe"))
             for k in range(20):
                 pub.put(Event(-1, float(k), text=f"m{k}").encode())
-            assert sub.wait_for(lambda: sub.received >= probes + 20, 5.0)
-            assert [m.text for m, _ in sub.drain()][-20:] == [f"m{k}" for k in range(20)]
+            msgs = _collect_until(sub, lambda m: m.text == "m19")
+            assert [m.text for m in msgs if m.text != "probe"] == [f"m{k}" for k in range(20)]
+            assert probes >= 1
     finally:
         for c in (c1, c2):
             if c is not None:
@@ -241,3 +253,54 @@ def test_router_port_in_use_exits_2():
             _stop(proc)
     assert rc == 2
     assert err.count("\n") == 1 and "already in use" in err and "Traceback" not in err
+
+
+def test_router_with_usrpwd_config_file_authenticates_clients(tmp_path):
+    (tmp_path / "users.txt").write_text("alice:secret\n")
+    (tmp_path / "router.json5").write_text(
+        '{ transport: { auth: { usrpwd: { user: "router", password: "rpw", dictionary_file: "%s" } } } }'
+        % (tmp_path / "users.txt"))
+    (tmp_path / "good.json5").write_text('{ transport: { auth: { usrpwd: { user: "alice", password: "secret" } } } }')
+    (tmp_path / "bad.json5").write_text('{ transport: { auth: { usrpwd: { user: "alice", password: "wrong" } } } }')
+    ep = free_tcp_endpoint()
+    proc = _start_router("--listen", ep, "--config", str(tmp_path / "router.json5"))
+    try:
+        assert proc.stdout.readline().strip() == f"swarm-bridge router: listening on {ep}"
+        good = open_session("client", connect=[ep], config_file=tmp_path / "good.json5")
+        good.close()
+        for conf in (tmp_path / "bad.json5", None):
+            with pytest.raises(BusError, match="connect"):
+                open_session("client", connect=[ep], config_file=conf)
+    finally:
+        rc = _stop(proc)
+    assert rc == 0
+
+
+def test_fast_lease_detects_a_hung_owner_quickly():
+    """A SIGSTOPped owner keeps its TCP socket open: only the lease (1 s with fast_lease) ends its token."""
+    ep = free_tcp_endpoint()
+    hub = open_session("router", listen=[ep], fast_lease=True)
+    owner = textwrap.dedent("""
+        import sys, time
+        from swarm_bridge.bus.session import open_session, declare_token
+        s = open_session("client", connect=[sys.argv[1]], fast_lease=True)
+        tok = declare_token(s, sys.argv[2])
+        print("ready", flush=True)
+        time.sleep(60)
+    """)
+    key = keys.alive_agent(RUN, 0)
+    proc = None
+    try:
+        with LivelinessWatcher(hub, keys.alive_all(RUN)) as w:
+            proc = subprocess.Popen([PY, "-c", owner, ep, key], stdout=subprocess.PIPE, text=True, start_new_session=True)
+            assert proc.stdout.readline().strip() == "ready"
+            assert w.wait(lambda alive: key in alive, 10.0)
+            t0 = time.monotonic()
+            os.kill(proc.pid, signal.SIGSTOP)
+            assert w.wait(lambda alive: key not in alive, 5.0)
+            assert time.monotonic() - t0 < 3.0  # lease 1 s (default lease would take ~10 s)
+    finally:
+        if proc is not None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+        hub.close()

@@ -201,7 +201,7 @@ def test_rate_and_grid():
     # one Camera and one Range per agent per sample, with increasing seq
     seqs = [m.seq for _, _, m in cap.of(Camera) if m.agent == 5]
     assert seqs == list(range(31))
-    # clock at 100 Hz sim time here (dt 5 ms, clock_hz 200 -> every tick)
+    # clock_hz 200 with dt 5 ms: a clock on every tick, 201 in [0, 1]
     clocks = [m for _, _, m in cap.of(Clock)]
     assert len(clocks) == 201 and [c.seq for c in clocks] == list(range(201))
     cap2, _ = run(sc, p, R, duration=1.0, dt=0.005, clock_hz=50.0)
