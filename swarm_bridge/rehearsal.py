@@ -9,8 +9,9 @@ free `tcp/127.0.0.1` port; `swarm-sitl`, every `swarm-bridge agent` and `swarm-b
 connect to it as clients. Vehicle i of the SITL listens on UDP 127.0.0.1:(base+i); agent i talks
 to it with `udpout:127.0.0.1:(base+i)`. Agents talk to each other only over zenoh.
 
-Start order: recorder (so it sees everything), SITL (waits for `swarm-sitl: ready`), agents
-(started together, then each waited for `swarm-bridge agent <i>: ready`). Stop order, on the
+Start order: recorder (so it sees everything), agents (started together; each waits for its
+vehicle's HEARTBEAT), the SITL once every agent's liveliness token is on the bus (waits for
+`swarm-sitl: ready`), then each agent is waited for (`swarm-bridge agent <i>: ready`). Stop order, on the
 normal end, on Ctrl-C / SIGTERM (the same path) and on errors: agents first (SIGINT: each sends
 hold setpoints and exits), then the SITL, then the recorder last so it logs the end. Every
 child runs in its own process group (swarm_bridge.procs) and is stopped in `finally`.
@@ -238,12 +239,13 @@ class Rehearsal:
     def agent_argv(self, i: int) -> list[str]:
         return child_argv("swarm-bridge", "agent", "--scenario", self.scenario_arg, "--id", str(i),
                           "--mavlink", self.mavlink_url(i), *self._common_bus_args(),
-                          "--mode", self.cfg.airframe, "--arm", *self.cfg.extra_agent_args)
+                          "--mode", self.cfg.airframe, "--arm",
+                          "--connect-timeout", repr(float(self.cfg.ready_timeout) + 30.0), *self.cfg.extra_agent_args)
 
     def sitl_argv(self) -> list[str]:
         return child_argv("swarm-sitl", self.scenario_arg, "--base-port", str(self.base_port),
                           "--autopilot", self.cfg.autopilot, "--airframe", self.cfg.airframe,
-                          "--speedup", repr(float(self.cfg.speedup)), "--seed", str(self.cfg.seed),
+                          "--speedup", repr(float(self.cfg.speedup)), "--seed", str(self.cfg.seed), "--stats",
                           *self._common_bus_args(), *self.cfg.extra_sitl_args)
 
     def recorder_argv(self) -> list[str]:
@@ -255,13 +257,18 @@ class Rehearsal:
         return Path(self.cfg.rrd) if self.cfg.rrd else self.run_dir / "rehearsal.rrd"
 
     def start(self) -> "Rehearsal":
-        """Open the hub and start recorder, SITL and agents. RehearsalError on any failure."""
+        """Open the hub and start recorder, agents and SITL. RehearsalError on any failure."""
         self.start_world()
         self.start_agents()
         return self
 
     def start_world(self) -> None:
-        """Hub, recorder and SITL (phase 1 of `start`)."""
+        """Hub, recorder, the vehicles' UDP ports; the SITL itself starts in `start_agents`.
+
+        Agents start before the SITL: their imports and bus setup (the costly part of a start,
+        n processes on few cores) happen while no sim clock runs, so the timing-sensitive
+        lifecycle (hold stream -> OFFBOARD -> arm) later runs on an idle machine.
+        """
         self.sup = procs.Supervisor(self.run_dir, grace=self.cfg.stop_grace)
         try:
             self._open_hub()
@@ -270,25 +277,40 @@ class Rehearsal:
             if self.cfg.record:
                 self.sup.start("recorder", self.recorder_argv(), ready=RECORDER_READY,
                                ready_timeout=self.cfg.ready_timeout)
-            n = self.scenario.n
-            for attempt in range(3):
-                self.base_port = procs.free_udp_block(n)
-                try:
-                    self.sup.start("sitl", self.sitl_argv(), ready=SITL_READY, ready_timeout=self.cfg.ready_timeout)
-                    break
-                except procs.ChildError as e:
-                    if "in use" not in str(e).lower() or attempt == 2:
-                        raise
+            self.base_port = procs.free_udp_block(self.scenario.n)
         except procs.ChildError as e:
             self.error = str(e)
             raise RehearsalError(str(e)) from None
 
+    def _wait_alive(self, ids: list[int], timeout: float) -> None:
+        """Wait for the liveliness tokens of agents `ids` (their bus sessions are open)."""
+        from swarm_bridge.bus.session import LivelinessWatcher
+
+        want = {keys.alive_agent(self.run_id, i) for i in ids}
+        with LivelinessWatcher(self.hub, keys.alive_all(self.run_id)) as w:
+            deadline = time.monotonic() + timeout
+            while not want <= w.alive:
+                if time.monotonic() > deadline:
+                    missing = sorted(keys.agent_from_key(k) for k in want - w.alive)
+                    c = self.sup.get(f"agent{missing[0]}")
+                    raise procs.ChildError(c.name, f"no bus liveliness token after {timeout:g} s", c.tail())
+                for i in ids:
+                    c = self.sup.get(f"agent{i}")
+                    if c.poll() is not None:
+                        raise procs.ChildError(c.name, f"exited with code {c.poll()} during start-up", c.tail())
+                if self.stop_event.is_set():
+                    return
+                w.wait(lambda alive: want <= alive, 0.1)
+
     def start_agents(self) -> None:
-        """One agent process per vehicle, started together, then each waited for (phase 2)."""
+        """Every agent process, then the SITL once all agents are on the bus, then wait for
+        each agent's ready line (its control loop runs)."""
         n = self.scenario.n
         try:
             for i in range(n):
                 self.start_agent(i, wait=False)
+            self._wait_alive(list(range(n)), self.cfg.ready_timeout)
+            self.sup.start("sitl", self.sitl_argv(), ready=SITL_READY, ready_timeout=self.cfg.ready_timeout)
             deadline = time.monotonic() + self.cfg.ready_timeout
             for i in range(n):
                 child = self.sup.get(f"agent{i}")
@@ -522,22 +544,30 @@ class Rehearsal:
 
 
 def parse_recorder_counts(log_path: Path) -> dict[str, Any] | None:
-    """The recorder's final counts from its log: the last JSON object line with `received`/`logged`."""
+    """The recorder's counts from its exit line `{"recorder_summary": {...}}` in its log.
+
+    -> {received, rejected, logged, lost} totals over message kinds, plus `<kind>_received` /
+    `<kind>_logged` for state and metrics; None if the recorder printed no summary.
+    """
     try:
         lines = Path(log_path).read_text(errors="replace").splitlines()
     except OSError:
         return None
     for line in reversed(lines):
-        line = line.strip()
-        start = line.find("{")
+        start = line.find('{"recorder_summary"')
         if start < 0:
             continue
         try:
-            doc = json.loads(line[start:])
-        except ValueError:
+            doc = json.loads(line[start:])["recorder_summary"]
+        except (ValueError, KeyError, TypeError):
             continue
-        if isinstance(doc, dict) and ("received" in doc or "logged" in doc):
-            return {k: v for k, v in doc.items() if k in ("received", "logged", "lost", "states_received",
-                                                           "states_logged", "metrics_received", "metrics_logged")
-                    or k.startswith(("received", "logged"))}
+        out: dict[str, Any] = {}
+        for k in ("received", "rejected", "logged", "lost"):
+            d = doc.get(k) or {}
+            out[k] = int(sum(v for kind, v in d.items() if kind != "liveliness"))
+        for kind in ("state", "metrics", "event"):
+            for k in ("received", "logged"):
+                if kind in (doc.get(k) or {}):
+                    out[f"{kind}_{k}"] = int(doc[k][kind])
+        return out
     return None
