@@ -304,3 +304,17 @@ def test_fast_lease_detects_a_hung_owner_quickly():
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(5)
         hub.close()
+
+
+def test_router_bad_input_is_one_line_exit_2(tmp_path):
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: 'router', ")
+    for args, pattern in ((["--listen", free_tcp_endpoint(), "--config", str(bad)], str(bad)),
+                          (["--listen", "127.0.0.1:7447"], "endpoint")):
+        proc = _start_router(*args)
+        try:
+            rc = proc.wait(20)
+            err = proc.stderr.read()
+        finally:
+            _stop(proc)
+        assert rc == 2 and err.count("\n") == 1 and pattern in err and "Traceback" not in err, err
