@@ -267,14 +267,18 @@ def simulate(
     p0 (runs, n, 3) or (n, 3) NED m; R0 (runs, n, 3, 3) or (n, 3, 3) body->NED;
     bearing_edges (m, 2), bearing_targets (m, 3) b*_ij in the body frame of i (in r3s1 mode:
     in the yaw-aligned level frame, see `laws.level_bearing_targets`); distance_edges (k, 2),
-    distance_targets (k,) m. law: a key of `laws.LAWS`. mode: "se3" or "r3s1" (R0 is reduced
+    distance_targets (k,) m. law: a key of `laws.LAWS`, or (se3, exact sensors only) a callable
+    with the laws' signature f(p, R, be, bt, de, dt, k_bearing, k_distance) -> (v_body, w_body). mode: "se3" or "r3s1" (R0 is reduced
     to its yaw). steps = round(duration / dt). Metrics every `record_every` steps (default:
     every 0.05 s, 0.25 s when runs * n > 512) and at the last step. Runs are integrated in
     chunks of `chunk_runs` (default `default_chunk_runs(n)`), each chunk one stacked graph;
     runs never interact, so results do not depend on the chunking (noise aside: chunk c draws
     from default_rng([seed, c])). progress(fraction) is called about 100 times.
     """
-    if law not in laws.LAWS:
+    if callable(law):
+        if mode != "se3" or bearing_noise_rad or range_noise_m or dropout or fov_deg < 360 or math.isfinite(max_range_m):
+            raise ValueError("a callable law needs mode='se3' and exact sensors")
+    elif law not in laws.LAWS:
         raise ValueError(f"unknown law {law!r} (one of: {', '.join(laws.LAWS)})")
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r} (one of: {', '.join(MODES)})")
@@ -331,7 +335,7 @@ def simulate(
     if progress is not None:
         progress(1.0)
     return SimResult(
-        law=law, mode=mode, dt=float(dt), steps=steps, record_every=k_rec, tolerance=float(tolerance),
+        law=law if isinstance(law, str) else getattr(law, "__name__", "custom"), mode=mode, dt=float(dt), steps=steps, record_every=k_rec, tolerance=float(tolerance),
         times=np.asarray(rec_steps, dtype=float) * dt, p0=p0.copy(), R0=R0.copy(), p=p_final, R=R_final,
         p_target=common["p_target"], wall_time_s=wall,
         info={"chunk_runs": cr}, **series,
@@ -349,7 +353,10 @@ def _integrate(p0, R0, sensors, out, p_final, R_final, *, be, bt, de, dtg, law, 
     N = runs * n
     P = p0.reshape(N, 3).copy()
     RR = R0.reshape(N, 3, 3).copy()
-    if mode == "se3":
+    if callable(law):
+        law_fn = law
+        yaw = None
+    elif mode == "se3":
         law_fn = laws.LAWS[law]
         yaw = None
     else:
@@ -373,7 +380,7 @@ def _integrate(p0, R0, sensors, out, p_final, R_final, *, be, bt, de, dtg, law, 
             next_rec += 1
         if k == steps:
             break
-        measured = sensors.active
+        measured = sensors.active and not callable(law)
         if range_only:
             pv = P.reshape(runs, n, 3)
             x = pv - pv.mean(axis=1, keepdims=True)
