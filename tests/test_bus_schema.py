@@ -164,8 +164,9 @@ def test_truncated_at_every_byte_rejected(msg):
     buf = msg.encode()
     decode(buf)  # the full payload is valid
     for cut in range(len(buf)):
-        with pytest.raises(SchemaError):
+        with pytest.raises(SchemaError) as ei:
             decode(buf[:cut])
+        assert ei.value.reason == "length"
     with pytest.raises(SchemaError):
         decode(buf + b"\x00")  # trailing garbage
 
@@ -178,8 +179,9 @@ def test_header_corruptions_rejected(msg):
         bad = bytearray(buf)
         off, data = patch
         bad[off:off + len(data)] = data
-        with pytest.raises(SchemaError, match=what):
+        with pytest.raises(SchemaError, match=what) as ei:
             decode(bytes(bad))
+        assert ei.value.reason == {"magic": "magic", "version": "version", "msg_type": "type"}[what]
     # right header, wrong class asked for
     other = Clock if not isinstance(msg, Clock) else Camera
     with pytest.raises(SchemaError):

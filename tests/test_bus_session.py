@@ -124,6 +124,7 @@ def test_two_peers_exchange_and_malformed_payloads_are_counted(pair):
         msgs = _collect_until(sub, lambda m: m.seq == 1049)
         assert [m.seq for m in msgs if m.seq >= 1000] == list(range(1000, 1050))  # BLOCK + reliable: all, in order
         assert sub.rejected == len(bad)
+        assert sub.rejected_by == {"length": 3, "version": 1, "invalid": 1, "type": 1}
         assert probes >= 1
         assert sub.callback_errors == 0
 

@@ -159,7 +159,16 @@ SOURCE_SITL, SOURCE_REHEARSAL, SOURCE_RECORDER = -1, -2, -3
 
 
 class SchemaError(ValueError):
-    """A payload does not decode. str(err) is one line: `<Message>.<field>: <problem>`."""
+    """A payload does not decode. str(err) is one line: `<Message>.<field>: <problem>`.
+
+    `reason` classifies it for counters: "length" (truncated, too long, counts disagreeing with
+    the size), "magic", "version", "type" (unknown or unexpected message type), "invalid" (a
+    field's value: non-finite, not unit, id out of range, ...).
+    """
+
+    def __init__(self, message: str, reason: str = "invalid") -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 class MsgType(enum.IntEnum):
@@ -222,24 +231,24 @@ def _as_buffer(buf) -> bytes | bytearray | memoryview:
     to_bytes = getattr(buf, "to_bytes", None)  # zenoh.ZBytes
     if to_bytes is not None:
         return to_bytes()
-    raise SchemaError(f"payload: expected bytes, got {type(buf).__name__}")
+    raise SchemaError(f"payload: expected bytes, got {type(buf).__name__}", reason="type")
 
 
 def peek_type(buf) -> MsgType:
     """Validate the header (magic, version, type, length) and return the message type."""
     buf = _as_buffer(buf)
     if len(buf) < HEADER_SIZE:
-        raise SchemaError(f"header: truncated payload ({len(buf)} bytes < {HEADER_SIZE})")
+        raise SchemaError(f"header: truncated payload ({len(buf)} bytes < {HEADER_SIZE})", reason="length")
     magic, version, msg_type, body_len = _HEADER.unpack_from(buf, 0)
     if magic != MAGIC:
-        raise SchemaError(f"header.magic: expected {MAGIC!r}, got {bytes(magic)!r}")
+        raise SchemaError(f"header.magic: expected {MAGIC!r}, got {bytes(magic)!r}", reason="magic")
     if version != SCHEMA_VERSION:
-        raise SchemaError(f"header.version: unsupported schema version {version} (this build speaks {SCHEMA_VERSION})")
+        raise SchemaError(f"header.version: unsupported schema version {version} (this build speaks {SCHEMA_VERSION})", reason="version")
     if HEADER_SIZE + body_len != len(buf):
-        raise SchemaError(f"header.body_len: says {body_len} bytes, payload has {len(buf) - HEADER_SIZE}")
+        raise SchemaError(f"header.body_len: says {body_len} bytes, payload has {len(buf) - HEADER_SIZE}", reason="length")
     t = _TYPES.get(msg_type)
     if t is None:
-        raise SchemaError(f"header.msg_type: unknown message type {msg_type}")
+        raise SchemaError(f"header.msg_type: unknown message type {msg_type}", reason="type")
     return t
 
 
@@ -248,7 +257,7 @@ def _body(buf, cls) -> memoryview:
     buf = _as_buffer(buf)
     t = peek_type(buf)
     if t != cls.TYPE:
-        raise SchemaError(f"{cls.__name__}: payload is a {t.name.title()} message")
+        raise SchemaError(f"{cls.__name__}: payload is a {t.name.title()} message", reason="type")
     return memoryview(buf)[HEADER_SIZE:]
 
 
@@ -335,7 +344,7 @@ class Clock:
     def decode(cls, buf, n: int | None = None) -> "Clock":
         body = _body(buf, cls)
         if len(body) != _CLOCK.size:
-            raise SchemaError(f"Clock: body is {len(body)} bytes, expected {_CLOCK.size}")
+            raise SchemaError(f"Clock: body is {len(body)} bytes, expected {_CLOCK.size}", reason="length")
         seq, t_sim, t_wall, speedup = _CLOCK.unpack_from(body, 0)
         _finite("Clock.t_sim", t_sim)
         _finite("Clock.t_wall", t_wall)
@@ -352,7 +361,7 @@ _MEAS = struct.Struct("<HHQdd")  # 28 bytes
 
 def _dec_meas_head(name: str, body: memoryview, n: int | None):
     if len(body) < _MEAS.size:
-        raise SchemaError(f"{name}: body truncated ({len(body)} bytes < {_MEAS.size})")
+        raise SchemaError(f"{name}: body truncated ({len(body)} bytes < {_MEAS.size})", reason="length")
     agent, count, seq, t_sim, t_wall_pub = _MEAS.unpack_from(body, 0)
     _check_id(f"{name}.agent", agent, n)
     if not (math.isfinite(t_sim) and math.isfinite(t_wall_pub)):
@@ -364,7 +373,7 @@ def _columns(name: str, body: memoryview, fixed: int, count: int, nf: int, ni: i
     """The `nf * count` f64 block (a writable copy) and the `ni * count` u16 block (a list)."""
     need = fixed + count * (8 * nf + 2 * ni)
     if len(body) != need:
-        raise SchemaError(f"{name}.count: {count} entries need {need} body bytes, got {len(body)}")
+        raise SchemaError(f"{name}.count: {count} entries need {need} body bytes, got {len(body)}", reason="length")
     f = np.frombuffer(body, "<f8", nf * count, fixed).copy()
     u = np.frombuffer(body, "<u2", ni * count, fixed + 8 * nf * count).tolist()
     return f, u
@@ -508,7 +517,7 @@ class Share:
     def decode(cls, buf, n: int | None = None) -> "Share":
         body = _body(buf, cls)
         if len(body) < _SHARE.size:
-            raise SchemaError(f"Share: body truncated ({len(body)} bytes < {_SHARE.size})")
+            raise SchemaError(f"Share: body truncated ({len(body)} bytes < {_SHARE.size})", reason="length")
         agent, k, seq, t_sim, t_meas, *q = _SHARE.unpack_from(body, 0)
         _check_id("Share.agent", agent, n)
         if not (math.isfinite(t_sim) and math.isfinite(t_meas)):
@@ -597,10 +606,10 @@ class State:
     def decode(cls, buf, n: int | None = None) -> "State":
         body = _body(buf, cls)
         if len(body) < _STATE_SIZE:
-            raise SchemaError(f"State: body truncated ({len(body)} bytes < {_STATE_SIZE})")
+            raise SchemaError(f"State: body truncated ({len(body)} bytes < {_STATE_SIZE})", reason="length")
         agent, cmode, L, flags, seq, sent, rejected, stale, dropped = _STATE_I.unpack_from(body, 0)
         if len(body) != _STATE_SIZE + L:
-            raise SchemaError(f"State.flight_mode: length {L} needs {_STATE_SIZE + L} body bytes, got {len(body)}")
+            raise SchemaError(f"State.flight_mode: length {L} needs {_STATE_SIZE + L} body bytes, got {len(body)}", reason="length")
         _check_id("State.agent", agent, n)
         if cmode > MODE_MULTIROTOR:
             raise SchemaError(f"State.control_mode: unknown mode {cmode}")
@@ -647,10 +656,10 @@ class Event:
     def decode(cls, buf, n: int | None = None) -> "Event":
         body = _body(buf, cls)
         if len(body) < _EVENT.size:
-            raise SchemaError(f"Event: body truncated ({len(body)} bytes < {_EVENT.size})")
+            raise SchemaError(f"Event: body truncated ({len(body)} bytes < {_EVENT.size})", reason="length")
         source, level, reserved, code, L, t_sim, t_wall = _EVENT.unpack_from(body, 0)
         if len(body) != _EVENT.size + L:
-            raise SchemaError(f"Event.text: length {L} needs {_EVENT.size + L} body bytes, got {len(body)}")
+            raise SchemaError(f"Event.text: length {L} needs {_EVENT.size + L} body bytes, got {len(body)}", reason="length")
         _check_id("Event.source", source, n, lo=SOURCE_RECORDER)
         if level not in _LEVELS:
             raise SchemaError(f"Event.level: unknown level {level} (10, 20, 30, 40)")
@@ -692,7 +701,7 @@ class Metrics:
     def decode(cls, buf, n: int | None = None) -> "Metrics":
         body = _body(buf, cls)
         if len(body) != _METRICS.size:
-            raise SchemaError(f"Metrics: body is {len(body)} bytes, expected {_METRICS.size}")
+            raise SchemaError(f"Metrics: body is {len(body)} bytes, expected {_METRICS.size}", reason="length")
         seq, worst, n_rep, *f = _METRICS.unpack_from(body, 0)
         _check_id("Metrics.worst_agent", worst, n, lo=-1)
         if n is not None and n_rep > n:
@@ -755,12 +764,12 @@ class Formation:
     def decode(cls, buf, n: int | None = None) -> "Formation":
         body = _body(buf, cls)
         if len(body) < _FORM.size:
-            raise SchemaError(f"Formation: body truncated ({len(body)} bytes < {_FORM.size})")
+            raise SchemaError(f"Formation: body truncated ({len(body)} bytes < {_FORM.size})", reason="length")
         nn, m, k, la, lb = _FORM.unpack_from(body, 0)
         nf = 7 * nn + 3 * m + k
         need = _FORM.size + 8 * nf + 4 * (m + k) + la + lb
         if len(body) != need:
-            raise SchemaError(f"Formation: counts n={nn} m={m} k={k} need {need} body bytes, got {len(body)}")
+            raise SchemaError(f"Formation: counts n={nn} m={m} k={k} need {need} body bytes, got {len(body)}", reason="length")
         if nn < 1:
             raise SchemaError("Formation.n: must be >= 1")
         if n is not None and nn != n:

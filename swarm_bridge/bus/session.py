@@ -168,7 +168,8 @@ class BusSubscriber:
     short, copy data), else into a bounded FIFO read with `get(timeout)` / `drain()` (when it is
     full the oldest message is dropped and counted in `overflow`). `expect` (a message class or
     tuple of classes) rejects other types. `n` bounds agent ids. Nothing raised in the callback
-    thread escapes: schema errors count in `rejected` (last one in `last_error`), exceptions from
+    thread escapes: schema errors count in `rejected` (by SchemaError.reason in `rejected_by`,
+    the last one in `last_error`), exceptions from
     `callback` in `callback_errors`. Use as a context manager or call `close()`.
     """
 
@@ -187,6 +188,7 @@ class BusSubscriber:
         self.expect = expect
         self.received = 0
         self.rejected = 0
+        self.rejected_by: collections.Counter = collections.Counter()  # SchemaError.reason -> count
         self.overflow = 0
         self.callback_errors = 0
         self.last_error: str | None = None
@@ -205,10 +207,11 @@ class BusSubscriber:
             try:
                 msg = decode(sample.payload.to_bytes(), self.n)
                 if self.expect is not None and not isinstance(msg, self.expect):
-                    raise SchemaError(f"{type(msg).__name__}: unexpected message type on {key}")
+                    raise SchemaError(f"{type(msg).__name__}: unexpected message type on {key}", reason="type")
             except SchemaError as e:
                 with self._cond:
                     self.rejected += 1
+                    self.rejected_by[e.reason] += 1
                     self.last_error = f"{key}: {e}"
                 return
             if self._callback is not None:
