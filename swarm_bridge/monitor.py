@@ -123,17 +123,39 @@ def _json_float(x: float):
 MetricsFn = Callable[[np.ndarray, np.ndarray], dict]
 
 
-def default_metrics_fn(scenario) -> MetricsFn:
+def level_attitudes(R_ned_body: np.ndarray) -> np.ndarray:
+    """The yaw-only part Rz(psi) of body -> NED attitudes (..., 3, 3): the R^3 x S^1 state."""
+    from controllers.so3 import yaw_matrix
+
+    R = np.asarray(R_ned_body, dtype=float)
+    return yaw_matrix(np.arctan2(R[..., 1, 0], R[..., 0, 0]))  # psi = atan2(R_10, R_00) (Z-Y-X)
+
+
+def bearing_targets_for(scenario, mode: str = "se3") -> np.ndarray:
+    """b*_ij (m, 3): body frame of i (se3) or its yaw-aligned level frame (r3s1, as simulate --mode r3s1)."""
+    if mode == "se3":
+        return np.asarray(scenario.bearing_targets)
+    from controllers.laws import level_bearing_targets
+
+    R_t = np.asarray(scenario.R_target)
+    return level_bearing_targets(scenario.p_target, np.arctan2(R_t[:, 1, 0], R_t[:, 0, 0]), scenario.bearing_edges)
+
+
+def default_metrics_fn(scenario, mode: str = "se3") -> MetricsFn:
     """Per-step metrics from controllers.metrics for `scenario`: (p (n,3), R (n,3,3)) -> dict.
 
-    Keys: bearing_error, distance_error, cost, shape_error, scale, centroid (3,).
+    Keys: bearing_error, distance_error, cost, shape_error, scale, centroid (3,). mode "r3s1"
+    (multirotor airframe): bearings in each agent's level frame, i.e. R replaced by its yaw part
+    and the targets by the level ones, exactly what `simulate --mode r3s1` evaluates.
     """
     from controllers import metrics as M
 
-    be, bt = scenario.bearing_edges, scenario.bearing_targets
+    be, bt = scenario.bearing_edges, bearing_targets_for(scenario, mode)
     de, dt, p_target = scenario.distance_edges, scenario.distance_targets, scenario.p_target
 
     def fn(p: np.ndarray, R: np.ndarray) -> dict:
+        if mode == "r3s1":
+            R = level_attitudes(R)
         return M.evaluate(p, R, be, bt, de, dt, p_target)
 
     return fn
@@ -156,16 +178,19 @@ class MonitorCore:
     """Pure grid sampler and link accounting. No I/O, no clocks: everything comes in as samples."""
 
     def __init__(self, scenario, grid_dt: float = 0.1, wait_s: float = 0.5, fresh_s: float = 0.25,
-                 metrics_fn: MetricsFn | None = None, history_s: float = 3.0):
+                 metrics_fn: MetricsFn | None = None, history_s: float = 3.0, mode: str = "se3"):
         self.scenario = scenario
         self.n = int(scenario.n)
         self.grid_dt = float(grid_dt)
         self.wait_s = float(wait_s)
         self.fresh_s = float(fresh_s)
-        self.metrics_fn = metrics_fn if metrics_fn is not None else default_metrics_fn(scenario)
+        if mode not in ("se3", "r3s1"):
+            raise ValueError(f"mode must be se3 or r3s1, got {mode!r}")
+        self.mode = mode
+        self.metrics_fn = metrics_fn if metrics_fn is not None else default_metrics_fn(scenario, mode)
         self.history_s = float(history_s)
         self._be = np.asarray(scenario.bearing_edges)
-        self._bt = np.asarray(scenario.bearing_targets)
+        self._bt = bearing_targets_for(scenario, mode)
         self._hist: list[deque[AgentSample]] = [deque() for _ in range(self.n)]
         self._ever = np.zeros(self.n, dtype=bool)
         self._k_next: int | None = None  # next grid index to emit
@@ -279,7 +304,7 @@ class MonitorCore:
         # reporting: a sample within fresh_s of t_k (an agent that stopped keeps its last pose)
         n_rep = int(sum(1 for s in samples if s.t_sim >= t_k - self.fresh_s))
         m = self.metrics_fn(p, R)
-        e_i = per_agent_bearing_error(p, R, self._be, self._bt, self.n)
+        e_i = per_agent_bearing_error(p, level_attitudes(R) if self.mode == "r3s1" else R, self._be, self._bt, self.n)
         return MetricsRow(
             t_sim=float(t_k), bearing_error=float(m["bearing_error"]), distance_error=float(m["distance_error"]),
             cost=float(m["cost"]), shape_error=float(m["shape_error"]), scale=float(m["scale"]),

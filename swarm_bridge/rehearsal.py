@@ -166,7 +166,9 @@ class Rehearsal:
         self.run_dir = Path(cfg.run_dir) if cfg.run_dir else Path(tempfile.mkdtemp(prefix="swarm-rehearse-"))
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.scenario_arg = self._scenario_file()
-        self.core = MonitorCore(self.scenario, grid_dt=cfg.grid_dt)
+        # multirotor: the formation lives in R^3 x S^1 (level-frame bearings), as simulate --mode r3s1
+        self.metrics_mode = "r3s1" if cfg.airframe == "multirotor" else "se3"
+        self.core = MonitorCore(self.scenario, grid_dt=cfg.grid_dt, mode=self.metrics_mode)
         self.table = LiveTable(cfg.table_stream, period_s=cfg.table_period_s) if cfg.table_stream is not None else None
         self.sup: procs.Supervisor | None = None
         self.hub = None
@@ -523,6 +525,7 @@ class Rehearsal:
         out["law"] = self.scenario.control.law
         out["autopilot"] = self.cfg.autopilot
         out["airframe"] = self.cfg.airframe
+        out["metrics_mode"] = self.metrics_mode
         out["speedup"] = self.cfg.speedup
         out["t_control_start"] = self.t_first_row
         out["sim_duration"] = round(self.sim_elapsed(), 6)

@@ -184,3 +184,29 @@ def test_live_table_plain_lines_and_tty_redraw(cube8):
     tt.maybe_render(core, force=True)
     text = tty_out.getvalue()
     assert f"\x1b[{cube8.n + 2}F" in text  # second draw moves up over the first (header+columns+8 rows)
+
+
+def test_r3s1_mode_measures_level_bearings_and_ignores_tilt():
+    scn = load_scenario("pyramid5")
+    core = MonitorCore(scn, grid_dt=0.1, mode="r3s1")
+    se3 = MonitorCore(scn, grid_dt=0.1, mode="se3")
+    rng = np.random.default_rng(5)
+    # the target positions and yaws, with each vehicle tilted (roll/pitch up to 10 deg) as a multirotor
+    _, _, yaw = so3.matrix_to_euler_zyx(scn.R_target)
+    tilt = so3.euler_zyx_to_matrix(rng.uniform(-0.17, 0.17, scn.n), rng.uniform(-0.17, 0.17, scn.n), yaw)
+    for t in (0.0, 0.1, 0.2):
+        for c in (core, se3):
+            for s in _samples(scn, scn.p_target, tilt, t):
+                c.on_state(s)
+    assert core.rows and core.rows[-1].bearing_error < 1e-12  # level bearings are on target
+    assert se3.rows[-1].bearing_error > 1e-2  # the body-frame ones see the tilt
+    # and the r3s1 row equals metrics.evaluate on yaw-only attitudes with level targets
+    from controllers.laws import level_bearing_targets
+    p_off = scn.p_target + rng.normal(0.0, 0.1, (scn.n, 3))
+    ref = M.evaluate(p_off, so3.yaw_matrix(yaw), scn.bearing_edges,
+                     level_bearing_targets(scn.p_target, yaw, scn.bearing_edges), p_target=scn.p_target)
+    c2 = MonitorCore(scn, grid_dt=0.1, mode="r3s1")
+    for s in _samples(scn, p_off, tilt, 0.0):
+        c2.on_state(s)
+    assert float(ref["bearing_error"]) > 1e-3
+    assert c2.rows[-1].bearing_error == pytest.approx(float(ref["bearing_error"]), rel=1e-12)
