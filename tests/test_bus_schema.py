@@ -342,3 +342,22 @@ def test_documented_offsets_match_the_encoder():
     assert struct.unpack_from("<QhH9d", mt, H) == (11, 3, 8, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0)
     ck = Clock(1.0, 2.0, 3, 4.0).encode()
     assert struct.unpack_from("<Qddd", ck, H) == (3, 1.0, 4.0, 2.0)
+
+
+_SAMPLE_PAYLOADS = [m.encode() for m in samples()]
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(range(len(_SAMPLE_PAYLOADS))), st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), max_size=6),
+       st.integers(0, 10**6), st.binary(max_size=16))
+def test_fuzzed_payloads_raise_only_schema_error(which, flips, cut, junk):
+    """Corrupted bytes either decode to a valid message or raise SchemaError, never anything else."""
+    buf = bytearray(_SAMPLE_PAYLOADS[which])
+    for pos_, val in flips:
+        buf[pos_ % len(buf)] = val
+    buf = bytes(buf[: max(cut % (len(buf) + 1), 0)]) + junk if cut % 3 == 0 else bytes(buf)
+    try:
+        msg = decode(buf, N)
+    except SchemaError:
+        return
+    decode(msg.encode(), N)  # whatever was accepted re-encodes to a valid payload

@@ -531,16 +531,15 @@ class Share:
         bstar = f[3 * k:6 * k].reshape(k, 3)
         rd = f[6 * k:]  # r (k,), dstar (k,): NaN allowed, else finite > 0
         r, dstar = rd[:k], rd[k:]
-        _check_unit_block("Share.b", b)
-        _check_unit_block("Share.bstar", bstar)
         if k:
+            _check_unit_block("Share.b|bstar", f[:6 * k].reshape(2 * k, 3))  # rows 0..k-1 b, k..2k-1 bstar
             if np.isinf(rd).any() or (rd <= 0.0).any():  # NaN compares False
                 raise SchemaError("Share.r/dstar: must be > 0 and finite, or NaN")
-            for idx, fl in enumerate(flags):
-                if fl == 0 or fl & ~(EDGE_BEARING | EDGE_DISTANCE):
-                    raise SchemaError(f"Share.flags[{idx}]: must be a nonzero combination of EDGE_BEARING (1) and EDGE_DISTANCE (2)")
-                if fl & EDGE_DISTANCE and math.isnan(dstar[idx]):
-                    raise SchemaError(f"Share.dstar[{idx}]: a distance edge needs d*")
+            if not all(0 < fl <= 3 for fl in flags):
+                raise SchemaError("Share.flags: must be a nonzero combination of EDGE_BEARING (1) and EDGE_DISTANCE (2)")
+            dstar_known = (dstar == dstar).tolist()  # False where NaN
+            if not all(known or not fl & EDGE_DISTANCE for fl, known in zip(flags, dstar_known)):
+                raise SchemaError("Share.dstar: a distance edge needs d*")
         _check_id_list("Share.id", ids, n, agent)
         return cls(agent, seq, t_sim, t_meas, np.array(q, dtype=np.float64), np.array(ids, dtype=np.int64),
                    np.array(flags, dtype=np.int64), b, r, bstar, dstar)
