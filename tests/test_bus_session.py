@@ -84,6 +84,11 @@ def test_config_forces_scouting_off_and_explicit_endpoints(tmp_path):
     assert json.loads(conf.get_json("scouting/gossip/enabled")) is False
     assert json.loads(conf.get_json("mode")) == "router"
     assert json.loads(conf.get_json("queries_default_timeout")) == 1234
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:9"]
+    # never zenoh's implicit listeners on every interface (tcp/[::]:0, tcp/[::]:7447)
+    f.write_text('{ mode: "peer", queries_default_timeout: 1234 }')
+    assert json.loads(zenoh_config(config_file=f).get_json("listen/endpoints")) == []
+    assert json.loads(zenoh_config("router").get_json("listen/endpoints")) == []
 
 
 @pytest.mark.parametrize("text", ["{ mode: 'peer', ", "{ bogus_key: 1 }", "{ mode: 'flying' }"])

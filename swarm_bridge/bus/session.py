@@ -40,6 +40,7 @@ __all__ = [
 FAST_LEASE_MS = 1000  # transport/link/tx/lease: a hung peer is declared gone after ~0.8 s
 FAST_KEEP_ALIVE = 4
 
+_DEFAULT_LISTEN = zenoh.Config().get_json("listen/endpoints")  # zenoh's per-mode defaults (all interfaces)
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|unixpipe|serial|vsock)/[^\s]+$")
 
 
@@ -99,9 +100,9 @@ def zenoh_config(
         conf.insert_json5("scouting/gossip/enabled", "false")
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(listen))
-        elif config_file is None:
-            # no implicit tcp/[::]:0 listener on every interface: a peer/client listens nowhere
-            # unless asked (it still reaches others through its connect endpoints)
+        elif config_file is None or conf.get_json("listen/endpoints") == _DEFAULT_LISTEN:
+            # no implicit tcp/[::]:0 (peer) or tcp/[::]:7447 (router) listener on every interface:
+            # a session listens nowhere unless asked (it still reaches others via connect endpoints)
             conf.insert_json5("listen/endpoints", json.dumps([]))
         if connect:
             conf.insert_json5("connect/endpoints", json.dumps(connect))
