@@ -31,7 +31,7 @@ import numpy as np
 
 from controllers import so3
 
-from .mav import Codec, mavlink
+from .mav import FAST, Codec, mavlink
 from .world import W_BODY, W_YAW_RATE, World
 
 __all__ = ["Vehicle", "Fleet", "AUTOPILOTS", "px4_custom_mode", "PX4_MODES", "APM_MODES", "GeoOrigin"]
@@ -136,6 +136,9 @@ class Vehicle:
     # -- output ------------------------------------------------------------------------------
     def send(self, msg) -> None:
         self.outbox.append(self.codec.encode(msg))
+
+    def send_fast(self, fm, *wire_values) -> None:
+        self.outbox.append(self.codec.encode_fast(fm, *wire_values))
 
     def statustext(self, severity: int, text: str) -> None:
         self.statustexts.append(text)
@@ -727,32 +730,31 @@ class Fleet:
     def _tm_attitude(self, idx) -> None:
         w = self.world
         roll, pitch, yaw = so3.matrix_to_euler_zyx(w.R_ned_body[idx])
-        rates = w.w_body[idx]
+        rows = np.column_stack([roll, pitch, yaw, w.w_body[idx]]).tolist()
         tb = self._time_boot_ms()
-        for k, i in enumerate(idx):
-            r = rates[k]
-            self.vehicles[i].send(mavlink.MAVLink_attitude_message(
-                tb, float(roll[k]), float(pitch[k]), float(yaw[k]), float(r[0]), float(r[1]), float(r[2])))
+        fm = FAST[30]
+        vs = self.vehicles
+        for k, i in enumerate(idx.tolist()):
+            vs[i].send_fast(fm, tb, *rows[k])
 
     def _tm_attitude_quaternion(self, idx) -> None:
         w = self.world
         q = so3.matrix_to_quat_wxyz(w.R_ned_body[idx])
-        rates = w.w_body[idx]
+        rows = np.column_stack([q, w.w_body[idx]]).tolist()  # q1..q4 = w, x, y, z; body rates
         tb = self._time_boot_ms()
-        zero4 = [0.0, 0.0, 0.0, 0.0]
-        for k, i in enumerate(idx):
-            qk, r = q[k], rates[k]
-            self.vehicles[i].send(mavlink.MAVLink_attitude_quaternion_message(
-                tb, float(qk[0]), float(qk[1]), float(qk[2]), float(qk[3]), float(r[0]), float(r[1]), float(r[2]), zero4))
+        fm = FAST[31]
+        vs = self.vehicles
+        for k, i in enumerate(idx.tolist()):
+            vs[i].send_fast(fm, tb, *rows[k], 0.0, 0.0, 0.0, 0.0)
 
     def _tm_local_position_ned(self, idx) -> None:
         w = self.world
-        p = w.p_ned[idx].tolist()
-        v = w.v_ned[idx].tolist()
+        rows = np.column_stack([w.p_ned[idx], w.v_ned[idx]]).tolist()
         tb = self._time_boot_ms()
-        for k, i in enumerate(idx):
-            pk, vk = p[k], v[k]
-            self.vehicles[i].send(mavlink.MAVLink_local_position_ned_message(tb, pk[0], pk[1], pk[2], vk[0], vk[1], vk[2]))
+        fm = FAST[32]
+        vs = self.vehicles
+        for k, i in enumerate(idx.tolist()):
+            vs[i].send_fast(fm, tb, *rows[k])
 
     def _tm_global_position_int(self, idx) -> None:
         w = self.world
@@ -761,16 +763,16 @@ class Fleet:
         v = w.v_ned[idx]
         lat = o.lat_deg + np.degrees(p[:, 0] / R_EARTH)  # flat earth about the origin
         lon = o.lon_deg + np.degrees(p[:, 1] / (R_EARTH * math.cos(math.radians(o.lat_deg))))
-        lat_e7 = np.round(lat * 1e7).astype(np.int64).tolist()
-        lon_e7 = np.round(lon * 1e7).astype(np.int64).tolist()
-        alt_mm = np.round((o.alt_m - p[:, 2]) * 1000).astype(np.int64).tolist()
-        rel_mm = np.round(-p[:, 2] * 1000).astype(np.int64).tolist()
-        vcm = np.clip(np.round(v * 100), -32767, 32767).astype(np.int64).tolist()
-        hdg = (np.round(np.degrees(w.yaw[idx]) * 100).astype(np.int64) % 36000).tolist()
+        cols = [np.round(lat * 1e7), np.round(lon * 1e7), np.round((o.alt_m - p[:, 2]) * 1000),
+                np.round(-p[:, 2] * 1000)]
+        vcm = np.clip(np.round(v * 100), -32767, 32767)
+        hdg = np.round(np.degrees(w.yaw[idx]) * 100) % 36000
+        rows = np.column_stack(cols + [vcm, hdg]).astype(np.int64).tolist()
         tb = self._time_boot_ms()
-        for k, i in enumerate(idx):
-            self.vehicles[i].send(mavlink.MAVLink_global_position_int_message(
-                tb, lat_e7[k], lon_e7[k], alt_mm[k], rel_mm[k], vcm[k][0], vcm[k][1], vcm[k][2], hdg[k]))
+        fm = FAST[33]
+        vs = self.vehicles
+        for k, i in enumerate(idx.tolist()):
+            vs[i].send_fast(fm, tb, *rows[k])
 
     def one_shot(self, msg_id: int):
         """A builder for REQUEST_MESSAGE of `msg_id` (callable(vehicle)), or None if unsupported."""

@@ -14,8 +14,10 @@ characters (optionally surrounded by whitespace / a trailing newline). Anything 
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
+import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +26,39 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-__all__ = ["mavlink", "Codec", "ParseStats", "load_signing_key", "SigningKeyError", "signing_timestamp_now"]
+try:  # the C CRC pymavlink itself uses when available
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except Exception:  # pragma: no cover - fall back to pymavlink's implementation
+    def _mcrf4xx(data: bytes, crc: int = 0xFFFF) -> int:
+        c = mavlink.x25crc()
+        c.crc = crc
+        c.accumulate(data)
+        return c.crc
+
+__all__ = ["mavlink", "Codec", "ParseStats", "FastMsg", "load_signing_key", "SigningKeyError",
+           "signing_timestamp_now", "FAST"]
+
+_HDR2 = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid lo16, hi8
+
+
+class FastMsg:
+    """Pre-resolved layout of one message type for `Codec.encode_fast` (hot telemetry).
+
+    Values are given in WIRE order (pymavlink's `ordered_fieldnames`, arrays flattened); for the
+    messages in `FAST` wire order equals declaration order (checked here)."""
+
+    def __init__(self, cls):
+        self.cls = cls
+        self.id = cls.id
+        self.crc_extra = bytes([cls.crc_extra])
+        self.payload = cls.unpacker  # struct.Struct of the full MAVLink 2 payload, wire order
+        if list(cls.orders) != list(range(len(cls.orders))):
+            raise ValueError(f"{cls.msgname}: wire order differs from declaration order")
+
+
+FAST = {c.id: FastMsg(c) for c in (
+    mavlink.MAVLink_attitude_message, mavlink.MAVLink_attitude_quaternion_message,
+    mavlink.MAVLink_local_position_ned_message, mavlink.MAVLink_global_position_int_message)}
 
 # 2015-01-01T00:00:00Z in Unix seconds: the MAVLink signing epoch (timestamps in 10 us units).
 _SIGNING_EPOCH_UNIX = 1420070400
@@ -97,6 +131,7 @@ class Codec:
         self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True
         self.stats = ParseStats()
+        self._key = None if secret_key is None else bytes(secret_key)
         if secret_key is not None:
             if len(secret_key) != 32:
                 raise SigningKeyError("signing key must be 32 bytes")
@@ -117,6 +152,27 @@ class Codec:
         buf = msg.pack(mav)
         mav.seq = (mav.seq + 1) & 0xFF
         return buf
+
+    def encode_fast(self, fm: FastMsg, *wire_values) -> bytes:
+        """Pack one message from wire-ordered values; byte-identical to pymavlink's pack
+        (MAVLink 2, trailing payload zeros truncated, CRC with crc_extra, optional signature)."""
+        payload = fm.payload.pack(*wire_values)
+        payload = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2: the first byte is never cut
+        mav = self.mav
+        key = self._key
+        msg_id = fm.id
+        body = _HDR2.pack(0xFD, len(payload), 1 if key is not None else 0, 0, mav.seq, mav.srcSystem,
+                          mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16) + payload
+        mav.seq = (mav.seq + 1) & 0xFF
+        crc = _mcrf4xx(fm.crc_extra, _mcrf4xx(body[1:], 0xFFFF))
+        frame = body + crc.to_bytes(2, "little")
+        if key is not None:
+            sg = mav.signing
+            # signature = SHA-256(key + frame + link_id + timestamp48)[:6]
+            frame += bytes([sg.link_id]) + sg.timestamp.to_bytes(6, "little")
+            sg.timestamp += 1
+            frame += hashlib.sha256(key + frame).digest()[:6]
+        return frame
 
     def parse_datagram(self, data: bytes) -> list:
         """Decode every whole frame of one datagram; drop and count the rest. Never raises."""

@@ -210,3 +210,32 @@ def test_ardupilot_modes_and_setpoints_only_in_guided():
     finally:
         peer.close()
         sitl.close()
+
+
+def test_fast_encoder_is_byte_identical_to_pymavlink():
+    from sitl.mav import FAST, Codec, mavlink as mav
+
+    rng = np.random.default_rng(3)
+    a, b = Codec(7), Codec(7)
+    for _ in range(50):
+        vals = {
+            30: [int(rng.integers(0, 2**32))] + rng.normal(size=6).astype(np.float32).tolist(),
+            31: [int(rng.integers(0, 2**32))] + rng.normal(size=7).astype(np.float32).tolist() + [0.0] * 4,
+            32: [0] + [0.0] * 5 + [float(np.float32(rng.normal()))],  # trailing zeros get truncated
+            33: [int(rng.integers(0, 2**32))] + rng.integers(-2**31, 2**31, size=4).tolist()
+                + rng.integers(-32767, 32767, size=3).tolist() + [int(rng.integers(0, 36000))],
+        }
+        for msg_id, v in vals.items():
+            fm = FAST[msg_id]
+            ref_args = v if msg_id != 31 else v[:8] + [v[8:]]
+            assert a.encode_fast(fm, *v) == b.encode(fm.cls(*ref_args))
+    # all-zero payload keeps one byte, as pymavlink does
+    assert a.encode_fast(FAST[32], 0, 0, 0, 0, 0, 0, 0) == b.encode(mav.MAVLink_local_position_ned_message(0, 0, 0, 0, 0, 0, 0))
+    # signed frames verify in an independent pymavlink receiver with the same key
+    key = bytes(range(32))
+    s = Codec(7, secret_key=key)
+    rx = mav.MAVLink(None, 255, 190)
+    rx.signing.secret_key = key
+    frames = [s.encode_fast(FAST[30], k, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0) for k in range(5)]
+    msgs = [rx.parse_char(f) for f in frames]
+    assert [m.time_boot_ms for m in msgs] == list(range(5)) and rx.signing.goodsig_count == 5
