@@ -277,3 +277,42 @@ def test_publisher_on_a_real_session_with_liveliness_and_formation():
             assert alive.wait(lambda s: not s, 5.0)  # token gone with the session
     finally:
         hub.close()
+
+
+def test_swarm_sitl_publishes_true_bearings_end_to_end():
+    """`swarm-sitl --zenoh-connect` (a separate process) -> router here: the cameras report the
+    geometry of the scenario's initial state (vehicles hold still without setpoints)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from sitl.testing import free_udp_base
+    from swarm_bridge.bus.session import BusSubscriber, free_tcp_endpoint, open_session
+
+    sc = load_scenario("cube8")
+    p0, R0 = sc.initial_state()
+    b_true, _ = bearing_measurements(p0, R0, sc.bearing_edges)
+    index = {(int(i), int(j)): k for k, (i, j) in enumerate(sc.bearing_edges)}
+    ep = free_tcp_endpoint()
+    hub = open_session("router", listen=[ep])
+    proc = None
+    try:
+        with BusSubscriber(hub, keys.all_agents("e2e", "camera"), expect=Camera, n=8) as sub:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "sitl.cli", "cube8", "--base-port", str(free_udp_base(8)), "--zenoh-connect", ep,
+                 "--run-id", "e2e", "--duration", "0.5"],
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+            assert proc.stdout.readline().startswith("swarm-sitl: ready n=8")
+            assert proc.wait(30) == 0, proc.stderr.read()
+            assert sub.wait_for(lambda: sub.received >= 8 * 10, 5.0)  # ~15 samples (30 Hz x 0.5 s) x 8 agents
+            msgs = [m for m, _ in sub.drain()]
+            assert sub.rejected == 0
+            for m in msgs:
+                for j, b in zip(m.ids, m.b_body):
+                    np.testing.assert_allclose(b, b_true[index[(m.agent, int(j))]], rtol=0, atol=1e-12)
+    finally:
+        if proc is not None and proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+        hub.close()
