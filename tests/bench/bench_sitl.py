@@ -1,0 +1,246 @@
+"""SITL scale benchmark (issue 3): the largest number of vehicles one `swarm-sitl` process keeps
+at real time with 50 Hz telemetry and 50 Hz setpoints per vehicle, and its CPU per vehicle.
+
+For each size n: a generated n-vehicle scenario; `swarm-sitl --speedup 1` on free ports; a load
+generator in its own process (raw UDP sockets, one per vehicle, epoll, setpoints pre-encoded
+once) that sets ATTITUDE_QUATERNION and LOCAL_POSITION_NED to 50 Hz with SET_MESSAGE_INTERVAL,
+arms, enters OFFBOARD, then streams SET_POSITION_TARGET_LOCAL_NED at 50 Hz to every vehicle
+(deadline-paced, spread over 4 slots per period) while counting every telemetry frame it gets.
+
+Measured over a steady window (after a warm-up), all in one run:
+- clock lag = 1 - slope of (sim time in vehicle 0's LOCAL_POSITION_NED.time_boot_ms) against
+  (wall arrival time), a least-squares fit over every such frame in the window; and the SITL's
+  own `--stats` (max seconds behind its deadlines, overall lag).
+- SITL CPU = d(utime + stime)/d(wall) from /proc/<pid>/stat, as a fraction of one core; per
+  vehicle = that / n. The load generator's own CPU is printed beside it.
+- telemetry frames received per vehicle per second, setpoints sent per vehicle per second,
+  setpoints the SITL accepted (its stats).
+A size passes when lag < 1 % and the SITL accepted >= 99 % of the setpoints sent.
+
+    .venv/bin/python tests/bench/bench_sitl.py [--sizes 50,100,200,300] [--window 8] [--warmup 3]
+
+The machine's load average is printed: the numbers are only meaningful relative to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import selectors
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def proc_cpu_s(pid: int) -> float:
+    """utime + stime of a process in seconds (from /proc/<pid>/stat)."""
+    with open(f"/proc/{pid}/stat") as f:
+        rest = f.read().rsplit(")", 1)[1].split()
+    return (int(rest[11]) + int(rest[12])) / CLK_TCK  # fields 14 and 15 of stat
+
+
+def write_scenario(n: int, path: Path) -> None:
+    side = math.ceil(math.sqrt(n))
+    pos = [[3.0 * (i % side), 3.0 * (i // side), -10.0] for i in range(n)]
+    edges = [[i, i + 1] for i in range(n - 1)]
+    path.write_text(
+        f'name = "bench{n}"\n[formation]\npositions = {json.dumps(pos)}\nbearing_edges = {json.dumps(edges)}\n'
+        "[control]\nmax_speed = 5.0\nmax_rate = 2.0\n"
+    )
+
+
+# ----------------------------------------------------------------------------- load generator
+def loadgen(base: int, n: int, rate: float, warmup: float, window: float, sitl_pid: int) -> dict:
+    os.environ["MAVLINK20"] = "1"
+    from sitl.mav import Codec, mavlink  # setup encoding only; the hot path is pre-encoded bytes
+
+    gcs = Codec(255, 190)
+    sel = selectors.DefaultSelector()
+    socks = []
+    for i in range(n):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        s.connect(("127.0.0.1", base + i))
+        s.setblocking(False)
+        sel.register(s, selectors.EVENT_READ, i)
+        socks.append(s)
+    K = 8  # pre-encoded setpoint variants per vehicle: a slow circle
+    setpoints = [[gcs.encode(mavlink.MAVLink_set_position_target_local_ned_message(
+        0, i + 1, 1, 1, 3527, 0, 0, 0, 0.3 * math.cos(2 * math.pi * k / K), 0.3 * math.sin(2 * math.pi * k / K),
+        0, 0, 0, 0, 0, 0)) for k in range(K)] for i in range(n)]
+
+    def cmd(i, c, *p):
+        p = list(p) + [0.0] * (7 - len(p))
+        return gcs.encode(mavlink.MAVLink_command_long_message(i + 1, 1, c, 0, *p))
+
+    for i, s in enumerate(socks):
+        s.send(gcs.encode(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)))
+        s.send(cmd(i, 511, 31, 1e6 / rate))
+        s.send(cmd(i, 511, 32, 1e6 / rate))
+        s.send(cmd(i, 400, 1))
+        s.send(setpoints[i][0])
+    acks_ok = set()
+    frames = [0] * n
+    samples = []  # (wall arrival, sim s) of vehicle 0's LOCAL_POSITION_NED
+    sent = 0
+    period = 1.0 / rate
+    slots = 4
+    t0 = time.monotonic()
+    t_mode = t0 + 0.3  # OFFBOARD once setpoints have streamed a little
+    mode_sent = False
+    w_start = t0 + warmup
+    w_end = w_start + window
+    marks = {}
+    k = 0
+    while True:
+        deadline = t0 + k * period / slots
+        now = time.monotonic()
+        while now < deadline:
+            for key, _ in sel.select(deadline - now):
+                i = key.data
+                s = key.fileobj
+                while True:
+                    try:
+                        data = s.recv(65535)
+                    except BlockingIOError:
+                        break
+                    t_rx = time.monotonic()
+                    off, L = 0, len(data)
+                    while off + 12 <= L and data[off] == 0xFD:
+                        plen = data[off + 1]
+                        msg_id = data[off + 7] | (data[off + 8] << 8) | (data[off + 9] << 16)
+                        if msg_id == 32 and i == 0 and w_start <= t_rx <= w_end:
+                            pl = data[off + 10: off + 10 + min(plen, 4)].ljust(4, b"\0")
+                            samples.append((t_rx, int.from_bytes(pl, "little") / 1000.0))
+                        elif msg_id == 77 and mode_sent:
+                            pl = data[off + 10: off + 10 + plen].ljust(10, b"\0")
+                            if pl[0] | (pl[1] << 8) == 176 and pl[2] == 0:
+                                acks_ok.add(i)
+                        frames[i] += 1
+                        off += 12 + plen + (13 if data[off + 2] & 1 else 0)
+            now = time.monotonic()
+        if not mode_sent and now >= t_mode:
+            for i, s in enumerate(socks):
+                s.send(cmd(i, 176, 1, 6, 0))
+            mode_sent = True
+        slot = k % slots
+        j = (k // slots) % K
+        for i in range(slot, n, slots):
+            try:
+                socks[i].send(setpoints[i][j])
+                sent += 1
+            except BlockingIOError:
+                pass
+        k += 1
+        if "start" not in marks and now >= w_start:
+            marks["start"] = (now, proc_cpu_s(sitl_pid), resource.getrusage(resource.RUSAGE_SELF), sum(frames), sent)
+        if now >= w_end:
+            marks["end"] = (now, proc_cpu_s(sitl_pid), resource.getrusage(resource.RUSAGE_SELF), sum(frames), sent)
+            break
+    (ws, cs, rs, fs, ss), (we, ce, re_, fe, se) = marks["start"], marks["end"]
+    wall = we - ws
+    # least-squares slope of sim time vs wall time
+    if len(samples) >= 10:
+        mx = sum(a for a, _ in samples) / len(samples)
+        my = sum(b for _, b in samples) / len(samples)
+        sxx = sum((a - mx) ** 2 for a, _ in samples)
+        sxy = sum((a - mx) * (b - my) for a, b in samples)
+        slope = sxy / sxx
+    else:
+        slope = float("nan")
+    own = (re_.ru_utime + re_.ru_stime) - (rs.ru_utime + rs.ru_stime)
+    for s in socks:
+        s.close()
+    return {
+        "n": n, "wall_s": wall, "lag": 1.0 - slope, "samples": len(samples),
+        "sitl_cpu": (ce - cs) / wall, "loadgen_cpu": own / wall,
+        "telemetry_per_vehicle_hz": (fe - fs) / wall / n, "setpoints_per_vehicle_hz": (se - ss) / wall / n,
+        "setpoints_sent_total": sent, "offboard_acks": len(acks_ok),
+    }
+
+
+# ----------------------------------------------------------------------------- driver
+def run_size(n: int, window: float, warmup: float, rate: float, tmp: Path) -> dict:
+    from sitl.testing import SitlProcess, free_udp_base
+
+    scen = tmp / f"bench{n}.toml"
+    write_scenario(n, scen)
+    base = free_udp_base(n)
+    with SitlProcess(str(scen), "--base-port", str(base), "--stats", "--max-speed", "5") as sp:
+        lg = subprocess.run(
+            [sys.executable, __file__, "--loadgen", "--base", str(base), "--n", str(n), "--rate", str(rate),
+             "--warmup", str(warmup), "--window", str(window), "--sitl-pid", str(sp.proc.pid)],
+            capture_output=True, text=True, timeout=warmup + window + 60)
+        sp.stop(signal.SIGTERM)
+    if lg.returncode != 0:
+        raise RuntimeError(f"load generator failed: {lg.stderr}")
+    res = json.loads(lg.stdout.strip().splitlines()[-1])
+    stats = {}
+    for line in sp.stderr_text.splitlines():
+        if line.startswith("{"):
+            stats = json.loads(line)
+    res["sitl_max_behind_s"] = stats.get("max_behind_s", float("nan"))
+    res["sitl_overall_lag"] = stats.get("lag", float("nan"))
+    res["setpoints_accepted_total"] = stats.get("setpoints_accepted", 0)
+    res["accepted_ratio"] = res["setpoints_accepted_total"] / max(1, res["setpoints_sent_total"])
+    res["pass"] = abs(res["lag"]) < 0.01 and res["accepted_ratio"] >= 0.99 and res["offboard_acks"] == n
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", default="50,100,200,300")
+    ap.add_argument("--window", type=float, default=8.0)
+    ap.add_argument("--warmup", type=float, default=3.0)
+    ap.add_argument("--rate", type=float, default=50.0)
+    ap.add_argument("--keep-going", action="store_true", help="run every size even after one fails")
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--loadgen", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--base", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--sitl-pid", type=int, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.loadgen:
+        print(json.dumps(loadgen(a.base, a.n, a.rate, a.warmup, a.window, a.sitl_pid)), flush=True)
+        return 0
+    sizes = [int(x) for x in a.sizes.split(",")]
+    print(f"# swarm-sitl scale benchmark: {a.rate:g} Hz telemetry (ATTITUDE_QUATERNION + LOCAL_POSITION_NED) and "
+          f"{a.rate:g} Hz setpoints per vehicle; window {a.window:g} s after {a.warmup:g} s warm-up; "
+          f"loadavg at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    hdr = (f"{'n':>5} {'lag %':>7} {'behind ms':>9} {'sitl CPU %':>10} {'CPU/veh %':>9} {'tlm Hz/veh':>10} "
+           f"{'sp Hz/veh':>9} {'accepted':>8} {'loadgen %':>9}  pass")
+    print(hdr)
+    results = []
+    best = 0
+    with tempfile.TemporaryDirectory() as td:
+        for n in sizes:
+            r = run_size(n, a.window, a.warmup, a.rate, Path(td))
+            results.append(r)
+            print(f"{n:>5} {100 * r['lag']:>7.3f} {1000 * r['sitl_max_behind_s']:>9.1f} {100 * r['sitl_cpu']:>10.1f} "
+                  f"{100 * r['sitl_cpu'] / n:>9.3f} {r['telemetry_per_vehicle_hz']:>10.1f} {r['setpoints_per_vehicle_hz']:>9.1f} "
+                  f"{100 * r['accepted_ratio']:>7.1f}% {100 * r['loadgen_cpu']:>9.1f}  {'yes' if r['pass'] else 'NO'}", flush=True)
+            if r["pass"]:
+                best = max(best, n)
+            elif not a.keep_going:
+                break
+    print(f"# largest real-time size: {best} vehicles (target >= 200 within one core); "
+          f"loadavg at end {os.getloadavg()[0]:.2f}")
+    if a.json:
+        print(json.dumps(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
