@@ -133,10 +133,15 @@ def _main(argv: list[str]) -> int:
     pub = None
     try:
         if args.zenoh_connect or args.zenoh_config:
+            from swarm_bridge.errors import UserError
+
             from .sensors import SensorPublisher  # lazily: zenoh only when asked for
 
-            pub = SensorPublisher.open(scenario, connect=list(args.zenoh_connect), config_file=args.zenoh_config,
-                                       run_id=args.run_id, seed=args.seed)
+            try:
+                pub = SensorPublisher.open(scenario, connect=list(args.zenoh_connect), config_file=args.zenoh_config,
+                                           run_id=args.run_id, seed=args.seed, speedup=args.speedup)
+            except (UserError, ValueError) as e:  # BusError is a UserError
+                raise _ArgError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
             sitl.world.tick_hooks.append(pub.on_tick)
         a, b = sitl.ports
         print(f"swarm-sitl: ready n={scenario.n} ports={a}..{b}", flush=True)
