@@ -154,6 +154,8 @@ class SensorPublisher:
         self._clock_seq = 0
         self._queue: collections.deque = collections.deque()  # (deliver_at, cams, rngs)
         self.published = 0
+        self.publish_errors = 0
+        self.last_error: str | None = None
         self.missed_samples = 0  # grid points skipped because a physics step spanned several
         self._closed = False
         self._cam_keys = [keys.camera(run_id, a) for a in range(self.n)]
@@ -247,11 +249,15 @@ class SensorPublisher:
         self.event(t_sim, EventCode.STARTED, f"sensors: n={self.n} rate={1 / self.period:g} Hz latency={self.latency:g} s")
 
     def _put(self, key: str, payload: bytes) -> None:
-        if self._sink is not None:
-            self._sink(key, payload)
-        else:
-            self._pubs[key].put(payload)
-        self.published += 1
+        try:
+            if self._sink is not None:
+                self._sink(key, payload)
+            else:
+                self._pubs[key].put(payload)
+            self.published += 1
+        except Exception as e:  # the bus must never stop the physics loop: count and go on
+            self.publish_errors += 1
+            self.last_error = f"{key}: {type(e).__name__}: {e}"
 
     # ---------------------------------------------------------------- misc
 
@@ -264,7 +270,8 @@ class SensorPublisher:
 
     @property
     def stats(self) -> dict:
-        return {**self.model.counts, "published": self.published, "missed_samples": self.missed_samples,
+        return {**self.model.counts, "published": self.published, "publish_errors": self.publish_errors,
+                "missed_samples": self.missed_samples,
                 "queued": len(self._queue)}
 
     def close(self) -> None:

@@ -316,3 +316,17 @@ def test_swarm_sitl_publishes_true_bearings_end_to_end():
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(5)
         hub.close()
+
+
+def test_publish_errors_are_counted_not_raised():
+    sc = scenario()
+    p, R = poses(sc)
+
+    def broken(key, payload):
+        raise RuntimeError("bus down")
+
+    pub = SensorPublisher(sc, run_id=RUN, sink=broken)
+    for k in range(10):
+        pub.on_tick(k * 0.005, p, R)  # must not raise into the physics loop
+    assert pub.publish_errors > 0 and pub.published == 0 and "bus down" in pub.last_error
+    assert pub.stats["publish_errors"] == pub.publish_errors
