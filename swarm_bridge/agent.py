@@ -371,8 +371,9 @@ class Agent:
         self.t_clock = -math.inf  # latest sim time from Clock
         self.t_clock_wall = -math.inf  # monotonic receipt of it
         self.clock_seen = False
-        self._next_tick_sim = -math.inf
-        self._cam_period = math.inf
+        self._t_ref: float | None = None  # slot grid origin: the first camera's t_sim (or receipt time)
+        self._last_slot = -(1 << 62)  # the last control slot that ticked
+        self._owed_fill = False
         # counters / state
         self.seq_state = 0
         self.seq_share = 0
@@ -382,9 +383,9 @@ class Agent:
         self.flags = 0
         self.latencies: deque = deque(maxlen=100000)
         self._used_cam_seq = -1
+        self._shared_cam_seq = -1
         self._last_tick_mono = -math.inf
         self._cam_recv_mono = -math.inf
-        self._last_tick_sim = -math.inf
         self._active: dict[str, bool] = {}
         self.exit_code = EXIT_OK
         self.ready = False
@@ -444,12 +445,10 @@ class Agent:
         if msg.agent != self.i:
             return
         with self._lock:
-            prev = self.camera
             self.camera = msg
             self._cam_recv_mono = time.monotonic()
-            if prev is not None and msg.t_sim > prev.t_sim:
-                dt = msg.t_sim - prev.t_sim
-                self._cam_period = dt if not math.isfinite(self._cam_period) else 0.8 * self._cam_period + 0.2 * dt
+            if self._t_ref is None:
+                self._t_ref = msg.t_sim if self.clock_seen else self._cam_recv_mono
         self._wake()
 
     def _on_range(self, msg: Range, key: str) -> None:
@@ -469,7 +468,7 @@ class Agent:
             self.t_clock = max(self.t_clock, msg.t_sim)
             self.t_clock_wall = time.monotonic()
             self.clock_seen = True
-            due = msg.t_sim >= self._next_tick_sim
+            due = self._slot(self.t_clock) - 1 > self._last_slot
         if due:
             self._wake()
 
@@ -669,8 +668,9 @@ class Agent:
 
     def _control_loop(self) -> None:
         while True:
-            reason = self._due()
+            reason, slot = self._due()
             if reason:
+                self._last_slot = slot
                 self._tick()
                 if not self.ready:
                     self.ready = True
@@ -678,30 +678,45 @@ class Agent:
                     self.event(EventCode.READY, "control loop running")
             self._service(wait_s=self._wait_time())
 
-    def _due(self) -> str:
+    # Pacing: control slots of one period on a grid centred on the camera's sampling times
+    # (slot = round((t - t_ref) / period)). At most one tick per slot: a fresh camera message
+    # ticks at once if its slot has not ticked yet; a slot that saw no camera is filled by a
+    # clock tick when the next slot begins. So the loop runs at exactly rate_hz in sim time
+    # whatever the camera rate, and a camera at the loop rate always triggers its own tick.
+    def _slot(self, t: float) -> int:
+        t_ref = self._t_ref if self._t_ref is not None else 0.0
+        return math.floor((t - t_ref) / self.period + 0.5)
+
+    def _slot_now(self) -> float:
+        return self.now_sim() if self.clock_seen else time.monotonic()
+
+    def _due(self) -> tuple[str, int]:
+        s = self._slot(self._slot_now())
         cam = self.camera
-        if cam is not None and cam.seq != self._used_cam_seq and not self.measurements_stale():
-            return "camera"
-        if self.clock_seen:
-            t = self.t_clock
-            gap = 1.5 if self._cam_period <= 1.05 * self.period and not self.measurements_stale() else 1.0
-            if t >= self._last_tick_sim + gap * self.period - 1e-9:
-                return "clock"
-            # the sim clock stalled: keep ticking on the wall clock (hold setpoints) for the offboard timeout
-            if time.monotonic() - self.t_clock_wall > 0.5 and time.monotonic() - self._last_tick_mono >= self.period:
-                return "wall"
-            return ""
-        if time.monotonic() - self._last_tick_mono >= self.period:
-            return "wall"
-        return ""
+        if cam is not None and cam.seq != self._used_cam_seq and s > self._last_slot and not self.measurements_stale():
+            # slot s-1 went unticked (this process was late to see the clock): its tick follows
+            # right after this one, so the rate holds while the camera keeps its latency
+            self._owed_fill = s - 1 > self._last_slot
+            return "camera", s
+        if self._owed_fill:
+            self._owed_fill = False
+            return "fill", self._last_slot
+        if s - 1 > self._last_slot:
+            return "clock" if self.clock_seen else "wall", s - 1
+        # the sim clock stalled (SITL paused or gone): keep hold setpoints flowing on the wall clock
+        if (self.clock_seen and time.monotonic() - self.t_clock_wall > 0.5
+                and time.monotonic() - self._last_tick_mono >= self.period):
+            return "wall", self._last_slot
+        return "", self._last_slot
 
     def _wait_time(self) -> float:
         if self.clock_seen and time.monotonic() - self.t_clock_wall <= 0.5:
-            with self._lock:
-                gap = 1.5 if self._cam_period <= 1.05 * self.period else 1.0
-                self._next_tick_sim = self._last_tick_sim + gap * self.period
             return 0.25  # woken by the clock / camera callbacks; a timeout only to keep the heartbeat
-        return max(0.0, min(0.25, self._last_tick_mono + self.period - time.monotonic()))
+        if self.clock_seen:
+            return max(0.0, min(0.25, self._last_tick_mono + self.period - time.monotonic()))
+        t_ref = self._t_ref if self._t_ref is not None else 0.0
+        t_next = t_ref + (self._last_slot + 1.5) * self.period
+        return max(0.0, min(0.25, t_next - time.monotonic()))
 
     def _tick(self) -> None:
         link = self.link
@@ -722,7 +737,6 @@ class Agent:
         mono = time.monotonic()
         period = mono - self._last_tick_mono if math.isfinite(self._last_tick_mono) else math.nan
         self._last_tick_mono = mono
-        self._last_tick_sim = self.t_clock if self.clock_seen else mono
         self.dropped += res.dropped
         if stale:
             self.stale_ticks += 1
@@ -756,11 +770,13 @@ class Agent:
                     self.event(code, f"{name} {'active' if on else 'cleared'}", level if on else Level.INFO)
 
     def _publish_share(self) -> None:
+        """Publish i's Share once per new camera message (the only time its content is new)."""
         with self._lock:
             cam, rng = self.camera, self.rng
         q = self.link.tel.q_ned_body if self.link is not None else None
-        if cam is None or q is None:
+        if cam is None or q is None or cam.seq == self._shared_cam_seq:
             return
+        self._shared_cam_seq = cam.seq
         qa = np.asarray(q, dtype=float)
         qa = qa / np.linalg.norm(qa)  # float32 on the MAVLink wire: renormalize to the schema's 1e-6
         msg = self.core.share_message(self.seq_share, self.now_sim(), qa, cam, rng)
