@@ -96,13 +96,12 @@ def _params(autopilot: str, sysid: int, max_speed: float) -> dict[str, Param]:
             "COM_OF_LOSS_T": Param(1.0, 9, 0.0, 60.0),
             "COM_OBL_RC_ACT": Param(0, 6, 0, 7),
             "MIS_TAKEOFF_ALT": Param(2.5, 9, 0.0, 1000.0),
-            "MPC_XY_VEL_MAX": Param(max_speed, 9, 0.0, 1000.0),
+            "MPC_XY_VEL_MAX": Param(max_speed, 9, max_speed, max_speed),  # read-only: --max-speed
             "MAV_SYS_ID": Param(sysid, 6, sysid, sysid),
         }
     return {
         "GUID_TIMEOUT": Param(3.0, 9, 0.1, 5.0),
-        "FS_GCS_TIMEOUT": Param(5.0, 9, 2.0, 120.0),
-        "WPNAV_SPEED": Param(max_speed * 100.0, 9, 0.0, 1e6),
+        "WPNAV_SPEED": Param(max_speed * 100.0, 9, max_speed * 100.0, max_speed * 100.0),  # read-only, cm/s
         "SYSID_THISMAV": Param(sysid, 9, sysid, sysid),
     }
 

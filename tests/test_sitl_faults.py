@@ -198,6 +198,7 @@ def test_user_errors_exit_2_with_one_line(tmp_path):
         (("cube8", "--signing-key-file", str(tmp_path / "nokey")), "nokey"),
         (("cube8", "--speedup", "0"), "--speedup"),
         (("cube8", "--push", "nohostport"), "--push"),
+        (("cube8", "--zenoh-config", str(tmp_path / "nozenoh.json5")), "nozenoh"),
     ]
     for args, needle in cases:
         rc, out, err = _run_cli(*args, "--base-port", str(base))

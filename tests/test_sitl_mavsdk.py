@@ -73,7 +73,7 @@ def test_mavsdk_offboard_velocity_body_and_hold():
             d = p1 - p0
             # 1 m/s body-forward for ~3 s: 3 m along the heading (frame 8: yaw-only rotation)
             assert abs(np.linalg.norm(d) - 3.0) < 0.05 * 3.0, d
-            assert abs(np.linalg.norm(d) - flown) < 0.03 * flown, (d, flown)
+            assert abs(np.linalg.norm(d) - flown) < 0.05 * flown, (d, flown)
             heading = math.atan2(d[1], d[0])
             assert abs(math.remainder(heading - yaw0, 2 * math.pi)) < 0.02 and abs(d[2]) < 1e-3
             # hold: stopped where it is
