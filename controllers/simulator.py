@@ -133,6 +133,8 @@ def _saturate(v: np.ndarray, w: np.ndarray, runs: int, max_speed: float, max_rat
                     f = lim / np.sqrt(x2[over])
                     x[over] *= f[:, None] if x.ndim == 2 else f
         return v, w
+    if (not len(v2) or v2.max() <= max_speed * max_speed) and (not len(w2) or w2.max() <= max_rate * max_rate):
+        return v, w  # nothing to limit (inf * inf = inf compares fine)
     # alpha^2 per run = min(1, lim_v^2 / max |v|^2, lim_w^2 / max |w|^2); 1/0 -> inf is fine
     with np.errstate(divide="ignore"):
         alpha2 = np.ones(runs)
@@ -148,31 +150,32 @@ def _saturate(v: np.ndarray, w: np.ndarray, runs: int, max_speed: float, max_rat
 
 
 # Rodrigues in the form exp(hat(w)) = (1 - b t^2) I + a hat(w) + b w w^T (hat(w)^2 = w w^T - t^2 I),
-# written on the flattened 3x3 entries to keep the per-step op count low (so3.exp is the
-# reference implementation; tests check this one against it).
-_DIAG = np.array([0, 4, 8])
-_SKEW = np.array([1, 2, 3, 5, 6, 7])  # entries (0,1) (0,2) (1,0) (1,2) (2,0) (2,1)
-_SKEW_SRC = np.array([2, 1, 2, 0, 1, 0])
-_SKEW_SIGN = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
-_SMALL2 = 1e-8  # t < 1e-4: the same cut-off as so3.exp; series exact to round-off below it
+# with a = sin t / t, b = (1 - cos t) / t^2, written on the flattened 3x3 entries to keep the
+# per-step op count low; so3.exp is the reference implementation, tests check this one against it.
+_HAT = np.zeros((3, 9))  # hat(w).reshape(9) = w @ _HAT
+_HAT[2, 1], _HAT[1, 2], _HAT[2, 3], _HAT[0, 5], _HAT[1, 6], _HAT[0, 7] = -1.0, 1.0, 1.0, -1.0, -1.0, 1.0
+# Below t = 0.1 the Taylor series to t^8 is exact to round-off (first omitted terms t^10/11! and
+# t^10/12! < 3e-18), needs no sin/cos/sqrt, and covers every step with |w| dt < 0.1 (the usual case).
+_SERIES_T2 = 1e-2
 
 
 def _exp_so3(phi: np.ndarray) -> np.ndarray:
     """exp(hat(phi)) for phi (N, 3) rotation vectors -> (N, 3, 3). Same values as so3.exp."""
     N = phi.shape[0]
     t2 = np.einsum("nk,nk->n", phi, phi)
-    if N and t2.max() < _SMALL2:
-        a = 1.0 - t2 / 6.0 + t2 * t2 / 120.0  # sin t / t
-        b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0  # (1 - cos t) / t^2
+    if N and t2.max() < _SERIES_T2:
+        # sin t / t and (1 - cos t) / t^2, Horner in t^2
+        a = 1.0 + t2 * (-1.0 / 6 + t2 * (1.0 / 120 + t2 * (-1.0 / 5040 + t2 * (1.0 / 362880))))
+        b = 0.5 + t2 * (-1.0 / 24 + t2 * (1.0 / 720 + t2 * (-1.0 / 40320 + t2 * (1.0 / 3628800))))
     else:
-        small = t2 < _SMALL2
+        small = t2 < 1e-8  # so3.exp's cut-off
         t = np.sqrt(np.where(small, 1.0, t2))  # safe: the untaken branch never divides 0/0
         a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(t) / t)
         b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(t)) / (t * t))
-    E = b[:, None, None] * (phi[:, :, None] * phi[:, None, :])
+    E = (b[:, None] * phi)[:, :, None] * phi[:, None, :]  # b w w^T
     Ef = E.reshape(N, 9)
-    Ef[:, _DIAG] += (1.0 - b * t2)[:, None]
-    Ef[:, _SKEW] += a[:, None] * phi[:, _SKEW_SRC] * _SKEW_SIGN
+    Ef += (a[:, None] * phi) @ _HAT  # + a hat(w)
+    Ef[:, ::4] += (1.0 - b * t2)[:, None]  # + (1 - b t^2) I  (entries 0, 4, 8)
     return E
 
 
@@ -270,7 +273,7 @@ def simulate(
     distance_targets (k,) m. law: a key of `laws.LAWS`, or (se3, exact sensors only) a callable
     with the laws' signature f(p, R, be, bt, de, dt, k_bearing, k_distance) -> (v_body, w_body). mode: "se3" or "r3s1" (R0 is reduced
     to its yaw). steps = round(duration / dt). Metrics every `record_every` steps (default:
-    every 0.05 s, 0.25 s when runs * n > 512) and at the last step. Runs are integrated in
+    every 0.1 s, 0.25 s when runs * n > 512) and at the last step. Runs are integrated in
     chunks of `chunk_runs` (default `default_chunk_runs(n)`), each chunk one stacked graph;
     runs never interact, so results do not depend on the chunking (noise aside: chunk c draws
     from default_rng([seed, c])). progress(fraction) is called about 100 times.
@@ -295,7 +298,7 @@ def simulate(
         R0 = so3.yaw_matrix(np.arctan2(R0[..., 1, 0], R0[..., 0, 0]))
     steps = max(1, int(round(duration / dt)))
     if record_every is None:
-        k_rec = default_record_every(dt, 0.05 if runs * n <= 512 else 0.25)
+        k_rec = default_record_every(dt, 0.1 if runs * n <= 512 else 0.25)
     else:
         k_rec = max(1, int(record_every))
     rec_steps = list(range(0, steps + 1, k_rec))
@@ -368,6 +371,8 @@ def _integrate(p0, R0, sensors, out, p_final, R_final, *, be, bt, de, dtg, law, 
                   and sensors.cos_half_fov is None)
     prog_every = max(1, steps // 100)
     next_rec = 0
+    next_range_check = 0
+    in_range = False
     for k in range(steps + 1):
         if k == rec_steps[next_rec]:
             pv, Rv = P.reshape(runs, n, 3), RR.reshape(runs, n, 3, 3)
@@ -382,9 +387,16 @@ def _integrate(p0, R0, sensors, out, p_final, R_final, *, be, bt, de, dtg, law, 
             break
         measured = sensors.active and not callable(law)
         if range_only:
-            pv = P.reshape(runs, n, 3)
-            x = pv - pv.mean(axis=1, keepdims=True)
-            measured = 4.0 * float(np.einsum("rnk,rnk->rn", x, x).max()) > sensors.max_range ** 2
+            if k >= next_range_check:
+                pv = P.reshape(runs, n, 3)
+                x = pv - pv.mean(axis=1, keepdims=True)
+                bound = 2.0 * math.sqrt(float(np.einsum("rnk,rnk->rn", x, x).max()))
+                in_range = bound <= sensors.max_range
+                # every |p_i - c| moves at most 2 max_speed dt per step (saturated speeds), so the
+                # bound grows at most 4 max_speed dt per step: no need to look again before then.
+                gap = sensors.max_range - bound
+                next_range_check = k + 1 + (int(gap / (4.0 * max_speed * dt)) if in_range and math.isfinite(max_speed) else 0)
+            measured = not in_range
         if measured:
             b, r, wb = sensors.measure(P, RR, E)
             if len(DE):
