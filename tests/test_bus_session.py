@@ -324,3 +324,35 @@ def test_router_bad_input_is_one_line_exit_2(tmp_path):
         finally:
             _stop(proc)
         assert rc == 2 and err.count("\n") == 1 and pattern in err and "Traceback" not in err, err
+
+
+def test_bounded_fifo_drops_oldest_and_counts(pair):
+    a, b, _ = pair
+    with BusSubscriber(b, keys.camera(RUN, 1), n=4, maxlen=5) as sub:
+        pub = declare_publisher(a, keys.camera(RUN, 1))
+        _wait_matched(sub, pub, cam)
+        time.sleep(0.1)  # let in-flight probes land
+        sub.drain()
+        r0, o0 = sub.received, sub.overflow
+        for k in range(100, 120):
+            pub.put(cam(k).encode())
+        assert sub.wait_for(lambda: sub.received - r0 >= 20, 5.0)
+        assert sub.overflow - o0 == 15
+        assert [m.seq for m, _ in sub.drain()] == list(range(115, 120))
+        assert sub.get(timeout=0) is None
+
+
+def test_liveliness_history_reports_existing_tokens(pair):
+    a, b, _ = pair
+    tok = declare_token(b, keys.alive_recorder(RUN))
+    try:
+        with LivelinessWatcher(a, keys.alive_all(RUN), history=True) as w:
+            assert w.wait(lambda alive: keys.alive_recorder(RUN) in alive, 5.0)
+        tok.undeclare()
+        tok = None
+        with LivelinessWatcher(a, keys.alive_all(RUN), history=True) as w2:
+            time.sleep(0.2)
+            assert keys.alive_recorder(RUN) not in w2.alive
+    finally:
+        if tok is not None:
+            tok.undeclare()
