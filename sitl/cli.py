@@ -99,12 +99,15 @@ def _main(argv: list[str]) -> int:
     from controllers.scenario import ScenarioError, load_scenario
 
     from .mav import SigningKeyError, load_signing_key
-    from .server import PortInUse, Sitl
+    from .server import MAX_VEHICLES, PortInUse, Sitl
 
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as e:
         raise _ArgError(str(e)) from None
+    if scenario.n > MAX_VEHICLES:
+        raise _ArgError(f"{scenario.source}: {scenario.n} vehicles, but MAVLink system ids allow at most "
+                        f"{MAX_VEHICLES} per process (sysid = i + 1)")
     if args.base_port + scenario.n - 1 > 65535:
         raise _ArgError(f"--base-port {args.base_port} + {scenario.n} vehicles exceeds port 65535")
     key = None

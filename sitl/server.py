@@ -28,7 +28,9 @@ import numpy as np
 from .autopilot import Fleet, GeoOrigin
 from .world import World, WorldConfig
 
-__all__ = ["Sitl", "SitlStats", "PortInUse", "MAX_DATAGRAM"]
+__all__ = ["Sitl", "SitlStats", "PortInUse", "MAX_DATAGRAM", "MAX_VEHICLES"]
+
+MAX_VEHICLES = 254  # system ids 1..254 (MAVLink ids are one byte; 255 is the usual GCS id)
 
 MAX_DATAGRAM = 1400  # bytes per telemetry datagram
 _DRAIN_MAX = 64  # datagrams read from one socket per wake-up (fairness across vehicles)
@@ -77,6 +79,9 @@ class Sitl:
                physics_hz: float = 200.0, max_speed: float = 10.0, max_rate: float = 3.0,
                response_time: float | None = None, secret_key: bytes | None = None,
                origin: GeoOrigin = GeoOrigin(), **kw) -> "Sitl":
+        n = len(p0_ned)
+        if not 1 <= n <= MAX_VEHICLES:
+            raise ValueError(f"{n} vehicles: MAVLink system ids allow 1..{MAX_VEHICLES} per process")
         if response_time is None:
             response_time = 0.3 if airframe == "multirotor" else 0.0
         cfg = WorldConfig(airframe=airframe, dt=1.0 / physics_hz, max_speed=max_speed, max_rate=max_rate,

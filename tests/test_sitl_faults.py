@@ -189,6 +189,8 @@ def test_user_errors_exit_2_with_one_line(tmp_path):
         assert rc == 2 and err.count("\n") == 1 and f"{base + 3}" in err and "in use" in err and out == ""
     finally:
         blocker.close()
+    big = tmp_path / "big.toml"
+    big.write_text("[formation]\npositions = %s\nbearing_edges = [[0, 1]]\n" % [[i, 0, -5] for i in range(255)])
     bad_key = tmp_path / "k"
     bad_key.write_bytes(b"123")
     cases = [
@@ -198,6 +200,7 @@ def test_user_errors_exit_2_with_one_line(tmp_path):
         (("cube8", "--signing-key-file", str(tmp_path / "nokey")), "nokey"),
         (("cube8", "--speedup", "0"), "--speedup"),
         (("cube8", "--push", "nohostport"), "--push"),
+        ((str(big),), "at most 254"),
         (("cube8", "--zenoh-config", str(tmp_path / "nozenoh.json5")), "nozenoh"),
     ]
     for args, needle in cases:

@@ -17,7 +17,7 @@ Measured over a steady window (after a warm-up), all in one run:
   setpoints the SITL accepted (its stats).
 A size passes when lag < 1 % and the SITL accepted >= 99 % of the setpoints sent.
 
-    .venv/bin/python tests/bench/bench_sitl.py [--sizes 50,100,200,300] [--window 8] [--warmup 3]
+    .venv/bin/python tests/bench/bench_sitl.py [--sizes 50,100,200,254] [--window 8] [--warmup 3]
 
 The machine's load average is printed: the numbers are only meaningful relative to it.
 """
@@ -201,7 +201,7 @@ def run_size(n: int, window: float, warmup: float, rate: float, tmp: Path) -> di
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--sizes", default="50,100,200,300")
+    ap.add_argument("--sizes", default="50,100,200,254")
     ap.add_argument("--window", type=float, default=8.0)
     ap.add_argument("--warmup", type=float, default=3.0)
     ap.add_argument("--rate", type=float, default=50.0)
