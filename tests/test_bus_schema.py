@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from controllers.scenario import load_scenario
 from swarm_bridge.bus import keys
 from swarm_bridge.bus.schema import (
-    EDGE_BEARING, EDGE_DISTANCE, HEADER_SIZE, SCHEMA_VERSION, STATE_ARMED, STATE_HOLD, Camera, Clock,
+    EDGE_DISTANCE, HEADER_SIZE, SCHEMA_VERSION, STATE_ARMED, STATE_HOLD, Camera, Clock,
     Event, EventCode, Formation, Level, Metrics, Range, SchemaError, Share, State, decode, peek_type,
 )
 

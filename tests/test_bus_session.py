@@ -13,7 +13,6 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 
 from swarm_bridge.bus import keys
 from swarm_bridge.bus.schema import Camera, Clock, Event, Formation, State

@@ -22,7 +22,7 @@ import re
 import socket
 import threading
 import time
-from typing import Callable, Iterable, Sequence
+from typing import Callable, Sequence
 
 import zenoh
 
