@@ -1,0 +1,663 @@
+"""The recorder: bus messages -> rerun, in the layout of `swarm_bridge.recording.layout`.
+
+Two parts:
+- `RecorderCore` (pure, one thread): `on_message(kind, msg)` buffers decoded bus messages,
+  `flush()` writes everything buffered as rerun columns (`send_columns`, ~100x cheaper per row
+  than `rr.log`), `summary()` reports received / rejected / logged per message kind. Nothing is
+  dropped: every State buffered is written at the next flush (a pose row when the autopilot pose
+  is known, and always a row of `/agents/<i>/state`, the ledger review counts).
+- `run_recorder(...)` (the process): opens the zenoh session, subscribes (State, Camera, Share,
+  Event, Metrics, liveliness), declares `alive/recorder`, asks for the formation, feeds the core
+  from zenoh's threads through a lock-free deque, flushes on a period, and on SIGINT/SIGTERM
+  drains what is in flight, flushes, logs the summary and closes every sink (the .rrd gets its
+  footer, `rerun rrd verify` passes).
+
+Counting (per kind: state, camera, share, event, metrics, liveliness):
+    received = payloads that arrived (decoded + rejected), rejected = failed schema validation,
+    logged   = rows written; nothing lost means logged == received - rejected.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+import rerun as rr
+
+from controllers import so3
+from swarm_bridge.bus import schema as S
+
+from . import layout as L
+
+__all__ = ["RecorderCore", "run_recorder", "KINDS", "level_name"]
+
+KINDS = ("state", "camera", "share", "event", "metrics", "liveliness")
+_EXPECT = {"state": S.State, "camera": S.Camera, "share": S.Share, "event": S.Event, "metrics": S.Metrics}
+_FAILSAFE_BITS = {bit: name for bit, name in S.STATE_FLAG_NAMES.items()
+                  if name in ("HOLD", "STALE", "HEARTBEAT_LOST", "MIN_SEPARATION", "GEOFENCE")}
+
+
+def level_name(level: int) -> str:
+    """Bus event level (10/20/30/40) -> rerun TextLog level."""
+    level = int(level)
+    if level >= 40:
+        return "ERROR"
+    if level >= 30:
+        return "WARN"
+    if level >= 20:
+        return "INFO"
+    return "DEBUG"
+
+
+def _code_name(code: int) -> str:
+    try:
+        return S.EventCode(int(code)).name
+    except ValueError:
+        return f"CODE_{int(code)}"
+
+
+class RecorderCore:
+    """Buffers decoded bus messages and writes them to a rerun RecordingStream in columns.
+
+    rec: the RecordingStream (sinks already set). formation: the target (bus Formation) if
+    known; `set_formation` may supply it later. meta: extra JSON for /meta/scenario (tolerance).
+    """
+
+    def __init__(self, rec: rr.RecordingStream, formation: S.Formation | None = None,
+                 meta: dict | None = None, source: str = "rehearsal") -> None:
+        self.rec = rec
+        self.received = collections.Counter()
+        self.rejected = collections.Counter()
+        self.logged = collections.Counter()
+        self.meta_extra = dict(meta or {})
+        self.formation: S.Formation | None = None
+        self.n: int | None = None
+        self._states: dict[int, list[S.State]] = collections.defaultdict(list)
+        self._cams: dict[int, list[S.Camera]] = collections.defaultdict(list)
+        self._shares: list[S.Share] = []
+        self._events: list[tuple[str, float, float, str, str]] = []  # path, t_sim, t_wall, text, level
+        self._metrics: list[S.Metrics] = []
+        self._alive: list[tuple[int, float, float, float]] = []  # agent, t_sim, t_wall, 1/0
+        self._agents_seen: set[int] = set()
+        self._last_p: dict[int, np.ndarray] = {}
+        self._P = np.full((0, 3), np.nan)  # latest position per agent id (NaN unknown), for arrow lengths
+        self._last_flags: dict[int, int] = {}
+        self._last_mode: dict[int, str] = {}
+        self._last_seq: dict[int, int] = {}
+        self._trail: dict[int, collections.deque] = {}
+        self._trail_last_t: dict[int, float] = {}
+        self._next_trail_t = -math.inf
+        self.t_sim_first = math.nan
+        self.t_sim_last = math.nan
+        self.latencies: list[float] = []
+        self.seq_gaps = 0
+        self.flushes = 0
+        self.flush_s = 0.0
+        self._edge_k: np.ndarray | None = None  # (n, n) index into bearing edges, -1 none
+        self._dist_target: np.ndarray | None = None  # (n, n) |p*_i - p*_j|
+        L.log_statics(rec, 0, None, source)
+        if formation is not None:
+            self.set_formation(formation)
+
+    # ------------------------------------------------------------ inputs
+
+    def set_formation(self, form: S.Formation) -> None:
+        """The target: enables desired bearings, the aligned target and /meta/scenario."""
+        if self.formation is not None:
+            return
+        self.formation = form
+        self.n = form.n
+        n = form.n
+        k = np.full((n, n), -1, dtype=np.int64)
+        be = np.asarray(form.bearing_edges, dtype=np.int64).reshape(-1, 2)
+        k[be[:, 0], be[:, 1]] = np.arange(len(be))
+        self._edge_k = k
+        d = form.p_target[:, None, :] - form.p_target[None, :, :]
+        self._dist_target = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
+        meta = {
+            "name": form.name, "law": form.law, "n": n,
+            "p_target": np.asarray(form.p_target).tolist(), "q_target": np.asarray(form.q_target).tolist(),
+            "bearing_edges": be.tolist(), "distance_edges": np.asarray(form.distance_edges).reshape(-1, 2).tolist(),
+            "bearing_targets": np.asarray(form.bearing_targets).tolist(),
+            "distance_targets": np.asarray(form.distance_targets).tolist(),
+        }
+        meta.update(self.meta_extra)
+        self.rec.log(L.SCENARIO_META, rr.TextDocument(json.dumps(meta), media_type="application/json"), static=True)
+        for i in range(n):
+            self._agent_statics(i)
+
+    def _agent_statics(self, i: int) -> None:
+        if i not in self._agents_seen:
+            self._agents_seen.add(i)
+            L.log_agent_statics(self.rec, i)
+
+    def on_message(self, kind: str, msg: Any) -> None:
+        """A decoded message of `kind` (state/camera/share/event/metrics) arrived."""
+        if kind == "state":
+            self._states[msg.agent].append(msg)
+            self._see_time(msg.t_sim)
+        elif kind == "camera":
+            self._cams[msg.agent].append(msg)
+        elif kind == "share":
+            self._shares.append(msg)
+        elif kind == "event":
+            t = msg.t_sim if math.isfinite(msg.t_sim) else self._now_sim()
+            text = f"{_code_name(msg.code)}: {msg.text}" if msg.text else _code_name(msg.code)
+            self._events.append((L.event_path(msg.source), t, msg.t_wall, text, level_name(msg.level)))
+        elif kind == "metrics":
+            self._metrics.append(msg)
+            self._see_time(msg.t_sim)
+        else:
+            raise ValueError(f"unknown message kind {kind!r}")
+
+    def on_liveliness(self, key: str, alive: bool, t_wall: float | None = None) -> None:
+        """A liveliness token appeared (alive) or vanished: process start / exit."""
+        t_wall = time.time() if t_wall is None else t_wall
+        t = self._now_sim()
+        parts = key.split("/")
+        what = "/".join(parts[parts.index("alive") + 1:]) if "alive" in parts else key
+        word = "alive" if alive else "gone"
+        if what.startswith("agent/") and what.split("/")[1].isdigit():
+            i = int(what.split("/")[1])
+            self._alive.append((i, t, t_wall, 1.0 if alive else 0.0))
+            self._events.append((f"events/recorder/agent/{i}", t, t_wall, f"PROCESS: agent {i} {word}",
+                                 "INFO" if alive else "WARN"))
+        else:
+            self._events.append(("events/recorder", t, t_wall, f"PROCESS: {what} {word}", "INFO" if alive else "WARN"))
+        self.logged["liveliness"] += 1
+
+    def note(self, text: str, level: str = "INFO") -> None:
+        """A recorder event (start, stop, formation received, ...)."""
+        self._events.append(("events/recorder", self._now_sim(), time.time(), text, level))
+
+    def _see_time(self, t: float) -> None:
+        if math.isnan(self.t_sim_first):
+            self.t_sim_first = t
+        if math.isnan(self.t_sim_last) or t > self.t_sim_last:
+            self.t_sim_last = t
+
+    def _now_sim(self) -> float:
+        return self.t_sim_last if math.isfinite(self.t_sim_last) else 0.0
+
+    # ------------------------------------------------------------ writing
+
+    def pending(self) -> int:
+        return (sum(map(len, self._states.values())) + sum(map(len, self._cams.values())) + len(self._shares)
+                + len(self._events) + len(self._metrics) + len(self._alive))
+
+    def flush(self) -> None:
+        """Write everything buffered (states first: they set the positions arrows use)."""
+        t0 = time.perf_counter()
+        states, self._states = self._states, collections.defaultdict(list)
+        cams, self._cams = self._cams, collections.defaultdict(list)
+        shares, self._shares = self._shares, []
+        metrics, self._metrics = self._metrics, []
+        alive, self._alive = self._alive, []
+        rows: list[tuple] = []
+        for i in sorted(states):
+            rows.extend(self._write_states(i, states[i]))
+        if rows:
+            self._write_state_record(rows)
+        for i in sorted(cams):
+            self._write_cameras(i, cams[i])
+        if shares:
+            self._write_shares(shares)
+        if metrics:
+            self._write_metrics(metrics)
+        if alive:
+            self._write_alive(alive)
+        events, self._events = self._events, []  # after states: they add flag/mode events
+        if events:
+            self._write_events(events)
+        if math.isfinite(self.t_sim_last) and self.t_sim_last >= self._next_trail_t and self._last_p:
+            self._write_geometry(self.t_sim_last)
+            self._next_trail_t = self.t_sim_last + L.TRAIL_PERIOD_S
+        self.flushes += 1
+        self.flush_s += time.perf_counter() - t0
+
+    def _write_states(self, i: int, sts: list[S.State]) -> list[tuple]:
+        self._agent_statics(i)
+        T = len(sts)
+        t = np.fromiter((s.t_sim for s in sts), float, T)
+        tw = np.fromiter((s.t_wall for s in sts), float, T)
+        idx = L.time_columns(t, tw)
+        p = np.array([s.p_ned for s in sts], dtype=float).reshape(T, 3)
+        q = np.array([s.q_ned_body for s in sts], dtype=float).reshape(T, 4)
+        ok = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1)
+        rec = self.rec
+        if ok.any():
+            L.send_poses(rec, i, idx if ok.all() else L.time_columns(t[ok], tw[ok]), p[ok], q[ok])
+            last = np.flatnonzero(ok)[-1]
+            self._set_position(i, p[last])
+            self._trail_add(i, t[ok], p[ok])
+        L.send_scalars(rec, L.setpoint_path(i, "v"), idx, np.array([s.v_body_cmd for s in sts], dtype=float).reshape(T, 3))
+        L.send_scalars(rec, L.setpoint_path(i, "w"), idx, np.array([s.w_body_cmd for s in sts], dtype=float).reshape(T, 3))
+        g = np.array([(s.max_bearing_error, s.loop_latency, s.loop_period, s.stale, s.rejected, s.dropped) for s in sts],
+                     dtype=float).reshape(T, 6)
+        lat = g[:, 1]
+        L.send_scalars(rec, L.agent_series_path(i, "bearing_error"), idx, g[:, 0])
+        L.send_scalars(rec, L.agent_series_path(i, "latency"), idx, g[:, 1:3])
+        L.send_scalars(rec, L.link_path(i, "counters"), idx, g[:, 3:6])
+        self.latencies.extend(lat[np.isfinite(lat)].tolist())
+        out = []
+        for s in sts:  # ledger rows + flag / mode / seq-gap events (a Python loop over messages, not math)
+            prev_seq = self._last_seq.get(i)
+            if prev_seq is not None and s.seq > prev_seq + 1:
+                self.seq_gaps += s.seq - prev_seq - 1
+                self._events.append((f"events/recorder/agent/{i}", s.t_sim, s.t_wall,
+                                     f"DROP: agent {i} state seq {prev_seq} -> {s.seq} ({s.seq - prev_seq - 1} missing)", "WARN"))
+            self._last_seq[i] = s.seq
+            prev_flags = self._last_flags.get(i)
+            if prev_flags is not None and prev_flags != s.flags:
+                for bit, name in _FAILSAFE_BITS.items():
+                    if (s.flags & bit) and not (prev_flags & bit):
+                        self._events.append((f"events/recorder/agent/{i}", s.t_sim, s.t_wall, f"FAILSAFE: agent {i} {name} set", "WARN"))
+                    elif (prev_flags & bit) and not (s.flags & bit):
+                        self._events.append((f"events/recorder/agent/{i}", s.t_sim, s.t_wall, f"FAILSAFE: agent {i} {name} cleared", "INFO"))
+            self._last_flags[i] = s.flags
+            prev_mode = self._last_mode.get(i)
+            if prev_mode != s.flight_mode:
+                self._events.append((f"events/recorder/agent/{i}", s.t_sim, s.t_wall,
+                                     f"MODE: agent {i} {prev_mode or '-'} -> {s.flight_mode or '-'}", "INFO"))
+            self._last_mode[i] = s.flight_mode
+            out.append((i, s.seq, s.t_sim, s.t_wall, s.flags, s.flight_mode, s.setpoints_sent, s.rejected,
+                        s.stale, s.dropped, s.loop_latency, s.loop_period, s.max_bearing_error))
+        return out
+
+    def _write_state_record(self, rows: list[tuple]) -> None:
+        cols = list(zip(*rows))
+        t = np.asarray(cols[2], float)
+        tw = np.asarray(cols[3], float)
+        L.send_record(
+            self.rec, L.STATE_RECORD, L.time_columns(t, tw),
+            agent=np.asarray(cols[0], np.int64), seq=np.asarray(cols[1], np.int64), t_sim=t,
+            flags=np.asarray(cols[4], np.int64), mode=list(cols[5]),
+            setpoints_sent=np.asarray(cols[6], np.int64), rejected=np.asarray(cols[7], np.int64),
+            stale=np.asarray(cols[8], np.int64), dropped=np.asarray(cols[9], np.int64),
+            latency=np.asarray(cols[10], float), period=np.asarray(cols[11], float),
+            bearing_error=np.asarray(cols[12], float),
+        )
+        self.logged["state"] += len(rows)
+
+    def _set_position(self, i: int, p: np.ndarray) -> None:
+        self._last_p[i] = np.array(p, dtype=float)
+        if i >= len(self._P):
+            grown = np.full((max(i + 1, 2 * len(self._P)), 3), np.nan)
+            grown[:len(self._P)] = self._P
+            self._P = grown
+        self._P[i] = p
+
+    def _arrow_lengths(self, i: int, ids: np.ndarray) -> np.ndarray:
+        """L_ij = |p_j - p_i| from the latest poses; else the target distance d*_ij; else 1 m."""
+        P = self._P
+        ids = np.asarray(ids, np.int64)
+        pi = P[i] if i < len(P) else np.full(3, np.nan)
+        pj = np.full((len(ids), 3), np.nan)
+        known = ids < len(P)
+        pj[known] = P[ids[known]]
+        d = np.sqrt(np.sum((pj - pi) ** 2, axis=1))
+        if self._dist_target is not None and i < self.n:
+            fallback = np.ones(len(ids))
+            inside = ids < self.n
+            fallback[inside] = self._dist_target[i, ids[inside]]
+        else:
+            fallback = np.ones(len(ids))
+        return np.where(np.isfinite(d) & (d > 0), d, fallback)
+
+    def _write_cameras(self, i: int, cams: list[S.Camera]) -> None:
+        self._agent_statics(i)
+        t = np.fromiter((c.t_sim for c in cams), float, len(cams))
+        tw = np.fromiter((c.t_wall_pub for c in cams), float, len(cams))
+        counts = np.fromiter((len(c.ids) for c in cams), np.int64, len(cams))
+        ids = np.concatenate([c.ids for c in cams]) if counts.sum() else np.zeros(0, np.int64)
+        b = np.concatenate([c.b_body for c in cams]).reshape(-1, 3) if counts.sum() else np.zeros((0, 3))
+        lengths = self._arrow_lengths(i, ids) if len(ids) else np.zeros(0)
+        idx = L.time_columns(t, tw)
+        # arrow from i towards j: -b_ij (b_ij points from j to i), body frame of i
+        L.send_arrows(self.rec, L.bearings_path(i, "measured"), idx, -b * lengths[:, None], counts)
+        if self._edge_k is not None and i < self.n:
+            valid = ids < self.n
+            k = np.full(len(ids), -1, np.int64)
+            k[valid] = self._edge_k[i, ids[valid]]
+            has = k >= 0
+            bstar = np.asarray(self.formation.bearing_targets)[k[has]]
+            row = np.repeat(np.arange(len(cams)), counts)
+            dcounts = np.bincount(row[has], minlength=len(cams))
+            L.send_arrows(self.rec, L.bearings_path(i, "desired"), idx, -bstar * lengths[has][:, None], dcounts)
+        self.logged["camera"] += len(cams)
+
+    def _write_shares(self, shares: list[S.Share]) -> None:
+        T = len(shares)
+        t = np.fromiter((s.t_sim for s in shares), float, T)
+        L.send_record(self.rec, L.SHARE_RECORD, L.time_columns(t),
+                      agent=np.fromiter((s.agent for s in shares), np.int64, T),
+                      seq=np.fromiter((s.seq for s in shares), np.int64, T), t_sim=t,
+                      t_meas=np.fromiter((s.t_meas for s in shares), float, T),
+                      count=np.fromiter((len(s.ids) for s in shares), np.int64, T))
+        self.logged["share"] += T
+
+    def _write_metrics(self, ms: list[S.Metrics]) -> None:
+        T = len(ms)
+        t = np.fromiter((m.t_sim for m in ms), float, T)
+        tw = np.full(T, time.time())
+        cols = {name: np.fromiter((getattr(m, name) for m in ms), float, T) for name in L.METRIC_NAMES}
+        idx = L.time_columns(t, tw)
+        for name in L.METRIC_NAMES:
+            L.send_scalars(self.rec, L.metric_path(name), idx, cols[name])
+        c = np.array([m.centroid for m in ms], dtype=float).reshape(T, 3)
+        L.send_record(self.rec, L.METRIC_RECORD, idx, t_sim=t, **cols,
+                      centroid_x=c[:, 0], centroid_y=c[:, 1], centroid_z=c[:, 2],
+                      n_reporting=np.fromiter((m.n_reporting for m in ms), np.int64, T),
+                      worst_agent=np.fromiter((m.worst_agent for m in ms), np.int64, T),
+                      seq=np.fromiter((m.seq for m in ms), np.int64, T))
+        self.logged["metrics"] += T
+
+    def _write_alive(self, alive: list[tuple[int, float, float, float]]) -> None:
+        by_agent: dict[int, list] = collections.defaultdict(list)
+        for i, t, tw, v in alive:
+            by_agent[i].append((t, tw, v))
+        for i, rows in by_agent.items():
+            a = np.asarray(rows, float)
+            L.send_scalars(self.rec, L.link_path(i, "alive"), L.time_columns(a[:, 0], a[:, 1]), a[:, 2])
+
+    def _write_events(self, events: list[tuple[str, float, float, str, str]]) -> None:
+        by_path: dict[str, list] = collections.defaultdict(list)
+        for e in events:
+            by_path[e[0]].append(e)
+        for path, evs in by_path.items():
+            idx = L.time_columns(np.asarray([e[1] for e in evs], float), np.asarray([e[2] for e in evs], float))
+            L.send_text(self.rec, path, idx, [e[3] for e in evs], [e[4] for e in evs])
+            self.logged["event"] += sum(1 for e in evs if not e[0].startswith("events/recorder"))
+        self.logged["recorder_event"] += sum(1 for e in events if e[0].startswith("events/recorder"))
+
+    def _trail_add(self, i: int, t: np.ndarray, p: np.ndarray) -> None:
+        dq = self._trail.setdefault(i, collections.deque())
+        last = self._trail_last_t.get(i, -math.inf)
+        for tk, pk in zip(t, p):
+            if tk >= last + L.TRAIL_STEP_S:
+                dq.append((tk, pk.copy()))
+                last = tk
+        self._trail_last_t[i] = last
+        while dq and dq[0][0] < last - L.TRAIL_WINDOW_S:
+            dq.popleft()
+
+    def _write_geometry(self, t: float) -> None:
+        """Trails, current bearing-graph edges and the similarity-aligned target, at sim time t."""
+        idx = L.time_columns(np.array([t]), np.array([time.time()]))
+        agents = sorted(self._trail)
+        strips = [np.array([pk for _, pk in self._trail[i]] + [self._last_p[i]]) for i in agents if i in self._last_p]
+        if strips:
+            L.send_strips(self.rec, L.TRAILS, idx, [strips], color=L.COLOR_TRAIL)
+        form = self.formation
+        if form is None or not all(i in self._last_p for i in range(form.n)):
+            return
+        p_now = np.array([self._last_p[i] for i in range(form.n)])
+        L.send_strips(self.rec, L.FORMATION_EDGES, idx, [L.edge_strips(p_now, form.bearing_edges)],
+                      color=L.COLOR_FORMATION)
+        p_fit = L.aligned_target(form.p_target, p_now)
+        L.send_points(self.rec, L.TARGET, idx, p_fit, [form.n], labels=[f"{i}*" for i in range(form.n)],
+                      color=L.COLOR_TARGET)
+        L.send_strips(self.rec, L.TARGET_EDGES, idx, [L.edge_strips(p_fit, form.bearing_edges)],
+                      color=L.COLOR_TARGET)
+
+    # ------------------------------------------------------------ summary
+
+    def summary(self, received: dict | None = None, rejected: dict | None = None) -> dict:
+        """Counts per kind and what review needs when the file has no summary row."""
+        rec = collections.Counter(self.received)
+        rej = collections.Counter(self.rejected)
+        if received:
+            rec.update(received)
+        if rejected:
+            rej.update(rejected)
+        lat = np.asarray(self.latencies, float)
+        out = {
+            "received": {k: int(rec.get(k, 0)) for k in KINDS},
+            "rejected": {k: int(rej.get(k, 0)) for k in KINDS},
+            "logged": {k: int(self.logged.get(k, 0)) for k in KINDS},
+            "lost": {k: int(rec.get(k, 0) - rej.get(k, 0) - self.logged.get(k, 0)) for k in KINDS if k != "liveliness"},
+            "recorder_events": int(self.logged.get("recorder_event", 0)),
+            "agents": sorted(self._agents_seen),
+            "state_seq_gaps": int(self.seq_gaps),
+            "t_sim_first": None if math.isnan(self.t_sim_first) else float(self.t_sim_first),
+            "t_sim_last": None if math.isnan(self.t_sim_last) else float(self.t_sim_last),
+            "latency_ms_p50": float(np.percentile(lat, 50) * 1e3) if len(lat) else None,
+            "latency_ms_p99": float(np.percentile(lat, 99) * 1e3) if len(lat) else None,
+            "flushes": int(self.flushes),
+            "flush_s": round(float(self.flush_s), 6),
+            "formation": None if self.formation is None else self.formation.name,
+        }
+        return out
+
+    def log_summary(self, summary: dict) -> None:
+        text = json.dumps(summary)
+        t = self._now_sim()
+        self.rec.set_time(L.SIM_TIME, duration=t)
+        self.rec.set_time(L.WALL_TIME, timestamp=time.time())
+        self.rec.log(L.SUMMARY, rr.TextDocument(text, media_type="application/json"))
+        flat = {f"{a}_{k}": v for a in ("received", "rejected", "logged") for k, v in summary[a].items()}
+        self.rec.log(L.SUMMARY, rr.AnyValues(**flat))
+
+
+# ---------------------------------------------------------------- the process
+
+class _Stop:
+    """SIGINT and SIGTERM share one stop path: they set this flag; the main loop exits."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signal: int | None = None
+
+    def __call__(self, signum, frame) -> None:
+        self.signal = signum
+        self.event.set()
+
+
+def has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform in ("darwin", "win32")
+
+
+def open_recording(rrd: str | None, viewer: bool, serve_port: int | None, recording_id: str,
+                   out: Callable[[str], None] = print) -> tuple[rr.RecordingStream, list[str]]:
+    """A RecordingStream with every requested sink (file, spawned viewer, gRPC server) at once."""
+    from swarm_bridge.errors import UserError
+
+    rec = rr.RecordingStream(L.APP_ID, recording_id=recording_id)
+    sinks: list[Any] = []
+    notes: list[str] = []
+    if rrd:
+        d = os.path.dirname(os.path.abspath(rrd))
+        if not os.path.isdir(d):
+            raise UserError(f"--rrd {rrd}: directory {d} does not exist")
+        sinks.append(rr.FileSink(rrd))
+    if serve_port is not None:
+        try:
+            srv = rr.GrpcServerSink(bind_ip="127.0.0.1", port=int(serve_port))
+        except Exception as e:
+            raise UserError(f"--serve {serve_port}: cannot start the gRPC server: {' '.join(str(e).split())}") from None
+        sinks.append(srv)
+        notes.append(f"serving gRPC at {getattr(srv, 'uri', f'rerun+http://127.0.0.1:{serve_port}/proxy')}")
+    if viewer:
+        if has_display():
+            from swarm_bridge.procs import free_tcp_port
+
+            port = free_tcp_port()
+            rr.spawn(port=port, connect=False, recording=rec)
+            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
+            notes.append(f"viewer spawned on port {port}")
+        else:
+            notes.append("no display: --viewer ignored (use --serve PORT and connect a viewer, or --rrd)")
+    if not sinks:
+        raise UserError("record: no sink: give --rrd FILE, --viewer and/or --serve PORT")
+    rec.set_sinks(*sinks, default_blueprint=L.blueprint())
+    return rec, notes
+
+
+def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: int | None = None,
+                 connect: list[str] | None = None, config_file: str | None = None, run_id: str = "default",
+                 scenario: Any = None, recording_id: str | None = None, flush_period_s: float = 0.25,
+                 formation_timeout_s: float = 30.0, drain_quiet_s: float = 0.2, drain_max_s: float = 2.0,
+                 out=sys.stdout, err=sys.stderr) -> int:
+    """The `swarm-bridge record` process. Returns the exit code (0 after a signal)."""
+    import zenoh
+
+    from swarm_bridge.bus import keys, session as bus
+
+    keys.check_run_id(run_id)
+    stop = _Stop()
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    formation = S.Formation.from_scenario(scenario) if scenario is not None else None
+    meta = {"tolerance": float(scenario.sim.tolerance)} if scenario is not None else {}
+    meta["run_id"] = run_id
+    rec, notes = open_recording(rrd, viewer, serve_port, recording_id or run_id, out=lambda s: print(s, file=err))
+    for note in notes:
+        print(f"swarm-bridge record: {note}", file=err, flush=True)
+    core = RecorderCore(rec, formation, meta=meta)
+    inbox: collections.deque = collections.deque()
+    subs: list[bus.BusSubscriber] = []
+    sess = None
+    token = watcher = None
+    pending_query: list = []
+    code = 0
+    try:
+        # client of the hub (router) when given endpoints, like the agents and the SITL; a config
+        # file decides for itself
+        mode = "client" if connect and config_file is None else None
+        sess = bus.open_session(mode=mode, connect=list(connect or []), config_file=config_file,
+                                connect_timeout_s=10.0 if mode == "client" else None)
+        n = formation.n if formation is not None else None
+        topics = [("state", keys.all_agents(run_id, "state")), ("camera", keys.all_agents(run_id, "camera")),
+                  ("share", keys.all_agents(run_id, "share")), ("event", keys.all_agents(run_id, "event")),
+                  ("event", keys.source_event(run_id, "*")), ("metrics", keys.metrics(run_id))]
+        for kind, key in topics:
+            cb = (lambda k: (lambda msg, key: inbox.append((k, msg))))(kind)
+            subs.append((kind, bus.BusSubscriber(sess, key, cb, expect=_EXPECT[kind], n=n)))
+        watcher = bus.LivelinessWatcher(
+            sess, keys.alive_all(run_id),
+            on_put=lambda key: inbox.append(("alive", (key, True, time.time()))),
+            on_delete=lambda key: inbox.append(("alive", (key, False, time.time()))))
+        token = bus.declare_token(sess, keys.alive_recorder(run_id))
+        core.note(f"STARTED: recorder run {run_id} pid {os.getpid()}")
+        print("swarm-bridge record: ready", file=out, flush=True)
+
+        def ask_formation() -> None:
+            def on_reply(reply) -> None:
+                try:
+                    ok = reply.ok
+                    if ok is not None:
+                        inbox.append(("formation", ok.payload.to_bytes()))
+                except Exception:
+                    pass
+            try:
+                sess.get(keys.formation(run_id), on_reply, timeout=2.0)
+            except Exception:
+                pass
+
+        next_query = time.monotonic() if formation is None else math.inf
+        query_deadline = time.monotonic() + formation_timeout_s
+        next_flush = time.monotonic() + flush_period_s
+        period = flush_period_s
+        while not stop.event.is_set():
+            now = time.monotonic()
+            if core.formation is None and now >= next_query and now < query_deadline:
+                ask_formation()
+                next_query = now + 2.0
+            _drain(inbox, core, subs)
+            if time.monotonic() >= next_flush:
+                t0 = time.perf_counter()
+                core.flush()
+                cost = time.perf_counter() - t0
+                # flushing costs per call, not per row: flush less often when it gets expensive
+                period = max(flush_period_s, 4.0 * cost)
+                next_flush = time.monotonic() + period
+            stop.event.wait(0.01)
+        # in flight: keep draining until quiet (publishers may still be sending when we're told to stop)
+        t_end = time.monotonic() + drain_max_s
+        quiet_since = time.monotonic()
+        while time.monotonic() < t_end and time.monotonic() - quiet_since < drain_quiet_s:
+            if _drain(inbox, core, subs):
+                quiet_since = time.monotonic()
+            time.sleep(0.01)
+    except KeyboardInterrupt:
+        pass
+    except Exception as e:
+        from swarm_bridge.errors import UserError
+
+        if isinstance(e, UserError):
+            print(f"swarm-bridge record: error: {e}", file=err, flush=True)
+            code = 2
+        else:
+            raise
+    finally:
+        for _, s in subs:
+            s.close()
+        _drain(inbox, core, subs)
+        if watcher is not None:
+            watcher.close()
+        if token is not None:
+            try:
+                token.undeclare()
+            except Exception:
+                pass
+        received = collections.Counter()
+        rejected = collections.Counter()
+        for kind, s in subs:
+            received[kind] += s.received + s.rejected
+            rejected[kind] += s.rejected
+        core.note(f"STOPPED: recorder ({'signal ' + str(stop.signal) if stop.signal else 'exit'})")
+        core.flush()
+        summary = core.summary(received, rejected)
+        summary["callback_errors"] = int(sum(s.callback_errors for _, s in subs))
+        summary["file"] = rrd
+        core.log_summary(summary)
+        try:
+            rec.flush(timeout_sec=10.0)
+        except Exception:
+            pass
+        rec.disconnect()
+        if sess is not None:
+            try:
+                sess.close()
+            except Exception:
+                pass
+        for s, h in old.items():
+            signal.signal(s, h)
+        print(json.dumps({"recorder_summary": summary}), file=out, flush=True)
+    return code
+
+
+def _drain(inbox: collections.deque, core: RecorderCore, subs) -> int:
+    """Move everything the zenoh threads queued into the core. Returns how many items."""
+    k = 0
+    while True:
+        try:
+            kind, item = inbox.popleft()
+        except IndexError:
+            return k
+        k += 1
+        if kind == "alive":
+            key, alive, tw = item
+            core.on_liveliness(key, alive, tw)
+            core.received["liveliness"] += 1
+        elif kind == "formation":
+            try:
+                form = S.Formation.decode(item)
+            except S.SchemaError as e:
+                core.note(f"REJECTED_PAYLOAD: formation reply: {e}", "WARN")
+                continue
+            if core.formation is None:
+                core.set_formation(form)
+                for _, s in subs:
+                    s.n = form.n
+                core.note(f"formation {form.name!r} n={form.n} received")
+        else:
+            core.on_message(kind, item)
