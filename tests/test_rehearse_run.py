@@ -1,0 +1,133 @@
+"""End-to-end rehearsals as processes: `swarm-bridge rehearse ... --json` (hub, SITL, one agent
+process per vehicle, recorder), compared with `simulate` on the same scenario and law.
+
+Kept to three short runs (the suite runs on 2 cores): cube8 with the recorder (PX4, rigid body),
+tetra4-mixed with ArduPilot (scale recovered within 1 %), pyramid5 in multirotor mode against the
+multirotor airframe (R^3 x S^1). Durations are sim seconds after every agent reports.
+
+Why the rehearsal differs from `simulate` (dt 5 ms, exact measurements at every step): the agents
+run the law at 50 Hz on camera bearings sampled at 30 Hz and delivered over zenoh with ms latency,
+send velocity setpoints the SITL holds for a whole control period, and start their control loops
+up to ~1 s apart (each arms on its own). Convergence stays exponential with the same rate to
+first order (the sample-and-hold step 20 ms is far below the time constant, seconds), so the
+time to converge after the start agrees to within a fraction, and the final errors agree to
+within the time skew of the starts (a factor of a few on a 1e-4 level).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from controllers.scenario import load_scenario
+from controllers.simulator import simulate_scenario
+
+CLI = [sys.executable, "-c", "import sys; from swarm_bridge.cli import main; sys.exit(main(sys.argv[1:]))"]
+
+
+def _env(tmp_path):
+    env = dict(os.environ)
+    env["HOME"] = str(tmp_path / "home")  # rerun writes analytics state under HOME
+    (tmp_path / "home").mkdir(exist_ok=True)
+    return env
+
+
+def _rehearse(tmp_path, *args, timeout=150):
+    """Run the CLI; -> (exit code, summary dict from the last stdout line, stderr text)."""
+    proc = subprocess.Popen(CLI + ["rehearse", *args, "--json", "--run-dir", str(tmp_path / "run")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(tmp_path),
+                            start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:  # the rehearsal hung: stop its whole group (its children are in their own)
+            os.killpg(proc.pid, 15)
+            proc.wait(10)
+    lines = out.strip().splitlines()
+    assert lines, f"no stdout; stderr:\n{err[-3000:]}"
+    return proc.returncode, json.loads(lines[-1]), err
+
+
+SIMULATE_KEYS = ("converged", "time_to_converge", "bearing_error", "distance_error", "cost", "shape_error",
+                 "scale_initial", "scale_final", "centroid_drift", "steps", "wall_time_s")
+LINK_KEYS = ("setpoints_sent", "measurements_dropped", "payloads_rejected", "failsafe_events",
+             "latency_p50_ms", "latency_p99_ms")
+
+
+def test_cube8_rehearsal_converges_like_simulate_and_review_agrees(tmp_path):
+    rrd = tmp_path / "cube8.rrd"
+    code, s, err = _rehearse(tmp_path, "cube8", "--speedup", "1", "--duration", "14", "--rrd", str(rrd))
+    assert code == 0, f"exit {code}: {s.get('error')}\n{err[-3000:]}"
+    for k in SIMULATE_KEYS + LINK_KEYS:
+        assert k in s, k
+    scn = load_scenario("cube8")
+    assert s["converged"] and s["bearing_error"] < scn.sim.tolerance
+    assert s["setpoints_sent"] > 8 * 50 * 10  # 8 agents, ~50 Hz, >= 10 s
+    assert s["payloads_rejected"] == 0
+    # failsafes (a stale-measurement hold when the loaded machine stalls a process) are counted, not forbidden
+    assert s["failsafe_events"] == sum(s["failsafe_by_agent"])
+    assert 0 < s["latency_p50_ms"] <= s["latency_p99_ms"]
+    assert set(s["exit_codes"].values()) == {0}  # everyone stopped cleanly (agents held first)
+
+    # simulate, same law, per-agent saturation (each agent limits its own speed, as the agents do)
+    sim = simulate_scenario(scn, saturation="per_agent", duration=30.0)
+    ss = sim.summary()
+    ttc_rh = s["time_to_converge"] - s["t_control_start"]
+    assert ss["converged"]
+    assert abs(ttc_rh - ss["time_to_converge"]) <= 0.25 * ss["time_to_converge"] + 0.5, (ttc_rh, ss["time_to_converge"])
+    # final errors against simulate's at the same time after the start
+    k = int(np.searchsorted(sim.times, s["sim_duration"]))
+    for key, series in (("bearing_error", sim.bearing_error[0]), ("shape_error", sim.shape_error[0])):
+        ratio = s[key] / series[k]
+        assert 0.1 < ratio < 10, (key, s[key], series[k])
+    # the formation keeps its scale and barely drifts, as the bearing-only law implies
+    assert s["scale_final"] == pytest.approx(s["scale_initial"], rel=0.02)
+    assert s["centroid_drift"] < 0.2
+
+    # the recorder logged everything it received, and review reads the same summary back
+    assert s["recorder_received"] == s["recorder_logged"] and s["recorder_lost"] == 0
+    assert s["recorder_metrics_logged"] == s["metrics_published"] == s["steps"] + 1
+    assert s["recorder_state_received"] == s["states_received"]
+    rv = subprocess.run(CLI + ["review", str(rrd), "--json"], capture_output=True, text=True, timeout=60,
+                        env=_env(tmp_path))
+    assert rv.returncode == 0, rv.stderr[-2000:]
+    review = json.loads(rv.stdout.strip().splitlines()[-1])
+    for key in ("converged", "time_to_converge", "bearing_error", "distance_error", "shape_error", "cost",
+                "scale_initial", "scale_final", "centroid_drift", "steps"):
+        assert review[key] == s[key], key
+
+
+def test_tetra4_mixed_ardupilot_recovers_the_target_scale(tmp_path):
+    code, s, err = _rehearse(tmp_path, "tetra4-mixed", "--autopilot", "ardupilot", "--speedup", "2",
+                             "--duration", "34", "--no-record")
+    assert "error" not in s, f"{s.get('error')}\n{err[-3000:]}"
+    scn = load_scenario("tetra4-mixed")
+    scale_target = float(np.sqrt(np.mean(np.sum((scn.p_target - scn.p_target.mean(0)) ** 2, axis=1))))
+    assert s["scale_initial"] > 1.15 * scale_target  # it starts 1.3x too large ...
+    assert abs(s["scale_final"] / scale_target - 1) < 0.01, (s["scale_final"], scale_target)  # ... and recovers
+    assert s["shape_error"] < 0.01 and s["distance_error"] < 0.05
+    assert s["autopilot"] == "ardupilot" and s["setpoints_sent"] > 4 * 50 * 15
+    # simulate (same law) gets there too: within 1 % after 31 s
+    sim = simulate_scenario(scn, saturation="per_agent", duration=s["sim_duration"])
+    assert abs(sim.scale[0, -1] / scale_target - 1) < 0.015
+    # exit code: 0 only if converged (bearing error below the tolerance)
+    assert code == (0 if s["converged"] else 1)
+
+
+def test_multirotor_mode_converges_in_r3s1(tmp_path):
+    code, s, err = _rehearse(tmp_path, "pyramid5", "--airframe", "multirotor", "--speedup", "1",
+                             "--duration", "14", "--no-record")
+    assert code == 0, f"exit {code}: {s.get('error')}\n{err[-3000:]}"
+    assert s["airframe"] == "multirotor" and s["metrics_mode"] == "r3s1"
+    assert s["converged"] and s["shape_error"] < 1e-2
+    scn = load_scenario("pyramid5")
+    ss = simulate_scenario(scn, saturation="per_agent", mode="r3s1", duration=30.0).summary()
+    ttc_rh = s["time_to_converge"] - s["t_control_start"]
+    # slower than the kinematic simulation: the multirotor's 0.3 s velocity lag
+    assert ss["time_to_converge"] * 0.75 - 0.5 <= ttc_rh <= 2.0 * ss["time_to_converge"] + 1.0, (ttc_rh, ss["time_to_converge"])
