@@ -56,6 +56,10 @@ class FastMsg:
             raise ValueError(f"{cls.msgname}: wire order differs from declaration order")
 
 
+# receive fast path: message types without arrays -> (class, crc_extra byte, payload size, wire->decl order)
+_FAST_RX = {c.id: (c, bytes([c.crc_extra]), c.unpacker.size, list(c.orders)) for c in (
+    mavlink.MAVLink_set_position_target_local_ned_message,) if sum(c.array_lengths) == 0}
+
 FAST = {c.id: FastMsg(c) for c in (
     mavlink.MAVLink_attitude_message, mavlink.MAVLink_attitude_quaternion_message,
     mavlink.MAVLink_local_position_ned_message, mavlink.MAVLink_global_position_int_message)}
@@ -179,6 +183,25 @@ class Codec:
         mav = self.mav
         st = self.stats
         st.datagrams += 1
+        # Fast path: a datagram holding exactly one unsigned setpoint frame (the hot input):
+        # the same checks as pymavlink's decode (length, CRC with crc_extra), a third of the cost.
+        n = len(data)
+        if n >= 12 and data[0] == 0xFD and data[2] == 0 and n == 12 + data[1] and self._key is None:
+            fr = _FAST_RX.get(data[7] | (data[8] << 8) | (data[9] << 16))
+            if fr is not None:
+                cls, extra, size, order = fr
+                if _mcrf4xx(extra, _mcrf4xx(data[1:-2], 0xFFFF)) != (data[-2] | (data[-1] << 8)):
+                    st.count_bad("crc")
+                    return []
+                payload = data[10:-2]
+                if len(payload) < size:
+                    payload += bytes(size - len(payload))  # MAVLink 2 truncated trailing zeros
+                t = cls.unpacker.unpack(payload[:size])
+                m = cls(*[t[k] for k in order])
+                m._header = mavlink.MAVLink_header(cls.id, 0, data[3], data[1], data[4], data[5], data[6])
+                m._signed = False
+                st.messages += 1
+                return [m]
         # fresh parser state per datagram (see module docstring)
         mav.buf = bytearray()
         mav.buf_index = 0

@@ -234,3 +234,41 @@ def test_signal_stops_cleanly_within_a_second(sig):
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", base))
     s.close()
+
+
+def test_setpoint_fast_path_decodes_exactly_like_pymavlink():
+    """The single-frame #84 receive fast path: same messages, same rejections as pymavlink."""
+    from pymavlink.dialects.v20 import common as mavlink  # the dialect the SITL speaks
+
+    from sitl.mav import Codec
+
+    rng = np.random.default_rng(11)
+    tx = mavlink.MAVLink(None, 200, 190)
+    fast = Codec(1)
+    dropped = 0
+    for k in range(400):
+        f = rng.normal(size=11).astype(np.float32)
+        if k % 7 == 0:
+            f[rng.integers(0, 11)] = np.nan
+        msg = mavlink.MAVLink_set_position_target_local_ned_message(
+            int(rng.integers(0, 2**32)), int(rng.integers(0, 256)), int(rng.integers(0, 256)),
+            int(rng.integers(0, 256)), int(rng.integers(0, 2**16)), *f.tolist())
+        frame = bytearray(msg.pack(tx))
+        tx.seq = (tx.seq + 1) & 0xFF
+        if k % 3 == 1:  # flip one bit anywhere (header, payload or CRC)
+            frame[rng.integers(0, len(frame))] ^= 1 << int(rng.integers(0, 8))
+        ref = mavlink.MAVLink(None, 1, 1)
+        ref.robust_parsing = True
+        want = [m for m in (ref.parse_buffer(bytes(frame)) or []) if not m.get_type().startswith(("BAD_DATA", "UNKNOWN"))]
+        got = fast.parse_datagram(bytes(frame))
+        assert len(got) == len(want)
+        for g, w in zip(got, want):
+            assert g.get_type() == w.get_type()
+            assert (g.get_srcSystem(), g.get_srcComponent(), g.get_seq()) == (w.get_srcSystem(), w.get_srcComponent(), w.get_seq())
+            gd, wd = g.to_dict(), w.to_dict()
+            assert gd.keys() == wd.keys()
+            for key in gd:
+                a, b = gd[key], wd[key]
+                assert a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)), key
+        dropped += not want
+    assert 100 < dropped < 200 and fast.stats.messages == 400 - dropped and fast.stats.bad_total >= dropped
