@@ -220,21 +220,57 @@ def _matrix(setting, p, R, be, de):
 def minimal_edge_set(p: np.ndarray, R: np.ndarray, bearing_edges, distance_edges=None,
                      setting: str = "se3") -> tuple[np.ndarray, np.ndarray, int]:
     """Greedy removal keeping the rank: try each distance edge (last first), then each bearing
-    edge, and drop it if the rank of the rest is unchanged (distances go first, so a
-    bearing formation keeps just what fixes the scale). The result is irredundant (removing
-    any one remaining edge lowers the rank), not necessarily of minimum size.
+    edge, and drop it if the rank of the rest is unchanged (distances go first, so a bearing
+    formation keeps just what fixes the scale). The result is irredundant (removing any one
+    remaining edge lowers the rank), not necessarily of minimum size.
     -> (bearing_edges (m', 2), distance_edges (k', 2), rank).
+
+    Each test is cheap: with U (rows x r) an orthonormal basis of the column space of the
+    current matrix (removed rows zeroed), removing the row block e keeps the rank iff no
+    singular value of U[e] is 1 (U_rest^T U_rest = I - U_e^T U_e stays invertible); after a
+    removal U is re-orthonormalized in closed form, U <- U + (U W) diag((1 - s^2)^(-1/2) - 1) W^T
+    with U_e = S W^T, and recomputed by SVD every 256 removals against drift. The final set's
+    rank is checked with `rank_info`.
     """
     be, de = _edges(bearing_edges), _edges(distance_edges)
-    target = rank_info(_matrix(setting, p, R, be, de))["rank"]
-    keep_b = np.ones(len(be), bool)
-    keep_d = np.ones(len(de), bool)
-    for keep in (keep_d, keep_b):
-        for e in range(len(keep) - 1, -1, -1):
-            keep[e] = False
-            r = rank_info(_matrix(setting, p, R, be[keep_b], de[keep_d]))["rank"]
-            if r < target:
-                keep[e] = True
+    M = _matrix(setting, p, R, be, de)
+    k, m = len(de), len(be)
+    target = rank_info(M)["rank"]
+    active = np.ones(M.shape[0], bool)
+    keep_b, keep_d = np.ones(m, bool), np.ones(k, bool)
+
+    def basis() -> np.ndarray:
+        U = np.zeros((M.shape[0], target))
+        if target:
+            Ua, _, _ = np.linalg.svd(M[active], full_matrices=False)
+            U[active] = Ua[:, :target]
+        return U
+
+    U = basis()
+    removed = 0
+    candidates = [(keep_d, e, [e]) for e in range(k - 1, -1, -1)]
+    candidates += [(keep_b, e, [k + 3 * e, k + 3 * e + 1, k + 3 * e + 2]) for e in range(m - 1, -1, -1)]
+    for keep, e, rows in candidates:
+        Ue = U[rows]
+        _, sv, Wt = np.linalg.svd(Ue, full_matrices=False)
+        one_minus = 1.0 - sv * sv
+        if np.any(one_minus < 1e-9):
+            continue  # the rest would lose rank: this edge is needed
+        keep[e] = False
+        active[rows] = False
+        U[rows] = 0.0
+        U += ((U @ Wt.T) * (1.0 / np.sqrt(one_minus) - 1.0)) @ Wt
+        removed += 1
+        if removed % 256 == 0:
+            U = basis()
+    final = rank_info(M[active])["rank"] if target else 0
+    if final != target:  # numerically borderline configuration: fall back to plain SVD tests
+        keep_b[:], keep_d[:] = True, True
+        for keep in (keep_d, keep_b):
+            for e in range(len(keep) - 1, -1, -1):
+                keep[e] = False
+                if rank_info(_matrix(setting, p, R, be[keep_b], de[keep_d]))["rank"] < target:
+                    keep[e] = True
     return be[keep_b], de[keep_d], target
 
 
