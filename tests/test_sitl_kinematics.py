@@ -190,6 +190,14 @@ def test_offboard_refused_until_setpoints_streamed():
         _run(sitl, 1.0)
         hb = peer.of_type("HEARTBEAT")[-1]
         assert hb.custom_mode == (6 << 16) and hb.autopilot == 12 and hb.base_mode & 128
+        # arming in OFFBOARD needs streaming setpoints too
+        assert command(peer, sitl, 400, 0) == 0
+        _run(sitl, 1.5)
+        assert sitl.fleet.vehicles[0].mode == "OFFBOARD"
+        assert command(peer, sitl, 400, 1) == 2
+        velocity_sp(peer, 1, (0.5, 0, 0))
+        pump(sitl)
+        assert command(peer, sitl, 400, 1) == 0
     finally:
         peer.close()
         sitl.close()
