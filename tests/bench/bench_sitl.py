@@ -15,7 +15,10 @@ Measured over a steady window (after a warm-up), all in one run:
   vehicle = that / n. The load generator's own CPU is printed beside it.
 - telemetry frames received per vehicle per second, setpoints sent per vehicle per second,
   setpoints the SITL accepted (its stats).
-A size passes when lag < 1 % and the SITL accepted >= 99 % of the setpoints sent.
+A size passes when |lag| < 1 %, every vehicle acknowledged OFFBOARD and the SITL accepted >= 99 %
+of the setpoints sent. `veh/core` = n / (SITL CPU fraction): the CPU-bound extrapolation, printed
+beside the measured pass/fail, not instead of it (one process is capped at 254 vehicles by the
+one-byte MAVLink system id).
 
     .venv/bin/python tests/bench/bench_sitl.py [--sizes 50,100,200,254] [--window 8] [--warmup 3]
 
@@ -220,7 +223,7 @@ def main(argv=None) -> int:
           f"{a.rate:g} Hz setpoints per vehicle; window {a.window:g} s after {a.warmup:g} s warm-up; "
           f"loadavg at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     hdr = (f"{'n':>5} {'lag %':>7} {'behind ms':>9} {'sitl CPU %':>10} {'CPU/veh %':>9} {'tlm Hz/veh':>10} "
-           f"{'sp Hz/veh':>9} {'accepted':>8} {'loadgen %':>9}  pass")
+           f"{'sp Hz/veh':>9} {'accepted':>8} {'loadgen %':>9} {'veh/core':>8}  pass")
     print(hdr)
     results = []
     best = 0
@@ -230,7 +233,8 @@ def main(argv=None) -> int:
             results.append(r)
             print(f"{n:>5} {100 * r['lag']:>7.3f} {1000 * r['sitl_max_behind_s']:>9.1f} {100 * r['sitl_cpu']:>10.1f} "
                   f"{100 * r['sitl_cpu'] / n:>9.3f} {r['telemetry_per_vehicle_hz']:>10.1f} {r['setpoints_per_vehicle_hz']:>9.1f} "
-                  f"{100 * r['accepted_ratio']:>7.1f}% {100 * r['loadgen_cpu']:>9.1f}  {'yes' if r['pass'] else 'NO'}", flush=True)
+                  f"{100 * r['accepted_ratio']:>7.1f}% {100 * r['loadgen_cpu']:>9.1f} {n / max(r['sitl_cpu'], 1e-9):>8.0f}  "
+                  f"{'yes' if r['pass'] else 'NO'}", flush=True)
             if r["pass"]:
                 best = max(best, n)
             elif not a.keep_going:
