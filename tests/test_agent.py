@@ -302,13 +302,13 @@ class BusFeed:
         self.session.close()
 
 
-def _wait(pred, timeout, what):
+def _wait(pred, timeout, what, diag=None):
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if pred():
             return
         time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}" + (f": {diag()}" if diag else ""))
 
 
 def _start_agent(tmp_path, scenario_file, vehicle, feed, run_id, *extra):
@@ -416,3 +416,85 @@ def test_agent_process_heartbeat_loss_exits_3(rig):
     assert 0.9 < time.monotonic() - t0 < 4.0
     assert any(e.code == EventCode.HEARTBEAT_LOST for e in feed.events)
     assert any(s.flags & 4 for s in feed.states)  # STATE_HEARTBEAT_LOST reported before exit
+
+
+# ---------------------------------------------------------------------- against the real SITL
+
+TRIO = """
+name = "trio3"
+[formation]
+positions = [[0, 0, -10], [3, 0, -10], [0, 3, -11]]
+bearing_edges = [[0, 1], [1, 0], [0, 2], [2, 0], [1, 2], [2, 1]]
+distance_edges = [[0, 1]]
+[initial]
+seed = 2
+position_noise = 0.6
+[control]
+law = "gradient"
+rate_hz = 50.0
+max_speed = 2.0
+[sensors]
+rate_hz = 30.0
+"""
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("autopilot,mode", [("ardupilot", "multirotor"), ("px4", "rigid-body")])
+def test_agents_fly_the_real_sitl_then_report_its_loss(tmp_path, autopilot, mode):
+    """swarm-sitl (its own sensors on the bus) + one agent process per vehicle: GUIDED/OFFBOARD
+    confirmed, the bearing error falls; the SITL killed -> every agent reports and exits 3."""
+    from sitl.testing import SitlProcess, free_udp_base
+    from swarm_bridge.bus.session import BusSubscriber, free_tcp_endpoint, open_session
+
+    f = tmp_path / "trio3.toml"
+    f.write_text(TRIO)
+    n = 3
+    run_id = f"s{os.getpid()}"
+    ep = free_tcp_endpoint()
+    hub = open_session(mode="router", listen=[ep])
+    states: dict[int, list[State]] = {i: [] for i in range(n)}
+    events: list[Event] = []
+    subs = [BusSubscriber(hub, keys.all_agents(run_id, "state"), lambda m, k: states[m.agent].append(m)),
+            BusSubscriber(hub, keys.all_agents(run_id, "event"), lambda m, k: events.append(m))]
+    base = free_udp_base(n)
+    airframe = "multirotor" if mode == "multirotor" else "rigid-body"
+    env = dict(os.environ, HOME=str(tmp_path))
+    agents = []
+    sitl = SitlProcess(str(f), "--base-port", str(base), "--autopilot", autopilot, "--airframe", airframe,
+                       "--speedup", "1", "--zenoh-connect", ep, "--run-id", run_id, env=env)
+    try:
+        sitl.__enter__()
+        for i in range(n):
+            log = open(tmp_path / f"agent{i}.log", "w")
+            agents.append(subprocess.Popen(
+                [sys.executable, "-m", "swarm_bridge.cli", "agent", "--scenario", str(f), "--id", str(i),
+                 "--mavlink", f"udpout:127.0.0.1:{base + i}", "--zenoh-connect", ep, "--run-id", run_id,
+                 "--mode", mode, "--arm", "--heartbeat-timeout", "1.5"],
+                stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True))
+            log.close()
+        logs = lambda: [(tmp_path / f"agent{i}.log").read_text() for i in range(n)]  # noqa: E731
+        _wait(lambda: all("ready" in t for t in logs()) or any(a.poll() is not None for a in agents), 40,
+              "every agent ready")
+        assert all(a.poll() is None for a in agents), logs()
+        want = "GUIDED" if autopilot == "ardupilot" else "OFFBOARD"
+        _wait(lambda: all(s and s[-1].flight_mode == want and s[-1].flags & STATE_OFFBOARD and s[-1].flags & 128
+                          for s in states.values()), 10, f"{want} + ARMED in every State",
+              lambda: [(s[-1].flight_mode, hex(s[-1].flags)) for s in states.values() if s])
+        err0 = max(s[-1].max_bearing_error for s in states.values())
+        t_sim0 = min(s[-1].t_sim for s in states.values())
+        _wait(lambda: min(s[-1].t_sim for s in states.values()) > t_sim0 + 4.0, 20, "4 s of sim time")
+        err1 = max(s[-1].max_bearing_error for s in states.values())
+        assert err1 < 0.75 * err0, (err0, err1, [(s[-1].max_bearing_error, hex(s[-1].flags), s[-1].t_sim, s[-1].sp_v_ned) for s in states.values()])
+        assert all(np.all(np.isfinite(s[-1].sp_v_ned)) for s in states.values())
+        # the SITL dies: agents see the heartbeat go, report it, exit 3
+        os.killpg(sitl.proc.pid, signal.SIGKILL)
+        codes = [a.wait(15) for a in agents]
+        assert codes == [3] * n, logs()
+        assert {e.source for e in events if e.code == EventCode.HEARTBEAT_LOST} == set(range(n))
+    finally:
+        for a in agents:
+            _stop(a)
+        sitl.stop()
+        for s in subs:
+            s.close()
+        hub.close()
