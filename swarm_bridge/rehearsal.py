@@ -161,7 +161,10 @@ class Rehearsal:
                 control=dataclasses.replace(self.scenario.control, law=cfg.law))
         self.duration = float(cfg.duration if cfg.duration is not None else self.scenario.sim.duration)
         self.run_id = cfg.run_id or f"rh{os.getpid()}-{int(time.time() * 1000) % 100000000}"
-        keys.check_run_id(self.run_id)
+        try:
+            keys.check_run_id(self.run_id)
+        except ValueError as e:
+            raise UserError(f"--run-id: {e}") from None
         self._own_run_dir = cfg.run_dir is None
         self.run_dir = Path(cfg.run_dir) if cfg.run_dir else Path(tempfile.mkdtemp(prefix="swarm-rehearse-"))
         self.run_dir.mkdir(parents=True, exist_ok=True)

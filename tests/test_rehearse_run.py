@@ -131,3 +131,59 @@ def test_multirotor_mode_converges_in_r3s1(tmp_path):
     ttc_rh = s["time_to_converge"] - s["t_control_start"]
     # slower than the kinematic simulation: the multirotor's 0.3 s velocity lag
     assert ss["time_to_converge"] * 0.75 - 0.5 <= ttc_rh <= 2.0 * ss["time_to_converge"] + 1.0, (ttc_rh, ss["time_to_converge"])
+
+
+def _procs_with(token: str) -> list[int]:
+    """PIDs of live processes whose command line contains `token` (our run dir)."""
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
+            with open(f"/proc/{d}/stat") as f:
+                zombie = f.read().split(")")[-1].split()[0] == "Z"
+        except OSError:
+            continue
+        if token in cmd and not zombie:
+            out.append(int(d))
+    return out
+
+
+def test_sigterm_mid_run_stops_everything_and_still_reports(tmp_path):
+    import signal
+    import time
+
+    rrd = tmp_path / "t.rrd"
+    run_dir = tmp_path / "run"
+    err_path = tmp_path / "stderr.txt"
+    with open(err_path, "w") as err_f:
+        run_id = f"sigterm-{os.getpid()}-{time.monotonic_ns() % 10**9}"
+        proc = subprocess.Popen(CLI + ["rehearse", "tetra4", "--duration", "600", "--json", "--rrd", str(rrd),
+                                       "--run-dir", str(run_dir), "--run-id", run_id],
+                                stdout=subprocess.PIPE, stderr=err_f, text=True, env=_env(tmp_path),
+                                start_new_session=True)
+        try:
+            deadline = time.monotonic() + 60
+            while "max bearing err" not in err_path.read_text():  # the live table shows metrics rows
+                assert proc.poll() is None, err_path.read_text()[-3000:]
+                assert time.monotonic() < deadline, err_path.read_text()[-3000:]
+                time.sleep(0.2)
+            assert len(_procs_with(run_id)) == 1 + 1 + 4 + 1  # rehearse, sitl, 4 agents, recorder
+            proc.send_signal(signal.SIGTERM)
+            out, _ = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(10)
+    s = json.loads(out.strip().splitlines()[-1])
+    assert s["interrupted"] is True and s["steps"] >= 1
+    assert proc.returncode == (0 if s["converged"] else 1)
+    # the stop path: agents first (hold, exit 0), then the SITL, then the recorder; nothing left running
+    assert set(s["exit_codes"].values()) == {0}, s["exit_codes"]
+    assert _procs_with(run_id) == []
+    assert s["recorder_received"] == s["recorder_logged"]
+    verify = subprocess.run([os.path.join(os.path.dirname(sys.executable), "rerun"), "rrd", "verify", str(rrd)],
+                            capture_output=True, text=True, timeout=60, env=_env(tmp_path))
+    assert verify.returncode == 0, verify.stderr[-2000:]

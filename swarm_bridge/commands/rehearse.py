@@ -38,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
                     choices=("gradient", "bearing_only", "paper_literal"),
                     help="override the scenario's control law")
     ap.add_argument("--run-dir", default=None, help="directory for per-process logs (default: a new temp dir)")
+    ap.add_argument("--run-id", default=None, help="bus run id, key prefix sb/<run-id>/ (default: a fresh one)")
     ap.add_argument("--seed", type=int, default=0, help="sensor noise seed passed to the SITL")
     ap.add_argument("--quiet", action="store_true", help="no live table")
     return ap
@@ -77,7 +78,7 @@ def main(argv: list[str]) -> int:
     cfg = RehearsalConfig(
         scenario=args.scenario, duration=args.duration, speedup=args.speedup, rrd=args.rrd,
         record=not args.no_record, autopilot=args.autopilot, airframe=args.airframe, law=args.law,
-        run_dir=args.run_dir, seed=args.seed, table_stream=table_stream)
+        run_dir=args.run_dir, run_id=args.run_id, seed=args.seed, table_stream=table_stream)
     stop = threading.Event()
 
     def on_signal(signum, frame):  # SIGINT and SIGTERM: one stop path
