@@ -498,3 +498,47 @@ def test_agents_fly_the_real_sitl_then_report_its_loss(tmp_path, autopilot, mode
         for s in subs:
             s.close()
         hub.close()
+
+
+# ---------------------------------------------------------------------- MAVLink link: signing
+
+def test_read_signing_key_formats(tmp_path):
+    from swarm_bridge.errors import UserError
+    from swarm_bridge.mavlink_link import read_signing_key
+
+    key = bytes(range(32))
+    (tmp_path / "raw").write_bytes(key)
+    (tmp_path / "hex").write_text(key.hex() + "\n")
+    (tmp_path / "bad").write_text("abc")
+    assert read_signing_key(tmp_path / "raw") == key
+    assert read_signing_key(tmp_path / "hex") == key
+    with pytest.raises(UserError, match="32 raw bytes or 64 hex"):
+        read_signing_key(tmp_path / "bad")
+    with pytest.raises(UserError, match="cannot read"):
+        read_signing_key(tmp_path / "missing")
+
+
+@pytest.mark.timeout(60)
+def test_vehicle_link_signed_against_sitl(tmp_path):
+    """Same key both sides: heartbeat, ACKed SET_MESSAGE_INTERVAL, telemetry. Wrong key or no
+    key: the SITL drops our frames, so no HEARTBEAT ever comes back (LinkError)."""
+    from sitl.testing import SitlProcess, free_udp_base
+    from swarm_bridge.mavlink_link import LinkError, VehicleLink, read_signing_key
+
+    f = tmp_path / "pair2.toml"
+    f.write_text(PAIR)
+    kf = tmp_path / "key.hex"
+    kf.write_text(os.urandom(32).hex() + "\n")
+    key = read_signing_key(kf)
+    base = free_udp_base(2)
+    with SitlProcess(str(f), "--base-port", str(base), "--signing-key-file", str(kf)):
+        with VehicleLink(f"udpout:127.0.0.1:{base + 1}", signing_key=key) as link:
+            assert link.wait_heartbeat(10) == "px4"
+            assert link.target_system == 2 and link.mav.srcSystem == 2
+            assert link.request_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 50.0) == mavlink.MAV_RESULT_ACCEPTED
+            _wait(lambda: link.poll(0.02) >= 0 and link.tel.q_ned_body is not None, 5, "signed telemetry")
+            assert not link.mode_is_offboard()
+        for wrong in (bytes(32), None):
+            with VehicleLink(f"udpout:127.0.0.1:{base}", signing_key=wrong) as link:
+                with pytest.raises(LinkError, match="no vehicle HEARTBEAT"):
+                    link.wait_heartbeat(1.5)
