@@ -27,6 +27,7 @@ Entities (frames in the names: world = local NED metres, body = FRD of the agent
                                           TRAIL_PERIOD_S of sim time)
     /world/target                         Points3D, world: the target formation after a
                                           similarity fit (s, Q, t) onto the current positions
+                                          (controllers.metrics.similarity_fit)
     /world/target/edges                   LineStrips3D: the bearing edges of that aligned target
     /world/formation/edges                LineStrips3D: the bearing edges between current positions
     /metrics/<name>                       Scalars: bearing_error (max over edges |b - b*|),
@@ -66,9 +67,7 @@ latency and link health, and the event log.
 from __future__ import annotations
 
 import json
-import math
-import time
-from typing import Any, Iterable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -287,34 +286,17 @@ def send_text(rec: rr.RecordingStream, path: str, idx, texts: Sequence[str], lev
 
 # ---------------------------------------------------------------- geometry helpers
 
-def similarity_fit(p_src: np.ndarray, p_dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares similarity (Umeyama 1991): min_{s, Q, t} sum |s Q p_src_k + t - p_dst_k|^2.
-
-    p_src, p_dst: (n, 3), same frame (NED). Returns s > 0, Q (3, 3) proper rotation, t (3,).
-    Q = U diag(1, 1, det(U V^T)) V^T from the SVD of the cross-covariance (the det factor keeps
-    Q a rotation, never a reflection); s = trace(D S) / var(src). Degenerate src (all points
-    equal): s = 1, Q = I, t = centroid difference.
-    """
-    src = np.asarray(p_src, float)
-    dst = np.asarray(p_dst, float)
-    c_src, c_dst = src.mean(axis=0), dst.mean(axis=0)
-    xs, xd = src - c_src, dst - c_dst
-    var_src = float(np.sum(xs * xs)) / len(src)
-    if var_src < 1e-18:  # coincident source points: only the translation is defined
-        return 1.0, np.eye(3), c_dst - c_src
-    cov = xd.T @ xs / len(src)  # Sigma_dst_src
-    U, D, Vt = np.linalg.svd(cov)
-    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    Q = U @ S @ Vt
-    s = float(np.sum(D * np.diag(S))) / var_src
-    t = c_dst - s * Q @ c_src
-    return s, Q, t
-
-
 def aligned_target(p_target: np.ndarray, p_now: np.ndarray) -> np.ndarray:
-    """The target formation moved onto the current one by the best similarity: (n, 3) NED."""
-    s, Q, t = similarity_fit(p_target, p_now)
-    return s * np.asarray(p_target, float) @ Q.T + t
+    """The target formation moved onto the current one by the best similarity: (n, 3) NED.
+
+    controllers.metrics.similarity_fit (Umeyama): s, Q, t minimizing sum |s Q p*_k + t - p_k|^2;
+    returns s Q p*_k + t. Coincident current positions give s = 0 (all at their centroid).
+    """
+    from controllers.metrics import similarity_fit
+
+    pt = np.asarray(p_target, float)
+    s, Q, t = similarity_fit(pt, np.asarray(p_now, float))
+    return float(s) * pt @ np.asarray(Q).T + np.asarray(t)
 
 
 def edge_strips(p: np.ndarray, edges: np.ndarray) -> list[np.ndarray]:
@@ -333,15 +315,3 @@ def trail_samples(t: np.ndarray, step_s: float = TRAIL_STEP_S) -> np.ndarray:
         return np.zeros(0, int)
     bins = np.floor((t - t[0]) / step_s + 1e-9).astype(np.int64)
     return np.flatnonzero(np.r_[True, bins[1:] != bins[:-1]])
-
-
-def wall_now() -> float:
-    return time.time()
-
-
-def finite_or(x: float, default: float) -> float:
-    return float(x) if math.isfinite(x) else float(default)
-
-
-def unique_sorted(xs: Iterable[int]) -> list[int]:
-    return sorted({int(x) for x in xs})

@@ -27,13 +27,12 @@ import signal
 import sys
 import threading
 import time
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 import rerun as rr
 
-from controllers import so3
 from swarm_bridge.bus import schema as S
 
 from . import layout as L
@@ -466,8 +465,8 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform in ("darwin", "win32")
 
 
-def open_recording(rrd: str | None, viewer: bool, serve_port: int | None, recording_id: str,
-                   out: Callable[[str], None] = print) -> tuple[rr.RecordingStream, list[str]]:
+def open_recording(rrd: str | None, viewer: bool, serve_port: int | None,
+                   recording_id: str) -> tuple[rr.RecordingStream, list[str]]:
     """A RecordingStream with every requested sink (file, spawned viewer, gRPC server) at once."""
     from swarm_bridge.errors import UserError
 
@@ -508,17 +507,21 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
                  formation_timeout_s: float = 30.0, drain_quiet_s: float = 0.2, drain_max_s: float = 2.0,
                  out=sys.stdout, err=sys.stderr) -> int:
     """The `swarm-bridge record` process. Returns the exit code (0 after a signal)."""
-    import zenoh
 
     from swarm_bridge.bus import keys, session as bus
 
     keys.check_run_id(run_id)
-    stop = _Stop()
-    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     formation = S.Formation.from_scenario(scenario) if scenario is not None else None
     meta = {"tolerance": float(scenario.sim.tolerance)} if scenario is not None else {}
     meta["run_id"] = run_id
-    rec, notes = open_recording(rrd, viewer, serve_port, recording_id or run_id, out=lambda s: print(s, file=err))
+    stop = _Stop()
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        rec, notes = open_recording(rrd, viewer, serve_port, recording_id or run_id)
+    except BaseException:
+        for s, h in old.items():
+            signal.signal(s, h)
+        raise
     for note in notes:
         print(f"swarm-bridge record: {note}", file=err, flush=True)
     core = RecorderCore(rec, formation, meta=meta)

@@ -21,10 +21,9 @@ a file without a footer, e.g. left by a killed recorder) and keeps the entities 
 
 from __future__ import annotations
 
-import collections
 import json
-import math
 import os
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -185,7 +184,9 @@ def load(path: str | os.PathLike) -> Recording:
     import rerun as rr
 
     try:
-        store = rr.chunk.RrdReader(path).stream().collect()
+        with warnings.catch_warnings():  # a killed writer's file has no footer: read it all the same
+            warnings.simplefilter("ignore")
+            store = rr.chunk.RrdReader(path).stream().collect()
     except Exception as e:  # rerun raises ValueError/OSError/its own errors on garbage
         msg = " ".join(str(e).split()) or type(e).__name__
         raise UserError(f"{path}: not a readable .rrd recording ({msg[:200]})") from None

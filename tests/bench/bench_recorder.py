@@ -139,9 +139,7 @@ s.close()
 def bench_bus(payloads, n, degree, tmp, py):
     import pickle
 
-    import zenoh
-
-    from swarm_bridge.bus import keys, session as bus
+    from swarm_bridge.bus import session as bus
 
     run = "bench"
     ep = bus.free_tcp_endpoint()
