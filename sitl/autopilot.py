@@ -13,7 +13,10 @@ Rules implemented (see /work/shared/reference/mavlink.md):
   receipt.
 - ArduCopter: MAV_AUTOPILOT_ARDUPILOTMEGA, custom_mode = mode number, GUIDED = 4. Setpoints are
   used only in GUIDED; frames 1, 7 (velocity as 1), 8, 9 (velocity rotated by yaw). After
-  GUID_TIMEOUT without velocity setpoints the velocity decays to a stop; body rates stop.
+  GUID_TIMEOUT without velocity setpoints the velocity decays to a stop; body rates stop. A
+  velocity setpoint that ignores yaw and yaw rate turns the vehicle to face its direction of
+  travel (WP_YAW_BEHAVIOR != 0, default 2), as seen in ArduCopter SITL; send yaw rate (1479) or
+  set WP_YAW_BEHAVIOR = 0 to own the heading.
 - Bad setpoints (NaN/inf used field, unknown frame, type_mask the airframe cannot follow) are
   ignored, counted per reason, reported once per reason in a STATUSTEXT; the last valid command
   stays.
@@ -101,6 +104,7 @@ def _params(autopilot: str, sysid: int, max_speed: float) -> dict[str, Param]:
         }
     return {
         "GUID_TIMEOUT": Param(3.0, 9, 0.1, 5.0),
+        "WP_YAW_BEHAVIOR": Param(2, 2, 0, 3),  # != 0: face the direction of travel when yaw is ignored
         "WPNAV_SPEED": Param(max_speed * 100.0, 9, max_speed * 100.0, max_speed * 100.0),  # read-only, cm/s
         "SYSID_THISMAV": Param(sysid, 9, sysid, sysid),
     }
@@ -161,6 +165,7 @@ class Vehicle:
         i = self.i
         w = fl.world
         fl.auto_kind[i] = 0
+        fl.face_travel[i] = False
         self.mode = mode
         if mode in ("OFFBOARD", "GUIDED"):
             w.follow[i] = bool(w.armed[i])
@@ -225,6 +230,9 @@ class Vehicle:
             self._reject("type_mask")
             return
         use_yaw_rate = not (mask & _YAW_RATE_IGN)
+        if not fl.px4:
+            # ArduCopter: yaw and yaw rate ignored -> turn to face the direction of travel
+            fl.face_travel[self.i] = not use_yaw_rate and self.params["WP_YAW_BEHAVIOR"].value != 0
         v = (m.vx, m.vy, m.vz)
         if not all(math.isfinite(x) for x in v) or (use_yaw_rate and not math.isfinite(m.yaw_rate)):
             self._reject("nan")
@@ -556,6 +564,7 @@ class Fleet:
         self.has_w = np.zeros(n, dtype=bool)
         self.timeout = np.full(n, 1.0 if self.px4 else 3.0)
         self.auto_kind = np.zeros(n, dtype=np.int8)  # 0 none, 1 takeoff, 2 land
+        self.face_travel = np.zeros(n, dtype=bool)  # ArduCopter WP_YAW_BEHAVIOR on velocity setpoints
         self.auto_z = np.zeros(n)
         self.setpoints_accepted = 0
         self.vehicles = [Vehicle(self, i, secret_key) for i in range(n)]
@@ -602,6 +611,22 @@ class Fleet:
                 self._on_stale(int(i), bool(stale_v[i]), bool(stale_w[i]))
         if self.auto_kind.any():
             self._auto_progress()
+        ft = self.face_travel & f & ~w.decay
+        if ft.any():
+            self._face_travel(np.nonzero(ft)[0])
+
+    FACE_GAIN = 2.0  # 1/s: yaw rate = gain * heading error, clipped to max_rate
+    FACE_MIN_SPEED = 0.5  # m/s: below this horizontal speed the heading is kept
+
+    def _face_travel(self, idx: np.ndarray) -> None:
+        """psi_dot = clip(k wrap(atan2(v_e, v_n) - psi), +-max_rate) for a fast enough NED velocity command."""
+        w = self.world
+        v = w.cmd_v[idx]
+        err = np.mod(np.arctan2(v[:, 1], v[:, 0]) - w.yaw[idx] + np.pi, 2 * np.pi) - np.pi
+        rate = np.clip(self.FACE_GAIN * err, -w.config.max_rate, w.config.max_rate)
+        rate = np.where(np.hypot(v[:, 0], v[:, 1]) >= self.FACE_MIN_SPEED, rate, 0.0)
+        w.cmd_yaw_rate[idx] = rate
+        w.cmd_w_mode[idx] = W_YAW_RATE
 
     def _on_stale(self, i: int, sv: bool, sw: bool) -> None:
         w = self.world

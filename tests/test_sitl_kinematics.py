@@ -325,3 +325,31 @@ def test_world_direct_api_matches_seed_integration(rng):
     np.testing.assert_allclose(RR, R, atol=1e-12)
     P[0] = 99.0  # poses() are copies
     assert w.p_ned[0, 0] != 99.0
+
+
+@pytest.mark.parametrize("airframe", ["multirotor", "rigid-body"])
+def test_ardupilot_faces_direction_of_travel_unless_yaw_rate_sent(airframe):
+    sitl = make_sitl(3, autopilot="ardupilot", airframe=airframe, response_time=0.0, max_rate=1.0)
+    peers = [Peer(sitl.base_port + i) for i in range(3)]
+    try:
+        for i, p in enumerate(peers):
+            assert command(p, sitl, 400, 1, target=i + 1) == 0
+            assert command(p, sitl, 176, 1, 4, target=i + 1) == 0
+        peers[2].mav.param_set_send(3, 1, b"WP_YAW_BEHAVIOR", 0, 2)
+        settle(peers[2], sitl)
+        velocity_sp(peers[0], 1, (0.0, 2.0, 0.0), target=1)  # yaw ignored: turns east
+        velocity_sp(peers[1], 1, (0.0, 2.0, 0.0), yaw_rate=0.0, target=2)  # 1479, yaw rate 0: keeps north
+        velocity_sp(peers[2], 1, (0.0, 2.0, 0.0), target=3)  # WP_YAW_BEHAVIOR = 0: keeps north
+        pump(sitl)
+        # 1 rad/s until the error is 0.5 rad (t = 1.07 s), then err' = -2 err: 0.5 exp(-2 * 1.83) = 0.013 rad
+        # left at 2.9 s (before GUID_TIMEOUT = 3 s stops the setpoint, and the turn with it)
+        _run(sitl, 2.9)
+        yaw = np.array(so3.matrix_to_euler_zyx(sitl.world.R_ned_body)[2])
+        assert 0.005 < math.pi / 2 - yaw[0] < 0.02
+        assert abs(yaw[1]) < 1e-12 and abs(yaw[2]) < 1e-12
+        # every vehicle still went east at 2 m/s (LOCAL_NED velocity, independent of heading)
+        np.testing.assert_allclose(sitl.world.v_ned[:, 1], 2.0, atol=1e-12)
+    finally:
+        for p in peers:
+            p.close()
+        sitl.close()
