@@ -315,6 +315,8 @@ def test_world_direct_api_matches_seed_integration(rng):
     w.cmd_v_body[:] = True
     w.cmd_w[:] = w_body
     w.cmd_w_mode[:] = 1
+    calls = []
+    w.tick_hooks.append(lambda t, p_ned, R_ned_body: calls.append((t, p_ned, R_ned_body)))
     p, R = p0.copy(), so3.orthonormalize(R0)
     for _ in range(50):
         w.step()
@@ -325,6 +327,11 @@ def test_world_direct_api_matches_seed_integration(rng):
     np.testing.assert_allclose(RR, R, atol=1e-12)
     P[0] = 99.0  # poses() are copies
     assert w.p_ned[0, 0] != 99.0
+    # the sensor hook: once per tick, after the step, with copies of the true poses
+    assert [c[0] for c in calls] == [k * DT for k in range(1, 51)]
+    np.testing.assert_array_equal(calls[-1][1], w.p_ned)
+    np.testing.assert_array_equal(calls[-1][2], w.R_ned_body)
+    assert calls[-1][1] is not w.p_ned and not np.shares_memory(calls[-2][1], calls[-1][1])
 
 
 @pytest.mark.parametrize("airframe", ["multirotor", "rigid-body"])
