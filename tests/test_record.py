@@ -46,7 +46,7 @@ import json, sys, time
 import numpy as np
 from controllers import metrics as M, so3
 from controllers.scenario import load_scenario
-from swarm_bridge.bus import schema as S, session as bus
+from swarm_bridge.bus import keys, schema as S, session as bus
 ep, run, K, bad = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 sys.path.insert(0, sys.argv[5])
 from test_record import metric_series
