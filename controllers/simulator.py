@@ -369,6 +369,7 @@ def _integrate(p0, R0, sensors, out, p_final, R_final, *, be, bt, de, dtg, law, 
     # edge is provably in range, |p_i - p_j| <= 2 max_i |p_i - c_run|; checked every step.
     range_only = (sensors.active and sensors.sigma_b == 0 and sensors.sigma_r == 0 and sensors.dropout == 0
                   and sensors.cos_half_fov is None)
+    use_sensors = sensors.active and not callable(law)
     prog_every = max(1, steps // 100)
     next_rec = 0
     next_range_check = 0
@@ -385,7 +386,7 @@ def _integrate(p0, R0, sensors, out, p_final, R_final, *, be, bt, de, dtg, law, 
             next_rec += 1
         if k == steps:
             break
-        measured = sensors.active and not callable(law)
+        measured = use_sensors
         if range_only:
             if k >= next_range_check:
                 pv = P.reshape(runs, n, 3)
