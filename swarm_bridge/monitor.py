@@ -57,14 +57,16 @@ FAILSAFE_FLAGS = ("STALE", "HEARTBEAT_LOST", "MIN_SEPARATION", "GEOFENCE")
 class AgentSample:
     """What the monitor keeps of one State message.
 
-    p_ned (3,) metres, world NED; R_ned_body (3, 3) body FRD -> NED; counters cumulative since the
-    agent process started; latency_s / loop_period_s in seconds (NaN if unknown).
+    p_ned (3,) metres, world NED; the attitude body FRD -> NED as R_ned_body (3, 3) or as the
+    quaternion q_ned_body (w, x, y, z; converted only when a grid row needs it: `R()`); counters
+    cumulative since the agent process started; latency_s / loop_period_s in seconds (NaN if unknown).
     """
 
     agent: int
     t_sim: float
     p_ned: np.ndarray
-    R_ned_body: np.ndarray
+    R_ned_body: np.ndarray | None = None
+    q_ned_body: np.ndarray | None = None
     setpoints_sent: int = 0
     payloads_rejected: int = 0
     measurements_dropped: int = 0
@@ -74,6 +76,18 @@ class AgentSample:
     loop_period_s: float = math.nan
     own_bearing_error: float = math.nan
     setpoint_finite: bool = True
+
+    def R(self) -> np.ndarray:
+        """Attitude body FRD -> NED (3, 3)."""
+        if self.R_ned_body is None:
+            from controllers.so3 import quat_wxyz_to_matrix
+
+            object.__setattr__(self, "R_ned_body", quat_wxyz_to_matrix(np.asarray(self.q_ned_body, dtype=float)))
+        return self.R_ned_body
+
+    def attitude_finite(self) -> bool:
+        a = self.R_ned_body if self.R_ned_body is not None else self.q_ned_body
+        return a is not None and bool(np.isfinite(a).all())
 
 
 @dataclass
@@ -193,15 +207,16 @@ class MonitorCore:
         self._bt = bearing_targets_for(scenario, mode)
         self._hist: list[deque[AgentSample]] = [deque() for _ in range(self.n)]
         self._ever = np.zeros(self.n, dtype=bool)
+        self._latest_t = np.full(self.n, -math.inf)  # newest t_sim per agent
         self._k_next: int | None = None  # next grid index to emit
         self.t_newest = -math.inf
         self.rows: list[MetricsRow] = []
         # link accounting
         self._counter_names = ("setpoints_sent", "payloads_rejected", "measurements_dropped", "stale_count")
-        self._last_counters = np.zeros((self.n, 4), dtype=np.int64)
-        self._offset = np.zeros((self.n, 4), dtype=np.int64)
-        self._last_flags = np.zeros(self.n, dtype=np.int64)
-        self._first_state = np.ones(self.n, dtype=bool)
+        self._last_counters = [[0, 0, 0, 0] for _ in range(self.n)]
+        self._offset = [[0, 0, 0, 0] for _ in range(self.n)]
+        self._last_flags = [0] * self.n
+        self._first_state = [True] * self.n
         self._failsafe_mask = sum(FLAGS[f] for f in FAILSAFE_FLAGS)
         self.failsafe_events = 0
         self.failsafe_by_agent = np.zeros(self.n, dtype=np.int64)
@@ -218,7 +233,7 @@ class MonitorCore:
     def on_state(self, s: AgentSample, wall: float | None = None) -> list[MetricsRow]:
         """Take one State sample; return the grid rows it completed (possibly none)."""
         i = int(s.agent)
-        if not (0 <= i < self.n) or not np.all(np.isfinite(s.p_ned)) or not np.all(np.isfinite(s.R_ned_body)):
+        if not (0 <= i < self.n) or not np.isfinite(s.p_ned).all() or not s.attitude_finite():
             self.states_rejected += 1
             return []
         self.states_received += 1
@@ -232,6 +247,7 @@ class MonitorCore:
         while len(h) > 2 and h[1].t_sim < s.t_sim - self.history_s:
             h.popleft()
         self._ever[i] = True
+        self._latest_t[i] = s.t_sim
         self.t_newest = max(self.t_newest, s.t_sim)
         self._account(i, s)
         return self._emit_ready()
@@ -242,9 +258,11 @@ class MonitorCore:
             self.event_warnings += 1
 
     def _account(self, i: int, s: AgentSample) -> None:
-        c = np.array([s.setpoints_sent, s.payloads_rejected, s.measurements_dropped, s.stale_count], dtype=np.int64)
-        back = c < self._last_counters[i]  # counter went backwards: a new incarnation of the agent
-        self._offset[i][back] += self._last_counters[i][back]
+        c = [int(s.setpoints_sent), int(s.payloads_rejected), int(s.measurements_dropped), int(s.stale_count)]
+        last, off = self._last_counters[i], self._offset[i]
+        for k in range(4):
+            if c[k] < last[k]:  # counter went backwards: a new incarnation of the agent
+                off[k] += last[k]
         self._last_counters[i] = c
         first = self._first_state[i]
         self._first_state[i] = False
@@ -283,8 +301,7 @@ class MonitorCore:
             self._k_next = int(math.ceil(t_first / self.grid_dt - 1e-9))
         while True:
             t_k = self._k_next * self.grid_dt
-            latest = np.array([h[-1].t_sim if h else -math.inf for h in self._hist])
-            all_past = bool(np.all(latest >= t_k - 1e-9))
+            all_past = bool(self._latest_t.min() >= t_k - 1e-9)
             timed_out = self.t_newest >= t_k + self.wait_s
             if not (all_past or timed_out):
                 break
@@ -300,7 +317,7 @@ class MonitorCore:
         if any(s is None for s in samples):
             return None
         p = np.stack([s.p_ned for s in samples])
-        R = np.stack([s.R_ned_body for s in samples])
+        R = np.stack([s.R() for s in samples])
         # reporting: a sample within fresh_s of t_k (an agent that stopped keeps its last pose)
         n_rep = int(sum(1 for s in samples if s.t_sim >= t_k - self.fresh_s))
         m = self.metrics_fn(p, R)
@@ -318,7 +335,7 @@ class MonitorCore:
         return [h[-1] if h else None for h in self._hist]
 
     def link(self) -> LinkFigures:
-        tot = self._offset.sum(axis=0) + self._last_counters.sum(axis=0)
+        tot = np.asarray(self._offset, dtype=np.int64).sum(axis=0) + np.asarray(self._last_counters, dtype=np.int64).sum(axis=0)
         lat = np.asarray(self.latencies_s)
         per = np.asarray(self.periods_s)
         return LinkFigures(
@@ -415,19 +432,15 @@ class LiveTable:
 
 
 def sample_from_state(st: "S.State") -> AgentSample:
-    """A decoded bus State -> AgentSample (R from the autopilot quaternion, w,x,y,z)."""
-    from controllers.so3 import quat_wxyz_to_matrix
-
-    q = np.asarray(st.q_ned_body, dtype=float)
-    R = quat_wxyz_to_matrix(q) if np.all(np.isfinite(q)) else np.full((3, 3), np.nan)
-    sp = np.concatenate([np.asarray(st.sp_v_ned, dtype=float).reshape(-1), [st.sp_yaw_rate]])
+    """A decoded bus State -> AgentSample (attitude kept as the autopilot quaternion, w,x,y,z)."""
+    sp = st.sp_v_ned
+    sp_ok = not (math.isinf(sp[0]) or math.isinf(sp[1]) or math.isinf(sp[2]) or math.isinf(st.sp_yaw_rate))
     return AgentSample(
-        agent=int(st.agent), t_sim=float(st.t_sim), p_ned=np.asarray(st.p_ned, dtype=float), R_ned_body=R,
-        setpoints_sent=int(st.setpoints_sent), payloads_rejected=int(st.rejected),
-        measurements_dropped=int(st.dropped), stale_count=int(st.stale), flags=int(st.flags),
-        latency_s=float(st.loop_latency), loop_period_s=float(st.loop_period),
-        own_bearing_error=float(st.max_bearing_error),
-        setpoint_finite=bool(np.all(np.isfinite(sp[~np.isnan(sp)]))),
+        agent=int(st.agent), t_sim=float(st.t_sim), p_ned=st.p_ned, q_ned_body=st.q_ned_body,
+        setpoints_sent=st.setpoints_sent, payloads_rejected=st.rejected,
+        measurements_dropped=st.dropped, stale_count=st.stale, flags=st.flags,
+        latency_s=st.loop_latency, loop_period_s=st.loop_period,
+        own_bearing_error=st.max_bearing_error, setpoint_finite=sp_ok,
     )
 
 

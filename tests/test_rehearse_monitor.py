@@ -158,7 +158,7 @@ def test_sample_from_state_roundtrip(cube8):
                  setpoints_sent=11, rejected=1, stale=2, dropped=3, flags=S.STATE_OFFBOARD | S.STATE_ARMED)
     s = sample_from_state(S.State.decode(st.encode(), n=cube8.n))
     assert (s.agent, s.t_sim, s.setpoints_sent, s.payloads_rejected, s.stale_count, s.measurements_dropped) == (2, 1.5, 11, 1, 2, 3)
-    np.testing.assert_allclose(s.R_ned_body, cube8.R_target[2], atol=1e-12)
+    np.testing.assert_allclose(s.R(), cube8.R_target[2], atol=1e-12)
     assert s.latency_s == 0.002 and s.setpoint_finite
 
 

@@ -1,0 +1,330 @@
+"""Bridge benchmarks (issue 4), printed side by side with their targets, measured in one run.
+
+1. Latency, measurement published -> setpoint on the MAVLink wire: 8 agents at 50 Hz (the camera
+   at 50 Hz, so every control tick is triggered by a fresh measurement). A UDP tap sits between
+   each agent and its SITL vehicle and stamps every SET_POSITION_TARGET_LOCAL_NED (#84) datagram
+   as it arrives; latency = tap arrival wall time - t_wall_pub of the newest Camera message of
+   that agent published before it (the SITL stamps t_wall_pub when it publishes). The agents' own
+   State.loop_latency (send time - t_wall_pub of the camera message used) is printed beside it.
+   Target: p99 < 5 ms.
+2. Largest real-time swarm: rehearsals at speedup 1 with n = 8, 16, 24, 32, ... vehicles (a
+   generated lattice formation, camera 30 Hz, control 50 Hz); each agent's setpoint rate is
+   d(setpoints_sent)/d(wall time) over a steady window from its State messages. A size passes
+   when every agent holds 50 Hz within 5 %. Target: >= 32 vehicles.
+3. The recorder keeps up (issue 5): at each size, the recorder's received vs logged counts.
+4. `swarm-bridge rehearse cube8 --speedup 5` wall time (target <= 30 s, converged), with PX4 and
+   with ArduPilot, as the CLI runs it (processes, recorder on).
+
+    .venv/bin/python tests/bench/bench_bridge.py [--sizes 8,16,24,32,40] [--window 8] [--no-record]
+
+Run on a quiet machine: the numbers are only meaningful relative to the load at the time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import selectors
+import socket
+import struct
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from swarm_bridge import procs
+from swarm_bridge.bus import keys
+from swarm_bridge.rehearsal import Rehearsal, RehearsalConfig, dump_toml
+
+MSG_SET_POSITION_TARGET_LOCAL_NED = 84
+MSG_SET_ATTITUDE_TARGET = 82
+
+
+def lattice_scenario(n: int, path: Path, camera_hz: float = 30.0, control_hz: float = 50.0,
+                     duration: float = 30.0, k: int = 4) -> Path:
+    """A TOML scenario: n agents on a 2.5 m lattice (z up to 3 layers), each observing its k
+    nearest neighbours (both directions), bearing_only law, small perturbation."""
+    nx = int(math.ceil(n ** (1 / 3)))
+    pts = [(2.5 * a, 2.5 * b, -10.0 - 2.5 * c) for c in range(nx) for b in range(nx) for a in range(nx)][:n]
+    P = np.array(pts)
+    d = np.linalg.norm(P[:, None] - P[None], axis=2) + np.eye(n) * 1e9
+    edges = set()
+    for i in range(n):
+        for j in np.argsort(d[i])[:k]:
+            edges.add((i, int(j)))
+            edges.add((int(j), i))
+    doc = {
+        "name": f"lattice{n}",
+        "description": f"bench: {n} agents on a lattice, {k} nearest neighbours",
+        "formation": {"positions": [list(map(float, p)) for p in P],
+                      "bearing_edges": [list(e) for e in sorted(edges)]},
+        "initial": {"seed": 1, "position_noise": 0.2, "attitude_noise_deg": 5.0, "scale": 1.05},
+        "control": {"law": "bearing_only", "max_speed": 1.0, "max_rate": 0.5, "rate_hz": control_hz},
+        "sensors": {"rate_hz": camera_hz, "max_range_m": 100.0},
+        "safety": {"min_separation_m": 0.3},
+        "sim": {"duration": duration},
+    }
+    path.write_text(dump_toml(doc))
+    return path
+
+
+class MavlinkTap(threading.Thread):
+    """UDP relay agent <-> SITL vehicle for n vehicles, stamping agent -> vehicle setpoints.
+
+    Agent i sends to 127.0.0.1:listen_base+i; the tap forwards from its own socket to the vehicle
+    at 127.0.0.1:vehicle_base+i and relays the vehicle's replies back to the agent's address.
+    `arrivals[i]` collects time.time() of every #84 datagram from agent i.
+    """
+
+    def __init__(self, n: int, listen_base: int, vehicle_base: int):
+        super().__init__(daemon=True)
+        self.n = n
+        self.sel = selectors.DefaultSelector()
+        self.arrivals: list[list[float]] = [[] for _ in range(n)]
+        self.agent_addr: list[tuple | None] = [None] * n
+        self.down: list[socket.socket] = []
+        self.up: list[socket.socket] = []
+        self.vehicle = [("127.0.0.1", vehicle_base + i) for i in range(n)]
+        for i in range(n):
+            d = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            d.bind(("127.0.0.1", listen_base + i))
+            u = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            u.bind(("127.0.0.1", 0))
+            for s in (d, u):
+                s.setblocking(False)
+            self.sel.register(d, selectors.EVENT_READ, ("down", i))
+            self.sel.register(u, selectors.EVENT_READ, ("up", i))
+            self.down.append(d)
+            self.up.append(u)
+        self._halt = threading.Event()
+
+    @staticmethod
+    def _msgid(data: bytes) -> int:
+        if len(data) >= 10 and data[0] == 0xFD:
+            return data[7] | (data[8] << 8) | (data[9] << 16)
+        if len(data) >= 6 and data[0] == 0xFE:
+            return data[5]
+        return -1
+
+    def run(self) -> None:
+        while not self._halt.is_set():
+            for key, _ in self.sel.select(timeout=0.1):
+                kind, i = key.data
+                sock = key.fileobj
+                while True:
+                    try:
+                        data, addr = sock.recvfrom(65536)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:
+                        break
+                    if kind == "down":
+                        t = time.time()
+                        self.agent_addr[i] = addr
+                        if self._msgid(data) == MSG_SET_POSITION_TARGET_LOCAL_NED:
+                            self.arrivals[i].append(t)
+                        self.up[i].sendto(data, self.vehicle[i])
+                    elif self.agent_addr[i] is not None:
+                        self.down[i].sendto(data, self.agent_addr[i])
+
+    def close(self) -> None:
+        self._halt.set()
+        self.join(timeout=2)
+        for s in self.down + self.up:
+            s.close()
+
+
+class TappedRehearsal(Rehearsal):
+    """A rehearsal whose agents talk MAVLink through a MavlinkTap."""
+
+    tap: MavlinkTap | None = None
+    tap_base: int = 0
+
+    def mavlink_url(self, i: int) -> str:
+        return f"udpout:127.0.0.1:{self.tap_base + i}"
+
+
+def _percentiles_ms(x) -> tuple[float, float]:
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return math.nan, math.nan
+    return float(np.percentile(x, 50) * 1e3), float(np.percentile(x, 99) * 1e3)
+
+
+def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = False) -> dict:
+    scn = lattice_scenario(n, tmp / f"lat{n}.toml", camera_hz=50.0, control_hz=50.0, duration=seconds)
+    cfg = RehearsalConfig(scenario=str(scn), speedup=1.0, duration=seconds, record=record,
+                          run_dir=str(tmp / f"lat{n}"), rrd=str(tmp / f"lat{n}.rrd"))
+    rh = TappedRehearsal(cfg)
+    cam_pub: list[list[float]] = [[] for _ in range(n)]
+    lat_agent: list[float] = []
+    try:
+        rh.start_world()
+        rh.tap_base = procs.free_udp_block(n)
+        rh.tap = MavlinkTap(n, rh.tap_base, rh.base_port)
+        rh.tap.start()
+        body = struct.Struct("<HHQdd")
+
+        def on_cam(sample):  # header 8 bytes, then u16 agent, u16 count, u64 seq, f64 t_sim, f64 t_wall_pub
+            b = sample.payload.to_bytes()
+            try:
+                agent, _, _, _, t_pub = body.unpack_from(b, 8)
+                cam_pub[agent].append(t_pub)
+            except (struct.error, IndexError):
+                pass
+
+        sub = rh.hub.declare_subscriber(keys.all_agents(rh.run_id, "camera"), on_cam)
+        rh.start_agents()
+        t_on = time.monotonic()
+        rh.wait_until(lambda: rh.t_first_row is not None, timeout=60)
+        t_from = time.time() + 2.0  # skip the first seconds of the control loop
+        rh.wait_until(lambda: False, timeout=seconds + 2.0)
+        t_to = time.time()
+        sub.undeclare()
+    finally:
+        rh.stop()
+        if rh.tap is not None:
+            rh.tap.close()
+    wire = []
+    for i in range(n):
+        pubs = np.sort(np.asarray(cam_pub[i]))
+        arr = np.asarray(rh.tap.arrivals[i])
+        arr = arr[(arr >= t_from) & (arr <= t_to)]
+        k = np.searchsorted(pubs, arr, side="right") - 1
+        ok = k >= 0
+        wire.extend((arr[ok] - pubs[k[ok]]).tolist())
+    for st in rh.all_states:
+        if t_from <= st[0] <= t_to:
+            lat_agent.append(st[1])
+    p50, p99 = _percentiles_ms(wire)
+    a50, a99 = _percentiles_ms(lat_agent)
+    rate = len([x for i in range(n) for x in rh.tap.arrivals[i] if t_from <= x <= t_to]) / max(t_to - t_from, 1e-9) / n
+    return {"n": n, "wire_p50_ms": p50, "wire_p99_ms": p99, "agent_p50_ms": a50, "agent_p99_ms": a99,
+            "setpoint_rate_hz": rate, "samples": len(wire)}
+
+
+def bench_swarm(tmp: Path, n: int, window: float = 8.0, record: bool = True) -> dict:
+    scn = lattice_scenario(n, tmp / f"sw{n}.toml", camera_hz=30.0, control_hz=50.0, duration=window + 10)
+    cfg = RehearsalConfig(scenario=str(scn), speedup=1.0, duration=window + 4.0, record=record,
+                          run_dir=str(tmp / f"sw{n}"), rrd=str(tmp / f"sw{n}.rrd"), ready_timeout=120.0)
+    rh = Rehearsal(cfg)
+    per_agent: dict[int, list[tuple[float, int]]] = {i: [] for i in range(n)}
+    ok_start = False
+    try:
+        rh.start()
+        ok_start = rh.wait_until(lambda: rh.t_first_row is not None, timeout=60)
+        rh.wait_until(lambda: False, timeout=2.0)  # settle
+        t0 = time.time()
+        rh.wait_until(lambda: False, timeout=window)
+        t1 = time.time()
+    finally:
+        rh.stop()
+    for wall, agent, sent in rh.state_log:
+        per_agent[agent].append((wall, sent))
+    rates = []
+    for i in range(n):
+        xs = [(w, s) for w, s in per_agent[i] if t0 <= w <= t1]
+        if len(xs) < 2:
+            rates.append(0.0)
+            continue
+        rates.append((xs[-1][1] - xs[0][1]) / (xs[-1][0] - xs[0][0]))
+    rates = np.asarray(rates)
+    summ = rh.summary()
+    return {"n": n, "started": ok_start, "rate_min_hz": float(rates.min()), "rate_median_hz": float(np.median(rates)),
+            "rate_max_hz": float(rates.max()), "holds_50hz": bool(np.all(np.abs(rates - 50.0) <= 2.5)),
+            "latency_p99_ms": summ.get("latency_p99_ms"),
+            "recorder_received": summ.get("recorder_received"), "recorder_logged": summ.get("recorder_logged")}
+
+
+def bench_speedup(tmp: Path, speedup: float = 5.0, autopilot: str = "px4", duration: float | None = None) -> dict:
+    """`swarm-bridge rehearse cube8 --speedup X --json` as a process; wall time measured outside."""
+    import subprocess
+
+    args = [sys.executable, "-c", "import sys; from swarm_bridge.cli import main; sys.exit(main(sys.argv[1:]))",
+            "rehearse", "cube8", "--speedup", str(speedup), "--autopilot", autopilot, "--json", "--quiet",
+            "--rrd", str(tmp / f"speedup-{autopilot}.rrd"), "--run-dir", str(tmp / f"speedup-{autopilot}")]
+    if duration is not None:
+        args += ["--duration", str(duration)]
+    t0 = time.monotonic()
+    p = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    wall = time.monotonic() - t0
+    try:
+        s = json.loads(p.stdout.strip().splitlines()[-1])
+    except (IndexError, ValueError):
+        s = {"error": p.stderr[-500:]}
+    sitl_stats = {}
+    try:
+        for line in (tmp / f"speedup-{autopilot}" / "sitl.log").read_text().splitlines():
+            if line.startswith("{") and '"lag"' in line:
+                sitl_stats = json.loads(line)
+    except (OSError, ValueError):
+        pass
+    return {"autopilot": autopilot, "speedup": speedup, "wall_s": wall, "exit": p.returncode,
+            "converged": s.get("converged"), "time_to_converge": s.get("time_to_converge"),
+            "t_control_start": s.get("t_control_start"), "bearing_error": s.get("bearing_error"),
+            "failsafe_events": s.get("failsafe_events"), "error": s.get("error"),
+            "sitl_sim_s": sitl_stats.get("sim_s"), "sitl_wall_s": sitl_stats.get("wall_s"),
+            "effective_speedup": (sitl_stats["sim_s"] / sitl_stats["wall_s"]) if sitl_stats.get("wall_s") else None}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="8,16,24,32,40")
+    ap.add_argument("--window", type=float, default=8.0)
+    ap.add_argument("--latency-seconds", type=float, default=15.0)
+    ap.add_argument("--no-record", action="store_true")
+    ap.add_argument("--skip-latency", action="store_true")
+    ap.add_argument("--skip-swarm", action="store_true")
+    ap.add_argument("--skip-speedup", action="store_true")
+    ap.add_argument("--speedup", type=float, default=5.0)
+    args = ap.parse_args(argv)
+    os.environ.setdefault("HOME", tempfile.mkdtemp())
+    tmp = Path(tempfile.mkdtemp(prefix="bench-bridge-"))
+    results = {}
+    if not args.skip_latency:
+        r = bench_latency(tmp, 8, args.latency_seconds)
+        results["latency"] = r
+        print(f"latency (8 agents, 50 Hz camera+control, {r['samples']} setpoints at {r['setpoint_rate_hz']:.1f} Hz/agent)")
+        print(f"  measurement published -> #84 on the wire  p50 {r['wire_p50_ms']:.2f} ms  p99 {r['wire_p99_ms']:.2f} ms"
+              f"   target p99 < 5 ms   ratio p99/target {r['wire_p99_ms'] / 5.0:.2f}")
+        print(f"  agent-reported loop latency              p50 {r['agent_p50_ms']:.2f} ms  p99 {r['agent_p99_ms']:.2f} ms")
+    if not args.skip_speedup:
+        rows = []
+        for ap_name in ("px4", "ardupilot"):
+            r = bench_speedup(tmp, args.speedup, ap_name)
+            rows.append(r)
+            eff = f"{r['effective_speedup']:.2f}" if r["effective_speedup"] else "-"
+            print(f"cube8 --speedup {args.speedup:g} --autopilot {ap_name}: wall {r['wall_s']:.1f} s (target <= 30 s, "
+                  f"ratio {r['wall_s'] / 30:.2f}); converged {r['converged']} (t {r['time_to_converge']} s, "
+                  f"control from {r['t_control_start']} s); effective speedup {eff}; failsafes {r['failsafe_events']}"
+                  + (f"; error {r['error']}" if r["error"] else ""), flush=True)
+        results["speedup"] = rows
+    if not args.skip_swarm:
+        best = 0
+        rows = []
+        for n in [int(x) for x in args.sizes.split(",")]:
+            r = bench_swarm(tmp, n, args.window, record=not args.no_record)
+            rows.append(r)
+            print(f"swarm n={n:3d}: setpoint rate min {r['rate_min_hz']:.2f} median {r['rate_median_hz']:.2f} "
+                  f"max {r['rate_max_hz']:.2f} Hz -> {'holds' if r['holds_50hz'] else 'FAILS'} 50 Hz +-5 %; "
+                  f"loop latency p99 {r['latency_p99_ms']} ms; recorder received {r['recorder_received']} "
+                  f"logged {r['recorder_logged']}", flush=True)
+            if r["holds_50hz"]:
+                best = n
+            else:
+                break
+        results["swarm"] = rows
+        print(f"largest real-time swarm holding 50 Hz within 5 %: {best} vehicles   target >= 32   "
+              f"ratio {best / 32:.2f}")
+    print(json.dumps(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
