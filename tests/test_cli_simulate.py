@@ -98,3 +98,16 @@ def test_rigidity_of_the_mixed_builtins_matches_the_theory_note(name, rank):
 def test_rigidity_r3s1_setting_on_pyramid5():
     out = json.loads(_run("rigidity", "pyramid5", "--setting", "r3s1", "--json").stdout.strip().splitlines()[-1])
     assert (out["setting"], out["rank"], out["required_rank"], out["infinitesimally_rigid"]) == ("r3s1", 15, 15, True)
+
+
+def test_simulate_rrd_writes_a_recording(tmp_path):
+    import os
+
+    rrd = tmp_path / "sim.rrd"
+    env = dict(os.environ, HOME=str(tmp_path))  # rerun writes under HOME
+    proc = subprocess.run([sys.executable, "-m", "swarm_bridge.cli", "simulate", "cube8", "--duration", "2",
+                           "--dt", "0.02", "--rrd", str(rrd), "--json"], capture_output=True, text=True,
+                          timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["rrd"] == str(rrd)
+    assert rrd.stat().st_size > 1000
