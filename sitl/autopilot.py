@@ -193,6 +193,8 @@ class Vehicle:
         if not msgs:
             # a datagram with nothing valid in it does not make its sender a client
             return
+        if addr not in self.clients:
+            self.fleet.has_client[self.i] = True
         self.clients[addr] = now_wall
         for m in msgs:
             h = _HANDLERS.get(m.get_msgId())
@@ -565,6 +567,7 @@ class Fleet:
         self.timeout = np.full(n, 1.0 if self.px4 else 3.0)
         self.auto_kind = np.zeros(n, dtype=np.int8)  # 0 none, 1 takeoff, 2 land
         self.face_travel = np.zeros(n, dtype=bool)  # ArduCopter WP_YAW_BEHAVIOR on velocity setpoints
+        self.has_client = np.zeros(n, dtype=bool)  # telemetry is encoded only for vehicles someone hears
         self.auto_z = np.zeros(n)
         self.setpoints_accepted = 0
         self.vehicles = [Vehicle(self, i, secret_key) for i in range(n)]
@@ -694,7 +697,7 @@ class Fleet:
     def telemetry(self) -> None:
         """Encode every stream due at the current tick into the vehicles' outboxes."""
         tick = self.world.tick
-        due_all = (self.next_due <= tick) & (self.interval > 0)
+        due_all = (self.next_due <= tick) & (self.interval > 0) & self.has_client
         if not due_all.any():
             return
         for s in np.nonzero(due_all.any(axis=1))[0]:

@@ -73,6 +73,8 @@ class Sitl:
         self.sel: selectors.BaseSelector | None = None
         self._stop = False
         self.stats = SitlStats()
+        if push is not None:
+            fleet.has_client[:] = True  # every vehicle has a listener to push to
 
     @classmethod
     def create(cls, p0_ned, R0_ned_body, *, autopilot: str = "px4", airframe: str = "rigid-body",
@@ -175,8 +177,12 @@ class Sitl:
         dests = [a for a, seen in v.clients.items() if now - seen <= self.client_timeout]
         if len(dests) != len(v.clients):
             v.clients = {a: seen for a, seen in v.clients.items() if now - seen <= self.client_timeout}
+            if not v.clients and self.push is None:
+                self.fleet.has_client[i] = False
         if self.push is not None:
-            dests.append((self.push[0], self.push[1] + i))
+            pa = (self.push[0], self.push[1] + i)
+            if pa not in dests:  # a udpin client answering from the push address is one peer
+                dests.append(pa)
         if not dests:
             return
         if sum(map(len, out)) <= MAX_DATAGRAM:
