@@ -101,3 +101,27 @@ def test_mavsdk_udpin_with_push():
             assert _wait(tel.armed, 3.0)
         finally:
             mav.destroy() if hasattr(mav, "destroy") else None
+
+
+def test_mavsdk_with_the_ardupilot_flavour():
+    """MAVSDK drives the ArduCopter flavour too: offboard -> GUIDED (4), stop -> a hold mode."""
+    base = free_udp_base(8)
+    with SitlProcess("cube8", "--base-port", str(base), "--autopilot", "ardupilot", "--speedup", "2"):
+        mav = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        try:
+            mav.add_any_connection(f"udpout://127.0.0.1:{base}")
+            system = mav.first_autopilot(10.0)
+            assert system is not None
+            tel, act, off = Telemetry(system), Action(system), Offboard(system)
+            act.arm()
+            assert _wait(tel.armed, 3.0)
+            off.set_velocity_body(VelocityBodyYawspeed(1.0, 0.0, 0.0, 0.0))
+            off.start()
+            assert _wait(lambda: tel.flight_mode() == FlightMode.OFFBOARD, 2.0)
+            v = _ned(tel)[1]
+            assert abs(np.linalg.norm(v) - 1.0) < 1e-3 and abs(v[2]) < 1e-6
+            off.stop()
+            assert _wait(lambda: tel.flight_mode() == FlightMode.HOLD, 2.0)
+            assert np.linalg.norm(_ned(tel)[1]) < 1e-6
+        finally:
+            mav.destroy() if hasattr(mav, "destroy") else None
