@@ -61,6 +61,18 @@ def test_log_simulation_round_trip(env, tmp_path, capsys):
     assert rep["duration_s"] == pytest.approx(12.0, abs=1e-9)
     assert rep["metrics_samples"] == len(res.times)
 
+    import rerun as rr
+
+    # the blueprint is in the file: a 3D view beside time series (and the event log)
+    reader = rr.chunk.RrdReader(str(path))
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1
+    kinds = set()
+    for ch in reader.stream(store=reader.blueprints()[0]).collect().stream():
+        rb = ch.to_record_batch()
+        if "ViewBlueprint:class_identifier" in rb.schema.names:
+            kinds.update(v[0] for v in rb.column("ViewBlueprint:class_identifier").to_pylist())
+    assert {"3D", "TimeSeries", "TextLog"} <= kinds
+
     from swarm_bridge.recording import review as RV
 
     rec = RV.load(path)

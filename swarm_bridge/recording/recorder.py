@@ -97,7 +97,7 @@ class RecorderCore:
         self._next_trail_t = -math.inf
         self.t_sim_first = math.nan
         self.t_sim_last = math.nan
-        self.latencies: list[float] = []
+        self._latencies: list[np.ndarray] = []  # loop latencies (s), kept as arrays (long runs)
         self.seq_gaps = 0
         self.flushes = 0
         self.flush_s = 0.0
@@ -246,7 +246,7 @@ class RecorderCore:
         L.send_scalars(rec, L.agent_series_path(i, "bearing_error"), idx, g[:, 0])
         L.send_scalars(rec, L.agent_series_path(i, "latency"), idx, g[:, 1:3])
         L.send_scalars(rec, L.link_path(i, "counters"), idx, g[:, 3:6])
-        self.latencies.extend(lat[np.isfinite(lat)].tolist())
+        self._latencies.append(lat[np.isfinite(lat)])
         out = []
         for s in sts:  # ledger rows + flag / mode / seq-gap events (a Python loop over messages, not math)
             prev_seq = self._last_seq.get(i)
@@ -418,7 +418,7 @@ class RecorderCore:
             rec.update(received)
         if rejected:
             rej.update(rejected)
-        lat = np.asarray(self.latencies, float)
+        lat = np.concatenate(self._latencies) if self._latencies else np.zeros(0)
         out = {
             "received": {k: int(rec.get(k, 0)) for k in KINDS},
             "rejected": {k: int(rej.get(k, 0)) for k in KINDS},
@@ -490,13 +490,17 @@ def open_recording(rrd: str | None, viewer: bool, serve_port: int | None,
             from swarm_bridge.procs import free_tcp_port
 
             port = free_tcp_port()
-            rr.spawn(port=port, connect=False, recording=rec)
-            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
-            notes.append(f"viewer spawned on port {port}")
+            try:
+                rr.spawn(port=port, connect=False, recording=rec)
+            except Exception as e:  # no GPU / broken display: keep recording to the other sinks
+                notes.append(f"viewer failed to start ({' '.join(str(e).split())[:120]}): --viewer ignored")
+            else:
+                sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
+                notes.append(f"viewer spawned on port {port}")
         else:
             notes.append("no display: --viewer ignored (use --serve PORT and connect a viewer, or --rrd)")
     if not sinks:
-        raise UserError("record: no sink: give --rrd FILE, --viewer and/or --serve PORT")
+        raise UserError("no usable sink: " + "; ".join(notes) if notes else "no sink: give --rrd FILE, --viewer and/or --serve PORT")
     rec.set_sinks(*sinks, default_blueprint=L.blueprint())
     return rec, notes
 
