@@ -49,7 +49,7 @@ def main(argv=None) -> int:
         "rotation, scale); dist = final max | |p_i - p_j| - d* | in metres; scale = Eq. 19 scale initial ->",
         "final (target).",
         "",
-        "| scenario | rigidity | law | converged | t_conv [s] | final |b-b*| | shape | dist [m] | scale [m] |",
+        "| scenario | rigidity | law | converged | t_conv [s] | final \\|b-b*\\| | shape | dist [m] | scale [m] |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     cases = [(name, "se3") for name in builtin_names()] + [("pyramid5", "r3s1")]
