@@ -16,7 +16,8 @@ Measured over a steady window (after a warm-up), all in one run:
 - telemetry frames received per vehicle per second, setpoints sent per vehicle per second,
   setpoints the SITL accepted (its stats).
 A size passes when |lag| < 1 %, every vehicle acknowledged OFFBOARD and the SITL accepted >= 99 %
-of the setpoints sent. `veh/core` = n / (SITL CPU fraction): the CPU-bound extrapolation, printed
+of the setpoints sent. `core/sim s` = SITL CPU seconds per sim second (= CPU fraction / (1 - lag): the cost of real time
+even when a loaded machine starves the process); `veh/core` = n / that: the CPU-bound extrapolation, printed
 beside the measured pass/fail, not instead of it (one process is capped at 254 vehicles by the
 one-byte MAVLink system id).
 
@@ -198,6 +199,8 @@ def run_size(n: int, window: float, warmup: float, rate: float, tmp: Path) -> di
     res["sitl_overall_lag"] = stats.get("lag", float("nan"))
     res["setpoints_accepted_total"] = stats.get("setpoints_accepted", 0)
     res["accepted_ratio"] = res["setpoints_accepted_total"] / max(1, res["setpoints_sent_total"])
+    # CPU seconds per sim second: what real time costs, even when a loaded machine starves the SITL
+    res["cpu_per_sim_s"] = res["sitl_cpu"] / max(1e-9, 1.0 - res["lag"])
     res["pass"] = abs(res["lag"]) < 0.01 and res["accepted_ratio"] >= 0.99 and res["offboard_acks"] == n
     return res
 
@@ -223,7 +226,7 @@ def main(argv=None) -> int:
           f"{a.rate:g} Hz setpoints per vehicle; window {a.window:g} s after {a.warmup:g} s warm-up; "
           f"loadavg at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     hdr = (f"{'n':>5} {'lag %':>7} {'behind ms':>9} {'sitl CPU %':>10} {'CPU/veh %':>9} {'tlm Hz/veh':>10} "
-           f"{'sp Hz/veh':>9} {'accepted':>8} {'loadgen %':>9} {'veh/core':>8}  pass")
+           f"{'sp Hz/veh':>9} {'accepted':>8} {'loadgen %':>9} {'core/sim s':>10} {'veh/core':>8}  pass")
     print(hdr)
     results = []
     best = 0
@@ -233,7 +236,7 @@ def main(argv=None) -> int:
             results.append(r)
             print(f"{n:>5} {100 * r['lag']:>7.3f} {1000 * r['sitl_max_behind_s']:>9.1f} {100 * r['sitl_cpu']:>10.1f} "
                   f"{100 * r['sitl_cpu'] / n:>9.3f} {r['telemetry_per_vehicle_hz']:>10.1f} {r['setpoints_per_vehicle_hz']:>9.1f} "
-                  f"{100 * r['accepted_ratio']:>7.1f}% {100 * r['loadgen_cpu']:>9.1f} {n / max(r['sitl_cpu'], 1e-9):>8.0f}  "
+                  f"{100 * r['accepted_ratio']:>7.1f}% {100 * r['loadgen_cpu']:>9.1f} {r['cpu_per_sim_s']:>10.3f} {n / max(r['cpu_per_sim_s'], 1e-9):>8.0f}  "
                   f"{'yes' if r['pass'] else 'NO'}", flush=True)
             if r["pass"]:
                 best = max(best, n)
