@@ -316,6 +316,7 @@ class Rehearsal:
                 self.start_agent(i, wait=False)
             self._wait_alive(list(range(n)), self.cfg.ready_timeout)
             self.sup.start("sitl", self.sitl_argv(), ready=SITL_READY, ready_timeout=self.cfg.ready_timeout)
+            self.configure_vehicles()
             deadline = time.monotonic() + self.cfg.ready_timeout
             for i in range(n):
                 child = self.sup.get(f"agent{i}")
@@ -335,6 +336,53 @@ class Rehearsal:
         except procs.ChildError as e:
             self.error = str(e)
             raise RehearsalError(str(e)) from None
+
+    def vehicle_params(self) -> dict[str, float]:
+        """Parameters the rehearsal sets on every simulated vehicle before flight (as an operator
+        would with a ground station): ArduCopter with the rigid-body airframe gets
+        WP_YAW_BEHAVIOR = 0, so its heading follows the agent's body rates instead of turning to
+        face the direction of travel (velocity setpoints with yaw ignored, type_mask 3527)."""
+        if self.cfg.autopilot == "ardupilot" and self.cfg.airframe == "rigid-body":
+            return {"WP_YAW_BEHAVIOR": 0.0}
+        return {}
+
+    def configure_vehicles(self, timeout: float = 5.0) -> None:
+        """PARAM_SET `vehicle_params()` on every vehicle and wait for each PARAM_VALUE echo."""
+        params = self.vehicle_params()
+        if not params:
+            return
+        from swarm_bridge.mavlink_link import VehicleLink, mavlink
+
+        n = self.scenario.n
+        links = [VehicleLink(f"udpout:127.0.0.1:{self.base_port + i}", source_system=250) for i in range(n)]
+        try:
+            pending = {(i, name) for i in range(n) for name in params}
+            deadline = time.monotonic() + timeout
+            next_send = 0.0
+            while pending:
+                now = time.monotonic()
+                if now > deadline:
+                    i, name = sorted(pending)[0]
+                    raise procs.ChildError("sitl", f"vehicle {i}: no PARAM_VALUE for {name} within {timeout:g} s")
+                if now >= next_send:  # (re)send what is still unconfirmed
+                    for i, name in pending:
+                        links[i].conn.mav.param_set_send(i + 1, 1, name.encode(), float(params[name]),
+                                                         mavlink.MAV_PARAM_TYPE_REAL32)
+                    next_send = now + 0.5
+                for i, link in enumerate(links):
+                    while True:
+                        m = link.conn.recv_match(type="PARAM_VALUE", blocking=False)
+                        if m is None:
+                            break
+                        name = m.param_id.split("\x00", 1)[0] if isinstance(m.param_id, str) else m.param_id
+                        if (i, name) in pending and abs(m.param_value - params[name]) < 1e-6:
+                            pending.discard((i, name))
+                time.sleep(0.01)
+            self.emit(S.Level.INFO, S.EventCode.GENERIC,
+                      "vehicle parameters set: " + ", ".join(f"{k}={v:g}" for k, v in params.items()))
+        finally:
+            for link in links:
+                link.close()
 
     def mavlink_url(self, i: int) -> str:
         """Agent i's MAVLink connection string (the bench overrides it to put a tap in between)."""
