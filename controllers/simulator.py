@@ -157,6 +157,11 @@ _HAT[2, 1], _HAT[1, 2], _HAT[2, 3], _HAT[0, 5], _HAT[1, 6], _HAT[0, 7] = -1.0, 1
 # Below t = 0.1 the Taylor series to t^8 is exact to round-off (first omitted terms t^10/11! and
 # t^10/12! < 3e-18), needs no sin/cos/sqrt, and covers every step with |w| dt < 0.1 (the usual case).
 _SERIES_T2 = 1e-2
+_POWERS = np.arange(6.0)
+# columns: sin t / t = sum_k (-1)^k t^2k / (2k+1)!, (1 - cos t) / t^2 = sum_k (-1)^k t^2k / (2k+2)!,
+# cos t = sum_k (-1)^k t^2k / (2k)!
+_SERIES = np.array([[(-1.0) ** k / math.factorial(2 * k + 1), (-1.0) ** k / math.factorial(2 * k + 2),
+                     (-1.0) ** k / math.factorial(2 * k)] for k in range(6)])
 
 
 def _exp_so3(phi: np.ndarray) -> np.ndarray:
@@ -164,18 +169,26 @@ def _exp_so3(phi: np.ndarray) -> np.ndarray:
     N = phi.shape[0]
     t2 = np.einsum("nk,nk->n", phi, phi)
     if N and t2.max() < _SERIES_T2:
-        # sin t / t and (1 - cos t) / t^2, Horner in t^2
-        a = 1.0 + t2 * (-1.0 / 6 + t2 * (1.0 / 120 + t2 * (-1.0 / 5040 + t2 * (1.0 / 362880))))
-        b = 0.5 + t2 * (-1.0 / 24 + t2 * (1.0 / 720 + t2 * (-1.0 / 40320 + t2 * (1.0 / 3628800))))
+        if N <= 256:
+            # few agents: per-call overhead dominates; a, b and cos t = 1 - b t^2 from one product
+            # [1, t2, .., t2^5] @ _SERIES (truncation < 1e-20 for t < 0.1)
+            abc = (t2[:, None] ** _POWERS) @ _SERIES
+            a, b, c = abc[:, 0], abc[:, 1], abc[:, 2]
+        else:
+            # sin t / t and (1 - cos t) / t^2, Horner in t^2
+            a = 1.0 + t2 * (-1.0 / 6 + t2 * (1.0 / 120 + t2 * (-1.0 / 5040 + t2 * (1.0 / 362880))))
+            b = 0.5 + t2 * (-1.0 / 24 + t2 * (1.0 / 720 + t2 * (-1.0 / 40320 + t2 * (1.0 / 3628800))))
+            c = 1.0 - b * t2
     else:
         small = t2 < 1e-8  # so3.exp's cut-off
         t = np.sqrt(np.where(small, 1.0, t2))  # safe: the untaken branch never divides 0/0
         a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(t) / t)
         b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(t)) / (t * t))
+        c = 1.0 - b * t2
     E = (b[:, None] * phi)[:, :, None] * phi[:, None, :]  # b w w^T
     Ef = E.reshape(N, 9)
     Ef += (a[:, None] * phi) @ _HAT  # + a hat(w)
-    Ef[:, ::4] += (1.0 - b * t2)[:, None]  # + (1 - b t^2) I  (entries 0, 4, 8)
+    Ef[:, ::4] += c[:, None]  # + (1 - b t^2) I  (entries 0, 4, 8)
     return E
 
 

@@ -85,9 +85,10 @@ def test_constant_body_rate_gives_the_exponential_exactly():
 
 def test_fast_exponential_equals_so3_exp():
     rng = np.random.default_rng(2)
-    for scale in (0.0, 1e-9, 1e-5, 1e-3, 0.03, 0.06, 1.0, 3.0):  # both sides of the series cut-off
-        w = rng.normal(size=(50, 3)) * scale
-        np.testing.assert_allclose(simulator._exp_so3(w), so3.exp(w), atol=2e-15)
+    for N in (50, 300):  # the small-batch and the large-batch series forms
+        for scale in (0.0, 1e-9, 1e-5, 1e-3, 0.03, 0.06, 1.0, 3.0):  # both sides of the series cut-off
+            w = rng.normal(size=(N, 3)) * scale
+            np.testing.assert_allclose(simulator._exp_so3(w), so3.exp(w), atol=2e-15)
     w = np.concatenate([rng.normal(size=(5, 3)) * 1e-7, rng.normal(size=(5, 3))])  # mixed branches
     np.testing.assert_allclose(simulator._exp_so3(w), so3.exp(w), atol=2e-15)
 
