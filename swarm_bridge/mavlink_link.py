@@ -50,6 +50,36 @@ MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 
 
+# Messages the link uses; other frames in a datagram are skipped before CRC and decode.
+_WANTED = frozenset({0, 31, 32, 77})  # HEARTBEAT, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, COMMAND_ACK
+
+
+def _keep_frames(data: bytes, wanted: frozenset) -> bytes:
+    """The frames of one datagram whose message id is in `wanted`, concatenated.
+
+    Walks the MAVLink 2 (0xFD: 10-byte header, payload, CRC 2, signature 13 if incompat bit 0)
+    and MAVLink 1 (0xFE: 6-byte header) framing. On anything else the rest of the datagram is
+    kept as is, so the dialect's parser sees it and counts it as BAD_DATA.
+    """
+    out = []
+    k, n = 0, len(data)
+    while k < n:
+        magic = data[k]
+        if magic == 0xFD and k + 10 <= n:
+            size = 12 + data[k + 1] + (13 if data[k + 2] & 1 else 0)
+            msgid = data[k + 7] | (data[k + 8] << 8) | (data[k + 9] << 16)
+        elif magic == 0xFE and k + 6 <= n:
+            size = 8 + data[k + 1]
+            msgid = data[k + 5]
+        else:
+            out.append(data[k:])
+            break
+        if msgid in wanted:
+            out.append(data[k:k + size])
+        k += size
+    return b"".join(out)
+
+
 class LinkError(Exception):
     """A MAVLink operation failed (no heartbeat, command refused, mode not confirmed)."""
 
@@ -122,6 +152,8 @@ class VehicleLink:
         except Exception as e:  # pymavlink raises bare OSError/SerialException/ValueError on bad URLs
             raise UserError(f"--mavlink {url}: cannot open: {e}") from None
         self.mav = self.conn.mav
+        self.mav.robust_parsing = True
+        self._udp = self.conn.port if isinstance(self.conn, mavutil.mavudp) else None
         self.signing = signing_key is not None
         if signing_key is not None:
             # link_id 0, timestamps from our wall clock (pymavlink's default); unsigned input refused
@@ -197,10 +229,40 @@ class VehicleLink:
 
     # ------------------------------------------------------------------ receiving
     def poll(self, wait_s: float = 0.0) -> int:
-        """Drain pending messages (after waiting up to wait_s for the first). -> count handled."""
+        """Drain pending messages (after waiting up to wait_s for the first). -> count handled.
+
+        UDP links are read datagram by datagram and each one parsed whole with the dialect's
+        `parse_buffer` (a SITL or PX4 packs several frames per datagram); this skips mavutil's
+        per-message bookkeeping, which costs more than the decode. Other links use recv_msg.
+        """
         n = 0
         if wait_s > 0:
             self.conn.select(wait_s)
+        if self._udp is not None:
+            sock, server = self._udp, self.conn.udp_server
+            mav = self.mav
+            while True:
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:  # ECONNREFUSED from an earlier send to a closed port, etc.
+                    break
+                if server:  # udpin: replies go to every client heard (as mavudp.recv does)
+                    self.conn.clients.add(addr)
+                    self.conn.clients_last_alive[addr] = time.time()
+                try:
+                    data = _keep_frames(data, _WANTED)
+                    msgs = mav.parse_buffer(data) or () if data else ()
+                except Exception:  # robust_parsing returns BAD_DATA; anything else is counted too
+                    self.tel.bad_data += 1
+                    mav.buf = bytearray()
+                    mav.buf_index = 0
+                    continue
+                for msg in msgs:
+                    n += 1
+                    self._handle(msg)
+            return n
         while True:
             try:
                 msg = self.conn.recv_msg()

@@ -542,3 +542,21 @@ def test_vehicle_link_signed_against_sitl(tmp_path):
             with VehicleLink(f"udpout:127.0.0.1:{base}", signing_key=wrong) as link:
                 with pytest.raises(LinkError, match="no vehicle HEARTBEAT"):
                     link.wait_heartbeat(1.5)
+
+
+def test_link_keeps_only_wanted_frames_of_a_datagram():
+    from swarm_bridge.mavlink_link import _keep_frames
+
+    m = mavlink.MAVLink(None, 1, 1)
+    hb = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3).pack(m)
+    att = mavlink.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0, 0, 0).pack(m)
+    q = mavlink.MAVLink_attitude_quaternion_message(5, 1, 0, 0, 0, 0, 0, 0).pack(m)
+    assert _keep_frames(hb + att + q, frozenset({0, 31})) == hb + q
+    r = mavlink.MAVLink(None)
+    r.robust_parsing = True
+    got = r.parse_buffer(_keep_frames(b"\x01\x02junk" + hb, frozenset({0})))
+    assert [x.get_type() for x in got] == ["BAD_DATA", "HEARTBEAT"]  # garbage still reaches the parser
+    m.signing.secret_key, m.signing.sign_outgoing, m.signing.timestamp = bytes(32), True, 1
+    s_att = mavlink.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0, 0, 0).pack(m)
+    s_hb = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3).pack(m)
+    assert _keep_frames(s_att + s_hb, frozenset({0})) == s_hb  # 13-byte signature skipped with its frame
