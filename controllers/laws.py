@@ -116,12 +116,16 @@ def _edges(e: np.ndarray | None) -> np.ndarray:
     return e.reshape(-1, 2)
 
 
+def _check_ids(e: np.ndarray, n: int, what: str) -> None:
+    if len(e) and (int(e.min()) < 0 or int(e.max()) >= n):
+        raise IndexError(f"{what}: agent id out of range [0, {n})")
+
+
 def _ends(e: np.ndarray | None, n: int, what: str) -> tuple[np.ndarray, np.ndarray]:
     """Contiguous tail and head index arrays, checked to lie in [0, n) (the gathers below use
     mode="clip", which would otherwise clamp a bad id silently)."""
     e = _edges(e)
-    if len(e) and (int(e.min()) < 0 or int(e.max()) >= n):
-        raise IndexError(f"{what}: agent id out of range [0, {n})")
+    _check_ids(e, n, what)
     return np.ascontiguousarray(e[:, 0]), np.ascontiguousarray(e[:, 1])
 
 
@@ -286,13 +290,89 @@ def _kernel(
     return v_body, w_body
 
 
+# ------------------------------------------------------------------ small graphs
+
+# Below this many incidence entries (n * (m + k)) a dense one-hot incidence product beats the
+# bincount kernel: every numpy call costs ~1 us, and a simulation step of a small formation is
+# dominated by call count (cube8: n = 8, m = 32).
+_SMALL = 5_000
+_EPS3 = np.zeros((3, 3, 3))
+_EPS3[0, 1, 2] = _EPS3[1, 2, 0] = _EPS3[2, 0, 1] = 1.0
+_EPS3[0, 2, 1] = _EPS3[2, 1, 0] = _EPS3[1, 0, 2] = -1.0
+_EPS9T = np.ascontiguousarray(_EPS3.reshape(3, 9).T)  # (9, 3): outer(a, b).ravel() @ _EPS9T = a x b
+
+
+def _small_kernel(law, R, be, pbar_w, s, bstar_body, Ri, de, u_dist_w, d_star, k_bearing, k_distance,
+                  w_bearing, w_distance):
+    """Same result as `_kernel` for small graphs, row-major (m, 3), dense incidence products.
+
+    be (m, 2), pbar_w (m, 3) world, s (m,) 1/r or None, bstar_body (m, 3), Ri (m, 3, 3) or
+    None, de (k, 2), u_dist_w (k, 3) world, d_star (k,).
+    """
+    n = R.shape[0]
+    m, k = be.shape[0], de.shape[0]
+    literal = law == "paper_literal"
+    VW = np.zeros((n, 2, 3))  # world sums: [:, 0] velocity, [:, 1] rotation
+    if m:
+        bstar = bstar_body if literal else np.einsum("mab,mb->ma", R[be[:, 0]] if Ri is None else Ri, bstar_body)
+        gain = -k_bearing if literal else k_bearing
+        sg = gain if s is None else gain * s
+        if w_bearing is not None:
+            sg = sg * w_bearing
+        if np.ndim(sg):
+            sg = sg[:, None]
+        # P(pbar) b* (scaled): tail +g, head -g (not for paper_literal); rotation -k pbar x b*
+        g = sg * (bstar - pbar_w * np.einsum("mk,mk->m", pbar_w, bstar)[:, None])
+        # sum_tail pbar x b* = eps_abc (sum_tail pbar_b b*_c): outer products summed per agent
+        outer = (pbar_w[:, :, None] * bstar[:, None, :]).reshape(m, 9)
+        if w_bearing is not None:
+            outer *= w_bearing[:, None]
+        E = np.zeros((n, m))
+        ar = np.arange(m)
+        E[be[:, 0], ar] = 1.0
+        VW[:, 1] = (E @ outer) @ _EPS9T
+        VW[:, 1] *= -k_bearing
+        if not literal:
+            E[be[:, 1], ar] = -1.0
+        VW[:, 0] = E @ g
+    dist_lit = None
+    if k:
+        c = -k_distance * (0.5 * np.einsum("kc,kc->k", u_dist_w, u_dist_w) - 0.5 * d_star * d_star)
+        if w_distance is not None:
+            c = c * w_distance
+        ED = np.zeros((n, k))
+        ar = np.arange(k)
+        ED[de[:, 0], ar] = 1.0
+        ED[de[:, 1], ar] = -1.0
+        t = ED @ (c[:, None] * u_dist_w)
+        if literal:
+            dist_lit = -t  # Eq. (20) as printed: ascent, world vector added to the body velocity
+        else:
+            VW[:, 0] += t
+    out = np.matmul(VW, R)  # out[a, q] = (R_a^T VW[a, q])^T
+    v_body, w_body = out[:, 0], out[:, 1]
+    if dist_lit is not None:
+        v_body += dist_lit
+    return v_body, w_body
+
+
 def _law(name: str):
     def law(p, R, bearing_edges, bearing_targets, distance_edges=None, distance_targets=None,
             k_bearing=1.0, k_distance=1.0):
         p = np.asarray(p, dtype=float)
         R = np.asarray(R, dtype=float)
         n = p.shape[0]
-        i, j = _ends(bearing_edges, n, "bearing_edges")
+        be, de = _edges(bearing_edges), _edges(distance_edges)
+        if n * (be.shape[0] + de.shape[0]) < _SMALL:
+            _check_ids(be, n, "bearing_edges")
+            _check_ids(de, n, "distance_edges")
+            u = p[be[:, 0]] - p[be[:, 1]]
+            r = np.sqrt(np.einsum("mk,mk->m", u, u))
+            d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
+            return _small_kernel(name, R, be, u / r[:, None], None if name == "bearing_only" else 1.0 / r,
+                                 np.asarray(bearing_targets, dtype=float).reshape(-1, 3), None, de,
+                                 p[de[:, 0]] - p[de[:, 1]], d_star, k_bearing, k_distance, None, None)
+        i, j = _ends(be, n, "bearing_edges")
         if distance_edges is None:
             di = dj = _NO_IDS
             u_dist = _NO_VEC
@@ -372,8 +452,24 @@ def from_measurements(
         raise ValueError(f"unknown law {law!r}")
     R = np.asarray(R, dtype=float)
     n = R.shape[0]
-    i, j = _ends(bearing_edges, n, "bearing_edges")
-    di, dj = _ends(distance_edges, n, "distance_edges")
+    wb = None if bearing_weight is None else np.asarray(bearing_weight, dtype=float).reshape(-1)
+    wd = None if distance_weight is None else np.asarray(distance_weight, dtype=float).reshape(-1)
+    d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
+    be, de = _edges(bearing_edges), _edges(distance_edges)
+    if n * (be.shape[0] + de.shape[0]) < _SMALL:
+        _check_ids(be, n, "bearing_edges")
+        _check_ids(de, n, "distance_edges")
+        Ri = R[be[:, 0]]
+        pbar_w = np.einsum("mab,mb->ma", Ri, np.asarray(b_body, dtype=float).reshape(-1, 3))  # R_i b_ij
+        s = None if law == "bearing_only" else 1.0 / np.asarray(r, dtype=float).reshape(-1)
+        if u_dist_body is None or len(de) == 0:
+            u_d = np.zeros((len(de), 3))
+        else:
+            u_d = np.einsum("kab,kb->ka", R[de[:, 0]], np.asarray(u_dist_body, dtype=float).reshape(-1, 3))
+        return _small_kernel(law, R, be, pbar_w, s, np.asarray(bearing_targets, dtype=float).reshape(-1, 3), Ri,
+                             de, u_d, d_star, k_bearing, k_distance, wb, wd)
+    i, j = _ends(be, n, "bearing_edges")
+    di, dj = _ends(de, n, "distance_edges")
     m, k = i.shape[0], di.shape[0]
     R9 = R.reshape(n, 9)
     RiT = _transpose("RiT", _rows("Ri", R9, i, 9))
@@ -385,9 +481,6 @@ def from_measurements(
     else:
         Rd = np.ascontiguousarray(np.take(R9, di, axis=0).T).reshape(3, 3, k)
         u_d = np.einsum("abk,bk->ak", Rd, np.asarray(u_dist_body, dtype=float).reshape(-1, 3).T)
-    d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
-    wb = None if bearing_weight is None else np.asarray(bearing_weight, dtype=float).reshape(-1)
-    wd = None if distance_weight is None else np.asarray(distance_weight, dtype=float).reshape(-1)
     bt = _transpose("bstar_body", np.asarray(bearing_targets, dtype=float).reshape(-1, 3))
     return _kernel(law, R, i, j, pbar_w, s, bt, RiT, di, dj, u_d, d_star, k_bearing, k_distance, wb, wd)
 

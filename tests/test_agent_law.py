@@ -9,6 +9,14 @@ from controllers import agent_law, laws, so3
 LAW_NAMES = ["gradient", "bearing_only", "paper_literal"]
 
 
+@pytest.fixture(autouse=True, params=["dense", "bincount"])
+def kernel_path(request, monkeypatch):
+    """Compare against both stacked kernels (laws._SMALL switches small graphs to dense)."""
+    if request.param == "bincount":
+        monkeypatch.setattr(laws, "_SMALL", 0)
+    return request.param
+
+
 def _random_problem(seed, n=7, with_distance=True, yaw_only=False):
     rng = np.random.default_rng(seed)
     p = rng.normal(size=(n, 3)) * 3.0

@@ -14,6 +14,15 @@ H = 1e-6
 LAW_NAMES = ["gradient", "bearing_only", "paper_literal"]
 
 
+@pytest.fixture(autouse=True, params=["dense", "bincount"])
+def kernel_path(request, monkeypatch):
+    """Run every test through both kernels: small graphs use dense incidence products, large
+    ones the bincount kernel (laws._SMALL is the switch)."""
+    if request.param == "bincount":
+        monkeypatch.setattr(laws, "_SMALL", 0)
+    return request.param
+
+
 def _random_config(seed, n=6, density=0.6, with_distance=True):
     rng = np.random.default_rng(seed)
     p = rng.normal(size=(n, 3)) * 2.5
