@@ -282,11 +282,15 @@ def test_record_sigterm_counts_verify_layout_and_review(env, hub, tmp_path, caps
 
     ents = read_store(rrd)
     n, K = 8, K_STEPS
+    sc = load_scenario("cube8")
     for i in range(n):  # one pose entity per agent, every state's pose
         assert rows(ents, f"/world/agents/{i}", "Transform3D:translation") == K
         assert rows(ents, f"/world/agents/{i}/bearings/measured", "Arrows3D:vectors") == K
-        assert rows(ents, f"/world/agents/{i}/bearings/desired", "Arrows3D:vectors") == K
-        assert rows(ents, f"/agents/{i}/setpoint/v", "Scalars:scalars") == K
+        assert rows(ents, f"/agents/{i}/setpoint", "Scalars:scalars") == K
+        # desired bearings: static, one arrow per out-edge (constant in the body frame)
+        desired = [rb for rb in ents[f"/world/agents/{i}/bearings/desired"] if "Arrows3D:vectors" in rb.schema.names]
+        assert len(desired) == 1 and "sim_time" not in desired[0].schema.names
+        assert len(desired[0].column("Arrows3D:vectors").to_pylist()[0]) == int(np.sum(sc.bearing_edges[:, 0] == i))
     assert rows(ents, "/agents/state", "agent") == n * K
     assert rows(ents, "/metrics/record", "t_sim") == K
     for name in ("bearing_error", "distance_error", "shape_error", "cost"):

@@ -2,7 +2,7 @@
 simulation .rrd round trip (log_simulation and `swarm-bridge simulate --rrd`) gives the
 simulation's own summary; a recording written by RecorderCore with a metric series we choose
 gives summarize()'s values; poses are stored as x, y, z, w (converted from the bus's w, x, y, z);
-arrows are -b and -b* scaled by the current distance, in the body frame; bad files are one line,
+arrows are -b L (current distance) and the static -b* d*, in the body frame; bad files are one line,
 exit 2; --plot writes a PNG.
 """
 
@@ -156,10 +156,11 @@ def test_core_recording_metrics_poses_and_arrows(env, tmp_path, capsys):
     dist = np.linalg.norm(p[be[mine][:, 1]] - p[2], axis=1)
     np.testing.assert_allclose(vec, -b * dist[:, None], atol=1e-5)
     vec_d = np.asarray(rd.column("/world/agents/2/bearings/desired", "Arrows3D:vectors")[0])
-    np.testing.assert_allclose(vec_d, -sc.bearing_targets[mine] * dist[:, None], atol=1e-5)
-    # the desired arrows rotated by R_2 from p_2 point towards the target neighbours' directions
-    target_dirs = (R[2] @ (-sc.bearing_targets[mine]).T).T
-    np.testing.assert_allclose((R[2] @ vec_d.T).T / dist[:, None], target_dirs, atol=1e-5)
+    dstar = np.linalg.norm(sc.p_target[be[mine][:, 1]] - sc.p_target[2], axis=1)
+    np.testing.assert_allclose(vec_d, -sc.bearing_targets[mine] * dstar[:, None], atol=1e-5)
+    # at the target formation the desired arrows, rotated by R*_2 and drawn from p*_2, end on the neighbours
+    tips = sc.p_target[2] + (sc.R_target[2] @ vec_d.T).T
+    np.testing.assert_allclose(tips, sc.p_target[be[mine][:, 1]], atol=1e-5)
 
     png = tmp_path / "fig.png"
     capsys.readouterr()

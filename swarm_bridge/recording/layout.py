@@ -19,9 +19,10 @@ Entities (frames in the names: world = local NED metres, body = FRD of the agent
                                           vector = -b_ij * L_ij, i.e. from i towards j (b_ij
                                           points from j to i, the seed's sign); L_ij = the
                                           current distance when known, else d*_ij, else 1 m
-    /world/agents/<i>/bearings/desired    Arrows3D, body frame of i: -b*_ij * L_ij for each
-                                          bearing edge (i, j) seen in the same camera message;
-                                          drawn from p_i rotated by R_i like the measured ones
+    /world/agents/<i>/bearings/desired    Arrows3D, body frame of i, STATIC: -b*_ij * d*_ij for
+                                          every bearing edge (i, j) (b* is constant in the body
+                                          frame, so the agent transform draws it from p_i rotated
+                                          by R_i at every instant; d*_ij = |p*_i - p*_j|)
     /world/trails                         LineStrips3D, world: one strip per agent, its last
                                           TRAIL_WINDOW_S of positions (re-logged every
                                           TRAIL_PERIOD_S of sim time)
@@ -36,8 +37,8 @@ Entities (frames in the names: world = local NED metres, body = FRD of the agent
                                           t_sim, bearing_error, distance_error, cost,
                                           shape_error, scale, centroid_x/y/z, n_reporting,
                                           worst_agent, seq (review summarizes these bit for bit)
-    /agents/<i>/setpoint/v                Scalars (3): v_body command, m/s, body FRD
-    /agents/<i>/setpoint/w                Scalars (3): w_body command, rad/s, body FRD
+    /agents/<i>/setpoint                  Scalars (6): v_body command (m/s) then w_body command
+                                          (rad/s), body FRD (the law output after limits)
     /agents/<i>/bearing_error             Scalars: the agent's own max |b_ij - b*_ij|
     /agents/<i>/latency                   Scalars (2): loop latency, loop period (s, wall)
     /agents/<i>/link/counters             Scalars (3): stale, rejected, dropped (agent counters)
@@ -124,9 +125,9 @@ def bearings_path(i: int, kind: str) -> str:
     return f"world/agents/{int(i)}/bearings/{kind}"
 
 
-def setpoint_path(i: int, which: str) -> str:
-    """which: 'v' (m/s, body) or 'w' (rad/s, body)."""
-    return f"agents/{int(i)}/setpoint/{which}"
+def setpoint_path(i: int) -> str:
+    """Scalars (6): vx, vy, vz (m/s), wx, wy, wz (rad/s), body FRD."""
+    return f"agents/{int(i)}/setpoint"
 
 
 def agent_series_path(i: int, name: str) -> str:
@@ -161,7 +162,7 @@ def blueprint(n: int | None = None) -> rrb.Blueprint:
         contents=[f"+ /metrics/{m}" for m in ("bearing_error", "distance_error", "shape_error", "cost")],
     )
     setpoints = rrb.TimeSeriesView(origin="/agents", name="setpoints (v, w body)",
-                                   contents=["+ /agents/*/setpoint/**"])
+                                   contents=["+ /agents/*/setpoint"])
     link = rrb.TimeSeriesView(origin="/agents", name="latency and link health",
                               contents=["+ /agents/*/latency", "+ /agents/*/link/**"])
     events = rrb.TextLogView(origin="/events", name="events")
@@ -201,11 +202,23 @@ def log_agent_statics(rec: rr.RecordingStream, i: int) -> None:
     rec.log(agent_path(i), rr.TransformAxes3D(AXIS_LENGTH_M), static=True)
     rec.log(f"{agent_path(i)}/label", rr.Points3D([[0.0, 0.0, 0.0]], labels=[str(int(i))], radii=[0.06]), static=True)
     rec.log(bearings_path(i, "measured"), rr.Arrows3D.from_fields(colors=[COLOR_MEASURED]), static=True)
-    rec.log(bearings_path(i, "desired"), rr.Arrows3D.from_fields(colors=[COLOR_DESIRED]), static=True)
-    rec.log(setpoint_path(i, "v"), rr.SeriesLines(names=[f"{i} vx", f"{i} vy", f"{i} vz"]), static=True)
-    rec.log(setpoint_path(i, "w"), rr.SeriesLines(names=[f"{i} wx", f"{i} wy", f"{i} wz"]), static=True)
+    rec.log(setpoint_path(i), rr.SeriesLines(names=[f"{i} {c}" for c in ("vx", "vy", "vz", "wx", "wy", "wz")]),
+            static=True)
     rec.log(agent_series_path(i, "latency"), rr.SeriesLines(names=[f"{i} latency", f"{i} period"]), static=True)
     rec.log(link_path(i, "counters"), rr.SeriesLines(names=[f"{i} stale", f"{i} rejected", f"{i} dropped"]), static=True)
+
+
+def log_desired_bearings(rec: rr.RecordingStream, n: int, p_target: np.ndarray, bearing_edges: np.ndarray,
+                         bearing_targets: np.ndarray) -> None:
+    """Static desired arrows per agent: -b*_ij d*_ij in the body frame of i, for its out-edges."""
+    e = np.asarray(bearing_edges, np.int64).reshape(-1, 2)
+    bt = np.asarray(bearing_targets, float).reshape(-1, 3)
+    pt = np.asarray(p_target, float)
+    d = np.linalg.norm(pt[e[:, 0]] - pt[e[:, 1]], axis=1)
+    for i in range(int(n)):
+        k = np.flatnonzero(e[:, 0] == i)
+        rec.log(bearings_path(i, "desired"), rr.Arrows3D(vectors=-bt[k] * d[k, None], origins=np.zeros((len(k), 3)),
+                                                          colors=[COLOR_DESIRED]), static=True)
 
 
 # ---------------------------------------------------------------- column writers

@@ -101,7 +101,6 @@ class RecorderCore:
         self.seq_gaps = 0
         self.flushes = 0
         self.flush_s = 0.0
-        self._edge_k: np.ndarray | None = None  # (n, n) index into bearing edges, -1 none
         self._dist_target: np.ndarray | None = None  # (n, n) |p*_i - p*_j|
         L.log_statics(rec, 0, None, source)
         if formation is not None:
@@ -110,16 +109,13 @@ class RecorderCore:
     # ------------------------------------------------------------ inputs
 
     def set_formation(self, form: S.Formation) -> None:
-        """The target: enables desired bearings, the aligned target and /meta/scenario."""
+        """The target: desired bearings (static), the aligned target, arrow lengths, /meta/scenario."""
         if self.formation is not None:
             return
         self.formation = form
         self.n = form.n
         n = form.n
-        k = np.full((n, n), -1, dtype=np.int64)
         be = np.asarray(form.bearing_edges, dtype=np.int64).reshape(-1, 2)
-        k[be[:, 0], be[:, 1]] = np.arange(len(be))
-        self._edge_k = k
         d = form.p_target[:, None, :] - form.p_target[None, :, :]
         self._dist_target = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
         meta = {
@@ -133,6 +129,7 @@ class RecorderCore:
         self.rec.log(L.SCENARIO_META, rr.TextDocument(json.dumps(meta), media_type="application/json"), static=True)
         for i in range(n):
             self._agent_statics(i)
+        L.log_desired_bearings(self.rec, n, form.p_target, be, form.bearing_targets)
 
     def _agent_statics(self, i: int) -> None:
         if i not in self._agents_seen:
@@ -238,8 +235,8 @@ class RecorderCore:
             last = np.flatnonzero(ok)[-1]
             self._set_position(i, p[last])
             self._trail_add(i, t[ok], p[ok])
-        L.send_scalars(rec, L.setpoint_path(i, "v"), idx, np.array([s.v_body_cmd for s in sts], dtype=float).reshape(T, 3))
-        L.send_scalars(rec, L.setpoint_path(i, "w"), idx, np.array([s.w_body_cmd for s in sts], dtype=float).reshape(T, 3))
+        vw = np.array([(*s.v_body_cmd, *s.w_body_cmd) for s in sts], dtype=float).reshape(T, 6)
+        L.send_scalars(rec, L.setpoint_path(i), idx, vw)
         g = np.array([(s.max_bearing_error, s.loop_latency, s.loop_period, s.stale, s.rejected, s.dropped) for s in sts],
                      dtype=float).reshape(T, 6)
         lat = g[:, 1]
@@ -323,15 +320,6 @@ class RecorderCore:
         idx = L.time_columns(t, tw)
         # arrow from i towards j: -b_ij (b_ij points from j to i), body frame of i
         L.send_arrows(self.rec, L.bearings_path(i, "measured"), idx, -b * lengths[:, None], counts)
-        if self._edge_k is not None and i < self.n:
-            valid = ids < self.n
-            k = np.full(len(ids), -1, np.int64)
-            k[valid] = self._edge_k[i, ids[valid]]
-            has = k >= 0
-            bstar = np.asarray(self.formation.bearing_targets)[k[has]]
-            row = np.repeat(np.arange(len(cams)), counts)
-            dcounts = np.bincount(row[has], minlength=len(cams))
-            L.send_arrows(self.rec, L.bearings_path(i, "desired"), idx, -bstar * lengths[has][:, None], dcounts)
         self.logged["camera"] += len(cams)
 
     def _write_shares(self, shares: list[S.Share]) -> None:

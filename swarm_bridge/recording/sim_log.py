@@ -11,7 +11,7 @@ What is logged, per recorded sample k (result.times[k]):
 - poses from result.trajectory_p / trajectory_R (run `run`); without a trajectory (many-run
   results) only the initial and final poses;
 - measured bearings b_ij = R_i^T (p_i - p_j) / r_ij (exact, at the logged poses), drawn as
-  -b_ij r_ij from i, and desired -b*_ij r_ij, in the body frame of i (as the recorder does);
+  -b_ij r_ij from i in the body frame of i, and the static desired -b*_ij d*_ij (as the recorder);
 - setpoints (v_body, w_body) recomputed with the scenario's law at the logged poses, with the
   simulator's default uniform limit alpha = min(1, v_max / max_i |v_i|, w_max / max_i |w_i|);
   not logged in r3s1 mode;
@@ -72,6 +72,7 @@ def _write(rec: rr.RecordingStream, result: Any, scenario: Any, run: int) -> Non
     meta.update(tolerance=float(result.tolerance), steps=int(result.steps), scale_target=result.scale_target,
                 law=result.law, mode=result.mode, dt=float(result.dt), run=run, runs=int(result.runs))
     L.log_statics(rec, n, meta, "simulation")
+    L.log_desired_bearings(rec, n, scenario.p_target, scenario.bearing_edges, scenario.bearing_targets)
     wall0 = time.time()
     times = np.asarray(result.times, dtype=float)
     idx = L.time_columns(times, wall0 + times)
@@ -121,12 +122,9 @@ def _write(rec: rr.RecordingStream, result: Any, scenario: Any, run: int) -> Non
             counts = np.full(Tp, len(mine))
             lengths = r[:, mine][..., None]
             L.send_arrows(rec, L.bearings_path(i, "measured"), idx_pose, (-b[:, mine] * lengths).reshape(-1, 3), counts)
-            L.send_arrows(rec, L.bearings_path(i, "desired"), idx_pose,
-                          (-np.broadcast_to(bt[mine], (Tp, len(mine), 3)) * lengths).reshape(-1, 3), counts)
             L.send_scalars(rec, L.agent_series_path(i, "bearing_error"), idx_pose, err[:, mine].max(axis=1))
         if v is not None:
-            L.send_scalars(rec, L.setpoint_path(i, "v"), idx_pose, v[:, i])
-            L.send_scalars(rec, L.setpoint_path(i, "w"), idx_pose, w[:, i])
+            L.send_scalars(rec, L.setpoint_path(i), idx_pose, np.concatenate([v[:, i], w[:, i]], axis=1))
 
     # trails, current edges and the aligned target every TRAIL_PERIOD_S
     frames = L.trail_samples(t_pose, L.TRAIL_PERIOD_S)

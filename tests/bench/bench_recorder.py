@@ -13,7 +13,7 @@ Two measurements, both in this one run, both writing a real .rrd (FileSink):
 
 Printed: state messages/s logged, the swarm's state rate, and the ratio (>1: keeps up).
 
-    .venv/bin/python tests/bench/bench_recorder.py [--agents 64] [--seconds 4] [--no-bus]
+    .venv/bin/python tests/bench/bench_recorder.py [--agents 32 64 100] [--seconds 4] [--no-bus]
 """
 
 from __future__ import annotations
@@ -181,32 +181,33 @@ def bench_bus(payloads, n, degree, tmp, py):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--agents", type=int, default=64)
+    ap.add_argument("--agents", type=int, nargs="+", default=[64],
+                    help="swarm sizes (the bus run uses the largest), e.g. --agents 32 64 100")
     ap.add_argument("--degree", type=int, default=4, help="neighbours each camera sees")
     ap.add_argument("--seconds", type=float, default=4.0, help="sim seconds of traffic")
     ap.add_argument("--no-bus", action="store_true")
     a = ap.parse_args(argv)
-    n = a.agents
-    payloads, counts = make_payloads(n, a.seconds, a.degree)
-    rate_states = n * 50.0
-    rate_all = n * (50.0 + 30.0 + 30.0) + 20.0
     with tempfile.TemporaryDirectory() as tmp:
-        dt, core = bench_core([(t, kind, buf) for kind, t, _, buf in payloads], n, a.degree, tmp)
-        st_rate = counts["state"] / dt
-        print(f"swarm: {n} agents x (50 Hz state + 30 Hz camera({a.degree}) + 30 Hz share) = "
-              f"{rate_states:.0f} states/s, {rate_all:.0f} msgs/s")
-        print(f"core:  {counts['state']} states, {len(payloads)} msgs in {dt:.2f} s -> "
-              f"{st_rate:.0f} states/s, {len(payloads) / dt:.0f} msgs/s logged; "
-              f"ratio {len(payloads) / dt / rate_all:.2f}x real time (flush {core.flush_s:.2f} s in {core.flushes})")
-        assert core.logged["state"] == counts["state"]
+        for n in sorted(a.agents):
+            payloads, counts = make_payloads(n, a.seconds, a.degree)
+            rate_states = n * 50.0
+            rate_all = n * (50.0 + 30.0 + 30.0) + 20.0
+            dt, core = bench_core([(t, kind, buf) for kind, t, _, buf in payloads], n, a.degree, tmp)
+            assert core.logged["state"] == counts["state"]
+            print(f"swarm: {n} agents x (50 Hz state + 30 Hz camera({a.degree}) + 30 Hz share) + 20 Hz metrics = "
+                  f"{rate_states:.0f} states/s, {rate_all:.0f} msgs/s")
+            print(f"  core: {counts['state']} states, {len(payloads)} msgs in {dt:.2f} s -> "
+                  f"{counts['state'] / dt:.0f} states/s logged ({len(payloads) / dt:.0f} msgs/s); "
+                  f"ratio {len(payloads) / dt / rate_all:.2f}x real time (flushes {core.flushes}, {core.flush_s:.2f} s)")
         if not a.no_bus:
             t0, t1, t_end, summ = bench_bus(payloads, n, a.degree, tmp, sys.executable)
             logged = summ["logged"]["state"]
             wall = t_end - t0
-            print(f"bus:   published {len(payloads)} msgs in {t1 - t0:.2f} s; recorder logged {logged}/"
-                  f"{counts['state']} states, {summ['logged']['camera']}/{counts['camera']} cameras; "
-                  f"end-to-end {wall:.2f} s -> {logged / wall:.0f} states/s, ratio "
-                  f"{(sum(summ['logged'][k] for k in counts)) / wall / rate_all:.2f}x real time")
+            total = sum(summ["logged"][k] for k in counts)
+            print(f"  bus:  {n} agents: published {len(payloads)} msgs in {t1 - t0:.2f} s; recorder logged "
+                  f"{logged}/{counts['state']} states, {summ['logged']['camera']}/{counts['camera']} cameras, "
+                  f"lost {sum(summ['lost'].values())}; first publish -> recorder closed {wall:.2f} s -> "
+                  f"{logged / wall:.0f} states/s; ratio {total / wall / rate_all:.2f}x real time")
     return 0
 
 
