@@ -18,8 +18,11 @@ bearing_targets (m, 3) unit b*_ij in the body frame of i, distance_edges (k, 2) 
 distance_targets (k,) metres.
 
 Implementation: per-edge terms are formed in the world frame (so the head term needs no
-relative-attitude product), summed per agent with `np.bincount`, and rotated into each
-agent's body frame once at the end. No Python loop over agents or edges.
+relative-attitude product), summed per agent, and rotated into each agent's body frame once at
+the end. No Python loop over agents or edges. Two equivalent kernels (both tested): small graphs
+(n (m + k) < _SMALL) sum with dense one-hot incidence products (fewest numpy calls), larger ones
+with one np.bincount per component over component-major edge arrays (see the notes above
+`_kernel`). `gradient_loop_reference` is the plain per-edge loop used as the benchmark baseline.
 """
 
 from __future__ import annotations
