@@ -88,6 +88,7 @@ class RehearsalConfig:
     grid_dt: float = 0.1
     ready_timeout: float = 60.0
     stop_grace: float = 5.0
+    agent_start_retries: int = 2  # restarts of an agent whose lifecycle failed (exit 1 before ready)
     table_stream: Any = None  # None: no live table; else a text stream
     table_period_s: float = 0.5
     extra_agent_args: tuple[str, ...] = ()
@@ -187,6 +188,7 @@ class Rehearsal:
         self.state_log: deque = deque(maxlen=2_000_000)
         self.all_states: deque = deque(maxlen=2_000_000)
         self.rejected_at_monitor = 0
+        self.agent_restarts = 0
         self.metrics_published = 0
         self.t_first_row: float | None = None
         self.t_sim_clock = -math.inf
@@ -320,14 +322,25 @@ class Rehearsal:
             deadline = time.monotonic() + self.cfg.ready_timeout
             for i in range(n):
                 child = self.sup.get(f"agent{i}")
+                retries = self.cfg.agent_start_retries
                 while True:  # keep the monitor pumping while agents come up
                     self.pump(0.0)
                     try:
                         child.wait_ready(agent_ready_line(i), timeout=0.05)
                         break
                     except procs.ChildError as e:
-                        if child.poll() is not None or time.monotonic() > deadline:
-                            raise procs.ChildError(e.name, e.problem if child.poll() is not None else
+                        code = child.poll()
+                        if code == 1 and retries > 0 and time.monotonic() < deadline:
+                            # its lifecycle failed (mode or arming refused: a CPU stall at high speedup
+                            # lets PX4's offboard timeout lapse): a fresh process tries again
+                            retries -= 1
+                            self.agent_restarts += 1
+                            self.emit(S.Level.WARNING, S.EventCode.STARTED,
+                                      f"agent{i} failed to start ({e.log_tail.splitlines()[-1] if e.log_tail else code}): restarting")
+                            child = self.start_agent(i, wait=False)
+                            continue
+                        if code is not None or time.monotonic() > deadline:
+                            raise procs.ChildError(e.name, e.problem if code is not None else
                                                    f"not ready after {self.cfg.ready_timeout:g} s", e.log_tail) from None
                     self.sup.check(["sitl", "recorder"])
                     if self.stop_event.is_set():
@@ -391,6 +404,9 @@ class Rehearsal:
     def start_agent(self, i: int, wait: bool = True, timeout: float | None = None) -> procs.Child:
         """(Re)start agent i's process; wait for its ready line if `wait`."""
         ready = agent_ready_line(i) if wait else None
+        for c in self.sup.children:  # an exited predecessor is superseded, not "unexpected" any more
+            if c.name == f"agent{i}" and c.poll() is not None:
+                c.stopping = True
         return self.sup.start(f"agent{i}", self.agent_argv(i), ready=ready,
                               ready_timeout=timeout or self.cfg.ready_timeout)
 
@@ -581,6 +597,7 @@ class Rehearsal:
         out["t_control_start"] = self.t_first_row
         out["sim_duration"] = round(self.sim_elapsed(), 6)
         out["metrics_published"] = self.metrics_published
+        out["agent_restarts"] = self.agent_restarts
         out["states_received"] = lf.states_received
         out["loop_period_p50_ms"] = lf.loop_period_p50_ms if math.isfinite(lf.loop_period_p50_ms) else None
         out["failsafe_by_agent"] = [int(x) for x in self.core.failsafe_by_agent]
