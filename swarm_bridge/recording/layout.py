@@ -253,9 +253,24 @@ def send_scalars(rec: rr.RecordingStream, path: str, idx, values: np.ndarray) ->
     rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=v))
 
 
+def _unit_lists(values: Any):
+    """(T,) values -> an arrow list<T> array with one value per row (what AnyValues stores).
+
+    Built from offsets 0..T directly: AnyValues.columns would wrap every value in a Python list
+    first (~20 us per row for a 13-field ledger)."""
+    import pyarrow as pa
+
+    if isinstance(values, np.ndarray) and values.dtype.kind in "fiub":
+        flat = pa.array(values)
+    else:
+        flat = pa.array(list(values), type=pa.string())
+    return pa.ListArray.from_arrays(pa.array(np.arange(len(flat) + 1, dtype=np.int32)), flat)
+
+
 def send_record(rec: rr.RecordingStream, path: str, idx, /, **fields: Any) -> None:
     """AnyValues rows: each field a (T,) array (float64, int or str), stored without loss."""
-    rec.send_columns(path, indexes=idx, columns=rr.AnyValues.columns(**fields))
+    cols = rr.AnyValues.columns(**{k: _unit_lists(v) for k, v in fields.items()})
+    rec.send_columns(path, indexes=idx, columns=cols)
 
 
 def send_arrows(rec: rr.RecordingStream, path: str, idx, vectors: np.ndarray, counts: np.ndarray,
