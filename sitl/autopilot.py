@@ -7,8 +7,8 @@ vehicles (setpoint timeouts, takeoff/land progress) are vectorized in `Fleet.tic
 Rules implemented (see /work/shared/reference/mavlink.md):
 - PX4: HEARTBEAT autopilot MAV_AUTOPILOT_PX4, custom_mode = main << 16 | sub << 24. OFFBOARD is
   refused (DENIED) unless a valid setpoint arrived within COM_OF_LOSS_T; in OFFBOARD, no setpoint
-  for COM_OF_LOSS_T -> failsafe hold (POSCTL if COM_OBL_RC_ACT = 0, else AUTO.LOITER) and a
-  STATUSTEXT. Setpoints are stored in any mode, followed only in OFFBOARD. Frames 1, 8
+  for COM_OF_LOSS_T -> failsafe (COM_OBL_RC_ACT: 0 POSCTL hold, 4 AUTO.LAND for the multirotor,
+  anything else AUTO.LOITER hold) and a STATUSTEXT. Setpoints are stored in any mode, followed only in OFFBOARD. Frames 1, 8
   (+ 12 for the rigid-body airframe); frame 8 velocity is rotated by the current yaw only, at
   receipt.
 - ArduCopter: MAV_AUTOPILOT_ARDUPILOTMEGA, custom_mode = mode number, GUIDED = 4. Setpoints are
@@ -649,9 +649,14 @@ class Fleet:
         if self.px4:
             if not self.has_v[i] and not self.has_w[i]:
                 # offboard lost: failsafe hold
+                # COM_OBL_RC_ACT: 0 position mode, 4 land (multirotor); every other action holds here
                 act = int(veh.params["COM_OBL_RC_ACT"].value)
-                veh.set_mode("POSCTL" if act == 0 else "AUTO.LOITER")
-                veh.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, holding position")
+                if act == 4 and w.multirotor:
+                    veh.set_mode("AUTO.LAND")
+                    veh.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, landing")
+                else:
+                    veh.set_mode("POSCTL" if act == 0 else "AUTO.LOITER")
+                    veh.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, holding position")
             elif sv:
                 w.cmd_v[i] = 0.0
                 w.cmd_v_body[i] = False

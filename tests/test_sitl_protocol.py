@@ -240,3 +240,26 @@ def test_fast_encoder_is_byte_identical_to_pymavlink():
     frames = [s.encode_fast(FAST[30], k, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0) for k in range(5)]
     msgs = [rx.parse_char(f) for f in frames]
     assert [m.time_boot_ms for m in msgs] == list(range(5)) and rx.signing.goodsig_count == 5
+
+
+def test_px4_offboard_loss_action_land_for_multirotor():
+    sitl = make_sitl(2, airframe="multirotor", response_time=0.0)
+    peer = Peer(sitl.base_port)
+    try:
+        as_float = struct.unpack("<f", struct.pack("<i", 4))[0]  # PX4 INT32, bytewise in the float
+        peer.mav.param_set_send(1, 1, b"COM_OBL_RC_ACT", as_float, 6)
+        pv = [m for m in settle(peer, sitl) if m.get_type() == "PARAM_VALUE"]
+        assert struct.unpack("<i", struct.pack("<f", pv[-1].param_value))[0] == 4
+        velocity_sp(peer, 1, (1.0, 0.0, 0.0), yaw_rate=0.0)
+        pump(sitl)
+        assert command(peer, sitl, 400, 1) == 0
+        assert command(peer, sitl, 176, 1, 6, 0) == 0
+        _run(sitl, 1.1)
+        assert sitl.fleet.vehicles[0].mode == "AUTO.LAND"
+        assert any("landing" in m.text for m in peer.of_type("STATUSTEXT"))
+        z = sitl.world.p_ned[0, 2]
+        _run(sitl, 1.0)
+        assert abs(sitl.world.p_ned[0, 2] - (z + 0.7)) < 1e-9  # descending at the land speed
+    finally:
+        peer.close()
+        sitl.close()
