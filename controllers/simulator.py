@@ -5,7 +5,7 @@ Integration, fixed step dt, exact on the group for the rotation:
     p_{k+1} = p_k + R_k v_k dt              (explicit Euler in R^3)
     R_{k+1} = R_k exp(hat(w_k dt))          (exact for w constant over the step)
 Saturation before integrating (see `_saturate`): by default "uniform", one factor for all
-agents, alpha = min(1, max_speed / max_i |v_i|, max_rate / max_i |w_i|), v <- alpha v, w <- alpha w:
+agents of a run, alpha = min(1, max_speed / max_i |v_i|, max_rate / max_i |w_i|), v <- alpha v, w <- alpha w:
 a time rescaling of the law's vector field, so the saturated trajectories are the unsaturated
 ones (same invariants: centroid, and scale up to O(dt)) and every |v_i| <= max_speed,
 |w_i| <= max_rate. "per_agent": v_i <- v_i min(1, max_speed / |v_i|), w_i likewise, what a
@@ -17,7 +17,9 @@ velocity v_level and the yaw rate; p_{k+1} = p_k + Rz(psi_k) v_level dt, psi_{k+
 
 Vectorization over runs: `runs` copies of the n-agent formation are ONE disjoint graph of
 runs * n agents (edges of run r offset by r * n), so the stacked law is called once per step
-for all runs. No Python loop over agents, edges or runs inside a step.
+for all runs. No Python loop over agents, edges or runs inside a step. Large batches are cut
+into chunks of about 1000 agents (`default_chunk_runs`), integrated one after the other: the
+per-edge arrays then stay in cache (the stacked law is 1.5-2.5x faster per run there).
 
 Sensors (optional, from a seeded generator): each bearing b_ij is perturbed in its tangent
 plane, b~ = normalize(b + sigma (I - b b^T) xi), xi ~ N(0, I) (sigma = angular std per axis,
@@ -244,7 +246,7 @@ class _Sensors:
 
 def default_chunk_runs(n: int, agents_per_chunk: int = 1000) -> int:
     """Runs integrated together: about 1000 agents keeps every per-edge array in cache
-    (measured: the stacked law at 1000 x cube8 is 2.5x faster in chunks of 125 runs)."""
+    (measured: the stacked law on 1000 cube8 runs is 1.5-2.5x faster in chunks of 64-125 runs)."""
     return max(1, agents_per_chunk // max(1, n))
 
 
