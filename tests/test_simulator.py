@@ -182,3 +182,17 @@ def test_sensor_noise_is_seeded_and_dropout_still_converges(cube8):
     assert not np.allclose(a.p, c.p)
     # 0.5 deg noise: the formation gets close to the target shape, not exactly onto it
     assert 1e-4 < a.shape_error[0, -1] < 5e-2
+
+
+@pytest.mark.parametrize("law", ["gradient", "bearing_only", "paper_literal"])
+def test_measurement_path_with_exact_sensors_equals_the_exact_law(law):
+    s = load_scenario("tetra4-mixed")  # bearings and a distance edge
+    # a cone of 359.99 deg sees everything, but sends the law through the sensor model
+    # (laws.from_measurements with measured b, r, r b); a far range limit takes the exact path
+    wide = s.with_overrides(sensors=type(s.sensors)(fov_deg=359.99))
+    exact = simulator.simulate_scenario(s.with_overrides(sensors=type(s.sensors)()), law=law, duration=3.0, dt=0.01)
+    measured = simulator.simulate_scenario(wide, law=law, duration=3.0, dt=0.01)
+    ranged = simulator.simulate_scenario(s, law=law, duration=3.0, dt=0.01)  # max_range_m = 50
+    np.testing.assert_allclose(measured.p, exact.p, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(measured.R, exact.R, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(ranged.p, exact.p)
