@@ -263,3 +263,31 @@ def test_px4_offboard_loss_action_land_for_multirotor():
     finally:
         peer.close()
         sitl.close()
+
+
+def test_in_process_sitl_thread_runs_paced_and_stops():
+    """`SitlThread`: the paced loop in a background thread answers a real peer; stop() ends it."""
+    import time
+
+    from sitl.testing import SitlThread
+
+    sitl = make_sitl(2, speedup=4.0)
+    peer = Peer(sitl.base_port)
+    try:
+        with SitlThread(sitl) as st:
+            peer.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+            t_end = time.monotonic() + 5.0
+            ack = None
+            while ack is None and time.monotonic() < t_end:
+                ack = next((m for m in peer.drain() if m.get_type() == "COMMAND_ACK"), None)
+                time.sleep(0.01)
+            assert ack is not None and ack.result == 0
+            t_end = time.monotonic() + 5.0
+            while sitl.world.t < 1.0 and time.monotonic() < t_end:
+                time.sleep(0.02)
+            assert sitl.world.t >= 1.0 and sitl.world.armed[0]
+        assert not st.thread.is_alive()
+        assert sitl.stats.ticks == sitl.world.tick and sitl.socks == []
+    finally:
+        peer.close()
+        sitl.close()
