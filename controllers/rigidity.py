@@ -126,11 +126,21 @@ def rigidity_matrix_r3s1(p: np.ndarray, yaw: np.ndarray, bearing_edges, distance
     return np.concatenate([M[:, : 3 * n], M[:, 3 * n + 2 :: 3]], axis=1)
 
 
-def rank_info(M: np.ndarray) -> dict[str, float | int]:
-    """rank with tol = max(shape) * eps * s_max, and the singular values around the cut."""
+def _svd_v(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Singular values and a full right basis Vt (cols, cols) of M, without the (rows, rows) U."""
+    if M.size == 0:
+        return np.zeros(0), np.eye(M.shape[1])
+    _, s, Vt = np.linalg.svd(M, full_matrices=M.shape[0] < M.shape[1])
+    return s, Vt
+
+
+def rank_info(M: np.ndarray, s: np.ndarray | None = None) -> dict[str, float | int]:
+    """rank with tol = max(shape) * eps * s_max, and the singular values around the cut.
+    s: M's singular values if already computed."""
     if M.size == 0:
         return {"rank": 0, "tolerance": 0.0, "sigma_min_kept": None, "sigma_max_dropped": None, "gap": None}
-    s = np.linalg.svd(M, compute_uv=False)
+    if s is None:
+        s = np.linalg.svd(M, compute_uv=False)
     tol = float(max(M.shape) * np.finfo(float).eps * s[0])
     rank = int(np.sum(s > tol))
     kept = float(s[rank - 1]) if rank else None
@@ -181,7 +191,7 @@ def trivial_motions(p: np.ndarray, R: np.ndarray | None, setting: str = "se3", s
 
 
 def flexible_motions(M: np.ndarray, T: np.ndarray, n: int, rot_dim: int, rank: int,
-                     share: float = 0.1) -> list[dict[str, Any]]:
+                     share: float = 0.1, Vt: np.ndarray | None = None) -> list[dict[str, Any]]:
     """Null-space motions of M beyond the trivial ones (columns of T), as an orthonormal basis.
 
     For each basis motion: `agents` = those whose motion (|delta_a|^2 + |eps_a|^2)^(1/2) is at
@@ -189,7 +199,8 @@ def flexible_motions(M: np.ndarray, T: np.ndarray, n: int, rot_dim: int, rank: i
     trivial motions (the minimum-norm representative), so the listed agents are those that
     move relative to the rest.
     """
-    _, s, Vt = np.linalg.svd(M, full_matrices=True) if M.size else (None, np.zeros(0), np.eye(M.shape[1]))
+    if Vt is None:
+        Vt = _svd_v(M)[1]
     N = Vt[rank:].T  # null space basis, (cols, nullity)
     Q, sq, _ = np.linalg.svd(T, full_matrices=False)
     Q = Q[:, sq > max(T.shape) * np.finfo(float).eps * sq[0]]
@@ -293,12 +304,13 @@ def analyze(p: np.ndarray, R: np.ndarray, bearing_edges, distance_edges=None, se
     has_d = len(de) > 0
     req = required_rank(n, setting, has_d)
     M = _matrix(setting, p, R, be, de)
-    info = rank_info(M)
+    sv, Vt = _svd_v(M)
+    info = rank_info(M, sv)
     if setting == "se3":
         T, rot_dim = trivial_motions(p, R, "se3", scaling=not has_d), 3
     else:
         T, rot_dim = trivial_motions(p, _yaw_only(R)[0], "r3s1", scaling=not has_d), 1
-    flex = flexible_motions(M, T, n, rot_dim, info["rank"])
+    flex = flexible_motions(M, T, n, rot_dim, info["rank"], Vt=Vt)
     out: dict[str, Any] = {
         "n": int(n),
         "setting": setting,
