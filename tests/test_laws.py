@@ -283,3 +283,17 @@ def test_empty_graph_and_repeated_calls_with_changing_sizes():
     v, w = laws.gradient(p, R, be, bt, de, dt)
     np.testing.assert_array_equal(v, v_ref)
     np.testing.assert_array_equal(w, w_ref)
+
+
+def test_bearing_noise_biases_the_tail_term_outward():
+    # theory note: for b ~ b*, E[P(b~)] b* ~ 2 sigma^2 (b . b*) b with tangent-plane noise of
+    # std sigma per axis (E|delta|^2 = 2 sigma^2); next term O(sigma^4) ~ 1e-5 relative.
+    rng = np.random.default_rng(0)
+    sigma, N = 0.05, 200_000
+    b = np.array([0.6, 0.0, 0.8])
+    xi = rng.normal(size=(N, 3))
+    b_noisy = b + sigma * (xi - np.outer(xi @ b, b))
+    b_noisy /= np.linalg.norm(b_noisy, axis=1, keepdims=True)
+    mean = np.mean(b - b_noisy * (b_noisy @ b)[:, None], axis=0)  # E[P(b~) b*], b* = b
+    assert mean @ b == pytest.approx(2 * sigma**2, rel=0.03)  # MC std error ~0.5 %
+    assert np.linalg.norm(mean - (mean @ b) * b) < 1e-4  # no tangential bias
