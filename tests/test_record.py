@@ -295,7 +295,13 @@ def test_record_sigterm_counts_verify_layout_and_review(env, hub, tmp_path, caps
     assert rows(ents, "/metrics/record", "t_sim") == K
     for name in ("bearing_error", "distance_error", "shape_error", "cost"):
         assert rows(ents, f"/metrics/{name}", "Scalars:scalars") == K
-    assert "/world" in ents and "/meta/scenario" in ents and "/recorder/summary" in ents
+    assert "/meta/scenario" in ents and "/recorder/summary" in ents
+    # the world is NED: ViewCoordinates forward (north), right (east), down
+    import rerun as rr
+
+    vc = [rb.column("ViewCoordinates:xyz").to_pylist()[0] for rb in ents["/world"] if "ViewCoordinates:xyz" in rb.schema.names]
+    V = type(rr.ViewCoordinates.FRD.coordinates[0])  # rerun's ViewDir enum
+    assert vc and [list(x) for x in vc[0]] == [[V.Forward.value, V.Right.value, V.Down.value]]
     assert rows(ents, "/world/target", "Points3D:positions") >= 1
 
     rep = review_json(rrd, capsys)

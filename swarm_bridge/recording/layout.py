@@ -9,7 +9,10 @@ Application id `swarm-bridge`. Timelines (both on every row):
     wall_time   timestamp, unix time the row was produced (simulate: start + sim_time)
 
 Entities (frames in the names: world = local NED metres, body = FRD of the agent):
-    /world                                ViewCoordinates RIGHT_HAND_Z_DOWN (static): NED
+    /world                                ViewCoordinates FRD (static): NED exactly, x north
+                                          = forward, y east = right, z down. (rerun's alias
+                                          RIGHT_HAND_Z_DOWN is RBD, also right-handed and z-down
+                                          but with x to the right; FRD is the NED convention.)
     /world/agents/<i>                     Transform3D body -> world: translation p_ned, quaternion
                                           x, y, z, w (the bus sends w, x, y, z: converted here
                                           only, in `send_poses`); TransformAxes3D (static)
@@ -82,6 +85,7 @@ SIM_TIME = "sim_time"
 WALL_TIME = "wall_time"
 
 WORLD = "world"
+WORLD_COORDINATES = rr.ViewCoordinates.FRD  # NED: x north (forward), y east (right), z down
 METRICS = "metrics"
 METRIC_RECORD = "metrics/record"
 METRIC_NAMES = ("bearing_error", "distance_error", "shape_error", "cost", "scale")
@@ -190,7 +194,7 @@ def scenario_meta(scenario: Any) -> dict:
 
 def log_statics(rec: rr.RecordingStream, n: int, meta: dict | None, source: str) -> None:
     """World frame, per-agent axes and labels, the formation metadata, the writer kind."""
-    rec.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_DOWN, static=True)
+    rec.log(WORLD, WORLD_COORDINATES, static=True)
     rec.log(SOURCE_META, rr.TextDocument(source), static=True)
     if meta is not None:
         rec.log(SCENARIO_META, rr.TextDocument(json.dumps(meta), media_type="application/json"), static=True)
