@@ -296,4 +296,5 @@ def test_bearing_noise_biases_the_tail_term_outward():
     b_noisy /= np.linalg.norm(b_noisy, axis=1, keepdims=True)
     mean = np.mean(b - b_noisy * (b_noisy @ b)[:, None], axis=0)  # E[P(b~) b*], b* = b
     assert mean @ b == pytest.approx(2 * sigma**2, rel=0.03)  # MC std error ~0.5 %
-    assert np.linalg.norm(mean - (mean @ b) * b) < 1e-4  # no tangential bias
+    # no tangential bias: the tangential part is -delta, std sigma per axis -> 5 standard errors
+    assert np.linalg.norm(mean - (mean @ b) * b) < 5 * np.sqrt(2) * sigma / np.sqrt(N)
