@@ -90,8 +90,9 @@ def main(argv=None) -> int:
         print(row, flush=True)
     lines += [
         "",
-        "Reading the table: under `gradient` and `bearing_only` every rigid formation converges to the",
-        "target shape (up to translation, scale and a coordinated rotation) and keeps its centroid to",
+        "Reading the table: under `gradient` and `bearing_only` every rigid formation goes to the",
+        "target shape (up to translation, scale and a coordinated rotation; `gradient` on lattice100 is",
+        "still on its way at 90 s, its 1/r gains being smaller on the larger lattice) and keeps its centroid to",
         "round-off; bearings alone keep the (wrong) starting scale, and a distance edge recovers it",
         "(tetra4-mixed). `paper_literal` (the seed's Eq. 4 / Eq. 20 as printed) converges nowhere. The",
         "seed's mixed 4-agent cases are not rigid in SE(3): the cost reaches zero but the shape does not",
