@@ -72,8 +72,9 @@ def main(argv=None) -> int:
         "",
         f"## cube8 over {args.runs} random starts",
         "",
-        f"`swarm-bridge simulate cube8 --law LAW --runs {args.runs}` (60 s, dt 0.005; start: scale x1.3, 0.6 m",
-        "position noise, 25 deg attitude noise, a different seed per run).",
+        f"`swarm-bridge simulate cube8 --law LAW --runs {args.runs}` ({s.sim.duration:g} s, dt {s.sim.dt:g}; start: "
+        f"scale x{s.initial_scale:g}, {s.position_noise:g} m",
+        f"position noise, {s.attitude_noise_deg:g} deg attitude noise, a different seed per run).",
         "",
         "| law | converged runs | t_conv min / median / max [s] | worst final shape error | max centroid drift [m] | max relative scale change |",
         "|---|---|---|---|---|---|",
