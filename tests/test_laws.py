@@ -191,15 +191,19 @@ def test_from_measurements_equals_state_form(law, with_distance):
         np.testing.assert_allclose(w1, w, rtol=0, atol=1e-12 * np.max(np.abs(w)))
 
 
-def test_dropout_weight_zero_equals_removing_the_edge():
+@pytest.mark.parametrize("law", LAW_NAMES)
+def test_dropout_weight_zero_equals_removing_the_edge(law):
     p, R, be, bt, de, dt = _random_config(7)
     b, r = laws.bearing_measurements(p, R, be)
+    bd, rd = laws.bearing_measurements(p, R, de)
     keep = np.ones(len(be), bool)
     keep[::3] = False
-    v1, w1 = laws.from_measurements("gradient", R, be, b, r, bt, bearing_weight=keep.astype(float))
-    v2, w2 = laws.gradient(p, R, be[keep], bt[keep])
-    np.testing.assert_allclose(v1, v2, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(w1, w2, rtol=0, atol=1e-12)
+    keep_d = np.array([True, False, True, False])
+    v1, w1 = laws.from_measurements(law, R, be, b, r, bt, de, bd * rd[:, None], dt,
+                                    bearing_weight=keep.astype(float), distance_weight=keep_d.astype(float))
+    v2, w2 = laws.LAWS[law](p, R, be[keep], bt[keep], de[keep_d], dt[keep_d])
+    np.testing.assert_allclose(v1, v2, rtol=0, atol=1e-12 * np.max(np.abs(v2)))
+    np.testing.assert_allclose(w1, w2, rtol=0, atol=1e-12 * np.max(np.abs(w2)))
 
 
 @pytest.mark.parametrize("with_distance", [False, True])
