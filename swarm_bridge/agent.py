@@ -337,6 +337,7 @@ class AgentOptions:
     stale_after_s: float | None = None
     hold_before_mode_s: float = 1.0
     hold_min_messages: int = 10
+    reengage: bool = True  # re-request the mode after a failsafe caused by our own setpoint gap
 
 
 class Agent:
@@ -374,6 +375,11 @@ class Agent:
         self._t_ref: float | None = None  # slot grid origin: the first camera's t_sim (or receipt time)
         self._last_slot = -(1 << 62)  # the last control slot that ticked
         self._owed_fill = False
+        self._t_last_send = math.inf
+        self._mono_gap = -math.inf
+        self._gap_len = 0.0
+        self._mono_dropped: float | None = None  # when the vehicle left OFFBOARD/GUIDED after our gap
+        self.reengaged = 0
         # counters / state
         self.seq_state = 0
         self.seq_share = 0
@@ -534,6 +540,13 @@ class Agent:
                                       link.autopilot or "px4"):
             link.send(m)
         self.setpoints_sent += 1
+        mono = time.monotonic()
+        t = self.now_sim() if self.clock_seen else mono
+        gap = t - self._t_last_send  # in the autopilot's time base (sim time under a SITL)
+        if gap > self.GAP_S and math.isfinite(gap):
+            self._mono_gap = mono  # our own stream paused long enough to trip an offboard timeout
+            self._gap_len = gap
+        self._t_last_send = t
 
     def _attitude(self) -> np.ndarray | None:
         q = self.link.tel.q_ned_body
@@ -666,8 +679,36 @@ class Agent:
                 self._service(wait_s=max(0.0, t_next - time.monotonic()))
         return False
 
+    GAP_S = 0.8  # a setpoint gap this long (autopilot time) can trip PX4 COM_OF_LOSS_T = 1 s
+    REENGAGE_MAX = 5
+
+    def _maybe_reengage(self) -> None:
+        """The vehicle left OFFBOARD/GUIDED right after *our* setpoint stream paused (this process
+        was starved): once setpoints have flowed again for 1 s, ask for the mode again. A mode
+        change without such a gap (a pilot, a GCS) is respected and only reported."""
+        link = self.link
+        if self._mono_dropped is None or not self.opts.reengage:
+            return
+        if link.mode_is_offboard():
+            self._mono_dropped = None
+            return
+        if time.monotonic() - max(self._mono_dropped, self._mono_gap) < 1.0 or self.reengaged >= self.REENGAGE_MAX:
+            return
+        from .mavlink_link import LinkError, mavlink
+
+        self.reengaged += 1
+        self._mono_dropped = None
+        try:
+            res = self._command(link.request_offboard, "mode")
+        except LinkError as e:
+            res = str(e)
+        ok = res == mavlink.MAV_RESULT_ACCEPTED
+        self.event(EventCode.MODE_CHANGE, f"re-engage {self.reengaged}/{self.REENGAGE_MAX}: mode request "
+                   f"{'accepted' if ok else f'failed ({res})'}", Level.WARNING)
+
     def _control_loop(self) -> None:
         while True:
+            self._maybe_reengage()
             reason, slot = self._due()
             if reason:
                 self._last_slot = slot
@@ -765,7 +806,13 @@ class Agent:
                     self.event(EventCode.STALE if on else EventCode.RESUMED,
                                "measurements stale: holding" if on else "measurements fresh: resumed", level)
                 elif name == "offboard":
-                    self.event(code, f"mode {link.mode_name()}", Level.WARNING if not on else Level.INFO)
+                    # ours: seen within 2 s after our stream resumed (HEARTBEAT at >= 1 Hz shows it)
+                    ours = not on and time.monotonic() - self._mono_gap < 2.0
+                    if ours:
+                        self._mono_dropped = time.monotonic()
+                        self._mono_gap = -math.inf  # one gap, one re-engagement
+                    self.event(code, f"mode {link.mode_name()}" + (f" after a {self._gap_len:.2f} s setpoint gap of ours"
+                               if ours else ""), Level.WARNING if not on else Level.INFO)
                 else:
                     self.event(code, f"{name} {'active' if on else 'cleared'}", level if on else Level.INFO)
 

@@ -176,6 +176,7 @@ stale_after_s = 0.2
 
 PX4_LOITER = (4 << 16) | (3 << 24)
 PX4_OFFBOARD = 6 << 16
+PX4_POSCTL = 3 << 16
 
 
 class UdpinVehicle:
@@ -188,6 +189,7 @@ class UdpinVehicle:
         self.custom_mode = PX4_LOITER
         self.armed = False
         self.heartbeat = True
+        self.t_setpoint = -math.inf  # PX4's offboard loss: no setpoint for 1 s in OFFBOARD -> POSCTL
         self.log: list[tuple[float, str, object]] = []  # (monotonic, type, msg)
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
@@ -204,6 +206,8 @@ class UdpinVehicle:
                     break
                 self._handle(m)
             now = time.monotonic()
+            if self.custom_mode == PX4_OFFBOARD and now - self.t_setpoint > 1.0:
+                self.custom_mode = PX4_POSCTL
             if not self.conn.clients:
                 continue
             ms = int((now - t0) * 1000)
@@ -221,6 +225,8 @@ class UdpinVehicle:
         t = m.get_type()
         if t in ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET", "COMMAND_LONG"):
             self.log.append((time.monotonic(), t, m))
+        if t == "SET_POSITION_TARGET_LOCAL_NED":
+            self.t_setpoint = time.monotonic()
         if t == "COMMAND_LONG":
             result = mavlink.MAV_RESULT_ACCEPTED
             if m.command == mavlink.MAV_CMD_DO_SET_MODE:
@@ -560,3 +566,32 @@ def test_link_keeps_only_wanted_frames_of_a_datagram():
     s_att = mavlink.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0, 0, 0).pack(m)
     s_hb = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3).pack(m)
     assert _keep_frames(s_att + s_hb, frozenset({0})) == s_hb  # 13-byte signature skipped with its frame
+
+
+@pytest.mark.timeout(60)
+def test_agent_reengages_only_after_its_own_setpoint_gap(rig):
+    """Agent stopped (SIGSTOP) 1.5 s: the vehicle's offboard loss drops it to POSCTL; the agent
+    sees its own gap and asks for OFFBOARD again. A mode change without a gap (a pilot) stays."""
+    tmp_path, f, vehicle, feed, run_id, procs = rig
+    proc = _start_agent(tmp_path, f, vehicle, feed, run_id)
+    procs.append(proc)
+    _wait(lambda: "swarm-bridge agent 0: ready" in _log(tmp_path) or proc.poll() is not None, 30, "ready line")
+    n_mode = len(vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE))
+    os.killpg(proc.pid, signal.SIGSTOP)
+    try:
+        _wait(lambda: vehicle.custom_mode == PX4_POSCTL, 5, "offboard loss on the vehicle")
+        time.sleep(0.3)
+    finally:
+        os.killpg(proc.pid, signal.SIGCONT)
+    _wait(lambda: len(vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE)) > n_mode and vehicle.custom_mode == PX4_OFFBOARD,
+          10, "re-engaged OFFBOARD")
+    _wait(lambda: any("re-engage 1/" in e.text for e in feed.events), 5, "re-engage event")
+    # a pilot switches to POSCTL while setpoints keep flowing: respected
+    time.sleep(2.0)
+    n_mode = len(vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE))
+    vehicle.custom_mode = PX4_POSCTL
+    _wait(lambda: any(e.code == EventCode.MODE_CHANGE and "POSCTL" in e.text and "gap" not in e.text
+                      for e in feed.events), 5, "mode change reported")
+    time.sleep(1.5)
+    assert len(vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE)) == n_mode
+    assert vehicle.custom_mode == PX4_POSCTL and proc.poll() is None

@@ -35,6 +35,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--law", choices=AGENT_LAWS, help="override the scenario's control.law")
     p.add_argument("--heartbeat-timeout", type=float, default=4.0, metavar="S",
                    help="vehicle HEARTBEAT silence (wall s) that stops the agent with exit 3 (default 4)")
+    p.add_argument("--no-reengage", action="store_true",
+                   help="never re-request OFFBOARD/GUIDED after a failsafe caused by a pause of our own setpoints")
     p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
                    help="how long to wait for the vehicle and the first measurements (default 30)")
     return p
@@ -57,7 +59,7 @@ def main(argv: list[str]) -> int:
     opts = AgentOptions(scenario=sc, agent_id=args.agent_id, mavlink_url=args.mavlink,
                         zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, run_id=args.run_id,
                         mode=args.mode, law=args.law, arm=args.arm, signing_key=key,
-                        heartbeat_timeout_s=args.heartbeat_timeout, connect_timeout_s=args.connect_timeout)
+                        heartbeat_timeout_s=args.heartbeat_timeout, reengage=not args.no_reengage, connect_timeout_s=args.connect_timeout)
     agent = Agent(opts)
     previous = {}
 
