@@ -285,11 +285,14 @@ def _kernel(
         S = np.bincount(base, W[comp], minlength=3 * n)
         np.subtract(S[:n], S[n : 2 * n], out=VW[0, comp])
         VW[1, comp] = S[2 * n :]
-    # body = R^T world, for both at once: out[a, q, :] = (R_a^T VW[q, :, a])^T = VW[q, :, a]^T R_a
-    out = np.matmul(VW.transpose(2, 0, 1), R)
-    v_body, w_body = out[:, 0], out[:, 1]
+    # body = R^T world, for both at once, component-major: out[q, a, :] = sum_b R[:, b, a] VW[q, b, :]
+    # (an elementwise einsum over contiguous rows: a batched matmul of 1000 3x3 blocks would go
+    # through BLAS once per block, with its threading overhead)
+    R_cm = _transpose("R_cm", R.reshape(n, 9)).reshape(3, 3, n)
+    out = np.einsum("ban,qbn->qan", R_cm, VW)
     if dist_lit is not None:
-        v_body += dist_lit.T
+        out[0] += dist_lit
+    v_body, w_body = np.ascontiguousarray(out[0].T), np.ascontiguousarray(out[1].T)
     return v_body, w_body
 
 
