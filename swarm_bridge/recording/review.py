@@ -102,6 +102,7 @@ class Recording:
     def poses(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Agent i's logged poses: t (T,) s, p (T, 3) NED m, q (T, 4) x, y, z, w; sorted by t."""
         import pyarrow as pa
+        import pyarrow.compute as pc
 
         ts, ps, qs = [], [], []
         for rb in self.batches(L.agent_path(i)):
@@ -109,18 +110,25 @@ class Recording:
             if L.SIM_TIME not in names or "Transform3D:translation" not in names:
                 continue
             t = rb.column(L.SIM_TIME).cast(pa.int64()).to_numpy(zero_copy_only=False) * 1e-9
-            tr = rb.column("Transform3D:translation").to_pylist()
-            qu = rb.column("Transform3D:quaternion").to_pylist() if "Transform3D:quaternion" in names else [None] * len(tr)
-            for tk, pk, qk in zip(t, tr, qu):
-                if pk:
-                    ts.append(tk)
-                    ps.append(pk[0])
-                    qs.append(qk[0] if qk else [0.0, 0.0, 0.0, 1.0])
+            tr = rb.column("Transform3D:translation")
+            keep = pc.list_value_length(tr).fill_null(0).to_numpy(zero_copy_only=False) == 1
+            p = tr.filter(pa.array(keep)).flatten().flatten().to_numpy(zero_copy_only=False).reshape(-1, 3)
+            if "Transform3D:quaternion" in names:
+                qc = rb.column("Transform3D:quaternion").filter(pa.array(keep))
+                qlen = pc.list_value_length(qc).fill_null(0).to_numpy(zero_copy_only=False)
+                q = np.tile([0.0, 0.0, 0.0, 1.0], (len(qlen), 1))
+                q[qlen == 1] = qc.filter(pa.array(qlen == 1)).flatten().flatten().to_numpy(
+                    zero_copy_only=False).reshape(-1, 4)
+            else:
+                q = np.tile([0.0, 0.0, 0.0, 1.0], (len(p), 1))
+            ts.append(t[keep])
+            ps.append(p.astype(float))
+            qs.append(q.astype(float))
         if not ts:
             return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 4))
-        t = np.asarray(ts)
+        t = np.concatenate(ts)
         order = np.argsort(t, kind="stable")
-        return t[order], np.asarray(ps, float)[order], np.asarray(qs, float)[order]
+        return t[order], np.concatenate(ps)[order], np.concatenate(qs)[order]
 
     def pose_agents(self) -> list[int]:
         pre = "/" + L.agent_path(0).rsplit("/", 1)[0] + "/"
@@ -384,8 +392,10 @@ def plot(rec: Recording, png: str) -> None:
         t, p, _ = rec.poses(i)
         if len(t) == 0:
             continue
+        step = max(1, len(p) // 400)  # a few hundred points per path is plenty for a figure
+        pd = np.vstack([p[::step], p[-1:]])
         # NED -> plot with z up: (north, east, -down)
-        ax.plot(p[:, 0], p[:, 1], -p[:, 2], lw=1.0)
+        ax.plot(pd[:, 0], pd[:, 1], -pd[:, 2], lw=1.0)
         ax.scatter(p[-1:, 0], p[-1:, 1], -p[-1:, 2], s=15)
         ax.text(p[-1, 0], p[-1, 1], -p[-1, 2], str(i), fontsize=7)
         finals[i] = p[-1]
@@ -407,13 +417,13 @@ def plot(rec: Recording, png: str) -> None:
         for name in ("bearing_error", "distance_error", "shape_error", "cost"):
             y = np.asarray(ser[name], float)
             if np.any(np.isfinite(y) & (y > 0)):
-                ax2.semilogy(ser["t_sim"], np.where(y > 0, y, np.nan), label=name)
+                ax2.semilogy(ser["t_sim"], np.where(y > 0, y, np.nan), label=name)  # "error norm over time"
         ax2.axhline(_tolerance(meta), c="k", ls=":", lw=0.8, label="tolerance")
         ax2.legend(fontsize=8)
     ax2.set_xlabel("sim time [s]")
     ax2.set_ylabel("error")
     ax2.set_title("error norms over time")
     ax2.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.02, right=0.97, bottom=0.1, top=0.92, wspace=0.15)  # tight_layout draws twice
     fig.savefig(png, dpi=110)
     plt.close(fig)
