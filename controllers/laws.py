@@ -88,11 +88,6 @@ def _buf(name: str, shape: tuple[int, ...], dtype=float) -> np.ndarray:
     return a[:size].reshape(shape)
 
 
-def _matvec(M: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) @ (..., 3) -> (..., 3)."""
-    return np.einsum("...ij,...j->...i", M, x)
-
-
 def _matTvec(M: np.ndarray, x: np.ndarray) -> np.ndarray:
     """(..., 3, 3)^T @ (..., 3) -> (..., 3)."""
     return np.einsum("...ji,...j->...i", M, x)
@@ -101,13 +96,6 @@ def _matTvec(M: np.ndarray, x: np.ndarray) -> np.ndarray:
 def _gather(R: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """R[idx] for (n, 3, 3) stacks; np.take on the flattened rows is ~3x faster than fancy indexing."""
     return np.take(R.reshape(-1, 9), idx, axis=0).reshape(-1, 3, 3)
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise a x b for (m, 3) arrays (np.cross has a large fixed overhead)."""
-    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
 
 
 def _edges(e: np.ndarray | None) -> np.ndarray:
