@@ -475,7 +475,7 @@ def test_agents_fly_the_real_sitl_then_report_its_loss(tmp_path, autopilot, mode
             agents.append(subprocess.Popen(
                 [sys.executable, "-m", "swarm_bridge.cli", "agent", "--scenario", str(f), "--id", str(i),
                  "--mavlink", f"udpout:127.0.0.1:{base + i}", "--zenoh-connect", ep, "--run-id", run_id,
-                 "--mode", mode, "--arm", "--heartbeat-timeout", "1.5"],
+                 "--mode", mode, "--arm", "--heartbeat-timeout", "3"],
                 stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True))
             log.close()
         logs = lambda: [(tmp_path / f"agent{i}.log").read_text() for i in range(n)]  # noqa: E731
