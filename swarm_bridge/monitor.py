@@ -53,7 +53,7 @@ FLAGS = {name: bit for bit, name in S.STATE_FLAG_NAMES.items()}
 FAILSAFE_FLAGS = ("STALE", "HEARTBEAT_LOST", "MIN_SEPARATION", "GEOFENCE")
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class AgentSample:
     """What the monitor keeps of one State message.
 
@@ -82,12 +82,14 @@ class AgentSample:
         if self.R_ned_body is None:
             from controllers.so3 import quat_wxyz_to_matrix
 
-            object.__setattr__(self, "R_ned_body", quat_wxyz_to_matrix(np.asarray(self.q_ned_body, dtype=float)))
+            self.R_ned_body = quat_wxyz_to_matrix(np.asarray(self.q_ned_body, dtype=float))
         return self.R_ned_body
 
     def attitude_finite(self) -> bool:
-        a = self.R_ned_body if self.R_ned_body is not None else self.q_ned_body
-        return a is not None and bool(np.isfinite(a).all())
+        if self.R_ned_body is not None:
+            return bool(np.isfinite(self.R_ned_body).all())
+        q = self.q_ned_body
+        return q is not None and all(map(math.isfinite, q))
 
 
 @dataclass
@@ -233,7 +235,7 @@ class MonitorCore:
     def on_state(self, s: AgentSample, wall: float | None = None) -> list[MetricsRow]:
         """Take one State sample; return the grid rows it completed (possibly none)."""
         i = int(s.agent)
-        if not (0 <= i < self.n) or not np.isfinite(s.p_ned).all() or not s.attitude_finite():
+        if not (0 <= i < self.n) or not all(map(math.isfinite, s.p_ned)) or not s.attitude_finite():
             self.states_rejected += 1
             return []
         self.states_received += 1
@@ -250,6 +252,10 @@ class MonitorCore:
         self._latest_t[i] = s.t_sim
         self.t_newest = max(self.t_newest, s.t_sim)
         self._account(i, s)
+        if self._k_next is not None:  # fast path: nothing can complete before the pending grid time
+            t_k = self._k_next * self.grid_dt
+            if s.t_sim < t_k - 1e-9 and self.t_newest < t_k + self.wait_s:
+                return []
         return self._emit_ready()
 
     def on_event(self, level: int, warning_level: int = 30) -> None:
