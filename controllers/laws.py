@@ -363,9 +363,10 @@ def _law(name: str):
             u = p[be[:, 0]] - p[be[:, 1]]
             r = np.sqrt(np.einsum("mk,mk->m", u, u))
             d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
+            u_d = p[de[:, 0]] - p[de[:, 1]] if len(de) else _NO_VEC.T
             return _small_kernel(name, R, be, u / r[:, None], None if name == "bearing_only" else 1.0 / r,
                                  np.asarray(bearing_targets, dtype=float).reshape(-1, 3), None, de,
-                                 p[de[:, 0]] - p[de[:, 1]], d_star, k_bearing, k_distance, None, None)
+                                 u_d, d_star, k_bearing, k_distance, None, None)
         i, j = _ends(be, n, "bearing_edges")
         if distance_edges is None:
             di = dj = _NO_IDS
