@@ -24,7 +24,10 @@ from swarm_bridge.errors import UserError
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="swarm-bridge simulate", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="swarm-bridge simulate", description=__doc__.splitlines()[0],
+        epilog="Exit status: 0 when the simulation completed, converged or not (see `converged`); "
+               "2 on a bad scenario file or flag.")
     ap.add_argument("scenario", help="built-in name (e.g. cube8) or path to a .toml file")
     ap.add_argument("--law", choices=sorted(laws.LAWS), help="override control.law")
     ap.add_argument("--duration", type=float, help="seconds (default: sim.duration)")
