@@ -10,6 +10,9 @@ Cost:
 Kinematics: dp_i/dt = R_i v_i, dR_i/dt = R_i hat(w_i), so the descent direction in body
 coordinates is v_i = -R_i^T grad_{p_i} phi, w_i = -grad_{eps_i} phi for R_i exp(hat(eps_i)).
 
+An edge whose two agents coincide (r = 0) has no bearing: the laws drop it (weight 0) instead of
+returning NaN; distance terms are regular there.
+
 Every law has the signature
     law(p, R, bearing_edges, bearing_targets, distance_edges=None, distance_targets=None,
         k_bearing=1.0, k_distance=1.0) -> (v_body (n, 3), w_body (n, 3))
@@ -362,11 +365,15 @@ def _law(name: str):
             _check_ids(de, n, "distance_edges")
             u = p[be[:, 0]] - p[be[:, 1]]
             r = np.sqrt(np.einsum("mk,mk->m", u, u))
+            wb = None
+            if not r.all():  # coincident agents: no bearing; drop the edge (weight 0), never 0/0
+                wb = (r > 0).astype(float)
+                r = np.where(r > 0, r, 1.0)
             d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
             u_d = p[de[:, 0]] - p[de[:, 1]] if len(de) else _NO_VEC.T
             return _small_kernel(name, R, be, u / r[:, None], None if name == "bearing_only" else 1.0 / r,
                                  np.asarray(bearing_targets, dtype=float).reshape(-1, 3), None, de,
-                                 u_d, d_star, k_bearing, k_distance, None, None)
+                                 u_d, d_star, k_bearing, k_distance, wb, None)
         i, j = _ends(be, n, "bearing_edges")
         if distance_edges is None:
             di = dj = _NO_IDS
@@ -378,12 +385,16 @@ def _law(name: str):
         m = i.shape[0]
         inv_r = np.einsum("km,km->m", u, u, out=_buf("inv_r", (m,)))
         np.sqrt(inv_r, out=inv_r)
+        wb = None
+        if not inv_r.all():  # coincident agents: no bearing; drop the edge (weight 0), never 0/0
+            wb = (inv_r > 0).astype(float)
+            inv_r[inv_r == 0] = 1.0  # u = 0 there, so pbar = 0 too
         np.divide(1.0, inv_r, out=inv_r)
         pbar_w = np.multiply(u, inv_r, out=u)
         bt = _transpose("bstar_body", np.asarray(bearing_targets, dtype=float).reshape(-1, 3))
         d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
         return _kernel(name, R, i, j, pbar_w, None if name == "bearing_only" else inv_r, bt,
-                       None, di, dj, u_dist, d_star, k_bearing, k_distance, None, None)
+                       None, di, dj, u_dist, d_star, k_bearing, k_distance, wb, None)
 
     law.__name__ = name
     law.__qualname__ = name

@@ -302,3 +302,16 @@ def test_bearing_noise_biases_the_tail_term_outward():
     assert mean @ b == pytest.approx(2 * sigma**2, rel=0.03)  # MC std error ~0.5 %
     # no tangential bias: the tangential part is -delta, std sigma per axis -> 5 standard errors
     assert np.linalg.norm(mean - (mean @ b) * b) < 5 * np.sqrt(2) * sigma / np.sqrt(N)
+
+
+@pytest.mark.parametrize("law", LAW_NAMES)
+def test_coincident_agents_drop_their_bearing_edge_instead_of_nan(law):
+    p, R, be, bt, de, dt = _random_config(14)
+    p[1] = p[0]  # agents 0 and 1 coincide
+    v, w = laws.LAWS[law](p, R, be, bt, de, dt)
+    assert np.all(np.isfinite(v)) and np.all(np.isfinite(w))
+    keep = ~np.isin(be[:, 0], [0, 1]) | ~np.isin(be[:, 1], [0, 1])
+    assert not keep.all()  # the configuration has such an edge
+    v2, w2 = laws.LAWS[law](p, R, be[keep], bt[keep], de, dt)
+    np.testing.assert_allclose(v, v2, rtol=0, atol=1e-12 * np.max(np.abs(v2)))
+    np.testing.assert_allclose(w, w2, rtol=0, atol=1e-12 * np.max(np.abs(w2)))
