@@ -49,12 +49,14 @@ from controllers.scenario import load_scenario
 from swarm_bridge.bus import keys, schema as S, session as bus
 ep, run, K, bad = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 sys.path.insert(0, sys.argv[5])
+pace = float(sys.argv[6]) if len(sys.argv) > 6 else 0.0  # seconds between steps
 from test_record import metric_series
 sc = load_scenario("cube8")
 s = bus.open_session("client", connect=[ep])
 w = bus.LivelinessWatcher(s, keys.alive_recorder(run))
 assert w.wait(lambda a: len(a) > 0, 60), "recorder not alive"
 tokens = [bus.declare_token(s, keys.alive_agent(run, i)) for i in range(sc.n)]
+print("publishing", flush=True)
 pubs = {}
 def put(key, buf):
     if key not in pubs:
@@ -68,6 +70,8 @@ cnt = dict(state=0, camera=0, share=0, event=0, metrics=0, bad_state=0)
 lat = []
 for k in range(K):
     t = 0.02 * k
+    if pace:
+        time.sleep(pace)
     for i in range(sc.n):
         flags = S.STATE_OFFBOARD | (S.STATE_STALE if k in (10, 11, 40) and i == 5 else 0)
         lat_i = 0.001 * (1 + i) + 1e-5 * k
@@ -325,28 +329,42 @@ def test_record_sigterm_counts_verify_layout_and_review(env, hub, tmp_path, caps
     assert rep["recorder"]["logged"]["state"] == n * K
 
 
-def test_record_sigint_several_sinks_formation_from_bus(env, hub, tmp_path):
-    """SIGINT, --rrd + --serve + --viewer (no display here): the formation comes from the
-    queryable, the gRPC port listens, the file verifies, nothing lost."""
+def test_record_sigint_mid_stream_several_sinks_formation_from_bus(env, hub, tmp_path, capsys):
+    """SIGINT while the publisher is still sending; --rrd + --serve + --viewer (no display
+    here): the formation comes from the queryable, the gRPC port listens, every message the
+    recorder received is logged (whatever arrived before the stop), the file verifies."""
     rrd = tmp_path / "int.rrd"
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     rec = start_recorder(env, hub, "int", rrd, "--serve", str(port), "--viewer")
+    pub = None
     try:
         with socket.create_connection(("127.0.0.1", port), timeout=5):
             pass  # the gRPC server sink is up
-        pub = publish(env, hub, "int", K=30, bad=1)
+        pub = Proc([PY, "-c", PUBLISHER, hub, "int", "150", "1", str(Path(__file__).parent), "0.03"], env)
+        pub.wait_line("publishing", 60)
+        time.sleep(0.6)  # the stream lasts 4.5 s (150 steps, 30 ms apart): longer than the stop drain (2 s)
         rec.signal(signal.SIGINT)
         assert rec.wait(60) == 0
+        assert pub.wait(120) == 0, "".join(pub.err)[-2000:]
     finally:
         rec.kill()
+        if pub is not None:
+            pub.kill()
     assert "no display" in "".join(rec.err)
     summ = rec.summary()
-    check_counts(pub, summ)
+    counts = json.loads(pub.out[-1])["counts"]
+    assert 0 < summ["logged"]["state"] < counts["state"]  # stopped mid-stream
+    for kind in ("state", "camera", "share", "event", "metrics"):
+        assert summ["received"][kind] - summ["rejected"][kind] == summ["logged"][kind], kind
+        assert summ["lost"][kind] == 0
     assert summ["formation"] == "cube8"
     v = verify(env, rrd)
     assert v.returncode == 0, v.stdout + v.stderr
+    rep = review_json(rrd, capsys)  # what the file holds is what the recorder says it logged
+    assert rep["states"] == summ["logged"]["state"]
+    assert rep["metrics_samples"] == summ["logged"]["metrics"]
 
 
 def test_killed_recorder_file_is_still_reviewed(env, hub, tmp_path, capsys):
