@@ -223,3 +223,12 @@ def test_record_bad_arguments_exit_2(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     assert cli.main(["record", "--rrd", str(tmp_path / "x.rrd"), "--scenario", "nope"]) == 2
     assert "nope" in capsys.readouterr().err
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        assert cli.main(["record", "--serve", str(port), "--zenoh-connect", "tcp/127.0.0.1:9"]) == 2
+        err = capsys.readouterr().err
+        assert f"--serve {port}" in err and "Traceback" not in err

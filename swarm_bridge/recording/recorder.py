@@ -467,6 +467,13 @@ def open_recording(rrd: str | None, viewer: bool, serve_port: int | None,
             raise UserError(f"--rrd {rrd}: directory {d} does not exist")
         sinks.append(rr.FileSink(rrd))
     if serve_port is not None:
+        import socket
+
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:  # rerun only logs a bind failure
+            try:
+                probe.bind(("127.0.0.1", int(serve_port)))
+            except OSError as e:
+                raise UserError(f"--serve {serve_port}: cannot listen on 127.0.0.1:{serve_port}: {e.strerror}") from None
         try:
             srv = rr.GrpcServerSink(bind_ip="127.0.0.1", port=int(serve_port))
         except Exception as e:
