@@ -184,7 +184,7 @@ class Rehearsal:
         self._pub_event = None
         self.events: list[S.Event] = []
         self.last_state: dict[int, S.State] = {}
-        # (receipt wall time, agent, setpoints_sent) and (state t_wall, loop_latency) per State (bench)
+        # (receipt wall time, agent, setpoints_sent, t_sim) and (state t_wall, loop_latency) per State (bench)
         self.state_log: deque = deque(maxlen=2_000_000)
         self.all_states: deque = deque(maxlen=2_000_000)
         self.rejected_at_monitor = 0
@@ -448,7 +448,7 @@ class Rehearsal:
                     self.rejected_at_monitor += 1
                     continue
                 self.last_state[msg.agent] = msg
-                self.state_log.append((time.time(), msg.agent, msg.setpoints_sent))
+                self.state_log.append((time.time(), msg.agent, msg.setpoints_sent, msg.t_sim))
                 self.all_states.append((msg.t_wall, msg.loop_latency))
                 for row in self.core.on_state(sample_from_state(msg), wall=time.monotonic()):
                     self._publish_row(row)

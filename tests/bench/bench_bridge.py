@@ -209,6 +209,30 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
             "setpoint_rate_hz": rate, "samples": len(wire)}
 
 
+def _cpu_s(pid: int) -> float:
+    """utime + stime of a process (and its reaped children), seconds."""
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return math.nan
+    tck = os.sysconf("SC_CLK_TCK")
+    return (int(f[11]) + int(f[12])) / tck
+
+
+def _roles_cpu(rh) -> dict[str, float]:
+    """CPU seconds so far per role: hub (this process), sitl, recorder, agents (sum)."""
+    out = {"hub": _cpu_s(os.getpid()), "sitl": 0.0, "recorder": 0.0, "agents": 0.0}
+    for c in rh.sup.children:
+        if c.running:
+            role = "agents" if c.name.startswith("agent") else c.name
+            out[role] = out.get(role, 0.0) + _cpu_s(c.pid)
+    return out
+
+
+def _loadavg() -> float:
+    return float(Path("/proc/loadavg").read_text().split()[0])
+
+
 def bench_swarm(tmp: Path, n: int, window: float = 8.0, record: bool = True) -> dict:
     scn = lattice_scenario(n, tmp / f"sw{n}.toml", camera_hz=30.0, control_hz=50.0, duration=window + 10)
     cfg = RehearsalConfig(scenario=str(scn), speedup=1.0, duration=window + 4.0, record=record,
@@ -221,23 +245,33 @@ def bench_swarm(tmp: Path, n: int, window: float = 8.0, record: bool = True) -> 
         ok_start = rh.wait_until(lambda: rh.t_first_row is not None, timeout=60)
         rh.wait_until(lambda: False, timeout=2.0)  # settle
         t0 = time.time()
+        cpu0 = _roles_cpu(rh)
+        load0 = _loadavg()
         rh.wait_until(lambda: False, timeout=window)
         t1 = time.time()
+        cpu1 = _roles_cpu(rh)
+        load1 = _loadavg()
     finally:
         rh.stop()
-    for wall, agent, sent in rh.state_log:
-        per_agent[agent].append((wall, sent))
-    rates = []
+    for wall, agent, sent, t_sim in rh.state_log:
+        per_agent[agent].append((wall, sent, t_sim))
+    rates, sim_rates, sim_speed = [], [], []
     for i in range(n):
-        xs = [(w, s) for w, s in per_agent[i] if t0 <= w <= t1]
+        xs = [x for x in per_agent[i] if t0 <= x[0] <= t1]
         if len(xs) < 2:
             rates.append(0.0)
+            sim_rates.append(0.0)
             continue
-        rates.append((xs[-1][1] - xs[0][1]) / (xs[-1][0] - xs[0][0]))
+        rates.append((xs[-1][1] - xs[0][1]) / (xs[-1][0] - xs[0][0]))  # setpoints per wall second
+        sim_rates.append((xs[-1][1] - xs[0][1]) / max(xs[-1][2] - xs[0][2], 1e-9))  # per sim second
+        sim_speed.append((xs[-1][2] - xs[0][2]) / (xs[-1][0] - xs[0][0]))
     rates = np.asarray(rates)
     summ = rh.summary()
-    return {"n": n, "started": ok_start, "rate_min_hz": float(rates.min()), "rate_median_hz": float(np.median(rates)),
-            "rate_max_hz": float(rates.max()), "holds_50hz": bool(np.all(np.abs(rates - 50.0) <= 2.5)),
+    cores = {k: (cpu1[k] - cpu0.get(k, 0.0)) / (t1 - t0) for k in cpu1}
+    return {"n": n, "cores": cores, "loadavg": (load0, load1), "started": ok_start, "rate_min_hz": float(rates.min()), "rate_median_hz": float(np.median(rates)),
+            "rate_max_hz": float(rates.max()), "sim_rate_min_hz": float(np.min(sim_rates)),
+            "sim_rate_median_hz": float(np.median(sim_rates)),
+            "sim_per_wall": float(np.median(sim_speed)) if sim_speed else math.nan, "holds_50hz": bool(np.all(np.abs(rates - 50.0) <= 2.5)),
             "latency_p99_ms": summ.get("latency_p99_ms"),
             "recorder_received": summ.get("recorder_received"), "recorder_logged": summ.get("recorder_logged")}
 
@@ -312,9 +346,15 @@ def main(argv=None) -> int:
             r = bench_swarm(tmp, n, args.window, record=not args.no_record)
             rows.append(r)
             print(f"swarm n={n:3d}: setpoint rate min {r['rate_min_hz']:.2f} median {r['rate_median_hz']:.2f} "
-                  f"max {r['rate_max_hz']:.2f} Hz -> {'holds' if r['holds_50hz'] else 'FAILS'} 50 Hz +-5 %; "
+                  f"max {r['rate_max_hz']:.2f} Hz (per sim s: min {r['sim_rate_min_hz']:.2f} median "
+                  f"{r['sim_rate_median_hz']:.2f}; sim/wall {r['sim_per_wall']:.3f}) -> "
+                  f"{'holds' if r['holds_50hz'] else 'FAILS'} 50 Hz +-5 %; "
                   f"loop latency p99 {r['latency_p99_ms']} ms; recorder received {r['recorder_received']} "
                   f"logged {r['recorder_logged']}", flush=True)
+            c = r["cores"]
+            print(f"    CPU cores during the window: agents {c['agents']:.2f} ({c['agents'] / n:.3f} per agent), "
+                  f"sitl {c['sitl']:.2f}, recorder {c.get('recorder', 0):.2f}, hub+monitor {c['hub']:.2f}; "
+                  f"load average {r['loadavg'][0]:.1f} -> {r['loadavg'][1]:.1f}", flush=True)
             if r["holds_50hz"]:
                 best = n
             else:
@@ -322,6 +362,14 @@ def main(argv=None) -> int:
         results["swarm"] = rows
         print(f"largest real-time swarm holding 50 Hz within 5 %: {best} vehicles   target >= 32   "
               f"ratio {best / 32:.2f}")
+        # capacity on 2 otherwise idle cores from the per-role cost measured at the largest passing size
+        ref = next((r for r in reversed(rows) if r["holds_50hz"]), rows[0])
+        c = ref["cores"]
+        per_agent = c["agents"] / ref["n"]
+        fixed_per_agent = (c["sitl"] + c.get("recorder", 0.0) + c["hub"]) / ref["n"]  # these scale with n too
+        ncpu = os.cpu_count() or 2
+        print(f"CPU model from n={ref['n']}: {per_agent:.3f} core per agent + {fixed_per_agent:.3f} per vehicle in "
+              f"sitl/recorder/hub -> at most ~{ncpu / (per_agent + fixed_per_agent):.0f} vehicles on {ncpu} idle cores")
     print(json.dumps(results))
     return 0
 
