@@ -139,10 +139,27 @@ class MavlinkTap(threading.Thread):
             s.close()
 
 
+def tap_main(n: int, listen_base: int, vehicle_base: int, out_path: str) -> int:
+    """Run a MavlinkTap in its own process (no GIL shared with the hub) until SIGINT/SIGTERM;
+    then write the #84 arrival times to out_path (JSON list of lists)."""
+    import signal
+
+    tap = MavlinkTap(n, listen_base, vehicle_base)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    tap.start()
+    print("tap: ready", flush=True)
+    while not stop.is_set():
+        stop.wait(0.2)
+    tap.close()
+    Path(out_path).write_text(json.dumps(tap.arrivals))
+    return 0
+
+
 class TappedRehearsal(Rehearsal):
     """A rehearsal whose agents talk MAVLink through a MavlinkTap."""
 
-    tap: MavlinkTap | None = None
     tap_base: int = 0
 
     def mavlink_url(self, i: int) -> str:
@@ -164,11 +181,13 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
     rh = TappedRehearsal(cfg)
     cam_pub: list[list[float]] = [[] for _ in range(n)]
     lat_agent: list[float] = []
+    arrivals_path = tmp / f"lat{n}-arrivals.json"
     try:
         rh.start_world()
         rh.tap_base = procs.free_udp_block(n)
-        rh.tap = MavlinkTap(n, rh.tap_base, rh.base_port)
-        rh.tap.start()
+        boot = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import bench_bridge; "
+                f"sys.exit(bench_bridge.tap_main({n}, {rh.tap_base}, {rh.base_port}, {str(arrivals_path)!r}))")
+        rh.sup.start("tap", [sys.executable, "-c", boot], ready="tap: ready", ready_timeout=30)
         body = struct.Struct("<HHQdd")
 
         def on_cam(sample):  # header 8 bytes, then u16 agent, u16 count, u64 seq, f64 t_sim, f64 t_wall_pub
@@ -181,20 +200,18 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
 
         sub = rh.hub.declare_subscriber(keys.all_agents(rh.run_id, "camera"), on_cam)
         rh.start_agents()
-        t_on = time.monotonic()
         rh.wait_until(lambda: rh.t_first_row is not None, timeout=60)
         t_from = time.time() + 2.0  # skip the first seconds of the control loop
         rh.wait_until(lambda: False, timeout=seconds + 2.0)
         t_to = time.time()
         sub.undeclare()
     finally:
-        rh.stop()
-        if rh.tap is not None:
-            rh.tap.close()
+        rh.stop()  # the tap is a child too: stopped (SIGINT) with the others, writes its file
+    arrivals = json.loads(arrivals_path.read_text())
     wire = []
     for i in range(n):
         pubs = np.sort(np.asarray(cam_pub[i]))
-        arr = np.asarray(rh.tap.arrivals[i])
+        arr = np.asarray(arrivals[i])
         arr = arr[(arr >= t_from) & (arr <= t_to)]
         k = np.searchsorted(pubs, arr, side="right") - 1
         ok = k >= 0
@@ -204,7 +221,7 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
             lat_agent.append(st[1])
     p50, p99 = _percentiles_ms(wire)
     a50, a99 = _percentiles_ms(lat_agent)
-    rate = len([x for i in range(n) for x in rh.tap.arrivals[i] if t_from <= x <= t_to]) / max(t_to - t_from, 1e-9) / n
+    rate = len([x for i in range(n) for x in arrivals[i] if t_from <= x <= t_to]) / max(t_to - t_from, 1e-9) / n
     return {"n": n, "wire_p50_ms": p50, "wire_p99_ms": p99, "agent_p50_ms": a50, "agent_p99_ms": a99,
             "setpoint_rate_hz": rate, "samples": len(wire)}
 
