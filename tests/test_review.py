@@ -232,3 +232,41 @@ def test_record_bad_arguments_exit_2(tmp_path, capsys):
         assert cli.main(["record", "--serve", str(port), "--zenoh-connect", "tcp/127.0.0.1:9"]) == 2
         err = capsys.readouterr().err
         assert f"--serve {port}" in err and "Traceback" not in err
+
+
+def test_simulation_and_recorder_recordings_merge_into_one_file(env, tmp_path, capsys):
+    """Same application id, same layout: `rerun rrd merge` puts a simulation and a recorder's
+    recording in one file (one viewer); review reads either by --recording-id."""
+    from swarm_bridge.recording import sim_log
+
+    sc = load_scenario("cube8")
+    res = simulator.simulate_scenario(sc, duration=2.0, trajectory=True)
+    sim = sim_log.log_simulation(res, sc, tmp_path / "sim.rrd", recording_id="sim-a")
+    live = tmp_path / "live.rrd"
+    rec, core = _core(live, S.Formation.from_scenario(sc), {"tolerance": sc.sim.tolerance})
+    p, R = sc.initial_state()
+    q = so3.matrix_to_quat_wxyz(R)
+    for k in range(5):
+        for i in range(sc.n):
+            core.on_message("state", S.State(agent=i, seq=k, t_sim=0.1 * k, t_wall=1.7e9, p_ned=p[i], q_ned_body=q[i]))
+        core.on_message("metrics", S.Metrics(t_sim=0.1 * k, bearing_error=1.0, distance_error=0.0, cost=1.0,
+                                             shape_error=0.5, scale=2.0, centroid=np.zeros(3), seq=k))
+    core.flush()
+    rec.flush()
+    rec.disconnect()
+    merged = tmp_path / "both.rrd"
+    r = subprocess.run([RERUN, "rrd", "merge", str(sim), str(live), "-o", str(merged)], capture_output=True,
+                       text=True, env=env, timeout=120)
+    assert r.returncode == 0, r.stderr
+    capsys.readouterr()
+    assert cli.main(["review", str(merged), "--json", "--recording-id", "sim-a"]) == 0
+    a = json.loads(capsys.readouterr().out)
+    assert cli.main(["review", str(merged), "--json", "--recording-id", "t"]) == 0
+    b = json.loads(capsys.readouterr().out)
+    assert sorted(a["recordings_in_file"]) == ["sim-a", "t"]
+    assert a["source"] == "simulation" and b["source"] == "rehearsal"
+    exp = res.summary()
+    assert all(a[k] == exp[k] for k in M.SUMMARY_KEYS)
+    assert b["states"] == 5 * sc.n and b["metrics_samples"] == 5
+    assert cli.main(["review", str(merged), "--recording-id", "nope"]) == 2
+    assert "no recording 'nope'" in capsys.readouterr().err

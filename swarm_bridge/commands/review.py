@@ -25,6 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--json", action="store_true", help="print the report as one JSON object")
     ap.add_argument("--plot", metavar="FILE.png", help="draw trajectories and error norms (matplotlib)")
     ap.add_argument("--open", action="store_true", help="open the file in the rerun viewer")
+    ap.add_argument("--recording-id", metavar="ID", help="which recording of a merged file (default: the first)")
     return ap
 
 
@@ -38,7 +39,8 @@ def _fmt(x, unit: str = "", spec: str = ".4g") -> str:
     return f"{x}{unit}"
 
 
-def text_report(r: dict) -> str:
+def text_report(report: dict) -> str:
+    r = report
     lines = [
         f"{r['file']}: {r['source']} of {r['scenario'] or '?'}, {r['n_agents']} agents, "
         f"{_fmt(r['duration_s'], ' s', '.2f')} sim time{'' if r['complete'] else ' (no recorder summary: recorder was killed?)'}",
@@ -54,6 +56,9 @@ def text_report(r: dict) -> str:
         f"  loop latency p50 {_fmt(r['latency_p50_ms'], ' ms', '.2f')}, p90 {_fmt(r['latency_p90_ms'], ' ms', '.2f')}, "
         f"p99 {_fmt(r['latency_p99_ms'], ' ms', '.2f')}, max {_fmt(r['latency_max_ms'], ' ms', '.2f')}",
     ]
+    others = [rid for rid in report.get("recordings_in_file", []) if rid != report.get("recording_id")]
+    if others:
+        lines.append(f"  (recording {report['recording_id']}; the file also holds {', '.join(others)}: --recording-id)")
     return "\n".join(lines)
 
 
@@ -61,7 +66,7 @@ def main(argv: list[str]) -> int:
     a = build_parser().parse_args(argv)
     from swarm_bridge.recording import review as RV
 
-    rec = RV.load(a.file)
+    rec = RV.load(a.file, a.recording_id)
     report = RV.review(rec)
     if a.plot:
         d = os.path.dirname(os.path.abspath(a.plot))

@@ -44,6 +44,8 @@ class Recording:
 
     path: str
     entities: dict[str, list] = field(default_factory=dict)  # entity path -> [pyarrow RecordBatch]
+    recording_ids: list[str] = field(default_factory=list)  # every recording in the file
+    recording_id: str | None = None  # the one read
 
     def has(self, path: str) -> bool:
         return ("/" + path.strip("/")) in self.entities
@@ -182,8 +184,11 @@ def _one_per_row(col) -> np.ndarray:
     return np.asarray(col.to_pylist(), dtype=object)
 
 
-def load(path: str | os.PathLike) -> Recording:
-    """Read every chunk of the first recording in an .rrd (footer or not). UserError if unreadable."""
+def load(path: str | os.PathLike, recording_id: str | None = None) -> Recording:
+    """Read every chunk of one recording in an .rrd (footer or not). UserError if unreadable.
+
+    recording_id: which recording of a merged file (`rerun rrd merge`); default the first.
+    """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise UserError(f"{path}: file not found")
@@ -194,11 +199,20 @@ def load(path: str | os.PathLike) -> Recording:
     try:
         with warnings.catch_warnings():  # a killed writer's file has no footer: read it all the same
             warnings.simplefilter("ignore")
-            store = rr.chunk.RrdReader(path).stream().collect()
+            reader = rr.chunk.RrdReader(path)
+            entries = reader.recordings()
+            ids = [e.recording_id for e in entries]
+            if recording_id is not None and recording_id not in ids:
+                raise UserError(f"{path}: no recording {recording_id!r} (recordings: {', '.join(ids) or 'none'})")
+            entry = entries[ids.index(recording_id)] if recording_id is not None else None
+            store = reader.stream(store=entry).collect()
+    except UserError:
+        raise
     except Exception as e:  # rerun raises ValueError/OSError/its own errors on garbage
         msg = " ".join(str(e).split()) or type(e).__name__
         raise UserError(f"{path}: not a readable .rrd recording ({msg[:200]})") from None
-    recording = Recording(path=path)
+    recording = Recording(path=path, recording_ids=ids,
+                          recording_id=recording_id if recording_id is not None else (ids[0] if ids else None))
     n_chunks = 0
     for ch in store.stream():
         recording.entities.setdefault(str(ch.entity_path), []).append(ch.to_record_batch())
@@ -340,6 +354,8 @@ def review(rec: Recording) -> dict[str, Any]:
     bus_events = [e for e in events if not e[0].startswith("/events/recorder")]
     out: dict[str, Any] = {
         "file": rec.path,
+        "recording_id": rec.recording_id,
+        "recordings_in_file": rec.recording_ids,
         "source": source,
         "scenario": meta.get("name"),
         "complete": recorder is not None,
