@@ -525,10 +525,9 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
         print(f"swarm-bridge record: {note}", file=err, flush=True)
     core = RecorderCore(rec, formation, meta=meta)
     inbox: collections.deque = collections.deque()
-    subs: list[bus.BusSubscriber] = []
+    subs: list[tuple[str, bus.BusSubscriber]] = []
     sess = None
     token = watcher = None
-    pending_query: list = []
     code = 0
     try:
         # client of the hub (router) when given endpoints, like the agents and the SITL; a config
@@ -600,11 +599,12 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
         else:
             raise
     finally:
+        # the one stop path: no new input, everything queued into the core, one last write, close
         for _, s in subs:
             s.close()
-        _drain(inbox, core, subs)
         if watcher is not None:
             watcher.close()
+        _drain(inbox, core, subs)
         if token is not None:
             try:
                 token.undeclare()
@@ -616,12 +616,18 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
             received[kind] += s.received + s.rejected
             rejected[kind] += s.rejected
         core.note(f"STOPPED: recorder ({'signal ' + str(stop.signal) if stop.signal else 'exit'})")
-        core.flush()
+        write_error = None
+        try:
+            core.flush()
+        except Exception as e:  # still close the sinks and report (what was not written counts as lost)
+            write_error = f"{type(e).__name__}: {' '.join(str(e).split())[:200]}"
         summary = core.summary(received, rejected)
         summary["callback_errors"] = int(sum(s.callback_errors for _, s in subs))
         summary["file"] = rrd
-        core.log_summary(summary)
+        if write_error:
+            summary["write_error"] = write_error
         try:
+            core.log_summary(summary)
             rec.flush(timeout_sec=10.0)
         except Exception:
             pass
