@@ -57,12 +57,16 @@ Entities (frames in the names: world = local NED metres, body = FRD of the agent
     /events/recorder[/agent/<i>]          TextLog: what the recorder saw (process start / exit
                                           from liveliness, mode changes, failsafe flag edges,
                                           state sequence gaps, its own start / stop)
+    /events/simulation                    TextLog: a simulation's start, convergence, summary
     /recorder/summary                     TextDocument (JSON) + AnyValues counts, at exit
     /meta/scenario                        TextDocument (JSON, static): the formation (name, law,
                                           n, p_target, q_target wxyz, edges, targets) and the
                                           summarize arguments (tolerance; steps, scale_target
                                           for simulations)
     /meta/source                          TextDocument (static): "rehearsal" / "simulation"
+
+A simulation writes the same entities except the bus-only ones (/agents/state, /agents/share,
+latency, link, /recorder/summary); its setpoints are the law recomputed at the logged poses.
 
 Blueprint: the 3D view of /world on the left beside the error plots (metrics), the setpoints,
 latency and link health, and the event log.
