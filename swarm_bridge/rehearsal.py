@@ -129,15 +129,32 @@ def scenario_toml(scn: Scenario) -> str:
     return Path(scn.source).read_text()
 
 
+# Children run in their own sessions (so a terminal's Ctrl-C reaches only the rehearsal, which
+# stops them in order); if the rehearsal itself dies without its stop path (SIGKILL, crash), a
+# watcher thread in each child sees its parent change and sends the child SIGTERM: its own clean
+# stop path runs, nothing is orphaned.
+_BOOT = """\
+import os, signal, sys, threading, time
+_parent = os.getppid()
+def _watch_parent():
+    while True:
+        time.sleep(0.5)
+        if os.getppid() != _parent:
+            os.kill(os.getpid(), signal.SIGTERM)
+            return
+threading.Thread(target=_watch_parent, name="parent-watch", daemon=True).start()
+from {module} import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 def child_argv(program: str, *args: str) -> list[str]:
-    """argv running a console script's entry point with this interpreter (no PATH lookup)."""
-    if program == "swarm-sitl":
-        boot = "import sys; from sitl.cli import main; sys.exit(main(sys.argv[1:]))"
-    elif program == "swarm-bridge":
-        boot = "import sys; from swarm_bridge.cli import main; sys.exit(main(sys.argv[1:]))"
-    else:
+    """argv running a console script's entry point with this interpreter (no PATH lookup), with a
+    parent-death watcher (see _BOOT)."""
+    modules = {"swarm-sitl": "sitl.cli", "swarm-bridge": "swarm_bridge.cli"}
+    if program not in modules:
         raise ValueError(program)
-    return [sys.executable, "-c", boot, *args]
+    return [sys.executable, "-c", _BOOT.format(module=modules[program]), *args]
 
 
 class Rehearsal:

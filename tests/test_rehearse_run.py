@@ -46,9 +46,13 @@ def _rehearse(tmp_path, *args, timeout=150):
     try:
         out, err = proc.communicate(timeout=timeout)
     finally:
-        if proc.poll() is None:  # the rehearsal hung: stop its whole group (its children are in their own)
-            os.killpg(proc.pid, 15)
-            proc.wait(10)
+        if proc.poll() is None:  # the rehearsal hung: SIGTERM runs its stop path; SIGKILL if that hangs too
+            proc.send_signal(15)  # (its children notice a dead parent and stop themselves)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, 9)
+                proc.wait(10)
     lines = out.strip().splitlines()
     assert lines, f"no stdout; stderr:\n{err[-3000:]}"
     return proc.returncode, json.loads(lines[-1]), err
@@ -174,9 +178,15 @@ def test_sigterm_mid_run_stops_everything_and_still_reports(tmp_path):
             proc.send_signal(signal.SIGTERM)
             out, _ = proc.communicate(timeout=60)
         finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(10)
+            if proc.poll() is None:  # the test failed early: the rehearsal's own stop path first
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(30)
+                except subprocess.TimeoutExpired:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait(10)
+            for pid in _procs_with(run_id):  # belt and braces: our children, by their unique run id
+                os.kill(pid, signal.SIGKILL)
     s = json.loads(out.strip().splitlines()[-1])
     assert s["interrupted"] is True and s["steps"] >= 1
     assert proc.returncode == (0 if s["converged"] else 1)
@@ -187,3 +197,33 @@ def test_sigterm_mid_run_stops_everything_and_still_reports(tmp_path):
     verify = subprocess.run([os.path.join(os.path.dirname(sys.executable), "rerun"), "rrd", "verify", str(rrd)],
                             capture_output=True, text=True, timeout=60, env=_env(tmp_path))
     assert verify.returncode == 0, verify.stderr[-2000:]
+
+
+def test_children_stop_themselves_when_the_rehearsal_is_killed(tmp_path):
+    """SIGKILL of the rehearsal skips its stop path; each child notices its parent is gone and
+    runs its own clean stop (agents hold and exit, the SITL and the recorder close)."""
+    import signal
+    import time
+
+    run_id = f"orphan-{os.getpid()}-{time.monotonic_ns() % 10**9}"
+    err_path = tmp_path / "stderr.txt"
+    with open(err_path, "w") as err_f:
+        proc = subprocess.Popen(CLI + ["rehearse", "tetra4", "--duration", "600", "--no-record", "--run-dir",
+                                       str(tmp_path / "run"), "--run-id", run_id],
+                                stdout=subprocess.DEVNULL, stderr=err_f, env=_env(tmp_path), start_new_session=True)
+        try:
+            deadline = time.monotonic() + 60
+            while len(_procs_with(run_id)) < 1 + 1 + 4:  # rehearse, sitl, 4 agents
+                assert proc.poll() is None and time.monotonic() < deadline, err_path.read_text()[-3000:]
+                time.sleep(0.2)
+            proc.kill()
+            proc.wait(10)
+            deadline = time.monotonic() + 15
+            while _procs_with(run_id) and time.monotonic() < deadline:
+                time.sleep(0.2)
+            assert _procs_with(run_id) == [], "children outlived the killed rehearsal"
+        finally:
+            for pid in _procs_with(run_id):
+                os.kill(pid, signal.SIGKILL)
+    logs = {p.name: p.read_text() for p in (tmp_path / "run").glob("agent*.log")}
+    assert len(logs) == 4 and all("stopped" in t for t in logs.values()), logs  # clean agent exits
