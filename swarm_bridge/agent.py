@@ -375,6 +375,7 @@ class Agent:
         self._t_ref: float | None = None  # slot grid origin: the first camera's t_sim (or receipt time)
         self._last_slot = -(1 << 62)  # the last control slot that ticked
         self._owed_fill = False
+        self._mono_polled = -math.inf
         self._t_last_send = math.inf
         self._mono_gap = -math.inf
         self._gap_len = 0.0
@@ -513,26 +514,38 @@ class Agent:
         return {j: s for j, s in self.shares.items() if t_now - s.t_meas <= self.stale_after}
 
     # ------------------------------------------------------------------ MAVLink helpers
-    def _service(self, wait_s: float = 0.0) -> None:
-        """Wait for MAVLink or a wake-up, drain both, keep our heartbeat, check for loss/stop."""
+    def _service(self, wait_s: float = 0.0, mavlink_wakes: bool = True) -> None:
+        """Wait for MAVLink or a wake-up, drain both, keep our heartbeat, check for loss/stop.
+
+        mavlink_wakes=False (the control loop): only the bus and timeouts wake us; the MAVLink
+        socket is drained at every tick and at least every 0.1 s, which saves a wake-up per
+        telemetry datagram (the kernel buffers them meanwhile)."""
         link = self.link
-        fd = link.fileno()
+        fd = link.fileno() if mavlink_wakes else -1
+        if fd == -1:
+            fd = None
+            wait_s = min(wait_s, 0.1)
         if wait_s > 0:
             rl = [self._wake_r] + ([fd] if fd is not None else [])
             try:
-                select.select(rl, [], [], wait_s if fd is not None else min(wait_s, 0.005))
+                select.select(rl, [], [], wait_s if fd is not None or not mavlink_wakes else min(wait_s, 0.005))
             except (InterruptedError, ValueError):
                 pass
         try:
             os.read(self._wake_r, 4096)
         except (BlockingIOError, OSError):
             pass
-        link.poll()
+        if mavlink_wakes or time.monotonic() - self._mono_polled >= 0.1:
+            self._poll_link()
         link.heartbeat_due()
         if self._stop.is_set():
             raise _Stopped()
         if link.tel.heartbeats and time.monotonic() - link.tel.t_heartbeat > self.opts.heartbeat_timeout_s:
             raise HeartbeatLost()
+
+    def _poll_link(self) -> None:
+        self.link.poll()
+        self._mono_polled = time.monotonic()
 
     def _send(self, setp: sp.Setpoint) -> None:
         link = self.link
@@ -717,7 +730,7 @@ class Agent:
                     self.ready = True
                     print(f"swarm-bridge agent {self.i}: ready", flush=True)
                     self.event(EventCode.READY, "control loop running")
-            self._service(wait_s=self._wait_time())
+            self._service(wait_s=self._wait_time(), mavlink_wakes=False)
 
     # Pacing: control slots of one period on a grid centred on the camera's sampling times
     # (slot = round((t - t_ref) / period)). At most one tick per slot: a fresh camera message
@@ -751,6 +764,8 @@ class Agent:
         return "", self._last_slot
 
     def _wait_time(self) -> float:
+        if self._owed_fill:
+            return 0.0  # the owed tick goes out right away
         if self.clock_seen and time.monotonic() - self.t_clock_wall <= 0.5:
             return 0.25  # woken by the clock / camera callbacks; a timeout only to keep the heartbeat
         if self.clock_seen:
@@ -761,6 +776,9 @@ class Agent:
 
     def _tick(self) -> None:
         link = self.link
+        self._poll_link()  # the newest attitude and position for this tick
+        if link.tel.heartbeats and time.monotonic() - link.tel.t_heartbeat > self.opts.heartbeat_timeout_s:
+            raise HeartbeatLost()
         with self._lock:
             cam, rng = self.camera, self.rng
         t_now = self.now_sim()
