@@ -383,6 +383,12 @@ def test_agent_process_lifecycle_stale_malformed_sigterm(rig):
     recent = vehicle.setpoints(time.monotonic() - 0.3)
     assert any(abs(m.vy) > 1e-3 for _, m in recent)
     assert any(e.code == EventCode.MODE_CHANGE for e in feed.events)
+    # pacing: one setpoint per control slot, rate_hz = 50 per sim second (camera at 33 Hz here)
+    s0 = feed.states[-1]
+    _wait(lambda: feed.states[-1].t_sim > s0.t_sim + 2.0, 10, "2 s of sim time")
+    s1 = feed.states[-1]
+    rate = (s1.setpoints_sent - s0.setpoints_sent) / (s1.t_sim - s0.t_sim)
+    assert 45.0 <= rate <= 55.0, rate
 
     # malformed payloads on its camera key: dropped and counted
     feed.garbage()
