@@ -372,7 +372,13 @@ def test_killed_recorder_file_is_still_reviewed(env, hub, tmp_path, capsys):
     rec = start_recorder(env, hub, "kill", rrd)
     try:
         pub = publish(env, hub, "kill", K=40, bad=0)
-        time.sleep(1.5)  # a few flush periods: the data reached the file sink
+        # let the data reach the file: the recorder flushes every 0.25 s, rerun writes behind it
+        deadline, last, stable_since = time.monotonic() + 20, -1, time.monotonic()
+        while time.monotonic() < deadline and time.monotonic() - stable_since < 1.0:
+            size = rrd.stat().st_size
+            if size != last:
+                last, stable_since = size, time.monotonic()
+            time.sleep(0.05)
         rec.signal(signal.SIGKILL)
         rec.wait(30)
     finally:
