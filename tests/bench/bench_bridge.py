@@ -387,6 +387,10 @@ def main(argv=None) -> int:
         ncpu = os.cpu_count() or 2
         print(f"CPU model from n={ref['n']}: {per_agent:.3f} core per agent + {fixed_per_agent:.3f} per vehicle in "
               f"sitl/recorder/hub -> at most ~{ncpu / (per_agent + fixed_per_agent):.0f} vehicles on {ncpu} idle cores")
+        # everything is paced in sim time, so CPU scales with the speedup
+        need8 = 8 * (per_agent + fixed_per_agent)
+        print(f"  cube8-sized run: {need8:.2f} cores at speedup 1 -> speedup 5 needs ~{5 * need8:.1f} cores "
+              f"(max sustainable speedup on {ncpu} idle cores ~{ncpu / need8:.1f})")
     print(json.dumps(results))
     return 0
 
