@@ -22,11 +22,15 @@ def test_user_errors_exit_2_with_one_line(argv, needle, capsys, tmp_path):
     assert len(err) == 1 and needle in err[0] and err[0].startswith("swarm-bridge rehearse: error:")
 
 
-def test_bad_choice_is_argparse_exit_2(capsys):
-    with pytest.raises(SystemExit) as ei:
-        cli_main(["rehearse", "--autopilot", "inav"])
-    assert ei.value.code == 2
-    assert "--autopilot" in capsys.readouterr().err
+@pytest.mark.parametrize("argv, needle", [
+    (["rehearse", "--autopilot", "inav"], "--autopilot"),
+    (["rehearse", "--speedup", "fast"], "--speedup"),
+    (["rehearse", "--bogus"], "--bogus"),
+])
+def test_bad_flags_are_one_line_exit_2(argv, needle, capsys):
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
 
 
 def test_law_override_writes_an_equivalent_scenario(tmp_path):

@@ -17,8 +17,13 @@ import threading
 from swarm_bridge.errors import UserError
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line via the dispatcher (exit 2), not usage + error
+        raise UserError(message)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = _Parser(
         prog="swarm-bridge rehearse",
         description="Rehearse a scenario: SITL world with its sensors, one `swarm-bridge agent` process per "
                     "vehicle over zenoh + MAVLink, the recorder, a live table and a summary. "
