@@ -372,6 +372,7 @@ class Agent:
         self.t_clock = -math.inf  # latest sim time from Clock
         self.t_clock_wall = -math.inf  # monotonic receipt of it
         self.clock_seen = False
+        self.speedup = 1.0  # sim s per wall s, from the Clock
         self._t_ref: float | None = None  # slot grid origin: the first camera's t_sim (or receipt time)
         self._last_slot = -(1 << 62)  # the last control slot that ticked
         self._owed_fill = False
@@ -475,6 +476,8 @@ class Agent:
             self.t_clock = max(self.t_clock, msg.t_sim)
             self.t_clock_wall = time.monotonic()
             self.clock_seen = True
+            if msg.speedup > 0 and math.isfinite(msg.speedup):
+                self.speedup = msg.speedup
             due = self._slot(self.t_clock) - 1 > self._last_slot
         if due:
             self._wake()
@@ -561,6 +564,11 @@ class Agent:
             self._gap_len = gap
         self._t_last_send = t
 
+    def _hold_gap(self) -> float:
+        """Wall seconds between hold setpoints outside the control loop: 20 Hz, faster under a
+        sim speedup so the autopilot (sim time) sees them at >= 4 Hz."""
+        return min(0.05, 0.25 / max(self.speedup, 1.0))
+
     def _attitude(self) -> np.ndarray | None:
         q = self.link.tel.q_ned_body
         if q is None:
@@ -574,7 +582,7 @@ class Agent:
     def _stream_hold(self, duration_s: float, min_msgs: int) -> None:
         t0 = time.monotonic()
         sent = 0
-        gap = min(0.05, duration_s / max(min_msgs, 1))
+        gap = min(self._hold_gap(), duration_s / max(min_msgs, 1))
         while sent < min_msgs or time.monotonic() - t0 < duration_s:
             self._send(sp.hold_setpoint(self.opts.mode))
             self._publish_share()
@@ -589,7 +597,7 @@ class Agent:
         t_hold = [time.monotonic()]
 
         def between():
-            if time.monotonic() - t_hold[0] >= 0.05:
+            if time.monotonic() - t_hold[0] >= self._hold_gap():
                 self._send(sp.hold_setpoint(self.opts.mode))
                 t_hold[0] = time.monotonic()
 
@@ -687,7 +695,7 @@ class Agent:
             if self.link.tel.t_heartbeat >= t0 - 1e-9 and pred():
                 return True
             self._send(sp.hold_setpoint(self.opts.mode))
-            t_next = time.monotonic() + 0.05
+            t_next = time.monotonic() + self._hold_gap()
             while time.monotonic() < t_next:
                 self._service(wait_s=max(0.0, t_next - time.monotonic()))
         return False
