@@ -591,6 +591,14 @@ class Rehearsal:
 
     # ------------------------------------------------------------ results
 
+    def sitl_stats(self) -> dict[str, Any] | None:
+        if self.sup is None:
+            return None
+        try:
+            return parse_sitl_stats(self.sup.get("sitl").log_path)
+        except KeyError:
+            return None
+
     def summary(self) -> dict[str, Any]:
         """simulate's keys (over the published metrics series) + link figures + recorder counts."""
         out: dict[str, Any]
@@ -620,6 +628,11 @@ class Rehearsal:
         out["failsafe_by_agent"] = [int(x) for x in self.core.failsafe_by_agent]
         if self.recorder_counts is not None:
             out.update({f"recorder_{k}": v for k, v in self.recorder_counts.items()})
+        st = self.sitl_stats()
+        if st:
+            wall, sim = st.get("wall_s"), st.get("sim_s")
+            out["sitl_effective_speedup"] = round(sim / wall, 4) if wall else None
+            out["sitl_max_behind_s"] = st.get("max_behind_s")
         if self.cfg.record:
             out["rrd"] = str(self.rrd_path)
         out["run_dir"] = str(self.run_dir)
@@ -629,6 +642,21 @@ class Rehearsal:
             out["error"] = self.error.splitlines()[0]
             out["converged"] = False
         return out
+
+
+def parse_sitl_stats(log_path: Path) -> dict[str, Any] | None:
+    """The SITL's `--stats` JSON line (ticks, wall_s, sim_s, lag, max_behind_s, ...) from its log."""
+    try:
+        lines = Path(log_path).read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        if line.startswith("{") and '"sim_s"' in line:
+            try:
+                return json.loads(line)
+            except ValueError:
+                continue
+    return None
 
 
 def parse_recorder_counts(log_path: Path) -> dict[str, Any] | None:

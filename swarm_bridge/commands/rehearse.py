@@ -68,6 +68,10 @@ def print_summary(summary: dict, stream) -> None:
     for k, v in summary.items():
         if k.startswith("recorder_"):
             print(f"  {k:22s} {_fmt(v)}", file=stream)
+    eff = summary.get("sitl_effective_speedup")
+    if eff is not None:
+        warn = "  (the machine did not keep up)" if eff < 0.95 * float(summary.get("speedup") or 1) else ""
+        print(f"  {'sim/wall (SITL)':22s} {eff:.3g}{warn}", file=stream)
     if summary.get("rrd"):
         print(f"  {'rrd':22s} {summary['rrd']}", file=stream)
     print(f"  {'logs':22s} {summary.get('run_dir')}", file=stream)
