@@ -245,25 +245,27 @@ class RecorderCore:
         L.send_scalars(rec, L.link_path(i, "counters"), idx, g[:, 3:6])
         self._latencies.append(lat[np.isfinite(lat)])
         out = []
+        ev = self._events
+        where = f"events/recorder/agent/{i}"
         for s in sts:  # ledger rows + flag / mode / seq-gap events (a Python loop over messages, not math)
             prev_seq = self._last_seq.get(i)
             if prev_seq is not None and s.seq > prev_seq + 1:
-                self.seq_gaps += s.seq - prev_seq - 1
-                self._events.append((f"events/recorder/agent/{i}", s.t_sim, s.t_wall,
-                                     f"DROP: agent {i} state seq {prev_seq} -> {s.seq} ({s.seq - prev_seq - 1} missing)", "WARN"))
+                missing = s.seq - prev_seq - 1
+                self.seq_gaps += missing
+                ev.append((where, s.t_sim, s.t_wall, f"DROP: agent {i} state seq {prev_seq} -> {s.seq} ({missing} missing)",
+                           "WARN"))
             self._last_seq[i] = s.seq
             prev_flags = self._last_flags.get(i)
             if prev_flags is not None and prev_flags != s.flags:
                 for bit, name in _FAILSAFE_BITS.items():
                     if (s.flags & bit) and not (prev_flags & bit):
-                        self._events.append((f"events/recorder/agent/{i}", s.t_sim, s.t_wall, f"FAILSAFE: agent {i} {name} set", "WARN"))
+                        ev.append((where, s.t_sim, s.t_wall, f"FAILSAFE: agent {i} {name} set", "WARN"))
                     elif (prev_flags & bit) and not (s.flags & bit):
-                        self._events.append((f"events/recorder/agent/{i}", s.t_sim, s.t_wall, f"FAILSAFE: agent {i} {name} cleared", "INFO"))
+                        ev.append((where, s.t_sim, s.t_wall, f"FAILSAFE: agent {i} {name} cleared", "INFO"))
             self._last_flags[i] = s.flags
             prev_mode = self._last_mode.get(i)
             if prev_mode != s.flight_mode:
-                self._events.append((f"events/recorder/agent/{i}", s.t_sim, s.t_wall,
-                                     f"MODE: agent {i} {prev_mode or '-'} -> {s.flight_mode or '-'}", "INFO"))
+                ev.append((where, s.t_sim, s.t_wall, f"MODE: agent {i} {prev_mode or '-'} -> {s.flight_mode or '-'}", "INFO"))
             self._last_mode[i] = s.flight_mode
             out.append((i, s.seq, s.t_sim, s.t_wall, s.flags, s.flight_mode, s.setpoints_sent, s.rejected,
                         s.stale, s.dropped, s.loop_latency, s.loop_period, s.max_bearing_error))
