@@ -429,6 +429,7 @@ class Agent:
         o = self.opts
         run, i, n = o.run_id, self.i, o.scenario.n
         keys.check_run_id(run)
+        self.link = VehicleLink(o.mavlink_url, source_system=i + 1, signing_key=o.signing_key)  # bad URL: fail first
         mode = "client" if o.zenoh_connect and o.zenoh_config is None else None
         self.session = open_session(mode=mode, connect=o.zenoh_connect, config_file=o.zenoh_config,
                                     connect_timeout_s=10.0 if mode == "client" else None)
@@ -441,7 +442,6 @@ class Agent:
         ] + [BusSubscriber(self.session, keys.share(run, j), self._on_share, expect=Share, n=n)
              for j in self.core.tab.neighbours]
         self._token = declare_token(self.session, keys.alive_agent(run, i))
-        self.link = VehicleLink(o.mavlink_url, source_system=i + 1, signing_key=o.signing_key)
         self.event(EventCode.STARTED, f"agent {i} started ({o.mode}, law {self.core.law}, {o.mavlink_url})")
 
     @property
@@ -906,7 +906,7 @@ class Agent:
                 if self._pubs:
                     self._publish_state(TickResult(sp.hold_setpoint(self.opts.mode), None, np.zeros(3),
                                                    np.zeros(3), math.nan, 0, "stopping"))
-            if self._pubs:
+            if self._pubs and link is not None:
                 lat = np.array(self.latencies)
                 summary = ""
                 if len(lat):

@@ -601,3 +601,24 @@ def test_agent_reengages_only_after_its_own_setpoint_gap(rig):
     time.sleep(1.5)
     assert len(vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE)) == n_mode
     assert vehicle.custom_mode == PX4_POSCTL and proc.poll() is None
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--scenario", "nope-no-such"], "nope-no-such"),
+    (["--scenario", "cube8", "--id", "99"], "--id 99"),
+    (["--scenario", "cube8", "--mavlink", "/dev/ttyNOPE"], "--mavlink /dev/ttyNOPE"),
+    (["--scenario", "cube8", "--signing-key-file", "/nonexistent/key"], "--signing-key-file"),
+    (["--scenario", "cube8", "--run-id", "a/b"], "--run-id"),
+])
+def test_agent_cli_bad_input_one_line_exit_2(args, needle, capsys, tmp_path, monkeypatch):
+    from swarm_bridge.cli import main
+
+    monkeypatch.setenv("HOME", str(tmp_path))
+    base = {"--id": "0", "--mavlink": "udpout:127.0.0.1:9"}
+    argv = list(args)
+    for k, v in base.items():
+        if k not in argv:
+            argv += [k, v]
+    assert main(["agent", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("swarm-bridge agent: error:") and needle in err and len(err.splitlines()) == 1, err
