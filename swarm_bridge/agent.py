@@ -24,6 +24,7 @@ a neighbour below min_separation_m -> no closing velocity; geofence box; speed a
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import select
@@ -728,6 +729,10 @@ class Agent:
                    f"{'accepted' if ok else f'failed ({res})'}", Level.WARNING)
 
     def _control_loop(self) -> None:
+        # everything allocated so far (imports, sessions, tables) leaves the GC's generations:
+        # full collections stay short inside the loop (p99 latency)
+        gc.collect()
+        gc.freeze()
         while True:
             self._maybe_reengage()
             reason, slot = self._due()
@@ -784,7 +789,8 @@ class Agent:
 
     def _tick(self) -> None:
         link = self.link
-        self._poll_link()  # the newest attitude and position for this tick
+        if time.monotonic() - self._mono_polled > 2.0 * self.period / max(self.speedup, 1.0):
+            self._poll_link()  # else the attitude is at most 2 ticks old: drain after the send
         if link.tel.heartbeats and time.monotonic() - link.tel.t_heartbeat > self.opts.heartbeat_timeout_s:
             raise HeartbeatLost()
         with self._lock:
@@ -796,6 +802,7 @@ class Agent:
         res = self.core.tick(R_i, p, cam, rng, self._fresh_shares(t_now), stale=stale)
         self._send(res.setpoint)
         t_sent = time.time()
+        self._poll_link()  # off the latency path: the newest attitude for the next tick
         latency = math.nan
         if cam is not None and cam.seq != self._used_cam_seq and not stale:
             latency = t_sent - cam.t_wall_pub
