@@ -566,9 +566,9 @@ class Agent:
         self._t_last_send = t
 
     def _hold_gap(self) -> float:
-        """Wall seconds between hold setpoints outside the control loop: 20 Hz, faster under a
-        sim speedup so the autopilot (sim time) sees them at >= 4 Hz."""
-        return min(0.05, 0.25 / max(self.speedup, 1.0))
+        """Wall seconds between hold setpoints outside the control loop: 20 Hz in sim time (the
+        autopilot's), whatever the speedup."""
+        return 0.05 / max(self.speedup, 1.0)
 
     def _attitude(self) -> np.ndarray | None:
         q = self.link.tel.q_ned_body
@@ -671,18 +671,36 @@ class Agent:
                     break
             if time.monotonic() - t0 > o.connect_timeout_s and t_own is None:
                 raise LinkError(f"no fresh measurements / attitude within {o.connect_timeout_s:g} s")
+        # ArduCopter turns to face its travel direction when a velocity setpoint ignores yaw
+        # (WP_YAW_BEHAVIOR != 0), overriding the rigid-body mode's #82 body rates: own the heading
+        if autopilot == "ardupilot" and o.mode == "rigid-body":
+            try:
+                got = link.set_param("WP_YAW_BEHAVIOR", 0, mavlink.MAV_PARAM_TYPE_INT8)
+                if got != 0:
+                    self.event(EventCode.GENERIC, f"WP_YAW_BEHAVIOR stays {got:g}: the heading may follow travel",
+                               Level.WARNING)
+            except LinkError as e:
+                self.event(EventCode.GENERIC, f"{e}: the heading may follow travel", Level.WARNING)
         # 4. hold setpoints before the mode switch, then OFFBOARD / GUIDED, then arm
         self._stream_hold(o.hold_before_mode_s, o.hold_min_messages)
         if not link.mode_is_offboard():
-            res = self._command(link.request_offboard, "mode")
-            if res != mavlink.MAV_RESULT_ACCEPTED:
+            for attempt in range(3):  # DENIED when a starved stream looked stale to the autopilot: retry
+                res = self._command(link.request_offboard, "mode")
+                if res == mavlink.MAV_RESULT_ACCEPTED:
+                    break
+                self._stream_hold(0.5, 5)
+            else:
                 raise LinkError(f"DO_SET_MODE refused (result {res})")
         if not self._confirm(link.mode_is_offboard):
             raise LinkError(f"mode not confirmed by HEARTBEAT (custom_mode {link.tel.custom_mode})")
         self.event(EventCode.MODE_CHANGE, f"mode {link.mode_name()} confirmed")
         if o.arm and not link.tel.armed:
-            res = self._command(link.arm, "arm")
-            if res != mavlink.MAV_RESULT_ACCEPTED:
+            for attempt in range(3):
+                res = self._command(link.arm, "arm")
+                if res == mavlink.MAV_RESULT_ACCEPTED:
+                    break
+                self._stream_hold(0.5, 5)
+            else:
                 raise LinkError(f"arm refused (result {res})")
             if not self._confirm(lambda: link.tel.armed):
                 raise LinkError("arming not confirmed by HEARTBEAT")

@@ -51,7 +51,7 @@ MAV_MODE_FLAG_SAFETY_ARMED = 128
 
 
 # Messages the link uses; other frames in a datagram are skipped before CRC and decode.
-_WANTED = frozenset({0, 31, 32, 77})  # HEARTBEAT, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, COMMAND_ACK
+_WANTED = frozenset({0, 22, 31, 32, 77})  # HEARTBEAT, PARAM_VALUE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, COMMAND_ACK
 
 
 def _keep_frames(data: bytes, wanted: frozenset) -> bytes:
@@ -126,6 +126,7 @@ class Telemetry:
     system_status: int = 0
     autopilot_type: int | None = None  # MAV_AUTOPILOT_* from the vehicle's HEARTBEAT
     acks: dict[int, tuple[int, float]] = field(default_factory=dict)  # command -> (result, t)
+    params: dict[str, tuple[float, float]] = field(default_factory=dict)  # PARAM_VALUE name -> (value, t)
     received: int = 0
     bad_data: int = 0
 
@@ -223,6 +224,23 @@ class VehicleLink:
                 self.heartbeat_due()
         raise LinkError(f"command {command}: no COMMAND_ACK after {retries} tries")
 
+    def set_param(self, name: str, value: float, param_type: int, timeout_s: float = 1.0, retries: int = 3) -> float:
+        """PARAM_SET and wait for the vehicle's PARAM_VALUE echo. -> the value it reports.
+
+        The value goes as a float (ArduPilot casts it; PX4 INT32 params would need the bytewise
+        encoding, not used here). Raises LinkError without an echo after all retries.
+        """
+        for _ in range(retries):
+            t_sent = time.monotonic()
+            self.mav.param_set_send(self.target_system, self.target_component, name.encode(), float(value), param_type)
+            while time.monotonic() - t_sent < timeout_s:
+                self.poll(wait_s=0.02)
+                got = self.tel.params.get(name)
+                if got is not None and got[1] >= t_sent:
+                    return got[0]
+                self.heartbeat_due()
+        raise LinkError(f"PARAM_SET {name}: no PARAM_VALUE after {retries} tries")
+
     def request_message_interval(self, msg_id: int, rate_hz: float) -> int:
         """MAV_CMD_SET_MESSAGE_INTERVAL (511): param1 message id, param2 interval in us."""
         return self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate_hz))
@@ -314,6 +332,11 @@ class VehicleLink:
                               mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}.get(msg.autopilot, "generic")
         elif mtype == "COMMAND_ACK":
             tel.acks[msg.command] = (msg.result, t)
+        elif mtype == "PARAM_VALUE":
+            pid = msg.param_id
+            if isinstance(pid, (bytes, bytearray)):
+                pid = pid.split(b"\0", 1)[0].decode("ascii", "replace")
+            tel.params[str(pid).rstrip("\0")] = (float(msg.param_value), t)
 
     def wait_heartbeat(self, timeout_s: float = 10.0, stop=None) -> str:
         """Send our HEARTBEAT (so a udpin peer learns our address) until the vehicle's arrives.

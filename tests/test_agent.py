@@ -622,3 +622,22 @@ def test_agent_cli_bad_input_one_line_exit_2(args, needle, capsys, tmp_path, mon
     assert main(["agent", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("swarm-bridge agent: error:") and needle in err and len(err.splitlines()) == 1, err
+
+
+@pytest.mark.timeout(60)
+def test_vehicle_link_param_set_on_ardupilot_sitl(tmp_path):
+    """PARAM_SET WP_YAW_BEHAVIOR = 0 (what a rigid-body agent does on ArduPilot) is echoed by
+    PARAM_VALUE; GUIDED is custom mode 4 and confirmed from HEARTBEAT."""
+    from sitl.testing import SitlProcess, free_udp_base
+    from swarm_bridge.mavlink_link import VehicleLink
+
+    f = tmp_path / "pair2.toml"
+    f.write_text(PAIR)
+    base = free_udp_base(2)
+    with SitlProcess(str(f), "--base-port", str(base), "--autopilot", "ardupilot"):
+        with VehicleLink(f"udpout:127.0.0.1:{base}") as link:
+            assert link.wait_heartbeat(10) == "ardupilot"
+            assert link.set_param("WP_YAW_BEHAVIOR", 0, mavlink.MAV_PARAM_TYPE_INT8) == 0.0
+            assert link.request_offboard() == mavlink.MAV_RESULT_ACCEPTED
+            assert link.wait_heartbeat_state(lambda lk: lk.mode_is_offboard(), 5.0)
+            assert link.tel.custom_mode == 4 and link.mode_name() == "GUIDED"
