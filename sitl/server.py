@@ -23,8 +23,6 @@ import socket
 import time
 from dataclasses import dataclass
 
-import numpy as np
-
 from .autopilot import Fleet, GeoOrigin
 from .world import World, WorldConfig
 
@@ -266,7 +264,3 @@ class Sitl:
         st.setpoints_rejected = sum(sum(v.bad_setpoints.values()) for v in self.fleet.vehicles)
         return st
 
-
-def poses_array(sitl: Sitl) -> tuple[np.ndarray, np.ndarray]:
-    """Convenience: copies of the true poses (p_ned (n,3), R_ned_body (n,3,3))."""
-    return sitl.world.poses()

@@ -16,7 +16,7 @@ import pytest
 pytest.importorskip("MAVProxy")
 
 from sitl.testing import SitlProcess, free_udp_base  # noqa: E402
-from sitl_peer import mavlink  # noqa: E402  (sets MAVLINK20 before mavutil)
+import sitl_peer  # noqa: E402,F401  (sets MAVLINK20 before mavutil)
 from pymavlink import mavutil  # noqa: E402
 
 
@@ -33,14 +33,16 @@ def test_mavproxy_headless_records_a_tlog(tmp_path):
     with SitlProcess("cube8", "--base-port", str(base), "--speedup", "2"):
         gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{out_port}", source_system=254, source_component=190,
                                          dialect="common")
+        mp_log = open(tmp_path / "mavproxy.log", "w")
         mp = subprocess.Popen(
             _mavproxy_cmd() + [f"--master=udpout:127.0.0.1:{base}", f"--out=udpout:127.0.0.1:{out_port}",
                                "--daemon", "--nowait", "--mav20", "--non-interactive",
                                f"--state-basedir={tmp_path}", f"--logfile={tlog}"],
-            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+            cwd=tmp_path, env=env, stdout=mp_log, stderr=subprocess.STDOUT, start_new_session=True)
+        mp_log.close()
         try:
             hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=20)
-            assert hb is not None and hb.get_srcSystem() == 1 and hb.autopilot == 12
+            assert hb is not None and hb.get_srcSystem() == 1 and hb.autopilot == 12, (tmp_path / "mavproxy.log").read_text()
             ack = None
             t_end = time.monotonic() + 10
             while ack is None and time.monotonic() < t_end:
