@@ -185,6 +185,8 @@ class AgentCore:
         self.box_max = sc.safety.geofence_max if geofence else None
         self.tab = AgentTables.from_scenario(sc, i)
         self.needs_range = self.law != "bearing_only"  # 1/r in gradient and paper_literal
+        self._cam_cache = None  # (camera message, cidx, b_body) of the last message seen
+        self._rng_cache = None  # (range message, r_of)
 
     # ------------------------------------------------------------------ inputs
     def share_entry(self, share: Share) -> "ShareEntry | None":
@@ -207,15 +209,8 @@ class AgentCore:
         """
         tab, n, i = self.tab, self.tab.n, self.i
         dropped = 0
-        if camera is not None and len(camera.ids):
-            cidx = _lookup(n, camera.ids)
-            cam_b = camera.b_body
-        else:
-            cidx, cam_b = np.full(n, -1, np.intp), np.zeros((1, 3))
-        r_of = np.full(n + 1, np.nan)  # r_of[j]: own range to j (NaN: none); r_of[n] stays NaN
-        if rng is not None and len(rng.ids):
-            ok = (rng.ids >= 0) & (rng.ids < n)
-            r_of[rng.ids[ok]] = rng.r_m[ok]
+        cidx, cam_b = self._camera_index(camera)
+        r_of = self._range_of(rng)
 
         pc = cidx[tab.out_ids]
         have = pc >= 0
@@ -291,19 +286,40 @@ class AgentCore:
         err = float(np.sqrt(np.max(np.sum((err_b - err_t) ** 2, axis=1)))) if len(err_b) else math.nan
         return TickResult(setp, inputs, R_i.T @ setp.v_ned, w_cmd, err, dropped)
 
+    def _camera_index(self, camera: Camera | None) -> tuple[np.ndarray, np.ndarray]:
+        """(cidx (n,): row of j in camera.b_body or -1, b_body), computed once per message."""
+        c = self._cam_cache
+        if c is not None and c[0] is camera:
+            return c[1], c[2]
+        if camera is not None and len(camera.ids):
+            out = (_lookup(self.tab.n, camera.ids), camera.b_body)
+        else:
+            out = (np.full(self.tab.n, -1, np.intp), np.zeros((1, 3)))
+        self._cam_cache = (camera, *out)
+        return out
+
+    def _range_of(self, rng: Range | None) -> np.ndarray:
+        """r_of (n + 1,): own range to j, NaN if none (r_of[n] stays NaN); once per message."""
+        c = self._rng_cache
+        if c is not None and c[0] is rng:
+            return c[1]
+        n = self.tab.n
+        r_of = np.full(n + 1, np.nan)
+        if rng is not None and len(rng.ids):
+            ok = (rng.ids >= 0) & (rng.ids < n)
+            r_of[rng.ids[ok]] = rng.r_m[ok]
+        self._rng_cache = (rng, r_of)
+        return r_of
+
     def share_message(self, seq: int, t_sim: float, q_ned_body, camera: Camera | None, rng: Range | None) -> Share | None:
         """What i shares: its attitude and its latest measurement of each out-edge neighbour."""
         tab = self.tab
         if camera is None or q_ned_body is None:
             return None
-        cidx = _lookup(tab.n, camera.ids)
+        cidx, _ = self._camera_index(camera)
         pc = cidx[tab.share_ids]
         have = pc >= 0
-        r = np.full(len(tab.share_ids), np.nan)
-        if rng is not None and len(rng.ids):
-            pr = _lookup(tab.n, rng.ids)[tab.share_ids]
-            ok = pr >= 0
-            r[ok] = rng.r_m[pr[ok]]
+        r = self._range_of(rng)[tab.share_ids]
         return Share(agent=self.i, seq=seq, t_sim=t_sim, t_meas=camera.t_sim, q_ned_body=np.asarray(q_ned_body, float),
                      ids=tab.share_ids[have], flags=tab.share_flags[have], b_body=camera.b_body[pc[have]],
                      r_m=r[have], bstar_body=tab.share_bstar[have], dstar_m=tab.share_dstar[have])
