@@ -60,7 +60,26 @@ class SitlProcess:
         self.env = env
         self.proc: subprocess.Popen | None = None
         self.ready_line = ""
-        self.stderr_text = ""
+        self._err: list[str] = []
+        self._out: list[str] = []
+        self._readers: list[threading.Thread] = []
+
+    @property
+    def stderr_text(self) -> str:
+        """Everything the process wrote to stderr so far (drained by a reader thread)."""
+        return "".join(self._err)
+
+    @property
+    def stdout_lines(self) -> list[str]:
+        """Lines written to stdout after the ready line."""
+        return list(self._out)
+
+    def _drain(self, stream, sink: list) -> None:
+        try:
+            for line in stream:
+                sink.append(line)
+        except (ValueError, OSError):
+            pass
 
     def __enter__(self) -> "SitlProcess":
         env = dict(os.environ if self.env is None else self.env)
@@ -69,6 +88,10 @@ class SitlProcess:
             sitl_command(*self.args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             start_new_session=True, env=env, cwd=str(Path(__file__).resolve().parent.parent),
         )
+        # drain stderr from the start (a full pipe would block the SITL), stdout after the ready line
+        t = threading.Thread(target=self._drain, args=(self.proc.stderr, self._err), daemon=True)
+        t.start()
+        self._readers.append(t)
         try:
             deadline = time.monotonic() + self.timeout
             line = ""
@@ -83,6 +106,9 @@ class SitlProcess:
                 self.stop()
                 raise RuntimeError(f"swarm-sitl did not become ready: {line!r} {self.stderr_text!r}")
             self.ready_line = line.strip()
+            t = threading.Thread(target=self._drain, args=(self.proc.stdout, self._out), daemon=True)
+            t.start()
+            self._readers.append(t)
         except BaseException:
             self.stop()
             raise
@@ -110,11 +136,8 @@ class SitlProcess:
             except subprocess.TimeoutExpired:
                 self._kill()
                 p.wait()
-        try:
-            _, err = p.communicate(timeout=2)
-            self.stderr_text += err or ""
-        except (subprocess.TimeoutExpired, ValueError):
-            pass
+        for t in self._readers:
+            t.join(2.0)
         return p.returncode
 
     def __exit__(self, *exc) -> None:
