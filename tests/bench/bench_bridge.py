@@ -180,6 +180,7 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
                           run_dir=str(tmp / f"lat{n}"), rrd=str(tmp / f"lat{n}.rrd"))
     rh = TappedRehearsal(cfg)
     cam_pub: list[list[float]] = [[] for _ in range(n)]
+    hub_delay: list[float] = []  # camera publish (SITL) -> seen at the hub's subscriber
     lat_agent: list[float] = []
     arrivals_path = tmp / f"lat{n}-arrivals.json"
     try:
@@ -195,6 +196,7 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
             try:
                 agent, _, _, _, t_pub = body.unpack_from(b, 8)
                 cam_pub[agent].append(t_pub)
+                hub_delay.append(time.time() - t_pub)
             except (struct.error, IndexError):
                 pass
 
@@ -209,20 +211,25 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
         rh.stop()  # the tap is a child too: stopped (SIGINT) with the others, writes its file
     arrivals = json.loads(arrivals_path.read_text())
     wire = []
+    wire_by_agent = []
     for i in range(n):
         pubs = np.sort(np.asarray(cam_pub[i]))
         arr = np.asarray(arrivals[i])
         arr = arr[(arr >= t_from) & (arr <= t_to)]
         k = np.searchsorted(pubs, arr, side="right") - 1
         ok = k >= 0
-        wire.extend((arr[ok] - pubs[k[ok]]).tolist())
+        d = (arr[ok] - pubs[k[ok]]).tolist()
+        wire.extend(d)
+        wire_by_agent.append(_percentiles_ms(d)[0])
     for st in rh.all_states:
         if t_from <= st[0] <= t_to:
             lat_agent.append(st[1])
     p50, p99 = _percentiles_ms(wire)
     a50, a99 = _percentiles_ms(lat_agent)
+    h50, h99 = _percentiles_ms(hub_delay[len(hub_delay) // 4:])
     rate = len([x for i in range(n) for x in arrivals[i] if t_from <= x <= t_to]) / max(t_to - t_from, 1e-9) / n
     return {"n": n, "wire_p50_ms": p50, "wire_p99_ms": p99, "agent_p50_ms": a50, "agent_p99_ms": a99,
+            "bus_p50_ms": h50, "bus_p99_ms": h99, "loadavg": _loadavg(), "wire_p50_by_agent_ms": wire_by_agent,
             "setpoint_rate_hz": rate, "samples": len(wire)}
 
 
@@ -345,6 +352,9 @@ def main(argv=None) -> int:
         print(f"  measurement published -> #84 on the wire  p50 {r['wire_p50_ms']:.2f} ms  p99 {r['wire_p99_ms']:.2f} ms"
               f"   target p99 < 5 ms   ratio p99/target {r['wire_p99_ms'] / 5.0:.2f}")
         print(f"  agent-reported loop latency              p50 {r['agent_p50_ms']:.2f} ms  p99 {r['agent_p99_ms']:.2f} ms")
+        print(f"  of which camera publish -> hub (one zenoh hop, the agent's is one more)  p50 {r['bus_p50_ms']:.2f} ms  "
+              f"p99 {r['bus_p99_ms']:.2f} ms   (load average {r['loadavg']:.1f})")
+        print("  wire p50 by agent id (ms): " + " ".join(f"{x:.2f}" for x in r["wire_p50_by_agent_ms"]))
     if not args.skip_speedup:
         rows = []
         for ap_name in ("px4", "ardupilot"):
