@@ -78,6 +78,7 @@ def test_cube8_rehearsal_converges_like_simulate_and_review_agrees(tmp_path):
     assert s["failsafe_events"] == sum(s["failsafe_by_agent"])
     assert 0 < s["latency_p50_ms"] <= s["latency_p99_ms"]
     assert set(s["exit_codes"].values()) == {0}  # everyone stopped cleanly (agents held first)
+    assert 0.5 < s["sitl_effective_speedup"] <= 1.01  # the SITL's own --stats: sim s per wall s
 
     # simulate, same law, per-agent saturation (each agent limits its own speed, as the agents do)
     sim = simulate_scenario(scn, saturation="per_agent", duration=30.0)
