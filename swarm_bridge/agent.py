@@ -11,15 +11,20 @@ Two layers:
   and the lifecycle: heartbeat, telemetry rates, fresh measurements, hold setpoints streamed
   before OFFBOARD/GUIDED, arm, mode/arm confirmed from HEARTBEAT, then the control loop.
 
-Pacing: ticks at rate_hz in sim time (the bus Clock); a fresh camera message triggers a tick at
-once (latency). When the camera runs at least as fast as the loop, clock ticks only fill gaps
-longer than 1.5 periods, so the loop runs at the camera's rate instead of doubling. Without a
-sim clock on the bus (the field) the loop paces itself on the wall clock.
+Pacing (see `Agent._due`): control slots of 1/rate_hz in sim time (the bus Clock), centred on
+the camera's sampling grid, at most one tick per slot. A fresh camera message ticks at once
+(latency); a slot that saw none is filled by a clock tick when the next slot begins. So the
+loop runs at exactly rate_hz per sim second with a 30 Hz or a 50 Hz camera. Without a sim clock
+on the bus (the field) the same slots run on the wall clock. The MAVLink socket is drained at
+every tick (and every 0.1 s), not on each telemetry datagram.
 
 Safety (each raises a State flag and an Event on transitions): stale measurements (own camera
 older than stale_after_s in sim time, or the sim clock stalled for 1 s of wall time) -> hold;
 vehicle HEARTBEAT silent for heartbeat_timeout_s (wall) -> hold, report, exit code 3; range to
-a neighbour below min_separation_m -> no closing velocity; geofence box; speed and rate limits.
+a neighbour below min_separation_m (measured ranges only) -> no closing velocity; geofence box;
+speed and rate limits. If the vehicle leaves OFFBOARD right after a pause of our own setpoint
+stream (this process starved), the mode is requested again once setpoints flow (max 5 times);
+any other mode change (a pilot, a GCS) is only reported.
 """
 
 from __future__ import annotations
