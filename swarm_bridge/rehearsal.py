@@ -11,10 +11,12 @@ to it with `udpout:127.0.0.1:(base+i)`. Agents talk to each other only over zeno
 
 Start order: recorder (so it sees everything), agents (started together; each waits for its
 vehicle's HEARTBEAT), the SITL once every agent's liveliness token is on the bus (waits for
-`swarm-sitl: ready`), then each agent is waited for (`swarm-bridge agent <i>: ready`). Stop order, on the
-normal end, on Ctrl-C / SIGTERM (the same path) and on errors: agents first (SIGINT: each sends
-hold setpoints and exits), then the SITL, then the recorder last so it logs the end. Every
-child runs in its own process group (swarm_bridge.procs) and is stopped in `finally`.
+`swarm-sitl: ready`), vehicle parameters (`vehicle_params`), then each agent is waited for
+(`swarm-bridge agent <i>: ready`; a failed lifecycle is retried with a fresh process). Stop
+order, on the normal end, on Ctrl-C / SIGTERM (the same path) and on errors: agents first
+(SIGINT: each sends hold setpoints and exits), then the SITL, then the recorder last so it logs
+the end. Every child runs in its own process group (swarm_bridge.procs) and is stopped in
+`finally`; if this process dies without that path, the children stop themselves (`_BOOT`).
 
 Time: `duration` is in sim seconds counted from the first monitor row, i.e. from the moment every
 agent reports state (start-up time is not counted against the formation). The monitor's rows
@@ -30,21 +32,17 @@ import dataclasses
 import json
 import math
 import os
-import re
-import signal
 import sys
 import tempfile
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
-
-from controllers.scenario import Scenario, ScenarioError, load_scenario
+from controllers.scenario import Scenario, load_scenario
 from swarm_bridge import procs
 from swarm_bridge.bus import keys
 from swarm_bridge.bus import schema as S
@@ -58,7 +56,7 @@ AIRFRAMES = ("rigid-body", "multirotor")
 LAWS = ("gradient", "bearing_only", "paper_literal")
 
 SITL_READY = "swarm-sitl: ready"
-RECORDER_READY = "ready"  # `swarm-bridge record: ready ...`
+RECORDER_READY = "swarm-bridge record: ready"
 
 
 def agent_ready_line(i: int) -> str:
