@@ -847,10 +847,10 @@ class Agent:
             latency = t_sent - cam.t_wall_pub
             self.latencies.append(latency)
             self._used_cam_seq = cam.seq
+            self.dropped += res.dropped  # counted once per camera message, not again on fill ticks
         mono = time.monotonic()
         period = mono - self._last_tick_mono if math.isfinite(self._last_tick_mono) else math.nan
         self._last_tick_mono = mono
-        self.dropped += res.dropped
         if stale:
             self.stale_ticks += 1
         self._flags_and_events(res.setpoint.flags, stale)
