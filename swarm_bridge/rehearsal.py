@@ -86,6 +86,7 @@ class RehearsalConfig:
     grid_dt: float = 0.1
     ready_timeout: float = 60.0
     stop_grace: float = 5.0
+    recorder_nice: int = 10  # os.nice() increment of the recorder process (0: same priority)
     agent_start_retries: int = 2  # restarts of an agent whose lifecycle failed (exit 1 before ready)
     table_stream: Any = None  # None: no live table; else a text stream
     table_period_s: float = 0.5
@@ -133,6 +134,8 @@ def scenario_toml(scn: Scenario) -> str:
 # stop path runs, nothing is orphaned.
 _BOOT = """\
 import os, signal, sys, threading, time
+if os.environ.get("SWARM_BRIDGE_NICE"):
+    os.nice(int(os.environ["SWARM_BRIDGE_NICE"]))
 _parent = os.getppid()
 def _watch_parent():
     while True:
@@ -297,8 +300,11 @@ class Rehearsal:
             self.emit(S.Level.INFO, S.EventCode.STARTED,
                       f"rehearsal {self.scenario.name} n={self.scenario.n} hub={self.hub_endpoint} run={self.run_id}")
             if self.cfg.record:
+                # niced: when the cores are saturated the flight (SITL, agents, hub) gets the CPU
+                # first; the recorder lags and catches up (it queues, nothing is dropped)
                 self.sup.start("recorder", self.recorder_argv(), ready=RECORDER_READY,
-                               ready_timeout=self.cfg.ready_timeout)
+                               ready_timeout=self.cfg.ready_timeout,
+                               env={"SWARM_BRIDGE_NICE": str(self.cfg.recorder_nice)} if self.cfg.recorder_nice else None)
             self.base_port = procs.free_udp_block(self.scenario.n)
         except procs.ChildError as e:
             self.error = str(e)
@@ -559,7 +565,7 @@ class Rehearsal:
                 time.sleep(0.2)  # let the last events reach the recorder before it stops
                 self.pump(0.0)
                 rec = [c for c in self.sup.children if c.name == "recorder"]
-                self.stopped_codes.update(self.sup.stop(rec, grace=max(self.cfg.stop_grace, 10.0)))
+                self.stopped_codes.update(self.sup.stop(rec, grace=max(self.cfg.stop_grace, 30.0)))  # it drains its queue
                 if rec:
                     self.recorder_counts = parse_recorder_counts(rec[-1].log_path)
                 self.sup.stop_all()  # anything else, never leaves a child behind
