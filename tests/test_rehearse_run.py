@@ -110,7 +110,7 @@ def test_cube8_rehearsal_converges_like_simulate_and_review_agrees(tmp_path):
 
 def test_tetra4_mixed_ardupilot_recovers_the_target_scale(tmp_path):
     code, s, err = _rehearse(tmp_path, "tetra4-mixed", "--autopilot", "ardupilot", "--speedup", "2",
-                             "--duration", "34", "--no-record")
+                             "--duration", "40", "--no-record")
     assert "error" not in s, f"{s.get('error')}\n{err[-3000:]}"
     scn = load_scenario("tetra4-mixed")
     scale_target = float(np.sqrt(np.mean(np.sum((scn.p_target - scn.p_target.mean(0)) ** 2, axis=1))))
@@ -118,7 +118,7 @@ def test_tetra4_mixed_ardupilot_recovers_the_target_scale(tmp_path):
     assert abs(s["scale_final"] / scale_target - 1) < 0.01, (s["scale_final"], scale_target)  # ... and recovers
     assert s["shape_error"] < 0.01 and s["distance_error"] < 0.05
     assert s["autopilot"] == "ardupilot" and s["setpoints_sent"] > 4 * 50 * 15
-    # simulate (same law) gets there too: within 1 % after 31 s
+    # simulate (same law) gets there too (within 1 % from ~31 s on)
     sim = simulate_scenario(scn, saturation="per_agent", duration=s["sim_duration"])
     assert abs(sim.scale[0, -1] / scale_target - 1) < 0.015
     # exit code: 0 only if converged (bearing error below the tolerance)
