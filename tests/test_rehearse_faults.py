@@ -30,7 +30,6 @@ SPEEDUP = 1.0
 @pytest.fixture(scope="module")
 def rh(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("faults")
-    os.environ.setdefault("HOME", str(tmp))
     r = Rehearsal(RehearsalConfig("tetra4", speedup=SPEEDUP, duration=600.0, record=False,
                                   run_dir=str(tmp / "run"), ready_timeout=60.0))
     try:
