@@ -77,6 +77,8 @@ class RehearsalConfig:
     speedup: float = 1.0
     rrd: str | None = None
     record: bool = True
+    viewer: bool = False  # recorder: also spawn a rerun viewer (where a display exists)
+    serve_port: int | None = None  # recorder: also serve gRPC on 127.0.0.1:PORT for a viewer
     autopilot: str = "px4"
     airframe: str = "rigid-body"
     law: str | None = None
@@ -274,8 +276,10 @@ class Rehearsal:
                           *self._common_bus_args(), *self.cfg.extra_sitl_args)
 
     def recorder_argv(self) -> list[str]:
+        extra = (["--viewer"] if self.cfg.viewer else []) + (
+            ["--serve", str(self.cfg.serve_port)] if self.cfg.serve_port is not None else [])
         return child_argv("swarm-bridge", "record", "--rrd", str(self.rrd_path), *self._common_bus_args(),
-                          "--scenario", self.scenario_arg)
+                          "--scenario", self.scenario_arg, *extra)
 
     @property
     def rrd_path(self) -> Path:

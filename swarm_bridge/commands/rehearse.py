@@ -33,6 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--speedup", type=float, default=1.0, help="sim seconds per wall second (default 1)")
     ap.add_argument("--rrd", default=None, help="write the recording to this .rrd file (default: in the run dir)")
     ap.add_argument("--no-record", action="store_true", help="do not start the recorder")
+    ap.add_argument("--viewer", action="store_true", help="the recorder also spawns a rerun viewer (needs a display)")
+    ap.add_argument("--serve", type=int, metavar="PORT", default=None,
+                    help="the recorder also serves gRPC on 127.0.0.1:PORT (rerun rerun+http://127.0.0.1:PORT/proxy)")
     ap.add_argument("--json", action="store_true",
                     help="print one JSON summary as the last line of stdout (the live table goes to stderr)")
     ap.add_argument("--autopilot", default="px4", choices=("px4", "ardupilot"))
@@ -82,10 +85,12 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     from swarm_bridge.rehearsal import Rehearsal, RehearsalConfig, RehearsalError
 
+    if args.no_record and (args.viewer or args.serve is not None):
+        raise UserError("--viewer/--serve need the recorder: drop --no-record")
     table_stream = None if args.quiet else (sys.stderr if args.json else sys.stdout)
     cfg = RehearsalConfig(
         scenario=args.scenario, duration=args.duration, speedup=args.speedup, rrd=args.rrd,
-        record=not args.no_record, autopilot=args.autopilot, airframe=args.airframe, law=args.law,
+        record=not args.no_record, viewer=args.viewer, serve_port=args.serve, autopilot=args.autopilot, airframe=args.airframe, law=args.law,
         run_dir=args.run_dir, run_id=args.run_id, seed=args.seed, table_stream=table_stream)
     stop = threading.Event()
 
