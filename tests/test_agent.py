@@ -609,6 +609,8 @@ def test_agent_reengages_only_after_its_own_setpoint_gap(rig):
     (["--scenario", "cube8", "--mavlink", "/dev/ttyNOPE"], "--mavlink /dev/ttyNOPE"),
     (["--scenario", "cube8", "--signing-key-file", "/nonexistent/key"], "--signing-key-file"),
     (["--scenario", "cube8", "--run-id", "a/b"], "--run-id"),
+    (["--scenario", "cube8", "--mode", "plane"], "--mode"),
+    (["--mavlink", "udpout:127.0.0.1:9"], "--scenario"),
 ])
 def test_agent_cli_bad_input_one_line_exit_2(args, needle, capsys, tmp_path, monkeypatch):
     from swarm_bridge.cli import main

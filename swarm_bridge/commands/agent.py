@@ -19,8 +19,13 @@ from controllers.scenario import load_scenario
 from ..errors import UserError
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 via the dispatcher (argparse would add the usage)
+        raise UserError(message)
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="swarm-bridge agent", description=__doc__.split("\n\n")[0])
+    p = _Parser(prog="swarm-bridge agent", description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", required=True, help="built-in scenario name or TOML path (same as every agent)")
     p.add_argument("--id", type=int, required=True, dest="agent_id", help="this agent's id (0-based)")
     p.add_argument("--mavlink", required=True,
