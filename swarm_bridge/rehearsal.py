@@ -204,6 +204,8 @@ class Rehearsal:
         self._pub_event = None
         self.events: list[S.Event] = []
         self.last_state: dict[int, S.State] = {}
+        self._seq_offset: dict[int, int] = {}
+        self.states_seen = 0  # State messages decoded at the hub (the monitor may skip pose-less ones)
         # (receipt wall time, agent, setpoints_sent, t_sim) and (state t_wall, loop_latency) per State (bench)
         self.state_log: deque = deque(maxlen=2_000_000)
         self.all_states: deque = deque(maxlen=2_000_000)
@@ -472,6 +474,10 @@ class Rehearsal:
                 if keys.agent_from_key(key) != msg.agent:
                     self.rejected_at_monitor += 1
                     continue
+                self.states_seen += 1
+                prev = self.last_state.get(msg.agent)
+                if prev is not None and msg.seq < prev.seq:  # a restarted agent: seq from 0 again
+                    self._seq_offset[msg.agent] = self._seq_offset.get(msg.agent, 0) + prev.seq + 1
                 self.last_state[msg.agent] = msg
                 self.state_log.append((time.time(), msg.agent, msg.setpoints_sent, msg.t_sim))
                 self.all_states.append((msg.t_wall, msg.loop_latency))
@@ -631,7 +637,10 @@ class Rehearsal:
         out["sim_duration"] = round(self.sim_elapsed(), 6)
         out["metrics_published"] = self.metrics_published
         out["agent_restarts"] = self.agent_restarts
-        out["states_received"] = lf.states_received
+        out["states_received"] = self.states_seen
+        out["states_used"] = lf.states_received
+        # what the agents published, from their State sequence numbers (seq counts from 0 per process)
+        out["states_published"] = int(sum(st.seq + 1 + self._seq_offset.get(i, 0) for i, st in self.last_state.items()))
         out["loop_period_p50_ms"] = lf.loop_period_p50_ms if math.isfinite(lf.loop_period_p50_ms) else None
         out["failsafe_by_agent"] = [int(x) for x in self.core.failsafe_by_agent]
         if self.recorder_counts is not None:

@@ -98,7 +98,9 @@ def test_cube8_rehearsal_converges_like_simulate_and_review_agrees(tmp_path):
     # the recorder logged everything it received, and review reads the same summary back
     assert s["recorder_received"] == s["recorder_logged"] and s["recorder_lost"] == 0
     assert s["recorder_metrics_logged"] == s["metrics_published"] == s["steps"] + 1
-    assert s["recorder_state_received"] == s["states_received"]
+    # every State the agents published (by their sequence numbers) reached the hub and the recorder,
+    # and the recorder logged every one
+    assert s["states_published"] == s["states_received"] == s["recorder_state_received"] == s["recorder_state_logged"]
     rv = subprocess.run(CLI + ["review", str(rrd), "--json"], capture_output=True, text=True, timeout=60,
                         env=_env(tmp_path))
     assert rv.returncode == 0, rv.stderr[-2000:]
