@@ -174,6 +174,10 @@ class Rehearsal:
             raise UserError(f"--speedup {cfg.speedup!r}: must be a positive number")
         if cfg.duration is not None and not (cfg.duration > 0 and math.isfinite(cfg.duration)):
             raise UserError(f"--duration {cfg.duration!r}: must be a positive number of sim seconds")
+        if cfg.record and cfg.rrd is not None:
+            parent = Path(cfg.rrd).resolve().parent
+            if not parent.is_dir() or not os.access(parent, os.W_OK):
+                raise UserError(f"--rrd {cfg.rrd}: directory {parent} does not exist or is not writable")
         self.cfg = cfg
         self.stop_event = stop_event or threading.Event()
         self.scenario = load_scenario(cfg.scenario)

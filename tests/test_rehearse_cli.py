@@ -14,6 +14,8 @@ from swarm_bridge.rehearsal import Rehearsal, RehearsalConfig, dump_toml, scenar
     (["rehearse", "no-such-scenario", "--no-record"], "no such built-in scenario"),
     (["rehearse", "cube8", "--speedup", "0", "--no-record"], "--speedup"),
     (["rehearse", "cube8", "--duration", "-1", "--no-record"], "--duration"),
+    (["rehearse", "cube8", "--rrd", "/nonexistent-dir/x.rrd"], "--rrd"),
+    (["rehearse", "cube8", "--run-id", "a/b", "--no-record"], "--run-id"),
 ])
 def test_user_errors_exit_2_with_one_line(argv, needle, capsys, tmp_path):
     code = cli_main(argv + ["--run-dir", str(tmp_path)])
