@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--response-time", type=float, help="first-order lag s (default 0 rigid-body, 0.3 multirotor)")
     p.add_argument("--duration", type=float, help="stop after this many sim seconds")
     p.add_argument("--stats", action="store_true", help="print loop statistics as JSON on stderr at exit")
+    p.add_argument("--max-catchup", type=float, metavar="S",
+                   help="when more than S sim seconds behind, slip the clock instead of catching up (default: catch up)")
     p.add_argument("--zenoh-connect", nargs="+", action="extend", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-config", metavar="FILE")
     p.add_argument("--run-id", default="run")
@@ -124,6 +126,10 @@ def _main(argv: list[str]) -> int:
         response_time=args.response_time, secret_key=key,
         host=args.host, base_port=args.base_port, push=push, speedup=args.speedup,
     )
+    if args.max_catchup is not None:
+        if not args.max_catchup > 0:
+            raise _ArgError(f"--max-catchup must be > 0, got {args.max_catchup:g}")
+        sitl.max_catchup_s = args.max_catchup
     try:
         sitl.bind()
     except PortInUse as e:

@@ -45,6 +45,7 @@ class SitlStats:
     sim_s: float = 0.0
     lag: float = 0.0  # 1 - sim_elapsed / (wall_elapsed * speedup) at the end
     max_behind_s: float = 0.0  # worst (wall * speedup - sim) seen, seconds of sim time
+    slipped_s: float = 0.0  # sim seconds not caught up because of max_catchup_s (clock re-anchored)
     rx_datagrams: int = 0
     tx_datagrams: int = 0
     bad_frames: int = 0
@@ -71,6 +72,9 @@ class Sitl:
         self.sel: selectors.BaseSelector | None = None
         self._stop = False
         self.stats = SitlStats()
+        # behind by more than this (sim s): re-anchor the clock (slip) instead of running ticks back to
+        # back, so an overloaded host runs slower instead of jumping sim time (inf: always catch up)
+        self.max_catchup_s = float("inf")
         if push is not None:
             fleet.has_client[:] = True  # every vehicle has a listener to push to
 
@@ -235,6 +239,7 @@ class Sitl:
         k0 = world.tick
         end_tick = None if duration is None else k0 + int(round(duration / world.dt))
         t0 = time.monotonic()
+        t_start = t0  # t0 moves when the clock slips (max_catchup_s); wall time counts from here
         st = self.stats
         k = 0
         self._stop = False
@@ -254,7 +259,10 @@ class Sitl:
             behind = (time.monotonic() - t0) * self.speedup - k * world.dt
             if behind > st.max_behind_s:
                 st.max_behind_s = behind
-        wall = time.monotonic() - t0
+            if behind > self.max_catchup_s:
+                t0 = time.monotonic() - k * period
+                st.slipped_s += behind
+        wall = time.monotonic() - t_start
         st.ticks = k
         st.wall_s = wall
         st.sim_s = k * world.dt

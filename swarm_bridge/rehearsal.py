@@ -88,6 +88,7 @@ class RehearsalConfig:
     grid_dt: float = 0.1
     ready_timeout: float = 60.0
     stop_grace: float = 5.0
+    sitl_max_catchup_s: float | None = 0.1  # SITL --max-catchup: slip instead of bursting sim time
     recorder_nice: int = 10  # os.nice() increment of the recorder process (0: same priority)
     agent_start_retries: int = 2  # restarts of an agent whose lifecycle failed (exit 1 before ready)
     table_stream: Any = None  # None: no live table; else a text stream
@@ -279,7 +280,9 @@ class Rehearsal:
         return child_argv("swarm-sitl", self.scenario_arg, "--base-port", str(self.base_port),
                           "--autopilot", self.cfg.autopilot, "--airframe", self.cfg.airframe,
                           "--speedup", repr(float(self.cfg.speedup)), "--seed", str(self.cfg.seed), "--stats",
-                          *self._common_bus_args(), *self.cfg.extra_sitl_args)
+                          *self._common_bus_args(),
+                          *(["--max-catchup", repr(float(self.cfg.sitl_max_catchup_s))] if self.cfg.sitl_max_catchup_s else []),
+                          *self.cfg.extra_sitl_args)
 
     def recorder_argv(self) -> list[str]:
         extra = (["--viewer"] if self.cfg.viewer else []) + (
