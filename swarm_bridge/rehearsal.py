@@ -657,6 +657,7 @@ class Rehearsal:
             wall, sim = st.get("wall_s"), st.get("sim_s")
             out["sitl_effective_speedup"] = round(sim / wall, 4) if wall else None
             out["sitl_max_behind_s"] = st.get("max_behind_s")
+            out["sitl_slipped_s"] = st.get("slipped_s")
         if self.cfg.record:
             out["rrd"] = str(self.rrd_path)
         out["run_dir"] = str(self.run_dir)
