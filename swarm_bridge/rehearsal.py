@@ -88,6 +88,7 @@ class RehearsalConfig:
     grid_dt: float = 0.1
     ready_timeout: float = 60.0
     stop_grace: float = 5.0
+    scale_offboard_timeout: bool = True  # PX4 COM_OF_LOSS_T = speedup / 2 above speedup 2 (see vehicle_params)
     sitl_max_catchup_s: float | None = 0.1  # SITL --max-catchup: slip instead of bursting sim time
     recorder_nice: int = 10  # os.nice() increment of the recorder process (0: same priority)
     agent_start_retries: int = 2  # restarts of an agent whose lifecycle failed (exit 1 before ready)
@@ -216,6 +217,7 @@ class Rehearsal:
         self.all_states: deque = deque(maxlen=2_000_000)
         self.rejected_at_monitor = 0
         self.agent_restarts = 0
+        self.params_set: dict[str, float] = {}
         self.metrics_published = 0
         self.t_first_row: float | None = None
         self.t_sim_clock = -math.inf
@@ -388,10 +390,17 @@ class Rehearsal:
         """Parameters the rehearsal sets on every simulated vehicle before flight (as an operator
         would with a ground station): ArduCopter with the rigid-body airframe gets
         WP_YAW_BEHAVIOR = 0, so its heading follows the agent's body rates instead of turning to
-        face the direction of travel (velocity setpoints with yaw ignored, type_mask 3527)."""
+        face the direction of travel (velocity setpoints with yaw ignored, type_mask 3527). PX4 at
+        --speedup X > 2 gets COM_OF_LOSS_T = X / 2 s (0.5 s of wall time at the nominal speedup)
+        unless cfg.scale_offboard_timeout is False."""
+        params: dict[str, float] = {}
         if self.cfg.autopilot == "ardupilot" and self.cfg.airframe == "rigid-body":
-            return {"WP_YAW_BEHAVIOR": 0.0}
-        return {}
+            params["WP_YAW_BEHAVIOR"] = 0.0
+        if self.cfg.autopilot == "px4" and self.cfg.scale_offboard_timeout and self.cfg.speedup > 2.0:
+            # PX4's offboard-loss timeout (1 s sim) shrinks to 0.2 s of wall time at speedup 5, less
+            # than a loaded host stalls a process: keep the wall-clock tolerance of speedup 2
+            params["COM_OF_LOSS_T"] = self.cfg.speedup / 2.0
+        return params
 
     def configure_vehicles(self, timeout: float = 5.0) -> None:
         """PARAM_SET `vehicle_params()` on every vehicle and wait for each PARAM_VALUE echo."""
@@ -425,6 +434,7 @@ class Rehearsal:
                         if (i, name) in pending and abs(m.param_value - params[name]) < 1e-6:
                             pending.discard((i, name))
                 time.sleep(0.01)
+            self.params_set = dict(params)
             self.emit(S.Level.INFO, S.EventCode.GENERIC,
                       "vehicle parameters set: " + ", ".join(f"{k}={v:g}" for k, v in params.items()))
         finally:
@@ -644,6 +654,7 @@ class Rehearsal:
         out["sim_duration"] = round(self.sim_elapsed(), 6)
         out["metrics_published"] = self.metrics_published
         out["agent_restarts"] = self.agent_restarts
+        out["vehicle_params"] = dict(self.params_set)
         out["states_received"] = self.states_seen
         out["states_used"] = lf.states_received
         # what the agents published, from their State sequence numbers (seq counts from 0 per process)
