@@ -56,3 +56,16 @@ def test_dump_toml_roundtrips_every_value_kind(tmp_path):
            "sensors": {"max_range_m": float("inf"), "rate_hz": 30}, "flags": {"on": True}}
     assert tomllib.loads(dump_toml(doc)) == doc
     assert "formation" in tomllib.loads(scenario_toml(load_scenario("cube8")))
+
+
+@pytest.mark.parametrize("autopilot, airframe, speedup, want", [
+    ("px4", "rigid-body", 1.0, {}),
+    ("px4", "rigid-body", 2.0, {}),
+    ("px4", "rigid-body", 5.0, {"COM_OF_LOSS_T": 2.5}),  # 0.5 s of wall time, as at speedup 2
+    ("ardupilot", "rigid-body", 1.0, {"WP_YAW_BEHAVIOR": 0.0}),  # heading follows the body rates
+    ("ardupilot", "multirotor", 5.0, {}),  # multirotor mode sends yaw rate itself
+])
+def test_vehicle_params_before_flight(autopilot, airframe, speedup, want, tmp_path):
+    rh = Rehearsal(RehearsalConfig("tetra4", autopilot=autopilot, airframe=airframe, speedup=speedup,
+                                   record=False, run_dir=str(tmp_path)))
+    assert rh.vehicle_params() == want
