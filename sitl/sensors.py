@@ -235,13 +235,15 @@ class SensorPublisher:
         q = self._queue
         while q and t_sim >= q[0][0]:
             _, cams, rngs = q.popleft()
-            t_wall = time.time()
-            for a in range(self.n):
-                c, r = cams[a], rngs[a]
-                c.t_wall_pub = t_wall
-                r.t_wall_pub = t_wall
-                self._put(self._cam_keys[a], c.encode())
-                self._put(self._rng_keys[a], r.encode())
+            # every message stamped right before its own put (honest latency for the last
+            # agents too); all cameras first, the ranges (not latency-critical) after them
+            put, clock = self._put, time.time
+            for key, c in zip(self._cam_keys, cams):
+                c.t_wall_pub = clock()
+                put(key, c.encode())
+            for key, r in zip(self._rng_keys, rngs):
+                r.t_wall_pub = clock()
+                put(key, r.encode())
 
     def _start(self, t_sim: float) -> None:
         self._t0 = t_sim
