@@ -400,6 +400,7 @@ class Agent:
         self._owed_fill = False
         self._mono_polled = -math.inf
         self._t_last_send = math.inf
+        self._mono_last_send = math.inf
         self._mono_gap = -math.inf
         self._gap_len = 0.0
         self._mono_dropped: float | None = None  # when the vehicle left OFFBOARD/GUIDED after our gap
@@ -457,11 +458,12 @@ class Agent:
                                     connect_timeout_s=10.0 if mode == "client" else None)
         self._pubs = {k: declare_publisher(self.session, key) for k, key in
                       (("share", keys.share(run, i)), ("state", keys.state(run, i)), ("event", keys.event(run, i)))}
+        # callbacks run in zenoh's receiving thread (direct): they only decode, copy and wake
         self._subs = [
-            BusSubscriber(self.session, keys.camera(run, i), self._on_camera, expect=Camera, n=n),
-            BusSubscriber(self.session, keys.range_(run, i), self._on_range, expect=Range, n=n),
-            BusSubscriber(self.session, keys.clock(run), self._on_clock, expect=Clock, n=n),
-        ] + [BusSubscriber(self.session, keys.share(run, j), self._on_share, expect=Share, n=n)
+            BusSubscriber(self.session, keys.camera(run, i), self._on_camera, expect=Camera, n=n, direct=True),
+            BusSubscriber(self.session, keys.range_(run, i), self._on_range, expect=Range, n=n, direct=True),
+            BusSubscriber(self.session, keys.clock(run), self._on_clock, expect=Clock, n=n, direct=True),
+        ] + [BusSubscriber(self.session, keys.share(run, j), self._on_share, expect=Share, n=n, direct=True)
              for j in self.core.tab.neighbours]
         self._token = declare_token(self.session, keys.alive_agent(run, i))
         self.event(EventCode.STARTED, f"agent {i} started ({o.mode}, law {self.core.law}, {o.mavlink_url})")
@@ -581,10 +583,14 @@ class Agent:
         mono = time.monotonic()
         t = self.now_sim() if self.clock_seen else mono
         gap = t - self._t_last_send  # in the autopilot's time base (sim time under a SITL)
+        # a pause of this process (stopped, starved) also shows on the wall clock, scaled to the
+        # autopilot's time base: the sim clock's own messages may still be queued behind it
+        gap = max(gap, (mono - self._mono_last_send) * max(self.speedup, 1.0))
         if gap > self.GAP_S and math.isfinite(gap):
             self._mono_gap = mono  # our own stream paused long enough to trip an offboard timeout
             self._gap_len = gap
         self._t_last_send = t
+        self._mono_last_send = mono
 
     def _hold_gap(self) -> float:
         """Wall seconds between hold setpoints outside the control loop: 20 Hz in sim time (the

@@ -168,7 +168,8 @@ class BusSubscriber:
     Decoded messages go to `callback(msg, key)` if given (called in zenoh's thread: keep it
     short, copy data), else into a bounded FIFO read with `get(timeout)` / `drain()` (when it is
     full the oldest message is dropped and counted in `overflow`). `expect` (a message class or
-    tuple of classes) rejects other types. `n` bounds agent ids. Nothing raised in the callback
+    tuple of classes) rejects other types. `n` bounds agent ids. `direct=True` calls the
+    callback in zenoh's own receiving thread (cheaper per message; the callback must not block). Nothing raised in the callback
     thread escapes: schema errors count in `rejected` (by SchemaError.reason in `rejected_by`,
     the last one in `last_error`), exceptions from
     `callback` in `callback_errors`. Use as a context manager or call `close()`.
@@ -183,6 +184,7 @@ class BusSubscriber:
         expect: type | tuple[type, ...] | None = None,
         n: int | None = None,
         maxlen: int = 10000,
+        direct: bool = False,
     ) -> None:
         self.key_expr = key_expr
         self.n = n
@@ -197,7 +199,11 @@ class BusSubscriber:
         self._queue: collections.deque = collections.deque()
         self._maxlen = maxlen
         self._cond = threading.Condition()
-        self._sub = session.declare_subscriber(key_expr, self._on_sample)
+        # direct=True runs the callback in zenoh's receiving thread (no extra thread hop and
+        # wake-up per message: for leaf processes such as agents); the default hands each sample
+        # to a Python thread of its own, so a router-mode session never waits for the GIL
+        handler = zenoh.handlers.Callback(self._on_sample, indirect=not direct)
+        self._sub = session.declare_subscriber(key_expr, handler)
 
     # zenoh thread
     def _on_sample(self, sample) -> None:
