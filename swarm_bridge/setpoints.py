@@ -70,15 +70,17 @@ ATTITUDE_IGNORE = 128  # SET_ATTITUDE_TARGET: body rates + thrust, attitude igno
 HOLD_THRUST = {"px4": 0.5, "ardupilot": 0.5, "generic": 0.5}
 _Q_IDENTITY = (1.0, 0.0, 0.0, 0.0)
 
-# flags (the bus State bitfield uses the same names; see swarm_bridge.bus.schema)
-FLAG_HOLD = 1 << 0
-FLAG_STALE = 1 << 1
-FLAG_HEARTBEAT_LOST = 1 << 2
-FLAG_MIN_SEPARATION = 1 << 3
-FLAG_GEOFENCE = 1 << 4
-FLAG_SATURATED = 1 << 5
-FLAG_OFFBOARD = 1 << 6
-FLAG_ARMED = 1 << 7
+# flags: the bus State bitfield is the one definition (swarm_bridge.bus.schema)
+from .bus.schema import (  # noqa: E402
+    STATE_ARMED as FLAG_ARMED,
+    STATE_GEOFENCE as FLAG_GEOFENCE,
+    STATE_HEARTBEAT_LOST as FLAG_HEARTBEAT_LOST,
+    STATE_HOLD as FLAG_HOLD,
+    STATE_MIN_SEPARATION as FLAG_MIN_SEPARATION,
+    STATE_OFFBOARD as FLAG_OFFBOARD,
+    STATE_SATURATED as FLAG_SATURATED,
+    STATE_STALE as FLAG_STALE,
+)
 
 
 @dataclass(frozen=True)
