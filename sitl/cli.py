@@ -53,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats", action="store_true", help="print loop statistics as JSON on stderr at exit")
     p.add_argument("--max-catchup", type=float, metavar="S",
                    help="when more than S sim seconds behind, slip the clock instead of catching up (default: catch up)")
+    p.add_argument("--clock-hz", type=float, default=100.0, metavar="HZ",
+                   help="sim Clock messages per sim second on the bus (default 100)")
     p.add_argument("--zenoh-connect", nargs="+", action="extend", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-config", metavar="FILE")
     p.add_argument("--run-id", default="run")
@@ -90,6 +92,7 @@ def _main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     _positive("--speedup", args.speedup)
     _positive("--physics-hz", args.physics_hz)
+    _positive("--clock-hz", args.clock_hz)
     _positive("--max-speed", args.max_speed)
     _positive("--max-rate", args.max_rate)
     _positive("--response-time", args.response_time, allow_zero=True)
@@ -148,7 +151,8 @@ def _main(argv: list[str]) -> int:
 
             try:
                 pub = SensorPublisher.open(scenario, connect=list(args.zenoh_connect), config_file=args.zenoh_config,
-                                           run_id=args.run_id, seed=args.seed, speedup=args.speedup)
+                                           run_id=args.run_id, seed=args.seed, speedup=args.speedup,
+                                           clock_hz=args.clock_hz)
             except (UserError, ValueError) as e:  # BusError is a UserError
                 raise _ArgError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
             sitl.world.tick_hooks.append(pub.on_tick)
