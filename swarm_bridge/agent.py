@@ -746,6 +746,7 @@ class Agent:
                 self._service(wait_s=max(0.0, t_next - time.monotonic()))
         return False
 
+    POST_SEND_YIELD_S = 0.003  # after a camera tick's send (wall s, well under a control period)
     GAP_S = 0.8  # a setpoint gap this long (autopilot time) can trip PX4 COM_OF_LOSS_T = 1 s
     REENGAGE_MAX = 5
 
@@ -847,6 +848,10 @@ class Agent:
         res = self.core.tick(R_i, p, cam, rng, self._fresh_shares(t_now), stale=stale)
         self._send(res.setpoint)
         t_sent = time.time()
+        if cam is not None and cam.seq != self._used_cam_seq and self.POST_SEND_YIELD_S > 0:
+            # every agent's camera arrives at the same moment: give the CPU to the others' ticks
+            # (their setpoints) before this one's bookkeeping and publishing, which can wait
+            time.sleep(self.POST_SEND_YIELD_S)
         self._poll_link()  # off the latency path: the newest attitude for the next tick
         latency = math.nan
         if cam is not None and cam.seq != self._used_cam_seq and not stale:
