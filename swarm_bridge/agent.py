@@ -870,6 +870,9 @@ class Agent:
 
     def _flags_and_events(self, sp_flags: int, stale: bool) -> None:
         link = self.link
+        pause = (time.monotonic() - self._mono_last_send) * max(self.speedup, 1.0)
+        if pause > self.GAP_S:  # this process was stopped between the send and here
+            self._mono_gap, self._gap_len = time.monotonic(), pause
         f = sp_flags & (sp.FLAG_HOLD | sp.FLAG_STALE | sp.FLAG_MIN_SEPARATION | sp.FLAG_GEOFENCE | sp.FLAG_SATURATED)
         if stale:
             f |= STATE_STALE
