@@ -35,6 +35,11 @@ from typing import Callable, Iterable, TextIO
 
 import numpy as np
 
+from controllers import metrics as M
+from controllers.laws import level_bearing_targets
+from controllers.metrics import bearing_errors
+from controllers.so3 import quat_wxyz_to_matrix, yaw_matrix
+
 __all__ = [
     "AgentSample",
     "MetricsRow",
@@ -80,8 +85,6 @@ class AgentSample:
     def R(self) -> np.ndarray:
         """Attitude body FRD -> NED (3, 3)."""
         if self.R_ned_body is None:
-            from controllers.so3 import quat_wxyz_to_matrix
-
             self.R_ned_body = quat_wxyz_to_matrix(np.asarray(self.q_ned_body, dtype=float))
         return self.R_ned_body
 
@@ -141,8 +144,6 @@ MetricsFn = Callable[[np.ndarray, np.ndarray], dict]
 
 def level_attitudes(R_ned_body: np.ndarray) -> np.ndarray:
     """The yaw-only part Rz(psi) of body -> NED attitudes (..., 3, 3): the R^3 x S^1 state."""
-    from controllers.so3 import yaw_matrix
-
     R = np.asarray(R_ned_body, dtype=float)
     return yaw_matrix(np.arctan2(R[..., 1, 0], R[..., 0, 0]))  # psi = atan2(R_10, R_00) (Z-Y-X)
 
@@ -151,8 +152,6 @@ def bearing_targets_for(scenario, mode: str = "se3") -> np.ndarray:
     """b*_ij (m, 3): body frame of i (se3) or its yaw-aligned level frame (r3s1, as simulate --mode r3s1)."""
     if mode == "se3":
         return np.asarray(scenario.bearing_targets)
-    from controllers.laws import level_bearing_targets
-
     R_t = np.asarray(scenario.R_target)
     return level_bearing_targets(scenario.p_target, np.arctan2(R_t[:, 1, 0], R_t[:, 0, 0]), scenario.bearing_edges)
 
@@ -164,8 +163,6 @@ def default_metrics_fn(scenario, mode: str = "se3") -> MetricsFn:
     (multirotor airframe): bearings in each agent's level frame, i.e. R replaced by its yaw part
     and the targets by the level ones, exactly what `simulate --mode r3s1` evaluates.
     """
-    from controllers import metrics as M
-
     be, bt = scenario.bearing_edges, bearing_targets_for(scenario, mode)
     de, dt, p_target = scenario.distance_edges, scenario.distance_targets, scenario.p_target
 
@@ -180,8 +177,6 @@ def default_metrics_fn(scenario, mode: str = "se3") -> MetricsFn:
 def per_agent_bearing_error(p: np.ndarray, R: np.ndarray, bearing_edges: np.ndarray,
                             bearing_targets: np.ndarray, n: int) -> np.ndarray:
     """e_i = max_{j: (i,j) in E_B} |b_ij - b*_ij| (body frame of i); 0 for agents with no out-edge. -> (n,)"""
-    from controllers.metrics import bearing_errors
-
     e = np.zeros(n)
     if len(bearing_edges) == 0:
         return e
@@ -466,8 +461,6 @@ def samples_from(items: Iterable[AgentSample], core: MonitorCore) -> list[Metric
 
 def summarize_rows(core: MonitorCore, tolerance: float | None = None) -> dict:
     """controllers.metrics.summarize over exactly the rows the monitor emitted (= published)."""
-    from controllers import metrics as M
-
     ser = core.series()
     if len(ser["t"]) == 0:
         raise ValueError("no metrics rows: no agent state was received on a full grid point")

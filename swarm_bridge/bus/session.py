@@ -162,7 +162,27 @@ def declare_publisher(session: zenoh.Session, key_expr: str, block: bool = True,
 
 # ------------------------------------------------------------------ subscribing
 
-class BusSubscriber:
+class _Declared:
+    """Owns one zenoh subscriber in `self._sub`: `close()` undeclares it once; a context manager."""
+
+    _sub = None
+
+    def close(self) -> None:
+        sub, self._sub = self._sub, None
+        if sub is not None:
+            try:
+                sub.undeclare()
+            except Exception:  # the session may already be closed: nothing left to undeclare
+                pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class BusSubscriber(_Declared):
     """Subscribe to `key_expr`, decode each payload with the schema, count what is rejected.
 
     Decoded messages go to `callback(msg, key)` if given (called in zenoh's thread: keep it
@@ -267,19 +287,6 @@ class BusSubscriber:
                 return False
             time.sleep(0.005)
 
-    def close(self) -> None:
-        sub, self._sub = self._sub, None
-        if sub is not None:
-            try:
-                sub.undeclare()
-            except Exception:
-                pass
-
-    def __enter__(self) -> "BusSubscriber":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 # ------------------------------------------------------------------ liveliness
@@ -289,7 +296,7 @@ def declare_token(session: zenoh.Session, key_expr: str):
     return session.liveliness().declare_token(key_expr)
 
 
-class LivelinessWatcher:
+class LivelinessWatcher(_Declared):
     """Watch liveliness tokens matching `key_expr` (e.g. keys.alive_all(run)).
 
     on_put(key) / on_delete(key) are called in zenoh's thread (exceptions are swallowed and
@@ -327,19 +334,6 @@ class LivelinessWatcher:
         with self._cond:
             return bool(self._cond.wait_for(lambda: predicate(self.alive), timeout))
 
-    def close(self) -> None:
-        sub, self._sub = self._sub, None
-        if sub is not None:
-            try:
-                sub.undeclare()
-            except Exception:
-                pass
-
-    def __enter__(self) -> "LivelinessWatcher":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 # ------------------------------------------------------------------ queryables
