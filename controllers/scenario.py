@@ -16,7 +16,7 @@ Layout (unknown keys are errors, every section optional except `[formation]`):
     positions = [[...]]; attitudes = [[...]]
     [initial]                             # ... or a perturbation of the target
     seed = 1; position_noise = 0.5; attitude_noise_deg = 20.0; scale = 1.5
-    [control]  law, k_bearing, k_distance, max_speed, max_rate, rate_hz
+    [control]  law, k_bearing, k_distance, max_speed, max_rate, rate_hz, share_rate_hz, state_rate_hz
     [sensors]  bearing_noise_deg, range_noise_m, fov_deg, max_range_m, dropout, rate_hz, latency_s
     [safety]   min_separation_m, geofence_min, geofence_max, stale_after_s
     [sim]      duration, dt, tolerance
@@ -58,6 +58,11 @@ class ControlConfig:
     max_speed: float = 2.0  # m/s, applied to |v_body|
     max_rate: float = 1.0  # rad/s, applied to |w_body|
     rate_hz: float = 50.0  # controller loop rate
+    # what each agent puts on the bus per sim second: its Share (the head-term data its
+    # out-neighbours need; at most one per new camera message) and its State (for the monitor and
+    # the recording). Every message costs each receiver ~60 us of CPU, so these set the swarm size.
+    share_rate_hz: float = 15.0
+    state_rate_hz: float = 25.0
 
 
 @dataclass(frozen=True)
@@ -367,6 +372,7 @@ _LIMITS: dict[str, tuple[float | None, bool, float | None, bool]] = {
     "k_bearing": (0.0, False, None, False), "k_distance": (0.0, False, None, False),
     "max_speed": (0.0, True, None, True), "max_rate": (0.0, True, None, True),
     "rate_hz": (0.0, True, 10000.0, False),
+    "share_rate_hz": (0.0, True, 10000.0, False), "state_rate_hz": (0.0, True, 10000.0, False),
     "bearing_noise_deg": (0.0, False, 90.0, False), "range_noise_m": (0.0, False, None, False),
     "fov_deg": (0.0, True, 360.0, False), "max_range_m": (0.0, True, None, True),
     "dropout": (0.0, False, 1.0, False), "latency_s": (0.0, False, 10.0, False),

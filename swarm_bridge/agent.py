@@ -11,8 +11,9 @@ Two layers:
   and the lifecycle: heartbeat, telemetry rates, fresh measurements, hold setpoints streamed
   before OFFBOARD/GUIDED, arm, mode/arm confirmed from HEARTBEAT, then the control loop.
 
-Pacing (see `Agent._due`): control slots of 1/rate_hz in sim time (the bus Clock), centred on
-the camera's sampling grid, at most one tick per slot. A fresh camera message ticks at once
+Pacing (see `Agent._due`): control slots of 1/rate_hz in sim time (the bus Clock, ~10 Hz,
+extrapolated in between at its speedup), centred on the camera's sampling grid, at most one
+tick per slot. A fresh camera message ticks at once
 (latency); a slot that saw none is filled by a clock tick when the next slot begins. So the
 loop runs at exactly rate_hz per sim second with a 30 Hz or a 50 Hz camera. Without a sim clock
 on the bus (the field) the same slots run on the wall clock. The MAVLink socket is drained at
@@ -25,6 +26,9 @@ a neighbour below min_separation_m (measured ranges only) -> no closing velocity
 speed and rate limits. If the vehicle leaves OFFBOARD right after a pause of our own setpoint
 stream (this process starved), the mode is requested again once setpoints flow (max 5 times);
 any other mode change (a pilot, a GCS) is only reported.
+
+Bus rates: a Share on a new camera message at most at [control] share_rate_hz; a State at
+[control] state_rate_hz and on every change of its flags.
 """
 
 from __future__ import annotations
@@ -192,6 +196,8 @@ class AgentCore:
         self.needs_range = self.law != "bearing_only"  # 1/r in gradient and paper_literal
         self._cam_cache = None  # (camera message, cidx, b_body) of the last message seen
         self._rng_cache = None  # (range message, r_of)
+        self._own_cache = None  # (camera, range, out-edge arrays)
+        self._in_cache = None  # (share entries, in-edge arrays)
 
     # ------------------------------------------------------------------ inputs
     def share_entry(self, share: Share) -> "ShareEntry | None":
@@ -210,13 +216,45 @@ class AgentCore:
 
         shares: j -> Share (or its `share_entry`). Missing measurements drop their edge
         (counted). -> (inputs, dropped, dir_ned (k,3) unit vectors toward neighbours with a
-        known range, r (k,)) for min-separation.
+        known range, r (k,)) for min-separation. The edge tables of the own measurements and of
+        the shares are rebuilt only when those messages change (a fill tick reuses both).
         """
-        tab, n, i = self.tab, self.tab.n, self.i
-        dropped = 0
+        own = self._own_part(camera, rng)
+        ent = self._entries(shares)
+        inn = self._in_part(ent)
+        (out_ids, b_out, r_out, bstar_out, dout_ids, b_dout, r_dout, dstar_out, dropped_own,
+         have, near_b, near_r) = own
+        (in_ids, b_in, r_in, bstar_in, R_in, din_ids, b_din, r_din, dstar_in, R_din, dropped_in,
+         hi, near_in_ned, near_in_r) = inn
+        inputs = AgentInputs(self.i, R_i, out_ids, b_out, r_out, bstar_out, dout_ids, b_dout, r_dout, dstar_out,
+                             in_ids, b_in, r_in, bstar_in, R_in, din_ids, b_din, r_din, dstar_in, R_din)
+        self._level_masks = (have, hi)
+        # min-separation: own ranges (direction -R_i b_ij toward j) and ranges shared by heads
+        if len(near_r) or len(near_in_r):
+            dir_ned = np.concatenate([-(near_b @ R_i.T), near_in_ned])
+            r_sep = np.concatenate([near_r, near_in_r])
+        else:
+            dir_ned, r_sep = _EMPTY_DIR, _EMPTY_R
+        return inputs, dropped_own + dropped_in, dir_ned, r_sep
+
+    def _entries(self, shares: dict) -> tuple:
+        """The neighbours' share entries about i, in neighbour order (None: missing)."""
+        out = []
+        for j in self.tab.neighbours:
+            e = shares.get(j)
+            if e is not None and not isinstance(e, ShareEntry):
+                e = self.share_entry(e)
+            out.append(e)
+        return tuple(out)
+
+    def _own_part(self, camera: Camera | None, rng: Range | None) -> tuple:
+        """Out-edge arrays from i's own Camera and Range, cached per message pair."""
+        c = self._own_cache
+        if c is not None and c[0] is camera and c[1] is rng:
+            return c[2]
+        tab, n = self.tab, self.tab.n
         cidx, cam_b = self._camera_index(camera)
         r_of = self._range_of(rng)
-
         pc = cidx[tab.out_ids]
         have = pc >= 0
         b_out = cam_b[np.maximum(pc, 0)]
@@ -225,43 +263,38 @@ class AgentCore:
             have &= ~np.isnan(r_out)
         pd = cidx[tab.dist_out_ids]
         hd = (pd >= 0) & ~np.isnan(r_of[tab.dist_out_ids])
-        dropped += int(len(have) - np.count_nonzero(have) + len(hd) - np.count_nonzero(hd))
+        dropped = int(len(have) - np.count_nonzero(have) + len(hd) - np.count_nonzero(hd))
+        near = np.flatnonzero((r_of[:n] < self.min_separation_m) & (cidx >= 0))
+        out = (tab.out_ids[have], b_out[have], r_out[have], tab.bstar_out[have],
+               tab.dist_out_ids[hd], cam_b[pd[hd]], r_of[tab.dist_out_ids[hd]], tab.dstar_out[hd],
+               dropped, have, cam_b[cidx[near]], r_of[near])
+        self._own_cache = (camera, rng, out)
+        return out
 
-        # in-edges from the neighbours' shares: j's entry about i
-        ent = []
-        for j in tab.neighbours:
-            e = shares.get(j)
-            if e is not None and not isinstance(e, ShareEntry):
-                e = self.share_entry(e)
-            if e is not None:
-                ent.append(e)
-        by_bear = {e.j: e for e in ent if e.flags & EDGE_BEARING and (not self.needs_range or e.r == e.r)}
-        by_dist = {e.j: e for e in ent if e.flags & EDGE_DISTANCE and e.r == e.r}
+    def _in_part(self, ent: tuple) -> tuple:
+        """In-edge arrays from the neighbours' share entries, cached while the entries are the
+        same objects (the cache holds them, so identity cannot be reused)."""
+        c = self._in_cache
+        if c is not None and len(c[0]) == len(ent) and all(a is b for a, b in zip(c[0], ent)):
+            return c[1]
+        tab = self.tab
+        got = [e for e in ent if e is not None]
+        by_bear = {e.j: e for e in got if e.flags & EDGE_BEARING and (not self.needs_range or e.r == e.r)}
+        by_dist = {e.j: e for e in got if e.flags & EDGE_DISTANCE and e.r == e.r}
         hi = np.array([int(j) in by_bear for j in tab.in_ids], dtype=bool)
         hdi = np.array([int(j) in by_dist for j in tab.dist_in_ids], dtype=bool)
-        dropped += int(len(hi) - np.count_nonzero(hi) + len(hdi) - np.count_nonzero(hdi))
+        dropped = int(len(hi) - np.count_nonzero(hi) + len(hdi) - np.count_nonzero(hdi))
         eb = [by_bear[int(j)] for j in tab.in_ids[hi]]
         ed = [by_dist[int(j)] for j in tab.dist_in_ids[hdi]]
-        inputs = AgentInputs(
-            i, R_i,
-            tab.out_ids[have], b_out[have], r_out[have], tab.bstar_out[have],
-            tab.dist_out_ids[hd], cam_b[pd[hd]], r_of[tab.dist_out_ids[hd]], tab.dstar_out[hd],
-            tab.in_ids[hi], np.array([e.b for e in eb]).reshape(-1, 3), np.array([e.r for e in eb]),
-            tab.bstar_in[hi], np.array([e.R_j for e in eb]).reshape(-1, 3, 3),
-            tab.dist_in_ids[hdi], np.array([e.b for e in ed]).reshape(-1, 3), np.array([e.r for e in ed]),
-            tab.dstar_in[hdi], np.array([e.R_j for e in ed]).reshape(-1, 3, 3),
-        )
-        self._level_masks = (have, hi)
-        # min-separation: own ranges (direction -R_i b_ij toward j) and ranges shared by heads
-        near_own = np.flatnonzero((r_of[:n] < self.min_separation_m) & (cidx >= 0))
-        es = [e for e in ent if e.r < self.min_separation_m]
-        if len(near_own) or es:
-            dir_ned = np.concatenate([-(cam_b[cidx[near_own]] @ R_i.T),
-                                      np.array([e.R_j @ e.b for e in es]).reshape(-1, 3)])  # R_j b_ji: i -> j
-            r_sep = np.concatenate([r_of[near_own], np.array([e.r for e in es])])
-        else:
-            dir_ned, r_sep = _EMPTY_DIR, _EMPTY_R
-        return inputs, dropped, dir_ned, r_sep
+        es = [e for e in got if e.r < self.min_separation_m]
+        out = (tab.in_ids[hi], np.array([e.b for e in eb]).reshape(-1, 3), np.array([e.r for e in eb]),
+               tab.bstar_in[hi], np.array([e.R_j for e in eb]).reshape(-1, 3, 3),
+               tab.dist_in_ids[hdi], np.array([e.b for e in ed]).reshape(-1, 3), np.array([e.r for e in ed]),
+               tab.dstar_in[hdi], np.array([e.R_j for e in ed]).reshape(-1, 3, 3),
+               dropped, hi, np.array([e.R_j @ e.b for e in es]).reshape(-1, 3),  # R_j b_ji: i -> j
+               np.array([e.r for e in es]))
+        self._in_cache = (ent, out)
+        return out
     # ------------------------------------------------------------------ the tick
     def tick(self, R_i: np.ndarray | None, p_ned, camera: Camera | None, rng: Range | None,
              shares: dict[int, Share], stale: bool = False) -> TickResult:
@@ -377,6 +410,16 @@ class Agent:
         self.period = 1.0 / sc.control.rate_hz
         self.stale_after = (opts.stale_after_s or sc.safety.stale_after_s
                             or (5.0 / sc.sensors.rate_hz + sc.sensors.latency_s))
+        # bus rates (sim time): a Share at most every share_period (on a new camera message, with
+        # half a camera period of slack so a 30 Hz camera gives exactly every 2nd one at 15 Hz), a
+        # State every state_period (and on every change of flags: the monitor counts failsafes
+        # on their edges)
+        cam_period = 1.0 / sc.sensors.rate_hz
+        self.share_period = max(0.0, 1.0 / sc.control.share_rate_hz - 0.5 * cam_period)
+        self.state_period = max(0.0, 1.0 / sc.control.state_rate_hz - 0.5 * self.period)
+        # a neighbour's Share is fresh for 3 of its periods (or the measurement staleness if longer)
+        self.share_stale_after = max(self.stale_after, 3.0 / min(sc.control.share_rate_hz, sc.sensors.rate_hz)
+                                     + sc.sensors.latency_s)
         self._stop = threading.Event()
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
@@ -393,12 +436,15 @@ class Agent:
         self.shares: dict[int, ShareEntry] = {}
         self.t_clock = -math.inf  # latest sim time from Clock
         self.t_clock_wall = -math.inf  # monotonic receipt of it
+        self._t_sim_hi = -math.inf  # the largest sim time now_sim() returned (it never goes back)
         self.clock_seen = False
         self.speedup = 1.0  # sim s per wall s, from the Clock
         self._t_ref: float | None = None  # slot grid origin: the first camera's t_sim (or receipt time)
         self._last_slot = -(1 << 62)  # the last control slot that ticked
         self._owed_fill = False
         self._mono_polled = -math.inf
+        self._mono_drained = -math.inf
+        self._pull: list = []  # (pull BusSubscriber, handler)
         self._t_last_send = math.inf
         self._mono_last_send = math.inf
         self._mono_gap = -math.inf
@@ -415,6 +461,10 @@ class Agent:
         self.latencies: deque = deque(maxlen=100000)
         self._used_cam_seq = -1
         self._shared_cam_seq = -1
+        self._t_share_cam = -math.inf  # camera stamp of the last Share published
+        self._t_state = -math.inf  # sim time of the last State published, and its flags
+        self._state_flags = -1
+        self._latency_unreported = math.nan
         self._last_tick_mono = -math.inf
         self._cam_recv_mono = -math.inf
         self._active: dict[str, bool] = {}
@@ -458,13 +508,19 @@ class Agent:
                                     connect_timeout_s=10.0 if mode == "client" else None)
         self._pubs = {k: declare_publisher(self.session, key) for k, key in
                       (("share", keys.share(run, i)), ("state", keys.state(run, i)), ("event", keys.event(run, i)))}
-        # callbacks run in zenoh's receiving thread (direct): they only decode, copy and wake
+        # Only the camera, which starts a tick, runs a callback in zenoh's receiving thread (direct:
+        # decode, copy, wake). Range, Clock and the neighbours' Shares wait in zenoh's queues and
+        # are decoded on this thread after each tick's send (`_drain_bus`): no GIL hand-off per
+        # message, and none of that work on the measurement -> setpoint path.
         self._subs = [
             BusSubscriber(self.session, keys.camera(run, i), self._on_camera, expect=Camera, n=n, direct=True),
-            BusSubscriber(self.session, keys.range_(run, i), self._on_range, expect=Range, n=n, direct=True),
-            BusSubscriber(self.session, keys.clock(run), self._on_clock, expect=Clock, n=n, direct=True),
-        ] + [BusSubscriber(self.session, keys.share(run, j), self._on_share, expect=Share, n=n, direct=True)
+        ]
+        self._pull = [
+            (BusSubscriber(self.session, keys.range_(run, i), expect=Range, n=n, pull=True), self._on_range),
+            (BusSubscriber(self.session, keys.clock(run), expect=Clock, n=n, pull=True), self._on_clock),
+        ] + [(BusSubscriber(self.session, keys.share(run, j), expect=Share, n=n, pull=True), self._on_share)
              for j in self.core.tab.neighbours]
+        self._subs += [sub for sub, _ in self._pull]
         self._token = declare_token(self.session, keys.alive_agent(run, i))
         self.event(EventCode.STARTED, f"agent {i} started ({o.mode}, law {self.core.law}, {o.mavlink_url})")
 
@@ -472,7 +528,15 @@ class Agent:
     def rejected(self) -> int:
         return sum(s.rejected for s in self._subs)
 
-    # zenoh threads: copy and wake only
+    def _drain_bus(self) -> None:
+        """Decode what the pull subscribers queued (every payload validated, rejects counted) and
+        hand each valid message, oldest first, to its handler."""
+        for sub, handler in self._pull:
+            for msg, key in sub.poll():
+                handler(msg, key)
+        self._mono_drained = time.monotonic()
+
+    # zenoh thread (camera only): copy and wake; the other handlers run in _drain_bus
     def _on_camera(self, msg: Camera, key: str) -> None:
         if msg.agent != self.i:
             return
@@ -497,14 +561,15 @@ class Agent:
 
     def _on_clock(self, msg: Clock, key: str) -> None:
         with self._lock:
-            self.t_clock = max(self.t_clock, msg.t_sim)
-            self.t_clock_wall = time.monotonic()
+            if msg.t_sim > self.t_clock:
+                self.t_clock = msg.t_sim
+                # when it was published (it waited in the queue until this drain): the publisher's
+                # stamp on the same machine, at most 0.1 s back
+                waited = min(max(time.time() - msg.t_wall, 0.0), 0.1) if msg.t_wall > 0 else 0.0
+                self.t_clock_wall = time.monotonic() - waited
             self.clock_seen = True
             if msg.speedup > 0 and math.isfinite(msg.speedup):
                 self.speedup = msg.speedup
-            due = self._slot(self.t_clock) - 1 > self._last_slot
-        if due:
-            self._wake()
 
     def event(self, code: int, text: str, level: int = Level.INFO) -> None:
         t = self.t_clock if math.isfinite(self.t_clock) else math.nan
@@ -516,11 +581,20 @@ class Agent:
             print(f"swarm-bridge agent {self.i}: {text}", file=sys.stderr, flush=True)
 
     # ------------------------------------------------------------------ time
+    # Clocks come at ~10 Hz (each one costs every agent a message); in between, sim time is
+    # extrapolated at the Clock's speedup for at most this long (wall s), so a stalled SITL
+    # stalls the estimate too
+    CLOCK_EXTRAPOLATE_S = 0.25
+
     def now_sim(self) -> float:
-        """Sim time: the bus clock (or, in the field, the wall clock's monotonic seconds)."""
+        """Sim time: the last Clock extrapolated at its speedup (never decreasing, never behind
+        the newest camera stamp); in the field, without a clock, the wall clock's monotonic s."""
         if self.clock_seen:
             cam = self.camera
-            return max(self.t_clock, cam.t_sim if cam is not None else -math.inf)
+            dt = min(time.monotonic() - self.t_clock_wall, self.CLOCK_EXTRAPOLATE_S)
+            t = max(self.t_clock + dt * self.speedup, cam.t_sim if cam is not None else -math.inf, self._t_sim_hi)
+            self._t_sim_hi = t
+            return t
         return time.monotonic()
 
     def measurements_stale(self) -> bool:
@@ -528,17 +602,17 @@ class Agent:
         tab = self.core.tab
         if len(tab.share_ids) == 0:  # a pure head: judge by its neighbours' shares
             newest = max((s.t_meas for s in self.shares.values()), default=-math.inf) if self.shares else -math.inf
-            return self.clock_seen and self.t_clock - newest > self.stale_after
+            return self.clock_seen and self.now_sim() - newest > self.share_stale_after
         if cam is None:
             return True
         if self.clock_seen:
             if time.monotonic() - self.t_clock_wall > 1.0:
                 return True  # the sim clock stalled (SITL paused or gone)
-            return self.t_clock - cam.t_sim > self.stale_after
+            return self.now_sim() - cam.t_sim > self.stale_after
         return time.monotonic() - self._cam_recv_mono > self.stale_after  # no sim clock (field): wall time
 
     def _fresh_shares(self, t_now: float) -> dict[int, ShareEntry]:
-        return {j: s for j, s in self.shares.items() if t_now - s.t_meas <= self.stale_after}
+        return {j: s for j, s in self.shares.items() if t_now - s.t_meas <= self.share_stale_after}
 
     # ------------------------------------------------------------------ MAVLink helpers
     def _service(self, wait_s: float = 0.0, mavlink_wakes: bool = True) -> None:
@@ -564,6 +638,8 @@ class Agent:
             pass
         if mavlink_wakes or time.monotonic() - self._mono_polled >= 0.1:
             self._poll_link()
+        if mavlink_wakes or time.monotonic() - self._mono_drained >= 0.1:
+            self._drain_bus()  # the control loop drains after each tick's send
         link.heartbeat_due()
         if self._stop.is_set():
             raise _Stopped()
@@ -576,9 +652,8 @@ class Agent:
 
     def _send(self, setp: sp.Setpoint) -> None:
         link = self.link
-        for m in sp.setpoint_messages(setp, link.time_boot_ms(), link.target_system, link.target_component,
-                                      link.autopilot or "px4"):
-            link.send(m)
+        link.send_batch(sp.setpoint_messages(setp, link.time_boot_ms(), link.target_system, link.target_component,
+                                             link.autopilot or "px4"))
         self.setpoints_sent += 1
         mono = time.monotonic()
         t = self.now_sim() if self.clock_seen else mono
@@ -826,7 +901,10 @@ class Agent:
         if self._owed_fill:
             return 0.0  # the owed tick goes out right away
         if self.clock_seen and time.monotonic() - self.t_clock_wall <= 0.5:
-            return 0.25  # woken by the clock / camera callbacks; a timeout only to keep the heartbeat
+            # the next slot boundary in sim time (camera callbacks wake us earlier)
+            t_ref = self._t_ref if self._t_ref is not None else 0.0
+            t_next = t_ref + (self._last_slot + 1.5) * self.period
+            return max(0.0, min(0.25, (t_next - self.now_sim()) / max(self.speedup, 1e-3)))
         if self.clock_seen:
             return max(0.0, min(0.25, self._last_tick_mono + self.period - time.monotonic()))
         t_ref = self._t_ref if self._t_ref is not None else 0.0
@@ -853,6 +931,7 @@ class Agent:
             # (their setpoints) before this one's bookkeeping and publishing, which can wait
             time.sleep(self.POST_SEND_YIELD_S)
         self._poll_link()  # off the latency path: the newest attitude for the next tick
+        self._drain_bus()  # and the newest clock, range and shares
         latency = math.nan
         if cam is not None and cam.seq != self._used_cam_seq and not stale:
             latency = t_sent - cam.t_wall_pub
@@ -866,7 +945,15 @@ class Agent:
             self.stale_ticks += 1
         self._flags_and_events(res.setpoint.flags, stale)
         self._publish_share()
-        self._publish_state(res, latency, period, cam)
+        if math.isfinite(latency):
+            self._latency_unreported = latency
+        t = self.now_sim() if self.clock_seen else mono
+        if self.flags != self._state_flags or t - self._t_state >= self.state_period:
+            # the State carries the newest camera tick's latency not reported yet (a sample of them
+            # all: the full series is in the STOPPED event)
+            self._publish_state(res, self._latency_unreported, period, cam)
+            self._latency_unreported = math.nan
+            self._t_state, self._state_flags = t, self.flags
 
     def _flags_and_events(self, sp_flags: int, stale: bool) -> None:
         link = self.link
@@ -903,13 +990,15 @@ class Agent:
                     self.event(code, f"{name} {'active' if on else 'cleared'}", level if on else Level.INFO)
 
     def _publish_share(self) -> None:
-        """Publish i's Share once per new camera message (the only time its content is new)."""
+        """Publish i's Share on a new camera message (the only time its content is new), at most
+        at [control] share_rate_hz in camera time."""
         with self._lock:
             cam, rng = self.camera, self.rng
         q = self.link.tel.q_ned_body if self.link is not None else None
-        if cam is None or q is None or cam.seq == self._shared_cam_seq:
+        if cam is None or q is None or cam.seq == self._shared_cam_seq or cam.t_sim - self._t_share_cam < self.share_period:
             return
         self._shared_cam_seq = cam.seq
+        self._t_share_cam = cam.t_sim
         qa = np.asarray(q, dtype=float)
         qa = qa / np.linalg.norm(qa)  # float32 on the MAVLink wire: renormalize to the schema's 1e-6
         msg = self.core.share_message(self.seq_share, self.now_sim(), qa, cam, rng)

@@ -195,6 +195,24 @@ class VehicleLink:
         self.mav.send(msg)
         self.sent += 1
 
+    def send_batch(self, msgs) -> None:
+        """Send several messages in one write: over UDP one datagram holding their frames
+        back to back (PX4, ArduPilot and MAVProxy parse every frame of a datagram), which costs
+        one syscall and one wake-up of the receiver instead of one per message."""
+        if len(msgs) == 1:
+            self.send(msgs[0])
+            return
+        mav = self.mav
+        frames = []
+        for m in msgs:
+            frames.append(m.pack(mav))  # signs too when signing is on
+            mav.seq = (mav.seq + 1) % 256
+        buf = b"".join(frames)
+        mav.total_packets_sent += len(frames)
+        mav.total_bytes_sent += len(buf)
+        mav.file.write(buf)
+        self.sent += len(frames)
+
     def send_heartbeat(self) -> None:
         self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                                 mavlink.MAV_STATE_ACTIVE)

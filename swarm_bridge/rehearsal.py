@@ -90,9 +90,9 @@ class RehearsalConfig:
     stop_grace: float = 5.0
     scale_offboard_timeout: bool = True  # PX4 COM_OF_LOSS_T = speedup / 2 above speedup 2 (see vehicle_params)
     sitl_max_catchup_s: float | None = 0.1  # SITL --max-catchup: slip instead of bursting sim time
-    # SITL --clock-hz: one Clock per control slot is all an agent needs (its fill ticks; cameras
-    # carry sim time too); None: max(50, control rate_hz). Each Clock costs every agent a wake-up.
-    sitl_clock_hz: float | None = None
+    # SITL --clock-hz: agents extrapolate sim time between Clocks at its speedup (cameras carry
+    # sim time too), so a few per second are enough; each Clock costs every agent a message.
+    sitl_clock_hz: float = 10.0
     recorder_nice: int = 10  # os.nice() increment of the recorder process (0: same priority)
     agent_start_retries: int = 2  # restarts of an agent whose lifecycle failed (exit 1 before ready)
     table_stream: Any = None  # None: no live table; else a text stream
@@ -287,7 +287,7 @@ class Rehearsal:
                           "--speedup", repr(float(self.cfg.speedup)), "--seed", str(self.cfg.seed), "--stats",
                           *self._common_bus_args(),
                           *(["--max-catchup", repr(float(self.cfg.sitl_max_catchup_s))] if self.cfg.sitl_max_catchup_s else []),
-                          "--clock-hz", repr(float(self.cfg.sitl_clock_hz or max(50.0, self.scenario.control.rate_hz))),
+                          "--clock-hz", repr(float(self.cfg.sitl_clock_hz)),
                           *self.cfg.extra_sitl_args)
 
     def recorder_argv(self) -> list[str]:

@@ -574,6 +574,42 @@ def test_link_keeps_only_wanted_frames_of_a_datagram():
     assert _keep_frames(s_att + s_hb, frozenset({0})) == s_hb  # 13-byte signature skipped with its frame
 
 
+@pytest.mark.parametrize("signed", [False, True])
+def test_send_batch_puts_both_setpoint_frames_in_one_datagram(signed):
+    """One tick's #84 + #82 go out as ONE UDP datagram whose frames a MAVLink parser reads back
+    in order, with consecutive sequence numbers (and valid signatures when signing is on)."""
+    import socket as _socket
+
+    from swarm_bridge import setpoints as sp
+    from swarm_bridge.mavlink_link import VehicleLink
+
+    key = os.urandom(32) if signed else None
+    rx = _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    try:
+        with VehicleLink(f"udpout:127.0.0.1:{rx.getsockname()[1]}", source_system=3, signing_key=key) as link:
+            setp = sp.rigid_body_setpoint(np.eye(3), np.array([0.5, -0.2, 0.1]), np.array([0.0, 0.0, 0.3]), 2.0, 1.0)
+            msgs = sp.setpoint_messages(setp, 1234, 3, 1, "px4")
+            assert len(msgs) == 2
+            link.send_batch(msgs)
+            data = rx.recv(65535)
+            assert link.sent == 2
+        r = mavlink.MAVLink(None)
+        r.robust_parsing = True
+        if signed:
+            r.signing.secret_key = key
+        got = r.parse_buffer(data)
+        assert [m.get_type() for m in got] == ["SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET"]
+        assert got[1].get_seq() == (got[0].get_seq() + 1) % 256
+        assert got[0].type_mask == sp.TYPE_MASK_VELOCITY == 3527 and got[0].coordinate_frame == 1
+        assert np.allclose([got[0].vx, got[0].vy, got[0].vz], setp.v_ned, atol=1e-6)
+        assert np.allclose([got[1].body_roll_rate, got[1].body_pitch_rate, got[1].body_yaw_rate], setp.w_body, atol=1e-6)
+        assert all(m.get_signed() == signed for m in got)
+    finally:
+        rx.close()
+
+
 @pytest.mark.timeout(60)
 def test_agent_reengages_only_after_its_own_setpoint_gap(rig):
     """Agent stopped (SIGSTOP) 1.5 s: the vehicle's offboard loss drops it to POSCTL; the agent
