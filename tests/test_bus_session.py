@@ -355,3 +355,69 @@ def test_liveliness_history_reports_existing_tokens(pair):
     finally:
         if tok is not None:
             tok.undeclare()
+
+
+def _poll_until(sub: BusSubscriber, done, timeout: float = 5.0) -> list:
+    """Pull mode: poll() until done(msg) for one of the messages; returns every message polled."""
+    out, deadline = [], time.monotonic() + timeout
+    while not any(done(m) for m, _ in out):
+        assert time.monotonic() < deadline, f"timed out after {len(out)} messages"
+        out.extend(sub.poll())
+        time.sleep(0.01)
+    return out
+
+
+def test_pull_mode_decodes_only_when_polled_in_order_and_counts_rejections(pair):
+    a, b, _ = pair
+    with BusSubscriber(b, keys.all_agents(RUN, "camera"), n=4, expect=Camera, pull=True) as sub:
+        pub = declare_publisher(a, keys.camera(RUN, 1))
+        deadline = time.monotonic() + 5
+        while not sub.poll():  # probes until the route exists
+            assert time.monotonic() < deadline, "no route between the sessions"
+            pub.put(cam(0).encode())
+            time.sleep(0.02)
+        time.sleep(0.1)
+        sub.poll()  # in-flight probes
+        r0 = sub.received
+        bad = [b"garbage", cam(0, agent=7).encode(), Clock(1.0).encode()]
+        for payload in bad:
+            pub.put(payload)
+        for k in range(50):
+            pub.put(cam(1000 + k).encode())
+        time.sleep(0.3)
+        # nothing is decoded (or counted) in zenoh's threads: it waits for the owner's poll
+        assert sub.received == r0 and sub.rejected == 0
+        msgs = _poll_until(sub, lambda m: m.seq == 1049)
+        assert [m.seq for m, _ in msgs] == list(range(1000, 1050))  # BLOCK + reliable: all, in order
+        assert all(key == keys.camera(RUN, 1) for _, key in msgs)
+        assert sub.received - r0 == 50
+        assert sub.rejected == len(bad)
+        assert sub.rejected_by == {"length": 1, "invalid": 1, "type": 1}
+        assert sub.poll() == [] and sub.get(timeout=0) is None
+
+
+def test_pull_mode_latest_per_key_and_get(pair):
+    a, b, _ = pair
+    with BusSubscriber(b, keys.all_agents(RUN, "camera"), n=4, expect=Camera, pull=True) as sub:
+        pubs = {i: declare_publisher(a, keys.camera(RUN, i)) for i in (1, 3)}
+        deadline = time.monotonic() + 5
+        while not sub.poll():
+            assert time.monotonic() < deadline, "no route between the sessions"
+            pubs[1].put(cam(0, agent=1).encode())
+            time.sleep(0.02)
+        time.sleep(0.1)
+        sub.poll()
+        for k in range(1, 6):
+            pubs[1].put(cam(k, agent=1).encode())
+            pubs[3].put(cam(10 + k, agent=3).encode())
+        pubs[3].put(b"garbage")  # newest on key 3 is malformed: the latest VALID one is kept, the bad one counted
+        time.sleep(0.3)
+        latest = sub.poll_latest()
+        assert {k: m.seq for k, m in latest.items()} == {keys.camera(RUN, 1): 5, keys.camera(RUN, 3): 15}
+        assert sub.rejected == 1
+        pubs[1].put(cam(42, agent=1).encode())
+        got = sub.get(timeout=5.0)
+        assert got is not None and got[0].seq == 42
+    assert sub.poll() == []  # closed: nothing, no error
+    with pytest.raises(ValueError):
+        BusSubscriber(b, keys.camera(RUN, 1), lambda m, k: None, pull=True)
