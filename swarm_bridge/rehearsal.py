@@ -28,6 +28,7 @@ Summary = controllers.metrics.summarize over exactly the Metrics rows published 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -68,6 +69,25 @@ class RehearsalError(RuntimeError):
     possibly followed by the failing child's log tail."""
 
 
+ZENOH_RUNTIME_LEAN = ("(rx: (worker_threads: 1), tx: (worker_threads: 1), app: (worker_threads: 1), "
+                      "acc: (handover: app), net: (handover: app))")
+
+
+@contextlib.contextmanager
+def _zenoh_runtime(spec: str | None):
+    """ZENOH_RUNTIME=spec while zenoh starts its runtime pools in this process (read once, at
+    the first session), then the environment as it was, so children do not inherit it. An
+    existing ZENOH_RUNTIME is left alone."""
+    if spec is None or "ZENOH_RUNTIME" in os.environ:
+        yield
+        return
+    os.environ["ZENOH_RUNTIME"] = spec
+    try:
+        yield
+    finally:
+        os.environ.pop("ZENOH_RUNTIME", None)
+
+
 @dataclass
 class RehearsalConfig:
     """Everything `swarm-bridge rehearse` takes. duration None = the scenario's [sim] duration."""
@@ -94,6 +114,14 @@ class RehearsalConfig:
     # carry sim time too); None: max(50, control rate_hz). Each Clock costs every agent a wake-up.
     sitl_clock_hz: float | None = None
     recorder_nice: int = 10  # os.nice() increment of the recorder process (0: same priority)
+    # ZENOH_RUNTIME of the hub (this process) and of the recorder: one worker thread per pool,
+    # accept/net work handed over to app (~15 % less CPU per message; a full hand-over deadlocks).
+    # None: zenoh's defaults. An explicit ZENOH_RUNTIME in the environment always wins.
+    hub_zenoh_runtime: str | None = ZENOH_RUNTIME_LEAN
+    recorder_zenoh_runtime: str | None = ZENOH_RUNTIME_LEAN
+    # the hub forwards to the recorder without the express flag (batched: fewer frames, less CPU
+    # on both sides per message; the recorder needs throughput, not latency). Agents unaffected.
+    recorder_batched: bool = True
     agent_start_retries: int = 2  # restarts of an agent whose lifecycle failed (exit 1 before ready)
     table_stream: Any = None  # None: no live table; else a text stream
     table_period_s: float = 0.5
@@ -206,8 +234,8 @@ class Rehearsal:
         self.sup: procs.Supervisor | None = None
         self.hub = None
         self.hub_endpoint: str | None = None
+        self.recorder_zid: str | None = None  # its zenoh id, named by the hub's batching rule
         self.base_port: int | None = None
-        self._inbox: deque = deque()
         self._subs: list = []
         self._pub_metrics = None
         self._pub_event = None
@@ -218,7 +246,8 @@ class Rehearsal:
         # (receipt wall time, agent, setpoints_sent, t_sim) and (state t_wall, loop_latency) per State (bench)
         self.state_log: deque = deque(maxlen=2_000_000)
         self.all_states: deque = deque(maxlen=2_000_000)
-        self.rejected_at_monitor = 0
+        self.rejected_at_monitor = 0  # decoded at the hub but inconsistent (State on another agent's key)
+        self._rejected_by_subs = 0  # schema rejections of the hub's subscribers, kept after they close
         self.agent_restarts = 0
         self.params_set: dict[str, float] = {}
         self.metrics_published = 0
@@ -248,25 +277,33 @@ class Rehearsal:
         return str(path)
 
     def _open_hub(self) -> None:
-        from swarm_bridge.bus.session import BusError, open_session
+        from swarm_bridge.bus.session import BusError, batch_towards, make_zid, open_session
 
+        overrides = None
+        if self.cfg.record and self.cfg.recorder_batched:
+            self.recorder_zid = make_zid()
+            overrides = {"qos/network": batch_towards([self.recorder_zid], f"{keys.prefix(self.run_id)}/**")}
         last: Exception | None = None
         for _ in range(5):
             ep = procs.free_tcp_endpoint()
             try:
-                self.hub = open_session(mode="router", listen=[ep], fast_lease=True)
+                with _zenoh_runtime(self.cfg.hub_zenoh_runtime):
+                    self.hub = open_session(mode="router", listen=[ep], fast_lease=True, overrides=overrides)
                 self.hub_endpoint = ep
                 break
             except BusError as e:  # the port was taken between probe and bind: try another
                 last = e
         if self.hub is None:
             raise RehearsalError(f"cannot open the zenoh hub: {last}")
-        # callbacks only copy bytes; decoding happens in the monitor loop
-        push = self._inbox.append
+        # pull mode: zenoh queues the raw samples; the monitor loop (pump) decodes them in
+        # batches, so the router's threads never wait for the GIL and no Python thread wakes
+        # up per message
+        from swarm_bridge.bus.session import BusSubscriber
+
+        n = self.scenario.n
         for key in (keys.all_agents(self.run_id, "state"), keys.all_agents(self.run_id, "event"),
                     keys.source_event(self.run_id, "*"), keys.clock(self.run_id)):
-            self._subs.append(self.hub.declare_subscriber(
-                key, lambda sample, _push=push: _push((str(sample.key_expr), sample.payload.to_bytes()))))
+            self._subs.append(BusSubscriber(self.hub, key, n=n, pull=True))
         from swarm_bridge.bus.session import declare_publisher
 
         self._pub_metrics = declare_publisher(self.hub, keys.metrics(self.run_id))
@@ -293,8 +330,19 @@ class Rehearsal:
     def recorder_argv(self) -> list[str]:
         extra = (["--viewer"] if self.cfg.viewer else []) + (
             ["--serve", str(self.cfg.serve_port)] if self.cfg.serve_port is not None else [])
+        if self.recorder_zid is not None:
+            extra += ["--zenoh-id", self.recorder_zid]
         return child_argv("swarm-bridge", "record", "--rrd", str(self.rrd_path), *self._common_bus_args(),
                           "--scenario", self.scenario_arg, *extra)
+
+    def recorder_env(self) -> dict[str, str]:
+        """Extra environment of the recorder: its nice increment, its ZENOH_RUNTIME."""
+        env = {}
+        if self.cfg.recorder_nice:
+            env["SWARM_BRIDGE_NICE"] = str(self.cfg.recorder_nice)
+        if self.cfg.recorder_zenoh_runtime and "ZENOH_RUNTIME" not in self.sup.env:
+            env["ZENOH_RUNTIME"] = self.cfg.recorder_zenoh_runtime
+        return env
 
     @property
     def rrd_path(self) -> Path:
@@ -322,8 +370,7 @@ class Rehearsal:
                 # niced: when the cores are saturated the flight (SITL, agents, hub) gets the CPU
                 # first; the recorder lags and catches up (it queues, nothing is dropped)
                 self.sup.start("recorder", self.recorder_argv(), ready=RECORDER_READY,
-                               ready_timeout=self.cfg.ready_timeout,
-                               env={"SWARM_BRIDGE_NICE": str(self.cfg.recorder_nice)} if self.cfg.recorder_nice else None)
+                               ready_timeout=self.cfg.ready_timeout, env=self.recorder_env() or None)
             self.base_port = procs.free_udp_block(self.scenario.n)
         except procs.ChildError as e:
             self.error = str(e)
@@ -479,39 +526,42 @@ class Rehearsal:
 
     def pump(self, timeout: float = 0.0) -> int:
         """Decode what arrived, feed the monitor, publish completed rows; returns messages handled."""
-        if not self._inbox and timeout > 0:
+        if timeout > 0:
             time.sleep(timeout)
         handled = 0
-        n = self.scenario.n
-        while self._inbox:
-            key, payload = self._inbox.popleft()
-            handled += 1
-            try:
-                msg = S.decode(payload, n)
-            except S.SchemaError:
-                self.rejected_at_monitor += 1
-                continue
-            if isinstance(msg, S.State):
-                if keys.agent_from_key(key) != msg.agent:
-                    self.rejected_at_monitor += 1
-                    continue
-                self.states_seen += 1
-                prev = self.last_state.get(msg.agent)
-                if prev is not None and msg.seq < prev.seq:  # a restarted agent: seq from 0 again
-                    self._seq_offset[msg.agent] = self._seq_offset.get(msg.agent, 0) + prev.seq + 1
-                self.last_state[msg.agent] = msg
-                self.state_log.append((time.time(), msg.agent, msg.setpoints_sent, msg.t_sim))
-                self.all_states.append((msg.t_wall, msg.loop_latency))
-                for row in self.core.on_state(sample_from_state(msg), wall=time.monotonic()):
-                    self._publish_row(row)
-            elif isinstance(msg, S.Event):
-                self.events.append(msg)
-                self.core.on_event(msg.level)
-            elif isinstance(msg, S.Clock):
-                self.t_sim_clock = max(self.t_sim_clock, msg.t_sim)
+        for sub in self._subs:
+            for msg, key in sub.poll():
+                handled += 1
+                self._handle(msg, key)
         if self.table is not None:
             self.table.maybe_render(self.core, self.t_sim_clock)
         return handled
+
+    def _handle(self, msg, key: str) -> None:
+        """One decoded message from the hub's subscriptions: State -> monitor, Event, Clock."""
+        if isinstance(msg, S.State):
+            if keys.agent_from_key(key) != msg.agent:
+                self.rejected_at_monitor += 1
+                return
+            self.states_seen += 1
+            prev = self.last_state.get(msg.agent)
+            if prev is not None and msg.seq < prev.seq:  # a restarted agent: seq from 0 again
+                self._seq_offset[msg.agent] = self._seq_offset.get(msg.agent, 0) + prev.seq + 1
+            self.last_state[msg.agent] = msg
+            self.state_log.append((time.time(), msg.agent, msg.setpoints_sent, msg.t_sim))
+            self.all_states.append((msg.t_wall, msg.loop_latency))
+            for row in self.core.on_state(sample_from_state(msg), wall=time.monotonic()):
+                self._publish_row(row)
+        elif isinstance(msg, S.Event):
+            self.events.append(msg)
+            self.core.on_event(msg.level)
+        elif isinstance(msg, S.Clock):
+            self.t_sim_clock = max(self.t_sim_clock, msg.t_sim)
+
+    @property
+    def payloads_rejected_at_hub(self) -> int:
+        """Malformed payloads the hub's subscribers and the monitor dropped (counted, never raised)."""
+        return self.rejected_at_monitor + self._rejected_by_subs + sum(s.rejected for s in self._subs)
 
     def _publish_row(self, row) -> None:
         if self.t_first_row is None:
@@ -601,11 +651,9 @@ class Rehearsal:
                     self.recorder_counts = parse_recorder_counts(rec[-1].log_path)
                 self.sup.stop_all()  # anything else, never leaves a child behind
         finally:
+            self._rejected_by_subs = sum(s.rejected for s in self._subs)
             for s in self._subs:
-                try:
-                    s.undeclare()
-                except Exception:
-                    pass
+                s.close()
             self._subs.clear()
             if self.hub is not None:
                 try:
@@ -646,7 +694,7 @@ class Rehearsal:
         lf = self.core.link()
         out["wall_time_s"] = round(time.monotonic() - self.wall_start, 3)
         out.update(lf.as_dict())
-        out["payloads_rejected"] += self.rejected_at_monitor
+        out["payloads_rejected"] += self.payloads_rejected_at_hub
         out["scenario"] = self.scenario.name
         out["n"] = self.scenario.n
         out["law"] = self.scenario.control.law

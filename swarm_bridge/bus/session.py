@@ -35,7 +35,7 @@ from .schema import Formation, Message, SchemaError, decode
 __all__ = [
     "BusError", "zenoh_config", "open_session", "free_tcp_endpoint", "check_endpoint",
     "BusSubscriber", "declare_publisher", "declare_token", "LivelinessWatcher",
-    "serve", "serve_formation", "query_formation", "FAST_LEASE_MS", "FAST_KEEP_ALIVE",
+    "serve", "serve_formation", "query_formation", "FAST_LEASE_MS", "FAST_KEEP_ALIVE", "make_zid", "batch_towards",
 ]
 
 FAST_LEASE_MS = 1000  # transport/link/tx/lease: a hung peer is declared gone after ~0.8 s
@@ -71,6 +71,8 @@ def zenoh_config(
     config_file: str | os.PathLike | None = None,
     fast_lease: bool = False,
     connect_timeout_s: float | None = None,
+    zid: str | None = None,
+    overrides: dict | None = None,
 ) -> zenoh.Config:
     """A zenoh.Config with explicit endpoints and multicast + gossip scouting off.
 
@@ -79,7 +81,12 @@ def zenoh_config(
     loaded first; a bad file raises BusError naming the file. fast_lease: transport lease 1 s,
     keep_alive 4 (a hung peer is detected in ~1 s instead of ~10 s). connect_timeout_s: how
     long a client keeps trying to reach its router when opening (default: zenoh's, fails fast).
+    zid: the session's zenoh id (lowercase hex, no leading zero; see `make_zid`), so a router's
+    per-peer rules (`qos/network` zids) can name it. overrides: {config path: JSON value}
+    inserted last, e.g. {"qos/network": [...]}.
     """
+    if zid is not None and not re.fullmatch(r"[1-9a-f][0-9a-f]{0,31}", zid):
+        raise BusError(f"zenoh id {zid!r}: 1-32 lowercase hex digits, no leading zero")
     if mode is not None and mode not in ("peer", "client", "router"):
         raise BusError(f"zenoh mode {mode!r}: one of peer, client, router")
     if config_file is not None:
@@ -112,6 +119,10 @@ def zenoh_config(
         if fast_lease:
             conf.insert_json5("transport/link/tx/lease", str(FAST_LEASE_MS))
             conf.insert_json5("transport/link/tx/keep_alive", str(FAST_KEEP_ALIVE))
+        if zid is not None:
+            conf.insert_json5("id", json.dumps(zid))
+        for path, value in (overrides or {}).items():
+            conf.insert_json5(path, json.dumps(value))
     except Exception as e:
         raise BusError(f"zenoh config: {_zerr_line(e)}") from None
     return conf
@@ -131,9 +142,11 @@ def open_session(
     config_file: str | os.PathLike | None = None,
     fast_lease: bool = False,
     connect_timeout_s: float | None = None,
+    zid: str | None = None,
+    overrides: dict | None = None,
 ) -> zenoh.Session:
     """Open a zenoh session (see `zenoh_config`); one-line BusError on failure."""
-    conf = zenoh_config(mode, listen, connect, config_file, fast_lease, connect_timeout_s)
+    conf = zenoh_config(mode, listen, connect, config_file, fast_lease, connect_timeout_s, zid, overrides)
     try:
         return zenoh.open(conf)
     except Exception as e:
@@ -142,6 +155,22 @@ def open_session(
         if "Address already in use" in msg or "address already in use" in msg.lower():
             raise BusError(f"cannot listen on {', '.join(listen) or where}: address already in use") from None
         raise BusError(f"zenoh {mode or 'session'} ({where}): {msg}") from None
+
+
+def make_zid() -> str:
+    """A fresh random zenoh id (128-bit lowercase hex, no leading zero)."""
+    import secrets
+
+    return f"{secrets.randbits(127) | (1 << 127):x}"
+
+
+def batch_towards(zids: Sequence[str], key_expr: str = "**") -> list[dict]:
+    """`qos/network` rules for a router: PUTs on `key_expr` it forwards to the sessions `zids`
+    lose the express flag, so they travel in batches (several messages per write and per
+    read on both sides) instead of one frame each: for a recorder, which needs throughput,
+    not per-message latency. Publishers and every other route keep their own QoS."""
+    return [{"id": "batch_towards", "zids": list(zids), "messages": ["put"], "flows": ["egress"],
+             "key_exprs": [key_expr], "overwrite": {"express": False}}]
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:

@@ -28,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--run-id", default="default", help="bus run id (key prefix sb/<run-id>/)")
     ap.add_argument("--scenario", metavar="S", help="scenario name or file (else asked on the bus)")
     ap.add_argument("--recording-id", metavar="ID", help="rerun recording id (default: the run id)")
+    ap.add_argument("--zenoh-id", metavar="HEX", help="this session's zenoh id (a router's per-peer QoS rules name it)")
     ap.add_argument("--flush-period", type=float, default=0.25, metavar="S",
                     help="seconds between writes to the sinks (grows when writing gets expensive)")
     return ap
@@ -56,4 +57,4 @@ def main(argv: list[str]) -> int:
 
     return run_recorder(rrd=a.rrd, viewer=a.viewer, serve_port=a.serve, connect=a.zenoh_connect,
                         config_file=a.zenoh_config, run_id=a.run_id, scenario=scenario,
-                        recording_id=a.recording_id, flush_period_s=a.flush_period)
+                        recording_id=a.recording_id, flush_period_s=a.flush_period, zid=a.zenoh_id)

@@ -7,8 +7,8 @@ Two parts:
   dropped: every State buffered is written at the next flush (a pose row when the autopilot pose
   is known, and always a row of `/agents/<i>/state`, the ledger review counts).
 - `run_recorder(...)` (the process): opens the zenoh session, subscribes (State, Camera, Share,
-  Event, Metrics, liveliness), declares `alive/recorder`, asks for the formation, feeds the core
-  from zenoh's threads through a lock-free deque, flushes on a period, and on SIGINT/SIGTERM
+  Event, Metrics, liveliness), declares `alive/recorder`, asks for the formation, decodes what
+  the pull-mode subscribers queued in batches on its main thread, flushes on a period, and on SIGINT/SIGTERM
   drains what is in flight, flushes, logs the summary and closes every sink (the .rrd gets its
   footer, `rerun rrd verify` passes).
 
@@ -506,7 +506,7 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
                  connect: list[str] | None = None, config_file: str | None = None, run_id: str = "default",
                  scenario: Any = None, recording_id: str | None = None, flush_period_s: float = 0.25,
                  formation_timeout_s: float = 30.0, drain_quiet_s: float = 0.2, drain_max_s: float = 2.0,
-                 out=sys.stdout, err=sys.stderr) -> int:
+                 zid: str | None = None, out=sys.stdout, err=sys.stderr) -> int:
     """The `swarm-bridge record` process. Returns the exit code (0 after a signal)."""
 
     from swarm_bridge.bus import keys, session as bus
@@ -536,14 +536,15 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
         # file decides for itself
         mode = "client" if connect and config_file is None else None
         sess = bus.open_session(mode=mode, connect=list(connect or []), config_file=config_file,
-                                connect_timeout_s=10.0 if mode == "client" else None)
+                                connect_timeout_s=10.0 if mode == "client" else None, zid=zid)
         n = formation.n if formation is not None else None
         topics = [("state", keys.all_agents(run_id, "state")), ("camera", keys.all_agents(run_id, "camera")),
                   ("share", keys.all_agents(run_id, "share")), ("event", keys.all_agents(run_id, "event")),
                   ("event", keys.source_event(run_id, "*")), ("metrics", keys.metrics(run_id))]
         for kind, key in topics:
-            cb = (lambda k: (lambda msg, key: inbox.append((k, msg))))(kind)
-            subs.append((kind, bus.BusSubscriber(sess, key, cb, expect=_EXPECT[kind], n=n)))
+            # pull mode: zenoh queues raw samples, the main loop decodes them in batches (no GIL
+            # hand-off per message; zenoh's threads never wait for Python)
+            subs.append((kind, bus.BusSubscriber(sess, key, expect=_EXPECT[kind], n=n, pull=True)))
         watcher = bus.LivelinessWatcher(
             sess, keys.alive_all(run_id),
             on_put=lambda key: inbox.append(("alive", (key, True, time.time()))),
@@ -601,7 +602,9 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
         else:
             raise
     finally:
-        # the one stop path: no new input, everything queued into the core, one last write, close
+        # the one stop path: everything queued into the core (undeclaring a pull subscriber
+        # discards what it still holds, so poll first), no new input, one last write, close
+        _drain(inbox, core, subs)
         for _, s in subs:
             s.close()
         if watcher is not None:
@@ -646,8 +649,14 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
 
 
 def _drain(inbox: collections.deque, core: RecorderCore, subs) -> int:
-    """Move everything the zenoh threads queued into the core. Returns how many items."""
+    """Decode what the subscribers hold and move it, and what zenoh's threads queued (liveliness,
+    formation replies), into the core. Returns how many items."""
     k = 0
+    on_message = core.on_message
+    for kind, sub in subs:
+        for msg, _key in sub.poll():
+            on_message(kind, msg)
+            k += 1
     while True:
         try:
             kind, item = inbox.popleft()

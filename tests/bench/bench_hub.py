@@ -6,7 +6,8 @@ For each swarm size, in this one run:
 - a load process connects to the hub as a client and publishes what n agents and the SITL put on
   the bus, at the rates given (State, Share per agent; Camera, Range per agent from the SITL;
   one Clock), realistic payloads (poses near the lattice target, bearings to the scenario's
-  out-neighbours), each agent's streams at its own phase;
+  out-neighbours); the SITL's sensors all at once on their grid, each agent 0-4 ms after it
+  (it ticks on its camera; `--agent-phase spread`: phases spread over the period);
 - the same load process holds `--sinks` client sessions that subscribe like the agents do
   (agent i's camera, range, its in-neighbours' shares, the clock; agents spread over the
   sessions), so the router forwards what it forwards in a rehearsal (Share to ~k neighbours).
@@ -64,7 +65,7 @@ import zenoh
 from controllers.scenario import load_scenario
 from swarm_bridge.bus import keys, schema as S, session as bus
 ep, run, scn_path = sys.argv[1], sys.argv[2], sys.argv[3]
-rates = json.loads(sys.argv[4]); seconds = float(sys.argv[5]); sinks = int(sys.argv[6])
+rates = json.loads(sys.argv[4]); seconds = float(sys.argv[5]); sinks = int(sys.argv[6]); spread = sys.argv[7]
 scn = load_scenario(scn_path)
 n = scn.n
 be = np.asarray(scn.bearing_edges)
@@ -131,9 +132,10 @@ for kind, hz in rates.items():
     elif kind in ("camera", "range"):  # the SITL: all agents on one sim-time grid
         for i in range(n):
             heap.append((0.0, kind, i, 1.0 / hz))
-    else:  # agents: own processes, own phases
+    else:  # agents: own processes; "aligned": each ticks 0-4 ms after the SITL's grid, "spread": own phases
         for i in range(n):
-            heap.append(((i * 0.618) % 1.0 / hz, kind, i, 1.0 / hz))
+            phase = (i * 0.618) % 1.0
+            heap.append((phase * (0.004 if spread == "aligned" else 1.0 / hz), kind, i, 1.0 / hz))
 heapq.heapify(heap)
 t0 = time.monotonic()
 sent = 0
@@ -214,13 +216,22 @@ def run_one(n: int, a, tmp: Path, py: str) -> dict:
                  "clock": a.clock_hz}
         total = a.warmup + a.seconds + 1.0
         load = subprocess.Popen([py, "-c", LOAD, first["endpoint"], run_id, str(scn), json.dumps(rates), str(total),
-                                 str(min(a.sinks, n))], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                 str(min(a.sinks, n)), a.agent_phase], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 env=env, start_new_session=True)
         time.sleep(a.warmup + 1.0)  # the load's own start-up (sessions, subscriptions) + warm-up
         pids = {"hub": hub.pid, "recorder": first["recorder_pid"], "load": load.pid}
+        spies = []
+        if a.profile:  # py-spy (GIL samples only) on hub and recorder over the window: costs CPU itself
+            spy = str(Path(py).with_name("py-spy"))
+            for k in ("hub", "recorder"):
+                spies.append(subprocess.Popen([spy, "record", "-p", str(pids[k]), "-d", str(int(a.seconds)), "-r", "100",
+                                               "--gil", "-f", "raw", "-o", f"{a.profile}/{k}{n}.raw"],
+                                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         s0 = {k: snap(p) for k, p in pids.items()}
         time.sleep(a.seconds)
         s1 = {k: snap(p) for k, p in pids.items()}
+        for sp in spies:
+            sp.wait(timeout=60)
         cpu = {k: threads_cpu(s0[k], s1[k], a.seconds) for k in pids}
         lout, lerr = load.communicate(timeout=120)
         lres = json.loads(lout.strip().splitlines()[-1]) if lout.strip() else {"error": lerr[-1000:]}
@@ -243,10 +254,13 @@ def main(argv=None) -> int:
     ap.add_argument("--clock-hz", type=float, default=10.0)
     ap.add_argument("--camera-hz", type=float, default=30.0)
     ap.add_argument("--range-hz", type=float, default=30.0)
+    ap.add_argument("--agent-phase", choices=("aligned", "spread"), default="aligned",
+                    help="agents' State/Share: 0-4 ms after the sensor grid (as in a rehearsal) or spread over the period")
     ap.add_argument("--sinks", type=int, default=8, help="client sessions standing in for the agents")
     ap.add_argument("--warmup", type=float, default=4.0)
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--profile", metavar="DIR", help="py-spy raw profiles of hub and recorder into DIR")
     a = ap.parse_args(argv)
     res = []
     with tempfile.TemporaryDirectory() as tmp:
