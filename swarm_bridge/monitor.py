@@ -318,7 +318,12 @@ class MonitorCore:
         if any(s is None for s in samples):
             return None
         p = np.stack([s.p_ned for s in samples])
-        R = np.stack([s.R() for s in samples])
+        fresh = [s for s in samples if s.R_ned_body is None]
+        if fresh:  # one vectorized conversion for every quaternion not converted yet (cached per sample)
+            Rs = quat_wxyz_to_matrix(np.array([s.q_ned_body for s in fresh], dtype=float).reshape(-1, 4))
+            for s, R_s in zip(fresh, Rs):
+                s.R_ned_body = R_s
+        R = np.stack([s.R_ned_body for s in samples])
         # reporting: a sample within fresh_s of t_k (an agent that stopped keeps its last pose)
         n_rep = int(sum(1 for s in samples if s.t_sim >= t_k - self.fresh_s))
         m = self.metrics_fn(p, R)

@@ -229,7 +229,8 @@ class BusSubscriber(_Declared):
       zenoh's threads never take the GIL). Nothing is dropped: when the channel is full zenoh's
       receiving thread waits (back-pressure, as a BLOCK publisher does), so size `capacity` for
       the longest stall of the polling thread (the default, 2^20 samples, is minutes of any
-      bus rate here; memory is only used while samples wait).
+      bus rate here; memory is only used while samples wait). `close()` discards what was not
+      polled yet: poll once more before closing when everything counts (the recorder does).
 
     `expect` (a message class or tuple of classes) rejects other types. `n` bounds agent ids.
     Nothing raised escapes into zenoh: schema errors count in `rejected` (by SchemaError.reason
