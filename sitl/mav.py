@@ -56,9 +56,19 @@ class FastMsg:
             raise ValueError(f"{cls.msgname}: wire order differs from declaration order")
 
 
-# receive fast path: message types without arrays -> (class, crc_extra byte, payload size, wire->decl order)
-_FAST_RX = {c.id: (c, bytes([c.crc_extra]), c.unpacker.size, list(c.orders)) for c in (
-    mavlink.MAVLink_set_position_target_local_ned_message,) if sum(c.array_lengths) == 0}
+def _rx_layout(cls) -> list[tuple[int, int]]:
+    """Constructor arguments of `cls` from its unpacked wire tuple t, as pymavlink's decode
+    builds them: per declared field (tip, L): t[tip] if L == 1, else list(t[tip:tip + L])."""
+    if any(f.startswith("char") for f in cls.fieldtypes):
+        raise ValueError(f"{cls.msgname}: char fields are not supported by the receive fast path")
+    lengths = cls.lengths
+    return [(sum(lengths[:o]), lengths[o]) for o in cls.orders]
+
+
+# receive fast path (the hot setpoint inputs): msg id -> (class, crc_extra byte, payload size,
+# constructor layout (see _rx_layout), True if no arrays (plain reorder))
+_FAST_RX = {c.id: (c, bytes([c.crc_extra]), c.unpacker.size, _rx_layout(c), sum(c.lengths) == len(c.lengths))
+            for c in (mavlink.MAVLink_set_position_target_local_ned_message, mavlink.MAVLink_set_attitude_target_message)}
 
 FAST = {c.id: FastMsg(c) for c in (
     mavlink.MAVLink_attitude_message, mavlink.MAVLink_attitude_quaternion_message,
@@ -189,7 +199,7 @@ class Codec:
         if n >= 12 and data[0] == 0xFD and data[2] == 0 and n == 12 + data[1] and self._key is None:
             fr = _FAST_RX.get(data[7] | (data[8] << 8) | (data[9] << 16))
             if fr is not None:
-                cls, extra, size, order = fr
+                cls, extra, size, layout, flat = fr
                 if _mcrf4xx(extra, _mcrf4xx(data[1:-2], 0xFFFF)) != (data[-2] | (data[-1] << 8)):
                     st.count_bad("crc")
                     return []
@@ -197,7 +207,10 @@ class Codec:
                 if len(payload) < size:
                     payload += bytes(size - len(payload))  # MAVLink 2 truncated trailing zeros
                 t = cls.unpacker.unpack(payload[:size])
-                m = cls(*[t[k] for k in order])
+                if flat:
+                    m = cls(*[t[tip] for tip, _ in layout])
+                else:
+                    m = cls(*[t[tip] if L == 1 else list(t[tip:tip + L]) for tip, L in layout])
                 m._header = mavlink.MAVLink_header(cls.id, 0, data[3], data[1], data[4], data[5], data[6])
                 m._signed = False
                 st.messages += 1

@@ -271,3 +271,50 @@ def test_setpoint_fast_path_decodes_exactly_like_pymavlink():
                 assert a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)), key
         dropped += not want
     assert 100 < dropped < 200 and fast.stats.messages == 400 - dropped and fast.stats.bad_total >= dropped
+
+
+def test_attitude_setpoint_fast_path_decodes_exactly_like_pymavlink():
+    """#82 (SET_ATTITUDE_TARGET, an array field q[4]) on the single-frame fast path: same
+    messages (q a list, as pymavlink gives it), same rejections, truncated zeros restored."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from sitl.mav import Codec
+
+    rng = np.random.default_rng(12)
+    tx = mavlink.MAVLink(None, 200, 190)
+    fast = Codec(1)
+    slow_calls = []
+    slow = fast.mav.parse_buffer
+    fast.mav.parse_buffer = lambda data: slow_calls.append(1) or slow(data)  # the generic parser
+    dropped = 0
+    for k in range(400):
+        f = rng.normal(size=8).astype(np.float32)
+        if k % 7 == 0:
+            f[rng.integers(0, 8)] = np.nan
+        if k % 5 == 0:
+            f[4:] = 0.0  # trailing zeros (rates + thrust) truncated on the wire
+        msg = mavlink.MAVLink_set_attitude_target_message(
+            int(rng.integers(0, 2**32)), int(rng.integers(0, 256)), int(rng.integers(0, 256)),
+            int(rng.integers(0, 256)), f[:4].tolist(), *f[4:].tolist())
+        frame = bytearray(msg.pack(tx))
+        tx.seq = (tx.seq + 1) & 0xFF
+        if k % 3 == 1:
+            frame[rng.integers(0, len(frame))] ^= 1 << int(rng.integers(0, 8))
+        ref = mavlink.MAVLink(None, 1, 1)
+        ref.robust_parsing = True
+        want = [m for m in (ref.parse_buffer(bytes(frame)) or []) if not m.get_type().startswith(("BAD_DATA", "UNKNOWN"))]
+        got = fast.parse_datagram(bytes(frame))
+        assert len(got) == len(want)
+        for g, w in zip(got, want):
+            assert g.get_type() == w.get_type() == "SET_ATTITUDE_TARGET"
+            assert (g.get_srcSystem(), g.get_srcComponent(), g.get_seq()) == (w.get_srcSystem(), w.get_srcComponent(), w.get_seq())
+            assert type(g.q) is list and len(g.q) == 4
+            gd, wd = g.to_dict(), w.to_dict()
+            assert gd.keys() == wd.keys()
+            for key in gd:
+                a, b = np.asarray(gd[key], dtype=object), np.asarray(wd[key], dtype=object)
+                assert all(x == y or (isinstance(x, float) and math.isnan(x) and math.isnan(y))
+                           for x, y in zip(a.ravel(), b.ravel())), key
+        dropped += not want
+    assert 100 < dropped < 200 and fast.stats.messages == 400 - dropped and fast.stats.bad_total >= dropped
+    assert len(slow_calls) <= 134  # only frames with a flipped bit (in the header) leave the fast path

@@ -24,6 +24,20 @@ one-byte MAVLink system id).
     .venv/bin/python tests/bench/bench_sitl.py [--sizes 50,100,200,254] [--window 8] [--warmup 3]
 
 The machine's load average is printed: the numbers are only meaningful relative to it.
+
+Second case, `--zenoh` ("SITL with sensors publishing on a zenoh router", speedup 1): as a
+rehearsal runs it (swarm_bridge/rehearsal.py sitl_argv): a generated lattice scenario
+(bench_bridge.lattice_scenario: camera + range 30 Hz, 4 nearest neighbours both ways), a
+router-mode zenoh session in this process (the hub) with one subscriber on `sb/<run>/**` that
+counts what arrives, `swarm-sitl --zenoh-connect <hub> --clock-hz 50`, and the load generator
+above sending #84 AND #82 (rigid-body agents) at 50 Hz per vehicle as separate datagrams (as
+pymavlink's udpout does) while reading 50 Hz ATTITUDE_QUATERNION + LOCAL_POSITION_NED. Printed
+side by side for the sizes: SITL CPU per vehicle (whole process and its main thread), lag vs real
+time (telemetry slope and --stats), messages received at the hub per second by kind (the published
+content), and the camera put delay after its tick's real-time deadline (t_wall_pub - the wall
+time the sample's delivery tick was due, p50/p99) and hub arrival - t_wall_pub (one zenoh hop).
+
+    .venv/bin/python tests/bench/bench_sitl.py --zenoh [--sizes 16,32,64] [--window 8] [--warmup 3]
 """
 
 from __future__ import annotations
@@ -55,6 +69,13 @@ def proc_cpu_s(pid: int) -> float:
     return (int(rest[11]) + int(rest[12])) / CLK_TCK  # fields 14 and 15 of stat
 
 
+def thread_cpu_s(pid: int, tid: int) -> float:
+    """utime + stime of one thread (the main thread: tid = pid) in seconds."""
+    with open(f"/proc/{pid}/task/{tid}/stat") as f:
+        rest = f.read().rsplit(")", 1)[1].split()
+    return (int(rest[11]) + int(rest[12])) / CLK_TCK
+
+
 def write_scenario(n: int, path: Path) -> None:
     side = math.ceil(math.sqrt(n))
     pos = [[3.0 * (i % side), 3.0 * (i // side), -10.0] for i in range(n)]
@@ -66,7 +87,10 @@ def write_scenario(n: int, path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- load generator
-def loadgen(base: int, n: int, rate: float, warmup: float, window: float, sitl_pid: int) -> dict:
+def loadgen(base: int, n: int, rate: float, warmup: float, window: float, sitl_pid: int,
+            attitude: bool = False) -> dict:
+    """Drive n vehicles (see the module docstring); attitude=True also sends a #82 body-rate
+    setpoint (type_mask 128, thrust 0.5: what a rigid-body agent sends) per #84, its own datagram."""
     os.environ["MAVLINK20"] = "1"
     from sitl.mav import Codec, mavlink  # setup encoding only; the hot path is pre-encoded bytes
 
@@ -84,6 +108,9 @@ def loadgen(base: int, n: int, rate: float, warmup: float, window: float, sitl_p
     setpoints = [[gcs.encode(mavlink.MAVLink_set_position_target_local_ned_message(
         0, i + 1, 1, 1, 3527, 0, 0, 0, 0.3 * math.cos(2 * math.pi * k / K), 0.3 * math.sin(2 * math.pi * k / K),
         0, 0, 0, 0, 0, 0)) for k in range(K)] for i in range(n)]
+    att = [[gcs.encode(mavlink.MAVLink_set_attitude_target_message(
+        0, i + 1, 1, 128, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.05 * math.cos(2 * math.pi * k / K), 0.5))
+        for k in range(K)] for i in range(n)] if attitude else None
 
     def cmd(i, c, *p):
         p = list(p) + [0.0] * (7 - len(p))
@@ -145,13 +172,18 @@ def loadgen(base: int, n: int, rate: float, warmup: float, window: float, sitl_p
             try:
                 socks[i].send(setpoints[i][j])
                 sent += 1
+                if att is not None:
+                    socks[i].send(att[i][j])
+                    sent += 1
             except BlockingIOError:
                 pass
         k += 1
         if "start" not in marks and now >= w_start:
+            main_start = thread_cpu_s(sitl_pid, sitl_pid)
             marks["start"] = (now, proc_cpu_s(sitl_pid), resource.getrusage(resource.RUSAGE_SELF), sum(frames), sent)
         if now >= w_end:
             marks["end"] = (now, proc_cpu_s(sitl_pid), resource.getrusage(resource.RUSAGE_SELF), sum(frames), sent)
+            main_end = thread_cpu_s(sitl_pid, sitl_pid)
             break
     (ws, cs, rs, fs, ss), (we, ce, re_, fe, se) = marks["start"], marks["end"]
     wall = we - ws
@@ -169,7 +201,8 @@ def loadgen(base: int, n: int, rate: float, warmup: float, window: float, sitl_p
         s.close()
     return {
         "n": n, "wall_s": wall, "lag": 1.0 - slope, "samples": len(samples),
-        "sitl_cpu": (ce - cs) / wall, "loadgen_cpu": own / wall,
+        "sitl_cpu": (ce - cs) / wall, "sitl_main_cpu": (main_end - main_start) / wall, "loadgen_cpu": own / wall,
+        "window_wall": [ws, we],
         "telemetry_per_vehicle_hz": (fe - fs) / wall / n, "setpoints_per_vehicle_hz": (se - ss) / wall / n,
         "setpoints_sent_total": sent, "offboard_acks": len(acks_ok),
     }
@@ -205,22 +238,158 @@ def run_size(n: int, window: float, warmup: float, rate: float, tmp: Path) -> di
     return res
 
 
+# ----------------------------------------------------------------------------- zenoh case
+class HubCounter:
+    """The hub side of the zenoh case: a router session and one subscriber on sb/<run>/**.
+
+    Per message (in zenoh's receive thread; a few struct reads, no decode): arrival monotonic
+    time and kind; for Camera also (t_sim, t_wall_pub, time.time() at arrival); for Clock
+    (t_sim, t_wall). Counted over the load generator's window afterwards.
+    """
+
+    def __init__(self, run_id: str):
+        from swarm_bridge.bus.session import free_tcp_endpoint, open_session
+
+        self.endpoint = free_tcp_endpoint()
+        self.session = open_session("router", listen=[self.endpoint])
+        self.arrivals: list[tuple[float, int]] = []  # (monotonic, msg_type)
+        self.cameras: list[tuple[float, float, float]] = []  # (t_sim, t_wall_pub, t_wall_rx)
+        self.clocks: list[tuple[float, float]] = []  # (t_sim, t_wall)
+        self.sub = self.session.declare_subscriber(f"sb/{run_id}/**", self._on)
+
+    def _on(self, sample) -> None:
+        import struct as _st
+
+        b = sample.payload.to_bytes()
+        now, wall = time.monotonic(), time.time()
+        t = b[3] if len(b) >= 8 else 0
+        self.arrivals.append((now, t))
+        if t == 2:  # Camera: header 8 bytes, then <HHQdd agent, k, seq, t_sim, t_wall_pub
+            _, _, _, ts, tw = _st.unpack_from("<HHQdd", b, 8)
+            self.cameras.append((ts, tw, wall))
+        elif t == 1:  # Clock: <Qddd seq, t_sim, t_wall, speedup
+            _, ts, tw, _ = _st.unpack_from("<Qddd", b, 8)
+            self.clocks.append((ts, tw))
+
+    def close(self) -> None:
+        try:
+            self.sub.undeclare()
+        finally:
+            self.session.close()
+
+
+def _pct(x: list[float], q: float) -> float:
+    if not x:
+        return float("nan")
+    x = sorted(x)
+    return x[min(len(x) - 1, int(q * len(x)))]
+
+
+def run_zenoh_size(n: int, window: float, warmup: float, rate: float, tmp: Path, clock_hz: float = 50.0) -> dict:
+    """One size of the zenoh case (module docstring): SITL + sensors on a router, fake agents."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_bridge import lattice_scenario
+
+    from controllers.scenario import load_scenario
+    from sitl.testing import SitlProcess, free_udp_base
+
+    scen = lattice_scenario(n, tmp / f"lattice{n}.toml", camera_hz=30.0, control_hz=rate)
+    latency_s = float(load_scenario(str(scen)).sensors.latency_s)
+    run_id = "benchz"
+    hub = HubCounter(run_id)
+    base = free_udp_base(n)
+    try:
+        with SitlProcess(str(scen), "--base-port", str(base), "--stats", "--zenoh-connect", hub.endpoint,
+                         "--run-id", run_id, "--clock-hz", repr(clock_hz), "--seed", "0") as sp:
+            lg = subprocess.run(
+                [sys.executable, __file__, "--loadgen", "--attitude", "--base", str(base), "--n", str(n),
+                 "--rate", str(rate), "--warmup", str(warmup), "--window", str(window),
+                 "--sitl-pid", str(sp.proc.pid)],
+                capture_output=True, text=True, timeout=warmup + window + 60)
+            sp.stop(signal.SIGTERM)
+    finally:
+        hub.close()
+    if lg.returncode != 0:
+        raise RuntimeError(f"load generator failed: {lg.stderr}")
+    res = json.loads(lg.stdout.strip().splitlines()[-1])
+    stats = {}
+    for line in sp.stderr_text.splitlines():
+        if line.startswith("{"):
+            stats = json.loads(line)
+    ws, we = res["window_wall"]
+    kinds = {1: "clock", 2: "camera", 3: "range"}
+    counts = {v: 0 for v in kinds.values()}
+    for t, k in hub.arrivals:
+        if ws <= t <= we and k in kinds:
+            counts[kinds[k]] += 1
+    res["hub_hz"] = {k: c / (we - ws) for k, c in counts.items()}
+    # the sim clock's wall anchor: the earliest clock (t_wall - t_sim) = a tick that ran on its deadline
+    anchor = min(tw - ts for ts, tw in hub.clocks) if hub.clocks else float("nan")
+    t_lo = hub.clocks[len(hub.clocks) // 4][0] if hub.clocks else 0.0  # skip the start-up quarter
+    put_delay = [tw - (ts + latency_s + anchor) for ts, tw, _ in hub.cameras if ts >= t_lo]
+    hop = [rx - tw for ts, tw, rx in hub.cameras if ts >= t_lo]
+    res["camera_put_delay_ms"] = (1e3 * _pct(put_delay, 0.5), 1e3 * _pct(put_delay, 0.99))
+    res["camera_hop_ms"] = (1e3 * _pct(hop, 0.5), 1e3 * _pct(hop, 0.99))
+    res["sitl_max_behind_s"] = stats.get("max_behind_s", float("nan"))
+    res["sitl_overall_lag"] = stats.get("lag", float("nan"))
+    res["setpoints_accepted_total"] = stats.get("setpoints_accepted", 0)
+    res["accepted_ratio"] = res["setpoints_accepted_total"] / max(1, res["setpoints_sent_total"])
+    res["pass"] = abs(res["lag"]) < 0.01 and res["accepted_ratio"] >= 0.99 and res["offboard_acks"] == n
+    return res
+
+
+def main_zenoh(a) -> int:
+    sizes = [int(x) for x in a.sizes.split(",")]
+    print(f"# SITL with sensors publishing on a zenoh router, speedup 1: lattice scenarios, camera + range 30 Hz, "
+          f"clock {a.clock_hz:g} Hz, #84 + #82 setpoints and ATTITUDE_QUATERNION + LOCAL_POSITION_NED at {a.rate:g} Hz "
+          f"per vehicle; window {a.window:g} s after {a.warmup:g} s warm-up; loadavg at start "
+          f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    hdr = (f"{'n':>4} {'core/veh':>8} {'main/veh':>8} {'sitl cores':>10} {'lag %':>7} {'stats lag %':>11} "
+           f"{'behind ms':>9} {'cam Hz/veh':>10} {'rng Hz/veh':>10} {'clock Hz':>8} {'put ms p50/p99':>14} "
+           f"{'hop ms p50/p99':>14} {'accepted':>8} {'loadgen':>7}  pass")
+    print(hdr)
+    results = []
+    with tempfile.TemporaryDirectory() as td:
+        for n in sizes:
+            r = run_zenoh_size(n, a.window, a.warmup, a.rate, Path(td), a.clock_hz)
+            results.append(r)
+            h = r["hub_hz"]
+            pd, hp = r["camera_put_delay_ms"], r["camera_hop_ms"]
+            print(f"{n:>4} {r['sitl_cpu'] / n:>8.4f} {r['sitl_main_cpu'] / n:>8.4f} {r['sitl_cpu']:>10.3f} "
+                  f"{100 * r['lag']:>7.3f} {100 * r['sitl_overall_lag']:>11.3f} {1000 * r['sitl_max_behind_s']:>9.1f} "
+                  f"{h['camera'] / n:>10.2f} {h['range'] / n:>10.2f} {h['clock']:>8.2f} "
+                  f"{pd[0]:>6.2f}/{pd[1]:<7.2f} {hp[0]:>6.2f}/{hp[1]:<7.2f} {100 * r['accepted_ratio']:>7.1f}% "
+                  f"{r['loadgen_cpu']:>7.3f}  {'yes' if r['pass'] else 'NO'}", flush=True)
+    print(f"# loadavg at end {os.getloadavg()[0]:.2f}")
+    if a.json:
+        print(json.dumps(results))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--sizes", default="50,100,200,254")
+    ap.add_argument("--sizes", default=None, help="default 50,100,200,254 (--zenoh: 16,32,64)")
     ap.add_argument("--window", type=float, default=8.0)
     ap.add_argument("--warmup", type=float, default=3.0)
     ap.add_argument("--rate", type=float, default=50.0)
     ap.add_argument("--keep-going", action="store_true", help="run every size even after one fails")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--zenoh", action="store_true",
+                    help="the case 'SITL with sensors publishing on a zenoh router' (default sizes 16,32,64)")
+    ap.add_argument("--clock-hz", type=float, default=50.0, help="--zenoh: swarm-sitl --clock-hz (rehearsal: 50)")
     ap.add_argument("--loadgen", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--attitude", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--base", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--sitl-pid", type=int, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.loadgen:
-        print(json.dumps(loadgen(a.base, a.n, a.rate, a.warmup, a.window, a.sitl_pid)), flush=True)
+        print(json.dumps(loadgen(a.base, a.n, a.rate, a.warmup, a.window, a.sitl_pid, a.attitude)), flush=True)
         return 0
+    if a.zenoh:
+        a.sizes = a.sizes or "16,32,64"
+        return main_zenoh(a)
+    a.sizes = a.sizes or "50,100,200,254"
     sizes = [int(x) for x in a.sizes.split(",")]
     print(f"# swarm-sitl scale benchmark: {a.rate:g} Hz telemetry (ATTITUDE_QUATERNION + LOCAL_POSITION_NED) and "
           f"{a.rate:g} Hz setpoints per vehicle; window {a.window:g} s after {a.warmup:g} s warm-up; "
