@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import collections
 import math
+import struct
 import time
 from typing import Callable, Sequence
 
@@ -35,12 +36,21 @@ import numpy as np
 
 from swarm_bridge.bus import keys
 from swarm_bridge.bus.schema import (
-    SOURCE_SITL, Camera, Clock, Event, EventCode, Formation, Level, Range,
+    MAGIC, SCHEMA_VERSION, SOURCE_SITL, Camera, Clock, Event, EventCode, Formation, Level, MsgType, Range,
 )
 
 __all__ = ["SensorModel", "SensorPublisher", "sensor_pairs"]
 
 _MIN_RANGE_M = 1e-6  # keeps noisy ranges > 0 (the schema rejects r <= 0)
+
+# The wire layout of Camera / Range (docs/bus.md, swarm_bridge/bus/schema.py), split where the
+# publisher stamps t_wall_pub right before the put:
+#   prefix = header (magic, version, type, body_len) + agent u16, k u16, seq u64, t_sim f64
+#   t_wall_pub f64
+#   columns: Camera b (k, 3) f64, std (k,) f64, ids (k,) u16; Range r (k,) f64, std (k,) f64, ids u16
+_PREFIX = struct.Struct("<2sBBIHHQd")  # 28 bytes
+_T_WALL = struct.Struct("<d")
+_MEAS_BODY = 28  # the schema's _MEAS (agent, k, seq, t_sim, t_wall_pub)
 
 
 def sensor_pairs(bearing_edges: np.ndarray, distance_edges: np.ndarray) -> np.ndarray:
@@ -70,6 +80,8 @@ class SensorModel:
         # pairs are sorted by observer: agent a's pairs are the slice bounds[a]:bounds[a + 1]
         self.bounds = np.searchsorted(self.i, np.arange(self.n + 1))
         self.counts = {"samples": 0, "camera_out_of_view": 0, "out_of_range": 0, "camera_dropped": 0, "range_dropped": 0}
+        self._std_b = _T_WALL.pack(float(self.sigma_rad))  # one f64 of every Camera std column
+        self._std_r = _T_WALL.pack(float(self.sigma_m))
 
     def measure(self, p_ned: np.ndarray, R_ned_body: np.ndarray):
         """Noisy bearings and ranges for every pair and the masks of what is delivered.
@@ -106,6 +118,36 @@ class SensorModel:
         c["camera_dropped"] += int(np.count_nonzero(in_range & in_view & (drop_b < self.dropout)))
         c["range_dropped"] += int(np.count_nonzero(in_range & (drop_r < self.dropout)))
         return b, r_meas, cam_ok, rng_ok
+
+    def sample_wire(self, t_sim: float, p_ned: np.ndarray, R_ned_body: np.ndarray, seq: int = 0):
+        """The same sample as `sample` (same draws, same counts) as wire payloads, built for all
+        agents at once: -> (cams, rngs), per agent a pair (prefix, columns) of bytes; the payload
+        of agent a's Camera with t_wall_pub = T is prefix + pack("<d", T) + columns, byte for byte
+        Camera(...).encode() of `sample` (tests/test_sensors.py checks it)."""
+        b, r, cam_ok, rng_ok = self.measure(np.asarray(p_ned, dtype=float), np.asarray(R_ned_body, dtype=float))
+        return (self._wire(MsgType.CAMERA, seq, t_sim, cam_ok, b, 3, self._std_b),
+                self._wire(MsgType.RANGE, seq, t_sim, rng_ok, r, 1, self._std_r))
+
+    def _wire(self, msg_type: int, seq: int, t_sim: float, ok: np.ndarray, values: np.ndarray, width: int,
+              std_bytes: bytes) -> list[tuple[bytes, bytes]]:
+        """Per agent (prefix, columns) of the pairs in `ok` (P,): values (P, width) f64 rows,
+        std (one f64 repeated), ids u16. Pairs are sorted by observer, so agent a's kept pairs
+        are one contiguous run of the kept arrays: slices of three byte strings per agent."""
+        kept = np.flatnonzero(ok)
+        vals = np.ascontiguousarray(values[kept], dtype=np.float64).tobytes()
+        ids = self.j[kept].astype("<u2").tobytes()
+        # kept pairs before each agent's first pair: agent a's run is off[a]:off[a + 1]
+        off = np.concatenate(([0], np.cumsum(ok, dtype=np.int64)))[self.bounds].tolist()
+        vw = 8 * width
+        per_pair = vw + 8 + 2
+        pack = _PREFIX.pack
+        out = []
+        for a in range(self.n):
+            lo, hi = off[a], off[a + 1]
+            k = hi - lo
+            out.append((pack(MAGIC, SCHEMA_VERSION, msg_type, _MEAS_BODY + per_pair * k, a, k, seq, t_sim),
+                        b"".join((vals[vw * lo:vw * hi], std_bytes * k, ids[2 * lo:2 * hi]))))
+        return out
 
     def sample(self, t_sim: float, p_ned: np.ndarray, R_ned_body: np.ndarray, seq: int = 0):
         """Camera and Range messages (t_wall_pub = 0, set at publish) for every agent."""
@@ -222,7 +264,7 @@ class SensorPublisher:
 
     def _sample(self, t_sim: float, p_ned, R_ned_body) -> None:
         seq = self._k_sample
-        cams, rngs = self.model.sample(t_sim, p_ned, R_ned_body, seq)
+        cams, rngs = self.model.sample_wire(t_sim, p_ned, R_ned_body, seq)
         # advance the grid past t_sim; grid points skipped within one step are counted
         k_next = math.floor((t_sim - self._t0) / self.period + 1e-9) + 1
         self.missed_samples += max(0, k_next - self._k_grid - 1)
@@ -237,13 +279,11 @@ class SensorPublisher:
             _, cams, rngs = q.popleft()
             # every message stamped right before its own put (honest latency for the last
             # agents too); all cameras first, the ranges (not latency-critical) after them
-            put, clock = self._put, time.time
-            for key, c in zip(self._cam_keys, cams):
-                c.t_wall_pub = clock()
-                put(key, c.encode())
-            for key, r in zip(self._rng_keys, rngs):
-                r.t_wall_pub = clock()
-                put(key, r.encode())
+            put, clock, stamp, join = self._put, time.time, _T_WALL.pack, b"".join
+            for key, (pre, cols) in zip(self._cam_keys, cams):
+                put(key, join((pre, stamp(clock()), cols)))
+            for key, (pre, cols) in zip(self._rng_keys, rngs):
+                put(key, join((pre, stamp(clock()), cols)))
 
     def _start(self, t_sim: float) -> None:
         self._t0 = t_sim

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 import time
 
 import numpy as np
@@ -330,3 +331,42 @@ def test_publish_errors_are_counted_not_raised():
         pub.on_tick(k * 0.005, p, R)  # must not raise into the physics loop
     assert pub.publish_errors > 0 and pub.published == 0 and "bus down" in pub.last_error
     assert pub.stats["publish_errors"] == pub.publish_errors
+
+
+def test_wire_payloads_are_byte_identical_to_the_messages():
+    """sample_wire (the publisher's bulk path) == Camera/Range.encode() of sample(), with the
+    same draws: two models on one seed, noise + dropout + a narrow field of view so that agents
+    get empty, partial and full lists; every t_wall_pub stamp lands in the right 8 bytes."""
+    sc = scenario(bearing_noise_deg=2.0, range_noise_m=0.05, dropout=0.3, fov_deg=120.0)
+    p, R = poses(sc)
+    ref, bulk = SensorModel(sc, seed=9), SensorModel(sc, seed=9)
+    sizes = set()
+    for k in range(40):
+        t_sim, t_wall = 0.05 * k, 1.7e9 + 0.123 * k
+        cams, rngs = ref.sample(t_sim, p, R, seq=k)
+        wc, wr = bulk.sample_wire(t_sim, p, R, seq=k)
+        assert len(wc) == len(wr) == sc.n
+        for msg, (pre, cols) in zip(cams + rngs, wc + wr):
+            msg.t_wall_pub = t_wall
+            assert pre + struct.pack("<d", t_wall) + cols == msg.encode()
+            sizes.add(len(msg.ids))
+    assert ref.counts == bulk.counts
+    assert 0 in sizes and len(sizes) >= 3
+
+
+def test_publisher_payloads_decode_to_the_model_sample():
+    """What the publisher puts (bulk path) decodes to sample()'s messages of the same seed."""
+    sc = scenario(bearing_noise_deg=1.0, range_noise_m=0.02, dropout=0.2)
+    p, R = poses(sc)
+    cap, pub = run(sc, p, R, duration=0.2, seed=4)
+    ref = SensorModel(sc, seed=4)
+    cams = [m for _, _, m in cap.of(Camera)]
+    rngs = [m for _, _, m in cap.of(Range)]
+    assert cams and len(cams) == len(rngs) == sc.n * pub.stats["samples"]
+    for s in range(pub.stats["samples"]):
+        rc, rr = ref.sample(cams[s * sc.n].t_sim, p, R, seq=s)
+        for got, want in zip(cams[s * sc.n:(s + 1) * sc.n] + rngs[s * sc.n:(s + 1) * sc.n], rc + rr):
+            assert (got.agent, got.seq, got.t_sim) == (want.agent, want.seq, want.t_sim) and got.t_wall_pub > 0
+            np.testing.assert_array_equal(got.ids, want.ids)
+            for f in ("b_body", "std_rad") if isinstance(got, Camera) else ("r_m", "std_m"):
+                np.testing.assert_array_equal(getattr(got, f), getattr(want, f))
