@@ -66,7 +66,9 @@ def _clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
     """Scale rows of x (n, 3) so |x_i| <= limit, direction kept. limit may be inf."""
     if not np.isfinite(limit):
         return x
-    nrm = np.linalg.norm(x, axis=-1, keepdims=True)
+    # = np.linalg.norm(x, axis=-1, keepdims=True) bit for bit (what it computes for real input),
+    # without its argument handling (a physics tick is a few dozen small numpy calls)
+    nrm = np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=True))
     scale = np.minimum(1.0, limit / np.maximum(nrm, 1e-300))
     return x * scale
 
@@ -118,6 +120,10 @@ class World:
         tau = float(config.response_time)
         self._alpha = 1.0 if tau <= 0 else 1.0 - np.exp(-self.dt / tau)
         self.tick_hooks: list[Callable[[float, np.ndarray, np.ndarray], None]] = []
+        # exp(hat(w dt)) of the last step per vehicle: body rates change only when a setpoint
+        # arrives (50 Hz vs 200 Hz physics), so most rows are reused (same input, same bits)
+        self._wdt_last = np.full((n, 3), np.nan)
+        self._exp_last = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
 
     # -- time -------------------------------------------------------------------------------
     @property
@@ -132,7 +138,10 @@ class World:
 
     def v_target_ned(self) -> np.ndarray:
         """The limited velocity command in NED that the vehicles are asked to follow now, (n,3)."""
-        v = np.where(self.cmd_v_body[:, None], np.einsum("nij,nj->ni", self.R_ned_body, self.cmd_v), self.cmd_v)
+        if self.cmd_v_body.any():
+            v = np.where(self.cmd_v_body[:, None], np.einsum("nij,nj->ni", self.R_ned_body, self.cmd_v), self.cmd_v)
+        else:  # no body-frame command (the usual frame 1 setpoints): the rotation is not needed
+            v = self.cmd_v.copy()
         v = _clip_norm(v, self.config.max_speed)
         return np.where(self.follow[:, None], v, 0.0)
 
@@ -147,11 +156,26 @@ class World:
         self.decay[i] = False
 
     # -- physics ----------------------------------------------------------------------------
+    def _exp_wdt(self, wdt: np.ndarray) -> np.ndarray:
+        """so3.exp(wdt) (n, 3) -> (n, 3, 3), recomputed only for rows whose wdt changed since the
+        last call (so3.exp is row-wise: a row's result does not depend on the other rows)."""
+        changed = (wdt != self._wdt_last).any(axis=1)
+        if changed.all():
+            E = so3.exp(wdt)
+        elif changed.any():
+            E = self._exp_last.copy()
+            E[changed] = so3.exp(wdt[changed])
+        else:
+            return self._exp_last
+        self._wdt_last = wdt
+        self._exp_last = E
+        return E
+
     def step(self) -> None:
         """Advance every vehicle by one tick dt (vectorized)."""
         cfg = self.config
         dt = self.dt
-        if np.any(self.decay):
+        if self.decay.any():
             d = self.decay
             sp = np.linalg.norm(self.cmd_v[d], axis=1)
             # |v|_{k+1} = max(0, |v|_k - decel dt), direction kept
@@ -213,7 +237,7 @@ class World:
             self.v_ned = v_new
             self.w_body = w_new
             self.p_ned = self.p_ned + v_new * dt  # p_{k+1} = p_k + R_k v_body dt (v_new = R_k v_body)
-            R_new = R @ so3.exp(w_new * dt)  # R_{k+1} = R_k exp(hat(w dt))
+            R_new = R @ self._exp_wdt(w_new * dt)  # R_{k+1} = R_k exp(hat(w dt))
             if (self.tick + 1) % _ORTHO_EVERY == 0:
                 R_new = so3.orthonormalize(R_new)
             self.R_ned_body = R_new

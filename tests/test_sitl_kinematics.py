@@ -360,3 +360,47 @@ def test_ardupilot_faces_direction_of_travel_unless_yaw_rate_sent(airframe):
         for p in peers:
             p.close()
         sitl.close()
+
+
+def test_rigid_body_step_is_bit_identical_to_the_plain_integration(rng):
+    """World.step reuses exp(hat(w dt)) for rows whose rates did not change and skips the
+    body-frame rotation when no row commands frame 12: the attitudes, positions and velocities
+    must equal, bit for bit, the plain integration R_{k+1} = R_k so3.exp(w dt) with the limits
+    (norm clipping as np.linalg.norm computes it), while some rows change their commands on
+    some ticks (as setpoints arrive), some never do, one disarms, and frame 12 comes and goes."""
+    n, max_speed, max_rate = 7, 1.0, 0.5
+    p0, R0 = rng.normal(size=(n, 3)), _random_R(rng, n)
+    w = World(p0, R0, WorldConfig(dt=DT, max_speed=max_speed, max_rate=max_rate))
+    w.armed[:] = w.follow[:] = True
+    w.cmd_w_mode[:] = 1
+    w.cmd_v[:] = rng.normal(size=(n, 3))
+    w.cmd_w[:] = rng.normal(size=(n, 3))
+    p, R = p0.copy(), so3.orthonormalize(R0)
+
+    def clip(x, lim):
+        nrm = np.linalg.norm(x, axis=-1, keepdims=True)
+        return x * np.minimum(1.0, lim / np.maximum(nrm, 1e-300))
+
+    reused = 0
+    for k in range(400):
+        if k % 4 == 0:  # a few vehicles get a new setpoint
+            rows = rng.random(n) < 0.4
+            w.cmd_w[rows] = rng.normal(size=(rows.sum(), 3))
+            w.cmd_v[rows] = rng.normal(size=(rows.sum(), 3))
+        w.cmd_v_body[:] = (k // 50) % 2 == 1 and np.arange(n) < 2
+        if k == 200:
+            w.armed[3] = False
+        v_cmd = np.where(w.cmd_v_body[:, None], np.einsum("nij,nj->ni", R, w.cmd_v), w.cmd_v)
+        v = np.where(w.armed[:, None], clip(v_cmd, max_speed), 0.0)
+        om = np.where(w.armed[:, None], clip(w.cmd_w, max_rate), 0.0)
+        reused += not (om * DT != w._wdt_last).any(axis=1).all()
+        w.step()
+        p = p + v * DT
+        R = R @ so3.exp(om * DT)
+        if (k + 1) % 2000 == 0:
+            R = so3.orthonormalize(R)
+        np.testing.assert_array_equal(w.v_ned, v)
+        np.testing.assert_array_equal(w.w_body, om)
+        np.testing.assert_array_equal(w.p_ned, p)
+        np.testing.assert_array_equal(w.R_ned_body, R)
+    assert reused > 300  # the reuse path was exercised

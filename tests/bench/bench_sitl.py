@@ -240,7 +240,9 @@ def run_size(n: int, window: float, warmup: float, rate: float, tmp: Path) -> di
 
 # ----------------------------------------------------------------------------- zenoh case
 class HubCounter:
-    """The hub side of the zenoh case: a router session and one subscriber on sb/<run>/**.
+    """The hub side of the zenoh case: a router session (the rehearsal's hub) and, in a client
+    session connected to it (as the agents and the recorder are), one subscriber on sb/<run>/**:
+    every message crosses the router as it does to an agent (SITL -> router -> client).
 
     Per message (in zenoh's receive thread; a few struct reads, no decode): arrival monotonic
     time and kind; for Camera also (t_sim, t_wall_pub, time.time() at arrival); for Clock
@@ -252,10 +254,11 @@ class HubCounter:
 
         self.endpoint = free_tcp_endpoint()
         self.session = open_session("router", listen=[self.endpoint])
+        self.client = open_session("client", connect=[self.endpoint])
         self.arrivals: list[tuple[float, int]] = []  # (monotonic, msg_type)
         self.cameras: list[tuple[float, float, float]] = []  # (t_sim, t_wall_pub, t_wall_rx)
         self.clocks: list[tuple[float, float]] = []  # (t_sim, t_wall)
-        self.sub = self.session.declare_subscriber(f"sb/{run_id}/**", self._on)
+        self.sub = self.client.declare_subscriber(f"sb/{run_id}/**", self._on)
 
     def _on(self, sample) -> None:
         import struct as _st
@@ -274,6 +277,7 @@ class HubCounter:
     def close(self) -> None:
         try:
             self.sub.undeclare()
+            self.client.close()
         finally:
             self.session.close()
 
