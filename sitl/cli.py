@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-connect", nargs="+", action="extend", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-config", metavar="FILE")
     p.add_argument("--run-id", default="run")
+    p.add_argument("--no-sensor-batching", action="store_true",
+                   help="publish every camera/range message express (default: each burst of n messages "
+                        "batched, flushed by its last one)")
     return p
 
 
@@ -152,7 +155,7 @@ def _main(argv: list[str]) -> int:
             try:
                 pub = SensorPublisher.open(scenario, connect=list(args.zenoh_connect), config_file=args.zenoh_config,
                                            run_id=args.run_id, seed=args.seed, speedup=args.speedup,
-                                           clock_hz=args.clock_hz)
+                                           clock_hz=args.clock_hz, batch_bursts=not args.no_sensor_batching)
             except (UserError, ValueError) as e:  # BusError is a UserError
                 raise _ArgError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
             sitl.world.tick_hooks.append(pub.on_tick)

@@ -169,14 +169,15 @@ class SensorPublisher:
     """Publishes the simulated sensors, the sim clock and SITL liveliness on the bus.
 
     `on_tick(t_sim, p_ned, R_ned_body)` after every physics step; it costs a few comparisons
-    when nothing is due. Messages go to zenoh publishers of `session`, or to `sink(key, payload)`
+    when nothing is due. `batch_bursts` (default True): see the publishers in __init__. Messages go to zenoh publishers of `session`, or to `sink(key, payload)`
     when given (tests, offline use). Use `SensorPublisher.open(...)` to get one with its own
     session; `close()` (or `with`) undeclares everything and closes an owned session.
     """
 
     def __init__(self, scenario, session=None, run_id: str = "default", seed: int = 0, *,
                  speedup: float = 1.0, clock_hz: float = 100.0,
-                 sink: Callable[[str, bytes], None] | None = None, own_session: bool = False) -> None:
+                 sink: Callable[[str, bytes], None] | None = None, own_session: bool = False,
+                 batch_bursts: bool = True) -> None:
         if session is None and sink is None:
             raise ValueError("SensorPublisher needs a zenoh session or a sink")
         self.scenario = scenario
@@ -205,6 +206,7 @@ class SensorPublisher:
         self._clock_key = keys.clock(run_id)
         self._event_key = keys.source_event(run_id, "sitl")
         self._pubs: dict[str, object] = {}
+        self._flush_pubs: dict[str, object] = {}
         self._token = self._queryable = None
         self._started = False
         if session is not None:
@@ -213,8 +215,18 @@ class SensorPublisher:
             from swarm_bridge.bus.session import declare_publisher, declare_token, serve_formation
 
             try:
-                for k in self._cam_keys + self._rng_keys + [self._event_key]:
-                    self._pubs[k] = declare_publisher(session, k)
+                # A sample goes out as two bursts (n cameras, then n ranges). With batch_bursts the
+                # burst's puts are not express, so zenoh may pack them into few TCP writes, and the
+                # burst's last put goes through an express publisher of the same key, which sends
+                # the whole batch at once: no message waits for a later one (measured in
+                # tests/bench/bench_sitl.py --zenoh: ~25-40 % less SITL CPU, sample -> subscriber
+                # not later). batch_bursts=False: every put express (one write per message).
+                for k in self._cam_keys + self._rng_keys:
+                    self._pubs[k] = declare_publisher(session, k, express=not batch_bursts)
+                self._pubs[self._event_key] = declare_publisher(session, self._event_key)
+                if batch_bursts:
+                    for k in (self._cam_keys[-1], self._rng_keys[-1]):
+                        self._flush_pubs[k] = declare_publisher(session, k, express=True)
                 self._pubs[self._clock_key] = session.declare_publisher(
                     self._clock_key, congestion_control=zenoh.CongestionControl.DROP, express=True)
                 self._queryable = serve_formation(session, run_id, Formation.from_scenario(scenario))
@@ -226,7 +238,7 @@ class SensorPublisher:
     @classmethod
     def open(cls, scenario, connect: Sequence[str] = (), config_file=None, run_id: str = "default",
              seed: int = 0, *, mode: str | None = None, listen: Sequence[str] = (), speedup: float = 1.0,
-             clock_hz: float = 100.0, fast_lease: bool = False) -> "SensorPublisher":
+             clock_hz: float = 100.0, fast_lease: bool = False, batch_bursts: bool = True) -> "SensorPublisher":
         """Open an own zenoh session (client mode when `connect` is given and no mode/file says
         otherwise) and return a publisher that closes it on `close()`. BusError on failure."""
         from swarm_bridge.bus.session import open_session
@@ -235,7 +247,8 @@ class SensorPublisher:
             mode = "client" if connect and not listen else "peer"
         session = open_session(mode, listen=listen, connect=connect, config_file=config_file, fast_lease=fast_lease)
         try:
-            return cls(scenario, session, run_id, seed, speedup=speedup, clock_hz=clock_hz, own_session=True)
+            return cls(scenario, session, run_id, seed, speedup=speedup, clock_hz=clock_hz, own_session=True,
+                       batch_bursts=batch_bursts)
         except BaseException:
             session.close()
             raise
@@ -295,7 +308,7 @@ class SensorPublisher:
             if self._sink is not None:
                 self._sink(key, payload)
             else:
-                self._pubs[key].put(payload)
+                (self._flush_pubs.get(key) or self._pubs[key]).put(payload)
             self.published += 1
         except Exception as e:  # the bus must never stop the physics loop: count and go on
             self.publish_errors += 1
@@ -320,7 +333,7 @@ class SensorPublisher:
         if self._closed:
             return
         self._closed = True
-        for obj in [self._token, self._queryable, *self._pubs.values()]:
+        for obj in [self._token, self._queryable, *self._pubs.values(), *self._flush_pubs.values()]:
             if obj is not None:
                 try:
                     obj.undeclare()

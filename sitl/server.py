@@ -9,8 +9,11 @@
 - Clock: tick k happens at wall time t0 + k dt / speedup (deadline pacing against the absolute
   start, so 1.0 is real time without drift); if the loop falls behind it runs ticks back to back
   and `lag` reports 1 - sim_elapsed / (wall_elapsed * speedup).
-- Each loop: wait for datagrams until the next deadline, handle them (replies flushed at once),
-  then `Fleet.tick_checks()`, `World.step()` (tick hooks, e.g. the sensor publisher), telemetry.
+- Each loop: sleep until the next deadline (at most `RX_POLL_S` wall seconds at a time), handle
+  every datagram that arrived meanwhile (replies flushed at once), then `Fleet.tick_checks()`,
+  `World.step()` (tick hooks, e.g. the sensor publisher), telemetry. Datagrams are read in
+  batches rather than waking the loop for each one: a setpoint reaches the physics at the same
+  tick either way (commands take effect at the next step), replies leave up to one tick later.
   Frames due in one tick for one vehicle go out together in one datagram (<= 1400 bytes each),
   as PX4 packs its UDP sends.
 """
@@ -32,6 +35,11 @@ MAX_VEHICLES = 254  # system ids 1..254 (MAVLink ids are one byte; 255 is the us
 
 MAX_DATAGRAM = 1400  # bytes per telemetry datagram
 _DRAIN_MAX = 64  # datagrams read from one socket per wake-up (fairness across vehicles)
+# Longest wall-clock sleep between two reads of the sockets. At speedup >= 1 the physics period
+# (5 ms at 200 Hz) is shorter, so the sockets are read once per tick, right before the step: with
+# n vehicles each sending a few setpoint datagrams per period, waking up per datagram cost more
+# than the datagrams themselves. Slower than real time, replies still leave within this time.
+RX_POLL_S = 0.005
 
 
 class PortInUse(OSError):
@@ -249,8 +257,10 @@ class Sitl:
             deadline = t0 + (k + 1) * period
             while True:
                 timeout = deadline - time.monotonic()
-                self.poll(timeout)
-                if timeout <= 0 or self._stop:
+                if timeout > 0:
+                    time.sleep(min(timeout, RX_POLL_S))
+                self.poll(0.0)
+                if self._stop or time.monotonic() >= deadline:
                     break
             if self._stop:
                 break

@@ -370,3 +370,39 @@ def test_publisher_payloads_decode_to_the_model_sample():
             np.testing.assert_array_equal(got.ids, want.ids)
             for f in ("b_body", "std_rad") if isinstance(got, Camera) else ("r_m", "std_m"):
                 np.testing.assert_array_equal(getattr(got, f), getattr(want, f))
+
+
+@pytest.mark.parametrize("batch_bursts", [True, False])
+def test_one_sample_reaches_a_client_subscriber_whole_without_later_puts(batch_bursts):
+    """A sample's 2n messages (non-express bursts flushed by their last, express, put) all arrive
+    at a client behind the router although nothing is published after them; each key once, in
+    agent order per kind, with the publisher's bytes."""
+    from swarm_bridge.bus.session import free_tcp_endpoint, open_session
+
+    ep = free_tcp_endpoint()
+    hub = open_session("router", listen=[ep])
+    client = open_session("client", connect=[ep])
+    got = []
+    sub = client.declare_subscriber(f"sb/{RUN}/agent/**", lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
+    try:
+        sc = scenario()
+        p, R = poses(sc)
+        sent = []
+        pub = SensorPublisher.open(sc, connect=[ep], run_id=RUN, seed=0, clock_hz=1e-3, batch_bursts=batch_bursts)
+        try:
+            time.sleep(0.5)  # the subscription reaches the publisher's session
+            put = pub._put
+            pub._put = lambda key, payload: (sent.append((key, payload)), put(key, payload))
+            pub.on_tick(0.0, p, R)  # start event, the clock, one sample delivered at once (latency 0)
+            deadline = time.monotonic() + 2.0
+            while len(got) < 2 * sc.n and time.monotonic() < deadline:
+                time.sleep(0.005)
+        finally:
+            pub.close()
+        meas = [(k, b) for k, b in sent if "/camera" in k or "/range" in k]
+        assert len(meas) == 2 * sc.n and pub.publish_errors == 0
+        assert got == meas
+    finally:
+        sub.undeclare()
+        client.close()
+        hub.close()

@@ -34,8 +34,9 @@ above sending #84 AND #82 (rigid-body agents) at 50 Hz per vehicle as separate d
 pymavlink's udpout does) while reading 50 Hz ATTITUDE_QUATERNION + LOCAL_POSITION_NED. Printed
 side by side for the sizes: SITL CPU per vehicle (whole process and its main thread), lag vs real
 time (telemetry slope and --stats), messages received at the hub per second by kind (the published
-content), and the camera put delay after its tick's real-time deadline (t_wall_pub - the wall
-time the sample's delivery tick was due, p50/p99) and hub arrival - t_wall_pub (one zenoh hop).
+content), and for cameras: the put delay after its tick's real-time deadline (t_wall_pub - the
+wall time the sample's delivery tick was due), the hop (subscriber arrival - t_wall_pub, through
+the router) and their sum (due -> subscriber: what an agent waits), each p50/p99.
 
     .venv/bin/python tests/bench/bench_sitl.py --zenoh [--sizes 16,32,64] [--window 8] [--warmup 3]
 """
@@ -289,7 +290,8 @@ def _pct(x: list[float], q: float) -> float:
     return x[min(len(x) - 1, int(q * len(x)))]
 
 
-def run_zenoh_size(n: int, window: float, warmup: float, rate: float, tmp: Path, clock_hz: float = 50.0) -> dict:
+def run_zenoh_size(n: int, window: float, warmup: float, rate: float, tmp: Path, clock_hz: float = 50.0,
+                   sitl_args: tuple[str, ...] = ()) -> dict:
     """One size of the zenoh case (module docstring): SITL + sensors on a router, fake agents."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bench_bridge import lattice_scenario
@@ -304,7 +306,7 @@ def run_zenoh_size(n: int, window: float, warmup: float, rate: float, tmp: Path,
     base = free_udp_base(n)
     try:
         with SitlProcess(str(scen), "--base-port", str(base), "--stats", "--zenoh-connect", hub.endpoint,
-                         "--run-id", run_id, "--clock-hz", repr(clock_hz), "--seed", "0") as sp:
+                         "--run-id", run_id, "--clock-hz", repr(clock_hz), "--seed", "0", *sitl_args) as sp:
             lg = subprocess.run(
                 [sys.executable, __file__, "--loadgen", "--attitude", "--base", str(base), "--n", str(n),
                  "--rate", str(rate), "--warmup", str(warmup), "--window", str(window),
@@ -332,7 +334,9 @@ def run_zenoh_size(n: int, window: float, warmup: float, rate: float, tmp: Path,
     t_lo = hub.clocks[len(hub.clocks) // 4][0] if hub.clocks else 0.0  # skip the start-up quarter
     put_delay = [tw - (ts + latency_s + anchor) for ts, tw, _ in hub.cameras if ts >= t_lo]
     hop = [rx - tw for ts, tw, rx in hub.cameras if ts >= t_lo]
+    arrive = [rx - (ts + latency_s + anchor) for ts, tw, rx in hub.cameras if ts >= t_lo]
     res["camera_put_delay_ms"] = (1e3 * _pct(put_delay, 0.5), 1e3 * _pct(put_delay, 0.99))
+    res["camera_arrival_ms"] = (1e3 * _pct(arrive, 0.5), 1e3 * _pct(arrive, 0.99))
     res["camera_hop_ms"] = (1e3 * _pct(hop, 0.5), 1e3 * _pct(hop, 0.99))
     res["sitl_max_behind_s"] = stats.get("max_behind_s", float("nan"))
     res["sitl_overall_lag"] = stats.get("lag", float("nan"))
@@ -350,19 +354,20 @@ def main_zenoh(a) -> int:
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     hdr = (f"{'n':>4} {'core/veh':>8} {'main/veh':>8} {'sitl cores':>10} {'lag %':>7} {'stats lag %':>11} "
            f"{'behind ms':>9} {'cam Hz/veh':>10} {'rng Hz/veh':>10} {'clock Hz':>8} {'put ms p50/p99':>14} "
-           f"{'hop ms p50/p99':>14} {'accepted':>8} {'loadgen':>7}  pass")
+           f"{'hop ms p50/p99':>14} {'due->sub p50/p99':>16} {'accepted':>8} {'loadgen':>7}  pass")
     print(hdr)
     results = []
     with tempfile.TemporaryDirectory() as td:
         for n in sizes:
-            r = run_zenoh_size(n, a.window, a.warmup, a.rate, Path(td), a.clock_hz)
+            r = run_zenoh_size(n, a.window, a.warmup, a.rate, Path(td), a.clock_hz, tuple(a.sitl_arg))
             results.append(r)
             h = r["hub_hz"]
-            pd, hp = r["camera_put_delay_ms"], r["camera_hop_ms"]
+            pd, hp, ar = r["camera_put_delay_ms"], r["camera_hop_ms"], r["camera_arrival_ms"]
             print(f"{n:>4} {r['sitl_cpu'] / n:>8.4f} {r['sitl_main_cpu'] / n:>8.4f} {r['sitl_cpu']:>10.3f} "
                   f"{100 * r['lag']:>7.3f} {100 * r['sitl_overall_lag']:>11.3f} {1000 * r['sitl_max_behind_s']:>9.1f} "
                   f"{h['camera'] / n:>10.2f} {h['range'] / n:>10.2f} {h['clock']:>8.2f} "
-                  f"{pd[0]:>6.2f}/{pd[1]:<7.2f} {hp[0]:>6.2f}/{hp[1]:<7.2f} {100 * r['accepted_ratio']:>7.1f}% "
+                  f"{pd[0]:>6.2f}/{pd[1]:<7.2f} {hp[0]:>6.2f}/{hp[1]:<7.2f} {ar[0]:>7.2f}/{ar[1]:<8.2f} "
+                  f"{100 * r['accepted_ratio']:>7.1f}% "
                   f"{r['loadgen_cpu']:>7.3f}  {'yes' if r['pass'] else 'NO'}", flush=True)
     print(f"# loadavg at end {os.getloadavg()[0]:.2f}")
     if a.json:
@@ -381,6 +386,8 @@ def main(argv=None) -> int:
     ap.add_argument("--zenoh", action="store_true",
                     help="the case 'SITL with sensors publishing on a zenoh router' (default sizes 16,32,64)")
     ap.add_argument("--clock-hz", type=float, default=50.0, help="--zenoh: swarm-sitl --clock-hz (rehearsal: 50)")
+    ap.add_argument("--sitl-arg", action="append", default=[],
+                    help="--zenoh: extra swarm-sitl argument (repeatable), e.g. --sitl-arg=--no-sensor-batching")
     ap.add_argument("--loadgen", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--attitude", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--base", type=int, help=argparse.SUPPRESS)
