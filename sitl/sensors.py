@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import collections
 import math
+import struct
 import time
 from typing import Callable, Sequence
 
@@ -35,12 +36,21 @@ import numpy as np
 
 from swarm_bridge.bus import keys
 from swarm_bridge.bus.schema import (
-    SOURCE_SITL, Camera, Clock, Event, EventCode, Formation, Level, Range,
+    MAGIC, SCHEMA_VERSION, SOURCE_SITL, Camera, Clock, Event, EventCode, Formation, Level, MsgType, Range,
 )
 
 __all__ = ["SensorModel", "SensorPublisher", "sensor_pairs"]
 
 _MIN_RANGE_M = 1e-6  # keeps noisy ranges > 0 (the schema rejects r <= 0)
+
+# The wire layout of Camera / Range (docs/bus.md, swarm_bridge/bus/schema.py), split where the
+# publisher stamps t_wall_pub right before the put:
+#   prefix = header (magic, version, type, body_len) + agent u16, k u16, seq u64, t_sim f64
+#   t_wall_pub f64
+#   columns: Camera b (k, 3) f64, std (k,) f64, ids (k,) u16; Range r (k,) f64, std (k,) f64, ids u16
+_PREFIX = struct.Struct("<2sBBIHHQd")  # 28 bytes
+_T_WALL = struct.Struct("<d")
+_MEAS_BODY = 28  # the schema's _MEAS (agent, k, seq, t_sim, t_wall_pub)
 
 
 def sensor_pairs(bearing_edges: np.ndarray, distance_edges: np.ndarray) -> np.ndarray:
@@ -70,6 +80,8 @@ class SensorModel:
         # pairs are sorted by observer: agent a's pairs are the slice bounds[a]:bounds[a + 1]
         self.bounds = np.searchsorted(self.i, np.arange(self.n + 1))
         self.counts = {"samples": 0, "camera_out_of_view": 0, "out_of_range": 0, "camera_dropped": 0, "range_dropped": 0}
+        self._std_b = _T_WALL.pack(float(self.sigma_rad))  # one f64 of every Camera std column
+        self._std_r = _T_WALL.pack(float(self.sigma_m))
 
     def measure(self, p_ned: np.ndarray, R_ned_body: np.ndarray):
         """Noisy bearings and ranges for every pair and the masks of what is delivered.
@@ -107,6 +119,36 @@ class SensorModel:
         c["range_dropped"] += int(np.count_nonzero(in_range & (drop_r < self.dropout)))
         return b, r_meas, cam_ok, rng_ok
 
+    def sample_wire(self, t_sim: float, p_ned: np.ndarray, R_ned_body: np.ndarray, seq: int = 0):
+        """The same sample as `sample` (same draws, same counts) as wire payloads, built for all
+        agents at once: -> (cams, rngs), per agent a pair (prefix, columns) of bytes; the payload
+        of agent a's Camera with t_wall_pub = T is prefix + pack("<d", T) + columns, byte for byte
+        Camera(...).encode() of `sample` (tests/test_sensors.py checks it)."""
+        b, r, cam_ok, rng_ok = self.measure(np.asarray(p_ned, dtype=float), np.asarray(R_ned_body, dtype=float))
+        return (self._wire(MsgType.CAMERA, seq, t_sim, cam_ok, b, 3, self._std_b),
+                self._wire(MsgType.RANGE, seq, t_sim, rng_ok, r, 1, self._std_r))
+
+    def _wire(self, msg_type: int, seq: int, t_sim: float, ok: np.ndarray, values: np.ndarray, width: int,
+              std_bytes: bytes) -> list[tuple[bytes, bytes]]:
+        """Per agent (prefix, columns) of the pairs in `ok` (P,): values (P, width) f64 rows,
+        std (one f64 repeated), ids u16. Pairs are sorted by observer, so agent a's kept pairs
+        are one contiguous run of the kept arrays: slices of three byte strings per agent."""
+        kept = np.flatnonzero(ok)
+        vals = np.ascontiguousarray(values[kept], dtype=np.float64).tobytes()
+        ids = self.j[kept].astype("<u2").tobytes()
+        # kept pairs before each agent's first pair: agent a's run is off[a]:off[a + 1]
+        off = np.concatenate(([0], np.cumsum(ok, dtype=np.int64)))[self.bounds].tolist()
+        vw = 8 * width
+        per_pair = vw + 8 + 2
+        pack = _PREFIX.pack
+        out = []
+        for a in range(self.n):
+            lo, hi = off[a], off[a + 1]
+            k = hi - lo
+            out.append((pack(MAGIC, SCHEMA_VERSION, msg_type, _MEAS_BODY + per_pair * k, a, k, seq, t_sim),
+                        b"".join((vals[vw * lo:vw * hi], std_bytes * k, ids[2 * lo:2 * hi]))))
+        return out
+
     def sample(self, t_sim: float, p_ned: np.ndarray, R_ned_body: np.ndarray, seq: int = 0):
         """Camera and Range messages (t_wall_pub = 0, set at publish) for every agent."""
         b, r, cam_ok, rng_ok = self.measure(np.asarray(p_ned, dtype=float), np.asarray(R_ned_body, dtype=float))
@@ -127,14 +169,15 @@ class SensorPublisher:
     """Publishes the simulated sensors, the sim clock and SITL liveliness on the bus.
 
     `on_tick(t_sim, p_ned, R_ned_body)` after every physics step; it costs a few comparisons
-    when nothing is due. Messages go to zenoh publishers of `session`, or to `sink(key, payload)`
+    when nothing is due. `batch_bursts` (default True): see the publishers in __init__. Messages go to zenoh publishers of `session`, or to `sink(key, payload)`
     when given (tests, offline use). Use `SensorPublisher.open(...)` to get one with its own
     session; `close()` (or `with`) undeclares everything and closes an owned session.
     """
 
     def __init__(self, scenario, session=None, run_id: str = "default", seed: int = 0, *,
                  speedup: float = 1.0, clock_hz: float = 100.0,
-                 sink: Callable[[str, bytes], None] | None = None, own_session: bool = False) -> None:
+                 sink: Callable[[str, bytes], None] | None = None, own_session: bool = False,
+                 batch_bursts: bool = True) -> None:
         if session is None and sink is None:
             raise ValueError("SensorPublisher needs a zenoh session or a sink")
         self.scenario = scenario
@@ -163,6 +206,7 @@ class SensorPublisher:
         self._clock_key = keys.clock(run_id)
         self._event_key = keys.source_event(run_id, "sitl")
         self._pubs: dict[str, object] = {}
+        self._flush_pubs: dict[str, object] = {}
         self._token = self._queryable = None
         self._started = False
         if session is not None:
@@ -171,8 +215,18 @@ class SensorPublisher:
             from swarm_bridge.bus.session import declare_publisher, declare_token, serve_formation
 
             try:
-                for k in self._cam_keys + self._rng_keys + [self._event_key]:
-                    self._pubs[k] = declare_publisher(session, k)
+                # A sample goes out as two bursts (n cameras, then n ranges). With batch_bursts the
+                # burst's puts are not express, so zenoh may pack them into few TCP writes, and the
+                # burst's last put goes through an express publisher of the same key, which sends
+                # the whole batch at once: no message waits for a later one (measured in
+                # tests/bench/bench_sitl.py --zenoh: ~25-40 % less SITL CPU, sample -> subscriber
+                # not later). batch_bursts=False: every put express (one write per message).
+                for k in self._cam_keys + self._rng_keys:
+                    self._pubs[k] = declare_publisher(session, k, express=not batch_bursts)
+                self._pubs[self._event_key] = declare_publisher(session, self._event_key)
+                if batch_bursts:
+                    for k in (self._cam_keys[-1], self._rng_keys[-1]):
+                        self._flush_pubs[k] = declare_publisher(session, k, express=True)
                 self._pubs[self._clock_key] = session.declare_publisher(
                     self._clock_key, congestion_control=zenoh.CongestionControl.DROP, express=True)
                 self._queryable = serve_formation(session, run_id, Formation.from_scenario(scenario))
@@ -184,7 +238,7 @@ class SensorPublisher:
     @classmethod
     def open(cls, scenario, connect: Sequence[str] = (), config_file=None, run_id: str = "default",
              seed: int = 0, *, mode: str | None = None, listen: Sequence[str] = (), speedup: float = 1.0,
-             clock_hz: float = 100.0, fast_lease: bool = False) -> "SensorPublisher":
+             clock_hz: float = 100.0, fast_lease: bool = False, batch_bursts: bool = True) -> "SensorPublisher":
         """Open an own zenoh session (client mode when `connect` is given and no mode/file says
         otherwise) and return a publisher that closes it on `close()`. BusError on failure."""
         from swarm_bridge.bus.session import open_session
@@ -193,7 +247,8 @@ class SensorPublisher:
             mode = "client" if connect and not listen else "peer"
         session = open_session(mode, listen=listen, connect=connect, config_file=config_file, fast_lease=fast_lease)
         try:
-            return cls(scenario, session, run_id, seed, speedup=speedup, clock_hz=clock_hz, own_session=True)
+            return cls(scenario, session, run_id, seed, speedup=speedup, clock_hz=clock_hz, own_session=True,
+                       batch_bursts=batch_bursts)
         except BaseException:
             session.close()
             raise
@@ -222,7 +277,7 @@ class SensorPublisher:
 
     def _sample(self, t_sim: float, p_ned, R_ned_body) -> None:
         seq = self._k_sample
-        cams, rngs = self.model.sample(t_sim, p_ned, R_ned_body, seq)
+        cams, rngs = self.model.sample_wire(t_sim, p_ned, R_ned_body, seq)
         # advance the grid past t_sim; grid points skipped within one step are counted
         k_next = math.floor((t_sim - self._t0) / self.period + 1e-9) + 1
         self.missed_samples += max(0, k_next - self._k_grid - 1)
@@ -237,13 +292,11 @@ class SensorPublisher:
             _, cams, rngs = q.popleft()
             # every message stamped right before its own put (honest latency for the last
             # agents too); all cameras first, the ranges (not latency-critical) after them
-            put, clock = self._put, time.time
-            for key, c in zip(self._cam_keys, cams):
-                c.t_wall_pub = clock()
-                put(key, c.encode())
-            for key, r in zip(self._rng_keys, rngs):
-                r.t_wall_pub = clock()
-                put(key, r.encode())
+            put, clock, stamp, join = self._put, time.time, _T_WALL.pack, b"".join
+            for key, (pre, cols) in zip(self._cam_keys, cams):
+                put(key, join((pre, stamp(clock()), cols)))
+            for key, (pre, cols) in zip(self._rng_keys, rngs):
+                put(key, join((pre, stamp(clock()), cols)))
 
     def _start(self, t_sim: float) -> None:
         self._t0 = t_sim
@@ -255,7 +308,7 @@ class SensorPublisher:
             if self._sink is not None:
                 self._sink(key, payload)
             else:
-                self._pubs[key].put(payload)
+                (self._flush_pubs.get(key) or self._pubs[key]).put(payload)
             self.published += 1
         except Exception as e:  # the bus must never stop the physics loop: count and go on
             self.publish_errors += 1
@@ -280,7 +333,7 @@ class SensorPublisher:
         if self._closed:
             return
         self._closed = True
-        for obj in [self._token, self._queryable, *self._pubs.values()]:
+        for obj in [self._token, self._queryable, *self._pubs.values(), *self._flush_pubs.values()]:
             if obj is not None:
                 try:
                     obj.undeclare()
