@@ -188,33 +188,57 @@ class Codec:
             frame += hashlib.sha256(key + frame).digest()[:6]
         return frame
 
+    @staticmethod
+    def _parse_fast(data: bytes):
+        """Every frame of `data` if all are unsigned MAVLink 2 frames of _FAST_RX types; "crc" if
+        a single-frame datagram fails its CRC (dropped, as pymavlink drops it); None otherwise
+        (pymavlink parses the datagram: also when one frame of several is corrupt, so the good
+        ones are kept exactly as it keeps them)."""
+        out = []
+        k, n = 0, len(data)
+        while k < n:
+            if n - k < 12 or data[k] != 0xFD or data[k + 2] != 0:
+                return None
+            end = k + 12 + data[k + 1]
+            if end > n:
+                return None
+            fr = _FAST_RX.get(data[k + 7] | (data[k + 8] << 8) | (data[k + 9] << 16))
+            if fr is None:
+                return None
+            cls, extra, size, layout, flat = fr
+            frame = data[k:end]
+            if _mcrf4xx(extra, _mcrf4xx(frame[1:-2], 0xFFFF)) != (frame[-2] | (frame[-1] << 8)):
+                return "crc" if k == 0 and end == n else None
+            payload = frame[10:-2]
+            if len(payload) < size:
+                payload += bytes(size - len(payload))  # MAVLink 2 truncated trailing zeros
+            t = cls.unpacker.unpack(payload[:size])
+            if flat:
+                m = cls(*[t[tip] for tip, _ in layout])
+            else:
+                m = cls(*[t[tip] if L == 1 else list(t[tip:tip + L]) for tip, L in layout])
+            m._header = mavlink.MAVLink_header(cls.id, 0, frame[3], frame[1], frame[4], frame[5], frame[6])
+            m._signed = False
+            out.append(m)
+            k = end
+        return out if out else None
+
     def parse_datagram(self, data: bytes) -> list:
         """Decode every whole frame of one datagram; drop and count the rest. Never raises."""
         mav = self.mav
         st = self.stats
         st.datagrams += 1
-        # Fast path: a datagram holding exactly one unsigned setpoint frame (the hot input):
-        # the same checks as pymavlink's decode (length, CRC with crc_extra), a third of the cost.
-        n = len(data)
-        if n >= 12 and data[0] == 0xFD and data[2] == 0 and n == 12 + data[1] and self._key is None:
-            fr = _FAST_RX.get(data[7] | (data[8] << 8) | (data[9] << 16))
-            if fr is not None:
-                cls, extra, size, layout, flat = fr
-                if _mcrf4xx(extra, _mcrf4xx(data[1:-2], 0xFFFF)) != (data[-2] | (data[-1] << 8)):
-                    st.count_bad("crc")
+        # Fast path: a datagram of unsigned setpoint frames only (the hot input: an agent sends
+        # #84, or #84 + #82 back to back): the same checks as pymavlink's decode (length, CRC with
+        # crc_extra), a third of the cost. Anything else goes to pymavlink whole.
+        if self._key is None:
+            fast = self._parse_fast(data)
+            if fast is not None:
+                if isinstance(fast, str):
+                    st.count_bad(fast)
                     return []
-                payload = data[10:-2]
-                if len(payload) < size:
-                    payload += bytes(size - len(payload))  # MAVLink 2 truncated trailing zeros
-                t = cls.unpacker.unpack(payload[:size])
-                if flat:
-                    m = cls(*[t[tip] for tip, _ in layout])
-                else:
-                    m = cls(*[t[tip] if L == 1 else list(t[tip:tip + L]) for tip, L in layout])
-                m._header = mavlink.MAVLink_header(cls.id, 0, data[3], data[1], data[4], data[5], data[6])
-                m._signed = False
-                st.messages += 1
-                return [m]
+                st.messages += len(fast)
+                return fast
         # fresh parser state per datagram (see module docstring)
         mav.buf = bytearray()
         mav.buf_index = 0

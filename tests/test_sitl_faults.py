@@ -318,3 +318,46 @@ def test_attitude_setpoint_fast_path_decodes_exactly_like_pymavlink():
         dropped += not want
     assert 100 < dropped < 200 and fast.stats.messages == 400 - dropped and fast.stats.bad_total >= dropped
     assert len(slow_calls) <= 134  # only frames with a flipped bit (in the header) leave the fast path
+
+
+def test_two_setpoint_frames_in_one_datagram_decode_like_pymavlink():
+    """An agent's #84 + #82 in ONE datagram (swarm_bridge's send_batch) take the fast path: the
+    same two messages as pymavlink gives; with one frame corrupt, pymavlink's result exactly
+    (the good frame kept, the bad one counted)."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from sitl.mav import Codec
+
+    rng = np.random.default_rng(5)
+    tx = mavlink.MAVLink(None, 7, 191)
+    fast = Codec(1)
+    slow_calls = []
+    slow = fast.mav.parse_buffer
+    fast.mav.parse_buffer = lambda data: slow_calls.append(1) or slow(data)
+    corrupt = 0
+    for k in range(200):
+        v = rng.normal(size=3).astype(np.float32).tolist()
+        w = rng.normal(size=3).astype(np.float32).tolist()
+        m84 = mavlink.MAVLink_set_position_target_local_ned_message(k, 7, 1, 1, 3527, 0, 0, 0, *v, 0, 0, 0, 0, 0)
+        m82 = mavlink.MAVLink_set_attitude_target_message(k, 7, 1, 128, [1.0, 0.0, 0.0, 0.0], *w, 0.5)
+        f84 = bytearray(m84.pack(tx))
+        tx.seq = (tx.seq + 1) & 0xFF
+        f82 = bytearray(m82.pack(tx))
+        tx.seq = (tx.seq + 1) & 0xFF
+        if k % 4 == 3:  # a flipped payload bit in one of the two frames
+            f = f84 if k % 8 == 3 else f82
+            f[12] ^= 0x10
+            corrupt += 1
+        data = bytes(f84 + f82)
+        ref = mavlink.MAVLink(None, 1, 1)
+        ref.robust_parsing = True
+        want = [m for m in (ref.parse_buffer(data) or []) if not m.get_type().startswith(("BAD_DATA", "UNKNOWN"))]
+        got = fast.parse_datagram(data)
+        assert [g.get_type() for g in got] == [x.get_type() for x in want]
+        for g, x in zip(got, want):
+            assert (g.get_srcSystem(), g.get_srcComponent(), g.get_seq()) == (x.get_srcSystem(), x.get_srcComponent(), x.get_seq())
+            assert g.to_dict() == x.to_dict()
+        if k % 4 != 3:
+            assert [g.get_type() for g in got] == ["SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET"]
+    assert len(slow_calls) == corrupt == 50  # only the datagrams with a corrupt frame left the fast path
+    assert fast.stats.messages == 2 * 200 - corrupt and fast.stats.bad_total >= corrupt
