@@ -17,7 +17,7 @@ Layout (unknown keys are errors, every section optional except `[formation]`):
     [initial]                             # ... or a perturbation of the target
     seed = 1; position_noise = 0.5; attitude_noise_deg = 20.0; scale = 1.5
     [control]  law, k_bearing, k_distance, max_speed, max_rate, rate_hz, share_rate_hz, state_rate_hz
-    [sensors]  bearing_noise_deg, range_noise_m, fov_deg, max_range_m, dropout, rate_hz, latency_s
+    [sensors]  bearing_noise_deg, range_noise_m, fov_deg, max_range_m, dropout, rate_hz, latency_s, stagger
     [safety]   min_separation_m, geofence_min, geofence_max, stale_after_s
     [sim]      duration, dt, tolerance
 """
@@ -74,6 +74,9 @@ class SensorConfig:
     dropout: float = 0.0  # probability a single measurement is missing
     rate_hz: float = 30.0  # camera/range publish rate
     latency_s: float = 0.0  # measurement delivery latency
+    # free-running cameras: agent a samples at t0 + (k + a / n) / rate_hz, spread over a period
+    # as independent cameras are (false: every shutter at the same instant)
+    stagger: bool = True
 
 
 @dataclass(frozen=True)
@@ -367,6 +370,8 @@ def _from_dict(doc: dict, source: str) -> Scenario:
     )
 
 
+_BOOLS = frozenset({"stagger"})
+
 # (lo, lo_open, hi, allow_inf) per numeric field
 _LIMITS: dict[str, tuple[float | None, bool, float | None, bool]] = {
     "k_bearing": (0.0, False, None, False), "k_distance": (0.0, False, None, False),
@@ -391,6 +396,10 @@ def _dataclass_section(source: str, doc: dict, section: str, cls):
         if k == "law":
             if not isinstance(v, str):
                 raise _err(source, key, "must be a string")
+            kwargs[k] = v
+        elif k in _BOOLS:
+            if not isinstance(v, bool):
+                raise _err(source, key, "must be true or false")
             kwargs[k] = v
         elif k in ("geofence_min", "geofence_max"):
             a = _array(source, key, [v], 3)

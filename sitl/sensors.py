@@ -16,8 +16,11 @@ of a tangent vector t = sigma P(b_ij) n, n ~ N(0, I3):
     b' = cos|t| b + sin|t| t / |t|        (angle(b', b) = |t|, E[angle^2] = 2 sigma^2)
 then renormalized; ranges r' = max(r + range_noise_m n, 1e-6). Each measurement is dropped
 independently with probability `dropout`. Camera and range messages are sampled every
-1 / rate_hz sim seconds (a fixed grid in sim time), stamped with the sampling time t_sim, and
-delivered when the sim clock reaches t_sim + latency_s. Random draws come from one
+1 / rate_hz sim seconds on a fixed grid in sim time, per agent a at t0 + (k + a / n) / rate_hz
+with [sensors] stagger (free-running cameras spread over a period, the default) or at
+t0 + k / rate_hz for all (synchronized shutters), on the first physics tick at or after each
+grid point; stamped with the sampling time t_sim, and delivered when the sim clock reaches
+t_sim + latency_s. Random draws come from one
 `numpy.random.default_rng(seed)` in a fixed order, so a run repeats exactly.
 
 The publisher also sends the sim `Clock` (at most `clock_hz` per sim second), declares the
@@ -83,18 +86,25 @@ class SensorModel:
         self._std_b = _T_WALL.pack(float(self.sigma_rad))  # one f64 of every Camera std column
         self._std_r = _T_WALL.pack(float(self.sigma_m))
 
-    def measure(self, p_ned: np.ndarray, R_ned_body: np.ndarray):
-        """Noisy bearings and ranges for every pair and the masks of what is delivered.
+    def pairs_of(self, agents: np.ndarray) -> np.ndarray:
+        """Indices of the pairs observed by `agents` (sorted ids), in pair order. -> (P',) int"""
+        b = self.bounds
+        return np.concatenate([np.arange(b[a], b[a + 1]) for a in agents]) if len(agents) else np.zeros(0, np.intp)
+
+    def measure(self, p_ned: np.ndarray, R_ned_body: np.ndarray, idx: np.ndarray | None = None):
+        """Noisy bearings and ranges for every pair (or the pairs `idx`) and the masks of what is
+        delivered.
 
         -> (b_body (P, 3), r_m (P,), camera_ok (P,) bool, range_ok (P,) bool)
         """
-        P = len(self.i)
-        u_ned = p_ned[self.i] - p_ned[self.j]  # u_ij = p_i - p_j
+        ii, jj = (self.i, self.j) if idx is None else (self.i[idx], self.j[idx])
+        P = len(ii)
+        u_ned = p_ned[ii] - p_ned[jj]  # u_ij = p_i - p_j
         r = np.sqrt(np.einsum("pk,pk->p", u_ned, u_ned))
         # guard coincident agents: their bearing is undefined; mark them out of view
         coincident = r < 1e-12
         r_safe = np.where(coincident, 1.0, r)
-        b = np.einsum("pki,pk->pi", R_ned_body[self.i], u_ned / r_safe[:, None])  # b_ij = R_i^T u_ij / r_ij
+        b = np.einsum("pki,pk->pi", R_ned_body[ii], u_ned / r_safe[:, None])  # b_ij = R_i^T u_ij / r_ij
         # random draws: always the same amount in the same order (determinism under a seed)
         n_b = self.rng.standard_normal((P, 3))
         drop_b = self.rng.random(P)
@@ -119,33 +129,44 @@ class SensorModel:
         c["range_dropped"] += int(np.count_nonzero(in_range & (drop_r < self.dropout)))
         return b, r_meas, cam_ok, rng_ok
 
-    def sample_wire(self, t_sim: float, p_ned: np.ndarray, R_ned_body: np.ndarray, seq: int = 0):
+    def sample_wire(self, t_sim: float, p_ned: np.ndarray, R_ned_body: np.ndarray, seq=0,
+                    agents: np.ndarray | None = None):
         """The same sample as `sample` (same draws, same counts) as wire payloads, built for all
-        agents at once: -> (cams, rngs), per agent a pair (prefix, columns) of bytes; the payload
-        of agent a's Camera with t_wall_pub = T is prefix + pack("<d", T) + columns, byte for byte
-        Camera(...).encode() of `sample` (tests/test_sensors.py checks it)."""
-        b, r, cam_ok, rng_ok = self.measure(np.asarray(p_ned, dtype=float), np.asarray(R_ned_body, dtype=float))
-        return (self._wire(MsgType.CAMERA, seq, t_sim, cam_ok, b, 3, self._std_b),
-                self._wire(MsgType.RANGE, seq, t_sim, rng_ok, r, 1, self._std_r))
+        agents (or the sorted ids `agents`, seq then one per agent) at once: -> (cams, rngs), per
+        agent a pair (prefix, columns) of bytes; the payload of agent a's Camera with
+        t_wall_pub = T is prefix + pack("<d", T) + columns, byte for byte Camera(...).encode() of
+        `sample` (tests/test_sensors.py checks it)."""
+        if agents is None:
+            agents, idx = range(self.n), None
+            sub_bounds = self.bounds
+        else:
+            idx = self.pairs_of(agents)
+            sub_bounds = np.concatenate(([0], np.cumsum(self.bounds[np.asarray(agents) + 1] - self.bounds[agents])))
+        seqs = [seq] * len(agents) if np.isscalar(seq) else list(seq)
+        b, r, cam_ok, rng_ok = self.measure(np.asarray(p_ned, dtype=float), np.asarray(R_ned_body, dtype=float), idx)
+        jj = self.j if idx is None else self.j[idx]
+        return (self._wire(MsgType.CAMERA, agents, seqs, t_sim, cam_ok, b, 3, self._std_b, jj, sub_bounds),
+                self._wire(MsgType.RANGE, agents, seqs, t_sim, rng_ok, r, 1, self._std_r, jj, sub_bounds))
 
-    def _wire(self, msg_type: int, seq: int, t_sim: float, ok: np.ndarray, values: np.ndarray, width: int,
-              std_bytes: bytes) -> list[tuple[bytes, bytes]]:
-        """Per agent (prefix, columns) of the pairs in `ok` (P,): values (P, width) f64 rows,
-        std (one f64 repeated), ids u16. Pairs are sorted by observer, so agent a's kept pairs
-        are one contiguous run of the kept arrays: slices of three byte strings per agent."""
+    def _wire(self, msg_type: int, agents, seqs: list, t_sim: float, ok: np.ndarray, values: np.ndarray, width: int,
+              std_bytes: bytes, jj: np.ndarray, bounds: np.ndarray) -> list[tuple[bytes, bytes]]:
+        """Per agent of `agents` (prefix, columns) of the pairs in `ok` (P,): values (P, width)
+        f64 rows, std (one f64 repeated), ids u16 (jj (P,) observed ids; agents[m]'s pairs are
+        bounds[m]:bounds[m + 1]). Pairs are sorted by observer, so each agent's kept pairs are
+        one contiguous run of the kept arrays: slices of three byte strings per agent."""
         kept = np.flatnonzero(ok)
         vals = np.ascontiguousarray(values[kept], dtype=np.float64).tobytes()
-        ids = self.j[kept].astype("<u2").tobytes()
-        # kept pairs before each agent's first pair: agent a's run is off[a]:off[a + 1]
-        off = np.concatenate(([0], np.cumsum(ok, dtype=np.int64)))[self.bounds].tolist()
+        ids = jj[kept].astype("<u2").tobytes()
+        # kept pairs before each agent's first pair: agent m's run is off[m]:off[m + 1]
+        off = np.concatenate(([0], np.cumsum(ok, dtype=np.int64)))[bounds].tolist()
         vw = 8 * width
         per_pair = vw + 8 + 2
         pack = _PREFIX.pack
         out = []
-        for a in range(self.n):
-            lo, hi = off[a], off[a + 1]
+        for m, a in enumerate(agents):
+            lo, hi = off[m], off[m + 1]
             k = hi - lo
-            out.append((pack(MAGIC, SCHEMA_VERSION, msg_type, _MEAS_BODY + per_pair * k, a, k, seq, t_sim),
+            out.append((pack(MAGIC, SCHEMA_VERSION, msg_type, _MEAS_BODY + per_pair * k, int(a), k, seqs[m], t_sim),
                         b"".join((vals[vw * lo:vw * hi], std_bytes * k, ids[2 * lo:2 * hi]))))
         return out
 
@@ -191,8 +212,15 @@ class SensorPublisher:
         self._session = session
         self._own_session = own_session
         self._sink = sink
-        self._next_sample = None  # sim time of the next sensor sample (grid k * period)
-        self._k_sample = 0
+        # per agent a: samples on the grid t0 + phase_a + k * period; phase_a = a / n * period
+        # with [sensors] stagger (free-running cameras), else 0 (every shutter at once)
+        stagger = bool(getattr(scenario.sensors, "stagger", False))
+        self.phase = (np.arange(self.n) / self.n * self.period) if stagger else np.zeros(self.n)
+        self._next_sample = None  # sim time of the next sample of any agent
+        self._next_a = np.zeros(self.n)  # (n,) sim time of each agent's next sample
+        self._k_a = np.zeros(self.n, dtype=np.int64)  # (n,) grid index of that sample
+        self._seq_a = np.zeros(self.n, dtype=np.int64)  # (n,) samples taken (the messages' seq)
+        self.samples = 0  # sample instants (one burst of cameras + ranges each)
         self._next_clock = -math.inf
         self._clock_seq = 0
         self._queue: collections.deque = collections.deque()  # (deliver_at, cams, rngs)
@@ -224,8 +252,9 @@ class SensorPublisher:
                 for k in self._cam_keys + self._rng_keys:
                     self._pubs[k] = declare_publisher(session, k, express=not batch_bursts)
                 self._pubs[self._event_key] = declare_publisher(session, self._event_key)
-                if batch_bursts:
-                    for k in (self._cam_keys[-1], self._rng_keys[-1]):
+                if batch_bursts:  # staggered: any agent's message may end a burst
+                    last = (self._cam_keys + self._rng_keys) if stagger else (self._cam_keys[-1], self._rng_keys[-1])
+                    for k in last:
                         self._flush_pubs[k] = declare_publisher(session, k, express=True)
                 self._pubs[self._clock_key] = session.declare_publisher(
                     self._clock_key, congestion_control=zenoh.CongestionControl.DROP, express=True)
@@ -260,10 +289,10 @@ class SensorPublisher:
         if t_sim >= self._next_clock:
             self._publish_clock(t_sim)
         nxt = self._next_sample
-        if nxt is None:  # first tick: the grid starts here
-            nxt = self._next_sample = t_sim
+        if nxt is None:  # first tick: the grids start here
             self._start(t_sim)
-        if t_sim >= nxt:
+            nxt = self._next_sample
+        if t_sim >= nxt - 1e-9:  # grid points are sums of floats: the tick at a point counts
             self._sample(t_sim, p_ned, R_ned_body)
         q = self._queue
         if q and t_sim >= q[0][0]:
@@ -276,39 +305,49 @@ class SensorPublisher:
         self._next_clock = (math.floor(t_sim / self.clock_period + 1e-9) + 1) * self.clock_period
 
     def _sample(self, t_sim: float, p_ned, R_ned_body) -> None:
-        seq = self._k_sample
-        cams, rngs = self.model.sample_wire(t_sim, p_ned, R_ned_body, seq)
-        # advance the grid past t_sim; grid points skipped within one step are counted
-        k_next = math.floor((t_sim - self._t0) / self.period + 1e-9) + 1
-        self.missed_samples += max(0, k_next - self._k_grid - 1)
-        self._k_grid = k_next
-        self._next_sample = self._t0 + k_next * self.period
-        self._k_sample += 1
-        self._queue.append((t_sim + self.latency, cams, rngs))
+        """Sample every agent whose grid point is due (all of them when not staggered)."""
+        due = np.flatnonzero(t_sim >= self._next_a - 1e-9)
+        every = len(due) == self.n
+        cams, rngs = self.model.sample_wire(t_sim, p_ned, R_ned_body, self._seq_a[due].tolist(),
+                                            agents=None if every else due)
+        # advance the due grids past t_sim; grid points skipped within one step are counted
+        k_next = np.floor((t_sim - self._t0 - self.phase[due]) / self.period + 1e-9).astype(np.int64) + 1
+        self.missed_samples += int(np.maximum(0, k_next - self._k_a[due] - 1).sum())
+        self._k_a[due] = k_next
+        self._next_a[due] = self._t0 + self.phase[due] + k_next * self.period
+        self._seq_a[due] += 1
+        self._next_sample = float(self._next_a.min())
+        self.samples += 1
+        self._queue.append((t_sim + self.latency, range(self.n) if every else due.tolist(), cams, rngs))
 
     def _deliver(self, t_sim: float) -> None:
         q = self._queue
         while q and t_sim >= q[0][0]:
-            _, cams, rngs = q.popleft()
+            _, agents, cams, rngs = q.popleft()
             # every message stamped right before its own put (honest latency for the last
-            # agents too); all cameras first, the ranges (not latency-critical) after them
+            # agents too); all cameras first, the ranges (not latency-critical) after them; the
+            # last put of each burst is express (flushes what zenoh batched of it)
             put, clock, stamp, join = self._put, time.time, _T_WALL.pack, b"".join
-            for key, (pre, cols) in zip(self._cam_keys, cams):
-                put(key, join((pre, stamp(clock()), cols)))
-            for key, (pre, cols) in zip(self._rng_keys, rngs):
-                put(key, join((pre, stamp(clock()), cols)))
+            last = len(agents) - 1
+            for keys_, msgs in ((self._cam_keys, cams), (self._rng_keys, rngs)):
+                for m, (a, (pre, cols)) in enumerate(zip(agents, msgs)):
+                    put(keys_[a], join((pre, stamp(clock()), cols)), m == last)
 
     def _start(self, t_sim: float) -> None:
         self._t0 = t_sim
-        self._k_grid = 0
-        self.event(t_sim, EventCode.STARTED, f"sensors: n={self.n} rate={1 / self.period:g} Hz latency={self.latency:g} s")
+        self._next_a = t_sim + self.phase
+        self._next_sample = float(self._next_a.min())
+        stag = "staggered over a period" if self.phase.any() else "synchronized"
+        self.event(t_sim, EventCode.STARTED, f"sensors: n={self.n} rate={1 / self.period:g} Hz latency={self.latency:g} s "
+                   f"cameras {stag}")
 
-    def _put(self, key: str, payload: bytes) -> None:
+    def _put(self, key: str, payload: bytes, flush: bool = False) -> None:
         try:
             if self._sink is not None:
                 self._sink(key, payload)
             else:
-                (self._flush_pubs.get(key) or self._pubs[key]).put(payload)
+                pub = self._flush_pubs.get(key) if flush else None
+                (pub or self._pubs[key]).put(payload)
             self.published += 1
         except Exception as e:  # the bus must never stop the physics loop: count and go on
             self.publish_errors += 1
@@ -325,7 +364,7 @@ class SensorPublisher:
 
     @property
     def stats(self) -> dict:
-        return {**self.model.counts, "published": self.published, "publish_errors": self.publish_errors,
+        return {**self.model.counts, "sample_instants": self.samples, "published": self.published, "publish_errors": self.publish_errors,
                 "missed_samples": self.missed_samples,
                 "queued": len(self._queue)}
 

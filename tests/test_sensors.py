@@ -21,6 +21,7 @@ RUN = "s"
 
 
 def scenario(**sensors):
+    sensors.setdefault("stagger", False)  # synchronized shutters unless a test asks otherwise
     sc = load_scenario("cube8")
     return sc.with_overrides(sensors=dataclasses.replace(sc.sensors, **sensors))
 
@@ -392,7 +393,7 @@ def test_one_sample_reaches_a_client_subscriber_whole_without_later_puts(batch_b
         try:
             time.sleep(0.5)  # the subscription reaches the publisher's session
             put = pub._put
-            pub._put = lambda key, payload: (sent.append((key, payload)), put(key, payload))
+            pub._put = lambda key, payload, *flush: (sent.append((key, payload)), put(key, payload, *flush))
             pub.on_tick(0.0, p, R)  # start event, the clock, one sample delivered at once (latency 0)
             deadline = time.monotonic() + 2.0
             while len(got) < 2 * sc.n and time.monotonic() < deadline:
@@ -406,3 +407,50 @@ def test_one_sample_reaches_a_client_subscriber_whole_without_later_puts(batch_b
         sub.undeclare()
         client.close()
         hub.close()
+
+
+def test_staggered_cameras_spread_over_a_period_and_keep_the_rate():
+    """[sensors] stagger: agent a samples on its own grid t0 + (k + a / n) / rate (first physics
+    tick at or after each point), every agent at exactly the rate, seq 0, 1, 2 ... per agent;
+    the measurements are the true geometry at each agent's own sampling time."""
+    sc = scenario(rate_hz=25.0, stagger=True)
+    n, period, dt = sc.n, 1.0 / 25.0, 0.005
+    p, R = poses(sc)
+    cap, pub = run(sc, p, R, duration=1.0, dt=dt)
+    cams = [m for _, _, m in cap.of(Camera)]
+    rngs = [m for _, _, m in cap.of(Range)]
+    for a in range(n):
+        t_a = np.array([m.t_sim for m in cams if m.agent == a])
+        k = np.arange(len(t_a))
+        grid = a / n * period + k * period
+        assert len(t_a) == int(np.floor((1.0 - a / n * period) / period + 1e-9)) + 1
+        assert np.all(t_a >= grid - 1e-9) and np.all(t_a < grid + dt - 1e-9)
+        assert [m.seq for m in cams if m.agent == a] == list(range(len(t_a)))
+        assert [m.seq for m in rngs if m.agent == a] == list(range(len(t_a)))
+    # spread: the n agents sample at distinct ticks within the first period (n = 8 < period / dt)
+    first = sorted(min(m.t_sim for m in cams if m.agent == a) for a in range(n))
+    assert len(set(np.round(first, 9))) == n and first[-1] < period
+    assert pub.missed_samples == 0 and pub.stats["sample_instants"] == len({m.t_sim for m in cams})
+    # noise-free: each message equals the geometry of its own agent (static poses here)
+    ref = SensorModel(sc, seed=0)
+    b_all, r_all, _, _ = ref.measure(p, R)
+    for m in cams[:3 * n]:
+        lo, hi = ref.bounds[m.agent], ref.bounds[m.agent + 1]
+        np.testing.assert_array_equal(m.ids, ref.j[lo:hi])
+        np.testing.assert_allclose(m.b_body, b_all[lo:hi], atol=1e-12)
+
+
+def test_stagger_is_on_by_default_and_read_from_the_scenario():
+    from controllers.scenario import ScenarioError
+
+    assert load_scenario("cube8").sensors.stagger is True
+    base = """
+[formation]
+positions = [[0, 0, 0], [1, 0, 0], [0, 1, 0]]
+bearing_edges = [[0, 1], [1, 2], [2, 0]]
+[sensors]
+"""
+    assert parse_scenario(base).sensors.stagger is True
+    assert parse_scenario(base + "stagger = false\n").sensors.stagger is False
+    with pytest.raises(ScenarioError, match="sensors.stagger: must be true or false"):
+        parse_scenario(base + "stagger = 1\n")

@@ -46,7 +46,7 @@ MSG_SET_ATTITUDE_TARGET = 82
 
 
 def lattice_scenario(n: int, path: Path, camera_hz: float = 30.0, control_hz: float = 50.0,
-                     duration: float = 30.0, k: int = 4) -> Path:
+                     duration: float = 30.0, k: int = 4, stagger: bool = True) -> Path:
     """A TOML scenario: n agents on a 2.5 m lattice (z up to 3 layers), each observing its k
     nearest neighbours (both directions), bearing_only law, small perturbation."""
     nx = int(math.ceil(n ** (1 / 3)))
@@ -65,7 +65,7 @@ def lattice_scenario(n: int, path: Path, camera_hz: float = 30.0, control_hz: fl
                       "bearing_edges": [list(e) for e in sorted(edges)]},
         "initial": {"seed": 1, "position_noise": 0.2, "attitude_noise_deg": 5.0, "scale": 1.05},
         "control": {"law": "bearing_only", "max_speed": 1.0, "max_rate": 0.5, "rate_hz": control_hz},
-        "sensors": {"rate_hz": camera_hz, "max_range_m": 100.0},
+        "sensors": {"rate_hz": camera_hz, "max_range_m": 100.0, "stagger": stagger},
         "safety": {"min_separation_m": 0.3},
         "sim": {"duration": duration},
     }
@@ -174,8 +174,9 @@ def _percentiles_ms(x) -> tuple[float, float]:
     return float(np.percentile(x, 50) * 1e3), float(np.percentile(x, 99) * 1e3)
 
 
-def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = False) -> dict:
-    scn = lattice_scenario(n, tmp / f"lat{n}.toml", camera_hz=50.0, control_hz=50.0, duration=seconds)
+def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = False, stagger: bool = True) -> dict:
+    scn = lattice_scenario(n, tmp / f"lat{n}-{stagger}.toml", camera_hz=50.0, control_hz=50.0, duration=seconds,
+                           stagger=stagger)
     cfg = RehearsalConfig(scenario=str(scn), speedup=1.0, duration=seconds, record=record,
                           run_dir=str(tmp / f"lat{n}"), rrd=str(tmp / f"lat{n}.rrd"))
     rh = TappedRehearsal(cfg)
@@ -346,15 +347,21 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench-bridge-"))
     results = {}
     if not args.skip_latency:
-        r = bench_latency(tmp, 8, args.latency_seconds)
-        results["latency"] = r
-        print(f"latency (8 agents, 50 Hz camera+control, {r['samples']} setpoints at {r['setpoint_rate_hz']:.1f} Hz/agent)")
-        print(f"  measurement published -> #84 on the wire  p50 {r['wire_p50_ms']:.2f} ms  p99 {r['wire_p99_ms']:.2f} ms"
-              f"   target p99 < 5 ms   ratio p99/target {r['wire_p99_ms'] / 5.0:.2f}")
-        print(f"  agent-reported loop latency              p50 {r['agent_p50_ms']:.2f} ms  p99 {r['agent_p99_ms']:.2f} ms")
-        print(f"  of which camera publish -> hub (one zenoh hop, the agent's is one more)  p50 {r['bus_p50_ms']:.2f} ms  "
-              f"p99 {r['bus_p99_ms']:.2f} ms   (load average {r['loadavg']:.1f})")
-        print("  wire p50 by agent id (ms): " + " ".join(f"{x:.2f}" for x in r["wire_p50_by_agent_ms"]))
+        results["latency"] = []
+        for stagger in (True, False):
+            r = bench_latency(tmp, 8, args.latency_seconds, stagger=stagger)
+            r["stagger"] = stagger
+            results["latency"].append(r)
+            what = ("free-running cameras (the default: shutters spread over a period)" if stagger else
+                    "synchronized shutters (all 8 agents tick at once on 2 cores)")
+            print(f"latency, {what}: 8 agents, 50 Hz camera+control, {r['samples']} setpoints at "
+                  f"{r['setpoint_rate_hz']:.1f} Hz/agent")
+            print(f"  measurement published -> #84 on the wire  p50 {r['wire_p50_ms']:.2f} ms  p99 {r['wire_p99_ms']:.2f} ms"
+                  f"   target p99 < 5 ms   ratio p99/target {r['wire_p99_ms'] / 5.0:.2f}")
+            print(f"  agent-reported loop latency              p50 {r['agent_p50_ms']:.2f} ms  p99 {r['agent_p99_ms']:.2f} ms")
+            print(f"  of which camera publish -> hub (one zenoh hop, the agent's is one more)  p50 {r['bus_p50_ms']:.2f} ms  "
+                  f"p99 {r['bus_p99_ms']:.2f} ms   (load average {r['loadavg']:.1f})")
+            print("  wire p50 by agent id (ms): " + " ".join(f"{x:.2f}" for x in r["wire_p50_by_agent_ms"]), flush=True)
     if not args.skip_speedup:
         rows = []
         for ap_name in ("px4", "ardupilot"):
