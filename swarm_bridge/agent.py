@@ -597,18 +597,25 @@ class Agent:
             return t
         return time.monotonic()
 
+    def t_received(self) -> float:
+        """The newest sim time this process has *received* (Clock or camera stamp): staleness is
+        judged against it, not against the extrapolated now_sim(), so a process that was not
+        scheduled for a while does not call its queued-but-fresh data stale."""
+        cam = self.camera
+        return max(self.t_clock, cam.t_sim if cam is not None else -math.inf)
+
     def measurements_stale(self) -> bool:
         cam = self.camera
         tab = self.core.tab
         if len(tab.share_ids) == 0:  # a pure head: judge by its neighbours' shares
             newest = max((s.t_meas for s in self.shares.values()), default=-math.inf) if self.shares else -math.inf
-            return self.clock_seen and self.now_sim() - newest > self.share_stale_after
+            return self.clock_seen and self.t_received() - newest > self.share_stale_after
         if cam is None:
             return True
         if self.clock_seen:
             if time.monotonic() - self.t_clock_wall > 1.0:
                 return True  # the sim clock stalled (SITL paused or gone)
-            return self.now_sim() - cam.t_sim > self.stale_after
+            return self.t_clock - cam.t_sim > self.stale_after
         return time.monotonic() - self._cam_recv_mono > self.stale_after  # no sim clock (field): wall time
 
     def _fresh_shares(self, t_now: float) -> dict[int, ShareEntry]:
@@ -768,7 +775,7 @@ class Agent:
             if own_ok and t_own is None:
                 t_own = time.monotonic()
             if own_ok:
-                fresh = self._fresh_shares(self.now_sim())
+                fresh = self._fresh_shares(self.t_received())
                 if all(j in fresh for j in self.core.tab.neighbours) or time.monotonic() - t_own > 3.0:
                     break
             if time.monotonic() - t0 > o.connect_timeout_s and t_own is None:
@@ -919,7 +926,7 @@ class Agent:
             raise HeartbeatLost()
         with self._lock:
             cam, rng = self.camera, self.rng
-        t_now = self.now_sim()
+        t_now = self.t_received()
         stale = self.measurements_stale()
         R_i = self._attitude()
         p = link.tel.p_ned
