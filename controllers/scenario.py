@@ -59,9 +59,12 @@ class ControlConfig:
     max_rate: float = 1.0  # rad/s, applied to |w_body|
     rate_hz: float = 50.0  # controller loop rate
     # what each agent puts on the bus per sim second: its Share (the head-term data its
-    # out-neighbours need; at most one per new camera message) and its State (for the monitor and
-    # the recording). Every message costs each receiver ~60 us of CPU, so these set the swarm size.
-    share_rate_hz: float = 15.0
+    # out-neighbours need; at most one per new camera message: the default 30 shares every
+    # message of a 30 Hz camera) and its State (for the monitor and the recording). Every message
+    # costs each receiver ~60 us of CPU, so these set the swarm size. A lower share rate delays
+    # the head terms: with free-running cameras and the multirotor's velocity lag, 15 Hz left
+    # pyramid5 in a limit cycle at |b - b*| ~ 0.01 (30 Hz converges).
+    share_rate_hz: float = 30.0
     state_rate_hz: float = 25.0
 
 
@@ -74,9 +77,11 @@ class SensorConfig:
     dropout: float = 0.0  # probability a single measurement is missing
     rate_hz: float = 30.0  # camera/range publish rate
     latency_s: float = 0.0  # measurement delivery latency
-    # free-running cameras: agent a samples at t0 + (k + a / n) / rate_hz, spread over a period
-    # as independent cameras are (false: every shutter at the same instant)
-    stagger: bool = True
+    # true: free-running cameras, agent a samples at t0 + (k + a / n) / rate_hz, spread over a
+    # period as independent cameras are (the agents' ticks no longer coincide: lower latency on
+    # few cores). false (default): every shutter at the same instant. With true the multirotor
+    # mode on pyramid5 converged in only some runs (limit cycle / scale drift), not yet explained.
+    stagger: bool = False
 
 
 @dataclass(frozen=True)

@@ -411,7 +411,7 @@ class Agent:
         self.stale_after = (opts.stale_after_s or sc.safety.stale_after_s
                             or (5.0 / sc.sensors.rate_hz + sc.sensors.latency_s))
         # bus rates (sim time): a Share at most every share_period (on a new camera message, with
-        # half a camera period of slack so a 30 Hz camera gives exactly every 2nd one at 15 Hz), a
+        # half a camera period of slack: a 30 Hz camera gives exactly every 2nd one at 15 Hz), a
         # State every state_period (and on every change of flags: the monitor counts failsafes
         # on their edges)
         cam_period = 1.0 / sc.sensors.rate_hz
@@ -437,13 +437,13 @@ class Agent:
         self.t_clock = -math.inf  # latest sim time from Clock
         self.t_clock_wall = -math.inf  # monotonic receipt of it
         self._t_sim_hi = -math.inf  # the largest sim time now_sim() returned (it never goes back)
+        self._clock_period = 0.1  # sim s between Clocks (measured from them)
         self.clock_seen = False
         self.speedup = 1.0  # sim s per wall s, from the Clock
         self._t_ref: float | None = None  # slot grid origin: the first camera's t_sim (or receipt time)
         self._last_slot = -(1 << 62)  # the last control slot that ticked
         self._owed_fill = False
         self._mono_polled = -math.inf
-        self._mono_drained = -math.inf
         self._pull: list = []  # (pull BusSubscriber, handler)
         self._t_last_send = math.inf
         self._mono_last_send = math.inf
@@ -534,7 +534,6 @@ class Agent:
         for sub, handler in self._pull:
             for msg, key in sub.poll():
                 handler(msg, key)
-        self._mono_drained = time.monotonic()
 
     # zenoh thread (camera only): copy and wake; the other handlers run in _drain_bus
     def _on_camera(self, msg: Camera, key: str) -> None:
@@ -562,6 +561,8 @@ class Agent:
     def _on_clock(self, msg: Clock, key: str) -> None:
         with self._lock:
             if msg.t_sim > self.t_clock:
+                if math.isfinite(self.t_clock) and msg.t_sim - self.t_clock < 1.0:
+                    self._clock_period = msg.t_sim - self.t_clock  # the spacing the SITL publishes at
                 self.t_clock = msg.t_sim
                 # when it was published (it waited in the queue until this drain): the publisher's
                 # stamp on the same machine, at most 0.1 s back
@@ -582,17 +583,19 @@ class Agent:
 
     # ------------------------------------------------------------------ time
     # Clocks come at ~10 Hz (each one costs every agent a message); in between, sim time is
-    # extrapolated at the Clock's speedup for at most this long (wall s), so a stalled SITL
-    # stalls the estimate too
-    CLOCK_EXTRAPOLATE_S = 0.25
+    # extrapolated at the Clock's speedup for at most 1.5 Clock periods (sim s): a SITL that
+    # slips or stalls stops the estimate there, instead of it running ahead (the estimate never
+    # goes back, so running ahead would pause the control slots until the SITL caught up)
+    CLOCK_EXTRAPOLATE_PERIODS = 1.5
 
     def now_sim(self) -> float:
         """Sim time: the last Clock extrapolated at its speedup (never decreasing, never behind
         the newest camera stamp); in the field, without a clock, the wall clock's monotonic s."""
         if self.clock_seen:
             cam = self.camera
-            dt = min(time.monotonic() - self.t_clock_wall, self.CLOCK_EXTRAPOLATE_S)
-            t = max(self.t_clock + dt * self.speedup, cam.t_sim if cam is not None else -math.inf, self._t_sim_hi)
+            dt_sim = min((time.monotonic() - self.t_clock_wall) * self.speedup,
+                         self.CLOCK_EXTRAPOLATE_PERIODS * self._clock_period)
+            t = max(self.t_clock + dt_sim, cam.t_sim if cam is not None else -math.inf, self._t_sim_hi)
             self._t_sim_hi = t
             return t
         return time.monotonic()
@@ -645,8 +648,7 @@ class Agent:
             pass
         if mavlink_wakes or time.monotonic() - self._mono_polled >= 0.1:
             self._poll_link()
-        if mavlink_wakes or time.monotonic() - self._mono_drained >= 0.1:
-            self._drain_bus()  # the control loop drains after each tick's send
+        self._drain_bus()  # cheap when empty; the Clocks it reads move now_sim() on
         link.heartbeat_due()
         if self._stop.is_set():
             raise _Stopped()

@@ -46,7 +46,7 @@ MSG_SET_ATTITUDE_TARGET = 82
 
 
 def lattice_scenario(n: int, path: Path, camera_hz: float = 30.0, control_hz: float = 50.0,
-                     duration: float = 30.0, k: int = 4, stagger: bool = True) -> Path:
+                     duration: float = 30.0, k: int = 4, stagger: bool = False) -> Path:
     """A TOML scenario: n agents on a 2.5 m lattice (z up to 3 layers), each observing its k
     nearest neighbours (both directions), bearing_only law, small perturbation."""
     nx = int(math.ceil(n ** (1 / 3)))
@@ -352,8 +352,8 @@ def main(argv=None) -> int:
             r = bench_latency(tmp, 8, args.latency_seconds, stagger=stagger)
             r["stagger"] = stagger
             results["latency"].append(r)
-            what = ("free-running cameras (the default: shutters spread over a period)" if stagger else
-                    "synchronized shutters (all 8 agents tick at once on 2 cores)")
+            what = ("free-running cameras ([sensors] stagger = true: shutters spread over a period)" if stagger else
+                    "synchronized shutters (the default: all 8 agents tick at once on 2 cores)")
             print(f"latency, {what}: 8 agents, 50 Hz camera+control, {r['samples']} setpoints at "
                   f"{r['setpoint_rate_hz']:.1f} Hz/agent")
             print(f"  measurement published -> #84 on the wire  p50 {r['wire_p50_ms']:.2f} ms  p99 {r['wire_p99_ms']:.2f} ms"
