@@ -61,9 +61,8 @@ class ControlConfig:
     # what each agent puts on the bus per sim second: its Share (the head-term data its
     # out-neighbours need; at most one per new camera message: the default 30 shares every
     # message of a 30 Hz camera) and its State (for the monitor and the recording). Every message
-    # costs each receiver ~60 us of CPU, so these set the swarm size. A lower share rate delays
-    # the head terms: with free-running cameras and the multirotor's velocity lag, 15 Hz left
-    # pyramid5 in a limit cycle at |b - b*| ~ 0.01 (30 Hz converges).
+    # costs each receiver ~60 us of CPU, so these set the swarm size; a lower share rate delays
+    # the neighbours' head terms by up to one share period.
     share_rate_hz: float = 30.0
     state_rate_hz: float = 25.0
 
