@@ -110,9 +110,11 @@ class RehearsalConfig:
     stop_grace: float = 5.0
     scale_offboard_timeout: bool = True  # PX4 COM_OF_LOSS_T = speedup / 2 above speedup 2 (see vehicle_params)
     sitl_max_catchup_s: float | None = 0.1  # SITL --max-catchup: slip instead of bursting sim time
-    # SITL --clock-hz: agents extrapolate sim time between Clocks at its speedup (cameras carry
-    # sim time too), so a few per second are enough; each Clock costs every agent a message.
-    sitl_clock_hz: float = 10.0
+    # SITL --clock-hz: one Clock per control slot (agents extrapolate sim time between Clocks,
+    # for at most 1.5 of their periods). At 10 Hz (a message less per slot for every agent) the
+    # multirotor rehearsal of pyramid5 failed to converge in most runs (scale drift), at 50 Hz
+    # it converges: not explained yet, so 50.
+    sitl_clock_hz: float = 50.0
     recorder_nice: int = 10  # os.nice() increment of the recorder process (0: same priority)
     # ZENOH_RUNTIME of the hub (this process) and of the recorder: one worker thread per pool,
     # accept/net work handed over to app (~15 % less CPU per message; a full hand-over deadlocks).
