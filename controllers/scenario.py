@@ -79,7 +79,7 @@ class SensorConfig:
     # true: free-running cameras, agent a samples at t0 + (k + a / n) / rate_hz, spread over a
     # period as independent cameras are (the agents' ticks no longer coincide: lower latency on
     # few cores). false (default): every shutter at the same instant. With true the multirotor
-    # mode on pyramid5 converged in only some runs (limit cycle / scale drift), not yet explained.
+    # mode on pyramid5 converged in only some runs (a timing-sensitive drift, docs/rehearsal.md).
     stagger: bool = False
 
 

@@ -111,9 +111,8 @@ class RehearsalConfig:
     scale_offboard_timeout: bool = True  # PX4 COM_OF_LOSS_T = speedup / 2 above speedup 2 (see vehicle_params)
     sitl_max_catchup_s: float | None = 0.1  # SITL --max-catchup: slip instead of bursting sim time
     # SITL --clock-hz: one Clock per control slot (agents extrapolate sim time between Clocks,
-    # for at most 1.5 of their periods). At 10 Hz (a message less per slot for every agent) the
-    # multirotor rehearsal of pyramid5 failed to converge in most runs (scale drift), at 50 Hz
-    # it converges: not explained yet, so 50.
+    # for at most 1.5 of their periods). 10 Hz saves every agent a message per slot; it was set
+    # back to 50 while chasing a timing-sensitive multirotor drift (docs/rehearsal.md).
     sitl_clock_hz: float = 50.0
     recorder_nice: int = 10  # os.nice() increment of the recorder process (0: same priority)
     # ZENOH_RUNTIME of the hub (this process) and of the recorder: one worker thread per pool,
