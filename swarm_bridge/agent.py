@@ -618,7 +618,7 @@ class Agent:
         if self.clock_seen:
             if time.monotonic() - self.t_clock_wall > 1.0:
                 return True  # the sim clock stalled (SITL paused or gone)
-            return self.t_clock - cam.t_sim > self.stale_after
+            return self.t_received() - cam.t_sim > self.stale_after
         return time.monotonic() - self._cam_recv_mono > self.stale_after  # no sim clock (field): wall time
 
     def _fresh_shares(self, t_now: float) -> dict[int, ShareEntry]:

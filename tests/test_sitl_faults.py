@@ -235,6 +235,20 @@ def test_signal_stops_cleanly_within_a_second(sig):
     s.close()
 
 
+def _assert_same_as_pymavlink(got, want):
+    """The fast path's messages equal pymavlink's: types, header (system, component, seq) and
+    every field (arrays element-wise; NaN equals NaN)."""
+    assert [g.get_type() for g in got] == [w.get_type() for w in want]
+    for g, w in zip(got, want):
+        assert (g.get_srcSystem(), g.get_srcComponent(), g.get_seq()) == (w.get_srcSystem(), w.get_srcComponent(), w.get_seq())
+        gd, wd = g.to_dict(), w.to_dict()
+        assert gd.keys() == wd.keys()
+        for key in gd:
+            a, b = np.asarray(gd[key], dtype=object).ravel(), np.asarray(wd[key], dtype=object).ravel()
+            assert len(a) == len(b) and all(x == y or (isinstance(x, float) and math.isnan(x) and math.isnan(y))
+                                            for x, y in zip(a, b)), key
+
+
 def test_setpoint_fast_path_decodes_exactly_like_pymavlink():
     """The single-frame #84 receive fast path: same messages, same rejections as pymavlink."""
     from pymavlink.dialects.v20 import common as mavlink  # the dialect the SITL speaks
@@ -260,15 +274,7 @@ def test_setpoint_fast_path_decodes_exactly_like_pymavlink():
         ref.robust_parsing = True
         want = [m for m in (ref.parse_buffer(bytes(frame)) or []) if not m.get_type().startswith(("BAD_DATA", "UNKNOWN"))]
         got = fast.parse_datagram(bytes(frame))
-        assert len(got) == len(want)
-        for g, w in zip(got, want):
-            assert g.get_type() == w.get_type()
-            assert (g.get_srcSystem(), g.get_srcComponent(), g.get_seq()) == (w.get_srcSystem(), w.get_srcComponent(), w.get_seq())
-            gd, wd = g.to_dict(), w.to_dict()
-            assert gd.keys() == wd.keys()
-            for key in gd:
-                a, b = gd[key], wd[key]
-                assert a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)), key
+        _assert_same_as_pymavlink(got, want)
         dropped += not want
     assert 100 < dropped < 200 and fast.stats.messages == 400 - dropped and fast.stats.bad_total >= dropped
 
@@ -304,17 +310,9 @@ def test_attitude_setpoint_fast_path_decodes_exactly_like_pymavlink():
         ref.robust_parsing = True
         want = [m for m in (ref.parse_buffer(bytes(frame)) or []) if not m.get_type().startswith(("BAD_DATA", "UNKNOWN"))]
         got = fast.parse_datagram(bytes(frame))
-        assert len(got) == len(want)
-        for g, w in zip(got, want):
-            assert g.get_type() == w.get_type() == "SET_ATTITUDE_TARGET"
-            assert (g.get_srcSystem(), g.get_srcComponent(), g.get_seq()) == (w.get_srcSystem(), w.get_srcComponent(), w.get_seq())
-            assert type(g.q) is list and len(g.q) == 4
-            gd, wd = g.to_dict(), w.to_dict()
-            assert gd.keys() == wd.keys()
-            for key in gd:
-                a, b = np.asarray(gd[key], dtype=object), np.asarray(wd[key], dtype=object)
-                assert all(x == y or (isinstance(x, float) and math.isnan(x) and math.isnan(y))
-                           for x, y in zip(a.ravel(), b.ravel())), key
+        _assert_same_as_pymavlink(got, want)
+        for g in got:
+            assert g.get_type() == "SET_ATTITUDE_TARGET" and type(g.q) is list and len(g.q) == 4
         dropped += not want
     assert 100 < dropped < 200 and fast.stats.messages == 400 - dropped and fast.stats.bad_total >= dropped
     assert len(slow_calls) <= 134  # only frames with a flipped bit (in the header) leave the fast path
@@ -353,10 +351,7 @@ def test_two_setpoint_frames_in_one_datagram_decode_like_pymavlink():
         ref.robust_parsing = True
         want = [m for m in (ref.parse_buffer(data) or []) if not m.get_type().startswith(("BAD_DATA", "UNKNOWN"))]
         got = fast.parse_datagram(data)
-        assert [g.get_type() for g in got] == [x.get_type() for x in want]
-        for g, x in zip(got, want):
-            assert (g.get_srcSystem(), g.get_srcComponent(), g.get_seq()) == (x.get_srcSystem(), x.get_srcComponent(), x.get_seq())
-            assert g.to_dict() == x.to_dict()
+        _assert_same_as_pymavlink(got, want)
         if k % 4 != 3:
             assert [g.get_type() for g in got] == ["SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET"]
     assert len(slow_calls) == corrupt == 50  # only the datagrams with a corrupt frame left the fast path

@@ -210,6 +210,18 @@ def loadgen(base: int, n: int, rate: float, warmup: float, window: float, sitl_p
 
 
 # ----------------------------------------------------------------------------- driver
+def _results(lg, sp) -> tuple[dict, dict]:
+    """(the load generator's JSON result, the SITL's last --stats line); RuntimeError if the
+    load generator failed."""
+    if lg.returncode != 0:
+        raise RuntimeError(f"load generator failed: {lg.stderr}")
+    stats = {}
+    for line in sp.stderr_text.splitlines():
+        if line.startswith("{"):
+            stats = json.loads(line)
+    return json.loads(lg.stdout.strip().splitlines()[-1]), stats
+
+
 def run_size(n: int, window: float, warmup: float, rate: float, tmp: Path) -> dict:
     from sitl.testing import SitlProcess, free_udp_base
 
@@ -222,13 +234,7 @@ def run_size(n: int, window: float, warmup: float, rate: float, tmp: Path) -> di
              "--warmup", str(warmup), "--window", str(window), "--sitl-pid", str(sp.proc.pid)],
             capture_output=True, text=True, timeout=warmup + window + 60)
         sp.stop(signal.SIGTERM)
-    if lg.returncode != 0:
-        raise RuntimeError(f"load generator failed: {lg.stderr}")
-    res = json.loads(lg.stdout.strip().splitlines()[-1])
-    stats = {}
-    for line in sp.stderr_text.splitlines():
-        if line.startswith("{"):
-            stats = json.loads(line)
+    res, stats = _results(lg, sp)
     res["sitl_max_behind_s"] = stats.get("max_behind_s", float("nan"))
     res["sitl_overall_lag"] = stats.get("lag", float("nan"))
     res["setpoints_accepted_total"] = stats.get("setpoints_accepted", 0)
@@ -315,13 +321,7 @@ def run_zenoh_size(n: int, window: float, warmup: float, rate: float, tmp: Path,
             sp.stop(signal.SIGTERM)
     finally:
         hub.close()
-    if lg.returncode != 0:
-        raise RuntimeError(f"load generator failed: {lg.stderr}")
-    res = json.loads(lg.stdout.strip().splitlines()[-1])
-    stats = {}
-    for line in sp.stderr_text.splitlines():
-        if line.startswith("{"):
-            stats = json.loads(line)
+    res, stats = _results(lg, sp)
     ws, we = res["window_wall"]
     kinds = {1: "clock", 2: "camera", 3: "range"}
     counts = {v: 0 for v in kinds.values()}
