@@ -37,6 +37,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from controllers import so3
 from swarm_bridge.bus import keys
 from swarm_bridge.bus.schema import (
     MAGIC, SCHEMA_VERSION, SOURCE_SITL, Camera, Clock, Event, EventCode, Formation, Level, MsgType, Range,
@@ -54,6 +55,13 @@ _MIN_RANGE_M = 1e-6  # keeps noisy ranges > 0 (the schema rejects r <= 0)
 _PREFIX = struct.Struct("<2sBBIHHQd")  # 28 bytes
 _T_WALL = struct.Struct("<d")
 _MEAS_BODY = 28  # the schema's _MEAS (agent, k, seq, t_sim, t_wall_pub)
+
+
+def exposure_quats(R_ned_body: np.ndarray) -> np.ndarray:
+    """Each camera's attitude at the exposure (the Camera extension), R (m, 3, 3) -> q (m, 4)
+    w, x, y, z, w >= 0, exactly unit in f64 (the schema's 1e-6 holds)."""
+    q = so3.matrix_to_quat_wxyz(R_ned_body)
+    return q / np.sqrt(np.einsum("ki,ki->k", q, q))[:, None]
 
 
 def sensor_pairs(bearing_edges: np.ndarray, distance_edges: np.ndarray) -> np.ndarray:
@@ -143,17 +151,21 @@ class SensorModel:
             idx = self.pairs_of(agents)
             sub_bounds = np.concatenate(([0], np.cumsum(self.bounds[np.asarray(agents) + 1] - self.bounds[agents])))
         seqs = [seq] * len(agents) if np.isscalar(seq) else list(seq)
-        b, r, cam_ok, rng_ok = self.measure(np.asarray(p_ned, dtype=float), np.asarray(R_ned_body, dtype=float), idx)
+        R_ned_body = np.asarray(R_ned_body, dtype=float)
+        b, r, cam_ok, rng_ok = self.measure(np.asarray(p_ned, dtype=float), R_ned_body, idx)
         jj = self.j if idx is None else self.j[idx]
-        return (self._wire(MsgType.CAMERA, agents, seqs, t_sim, cam_ok, b, 3, self._std_b, jj, sub_bounds),
+        q = exposure_quats(R_ned_body if idx is None else R_ned_body[np.asarray(agents)]).tobytes()
+        ext = [q[32 * m:32 * m + 32] for m in range(len(agents))]
+        return (self._wire(MsgType.CAMERA, agents, seqs, t_sim, cam_ok, b, 3, self._std_b, jj, sub_bounds, ext),
                 self._wire(MsgType.RANGE, agents, seqs, t_sim, rng_ok, r, 1, self._std_r, jj, sub_bounds))
 
     def _wire(self, msg_type: int, agents, seqs: list, t_sim: float, ok: np.ndarray, values: np.ndarray, width: int,
-              std_bytes: bytes, jj: np.ndarray, bounds: np.ndarray) -> list[tuple[bytes, bytes]]:
+              std_bytes: bytes, jj: np.ndarray, bounds: np.ndarray, ext: list[bytes] | None = None) -> list[tuple[bytes, bytes]]:
         """Per agent of `agents` (prefix, columns) of the pairs in `ok` (P,): values (P, width)
         f64 rows, std (one f64 repeated), ids u16 (jj (P,) observed ids; agents[m]'s pairs are
-        bounds[m]:bounds[m + 1]). Pairs are sorted by observer, so each agent's kept pairs are
-        one contiguous run of the kept arrays: slices of three byte strings per agent."""
+        bounds[m]:bounds[m + 1]), then ext[m] (the Camera's exposure attitude). Pairs are sorted
+        by observer, so each agent's kept pairs are one contiguous run of the kept arrays: slices
+        of three byte strings per agent."""
         kept = np.flatnonzero(ok)
         vals = np.ascontiguousarray(values[kept], dtype=np.float64).tobytes()
         ids = jj[kept].astype("<u2").tobytes()
@@ -166,13 +178,16 @@ class SensorModel:
         for m, a in enumerate(agents):
             lo, hi = off[m], off[m + 1]
             k = hi - lo
-            out.append((pack(MAGIC, SCHEMA_VERSION, msg_type, _MEAS_BODY + per_pair * k, int(a), k, seqs[m], t_sim),
-                        b"".join((vals[vw * lo:vw * hi], std_bytes * k, ids[2 * lo:2 * hi]))))
+            tail = ext[m] if ext is not None else b""
+            out.append((pack(MAGIC, SCHEMA_VERSION, msg_type, _MEAS_BODY + per_pair * k + len(tail), int(a), k, seqs[m], t_sim),
+                        b"".join((vals[vw * lo:vw * hi], std_bytes * k, ids[2 * lo:2 * hi], tail))))
         return out
 
     def sample(self, t_sim: float, p_ned: np.ndarray, R_ned_body: np.ndarray, seq: int = 0):
         """Camera and Range messages (t_wall_pub = 0, set at publish) for every agent."""
-        b, r, cam_ok, rng_ok = self.measure(np.asarray(p_ned, dtype=float), np.asarray(R_ned_body, dtype=float))
+        R_ned_body = np.asarray(R_ned_body, dtype=float)
+        b, r, cam_ok, rng_ok = self.measure(np.asarray(p_ned, dtype=float), R_ned_body)
+        q = exposure_quats(R_ned_body)
         std_b, std_r = self.sigma_rad, self.sigma_m
         cams, rngs = [], []
         bounds = self.bounds
@@ -181,7 +196,7 @@ class SensorModel:
             j = self.j[lo:hi]
             mc, mr = cam_ok[lo:hi], rng_ok[lo:hi]
             jc, jr = j[mc], j[mr]
-            cams.append(Camera(a, seq, t_sim, 0.0, jc, b[lo:hi][mc], np.full(len(jc), std_b)))
+            cams.append(Camera(a, seq, t_sim, 0.0, jc, b[lo:hi][mc], np.full(len(jc), std_b), q[a]))
             rngs.append(Range(a, seq, t_sim, 0.0, jr, r[lo:hi][mr], np.full(len(jr), std_r)))
         return cams, rngs
 

@@ -6,12 +6,14 @@ Two layers:
   `controllers.agent_law.AgentInputs`, runs the law and the limits, and returns the setpoint.
   In rigid-body mode the law's (v_body, w_body) becomes v_ned = R_i v_body plus body rates; in
   multirotor mode the inputs are de-rotated into the level frames (R^3 x S^1) and the result is
-  v_ned = Rz(psi_i) v_level plus the earth-frame yaw rate.
+  v_ned = Rz(psi_i) v_level plus the earth-frame yaw rate. R_i is the attitude the bearings
+  were measured in: the camera's exposure attitude when the Camera carries it (docs/bus.md),
+  else the autopilot's newest ATTITUDE_QUATERNION.
 - `Agent` (I/O): a zenoh session (swarm_bridge.bus), a MAVLink link (swarm_bridge.mavlink_link)
   and the lifecycle: heartbeat, telemetry rates, fresh measurements, hold setpoints streamed
   before OFFBOARD/GUIDED, arm, mode/arm confirmed from HEARTBEAT, then the control loop.
 
-Pacing (see `Agent._due`): control slots of 1/rate_hz in sim time (the bus Clock, ~10 Hz,
+Pacing (see `Agent._due`): control slots of 1/rate_hz in sim time (the bus Clock, one per slot,
 extrapolated in between at its speedup), centred on the camera's sampling grid, at most one
 tick per slot. A fresh camera message ticks at once
 (latency); a slot that saw none is filled by a clock tick when the next slot begins. So the
@@ -460,6 +462,7 @@ class Agent:
         self.flags = 0
         self.latencies: deque = deque(maxlen=100000)
         self._used_cam_seq = -1
+        self._exposure_cache = None  # (camera message, R_i at its exposure)
         self._shared_cam_seq = -1
         self._t_share_cam = -math.inf  # camera stamp of the last Share published
         self._t_state = -math.inf  # sim time of the last State published, and its flags
@@ -690,6 +693,22 @@ class Agent:
         if not (math.isfinite(nrm) and nrm > 0.5):
             return None
         return quat_to_matrix(qa)
+
+    def _exposure_attitude(self, cam: Camera | None) -> np.ndarray | None:
+        """R_i the camera's bearings are expressed in: its attitude at the exposure when the
+        Camera carries it, else the autopilot's newest (None until the autopilot reports one).
+
+        Why it matters: a multirotor's tilt follows its commanded acceleration, so it jumps
+        when a new setpoint lands; bearings de-rotated with an attitude from the other side
+        of such a jump are off by the jump, which the next setpoint feeds back (the R^3 x S^1
+        loop then drifts instead of converging)."""
+        R_ap = self._attitude()
+        if R_ap is None or cam is None or cam.q_ned_body is None:
+            return R_ap
+        c = self._exposure_cache
+        if c is None or c[0] is not cam:
+            c = self._exposure_cache = (cam, quat_to_matrix(cam.q_ned_body))
+        return c[1]
 
     def _stream_hold(self, duration_s: float, min_msgs: int) -> None:
         t0 = time.monotonic()
@@ -930,7 +949,7 @@ class Agent:
             cam, rng = self.camera, self.rng
         t_now = self.t_received()
         stale = self.measurements_stale()
-        R_i = self._attitude()
+        R_i = self._exposure_attitude(cam)
         p = link.tel.p_ned
         res = self.core.tick(R_i, p, cam, rng, self._fresh_shares(t_now), stale=stale)
         self._send(res.setpoint)
@@ -1003,7 +1022,10 @@ class Agent:
         at [control] share_rate_hz in camera time."""
         with self._lock:
             cam, rng = self.camera, self.rng
+        # the attitude j's bearings were measured in (the exposure's), else the autopilot's newest
         q = self.link.tel.q_ned_body if self.link is not None else None
+        if q is not None and cam is not None and cam.q_ned_body is not None:
+            q = cam.q_ned_body
         if cam is None or q is None or cam.seq == self._shared_cam_seq or cam.t_sim - self._t_share_cam < self.share_period:
             return
         self._shared_cam_seq = cam.seq

@@ -268,6 +268,7 @@ class BusFeed:
         self.subs = [BusSubscriber(self.session, keys.state(run_id, 0), lambda m, k: self.states.append(m)),
                      BusSubscriber(self.session, keys.event(run_id, 0), lambda m, k: self.events.append(m))]
         self.camera_on = True
+        self.cam_q = False  # True: agent 0's Camera carries its exposure attitude R[0]
         p = np.array([[0.0, 0.0, -10.0], [2.5, 0.5, -10.0]])  # off target: nonzero law output
         self.R = np.broadcast_to(np.eye(3), (2, 3, 3)).copy()
         self.p = p
@@ -289,6 +290,8 @@ class BusFeed:
                 seq += 1
                 cam, rng = _messages(self.sc, self.p, self.R, 0, t=t_sim)
                 cam.seq = rng.seq = seq
+                if self.cam_q:
+                    cam.q_ned_body = so3.matrix_to_quat_wxyz(self.R[0])
                 cam.t_wall_pub = time.time()
                 self.pub["cam"].put(cam.encode())
                 self.pub["rng"].put(rng.encode())
@@ -637,6 +640,44 @@ def test_agent_reengages_only_after_its_own_setpoint_gap(rig):
     time.sleep(1.5)
     assert len(vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE)) == n_mode
     assert vehicle.custom_mode == PX4_POSCTL and proc.poll() is None
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("mode", ["rigid-body", "multirotor"])
+def test_agent_measures_in_the_cameras_exposure_attitude(rig, mode):
+    """The Camera says agent 0 was yawed 60 deg at the exposure; the autopilot reports level and
+    north (a stale attitude). The setpoint is the law in the exposure's frame, and agent 0's Share
+    carries the exposure attitude: bearings and their frame always travel together."""
+    from swarm_bridge.bus.session import BusSubscriber
+
+    tmp_path, f, vehicle, feed, run_id, procs = rig
+    sc = feed.sc
+    R_exp = so3.yaw_matrix(np.radians(60.0))
+    feed.R[0] = R_exp
+    feed.cam_q = True
+    shares0 = []
+    sub = BusSubscriber(feed.session, keys.share(run_id, 0), lambda m, k: shares0.append(m))
+    try:
+        proc = _start_agent(tmp_path, f, vehicle, feed, run_id, "--mode", mode)
+        procs.append(proc)
+        _wait(lambda: "swarm-bridge agent 0: ready" in _log(tmp_path) or proc.poll() is not None, 30, "ready line")
+        time.sleep(0.3)
+        recent = vehicle.setpoints(time.monotonic() - 0.3)
+        cam, rng = _messages(sc, feed.p, feed.R, 0)
+        cam.q_ned_body = so3.matrix_to_quat_wxyz(R_exp)
+        c1, r1 = _messages(sc, feed.p, feed.R, 1)
+        share1 = {1: _bus(AgentCore(sc, 1).share_message(1, 1.0, np.array([1.0, 0, 0, 0]), c1, r1))}
+        p_ned = np.array([0.0, 0.0, -10.0])  # the vehicle's LOCAL_POSITION_NED
+        want = AgentCore(sc, 0, mode).tick(R_exp, p_ned, cam, rng, share1).setpoint.v_ned
+        wrong = AgentCore(sc, 0, mode).tick(np.eye(3), p_ned, cam, rng, share1).setpoint.v_ned
+        assert np.linalg.norm(want - wrong) > 0.5 * np.linalg.norm(want) > 0.05
+        assert len(recent) >= 5
+        for _, m in recent:  # float32 on the wire
+            np.testing.assert_allclose([m.vx, m.vy, m.vz], want, rtol=0, atol=1e-6 * (1 + np.linalg.norm(want)))
+        _wait(lambda: shares0, 5, "agent 0's Share")
+        np.testing.assert_allclose(shares0[-1].q_ned_body, cam.q_ned_body, rtol=0, atol=1e-12)
+    finally:
+        sub.close()
 
 
 @pytest.mark.parametrize("args,needle", [

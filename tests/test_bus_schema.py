@@ -41,8 +41,9 @@ def cameras(draw):
     ids = draw(st.lists(st.sampled_from(others), unique=True, max_size=N - 1))
     k = len(ids)
     std = draw(st.lists(nonneg, min_size=k, max_size=k))
+    q = unit_quat(draw(st.integers(0, 2**32))) if draw(st.booleans()) else None  # the optional extension
     return Camera(agent, draw(u64), draw(finite), draw(finite), np.array(ids, dtype=np.int64),
-                  unit_rows(draw(st.integers(0, 2**32)), k), np.array(std, dtype=float).reshape(k))
+                  unit_rows(draw(st.integers(0, 2**32)), k), np.array(std, dtype=float).reshape(k), q)
 
 
 @st.composite
@@ -148,7 +149,7 @@ def samples() -> list:
     b = unit_rows(1, 3)
     return [
         Clock(1.5, 2.0, 3, 4.0),
-        Camera(1, 2, 0.5, 10.0, np.array([0, 2, 3]), b, np.full(3, 0.01)),
+        Camera(1, 2, 0.5, 10.0, np.array([0, 2, 3]), b, np.full(3, 0.01), unit_quat(7)),
         Range(1, 2, 0.5, 10.0, np.array([0, 2]), np.array([1.0, 2.0]), np.array([0.1, 0.1])),
         Share(1, 2, 0.5, 0.4, unit_quat(0), np.array([0, 2, 3]), np.array([1, 2, 3]), b,
               np.array([1.0, np.nan, 2.0]), unit_rows(2, 3), np.array([np.nan, 1.5, 2.5])),
@@ -235,6 +236,8 @@ def test_field_validation():
         (Camera(N, 0, 0.0, 0.0, cam.ids, b, cam.std_rad), "out of range"),
         (Camera(1, 0, 0.0, 0.0, cam.ids, b, -cam.std_rad), "negative"),
         (Camera(1, 0, math.nan, 0.0, cam.ids, b, cam.std_rad), "finite"),
+        (Camera(1, 0, 0.0, 0.0, cam.ids, b, cam.std_rad, cam.q_ned_body * 1.01), "Camera.q_ned_body: quaternion"),
+        (Camera(1, 0, 0.0, 0.0, cam.ids, b, cam.std_rad, np.array([math.nan, 0, 0, 1.0])), "Camera.q_ned_body: not finite"),
         (Range(1, 0, 0.0, 0.0, rng_.ids, -rng_.r_m, rng_.std_m), "> 0"),
         (Share(1, 0, 0.0, 0.0, share.q_ned_body * 2, share.ids, share.flags, share.b_body, share.r_m, share.bstar_body, share.dstar_m), "quaternion"),
         (Share(1, 0, 0.0, 0.0, share.q_ned_body, share.ids, np.array([1, 0, 3]), share.b_body, share.r_m, share.bstar_body, share.dstar_m), "flags"),
@@ -256,6 +259,13 @@ def test_field_validation():
     for msg, pattern in cases:
         with pytest.raises(SchemaError, match=pattern):
             decode(msg.encode(), N)
+    # an extension of any length but 32 bytes (q_ned_body) is a length error
+    plain = Camera(1, 0, 0.0, 0.0, cam.ids, b, cam.std_rad).encode()
+    for extra in (8, 16, 24, 40):
+        bad = plain[:4] + struct.pack("<I", len(plain) - HEADER_SIZE + extra) + plain[8:] + b"\x00" * extra
+        with pytest.raises(SchemaError, match="Camera.count") as ei:
+            decode(bad, N)
+        assert ei.value.reason == "length"
     # without n the id bound is not known: the same agent id N is accepted
     decode(Camera(N, 0, 0.0, 0.0, cam.ids, b, cam.std_rad).encode())
 
@@ -310,6 +320,11 @@ def test_documented_offsets_match_the_encoder():
     assert np.array_equal(np.frombuffer(cam, "<f8", 3 * k, H + 28).reshape(k, 3), b)
     assert np.frombuffer(cam, "<f8", k, H + 28 + 24 * k).tolist() == [0.1, 0.2, 0.3]
     assert np.frombuffer(cam, "<u2", k, H + 28 + 32 * k).tolist() == [1, 2, 3]
+    q_cam = unit_quat(7)
+    cam_q = Camera(5, 77, 1.5, 2.5, np.array([1, 2, 3]), b, np.array([0.1, 0.2, 0.3]), q_cam).encode()
+    assert struct.unpack_from("<2sBBI", cam_q, 0) == (b"SB", 1, 2, 28 + 34 * k + 32)
+    assert cam_q[:4] == cam[:4] and cam_q[8:len(cam)] == cam[8:]  # the extension only appends
+    assert np.array_equal(struct.unpack_from("<4d", cam_q, H + 28 + 34 * k), q_cam)
     rg = Range(5, 1, 1.0, 2.0, np.array([1, 2, 3]), np.array([4.0, 5.0, 6.0]), np.array([0.1, 0.2, 0.3])).encode()
     assert np.frombuffer(rg, "<f8", k, H + 28).tolist() == [4.0, 5.0, 6.0]
     assert np.frombuffer(rg, "<f8", k, H + 28 + 8 * k).tolist() == [0.1, 0.2, 0.3]

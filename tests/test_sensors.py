@@ -76,6 +76,8 @@ def test_noise_free_bearings_and_ranges_equal_geometry():
         for j, rr in zip(r.ids, r.r_m):
             assert abs(rr - want[(r.agent, int(j))][1]) <= 1e-12
         assert np.all(c.std_rad == 0.0) and np.all(r.std_m == 0.0)
+        # the frame the bearings are in: the observer's attitude at the exposure
+        np.testing.assert_allclose(so3.quat_wxyz_to_matrix(c.q_ned_body), R[c.agent], rtol=0, atol=1e-12)
     assert got == len(sc.bearing_edges)
 
 

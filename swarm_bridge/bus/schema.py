@@ -20,7 +20,7 @@ Clock (1), 32 bytes: the SITL sim clock.
     16 f64 t_wall       s (unix)     wall time at publish
     24 f64 speedup      -            sim seconds per wall second (> 0)
 
-Camera (2), 28 + 34 k bytes: what agent `agent`'s camera measured at t_sim.
+Camera (2), 28 + 34 k (+ 32) bytes: what agent `agent`'s camera measured at t_sim.
     0  u16 agent        -            observer id i
     2  u16 count        -            k entries
     4  u64 seq          -
@@ -30,6 +30,11 @@ Camera (2), 28 + 34 k bytes: what agent `agent`'s camera measured at t_sim.
                                      |b| = 1 +- 1e-6, row-major (b_x, b_y, b_z) per entry
     28+24k  k f64 std   rad          1-sigma angular noise (>= 0)
     28+32k  k u16 id    -            observed agent j (!= i, no duplicates, < n)
+  extension (optional; present when body_len = 28 + 34k + 32, appended like a MAVLink 2
+  extension field so a pipeline without it stays valid):
+    28+34k  4f64 q_ned_body unit (w,x,y,z)  attitude of i at the exposure, body FRD -> NED,
+                                     |q| = 1 +- 1e-6 (the frame the bearings are expressed in:
+                                     what MAVLink's CAMERA_IMAGE_CAPTURED.q carries)
 
 Range (3), 28 + 18 k bytes: what agent i's range sensor measured. Fixed part as Camera, then
     28      k f64 r     m            |p_i - p_j| (> 0)
@@ -357,6 +362,8 @@ class Clock:
 # ------------------------------------------------------------------ Camera and Range
 
 _MEAS = struct.Struct("<HHQdd")  # 28 bytes
+_QUAT = struct.Struct("<4d")
+_CAMERA_EXT = _QUAT.size  # the optional q_ned_body after Camera's columns
 
 
 def _dec_meas_head(name: str, body: memoryview, n: int | None):
@@ -407,7 +414,9 @@ def _u16(a, k: int) -> bytes:
 @dataclass(slots=True)
 class Camera:
     """Agent `agent`'s camera at t_sim: ids (k,) observed agents j, b_body (k, 3) unit
-    b_ij = R_i^T (p_i - p_j)/|p_i - p_j| in body FRD of i, std_rad (k,) angular 1-sigma."""
+    b_ij = R_i^T (p_i - p_j)/|p_i - p_j| in body FRD of i, std_rad (k,) angular 1-sigma;
+    q_ned_body (4,) w,x,y,z: i's attitude R_i at the exposure, or None when the pipeline does
+    not know it (the optional extension)."""
 
     TYPE: ClassVar[MsgType] = MsgType.CAMERA
     agent: int
@@ -417,17 +426,26 @@ class Camera:
     ids: np.ndarray
     b_body: np.ndarray
     std_rad: np.ndarray
+    q_ned_body: np.ndarray | None = None
 
     def encode(self) -> bytes:
         k = len(self.ids)
+        q = b"" if self.q_ned_body is None else _f64(self.q_ned_body, (4,)).tobytes()
         return b"".join((
-            _pack_header(2, _MEAS.size + 34 * k), _MEAS.pack(self.agent, k, self.seq, self.t_sim, self.t_wall_pub),
-            _f64(self.b_body, (k, 3)).tobytes(), _f64(self.std_rad, (k,)).tobytes(), _u16(self.ids, k)))
+            _pack_header(2, _MEAS.size + 34 * k + len(q)), _MEAS.pack(self.agent, k, self.seq, self.t_sim, self.t_wall_pub),
+            _f64(self.b_body, (k, 3)).tobytes(), _f64(self.std_rad, (k,)).tobytes(), _u16(self.ids, k), q))
 
     @classmethod
     def decode(cls, buf, n: int | None = None) -> "Camera":
         body = _body(buf, cls)
         agent, k, seq, t_sim, t_wall_pub = _dec_meas_head("Camera", body, n)
+        q = None
+        end = _MEAS.size + 34 * k
+        if len(body) == end + _CAMERA_EXT:
+            qt = _QUAT.unpack_from(body, end)
+            _unit_q("Camera.q_ned_body", qt)
+            q = np.array(qt)
+            body = body[:end]
         f, ids = _columns("Camera", body, _MEAS.size, k, 4, 1)
         if not np.isfinite(f).all():
             raise SchemaError("Camera.b/std: not finite")
@@ -437,7 +455,7 @@ class Camera:
         if k and std.min() < 0.0:
             raise SchemaError("Camera.std: negative")
         _check_id_list("Camera.id", ids, n, agent)
-        return cls(agent, seq, t_sim, t_wall_pub, np.array(ids, dtype=np.int64), b, std)
+        return cls(agent, seq, t_sim, t_wall_pub, np.array(ids, dtype=np.int64), b, std, q)
 
 
 @dataclass(slots=True)
