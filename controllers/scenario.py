@@ -76,11 +76,10 @@ class SensorConfig:
     dropout: float = 0.0  # probability a single measurement is missing
     rate_hz: float = 30.0  # camera/range publish rate
     latency_s: float = 0.0  # measurement delivery latency
-    # true: free-running cameras, agent a samples at t0 + (k + a / n) / rate_hz, spread over a
-    # period as independent cameras are (the agents' ticks no longer coincide: lower latency on
-    # few cores). false (default): every shutter at the same instant. With true the multirotor
-    # mode on pyramid5 converged in only some runs (a timing-sensitive drift, docs/rehearsal.md).
-    stagger: bool = False
+    # true (default): free-running cameras, agent a samples at t0 + (k + a / n) / rate_hz, spread
+    # over a period as independent cameras are (the agents' ticks do not coincide: lower latency
+    # on few cores). false: synchronized shutters, every camera at the same instant.
+    stagger: bool = True
 
 
 @dataclass(frozen=True)

@@ -17,9 +17,9 @@ of a tangent vector t = sigma P(b_ij) n, n ~ N(0, I3):
 then renormalized; ranges r' = max(r + range_noise_m n, 1e-6). Each measurement is dropped
 independently with probability `dropout`. Camera and range messages are sampled every
 1 / rate_hz sim seconds on a fixed grid in sim time, per agent a at t0 + (k + a / n) / rate_hz
-with [sensors] stagger (free-running cameras spread over a period) or at
-t0 + k / rate_hz for all (synchronized shutters, the default), on the first physics tick at or after each
-grid point; stamped with the sampling time t_sim, and delivered when the sim clock reaches
+with [sensors] stagger = true (free-running cameras spread over a period, the default) or at
+t0 + k / rate_hz for all (stagger = false: synchronized shutters), on the first physics tick at or
+after each grid point; stamped with the sampling time t_sim, and delivered when the sim clock reaches
 t_sim + latency_s. Random draws come from one
 `numpy.random.default_rng(seed)` in a fixed order, so a run repeats exactly.
 
@@ -228,8 +228,8 @@ class SensorPublisher:
         self._own_session = own_session
         self._sink = sink
         # per agent a: samples on the grid t0 + phase_a + k * period; phase_a = a / n * period
-        # with [sensors] stagger (free-running cameras), else 0 (every shutter at once)
-        stagger = bool(getattr(scenario.sensors, "stagger", False))
+        # with [sensors] stagger (free-running cameras, the default), else 0 (every shutter at once)
+        stagger = bool(getattr(scenario.sensors, "stagger", True))
         self.phase = (np.arange(self.n) / self.n * self.period) if stagger else np.zeros(self.n)
         self._next_sample = None  # sim time of the next sample of any agent
         self._next_a = np.zeros(self.n)  # (n,) sim time of each agent's next sample

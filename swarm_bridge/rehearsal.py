@@ -110,10 +110,10 @@ class RehearsalConfig:
     stop_grace: float = 5.0
     scale_offboard_timeout: bool = True  # PX4 COM_OF_LOSS_T = speedup / 2 above speedup 2 (see vehicle_params)
     sitl_max_catchup_s: float | None = 0.1  # SITL --max-catchup: slip instead of bursting sim time
-    # SITL --clock-hz: one Clock per control slot (agents extrapolate sim time between Clocks,
-    # for at most 1.5 of their periods). 10 Hz saves every agent a message per slot; it was set
-    # back to 50 while chasing a timing-sensitive multirotor drift (docs/rehearsal.md).
-    sitl_clock_hz: float = 50.0
+    # SITL --clock-hz: agents extrapolate sim time between Clocks (for at most 1.5 of their
+    # periods) to pace their control slots, so 10 Hz is enough and saves every agent 40
+    # messages per sim second against one Clock per slot.
+    sitl_clock_hz: float = 10.0
     recorder_nice: int = 10  # os.nice() increment of the recorder process (0: same priority)
     # ZENOH_RUNTIME of the hub (this process) and of the recorder: one worker thread per pool,
     # accept/net work handed over to app (~15 % less CPU per message; a full hand-over deadlocks).

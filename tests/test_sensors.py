@@ -442,17 +442,17 @@ def test_staggered_cameras_spread_over_a_period_and_keep_the_rate():
         np.testing.assert_allclose(m.b_body, b_all[lo:hi], atol=1e-12)
 
 
-def test_stagger_is_off_by_default_and_read_from_the_scenario():
+def test_stagger_is_on_by_default_and_read_from_the_scenario():
     from controllers.scenario import ScenarioError
 
-    assert load_scenario("cube8").sensors.stagger is False
+    assert load_scenario("cube8").sensors.stagger is True
     base = """
 [formation]
 positions = [[0, 0, 0], [1, 0, 0], [0, 1, 0]]
 bearing_edges = [[0, 1], [1, 2], [2, 0]]
 [sensors]
 """
-    assert parse_scenario(base).sensors.stagger is False
-    assert parse_scenario(base + "stagger = true\n").sensors.stagger is True
+    assert parse_scenario(base).sensors.stagger is True
+    assert parse_scenario(base + "stagger = false\n").sensors.stagger is False
     with pytest.raises(ScenarioError, match="sensors.stagger: must be true or false"):
         parse_scenario(base + "stagger = 1\n")
