@@ -64,7 +64,7 @@ class ControlConfig:
     # costs each receiver ~60 us of CPU, so these set the swarm size; a lower share rate delays
     # the neighbours' head terms by up to one share period.
     share_rate_hz: float = 30.0
-    state_rate_hz: float = 25.0
+    state_rate_hz: float = 10.0
 
 
 @dataclass(frozen=True)

@@ -200,6 +200,8 @@ class AgentCore:
         self._rng_cache = None  # (range message, r_of)
         self._own_cache = None  # (camera, range, out-edge arrays)
         self._in_cache = None  # (share entries, in-edge arrays)
+        self._parts = (None, None)  # the (own, in) edge arrays of the last build_inputs
+        self._law_cache = None  # (own, in, R_i, law output, max bearing error) of the last law run
 
     # ------------------------------------------------------------------ inputs
     def share_entry(self, share: Share) -> "ShareEntry | None":
@@ -224,6 +226,7 @@ class AgentCore:
         own = self._own_part(camera, rng)
         ent = self._entries(shares)
         inn = self._in_part(ent)
+        self._parts = (own, inn)
         (out_ids, b_out, r_out, bstar_out, dout_ids, b_dout, r_dout, dstar_out, dropped_own,
          have, near_b, near_r) = own
         (in_ids, b_in, r_in, bstar_in, R_in, din_ids, b_din, r_din, dstar_in, R_din, dropped_in,
@@ -310,20 +313,32 @@ class AgentCore:
         inputs, dropped, dir_ned, r_sep = self.build_inputs(R_i, camera, rng, shares)
         lim = dict(p_ned=p_ned, dir_ned=dir_ned, r=r_sep, min_separation_m=self.min_separation_m,
                    box_min=self.box_min, box_max=self.box_max)
+        # the law's output depends only on the messages and R_i: a fill tick (same camera, range,
+        # shares and exposure attitude, all treated as immutable) reuses it; limits run every tick
+        own, inn = self._parts
+        c = self._law_cache
+        if c is not None and c[0] is own and c[1] is inn and c[2] is R_i:
+            law_out, err = c[3], c[4]
+        else:
+            if self.mode == "rigid-body":
+                law_out = agent_velocity(inputs, self.law, self.k_bearing, self.k_distance)
+                err_b, err_t = inputs.b_out, inputs.bstar_out
+            else:
+                have, hi = self._level_masks
+                lev = level_inputs(inputs, self.tab.bstar_out_level[have], self.tab.bstar_in_level[hi])
+                law_out = agent_velocity_r3s1(lev, self.law, self.k_bearing, self.k_distance)
+                err_b, err_t = lev.b_out, lev.bstar_out
+            err = float(np.sqrt(np.max(np.sum((err_b - err_t) ** 2, axis=1)))) if len(err_b) else math.nan
+            self._law_cache = (own, inn, R_i, law_out, err)
         if self.mode == "rigid-body":
-            v_body, w_body = agent_velocity(inputs, self.law, self.k_bearing, self.k_distance)
+            v_body, w_body = law_out
             setp = sp.rigid_body_setpoint(R_i, v_body, w_body, self.max_speed, self.max_rate, **lim)
             w_cmd = setp.w_body
-            err_b, err_t = inputs.b_out, inputs.bstar_out
         else:
-            have, hi = self._level_masks
-            lev = level_inputs(inputs, self.tab.bstar_out_level[have], self.tab.bstar_in_level[hi])
-            v_level, yaw_rate = agent_velocity_r3s1(lev, self.law, self.k_bearing, self.k_distance)
+            v_level, yaw_rate = law_out
             psi = math.atan2(R_i[1, 0], R_i[0, 0])
             setp = sp.multirotor_setpoint(psi, v_level, yaw_rate, self.max_speed, self.max_rate, **lim)
             w_cmd = R_i[2] * setp.yaw_rate  # R_i^T e3 psi_dot: body rates of a pure yaw motion
-            err_b, err_t = lev.b_out, lev.bstar_out
-        err = float(np.sqrt(np.max(np.sum((err_b - err_t) ** 2, axis=1)))) if len(err_b) else math.nan
         return TickResult(setp, inputs, R_i.T @ setp.v_ned, w_cmd, err, dropped)
 
     def _camera_index(self, camera: Camera | None) -> tuple[np.ndarray, np.ndarray]:
@@ -447,6 +462,7 @@ class Agent:
         self._owed_fill = False
         self._mono_polled = -math.inf
         self._pull: list = []  # (pull BusSubscriber, handler)
+        self._pull_clock: list = []
         self._t_last_send = math.inf
         self._mono_last_send = math.inf
         self._mono_gap = -math.inf
@@ -518,9 +534,9 @@ class Agent:
         self._subs = [
             BusSubscriber(self.session, keys.camera(run, i), self._on_camera, expect=Camera, n=n, direct=True),
         ]
-        self._pull = [
+        self._pull_clock = [(BusSubscriber(self.session, keys.clock(run), expect=Clock, n=n, pull=True), self._on_clock)]
+        self._pull = self._pull_clock + [
             (BusSubscriber(self.session, keys.range_(run, i), expect=Range, n=n, pull=True), self._on_range),
-            (BusSubscriber(self.session, keys.clock(run), expect=Clock, n=n, pull=True), self._on_clock),
         ] + [(BusSubscriber(self.session, keys.share(run, j), expect=Share, n=n, pull=True), self._on_share)
              for j in self.core.tab.neighbours]
         self._subs += [sub for sub, _ in self._pull]
@@ -531,10 +547,12 @@ class Agent:
     def rejected(self) -> int:
         return sum(s.rejected for s in self._subs)
 
-    def _drain_bus(self) -> None:
+    def _drain_bus(self, clock_only: bool = False) -> None:
         """Decode what the pull subscribers queued (every payload validated, rejects counted) and
-        hand each valid message, oldest first, to its handler."""
-        for sub, handler in self._pull:
+        hand each valid message, oldest first, to its handler. clock_only: just the Clock (what
+        the waits between ticks need to pace the slots; each poll of an empty queue costs ~20 us
+        on a loaded machine, and the control loop drains everything once per tick anyway)."""
+        for sub, handler in (self._pull_clock if clock_only else self._pull):
             for msg, key in sub.poll():
                 handler(msg, key)
 
@@ -651,7 +669,9 @@ class Agent:
             pass
         if mavlink_wakes or time.monotonic() - self._mono_polled >= 0.1:
             self._poll_link()
-        self._drain_bus()  # cheap when empty; the Clocks it reads move now_sim() on
+        # the Clocks move now_sim() on; in the control loop (mavlink_wakes False) the rest waits
+        # for the drain after the next tick's send
+        self._drain_bus(clock_only=not mavlink_wakes)
         link.heartbeat_due()
         if self._stop.is_set():
             raise _Stopped()
@@ -702,9 +722,8 @@ class Agent:
         when a new setpoint lands; bearings de-rotated with an attitude from the other side
         of such a jump are off by the jump, which the next setpoint feeds back (the R^3 x S^1
         loop then drifts instead of converging)."""
-        R_ap = self._attitude()
-        if R_ap is None or cam is None or cam.q_ned_body is None:
-            return R_ap
+        if cam is None or cam.q_ned_body is None or self.link.tel.q_ned_body is None:
+            return self._attitude()
         c = self._exposure_cache
         if c is None or c[0] is not cam:
             c = self._exposure_cache = (cam, quat_to_matrix(cam.q_ned_body))

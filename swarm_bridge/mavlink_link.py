@@ -30,6 +30,7 @@ mavutil.set_dialect("common")
 mavlink = mavutil.mavlink  # the dialect module: message classes, MAV_* constants
 
 from swarm_bridge.errors import UserError  # noqa: E402
+from swarm_bridge.mavlink_fast import frame_of, split_frames  # noqa: E402
 
 __all__ = [
     "mavlink",
@@ -198,14 +199,13 @@ class VehicleLink:
     def send_batch(self, msgs) -> None:
         """Send several messages in one write: over UDP one datagram holding their frames
         back to back (PX4, ArduPilot and MAVProxy parse every frame of a datagram), which costs
-        one syscall and one wake-up of the receiver instead of one per message."""
-        if len(msgs) == 1:
-            self.send(msgs[0])
-            return
+        one syscall and one wake-up of the receiver instead of one per message. Unsigned #84
+        and #82 are framed by `mavlink_fast` (the same bytes as pymavlink's)."""
         mav = self.mav
         frames = []
         for m in msgs:
-            frames.append(m.pack(mav))  # signs too when signing is on
+            f = None if self.signing else frame_of(m, mav.seq, mav.srcSystem, mav.srcComponent)
+            frames.append(f if f is not None else m.pack(mav))  # pymavlink signs when signing is on
             mav.seq = (mav.seq + 1) % 256
         buf = b"".join(frames)
         mav.total_packets_sent += len(frames)
@@ -287,8 +287,17 @@ class VehicleLink:
                 if server:  # udpin: replies go to every client heard (as mavudp.recv does)
                     self.conn.clients.add(addr)
                     self.conn.clients_last_alive[addr] = time.time()
-                try:
+                if not self.signing:  # #31 and #32 without pymavlink's objects (mavlink_fast)
+                    fast, data, bad = split_frames(data, _WANTED)
+                    self.tel.bad_data += bad
+                    for msg_id, sysid, _compid, fields in fast:
+                        n += 1
+                        self._handle_fast(msg_id, sysid, fields)
+                    if not data:
+                        continue
+                else:
                     data = _keep_frames(data, _WANTED)
+                try:
                     msgs = mav.parse_buffer(data) or () if data else ()
                 except Exception:  # robust_parsing returns BAD_DATA; anything else is counted too
                     self.tel.bad_data += 1
@@ -309,6 +318,24 @@ class VehicleLink:
             n += 1
             self._handle(msg)
         return n
+
+    def _handle_fast(self, msg_id: int, src_sys: int, f: tuple) -> None:
+        """`_handle` for the fields of a #31 / #32 frame (mavlink_fast.FAST_RX's field order)."""
+        tel = self.tel
+        tel.received += 1
+        if self.target_system and src_sys != self.target_system:
+            return  # another system on a shared link
+        t = time.monotonic()
+        if msg_id == 31:  # time_boot_ms, q1..q4, rollspeed, pitchspeed, yawspeed, repr_offset_q
+            tel.q_ned_body = (f[1], f[2], f[3], f[4])
+            tel.w_body = (f[5], f[6], f[7])
+            tel.t_attitude = t
+            tel.attitude_boot_ms = f[0]
+        else:  # 32: time_boot_ms, x, y, z, vx, vy, vz
+            tel.p_ned = (f[1], f[2], f[3])
+            tel.v_ned = (f[4], f[5], f[6])
+            tel.t_position = t
+            tel.position_boot_ms = f[0]
 
     def _handle(self, msg) -> None:
         t = time.monotonic()

@@ -128,6 +128,35 @@ def test_tick_drops_missing_edges_and_applies_limits():
     assert float(res.setpoint.v_ned @ d_toward) <= 1e-12
 
 
+@pytest.mark.parametrize("mode", ["rigid-body", "multirotor"])
+def test_fill_tick_reuses_the_law_but_not_the_limits(mode):
+    """A fill tick (same messages, same exposure attitude) gives the law's output of the camera
+    tick again, with the limits of its own position; any new message or attitude recomputes."""
+    sc = load_scenario("cube8")
+    p, R = sc.initial_state(0)
+    cams = [_messages(sc, p, R, j) for j in range(sc.n)]
+    shares = {j: _bus(AgentCore(sc, j).share_message(3, 1.0, so3.matrix_to_quat_wxyz(R[j]), *cams[j])) for j in range(sc.n)}
+    core = AgentCore(sc, 0, mode, geofence=False)
+    mine = {j: shares[j] for j in core.tab.neighbours}
+    cam, rng = cams[0]
+    first = core.tick(R[0], p[0], cam, rng, mine)
+    again = core.tick(R[0], p[0], cam, rng, mine)
+    assert np.array_equal(again.setpoint.v_ned, first.setpoint.v_ned) and again.max_bearing_error == first.max_bearing_error
+    # the limits still see this tick's position: at the geofence the outward velocity goes
+    fenced = AgentCore(sc, 0, mode)
+    v0 = fenced.tick(R[0], p[0], cam, rng, mine).setpoint.v_ned
+    k = int(np.argmax(np.abs(v0)))
+    edge = np.array(p[0], float)
+    edge[k] = (sc.safety.geofence_max if v0[k] > 0 else sc.safety.geofence_min)[k]
+    v_edge = fenced.tick(R[0], edge, cam, rng, mine).setpoint.v_ned
+    assert abs(v0[k]) > 1e-3 and abs(v_edge[k]) < 1e-12
+    # a new attitude (another object, other values) is a new law run, equal to a fresh core's
+    R2 = so3.exp(np.array([0.0, 0.0, 0.3])) @ R[0]
+    got = core.tick(R2, p[0], cam, rng, mine).setpoint.v_ned
+    want = AgentCore(sc, 0, mode, geofence=False).tick(R2, p[0], cam, rng, mine).setpoint.v_ned
+    assert np.array_equal(got, want) and not np.allclose(got, first.setpoint.v_ned)
+
+
 def test_share_message_round_trip_and_contents():
     sc = parse_scenario(MIXED)
     p, R = sc.initial_state(0)

@@ -352,8 +352,8 @@ def main(argv=None) -> int:
             r = bench_latency(tmp, 8, args.latency_seconds, stagger=stagger)
             r["stagger"] = stagger
             results["latency"].append(r)
-            what = ("free-running cameras ([sensors] stagger = true: shutters spread over a period)" if stagger else
-                    "synchronized shutters (the default: all 8 agents tick at once on 2 cores)")
+            what = ("free-running cameras (the default, [sensors] stagger = true: shutters spread over a period)" if stagger else
+                    "synchronized shutters ([sensors] stagger = false: all 8 agents tick at once on 2 cores)")
             print(f"latency, {what}: 8 agents, 50 Hz camera+control, {r['samples']} setpoints at "
                   f"{r['setpoint_rate_hz']:.1f} Hz/agent")
             print(f"  measurement published -> #84 on the wire  p50 {r['wire_p50_ms']:.2f} ms  p99 {r['wire_p99_ms']:.2f} ms"
