@@ -13,7 +13,7 @@ Two layers:
   and the lifecycle: heartbeat, telemetry rates, fresh measurements, hold setpoints streamed
   before OFFBOARD/GUIDED, arm, mode/arm confirmed from HEARTBEAT, then the control loop.
 
-Pacing (see `Agent._due`): control slots of 1/rate_hz in sim time (the bus Clock, one per slot,
+Pacing (see `Agent._due`): control slots of 1/rate_hz in sim time (the bus Clock, 10 Hz in a rehearsal,
 extrapolated in between at its speedup), centred on the camera's sampling grid, at most one
 tick per slot. A fresh camera message ticks at once
 (latency); a slot that saw none is filled by a clock tick when the next slot begins. So the
@@ -1041,7 +1041,7 @@ class Agent:
         at [control] share_rate_hz in camera time."""
         with self._lock:
             cam, rng = self.camera, self.rng
-        # the attitude j's bearings were measured in (the exposure's), else the autopilot's newest
+        # the attitude these bearings were measured in (the exposure's), else the autopilot's newest
         q = self.link.tel.q_ned_body if self.link is not None else None
         if q is not None and cam is not None and cam.q_ned_body is not None:
             q = cam.q_ned_body

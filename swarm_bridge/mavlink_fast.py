@@ -9,7 +9,7 @@ walks a parser state machine for each one it reads; that is about a fifth of an 
 Frame (MAVLink 2, unsigned): magic 0xFD, len, incompat_flags, compat_flags, seq, sysid, compid,
 msgid (3 bytes LE), payload (trailing zero bytes stripped), CRC-16/MCRF4XX over bytes 1.. of the
 header and the payload, then the message's crc_extra byte. Sent frames are byte for byte what
-pymavlink's `pack()` gives (tests/test_mavlink_link.py checks it). Signed links keep pymavlink, which signs
+pymavlink's `pack()` gives (tests/test_mavlink_fast.py checks it). Signed links keep pymavlink, which signs
 and checks signatures; so do MAVLink 1 frames and every other message.
 """
 
@@ -69,14 +69,16 @@ def frame_of(msg, seq: int, sysid: int, compid: int) -> bytes | None:
     return None
 
 
-def split_frames(data: bytes, wanted: frozenset) -> tuple[list, bytes, int]:
-    """Walk the frames of one datagram.
+def split_frames(data: bytes, wanted: frozenset, fast_rx: dict = FAST_RX) -> tuple[list, bytes, int]:
+    """Walk the frames of one datagram (MAVLink 2: 10-byte header, payload, CRC 2, signature 13
+    if incompat bit 0; MAVLink 1: 6-byte header).
 
     -> (fast, rest, bad): fast = [(msg_id, sysid, compid, fields tuple)] of the unsigned MAVLink 2
-    frames of FAST_RX with a valid CRC, in order; rest = the other frames whose id is in
+    frames of `fast_rx` with a valid CRC, in order; rest = the other frames whose id is in
     `wanted`, concatenated, for pymavlink (signed frames, MAVLink 1, anything unparseable: the
     rest of the datagram from there is kept, so the dialect's parser counts it as BAD_DATA);
-    bad = FAST_RX frames dropped for a wrong CRC. Frames of other ids are skipped unparsed.
+    bad = `fast_rx` frames dropped for a wrong CRC. Frames of other ids are skipped unparsed.
+    fast_rx={} only filters (a signed link: pymavlink checks every signature).
     """
     fast, rest, bad = [], [], 0
     k, n = 0, len(data)
@@ -86,7 +88,7 @@ def split_frames(data: bytes, wanted: frozenset) -> tuple[list, bytes, int]:
             plen, incompat = data[k + 1], data[k + 2]
             size = 12 + plen + (13 if incompat & 1 else 0)
             msg_id = data[k + 7] | (data[k + 8] << 8) | (data[k + 9] << 16)
-            spec = FAST_RX.get(msg_id) if not incompat else None
+            spec = fast_rx.get(msg_id) if not incompat else None
             if spec is not None and k + size <= n:
                 unpacker, extra = spec
                 end = k + 10 + plen

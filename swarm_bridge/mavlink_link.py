@@ -30,7 +30,7 @@ mavutil.set_dialect("common")
 mavlink = mavutil.mavlink  # the dialect module: message classes, MAV_* constants
 
 from swarm_bridge.errors import UserError  # noqa: E402
-from swarm_bridge.mavlink_fast import frame_of, split_frames  # noqa: E402
+from swarm_bridge.mavlink_fast import FAST_RX, frame_of, split_frames  # noqa: E402
 
 __all__ = [
     "mavlink",
@@ -53,32 +53,6 @@ MAV_MODE_FLAG_SAFETY_ARMED = 128
 
 # Messages the link uses; other frames in a datagram are skipped before CRC and decode.
 _WANTED = frozenset({0, 22, 31, 32, 77})  # HEARTBEAT, PARAM_VALUE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, COMMAND_ACK
-
-
-def _keep_frames(data: bytes, wanted: frozenset) -> bytes:
-    """The frames of one datagram whose message id is in `wanted`, concatenated.
-
-    Walks the MAVLink 2 (0xFD: 10-byte header, payload, CRC 2, signature 13 if incompat bit 0)
-    and MAVLink 1 (0xFE: 6-byte header) framing. On anything else the rest of the datagram is
-    kept as is, so the dialect's parser sees it and counts it as BAD_DATA.
-    """
-    out = []
-    k, n = 0, len(data)
-    while k < n:
-        magic = data[k]
-        if magic == 0xFD and k + 10 <= n:
-            size = 12 + data[k + 1] + (13 if data[k + 2] & 1 else 0)
-            msgid = data[k + 7] | (data[k + 8] << 8) | (data[k + 9] << 16)
-        elif magic == 0xFE and k + 6 <= n:
-            size = 8 + data[k + 1]
-            msgid = data[k + 5]
-        else:
-            out.append(data[k:])
-            break
-        if msgid in wanted:
-            out.append(data[k:k + size])
-        k += size
-    return b"".join(out)
 
 
 class LinkError(Exception):
@@ -287,18 +261,17 @@ class VehicleLink:
                 if server:  # udpin: replies go to every client heard (as mavudp.recv does)
                     self.conn.clients.add(addr)
                     self.conn.clients_last_alive[addr] = time.time()
-                if not self.signing:  # #31 and #32 without pymavlink's objects (mavlink_fast)
-                    fast, data, bad = split_frames(data, _WANTED)
-                    self.tel.bad_data += bad
-                    for msg_id, sysid, _compid, fields in fast:
-                        n += 1
-                        self._handle_fast(msg_id, sysid, fields)
-                    if not data:
-                        continue
-                else:
-                    data = _keep_frames(data, _WANTED)
+                # #31 and #32 without pymavlink's objects (mavlink_fast), unless signed; other
+                # frames are skipped before CRC and decode unless the link uses them
+                fast, data, bad = split_frames(data, _WANTED, {} if self.signing else FAST_RX)
+                self.tel.bad_data += bad
+                for msg_id, sysid, _compid, fields in fast:
+                    n += 1
+                    self._handle_fast(msg_id, sysid, fields)
+                if not data:
+                    continue
                 try:
-                    msgs = mav.parse_buffer(data) or () if data else ()
+                    msgs = mav.parse_buffer(data) or ()
                 except Exception:  # robust_parsing returns BAD_DATA; anything else is counted too
                     self.tel.bad_data += 1
                     mav.buf = bytearray()

@@ -589,7 +589,10 @@ def test_vehicle_link_signed_against_sitl(tmp_path):
 
 
 def test_link_keeps_only_wanted_frames_of_a_datagram():
-    from swarm_bridge.mavlink_link import _keep_frames
+    from swarm_bridge.mavlink_fast import split_frames
+
+    def _keep_frames(data, wanted):  # the signed link's filter: nothing parsed here
+        return split_frames(data, wanted, {})[1]
 
     m = mavlink.MAVLink(None, 1, 1)
     hb = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3).pack(m)
