@@ -84,7 +84,9 @@ class SensorModel:
         self.i, self.j = self.pairs[:, 0], self.pairs[:, 1]
         self.sigma_rad = math.radians(s.bearing_noise_deg)
         self.sigma_m = float(s.range_noise_m)
-        self.cos_half_fov = -1.0 if s.fov_deg >= 360.0 else math.cos(math.radians(s.fov_deg) / 2.0)
+        # 360: every direction, with no cone test at all (j exactly behind gives -b . e_x = -1 -
+        # an ulp, which a >= -1 test rejected at random)
+        self.cos_half_fov = -math.inf if s.fov_deg >= 360.0 else math.cos(math.radians(s.fov_deg) / 2.0)
         self.max_range_m = float(s.max_range_m)
         self.dropout = float(s.dropout)
         self.rng = np.random.default_rng(seed)

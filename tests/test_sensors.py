@@ -125,6 +125,29 @@ def test_field_of_view_and_max_range():
     assert cams[0].ids.tolist() == [1, 2, 3, 4, 5]
 
 
+def test_omnidirectional_camera_sees_a_neighbour_exactly_behind_it():
+    """fov_deg = 360 sees every direction, including j exactly behind the camera, where
+    -b_ij . e_x = -1 up to rounding (|b| can exceed 1 by an ulp): a cone test there dropped
+    such pairs at random (cube8's converged formation has four of them)."""
+    sc = parse_scenario("""
+    [formation]
+    positions = [[0, 0, 0], [1, 0, 0]]
+    bearing_edges = [[0, 1]]
+    [sensors]
+    fov_deg = 360.0
+    """)
+    rng = np.random.default_rng(11)
+    model = SensorModel(sc)
+    missed = 0
+    for _ in range(500):
+        R = so3.exp(rng.normal(0, 2.0, (2, 3)))
+        d = rng.uniform(0.5, 30.0)
+        p = np.array([[0.0, 0.0, 0.0], R[0] @ np.array([-d, 0.0, 0.0])])  # agent 1 straight behind agent 0
+        cams, _ = model.sample(0.0, p, R)
+        missed += len(cams[0].ids) == 0
+    assert missed == 0
+
+
 def test_dropout_rate_statistics():
     q = 0.3
     sc = scenario(dropout=q)
