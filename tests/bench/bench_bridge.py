@@ -46,7 +46,7 @@ MSG_SET_ATTITUDE_TARGET = 82
 
 
 def lattice_scenario(n: int, path: Path, camera_hz: float = 30.0, control_hz: float = 50.0,
-                     duration: float = 30.0, k: int = 4, stagger: bool = False) -> Path:
+                     duration: float = 30.0, k: int = 4, stagger: bool = True) -> Path:
     """A TOML scenario: n agents on a 2.5 m lattice (z up to 3 layers), each observing its k
     nearest neighbours (both directions), bearing_only law, small perturbation."""
     nx = int(math.ceil(n ** (1 / 3)))
