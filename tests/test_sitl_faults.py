@@ -249,6 +249,24 @@ def _assert_same_as_pymavlink(got, want):
                                             for x, y in zip(a, b)), key
 
 
+def _fast_vs_pymavlink(fast, msg, tx, rng, flip: bool):
+    """Pack msg with tx (one bit flipped anywhere, header, payload or CRC, if flip), parse it
+    with the Codec's fast path and with a fresh pymavlink parser, and check they agree.
+    -> (got, want): the fast path's messages and pymavlink's valid ones."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    frame = bytearray(msg.pack(tx))
+    tx.seq = (tx.seq + 1) & 0xFF
+    if flip:
+        frame[rng.integers(0, len(frame))] ^= 1 << int(rng.integers(0, 8))
+    ref = mavlink.MAVLink(None, 1, 1)
+    ref.robust_parsing = True
+    want = [m for m in (ref.parse_buffer(bytes(frame)) or []) if not m.get_type().startswith(("BAD_DATA", "UNKNOWN"))]
+    got = fast.parse_datagram(bytes(frame))
+    _assert_same_as_pymavlink(got, want)
+    return got, want
+
+
 def test_setpoint_fast_path_decodes_exactly_like_pymavlink():
     """The single-frame #84 receive fast path: same messages, same rejections as pymavlink."""
     from pymavlink.dialects.v20 import common as mavlink  # the dialect the SITL speaks
@@ -266,15 +284,7 @@ def test_setpoint_fast_path_decodes_exactly_like_pymavlink():
         msg = mavlink.MAVLink_set_position_target_local_ned_message(
             int(rng.integers(0, 2**32)), int(rng.integers(0, 256)), int(rng.integers(0, 256)),
             int(rng.integers(0, 256)), int(rng.integers(0, 2**16)), *f.tolist())
-        frame = bytearray(msg.pack(tx))
-        tx.seq = (tx.seq + 1) & 0xFF
-        if k % 3 == 1:  # flip one bit anywhere (header, payload or CRC)
-            frame[rng.integers(0, len(frame))] ^= 1 << int(rng.integers(0, 8))
-        ref = mavlink.MAVLink(None, 1, 1)
-        ref.robust_parsing = True
-        want = [m for m in (ref.parse_buffer(bytes(frame)) or []) if not m.get_type().startswith(("BAD_DATA", "UNKNOWN"))]
-        got = fast.parse_datagram(bytes(frame))
-        _assert_same_as_pymavlink(got, want)
+        got, want = _fast_vs_pymavlink(fast, msg, tx, rng, flip=k % 3 == 1)
         dropped += not want
     assert 100 < dropped < 200 and fast.stats.messages == 400 - dropped and fast.stats.bad_total >= dropped
 
@@ -302,15 +312,7 @@ def test_attitude_setpoint_fast_path_decodes_exactly_like_pymavlink():
         msg = mavlink.MAVLink_set_attitude_target_message(
             int(rng.integers(0, 2**32)), int(rng.integers(0, 256)), int(rng.integers(0, 256)),
             int(rng.integers(0, 256)), f[:4].tolist(), *f[4:].tolist())
-        frame = bytearray(msg.pack(tx))
-        tx.seq = (tx.seq + 1) & 0xFF
-        if k % 3 == 1:
-            frame[rng.integers(0, len(frame))] ^= 1 << int(rng.integers(0, 8))
-        ref = mavlink.MAVLink(None, 1, 1)
-        ref.robust_parsing = True
-        want = [m for m in (ref.parse_buffer(bytes(frame)) or []) if not m.get_type().startswith(("BAD_DATA", "UNKNOWN"))]
-        got = fast.parse_datagram(bytes(frame))
-        _assert_same_as_pymavlink(got, want)
+        got, want = _fast_vs_pymavlink(fast, msg, tx, rng, flip=k % 3 == 1)
         for g in got:
             assert g.get_type() == "SET_ATTITUDE_TARGET" and type(g.q) is list and len(g.q) == 4
         dropped += not want
