@@ -207,10 +207,10 @@ class AgentCore:
     def share_entry(self, share: Share) -> "ShareEntry | None":
         """What agent i needs from neighbour j's Share, extracted once per message (the
         agent's zenoh callback does this, off the latency path). None if j says nothing of i."""
-        rows = np.flatnonzero(share.ids == self.i)
-        if not len(rows):
+        try:
+            k = share.ids.tolist().index(self.i)
+        except ValueError:
             return None
-        k = int(rows[0])
         return ShareEntry(j=int(share.agent), t_meas=float(share.t_meas), R_j=quat_to_matrix(share.q_ned_body),
                           b=share.b_body[k].copy(), r=float(share.r_m[k]), flags=int(share.flags[k]))
 

@@ -225,6 +225,18 @@ def test_nan_and_inf_rejected_where_finite_is_required(msg):
                 decode(bytes(bad))
 
 
+def test_finite_values_whose_sum_overflows_are_accepted():
+    # the decoders test finiteness on the sum of a column block first (NaN and inf poison it);
+    # a sum that overflows from finite values alone must fall back to the per-value test
+    big = np.array([1.7e308, 1.7e308])
+    msg = Range(1, 0, 0.0, 0.0, np.array([0, 2]), big, big)
+    got = decode(msg.encode(), N)
+    assert np.array_equal(got.r_m, big) and np.array_equal(got.std_m, big)
+    bad = Range(1, 0, 0.0, 0.0, np.array([0, 2]), np.array([1.7e308, math.inf]), big)
+    with pytest.raises(SchemaError, match="Range.r/std: not finite"):
+        decode(bad.encode(), N)
+
+
 def test_field_validation():
     cam, rng_, share, state, event, met = samples()[1:7]
     b = cam.b_body.copy()

@@ -376,16 +376,6 @@ def _dec_meas_head(name: str, body: memoryview, n: int | None):
     return agent, count, seq, t_sim, t_wall_pub
 
 
-def _columns(name: str, body: memoryview, fixed: int, count: int, nf: int, ni: int) -> tuple[np.ndarray, list]:
-    """The `nf * count` f64 block (a writable copy) and the `ni * count` u16 block (a list)."""
-    need = fixed + count * (8 * nf + 2 * ni)
-    if len(body) != need:
-        raise SchemaError(f"{name}.count: {count} entries need {need} body bytes, got {len(body)}", reason="length")
-    f = np.frombuffer(body, "<f8", nf * count, fixed).copy()
-    u = np.frombuffer(body, "<u2", ni * count, fixed + 8 * nf * count).tolist()
-    return f, u
-
-
 def _check_id_list(name: str, ids: list, n: int | None, self_id: int) -> None:
     if not ids:
         return
@@ -398,13 +388,45 @@ def _check_id_list(name: str, ids: list, n: int | None, self_id: int) -> None:
         raise SchemaError(f"{name}: entry refers to the sender itself ({self_id})")
 
 
-def _check_unit_block(name: str, b: np.ndarray) -> None:
-    """b (k, 3), already known finite: every row unit length within UNIT_TOL."""
-    if b.shape[0]:
-        nrm2 = np.einsum("ki,ki->k", b, b)  # |b|^2 - 1 ~ 2 (|b| - 1)
-        if nrm2.max() > 1.0 + 2.0 * UNIT_TOL or nrm2.min() < 1.0 - 2.0 * UNIT_TOL:
-            k = int(np.abs(nrm2 - 1.0).argmax())
-            raise SchemaError(f"{name}[{k}]: not unit length (|b|^2 = {float(nrm2[k]):.9g})")
+_F64S: dict[int, struct.Struct] = {}
+_U16S: dict[int, struct.Struct] = {}
+
+
+def _f64s(body: memoryview, offset: int, count: int) -> tuple:
+    """`count` f64 at body[offset:] as Python floats (one struct per count, cached): the
+    validators below run on these, because numpy's per-call cost dominates at k <= 10 entries."""
+    s = _F64S.get(count)
+    if s is None:
+        s = _F64S[count] = struct.Struct(f"<{count}d")
+    return s.unpack_from(body, offset)
+
+
+def _u16s(body: memoryview, offset: int, count: int) -> tuple:
+    s = _U16S.get(count)
+    if s is None:
+        s = _U16S[count] = struct.Struct(f"<{count}H")
+    return s.unpack_from(body, offset)
+
+
+def _all_finite(v: tuple) -> bool:
+    s = sum(v)  # NaN or inf poisons the sum; an overflow of finite values is re-checked
+    return s - s == 0.0 or all(map(math.isfinite, v))
+
+
+def _check_unit_flat(name: str, v: tuple, rows: int) -> None:
+    """v: 3 * rows finite floats, row-major (x, y, z): every row unit length within UNIT_TOL
+    (|b|^2 - 1 ~ 2 (|b| - 1))."""
+    tol2 = 2.0 * UNIT_TOL
+    for k in range(rows):
+        x, y, z = v[3 * k:3 * k + 3]
+        nrm2 = x * x + y * y + z * z
+        if not -tol2 <= nrm2 - 1.0 <= tol2:
+            raise SchemaError(f"{name}[{k}]: not unit length (|b|^2 = {nrm2:.9g})")
+
+
+def _check_count(name: str, body: memoryview, need: int, count: int) -> None:
+    if len(body) != need:
+        raise SchemaError(f"{name}.count: {count} entries need {need} body bytes, got {len(body)}", reason="length")
 
 
 def _u16(a, k: int) -> bytes:
@@ -446,16 +468,17 @@ class Camera:
             _unit_q("Camera.q_ned_body", qt)
             q = np.array(qt)
             body = body[:end]
-        f, ids = _columns("Camera", body, _MEAS.size, k, 4, 1)
-        if not np.isfinite(f).all():
+        _check_count("Camera", body, end, k)
+        v = _f64s(body, _MEAS.size, 4 * k)  # b (k*3), std (k)
+        if not _all_finite(v):
             raise SchemaError("Camera.b/std: not finite")
-        b = f[:3 * k].reshape(k, 3)
-        std = f[3 * k:]
-        _check_unit_block("Camera.b", b)
-        if k and std.min() < 0.0:
+        _check_unit_flat("Camera.b", v, k)
+        if k and min(v[3 * k:]) < 0.0:
             raise SchemaError("Camera.std: negative")
+        ids = _u16s(body, _MEAS.size + 32 * k, k)
         _check_id_list("Camera.id", ids, n, agent)
-        return cls(agent, seq, t_sim, t_wall_pub, np.array(ids, dtype=np.int64), b, std, q)
+        f = np.frombuffer(body, "<f8", 4 * k, _MEAS.size).copy()
+        return cls(agent, seq, t_sim, t_wall_pub, np.array(ids, dtype=np.int64), f[:3 * k].reshape(k, 3), f[3 * k:], q)
 
 
 @dataclass(slots=True)
@@ -481,16 +504,18 @@ class Range:
     def decode(cls, buf, n: int | None = None) -> "Range":
         body = _body(buf, cls)
         agent, k, seq, t_sim, t_wall_pub = _dec_meas_head("Range", body, n)
-        f, ids = _columns("Range", body, _MEAS.size, k, 2, 1)
-        if not np.isfinite(f).all():
+        _check_count("Range", body, _MEAS.size + 18 * k, k)
+        v = _f64s(body, _MEAS.size, 2 * k)  # r (k), std (k)
+        if not _all_finite(v):
             raise SchemaError("Range.r/std: not finite")
-        r, std = f[:k], f[k:]
-        if k and r.min() <= 0.0:
+        if k and min(v[:k]) <= 0.0:
             raise SchemaError("Range.r: must be > 0")
-        if k and std.min() < 0.0:
+        if k and min(v[k:]) < 0.0:
             raise SchemaError("Range.std: negative")
+        ids = _u16s(body, _MEAS.size + 16 * k, k)
         _check_id_list("Range.id", ids, n, agent)
-        return cls(agent, seq, t_sim, t_wall_pub, np.array(ids, dtype=np.int64), r, std)
+        f = np.frombuffer(body, "<f8", 2 * k, _MEAS.size).copy()
+        return cls(agent, seq, t_sim, t_wall_pub, np.array(ids, dtype=np.int64), f[:k], f[k:])
 
 
 # ------------------------------------------------------------------ Share
@@ -541,26 +566,28 @@ class Share:
         if not (math.isfinite(t_sim) and math.isfinite(t_meas)):
             raise SchemaError("Share.t_sim/t_meas: not finite")
         _unit_q("Share.q_ned_body", q)
-        f, u = _columns("Share", body, _SHARE.size, k, 8, 2)
+        _check_count("Share", body, _SHARE.size + 68 * k, k)
+        v = _f64s(body, _SHARE.size, 8 * k)  # b (k*3), bstar (k*3), r (k), dstar (k)
+        u = _u16s(body, _SHARE.size + 64 * k, 2 * k)
         ids, flags = u[:k], u[k:]
-        if not np.isfinite(f[:6 * k]).all():
-            raise SchemaError("Share.b/bstar: not finite")
-        b = f[:3 * k].reshape(k, 3)
-        bstar = f[3 * k:6 * k].reshape(k, 3)
-        rd = f[6 * k:]  # r (k,), dstar (k,): NaN allowed, else finite > 0
-        r, dstar = rd[:k], rd[k:]
         if k:
-            _check_unit_block("Share.b|bstar", f[:6 * k].reshape(2 * k, 3))  # rows 0..k-1 b, k..2k-1 bstar
-            if np.isinf(rd).any() or (rd <= 0.0).any():  # NaN compares False
-                raise SchemaError("Share.r/dstar: must be > 0 and finite, or NaN")
+            bb = v[:6 * k]
+            if not _all_finite(bb):
+                raise SchemaError("Share.b/bstar: not finite")
+            _check_unit_flat("Share.b|bstar", bb, 2 * k)  # rows 0..k-1 b, k..2k-1 bstar
+            for x in v[6 * k:]:  # r, dstar: NaN allowed (compares False), else finite > 0
+                if x <= 0.0 or x == math.inf:
+                    raise SchemaError("Share.r/dstar: must be > 0 and finite, or NaN")
             if not all(0 < fl <= 3 for fl in flags):
                 raise SchemaError("Share.flags: must be a nonzero combination of EDGE_BEARING (1) and EDGE_DISTANCE (2)")
-            dstar_known = (dstar == dstar).tolist()  # False where NaN
-            if not all(known or not fl & EDGE_DISTANCE for fl, known in zip(flags, dstar_known)):
-                raise SchemaError("Share.dstar: a distance edge needs d*")
+            for fl, dstar in zip(flags, v[7 * k:]):
+                if fl & EDGE_DISTANCE and dstar != dstar:
+                    raise SchemaError("Share.dstar: a distance edge needs d*")
         _check_id_list("Share.id", ids, n, agent)
+        f = np.frombuffer(body, "<f8", 8 * k, _SHARE.size).copy()
         return cls(agent, seq, t_sim, t_meas, np.array(q, dtype=np.float64), np.array(ids, dtype=np.int64),
-                   np.array(flags, dtype=np.int64), b, r, bstar, dstar)
+                   np.array(flags, dtype=np.int64), f[:3 * k].reshape(k, 3), f[6 * k:7 * k],
+                   f[3 * k:6 * k].reshape(k, 3), f[7 * k:])
 
 
 # ------------------------------------------------------------------ State
