@@ -433,6 +433,10 @@ class Agent:
         # on their edges)
         cam_period = 1.0 / sc.sensors.rate_hz
         self.share_period = max(0.0, 1.0 / sc.control.share_rate_hz - 0.5 * cam_period)
+        # synchronized shutters put every agent's camera tick on the cores at once: yield after the
+        # send so the others' setpoints go first. Free-running cameras (the default, and real ones)
+        # do not queue, and the extra cache-cold wake-up would cost ~7 % of an agent's CPU
+        self.post_send_yield_s = 0.0 if sc.sensors.stagger else self.POST_SEND_YIELD_S
         self.state_period = max(0.0, 1.0 / sc.control.state_rate_hz - 0.5 * self.period)
         # a neighbour's Share is fresh for 3 of its periods (or the measurement staleness if longer)
         self.share_stale_after = max(self.stale_after, 3.0 / min(sc.control.share_rate_hz, sc.sensors.rate_hz)
@@ -868,7 +872,7 @@ class Agent:
                 self._service(wait_s=max(0.0, t_next - time.monotonic()))
         return False
 
-    POST_SEND_YIELD_S = 0.003  # after a camera tick's send (wall s, well under a control period)
+    POST_SEND_YIELD_S = 0.003  # after a camera tick's send, synchronized shutters only (wall s)
     GAP_S = 0.8  # a setpoint gap this long (autopilot time) can trip PX4 COM_OF_LOSS_T = 1 s
     REENGAGE_MAX = 5
 
@@ -973,10 +977,9 @@ class Agent:
         res = self.core.tick(R_i, p, cam, rng, self._fresh_shares(t_now), stale=stale)
         self._send(res.setpoint)
         t_sent = time.time()
-        if cam is not None and cam.seq != self._used_cam_seq and self.POST_SEND_YIELD_S > 0:
-            # every agent's camera arrives at the same moment: give the CPU to the others' ticks
-            # (their setpoints) before this one's bookkeeping and publishing, which can wait
-            time.sleep(self.POST_SEND_YIELD_S)
+        if cam is not None and cam.seq != self._used_cam_seq and self.post_send_yield_s > 0:
+            # the bookkeeping and publishing below can wait for the others' setpoints
+            time.sleep(self.post_send_yield_s)
         self._poll_link()  # off the latency path: the newest attitude for the next tick
         self._drain_bus()  # and the newest clock, range and shares
         latency = math.nan
