@@ -143,37 +143,43 @@ def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
     return out
 
 
+def _shepperd_table() -> np.ndarray:
+    """(9, 10): kappa = 1_diag + vec(R) @ table, the 10 distinct entries of K = 4 q q^T,
+    (K00, K11, K22, K33, K01, K02, K03, K12, K13, K23), each affine in R's entries."""
+    terms = (((0, 0, 1), (1, 1, 1), (2, 2, 1)), ((0, 0, 1), (1, 1, -1), (2, 2, -1)),
+             ((0, 0, -1), (1, 1, 1), (2, 2, -1)), ((0, 0, -1), (1, 1, -1), (2, 2, 1)),
+             ((2, 1, 1), (1, 2, -1)), ((0, 2, 1), (2, 0, -1)), ((1, 0, 1), (0, 1, -1)),
+             ((0, 1, 1), (1, 0, 1)), ((0, 2, 1), (2, 0, 1)), ((1, 2, 1), (2, 1, 1)))
+    table = np.zeros((9, 10))
+    for col, entries in enumerate(terms):
+        for r, c, sign in entries:
+            table[3 * r + c, col] = sign
+    return table
+
+
+_K_OF_R = _shepperd_table()
+_K_DIAG_ONE = np.array([1.0, 1.0, 1.0, 1.0, 0, 0, 0, 0, 0, 0])
+_K_ROWS = np.array([[0, 4, 5, 6], [4, 1, 7, 8], [5, 7, 2, 9], [6, 8, 9, 3]])  # row k of K in kappa
+
+
 def matrix_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
     """Rotation matrix -> unit quaternion w, x, y, z with w >= 0. (..., 3, 3) -> (..., 4).
 
-    Shepperd's method: branch on the largest of (trace, R00, R11, R22) so the divisor is
-    never small.
+    Shepperd's method as K = 4 q q^T (symmetric 4 x 4, affine in R):
+        diag K = (1 + tr R, 1 + R00 - R11 - R22, 1 - R00 + R11 - R22, 1 - R00 - R11 + R22),
+        K01 = R21 - R12, K02 = R02 - R20, K03 = R10 - R01,
+        K12 = R01 + R10, K13 = R02 + R20, K23 = R12 + R21.
+    Row k of K is 4 q_k q, so q = K[k] / (2 sqrt(K_kk)); k = argmax diag K keeps K_kk >= 1
+    (the four diagonal entries sum to 4), so the divisor is never small.
     """
     R = np.asarray(R, dtype=float)
-    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    tr = m00 + m11 + m22
-    cand = np.stack([tr, m00, m11, m22], axis=-1)
-    k = np.argmax(cand, axis=-1)
-    q = np.empty(R.shape[:-2] + (4,))
-    # k == 0
-    s0 = np.sqrt(np.maximum(1.0 + tr, 1e-300)) * 2.0
-    q0 = np.stack([0.25 * s0, (R[..., 2, 1] - R[..., 1, 2]) / s0, (R[..., 0, 2] - R[..., 2, 0]) / s0,
-                   (R[..., 1, 0] - R[..., 0, 1]) / s0], axis=-1)
-    s1 = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 1e-300)) * 2.0
-    q1 = np.stack([(R[..., 2, 1] - R[..., 1, 2]) / s1, 0.25 * s1, (R[..., 0, 1] + R[..., 1, 0]) / s1,
-                   (R[..., 0, 2] + R[..., 2, 0]) / s1], axis=-1)
-    s2 = np.sqrt(np.maximum(1.0 + m11 - m00 - m22, 1e-300)) * 2.0
-    q2 = np.stack([(R[..., 0, 2] - R[..., 2, 0]) / s2, (R[..., 0, 1] + R[..., 1, 0]) / s2, 0.25 * s2,
-                   (R[..., 1, 2] + R[..., 2, 1]) / s2], axis=-1)
-    s3 = np.sqrt(np.maximum(1.0 + m22 - m00 - m11, 1e-300)) * 2.0
-    q3 = np.stack([(R[..., 1, 0] - R[..., 0, 1]) / s3, (R[..., 0, 2] + R[..., 2, 0]) / s3,
-                   (R[..., 1, 2] + R[..., 2, 1]) / s3, 0.25 * s3], axis=-1)
-    q = np.where((k == 0)[..., None], q0, q)
-    q = np.where((k == 1)[..., None], q1, q)
-    q = np.where((k == 2)[..., None], q2, q)
-    q = np.where((k == 3)[..., None], q3, q)
-    q = q * np.where(q[..., :1] < 0.0, -1.0, 1.0)
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    kappa = R.reshape(-1, 9) @ _K_OF_R + _K_DIAG_ONE  # (m, 10)
+    k = np.argmax(kappa[:, :4], axis=1)
+    m = np.arange(len(kappa))
+    q = kappa[m[:, None], _K_ROWS[k]] / (2.0 * np.sqrt(kappa[m, k]))[:, None]
+    q *= np.where(q[:, :1] < 0.0, -1.0, 1.0)
+    q /= np.sqrt((q * q).sum(axis=1))[:, None]  # R a little off SO(3): still a unit q
+    return q.reshape(R.shape[:-2] + (4,))
 
 
 def quat_wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:

@@ -68,6 +68,27 @@ def test_quaternion_conversions_match_scipy_order():
     np.testing.assert_allclose(so3.quat_wxyz_to_xyzw(q_wxyz), q_xyzw, atol=0)
 
 
+def test_matrix_to_quat_on_every_shepperd_branch():
+    """Each of the four pivots (w, x, y, z largest), the half-turns where two of them tie, and
+    batch shapes: q is unit, w >= 0, and rebuilds R; same rotation as scipy's."""
+    rng = np.random.default_rng(11)
+    axes = np.concatenate([np.eye(3), rng.normal(size=(20, 3))])
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([[0.0, 1e-9, np.pi / 2, np.pi - 1e-9, np.pi], rng.uniform(0, np.pi, 15)])
+    rv = (axes[:, None, :] * angles[None, :, None]).reshape(-1, 3)
+    R = Rotation.from_rotvec(rv).as_matrix()
+    q = so3.matrix_to_quat_wxyz(R)
+    pivots = np.argmax(np.abs(q), axis=1)
+    assert set(pivots.tolist()) == {0, 1, 2, 3}
+    assert np.all(q[:, 0] >= 0.0)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-15)
+    np.testing.assert_allclose(so3.quat_wxyz_to_matrix(q), R, atol=1e-14)
+    ref = so3.quat_xyzw_to_wxyz(Rotation.from_matrix(R).as_quat())
+    np.testing.assert_allclose(np.abs(np.sum(q * ref, axis=1)), 1.0, atol=1e-14)
+    np.testing.assert_allclose(so3.matrix_to_quat_wxyz(R[7]), q[7], atol=0)
+    np.testing.assert_allclose(so3.matrix_to_quat_wxyz(R[:12].reshape(3, 4, 3, 3)), q[:12].reshape(3, 4, 4), atol=0)
+
+
 def test_euler_zyx_matches_scipy_intrinsic_ZYX():
     rng = np.random.default_rng(6)
     roll, pitch, yaw = rng.uniform(-1.5, 1.5, (3, 30))
