@@ -20,7 +20,6 @@ between the two is the agent's Python work (decoding, law, limits, bookkeeping),
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import signal
 import socket
@@ -30,10 +29,10 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-import zenoh
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_bridge import lattice_graph  # noqa: E402
 
 from swarm_bridge.bus.session import free_tcp_endpoint, open_session  # noqa: E402
 from swarm_bridge.rehearsal import ZENOH_RUNTIME_LEAN, _zenoh_runtime  # noqa: E402
@@ -130,15 +129,8 @@ finally:
 
 
 def in_neighbours(n: int, k: int = 4) -> dict[int, list[int]]:
-    """bench_bridge.lattice_scenario's graph: k nearest neighbours of each agent, both ways."""
-    nx = int(math.ceil(n ** (1 / 3)))
-    p = np.array([(a, b, c) for c in range(nx) for b in range(nx) for a in range(nx)][:n], float)
-    d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(n) * 1e9
-    edges = set()
-    for i in range(n):
-        for j in np.argsort(d[i])[:k]:
-            edges.add((i, int(j)))
-            edges.add((int(j), i))
+    """Each agent's in-neighbours (whose Shares it reads) in bench_bridge's lattice graph."""
+    _, edges = lattice_graph(n, k)
     return {i: sorted(j for j, h in edges if h == i) for i in range(n)}
 
 

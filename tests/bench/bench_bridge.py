@@ -45,10 +45,9 @@ MSG_SET_POSITION_TARGET_LOCAL_NED = 84
 MSG_SET_ATTITUDE_TARGET = 82
 
 
-def lattice_scenario(n: int, path: Path, camera_hz: float = 30.0, control_hz: float = 50.0,
-                     duration: float = 30.0, k: int = 4, stagger: bool = True) -> Path:
-    """A TOML scenario: n agents on a 2.5 m lattice (z up to 3 layers), each observing its k
-    nearest neighbours (both directions), bearing_only law, small perturbation."""
+def lattice_graph(n: int, k: int = 4) -> tuple[np.ndarray, set[tuple[int, int]]]:
+    """n NED positions on a 2.5 m lattice (z up to 3 layers, 10 m up) and the edges (i, j) of
+    each agent's k nearest neighbours, both directions."""
     nx = int(math.ceil(n ** (1 / 3)))
     pts = [(2.5 * a, 2.5 * b, -10.0 - 2.5 * c) for c in range(nx) for b in range(nx) for a in range(nx)][:n]
     P = np.array(pts)
@@ -58,6 +57,14 @@ def lattice_scenario(n: int, path: Path, camera_hz: float = 30.0, control_hz: fl
         for j in np.argsort(d[i])[:k]:
             edges.add((i, int(j)))
             edges.add((int(j), i))
+    return P, edges
+
+
+def lattice_scenario(n: int, path: Path, camera_hz: float = 30.0, control_hz: float = 50.0,
+                     duration: float = 30.0, k: int = 4, stagger: bool = True) -> Path:
+    """A TOML scenario: n agents on a 2.5 m lattice (z up to 3 layers), each observing its k
+    nearest neighbours (both directions), bearing_only law, small perturbation."""
+    P, edges = lattice_graph(n, k)
     doc = {
         "name": f"lattice{n}",
         "description": f"bench: {n} agents on a lattice, {k} nearest neighbours",
