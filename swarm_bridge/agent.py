@@ -435,7 +435,7 @@ class Agent:
         self.share_period = max(0.0, 1.0 / sc.control.share_rate_hz - 0.5 * cam_period)
         # synchronized shutters put every agent's camera tick on the cores at once: yield after the
         # send so the others' setpoints go first. Free-running cameras (the default, and real ones)
-        # do not queue, and the extra cache-cold wake-up would cost ~7 % of an agent's CPU
+        # do not queue, and the extra cache-cold wake-up would cost ~6 % of an agent's CPU
         self.post_send_yield_s = 0.0 if sc.sensors.stagger else self.POST_SEND_YIELD_S
         self.state_period = max(0.0, 1.0 / sc.control.state_rate_hz - 0.5 * self.period)
         # a neighbour's Share is fresh for 3 of its periods (or the measurement staleness if longer)

@@ -237,6 +237,16 @@ def test_finite_values_whose_sum_overflows_are_accepted():
         decode(bad.encode(), N)
 
 
+def test_entry_lists_longer_than_the_struct_cache_round_trip():
+    rng = np.random.default_rng(4)
+    for k in (255, 256, 257, 600):
+        b = rng.normal(size=(k, 3))
+        b /= np.linalg.norm(b, axis=1, keepdims=True)
+        cam = Camera(0, 1, 0.5, 2.0, np.arange(1, k + 1), b, np.full(k, 0.01))
+        got = decode(cam.encode())
+        assert np.array_equal(got.ids, cam.ids) and np.array_equal(got.b_body, b)
+
+
 def test_field_validation():
     cam, rng_, share, state, event, met = samples()[1:7]
     b = cam.b_body.copy()

@@ -376,7 +376,7 @@ def _dec_meas_head(name: str, body: memoryview, n: int | None):
     return agent, count, seq, t_sim, t_wall_pub
 
 
-def _check_id_list(name: str, ids: list, n: int | None, self_id: int) -> None:
+def _check_id_list(name: str, ids: tuple | list, n: int | None, self_id: int) -> None:
     if not ids:
         return
     if n is not None and max(ids) >= n:
@@ -392,20 +392,26 @@ _F64S: dict[int, struct.Struct] = {}
 _U16S: dict[int, struct.Struct] = {}
 
 
-def _f64s(body: memoryview, offset: int, count: int) -> tuple:
-    """`count` f64 at body[offset:] as Python floats (one struct per count, cached): the
-    validators below run on these, because numpy's per-call cost dominates at k <= 10 entries."""
-    s = _F64S.get(count)
+_STRUCT_CACHE_MAX = 256  # counts from the wire: cache the small ones, build larger ones per call
+
+
+def _structs(cache: dict, code: str, count: int) -> struct.Struct:
+    s = cache.get(count)
     if s is None:
-        s = _F64S[count] = struct.Struct(f"<{count}d")
-    return s.unpack_from(body, offset)
+        s = struct.Struct(f"<{count}{code}")
+        if count <= _STRUCT_CACHE_MAX:
+            cache[count] = s
+    return s
+
+
+def _f64s(body: memoryview, offset: int, count: int) -> tuple:
+    """`count` f64 at body[offset:] as Python floats: the validators below run on these,
+    because numpy's per-call cost dominates at k <= 10 entries."""
+    return _structs(_F64S, "d", count).unpack_from(body, offset)
 
 
 def _u16s(body: memoryview, offset: int, count: int) -> tuple:
-    s = _U16S.get(count)
-    if s is None:
-        s = _U16S[count] = struct.Struct(f"<{count}H")
-    return s.unpack_from(body, offset)
+    return _structs(_U16S, "H", count).unpack_from(body, offset)
 
 
 def _all_finite(v: tuple) -> bool:
