@@ -313,6 +313,9 @@ def test_bad_counts_and_text_rejected():
     f2.bearing_edges[0] = (3, 3)
     with pytest.raises(SchemaError, match="self-loop"):
         decode(f2.encode())
+    f3 = Formation(f.name, f.law, f.p_target, f.q_target, f.bearing_edges, f.distance_edges, f.bearing_targets * 1.001, f.distance_targets)
+    with pytest.raises(SchemaError, match=r"Formation.bearing_targets\[0\]: not unit length"):
+        decode(f3.encode())
     with pytest.raises(SchemaError, match="expected 9"):
         decode(f.encode(), n=9)
     for junk in (b"", b"SB", b"\x00" * 100, "not bytes"):

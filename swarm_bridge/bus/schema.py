@@ -301,12 +301,9 @@ def _check_finite_arr(name: str, a: np.ndarray) -> None:
 
 
 def _check_unit_rows(name: str, b: np.ndarray) -> None:
+    """b (k, 3): finite, every row unit length (the test of `_check_unit_flat`)."""
     _check_finite_arr(name, b)
-    nrm2 = np.einsum("ki,ki->k", b, b)
-    # |b|^2 within (1 +- tol)^2 ~ 1 +- 2 tol
-    if b.shape[0] and float(np.max(np.abs(nrm2 - 1.0))) > 2.0 * UNIT_TOL:
-        k = int(np.argmax(np.abs(nrm2 - 1.0)))
-        raise SchemaError(f"{name}[{k}]: not unit length (|b| = {math.sqrt(nrm2[k]):.9g})")
+    _check_unit_flat(name, b.ravel().tolist(), b.shape[0])
 
 
 def _text(cls_name: str, field_name: str, body: memoryview, offset: int, length: int) -> str:
@@ -419,7 +416,7 @@ def _all_finite(v: tuple) -> bool:
     return s - s == 0.0 or all(map(math.isfinite, v))
 
 
-def _check_unit_flat(name: str, v: tuple, rows: int) -> None:
+def _check_unit_flat(name: str, v: tuple | list, rows: int) -> None:
     """v: 3 * rows finite floats, row-major (x, y, z): every row unit length within UNIT_TOL
     (|b|^2 - 1 ~ 2 (|b| - 1))."""
     tol2 = 2.0 * UNIT_TOL
