@@ -268,7 +268,7 @@ class Rehearsal:
         """The scenario argument for children: as given, or a TOML with the overrides applied."""
         if self.cfg.law is None:
             return self.cfg.scenario
-        import tomllib
+        from controllers.scenario import tomllib  # tomli on Python 3.10
 
         doc = tomllib.loads(scenario_toml(self.scenario))
         doc.setdefault("control", {})["law"] = self.cfg.law
