@@ -56,6 +56,7 @@ from swarm_bridge.bus import schema as S
 FLAG_NAMES = tuple(S.STATE_FLAG_NAMES[b] for b in sorted(S.STATE_FLAG_NAMES))
 FLAGS = {name: bit for bit, name in S.STATE_FLAG_NAMES.items()}
 FAILSAFE_FLAGS = ("STALE", "HEARTBEAT_LOST", "MIN_SEPARATION", "GEOFENCE")
+_IN_CONTROL_MASK = FLAGS["OFFBOARD"] | FLAGS["HOLD"]  # in control: OFFBOARD set, HOLD clear
 
 
 @dataclass(slots=True)
@@ -120,6 +121,10 @@ class LinkFigures:
     event_warnings: int = 0
     latency_p50_ms: float = math.nan
     latency_p99_ms: float = math.nan
+    latency_steady_p50_ms: float = math.nan
+    latency_steady_p99_ms: float = math.nan
+    latency_startup_p50_ms: float = math.nan
+    latency_startup_p99_ms: float = math.nan
     loop_period_p50_ms: float = math.nan
     states_received: int = 0
     states_rejected: int = 0
@@ -132,7 +137,19 @@ class LinkFigures:
             "failsafe_events": self.failsafe_events,
             "latency_p50_ms": _json_float(self.latency_p50_ms),
             "latency_p99_ms": _json_float(self.latency_p99_ms),
+            "latency_steady_p50_ms": _json_float(self.latency_steady_p50_ms),
+            "latency_steady_p99_ms": _json_float(self.latency_steady_p99_ms),
+            "latency_startup_p50_ms": _json_float(self.latency_startup_p50_ms),
+            "latency_startup_p99_ms": _json_float(self.latency_startup_p99_ms),
         }
+
+
+def _percentiles_ms(x_s: np.ndarray) -> tuple[float, float]:
+    """(p50, p99) of latencies in seconds, in ms; NaN for an empty array."""
+    if not x_s.size:
+        return math.nan, math.nan
+    p50, p99 = np.percentile(x_s, [50, 99])
+    return float(p50 * 1e3), float(p99 * 1e3)
 
 
 def _json_float(x: float):
@@ -219,6 +236,11 @@ class MonitorCore:
         self.failsafe_by_agent = np.zeros(self.n, dtype=np.int64)
         self.event_warnings = 0
         self.latencies_s: list[float] = []
+        # steady state begins once every agent has reported a State in control (OFFBOARD, not HOLD):
+        # the start-up transient (imports, first fills, mode switches) is reported apart
+        self._in_control = np.zeros(self.n, dtype=bool)
+        self.steady = False
+        self.n_startup_latencies = 0
         self.periods_s: list[float] = []
         self.states_received = 0
         self.states_rejected = 0
@@ -273,8 +295,13 @@ class MonitorCore:
             self.failsafe_events += k
             self.failsafe_by_agent[i] += k
         self._last_flags[i] = int(s.flags)
+        if not self.steady and (int(s.flags) & _IN_CONTROL_MASK) == FLAGS["OFFBOARD"]:
+            self._in_control[i] = True
+            self.steady = bool(self._in_control.all())
         if math.isfinite(s.latency_s):
             self.latencies_s.append(float(s.latency_s))
+            if not self.steady:
+                self.n_startup_latencies = len(self.latencies_s)
         if math.isfinite(s.loop_period_s):
             self.periods_s.append(float(s.loop_period_s))
         if not s.setpoint_finite:
@@ -344,11 +371,16 @@ class MonitorCore:
         tot = np.asarray(self._offset, dtype=np.int64).sum(axis=0) + np.asarray(self._last_counters, dtype=np.int64).sum(axis=0)
         lat = np.asarray(self.latencies_s)
         per = np.asarray(self.periods_s)
+        k = self.n_startup_latencies
+        steady_p50, steady_p99 = _percentiles_ms(lat[k:])
+        startup_p50, startup_p99 = _percentiles_ms(lat[:k])
         return LinkFigures(
             setpoints_sent=int(tot[0]), payloads_rejected=int(tot[1]), measurements_dropped=int(tot[2]),
             stale_count=int(tot[3]), failsafe_events=int(self.failsafe_events), event_warnings=self.event_warnings,
             latency_p50_ms=float(np.percentile(lat, 50) * 1e3) if lat.size else math.nan,
             latency_p99_ms=float(np.percentile(lat, 99) * 1e3) if lat.size else math.nan,
+            latency_steady_p50_ms=steady_p50, latency_steady_p99_ms=steady_p99,
+            latency_startup_p50_ms=startup_p50, latency_startup_p99_ms=startup_p99,
             loop_period_p50_ms=float(np.percentile(per, 50) * 1e3) if per.size else math.nan,
             states_received=self.states_received, states_rejected=self.states_rejected,
         )
@@ -462,6 +494,18 @@ def samples_from(items: Iterable[AgentSample], core: MonitorCore) -> list[Metric
     for s in items:
         out.extend(core.on_state(s))
     return out
+
+
+def converged_for(rows: list[MetricsRow], tolerance: float, n: int) -> float:
+    """Sim seconds the newest rows have been converged without a break: 0.0 unless the last row is.
+
+    A row counts when its bearing error is below `tolerance` and all `n` agents report in it (a
+    silent agent's frozen pose is not a converged formation). Walks back over the current streak.
+    """
+    k = len(rows)
+    while k > 0 and rows[k - 1].bearing_error < tolerance and rows[k - 1].n_reporting >= n:
+        k -= 1
+    return 0.0 if k == len(rows) else float(rows[-1].t_sim - rows[k].t_sim)
 
 
 def summarize_rows(core: MonitorCore, tolerance: float | None = None) -> dict:

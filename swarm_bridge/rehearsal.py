@@ -48,7 +48,8 @@ from swarm_bridge import procs
 from swarm_bridge.bus import keys
 from swarm_bridge.bus import schema as S
 from swarm_bridge.errors import UserError
-from swarm_bridge.monitor import LiveTable, MonitorCore, metrics_message, sample_from_state, summarize_rows
+from swarm_bridge.monitor import (LiveTable, MonitorCore, converged_for, metrics_message, sample_from_state,
+                                  summarize_rows)
 
 __all__ = ["RehearsalConfig", "Rehearsal", "RehearsalError", "scenario_toml", "child_argv"]
 
@@ -94,6 +95,7 @@ class RehearsalConfig:
 
     scenario: str = "cube8"
     duration: float | None = None
+    until_converged_s: float | None = None  # end once converged (every agent reporting) for this many sim s
     speedup: float = 1.0
     rrd: str | None = None
     record: bool = True
@@ -208,6 +210,8 @@ class Rehearsal:
             raise UserError(f"--speedup {cfg.speedup!r}: must be a positive number")
         if cfg.duration is not None and not (cfg.duration > 0 and math.isfinite(cfg.duration)):
             raise UserError(f"--duration {cfg.duration!r}: must be a positive number of sim seconds")
+        if cfg.until_converged_s is not None and not (cfg.until_converged_s > 0 and math.isfinite(cfg.until_converged_s)):
+            raise UserError(f"--until-converged {cfg.until_converged_s!r}: must be a positive number of sim seconds")
         if cfg.record and cfg.rrd is not None:
             parent = Path(cfg.rrd).resolve().parent
             if not parent.is_dir() or not os.access(parent, os.W_OK):
@@ -260,6 +264,7 @@ class Rehearsal:
         self.recorder_counts: dict[str, Any] | None = None
         self.error: str | None = None
         self.interrupted = False
+        self.ended_converged = False  # --until-converged ended the run
         self._stopped = False
 
     # ------------------------------------------------------------ setup
@@ -610,6 +615,10 @@ class Rehearsal:
             self.pump(0.0)
             if self.t_first_row is not None and self.sim_elapsed() >= duration - 1e-9:
                 break
+            if self.cfg.until_converged_s is not None and converged_for(
+                    self.core.rows, self.scenario.sim.tolerance, self.scenario.n) >= self.cfg.until_converged_s - 1e-9:
+                self.ended_converged = True
+                break
             for c in self.sup.exited_unexpectedly():
                 if c.name in reported:
                     continue
@@ -705,6 +714,7 @@ class Rehearsal:
         out["speedup"] = self.cfg.speedup
         out["t_control_start"] = self.t_first_row
         out["sim_duration"] = round(self.sim_elapsed(), 6)
+        out["ended_converged"] = self.ended_converged
         out["metrics_published"] = self.metrics_published
         out["agent_restarts"] = self.agent_restarts
         out["vehicle_params"] = dict(self.params_set)

@@ -210,3 +210,50 @@ def test_r3s1_mode_measures_level_bearings_and_ignores_tilt():
         c2.on_state(s)
     assert float(ref["bearing_error"]) > 1e-3
     assert c2.rows[-1].bearing_error == pytest.approx(float(ref["bearing_error"]), rel=1e-12)
+
+
+def test_latency_is_split_at_the_moment_every_agent_is_in_control():
+    """Start-up latencies (before every agent reported OFFBOARD without HOLD) are reported apart."""
+    tetra4 = load_scenario("tetra4")
+    core = MonitorCore(tetra4, grid_dt=0.1)
+    p, R = tetra4.p_target, tetra4.R_target
+    ctl, hold = FLAGS["OFFBOARD"], FLAGS["OFFBOARD"] | FLAGS["HOLD"]
+    startup_ms, steady_ms = [100.0, 50.0, 30.0, 20.0, 10.0], [1.0, 2.0, 3.0, 1.5]
+    # agents 0..2 in control early, agent 3 holding: still start-up
+    for k, lat in enumerate(startup_ms[:4]):
+        core.on_state(AgentSample(agent=k % 3, t_sim=0.1 * k, p_ned=p[k % 3], R_ned_body=R[k % 3],
+                                  flags=ctl, latency_s=lat * 1e-3))
+    core.on_state(AgentSample(agent=3, t_sim=0.4, p_ned=p[3], R_ned_body=R[3], flags=hold, latency_s=startup_ms[4] * 1e-3))
+    assert not core.steady
+    core.on_state(AgentSample(agent=3, t_sim=0.5, p_ned=p[3], R_ned_body=R[3], flags=ctl, latency_s=steady_ms[0] * 1e-3))
+    assert core.steady
+    for k, lat in enumerate(steady_ms[1:]):  # a later HOLD (stopping) does not bring start-up back
+        core.on_state(AgentSample(agent=k, t_sim=0.6 + 0.1 * k, p_ned=p[k], R_ned_body=R[k], flags=hold,
+                                  latency_s=lat * 1e-3))
+    lf = core.link()
+    assert lf.latency_startup_p99_ms == pytest.approx(np.percentile(startup_ms, 99))
+    assert lf.latency_steady_p50_ms == pytest.approx(np.percentile(steady_ms, 50))
+    assert lf.latency_steady_p99_ms == pytest.approx(np.percentile(steady_ms, 99))
+    assert lf.latency_p99_ms == pytest.approx(np.percentile(startup_ms + steady_ms, 99))
+    d = lf.as_dict()
+    assert d["latency_steady_p99_ms"] == pytest.approx(lf.latency_steady_p99_ms)
+    assert d["latency_startup_p50_ms"] == pytest.approx(np.percentile(startup_ms, 50))
+
+
+def test_converged_for_counts_only_the_current_streak_with_every_agent_reporting():
+    from swarm_bridge.monitor import MetricsRow, converged_for
+
+    def row(t, be, n_rep=4):
+        return MetricsRow(t_sim=t, bearing_error=be, distance_error=0.0, cost=0.0, shape_error=0.0, scale=1.0,
+                          centroid=np.zeros(3), n_reporting=n_rep, worst_agent=0)
+
+    tol = 1e-3
+    assert converged_for([], tol, 4) == 0.0
+    rows = [row(0.1 * k, 1e-4) for k in range(10)]
+    assert converged_for(rows, tol, 4) == pytest.approx(0.9)
+    rows[4] = row(0.4, 2e-3)  # a break: the streak restarts at 0.5
+    assert converged_for(rows, tol, 4) == pytest.approx(0.4)
+    rows[7] = row(0.7, 1e-4, n_rep=3)  # an agent silent: not converged there
+    assert converged_for(rows, tol, 4) == pytest.approx(0.1)
+    rows.append(row(1.0, 5e-3))  # the newest row is not converged
+    assert converged_for(rows, tol, 4) == 0.0

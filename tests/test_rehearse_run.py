@@ -140,6 +140,21 @@ def test_multirotor_mode_converges_in_r3s1(tmp_path):
     assert ss["time_to_converge"] * 0.75 - 0.5 <= ttc_rh <= 2.0 * ss["time_to_converge"] + 1.0, (ttc_rh, ss["time_to_converge"])
 
 
+def test_until_converged_ends_the_run_once_the_formation_held(tmp_path):
+    hold = 2.0
+    code, s, err = _rehearse(tmp_path, "tetra4", "--until-converged", str(hold), "--duration", "120", "--no-record")
+    assert code == 0, f"exit {code}: {s.get('error')}\n{err[-3000:]}"
+    assert s["ended_converged"] is True and s["converged"]
+    # the streak starts at or after the first converged row, so the end is at least `hold` after it,
+    # and far before the cap
+    t_end = s["t_control_start"] + s["sim_duration"]
+    assert t_end >= s["time_to_converge"] + hold - 1e-6, (s["time_to_converge"], t_end)
+    assert s["sim_duration"] < 120 - 10
+    # steady-state latency is reported apart from the start-up transient
+    assert 0 < s["latency_steady_p50_ms"] <= s["latency_steady_p99_ms"]
+    assert s["latency_startup_p99_ms"] is None or s["latency_startup_p99_ms"] > 0
+
+
 def _procs_with(token: str) -> list[int]:
     """PIDs of live processes whose command line contains `token` (our run dir)."""
     out = []

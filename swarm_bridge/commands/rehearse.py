@@ -16,6 +16,9 @@ import threading
 from swarm_bridge.errors import UserError
 
 
+UNTIL_CONVERGED_HOLD_S = 3.0
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line via the dispatcher (exit 2), not usage + error
         raise UserError(message)
@@ -30,6 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("scenario", nargs="?", default="cube8", help="built-in name or TOML path (default cube8)")
     ap.add_argument("--duration", type=float, default=None,
                     help="sim seconds to fly once every agent reports (default: the scenario's [sim] duration)")
+    ap.add_argument("--until-converged", dest="until_converged", type=float, nargs="?", const=UNTIL_CONVERGED_HOLD_S,
+                    default=None, metavar="HOLD_S",
+                    help="end the run once the formation has stayed converged (every agent reporting) for HOLD_S "
+                         f"sim seconds (default {UNTIL_CONVERGED_HOLD_S:g}); --duration stays the cap")
     ap.add_argument("--speedup", type=float, default=1.0, help="sim seconds per wall second (default 1)")
     ap.add_argument("--rrd", default=None, help="write the recording to this .rrd file (default: in the run dir)")
     ap.add_argument("--no-record", action="store_true", help="do not start the recorder")
@@ -62,7 +69,8 @@ def _fmt(v) -> str:
 def print_summary(summary: dict, stream) -> None:
     keys = ("converged", "time_to_converge", "bearing_error", "distance_error", "shape_error", "cost",
             "scale_initial", "scale_final", "centroid_drift", "steps", "wall_time_s", "setpoints_sent",
-            "measurements_dropped", "payloads_rejected", "failsafe_events", "latency_p50_ms", "latency_p99_ms")
+            "measurements_dropped", "payloads_rejected", "failsafe_events", "latency_steady_p50_ms",
+            "latency_steady_p99_ms", "latency_startup_p99_ms", "ended_converged")
     print(f"rehearsal {summary.get('scenario')} (n={summary.get('n')}, law {summary.get('law')}, "
           f"{summary.get('autopilot')}, {summary.get('airframe')}, speedup {summary.get('speedup')}):", file=stream)
     for k in keys:
@@ -89,7 +97,7 @@ def main(argv: list[str]) -> int:
         raise UserError("--viewer/--serve need the recorder: drop --no-record")
     table_stream = None if args.quiet else (sys.stderr if args.json else sys.stdout)
     cfg = RehearsalConfig(
-        scenario=args.scenario, duration=args.duration, speedup=args.speedup, rrd=args.rrd,
+        scenario=args.scenario, duration=args.duration, until_converged_s=args.until_converged, speedup=args.speedup, rrd=args.rrd,
         record=not args.no_record, viewer=args.viewer, serve_port=args.serve, autopilot=args.autopilot, airframe=args.airframe, law=args.law,
         run_dir=args.run_dir, run_id=args.run_id, seed=args.seed, table_stream=table_stream)
     stop = threading.Event()
