@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers import so3
+from controllers import geodesy, so3
 
 from .mav import FAST, Codec, mavlink
 from .world import W_BODY, W_YAW_RATE, World
@@ -65,7 +65,7 @@ _RATES_IGN, _THROTTLE_IGN, _ATT_IGN = 0x7, 0x40, 0x80
 _CMD_ARM, _CMD_SET_MODE, _CMD_MSG_INTERVAL, _CMD_REQ_MSG, _CMD_REQ_CAPS = 400, 176, 511, 512, 520
 _CMD_TAKEOFF, _CMD_LAND = 22, 21
 _FORCE_MAGIC = 21196
-R_EARTH = 6378137.0  # m, WGS-84 equatorial radius (flat-earth conversion about the origin)
+R_EARTH = geodesy.WGS84_A  # m, WGS-84 equatorial radius
 CLIMB_SPEED, LAND_SPEED = 1.5, 0.7  # m/s (PX4 MPC_TKO_SPEED, MPC_LAND_SPEED defaults)
 
 ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
@@ -77,12 +77,16 @@ def px4_custom_mode(main: int, sub: int = 0) -> int:
 
 
 @dataclass(frozen=True)
-class GeoOrigin:
-    """Geodetic origin of local NED (0, 0, 0): latitude, longitude [deg], altitude AMSL [m]."""
+class GeoOrigin(geodesy.Geodetic):
+    """Geodetic origin of the world's local NED (0, 0, 0): latitude, longitude [deg], altitude
+    AMSL [m] (PX4 SITL's default home)."""
 
     lat_deg: float = 47.397742
     lon_deg: float = 8.545594
     alt_m: float = 488.0
+
+
+LOCAL_FRAMES = ("shared", "home")
 
 
 @dataclass
@@ -401,7 +405,7 @@ class Vehicle:
         alt = p[6]
         if fl.px4:
             # PX4: param7 is AMSL; NaN -> MIS_TAKEOFF_ALT above home
-            rel = (alt - fl.origin.alt_m) if math.isfinite(alt) else self.params["MIS_TAKEOFF_ALT"].value
+            rel = (alt - fl.home_alt_m[i]) if math.isfinite(alt) else self.params["MIS_TAKEOFF_ALT"].value
         else:
             rel = alt if math.isfinite(alt) else 0.0  # ArduCopter: metres above home
         if not rel > 0:
@@ -412,7 +416,7 @@ class Vehicle:
         w.follow[i] = True
         fl.has_v[i] = fl.has_w[i] = False
         fl.auto_kind[i] = 1
-        fl.auto_z[i] = -rel
+        fl.auto_z[i] = fl.home_ned[i, 2] - rel
         return ACCEPTED, None
 
     def _cmd_land(self, p):
@@ -546,13 +550,26 @@ class Fleet:
     (setpoint ages, takeoff/land progress) and telemetry scheduling in sim-time ticks."""
 
     def __init__(self, world: World, autopilot: str = "px4", secret_key: bytes | None = None,
-                 origin: GeoOrigin = GeoOrigin(), unix_start: float = 0.0):
+                 origin: geodesy.Geodetic = GeoOrigin(), unix_start: float = 0.0,
+                 homes_ned: np.ndarray | None = None, local_frame: str = "shared"):
         if autopilot not in AUTOPILOTS:
             raise ValueError(f"autopilot must be one of {AUTOPILOTS}, got {autopilot!r}")
+        if local_frame not in LOCAL_FRAMES:
+            raise ValueError(f"local_frame must be one of {LOCAL_FRAMES}, got {local_frame!r}")
         self.world = world
         self.autopilot = autopilot
         self.px4 = autopilot == "px4"
         self.origin = origin
+        # each vehicle's home (its EKF origin on a real autopilot): world NED (n, 3) and geodetic;
+        # LOCAL_POSITION_NED is world NED ("shared") or relative to the own home ("home": as real
+        # PX4 / ArduPilot, whose local frames cannot be subtracted across vehicles)
+        self.home_ned = np.zeros((world.n, 3)) if homes_ned is None else np.array(homes_ned, dtype=float).reshape(world.n, 3)
+        self.home_lat, self.home_lon, self.home_alt_m = geodesy.ned_to_geodetic(self.home_ned, origin)
+        self.home_geo = [geodesy.Geodetic(float(a), float(b), float(c))
+                         for a, b, c in zip(self.home_lat, self.home_lon, self.home_alt_m)]
+        self.local_frame = local_frame
+        self._geo_tick = -1
+        self._geo = None
         self.unix_start_us = int(unix_start * 1e6)
         n = world.n
         self.dt_ns = int(round(world.dt * 1e9))
@@ -614,6 +631,12 @@ class Fleet:
                 self._on_stale(int(i), bool(stale_v[i]), bool(stale_w[i]))
         if self.auto_kind.any():
             self._auto_progress()
+        if not self.px4 and w.multirotor:
+            # ArduCopter GUIDED on the ground (land complete) ignores velocity setpoints until a
+            # MAV_CMD_NAV_TAKEOFF (ModeGuided: is_disarmed_or_landed -> ground handling)
+            grounded = f & (w.p_ned[:, 2] >= 0.0) & (self.auto_kind == 0)
+            if grounded.any():
+                f[grounded] = False
         ft = self.face_travel & f & ~w.decay
         if ft.any():
             self._face_travel(np.nonzero(ft)[0])
@@ -751,17 +774,32 @@ class Fleet:
                 ls = mavlink.MAV_LANDED_STATE_IN_AIR if z[i] < -0.05 else mavlink.MAV_LANDED_STATE_ON_GROUND
             self.vehicles[i].send(mavlink.MAVLink_extended_sys_state_message(0, ls))
 
+    def geo(self):
+        """Per vehicle, at the current tick (cached): (lat_deg, lon_deg, alt_m) (n,) of the true
+        position and R_here_world (n, 3, 3), world NED -> the vehicle's own local NED (the frame a
+        real autopilot reports attitude and velocity in; identity at the origin)."""
+        w = self.world
+        if self._geo_tick != w.tick:
+            lat, lon, alt = geodesy.ned_to_geodetic(w.p_ned, self.origin)
+            R = np.swapaxes(geodesy.ned_rotation(lat, lon, self.origin), -1, -2)
+            self._geo, self._geo_tick = (lat, lon, alt, R), w.tick
+        return self._geo
+
+    def R_local_body(self, idx) -> np.ndarray:
+        """(len(idx), 3, 3) attitude body FRD -> the vehicle's own local NED."""
+        return self.geo()[3][idx] @ self.world.R_ned_body[idx]
+
     def _tm_home_position(self, idx) -> None:
-        o = self.origin
-        lat, lon, alt = int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)), int(round(o.alt_m * 1000))
         tu = self.world.tick * self.dt_ns // 1000
         for i in idx:
+            x, y, z = (0.0, 0.0, 0.0) if self.local_frame == "home" else self.home_ned[i].tolist()
             self.vehicles[i].send(mavlink.MAVLink_home_position_message(
-                lat, lon, alt, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, tu))
+                int(round(self.home_lat[i] * 1e7)), int(round(self.home_lon[i] * 1e7)),
+                int(round(self.home_alt_m[i] * 1000)), x, y, z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, tu))
 
     def _tm_attitude(self, idx) -> None:
         w = self.world
-        roll, pitch, yaw = so3.matrix_to_euler_zyx(w.R_ned_body[idx])
+        roll, pitch, yaw = so3.matrix_to_euler_zyx(self.R_local_body(idx))
         rows = np.column_stack([roll, pitch, yaw, w.w_body[idx]]).tolist()
         tb = self._time_boot_ms()
         fm = FAST[30]
@@ -771,7 +809,7 @@ class Fleet:
 
     def _tm_attitude_quaternion(self, idx) -> None:
         w = self.world
-        q = so3.matrix_to_quat_wxyz(w.R_ned_body[idx])
+        q = so3.matrix_to_quat_wxyz(self.R_local_body(idx))
         rows = np.column_stack([q, w.w_body[idx]]).tolist()  # q1..q4 = w, x, y, z; body rates
         tb = self._time_boot_ms()
         fm = FAST[31]
@@ -781,7 +819,14 @@ class Fleet:
 
     def _tm_local_position_ned(self, idx) -> None:
         w = self.world
-        rows = np.column_stack([w.p_ned[idx], w.v_ned[idx]]).tolist()
+        if self.local_frame == "home":
+            lat, lon, alt, _ = self.geo()
+            p = np.stack([geodesy.geodetic_to_ned(lat[i], lon[i], alt[i], self.home_geo[i]) for i in idx])
+            o = self.origin
+            v = np.stack([geodesy.ned_rotation(o.lat_deg, o.lon_deg, self.home_geo[i]) @ w.v_ned[i] for i in idx])
+            rows = np.column_stack([p, v]).tolist()
+        else:
+            rows = np.column_stack([w.p_ned[idx], w.v_ned[idx]]).tolist()
         tb = self._time_boot_ms()
         fm = FAST[32]
         vs = self.vehicles
@@ -790,15 +835,13 @@ class Fleet:
 
     def _tm_global_position_int(self, idx) -> None:
         w = self.world
-        o = self.origin
-        p = w.p_ned[idx]
-        v = w.v_ned[idx]
-        lat = o.lat_deg + np.degrees(p[:, 0] / R_EARTH)  # flat earth about the origin
-        lon = o.lon_deg + np.degrees(p[:, 1] / (R_EARTH * math.cos(math.radians(o.lat_deg))))
-        cols = [np.round(lat * 1e7), np.round(lon * 1e7), np.round((o.alt_m - p[:, 2]) * 1000),
-                np.round(-p[:, 2] * 1000)]
-        vcm = np.clip(np.round(v * 100), -32767, 32767)
-        hdg = np.round(np.degrees(w.yaw[idx]) * 100) % 36000
+        lat, lon, alt, R = self.geo()
+        v_local = np.einsum("nij,nj->ni", R[idx], w.v_ned[idx])
+        cols = [np.round(lat[idx] * 1e7), np.round(lon[idx] * 1e7), np.round(alt[idx] * 1000),
+                np.round((alt[idx] - self.home_alt_m[idx]) * 1000)]
+        vcm = np.clip(np.round(v_local * 100), -32767, 32767)
+        _, _, yaw = so3.matrix_to_euler_zyx(self.R_local_body(idx))
+        hdg = np.round(np.degrees(yaw) * 100) % 36000
         rows = np.column_stack(cols + [vcm, hdg]).astype(np.int64).tolist()
         tb = self._time_boot_ms()
         fm = FAST[33]

@@ -4,13 +4,22 @@
                [--airframe rigid-body|multirotor] [--speedup X] [--signing-key-file F] [--seed N]
                [--zenoh-connect EP ...] [--zenoh-config F] [--run-id ID] [--physics-hz 200]
                [--push HOST:PORT] [--max-speed M/S] [--max-rate RAD/S] [--response-time S]
-               [--duration S] [--stats]
+               [--duration S] [--stats] [--origin LAT,LON,ALT] [--home I=LAT,LON[,ALT] ...]
+               [--on-ground] [--local-frame shared|home] [--no-sensors] [--no-clock]
 
 Vehicle i listens on UDP 127.0.0.1:(base + i) as system i + 1, component 1. `--push H:P` also
 sends vehicle i's traffic to H:(P + i). Prints `swarm-sitl: ready n=<n> ports=<a>..<b>` once
 bound. User errors (missing scenario, port in use, bad key file, bad flag): one line on stderr,
 exit 2. SIGINT/SIGTERM: clean stop, exit 0. `--stats`: a JSON line of loop statistics on stderr
 at exit. Signing key file: 32 raw bytes or 64 hex characters.
+
+Geodesy: the world frame is the local NED tangent frame at `--origin` (exact WGS-84,
+controllers/geodesy.py); GLOBAL_POSITION_INT reports each vehicle's true geodetic position,
+attitude and velocities are reported in the vehicle's own local NED (as a real autopilot does),
+and each vehicle's home (HOME_POSITION, PX4 takeoff altitude reference) is the ground below its
+start. `--on-ground` starts every vehicle landed and disarmed (the whole flight: arm, take off,
+fly, land, auto-disarm); `--no-sensors --no-clock` leave the bus's measurements and Clock to the
+ground-station `swarm-bridge sensors`.
 """
 
 from __future__ import annotations
@@ -58,6 +67,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-connect", nargs="+", action="extend", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-config", metavar="FILE")
     p.add_argument("--run-id", default="run")
+    p.add_argument("--origin", metavar="LAT,LON,ALT",
+                   help="geodetic origin of the world frame (NED 0, 0, 0; the ground is its tangent plane z = 0); "
+                        "default 47.397742,8.545594,488 (PX4 SITL's home)")
+    p.add_argument("--home", action="append", default=[], metavar="I=LAT,LON[,ALT]",
+                   help="vehicle I starts above (or, with --on-ground, at) this geodetic point instead of its scenario "
+                        "position; repeatable. Its home is the ground below its start (the ground is z = 0: ALT, if "
+                        "given, is checked to be within 1 m of it)")
+    p.add_argument("--on-ground", action="store_true",
+                   help="vehicles start landed and disarmed at z = 0 below their start (multirotor only): take off with "
+                        "MAV_CMD_NAV_TAKEOFF (ArduPilot GUIDED, PX4 AUTO.TAKEOFF) or an OFFBOARD climb")
+    p.add_argument("--local-frame", choices=("shared", "home"), default="shared",
+                   help="LOCAL_POSITION_NED in the world frame (shared, default) or, as real autopilots, relative to "
+                        "each vehicle's own home (home)")
+    p.add_argument("--no-sensors", action="store_true",
+                   help="publish no simulated Camera/Range (the ground-station `swarm-bridge sensors` measures from "
+                        "the vehicles' telemetry instead)")
+    p.add_argument("--no-clock", action="store_true",
+                   help="publish no sim Clock on the bus (whoever publishes the measurements owns the Clock)")
     p.add_argument("--no-sensor-batching", action="store_true",
                    help="publish every camera/range message express (default: each burst of n messages "
                         "batched, flushed by its last one)")
@@ -78,6 +105,45 @@ def _parse_push(text: str | None) -> tuple[str, int] | None:
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise _ArgError(f"--push must be HOST:PORT, got {text!r}")
     return host, int(port)
+
+
+def _start_state(scenario, args):
+    """-> (p0_ned (n, 3), R0 (n, 3, 3), origin, homes_ned (n, 3)): the scenario's start, moved to
+    the --home points and onto the ground (--on-ground); each home is the ground below the start."""
+    import numpy as np
+
+    from controllers import geodesy
+
+    from .autopilot import GeoOrigin
+
+    p0, R0 = scenario.initial_state(0)
+    p0 = np.array(p0, dtype=float)
+    try:
+        g = geodesy.Geodetic.parse(args.origin) if args.origin else GeoOrigin()
+        origin = GeoOrigin(g.lat_deg, g.lon_deg, g.alt_m)
+    except ValueError as e:
+        raise _ArgError(f"--origin: {e}") from None
+    for text in args.home:
+        idx, sep, rest = text.partition("=")
+        if not sep or not idx.strip().isdigit() or not 0 <= int(idx) < scenario.n:
+            raise _ArgError(f"--home must be I=LAT,LON[,ALT] with 0 <= I < {scenario.n}, got {text!r}")
+        parts = rest.split(",")
+        try:
+            g = geodesy.Geodetic.parse(rest if len(parts) > 2 else rest + f",{origin.alt_m}")
+        except ValueError as e:
+            raise _ArgError(f"--home {idx}: {e}") from None
+        ned = geodesy.geodetic_to_ned(g.lat_deg, g.lon_deg, g.alt_m, origin)
+        if len(parts) > 2 and abs(ned[2]) > 1.0:
+            raise _ArgError(f"--home {idx}: altitude {g.alt_m:g} m is {ned[2]:+.1f} m off the ground (the stub's ground "
+                            f"is the tangent plane at --origin, altitude {origin.alt_m:g} m)")
+        p0[int(idx), :2] = ned[:2]
+    if args.on_ground:
+        if args.airframe != "multirotor":
+            raise _ArgError("--on-ground needs --airframe multirotor (a rigid body has no ground)")
+        p0[:, 2] = 0.0
+    homes = p0.copy()
+    homes[:, 2] = 0.0
+    return p0, R0, origin, homes
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -124,13 +190,14 @@ def _main(argv: list[str]) -> int:
             key = load_signing_key(args.signing_key_file)
         except SigningKeyError as e:
             raise _ArgError(str(e)) from None
-    p0, R0 = scenario.initial_state(0)
+    p0, R0, origin, homes_ned = _start_state(scenario, args)
     sitl = Sitl.create(
         p0, R0, autopilot=args.autopilot, airframe=args.airframe, physics_hz=args.physics_hz,
         max_speed=args.max_speed if args.max_speed is not None else scenario.control.max_speed,
         max_rate=args.max_rate if args.max_rate is not None else scenario.control.max_rate,
         response_time=args.response_time, secret_key=key,
         host=args.host, base_port=args.base_port, push=push, speedup=args.speedup,
+        origin=origin, homes_ned=homes_ned, local_frame=args.local_frame,
     )
     if args.max_catchup is not None:
         if not args.max_catchup > 0:
@@ -155,7 +222,8 @@ def _main(argv: list[str]) -> int:
             try:
                 pub = SensorPublisher.open(scenario, connect=list(args.zenoh_connect), config_file=args.zenoh_config,
                                            run_id=args.run_id, seed=args.seed, speedup=args.speedup,
-                                           clock_hz=args.clock_hz, batch_bursts=not args.no_sensor_batching)
+                                           clock_hz=args.clock_hz, batch_bursts=not args.no_sensor_batching,
+                                           cameras=not args.no_sensors, clock=not args.no_clock)
             except (UserError, ValueError) as e:  # BusError is a UserError
                 raise _ArgError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
             sitl.world.tick_hooks.append(pub.on_tick)

@@ -215,7 +215,7 @@ class SensorPublisher:
     def __init__(self, scenario, session=None, run_id: str = "default", seed: int = 0, *,
                  speedup: float = 1.0, clock_hz: float = 100.0,
                  sink: Callable[[str, bytes], None] | None = None, own_session: bool = False,
-                 batch_bursts: bool = True) -> None:
+                 batch_bursts: bool = True, cameras: bool = True, clock: bool = True) -> None:
         if session is None and sink is None:
             raise ValueError("SensorPublisher needs a zenoh session or a sink")
         self.scenario = scenario
@@ -226,6 +226,10 @@ class SensorPublisher:
         self.latency = float(scenario.sensors.latency_s)
         self.clock_period = 1.0 / float(clock_hz)
         self.speedup = float(speedup)
+        # cameras / clock False: the ground-station `swarm-bridge sensors` publishes them from the
+        # vehicles' telemetry (liveliness, the formation queryable and events stay here)
+        self.cameras = bool(cameras)
+        self.clock = bool(clock)
         self._session = session
         self._own_session = own_session
         self._sink = sink
@@ -284,7 +288,8 @@ class SensorPublisher:
     @classmethod
     def open(cls, scenario, connect: Sequence[str] = (), config_file=None, run_id: str = "default",
              seed: int = 0, *, mode: str | None = None, listen: Sequence[str] = (), speedup: float = 1.0,
-             clock_hz: float = 100.0, fast_lease: bool = False, batch_bursts: bool = True) -> "SensorPublisher":
+             clock_hz: float = 100.0, fast_lease: bool = False, batch_bursts: bool = True,
+             cameras: bool = True, clock: bool = True) -> "SensorPublisher":
         """Open an own zenoh session (client mode when `connect` is given and no mode/file says
         otherwise) and return a publisher that closes it on `close()`. BusError on failure."""
         from swarm_bridge.bus.session import open_session
@@ -294,7 +299,7 @@ class SensorPublisher:
         session = open_session(mode, listen=listen, connect=connect, config_file=config_file, fast_lease=fast_lease)
         try:
             return cls(scenario, session, run_id, seed, speedup=speedup, clock_hz=clock_hz, own_session=True,
-                       batch_bursts=batch_bursts)
+                       batch_bursts=batch_bursts, cameras=cameras, clock=clock)
         except BaseException:
             session.close()
             raise
@@ -303,8 +308,10 @@ class SensorPublisher:
 
     def on_tick(self, t_sim: float, p_ned: np.ndarray, R_ned_body: np.ndarray) -> None:
         """Call after every physics step with the true poses at sim time t_sim."""
-        if t_sim >= self._next_clock:
+        if t_sim >= self._next_clock and self.clock:
             self._publish_clock(t_sim)
+        if not self.cameras:
+            return
         nxt = self._next_sample
         if nxt is None:  # first tick: the grids start here
             self._start(t_sim)

@@ -90,7 +90,7 @@ class Sitl:
     def create(cls, p0_ned, R0_ned_body, *, autopilot: str = "px4", airframe: str = "rigid-body",
                physics_hz: float = 200.0, max_speed: float = 10.0, max_rate: float = 3.0,
                response_time: float | None = None, secret_key: bytes | None = None,
-               origin: GeoOrigin = GeoOrigin(), **kw) -> "Sitl":
+               origin: GeoOrigin = GeoOrigin(), homes_ned=None, local_frame: str = "shared", **kw) -> "Sitl":
         n = len(p0_ned)
         if not 1 <= n <= MAX_VEHICLES:
             raise ValueError(f"{n} vehicles: MAVLink system ids allow 1..{MAX_VEHICLES} per process")
@@ -99,7 +99,8 @@ class Sitl:
         cfg = WorldConfig(airframe=airframe, dt=1.0 / physics_hz, max_speed=max_speed, max_rate=max_rate,
                           response_time=response_time)
         world = World(p0_ned, R0_ned_body, cfg)
-        fleet = Fleet(world, autopilot, secret_key, origin, unix_start=time.time())
+        fleet = Fleet(world, autopilot, secret_key, origin, unix_start=time.time(), homes_ned=homes_ned,
+                      local_frame=local_frame)
         return cls(world, fleet, **kw)
 
     # -- sockets ----------------------------------------------------------------------------------
