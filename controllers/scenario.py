@@ -20,6 +20,8 @@ Layout (unknown keys are errors, every section optional except `[formation]`):
     [sensors]  bearing_noise_deg, range_noise_m, fov_deg, max_range_m, dropout, rate_hz, latency_s, stagger
     [safety]   min_separation_m, geofence_min, geofence_max, stale_after_s
     [sim]      duration, dt, tolerance
+    [mission]  takeoff, takeoff_altitude_m, quorum, land_at_end, tolerance,
+               preflight_timeout_s, takeoff_timeout_s, wait_timeout_s, land_timeout_s
 """
 
 from __future__ import annotations
@@ -98,6 +100,33 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
+class MissionConfig:
+    """A whole flight (swarm_bridge.flight): what the agents do around the formation.
+
+    takeoff false (default): the vehicles start in the air at their [initial] poses and
+    formation control starts at once (a rehearsal with the stub). true: each vehicle starts on
+    the ground at its home and flies preflight -> arm -> take off -> wait for the swarm ->
+    formation -> land. takeoff_altitude_m: metres above home for every vehicle (None: each
+    vehicle's own start altitude, -z of its [initial] position). quorum: airborne, reporting
+    vehicles needed before formation control starts (None: all n). land_at_end: land and
+    confirm disarmed when the agent is stopped (false: hold). tolerance: the convergence
+    threshold on max |b - b*| for flights of real autopilots, whose position loops hold to a
+    centimetre or two (a 2 m bearing is then good to ~0.01; [sim] tolerance is the stub's).
+    Timeouts (wall s) per phase: a vehicle that overruns one lands (or stays on the ground).
+    """
+
+    takeoff: bool = False
+    takeoff_altitude_m: float | None = None
+    quorum: int | None = None
+    land_at_end: bool = True
+    tolerance: float = 0.01
+    preflight_timeout_s: float = 120.0
+    takeoff_timeout_s: float = 60.0
+    wait_timeout_s: float = 90.0
+    land_timeout_s: float = 90.0
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A parsed, validated scenario.
 
@@ -124,6 +153,7 @@ class Scenario:
     sensors: SensorConfig = field(default_factory=SensorConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    mission: MissionConfig = field(default_factory=MissionConfig)
 
     @property
     def n(self) -> int:
@@ -177,7 +207,7 @@ class Scenario:
 
 # ---------------------------------------------------------------- loading and validation
 
-_TOP_KEYS = {"name", "description", "formation", "initial", "control", "sensors", "safety", "sim"}
+_TOP_KEYS = {"name", "description", "formation", "initial", "control", "sensors", "safety", "sim", "mission"}
 _FORMATION_KEYS = {"positions", "attitudes", "bearing_edges", "distance_edges"}
 _INITIAL_KEYS = {"positions", "attitudes", "seed", "position_noise", "attitude_noise_deg", "scale"}
 
@@ -364,16 +394,17 @@ def _from_dict(doc: dict, source: str) -> Scenario:
     sensors = _dataclass_section(source, doc, "sensors", SensorConfig)
     safety = _dataclass_section(source, doc, "safety", SafetyConfig)
     sim = _dataclass_section(source, doc, "sim", SimConfig)
+    mission = _mission_section(source, doc, n)
     return Scenario(
         name=name, description=description, source=source,
         p_target=p_target, R_target=R_target, bearing_edges=be, distance_edges=de,
         initial_positions=p_init, initial_attitudes=R_init, initial_seed=seed,
         position_noise=pos_noise, attitude_noise_deg=att_noise, initial_scale=scale,
-        control=control, sensors=sensors, safety=safety, sim=sim,
+        control=control, sensors=sensors, safety=safety, sim=sim, mission=mission,
     )
 
 
-_BOOLS = frozenset({"stagger"})
+_BOOLS = frozenset({"stagger", "takeoff", "land_at_end"})
 
 # (lo, lo_open, hi, allow_inf) per numeric field
 _LIMITS: dict[str, tuple[float | None, bool, float | None, bool]] = {
@@ -386,7 +417,20 @@ _LIMITS: dict[str, tuple[float | None, bool, float | None, bool]] = {
     "dropout": (0.0, False, 1.0, False), "latency_s": (0.0, False, 10.0, False),
     "min_separation_m": (0.0, False, None, False), "stale_after_s": (0.0, True, None, False),
     "duration": (0.0, True, None, False), "dt": (0.0, True, 1.0, False), "tolerance": (0.0, True, None, False),
+    "takeoff_altitude_m": (0.0, True, 1000.0, False), "preflight_timeout_s": (0.0, True, None, False),
+    "takeoff_timeout_s": (0.0, True, None, False), "wait_timeout_s": (0.0, True, None, False),
+    "land_timeout_s": (0.0, True, None, False),
 }
+
+
+def _mission_section(source: str, doc: dict, n: int) -> MissionConfig:
+    """[mission]: quorum is an integer 1..n; everything else as the other sections."""
+    t = dict(_table(source, doc, "mission"))
+    quorum = t.pop("quorum", None)
+    if quorum is not None and (isinstance(quorum, bool) or not isinstance(quorum, int) or not 1 <= quorum <= n):
+        raise _err(source, "mission.quorum", f"must be an integer 1..{n} (vehicles airborne before formation control)")
+    m = _dataclass_section(source, {"mission": t}, "mission", MissionConfig)
+    return dataclasses.replace(m, quorum=quorum)
 
 
 def _dataclass_section(source: str, doc: dict, section: str, cls):

@@ -56,7 +56,7 @@ from . import setpoints as sp
 from .bus import keys
 from .bus.schema import (
     EDGE_BEARING, EDGE_DISTANCE, MODE_MULTIROTOR, MODE_RIGID_BODY, STATE_ARMED, STATE_HEARTBEAT_LOST,
-    STATE_OFFBOARD, STATE_STALE, STATE_STOPPING, Camera, Clock, Event, EventCode, Level, Range, Share, State,
+    STATE_FLIGHT_FAILED, STATE_OFFBOARD, STATE_STALE, STATE_STOPPING, Camera, Clock, Event, EventCode, Level, Range, Share, State,
 )
 
 __all__ = ["MODES", "AgentTables", "AgentCore", "TickResult", "AgentOptions", "Agent", "HeartbeatLost"]
@@ -410,6 +410,8 @@ class AgentOptions:
     hold_before_mode_s: float = 1.0
     hold_min_messages: int = 10
     reengage: bool = True  # re-request the mode after a failsafe caused by our own setpoint gap
+    flight: bool | None = None  # a whole flight (swarm_bridge.flight); None: the scenario's [mission] takeoff
+    origin: tuple[float, float, float] | None = None  # shared NED origin (lat, lon deg, alt m AMSL) of a flight
 
 
 class Agent:
@@ -493,6 +495,21 @@ class Agent:
         self._active: dict[str, bool] = {}
         self.exit_code = EXIT_OK
         self.ready = False
+        # a whole flight (swarm_bridge.flight): its phase/airborne flags, the offset of this vehicle's
+        # local frame in the shared one, and every other agent's newest State flags (the quorum)
+        self.flying = sc.mission.takeoff if opts.flight is None else bool(opts.flight)
+        self.flight = None
+        self.flight_plan = None
+        if self.flying:
+            from .errors import UserError
+            from .flight import FlightPlan
+            try:
+                self.flight_plan = FlightPlan.from_scenario(sc, self.i)
+            except ValueError as e:
+                raise UserError(str(e)) from None
+        self.flight_flags = 0
+        self.p_offset_ned = np.zeros(3)
+        self.peer_states: dict[int, tuple[int, float]] = {}
 
     # ------------------------------------------------------------------ context
     def __enter__(self) -> "Agent":
@@ -525,7 +542,8 @@ class Agent:
         o = self.opts
         run, i, n = o.run_id, self.i, o.scenario.n
         keys.check_run_id(run)
-        self.link = VehicleLink(o.mavlink_url, source_system=i + 1, signing_key=o.signing_key)  # bad URL: fail first
+        self.link = VehicleLink(o.mavlink_url, source_system=i + 1, signing_key=o.signing_key,
+                                flight=self.flying)  # bad URL: fail first
         mode = "client" if o.zenoh_connect and o.zenoh_config is None else None
         self.session = open_session(mode=mode, connect=o.zenoh_connect, config_file=o.zenoh_config,
                                     connect_timeout_s=10.0 if mode == "client" else None)
@@ -543,6 +561,9 @@ class Agent:
             (BusSubscriber(self.session, keys.range_(run, i), expect=Range, n=n, pull=True), self._on_range),
         ] + [(BusSubscriber(self.session, keys.share(run, j), expect=Share, n=n, pull=True), self._on_share)
              for j in self.core.tab.neighbours]
+        if self.flying:
+            self._pull += [(BusSubscriber(self.session, keys.state(run, j), expect=State, n=n, pull=True), self._on_peer_state)
+                           for j in range(n) if j != i]
         self._subs += [sub for sub, _ in self._pull]
         self._token = declare_token(self.session, keys.alive_agent(run, i))
         self.event(EventCode.STARTED, f"agent {i} started ({o.mode}, law {self.core.law}, {o.mavlink_url})")
@@ -582,6 +603,10 @@ class Agent:
             if entry is not None:
                 with self._lock:
                     self.shares[msg.agent] = entry
+
+    def _on_peer_state(self, msg: State, key: str) -> None:
+        if keys.agent_from_key(key) == msg.agent:
+            self.peer_states[msg.agent] = (int(msg.flags), time.monotonic())
 
     def _on_clock(self, msg: Clock, key: str) -> None:
         with self._lock:
@@ -650,7 +675,7 @@ class Agent:
         return {j: s for j, s in self.shares.items() if t_now - s.t_meas <= self.share_stale_after}
 
     # ------------------------------------------------------------------ MAVLink helpers
-    def _service(self, wait_s: float = 0.0, mavlink_wakes: bool = True) -> None:
+    def _service(self, wait_s: float = 0.0, mavlink_wakes: bool = True, check_stop: bool = True) -> None:
         """Wait for MAVLink or a wake-up, drain both, keep our heartbeat, check for loss/stop.
 
         mavlink_wakes=False (the control loop): only the bus and timeouts wake us; the MAVLink
@@ -677,7 +702,7 @@ class Agent:
         # for the drain after the next tick's send
         self._drain_bus(clock_only=not mavlink_wakes)
         link.heartbeat_due()
-        if self._stop.is_set():
+        if check_stop and self._stop.is_set():
             raise _Stopped()
         if link.tel.heartbeats and time.monotonic() - link.tel.t_heartbeat > self.opts.heartbeat_timeout_s:
             raise HeartbeatLost()
@@ -702,6 +727,16 @@ class Agent:
             self._gap_len = gap
         self._t_last_send = t
         self._mono_last_send = mono
+
+    def _send_hold(self) -> None:
+        self._send(sp.hold_setpoint(self.opts.mode))
+
+    def _p_ned(self):
+        """Position in the shared NED frame: the autopilot's local one plus the flight's offset."""
+        p = self.link.tel.p_ned if self.link is not None else None
+        if p is None or not self.flying:
+            return p
+        return (p[0] + self.p_offset_ned[0], p[1] + self.p_offset_ned[1], p[2] + self.p_offset_ned[2])
 
     def _hold_gap(self) -> float:
         """Wall seconds between hold setpoints outside the control loop: 20 Hz in sim time (the
@@ -773,12 +808,11 @@ class Agent:
     # ------------------------------------------------------------------ lifecycle
     def run(self) -> int:
         try:
-            self._lifecycle()
-            return EXIT_OK
+            return self._lifecycle() or EXIT_OK
         except _Stopped:
             return EXIT_OK
         except HeartbeatLost:
-            self.flags |= STATE_HEARTBEAT_LOST | sp.FLAG_HOLD
+            self.flags |= STATE_HEARTBEAT_LOST | sp.FLAG_HOLD | (STATE_FLIGHT_FAILED if self.flying else 0)
             self.event(EventCode.HEARTBEAT_LOST,
                        f"vehicle HEARTBEAT lost for > {self.opts.heartbeat_timeout_s:g} s: stopping", Level.ERROR)
             self._publish_state(None)
@@ -792,7 +826,7 @@ class Agent:
             self.exit_code = EXIT_FAILED
             return EXIT_FAILED
 
-    def _lifecycle(self) -> None:
+    def _lifecycle(self) -> int | None:
         from .mavlink_link import LinkError, mavlink
 
         o, link = self.opts, self.link
@@ -809,6 +843,11 @@ class Agent:
             except LinkError as e:
                 self.event(EventCode.GENERIC, str(e), Level.WARNING)
             self._service()
+        if self.flying:  # a whole flight: its phases run the rest (swarm_bridge.flight)
+            from .flight import Flight
+
+            self.flight = Flight(self, self.flight_plan, o.origin)
+            return self.flight.run()
         # 3. fresh measurements (own camera + attitude; neighbours' shares, up to a grace period)
         t0 = time.monotonic()
         t_own = None
@@ -907,6 +946,8 @@ class Agent:
         gc.freeze()
         while True:
             self._maybe_reengage()
+            if self.flight is not None:
+                self.flight.check()
             reason, slot = self._due()
             if reason:
                 self._last_slot = slot
@@ -973,7 +1014,7 @@ class Agent:
         t_now = self.t_received()
         stale = self.measurements_stale()
         R_i = self._exposure_attitude(cam)
-        p = link.tel.p_ned
+        p = self._p_ned()
         res = self.core.tick(R_i, p, cam, rng, self._fresh_shares(t_now), stale=stale)
         self._send(res.setpoint)
         t_sent = time.time()
@@ -1017,7 +1058,7 @@ class Agent:
             f |= STATE_OFFBOARD
         if link.tel.armed:
             f |= STATE_ARMED
-        self.flags = f
+        self.flags = f | self.flight_flags
         for name, bit, code, level in (("stale", STATE_STALE, EventCode.STALE, Level.WARNING),
                                        ("min_separation", sp.FLAG_MIN_SEPARATION, EventCode.MIN_SEPARATION, Level.WARNING),
                                        ("geofence", sp.FLAG_GEOFENCE, EventCode.GEOFENCE, Level.WARNING),
@@ -1073,7 +1114,7 @@ class Agent:
             q = q / np.linalg.norm(q)
         st = State(agent=self.i, seq=self.seq_state, t_sim=self.now_sim() if self.clock_seen else 0.0, t_wall=time.time(),
                    t_meas=cam.t_sim if cam is not None else math.nan,
-                   p_ned=np.asarray(tel.p_ned if tel is not None and tel.p_ned is not None else (math.nan,) * 3, float),
+                   p_ned=np.asarray(self._p_ned() if tel is not None and tel.p_ned is not None else (math.nan,) * 3, float),
                    q_ned_body=q, setpoints_sent=self.setpoints_sent, rejected=self.rejected,
                    stale=self.stale_ticks, dropped=self.dropped, flags=self.flags,
                    control_mode=MODE_MULTIROTOR if self.opts.mode == "multirotor" else MODE_RIGID_BODY,

@@ -53,6 +53,9 @@ MAV_MODE_FLAG_SAFETY_ARMED = 128
 
 # Messages the link uses; other frames in a datagram are skipped before CRC and decode.
 _WANTED = frozenset({0, 22, 31, 32, 77})  # HEARTBEAT, PARAM_VALUE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, COMMAND_ACK
+# and for a whole flight (swarm_bridge.flight): SYS_STATUS, GLOBAL_POSITION_INT, EKF_STATUS_REPORT (ArduPilot's
+# dialect: decoded here from its payload), ESTIMATOR_STATUS, HOME_POSITION, EXTENDED_SYS_STATE, STATUSTEXT
+_WANTED_FLIGHT = _WANTED | {1, 33, 193, 230, 242, 245, 253}
 
 
 class LinkError(Exception):
@@ -104,6 +107,20 @@ class Telemetry:
     params: dict[str, tuple[float, float]] = field(default_factory=dict)  # PARAM_VALUE name -> (value, t)
     received: int = 0
     bad_data: int = 0
+    # a whole flight (VehicleLink(flight=True)); monotonic receive times
+    global_position: tuple[float, float, float] | None = None  # GLOBAL_POSITION_INT lat, lon deg, alt m AMSL
+    relative_alt_m: float = math.nan
+    t_global: float = -math.inf
+    home: tuple[float, ...] | None = None  # HOME_POSITION lat, lon deg, alt m AMSL, x, y, z m (local NED)
+    t_home: float = -math.inf
+    landed_state: int = 0  # EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE_*), 0 unknown
+    t_landed_state: float = -math.inf
+    estimator_flags: int | None = None  # ESTIMATOR_STATUS.flags (PX4)
+    ekf_flags: int | None = None  # EKF_STATUS_REPORT.flags (ArduPilot)
+    t_estimator: float = -math.inf
+    sensors_health: int | None = None  # SYS_STATUS.onboard_control_sensors_health
+    sensors_present: int = 0
+    statustexts: list = field(default_factory=list)  # (monotonic t, severity, text), newest last (bounded)
 
     @property
     def armed(self) -> bool:
@@ -119,8 +136,9 @@ class VehicleLink:
     """
 
     def __init__(self, url: str, source_system: int = 1, signing_key: bytes | None = None,
-                 heartbeat_period_s: float = 1.0) -> None:
+                 heartbeat_period_s: float = 1.0, flight: bool = False) -> None:
         self.url = url
+        self._wanted = _WANTED_FLIGHT if flight else _WANTED
         try:
             self.conn = mavutil.mavlink_connection(url, source_system=source_system,
                                                    source_component=COMP_ID_ONBOARD_COMPUTER,
@@ -263,7 +281,7 @@ class VehicleLink:
                     self.conn.clients_last_alive[addr] = time.time()
                 # #31 and #32 without pymavlink's objects (mavlink_fast), unless signed; other
                 # frames are skipped before CRC and decode unless the link uses them
-                fast, data, bad = split_frames(data, _WANTED, {} if self.signing else FAST_RX)
+                fast, data, bad = split_frames(data, self._wanted, {} if self.signing else FAST_RX)
                 self.tel.bad_data += bad
                 for msg_id, sysid, _compid, fields in fast:
                     n += 1
@@ -355,6 +373,37 @@ class VehicleLink:
             if isinstance(pid, (bytes, bytearray)):
                 pid = pid.split(b"\0", 1)[0].decode("ascii", "replace")
             tel.params[str(pid).rstrip("\0")] = (float(msg.param_value), t)
+        elif self._wanted is _WANTED_FLIGHT:
+            self._handle_flight(msg, mtype, t)
+
+    def _handle_flight(self, msg, mtype: str, t: float) -> None:
+        tel = self.tel
+        if mtype == "GLOBAL_POSITION_INT":
+            tel.global_position = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
+            tel.relative_alt_m = msg.relative_alt * 1e-3
+            tel.t_global = t
+        elif mtype == "HOME_POSITION":
+            tel.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3, msg.x, msg.y, msg.z)
+            tel.t_home = t
+        elif mtype == "EXTENDED_SYS_STATE":
+            tel.landed_state = int(msg.landed_state)
+            tel.t_landed_state = t
+        elif mtype == "ESTIMATOR_STATUS":
+            tel.estimator_flags = int(msg.flags)
+            tel.t_estimator = t
+        elif mtype == "SYS_STATUS":
+            tel.sensors_health = int(msg.onboard_control_sensors_health)
+            tel.sensors_present = int(msg.onboard_control_sensors_present)
+        elif mtype == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
+            tel.statustexts.append((t, int(msg.severity), text.rstrip("\0")))
+            del tel.statustexts[:-20]
+        elif mtype == "UNKNOWN_193":  # EKF_STATUS_REPORT: 5 float32 variances, then u16 flags
+            buf = bytes(getattr(msg, "data", b"") or b"")  # the whole frame: header, payload, CRC
+            hlen = 10 if buf[:1] == b"\xfd" else 6
+            data = buf[hlen:hlen + buf[1]].ljust(22, b"\0") if len(buf) > 1 else bytes(22)  # MAVLink 2 trims zeros
+            tel.ekf_flags = int.from_bytes(data[20:22], "little")
+            tel.t_estimator = t
 
     def wait_heartbeat(self, timeout_s: float = 10.0, stop=None) -> str:
         """Send our HEARTBEAT (so a udpin peer learns our address) until the vehicle's arrives.

@@ -556,6 +556,8 @@ class Rehearsal:
             self.last_state[msg.agent] = msg
             self.state_log.append((time.time(), msg.agent, msg.setpoints_sent, msg.t_sim))
             self.all_states.append((msg.t_wall, msg.loop_latency))
+            if msg.flags & S.STATE_PHASES and not msg.flags & S.STATE_FORMATION:
+                return  # a whole flight: the formation metrics cover its formation phase only
             for row in self.core.on_state(sample_from_state(msg), wall=time.monotonic()):
                 self._publish_row(row)
         elif isinstance(msg, S.Event):
@@ -649,7 +651,10 @@ class Rehearsal:
             if self.sup is not None:
                 agents = [c for c in self.sup.children if c.name.startswith("agent")]
                 self.emit(S.Level.INFO, S.EventCode.STOPPING, "stopping agents")
-                self.stopped_codes.update(self.sup.stop(agents))
+                # a whole flight lands on the stop request: give it the mission's land timeout
+                flying = self.scenario.mission.takeoff or "--flight" in self.cfg.extra_agent_args
+                grace = self.scenario.mission.land_timeout_s + 10.0 if flying else None
+                self.stopped_codes.update(self.sup.stop(agents, grace=grace))
                 self.pump(0.0)
                 self.stopped_codes.update(self.sup.stop([c for c in self.sup.children if c.name == "sitl"]))
                 self.emit(S.Level.INFO, S.EventCode.STOPPED, "rehearsal stopped")

@@ -97,3 +97,21 @@ def test_unknown_builtin_and_missing_file_exit_2(tmp_path):
         proc = subprocess.run([sys.executable, "-m", "swarm_bridge.cli", "simulate", arg],
                               capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_mission_section_defaults_to_the_in_air_start_and_parses():
+    s = parse_scenario(GOOD)
+    assert s.mission.takeoff is False and s.mission.quorum is None and s.mission.land_at_end
+    m = parse_scenario(GOOD + "[mission]\ntakeoff = true\nquorum = 2\ntakeoff_altitude_m = 5.0\n"
+                       "land_at_end = false\nwait_timeout_s = 30\n").mission
+    assert (m.takeoff, m.quorum, m.takeoff_altitude_m, m.land_at_end, m.wait_timeout_s) == (True, 2, 5.0, False, 30.0)
+
+
+@pytest.mark.parametrize("body, key", [
+    ("quorum = 4", "mission.quorum"), ("quorum = 0", "mission.quorum"), ("quorum = 1.5", "mission.quorum"),
+    ("takeoff = 1", "mission.takeoff"), ("takeoff_altitude_m = -2", "mission.takeoff_altitude_m"),
+    ("land_timeout_s = 0", "mission.land_timeout_s"), ("loiter = 3", "mission.loiter"),
+])
+def test_bad_mission_keys_name_the_field(body, key):
+    with pytest.raises(ScenarioError, match=key.replace(".", r"\.")):
+        parse_scenario(GOOD + "[mission]\n" + body + "\n")

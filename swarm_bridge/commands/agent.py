@@ -2,10 +2,12 @@
 
     swarm-bridge agent --scenario S --id I --mavlink URL [--zenoh-connect EP ...] [--zenoh-config F]
         [--run-id ID] [--mode rigid-body|multirotor] [--signing-key-file F] [--arm] [--law L]
+        [--flight] [--origin LAT,LON,ALT]
 
 Exit codes: 0 after SIGINT/SIGTERM (hold setpoints sent, closed cleanly); 3 when the vehicle's
 HEARTBEAT was lost (reported on the bus first); 1 when the vehicle refused the mode or arming;
-2 for bad input (one line on stderr).
+2 for bad input (one line on stderr). A whole flight (--flight or [mission] takeoff = true,
+swarm_bridge.flight) exits 0 once landed and disarmed after SIGINT/SIGTERM, 1 if the vehicle failed.
 """
 
 from __future__ import annotations
@@ -44,7 +46,26 @@ def _parser() -> argparse.ArgumentParser:
                    help="never re-request OFFBOARD/GUIDED after a failsafe caused by a pause of our own setpoints")
     p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
                    help="how long to wait for the vehicle and the first measurements (default 30)")
+    p.add_argument("--flight", action="store_true", default=None,
+                   help="fly the whole mission (preflight, arm, takeoff, wait for the swarm, formation, land on "
+                        "SIGINT) even if the scenario's [mission] takeoff is false")
+    p.add_argument("--origin", metavar="LAT,LON,ALT", default=None,
+                   help="shared NED origin of a flight (degrees, metres AMSL): positions on the bus are about it "
+                        "(default: this vehicle's home)")
     return p
+
+
+def parse_origin(text: str | None, flag: str = "--origin") -> tuple[float, float, float] | None:
+    """'LAT,LON,ALT' (degrees, metres) -> a tuple; UserError naming the flag otherwise."""
+    if text is None:
+        return None
+    try:
+        lat, lon, alt = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UserError(f"{flag} {text!r}: expected LAT,LON,ALT (degrees, degrees, metres)") from None
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and -1000.0 < alt < 20000.0):
+        raise UserError(f"{flag} {text!r}: latitude within +-90, longitude within +-180, altitude -1000..20000 m")
+    return lat, lon, alt
 
 
 def main(argv: list[str]) -> int:
@@ -64,7 +85,8 @@ def main(argv: list[str]) -> int:
     opts = AgentOptions(scenario=sc, agent_id=args.agent_id, mavlink_url=args.mavlink,
                         zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, run_id=args.run_id,
                         mode=args.mode, law=args.law, arm=args.arm, signing_key=key,
-                        heartbeat_timeout_s=args.heartbeat_timeout, reengage=not args.no_reengage, connect_timeout_s=args.connect_timeout)
+                        heartbeat_timeout_s=args.heartbeat_timeout, reengage=not args.no_reengage,
+                        connect_timeout_s=args.connect_timeout, flight=args.flight, origin=parse_origin(args.origin))
     agent = Agent(opts)
     previous = {}
 
