@@ -411,7 +411,7 @@ class AgentOptions:
     hold_min_messages: int = 10
     reengage: bool = True  # re-request the mode after a failsafe caused by our own setpoint gap
     flight: bool | None = None  # a whole flight (swarm_bridge.flight); None: the scenario's [mission] takeoff
-    origin: tuple[float, float, float] | None = None  # shared NED origin (lat, lon deg, alt m AMSL) of a flight
+    origin: object = None  # controllers.geodesy.Geodetic: the shared NED origin of a flight (None: own home)
 
 
 class Agent:

@@ -47,7 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.geodesy import geodetic_to_ned
+from controllers.geodesy import Geodetic, geodetic_to_ned
 from controllers.scenario import Scenario
 
 from .bus.schema import (
@@ -140,7 +140,7 @@ class Flight:
     ESTIMATE_GRACE_S = 1.0  # a bad estimate this long in the air ends the formation
     STATE_IDLE_PERIOD_S = 0.2  # State rate outside the control loop
 
-    def __init__(self, agent, plan: FlightPlan, origin: tuple[float, float, float] | None = None) -> None:
+    def __init__(self, agent, plan: FlightPlan, origin: Geodetic | None = None) -> None:
         self.a = agent
         self.plan = plan
         self.origin = origin

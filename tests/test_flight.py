@@ -1,6 +1,7 @@
 """Whole flights (swarm_bridge.flight): the pure parts, and every phase against the stub SITL.
 
-The stub flight: `Rehearsal` with the agents' `--flight`, so each agent goes through preflight
+The stub flight: `Rehearsal` with the agents' `--flight` and the stub's `--on-ground` (vehicles landed,
+disarmed below their start), so each agent goes through preflight
 (no estimator status from the stub: judged by its position streams and home), arm, NAV_TAKEOFF
 to its start height, waits until all vehicles are airborne, flies the formation, and lands and
 disarms when the rehearsal stops it.
@@ -57,7 +58,8 @@ def test_whole_flight_against_the_stub(tmp_path, autopilot):
     from swarm_bridge.rehearsal import Rehearsal, RehearsalConfig
 
     cfg = RehearsalConfig(scenario="tetra4", autopilot=autopilot, airframe="multirotor", duration=15.0,
-                          extra_agent_args=("--flight",), record=False, run_dir=str(tmp_path / "run"))
+                          extra_agent_args=("--flight",), extra_sitl_args=("--on-ground",), record=False,
+                          run_dir=str(tmp_path / "run"))
     rh = Rehearsal(cfg)
     try:
         rh.start()

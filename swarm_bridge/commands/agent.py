@@ -55,17 +55,16 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def parse_origin(text: str | None, flag: str = "--origin") -> tuple[float, float, float] | None:
-    """'LAT,LON,ALT' (degrees, metres) -> a tuple; UserError naming the flag otherwise."""
+def parse_origin(text: str | None, flag: str = "--origin"):
+    """'LAT,LON,ALT' (degrees, metres AMSL) -> controllers.geodesy.Geodetic; UserError naming the flag."""
     if text is None:
         return None
+    from controllers.geodesy import Geodetic
+
     try:
-        lat, lon, alt = (float(v) for v in text.split(","))
-    except ValueError:
-        raise UserError(f"{flag} {text!r}: expected LAT,LON,ALT (degrees, degrees, metres)") from None
-    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and -1000.0 < alt < 20000.0):
-        raise UserError(f"{flag} {text!r}: latitude within +-90, longitude within +-180, altitude -1000..20000 m")
-    return lat, lon, alt
+        return Geodetic.parse(text)
+    except ValueError as e:
+        raise UserError(f"{flag}: {e}") from None
 
 
 def main(argv: list[str]) -> int:
