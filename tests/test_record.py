@@ -289,16 +289,19 @@ def test_record_sigterm_counts_verify_layout_and_review(env, hub, tmp_path, caps
     sc = load_scenario("cube8")
     for i in range(n):  # one pose entity per agent, every state's pose
         assert rows(ents, f"/world/agents/{i}", "Transform3D:translation") == K
-        assert rows(ents, f"/world/agents/{i}/bearings/measured", "Arrows3D:vectors") == K
-        assert rows(ents, f"/agents/{i}/setpoint", "Scalars:scalars") == K
-        # desired bearings: static, one arrow per out-edge (constant in the body frame)
-        desired = [rb for rb in ents[f"/world/agents/{i}/bearings/desired"] if "Arrows3D:vectors" in rb.schema.names]
-        assert len(desired) == 1 and "sim_time" not in desired[0].schema.names
+        assert rows(ents, f"/world/bearings/measured/{i}", "Arrows3D:vectors") == K
+        assert rows(ents, f"/setpoints/{i}", "Scalars:scalars") == K
+        assert rows(ents, f"/latency/{i}", "Scalars:scalars") == K
+        assert rows(ents, f"/link/{i}", "Scalars:scalars") == K
+        # desired bearings: one row at the agent's first pose, one arrow per out-edge (constant in the body frame)
+        desired = [rb for rb in ents[f"/world/bearings/desired/{i}"] if "Arrows3D:vectors" in rb.schema.names
+                   and rb.column("Arrows3D:vectors").null_count < rb.num_rows]
+        assert len(desired) == 1 and desired[0].num_rows == 1
+        assert desired[0].column("sim_time").cast("int64").to_pylist() == [0]  # the first state, t = 0
         assert len(desired[0].column("Arrows3D:vectors").to_pylist()[0]) == int(np.sum(sc.bearing_edges[:, 0] == i))
     assert rows(ents, "/agents/state", "agent") == n * K
     assert rows(ents, "/metrics/record", "t_sim") == K
-    for name in ("bearing_error", "distance_error", "shape_error", "cost"):
-        assert rows(ents, f"/metrics/{name}", "Scalars:scalars") == K
+    assert rows(ents, "/metrics/log10", "Scalars:scalars") == K
     assert "/meta/scenario" in ents and "/recorder/summary" in ents
     # the world is NED: ViewCoordinates forward (north), right (east), down
     import rerun as rr
@@ -306,7 +309,7 @@ def test_record_sigterm_counts_verify_layout_and_review(env, hub, tmp_path, caps
     vc = [rb.column("ViewCoordinates:xyz").to_pylist()[0] for rb in ents["/world"] if "ViewCoordinates:xyz" in rb.schema.names]
     V = type(rr.ViewCoordinates.FRD.coordinates[0])  # rerun's ViewDir enum
     assert vc and [list(x) for x in vc[0]] == [[V.Forward.value, V.Right.value, V.Down.value]]
-    assert rows(ents, "/world/target", "Points3D:positions") >= 1
+    assert rows(ents, "/world/target/points", "Points3D:positions") >= 1
 
     rep = review_json(rrd, capsys)
     exp = expected_summary(K, load_scenario("cube8").sim.tolerance)
@@ -369,12 +372,12 @@ def test_record_sigint_mid_stream_several_sinks_formation_from_bus(env, hub, tmp
 
 def test_killed_recorder_file_is_still_reviewed(env, hub, tmp_path, capsys):
     rrd = tmp_path / "kill.rrd"
-    rec = start_recorder(env, hub, "kill", rrd)
+    rec = start_recorder(env, hub, "kill", rrd, "--write-period", "0.5")
     try:
         pub = publish(env, hub, "kill", K=40, bad=0)
-        # let the data reach the file: the recorder flushes every 0.25 s, rerun writes behind it
+        # let the data reach the file: the recorder writes it every 0.5 s, rerun writes behind it
         deadline, last, stable_since = time.monotonic() + 20, -1, time.monotonic()
-        while time.monotonic() < deadline and time.monotonic() - stable_since < 1.0:
+        while time.monotonic() < deadline and time.monotonic() - stable_since < 2.0:
             size = rrd.stat().st_size
             if size != last:
                 last, stable_since = size, time.monotonic()

@@ -152,15 +152,19 @@ def test_core_recording_metrics_poses_and_arrows(env, tmp_path, capsys):
     rd = RV.load(path)
     _, _, q_xyzw = rd.poses(4)
     np.testing.assert_allclose(q_xyzw[0], np.r_[q[4][1:], q[4][0]], atol=1e-7)  # w, x, y, z -> x, y, z, w
-    vec = np.asarray(rd.column("/world/agents/2/bearings/measured", "Arrows3D:vectors")[0])
+    from swarm_bridge.recording import layout as L
+
+    f = L.ARROW_FRACTION
+    vec = np.asarray(rd.column("/world/bearings/measured/2", "Arrows3D:vectors")[0])
     dist = np.linalg.norm(p[be[mine][:, 1]] - p[2], axis=1)
-    np.testing.assert_allclose(vec, -b * dist[:, None], atol=1e-5)
-    vec_d = np.asarray(rd.column("/world/agents/2/bearings/desired", "Arrows3D:vectors")[0])
+    np.testing.assert_allclose(vec, -b * f * dist[:, None], atol=1e-5)
+    vec_d = np.asarray(rd.column("/world/bearings/desired/2", "Arrows3D:vectors")[0])
     dstar = np.linalg.norm(sc.p_target[be[mine][:, 1]] - sc.p_target[2], axis=1)
-    np.testing.assert_allclose(vec_d, -sc.bearing_targets[mine] * dstar[:, None], atol=1e-5)
-    # at the target formation the desired arrows, rotated by R*_2 and drawn from p*_2, end on the neighbours
+    np.testing.assert_allclose(vec_d, -sc.bearing_targets[mine] * f * dstar[:, None], atol=1e-5)
+    # at the target formation the desired arrows, rotated by R*_2 and drawn from p*_2, point at the
+    # neighbours and end ARROW_FRACTION of the way there
     tips = sc.p_target[2] + (sc.R_target[2] @ vec_d.T).T
-    np.testing.assert_allclose(tips, sc.p_target[be[mine][:, 1]], atol=1e-5)
+    np.testing.assert_allclose(tips, sc.p_target[2] + f * (sc.p_target[be[mine][:, 1]] - sc.p_target[2]), atol=1e-5)
 
     png = tmp_path / "fig.png"
     capsys.readouterr()
@@ -270,3 +274,41 @@ def test_simulation_and_recorder_recordings_merge_into_one_file(env, tmp_path, c
     assert b["states"] == 5 * sc.n and b["metrics_samples"] == 5
     assert cli.main(["review", str(merged), "--recording-id", "nope"]) == 2
     assert "no recording 'nope'" in capsys.readouterr().err
+
+
+def test_plot_and_viewer_tell_the_same_story(tmp_path, capsys):
+    """`review --plot` draws the curves the viewer's "formation errors (log10)" plot shows (the
+    /metrics/log10 rows in the file, computed again from the exact ledger) and the events its
+    event log lists (every /events row), warnings marked."""
+    import matplotlib.image as mpimg
+
+    from recording_traffic import record_like_a_rehearsal
+    from swarm_bridge.recording import layout as L, review as RV
+
+    sc = load_scenario("cube8")
+    path = tmp_path / "story.rrd"
+    record_like_a_rehearsal(sc, path, duration=3.0)
+    rec = RV.load(path)
+    png = tmp_path / "story.png"
+    st = RV.plot(rec, str(png))
+    assert mpimg.imread(str(png)).shape[1] > 1000
+    # the viewer's curves: the /metrics/log10 rows, sorted by sim time
+    import pyarrow as pa
+
+    t_file, v_file = [], []
+    for rb in rec.batches(L.METRIC_LOG10):
+        if "Scalars:scalars" in rb.schema.names and "sim_time" in rb.schema.names:
+            t_file += list(rb.column("sim_time").cast(pa.int64()).to_numpy() * 1e-9)
+            v_file += rb.column("Scalars:scalars").to_pylist()
+    order = np.argsort(t_file, kind="stable")
+    v_file = np.asarray(v_file, float)[order]
+    assert len(v_file) == len(st["t"]) > 10
+    for k, name in enumerate(L.ERROR_NAMES):
+        np.testing.assert_allclose(st["log10"][name], v_file[:, k], atol=1e-12, equal_nan=True)
+    np.testing.assert_allclose(v_file[:, 4], np.log10(sc.sim.tolerance))
+    # the viewer's event log: every TextLog row under /events, the warning among them
+    rows = sum(rb.num_rows for p in rec.paths("events") for rb in rec.batches(p) if "TextLog:text" in rb.schema.names)
+    assert len(st["events"]) == rows > 0
+    assert [e[3] for e in st["events"] if e[2] == "WARN"] == ["HOLD: hold: test"]
+    rep = RV.review(rec)
+    assert rep["event_warnings"] == 1 and rep["failsafe_event_log"][0]["text"] == "HOLD: hold: test"

@@ -2,12 +2,14 @@
 
     swarm-bridge record [--rrd FILE] [--viewer] [--serve PORT] [--zenoh-connect EP ...]
                         [--zenoh-config F] [--run-id ID] [--scenario S] [--recording-id ID]
+                        [--flush-period S] [--write-period S]
 
 Sinks (several at once): an .rrd file, a spawned viewer (where a display exists), a gRPC server
 on 127.0.0.1:PORT a viewer can connect to (`rerun rerun+http://127.0.0.1:PORT/proxy`).
 Prints `swarm-bridge record: ready` once subscribed, and one JSON line
 `{"recorder_summary": {...}}` at exit (received / rejected / logged per message kind).
-SIGINT and SIGTERM: drain what is in flight, flush, close the file properly, exit 0.
+The file is written every --write-period (2 s), live sinks every --flush-period (0.25 s).
+SIGINT and SIGTERM: drain what is in flight, write everything, close the file properly, exit 0.
 """
 
 from __future__ import annotations
@@ -30,7 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--recording-id", metavar="ID", help="rerun recording id (default: the run id)")
     ap.add_argument("--zenoh-id", metavar="HEX", help="this session's zenoh id (a router's per-peer QoS rules name it)")
     ap.add_argument("--flush-period", type=float, default=0.25, metavar="S",
-                    help="seconds between writes to the sinks (grows when writing gets expensive)")
+                    help="seconds between writes to the live sinks, --viewer/--serve (grows when writing gets "
+                         "expensive)")
+    ap.add_argument("--write-period", type=float, default=2.0, metavar="S",
+                    help="seconds between writes to the --rrd file (longer: fewer, larger chunks, a smaller file; "
+                         "a SIGKILLed recorder loses at most this much)")
     return ap
 
 
@@ -40,6 +46,8 @@ def main(argv: list[str]) -> int:
         raise UserError(f"--serve {a.serve}: port must be 1..65535")
     if a.flush_period <= 0:
         raise UserError("--flush-period must be > 0")
+    if not a.write_period > 0:
+        raise UserError("--write-period must be > 0")
     if not (a.rrd or a.viewer or a.serve is not None):
         raise UserError("no sink: give --rrd FILE, --viewer and/or --serve PORT")
     scenario = None
@@ -57,4 +65,5 @@ def main(argv: list[str]) -> int:
 
     return run_recorder(rrd=a.rrd, viewer=a.viewer, serve_port=a.serve, connect=a.zenoh_connect,
                         config_file=a.zenoh_config, run_id=a.run_id, scenario=scenario,
-                        recording_id=a.recording_id, flush_period_s=a.flush_period, zid=a.zenoh_id)
+                        recording_id=a.recording_id, flush_period_s=a.flush_period, write_period_s=a.write_period,
+                        zid=a.zenoh_id)

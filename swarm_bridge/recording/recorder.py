@@ -2,10 +2,14 @@
 
 Two parts:
 - `RecorderCore` (pure, one thread): `on_message(kind, msg)` buffers decoded bus messages,
-  `flush()` writes everything buffered as rerun columns (`send_columns`, ~100x cheaper per row
-  than `rr.log`), `summary()` reports received / rejected / logged per message kind. Nothing is
-  dropped: every State buffered is written at the next flush (a pose row when the autopilot pose
-  is known, and always a row of `/agents/<i>/state`, the ledger review counts).
+  `flush()` turns everything buffered into rerun columns (`send_columns`, ~100x cheaper per row
+  than `rr.log`) and sends them to each output when its period has passed: the .rrd every
+  `write_period_s` (2 s: one chunk per entity per write, since a chunk's schema costs ~1.5 KB
+  whatever its rows, this is what keeps the file small), a live viewer every flush.
+  `summary()` reports received / rejected / logged per message kind. Nothing is dropped: every
+  State buffered is written (a pose row when the autopilot pose is known, and always a row of
+  `/agents/state`, the ledger review counts); a stop by SIGINT/SIGTERM writes everything
+  before closing. Only a SIGKILL loses the file's last write period.
 - `run_recorder(...)` (the process): opens the zenoh session, subscribes (State, Camera, Share,
   Event, Metrics, liveliness), declares `alive/recorder`, asks for the formation, decodes what
   the pull-mode subscribers queued in batches on its main thread, flushes on a period, and on SIGINT/SIGTERM
@@ -64,20 +68,41 @@ def _code_name(code: int) -> str:
         return f"CODE_{int(code)}"
 
 
-class RecorderCore:
-    """Buffers decoded bus messages and writes them to a rerun RecordingStream in columns.
+class _Output:
+    """One RecordingStream and how often its buffered columns are sent (s, monotonic; 0: every flush)."""
 
-    rec: the RecordingStream (sinks already set). formation: the target (bus Formation) if
-    known; `set_formation` may supply it later. meta: extra JSON for /meta/scenario (tolerance).
+    def __init__(self, rec: rr.RecordingStream, period_s: float = 0.0) -> None:
+        self.rec = rec
+        self.period_s = float(period_s)
+        self.cols = L.Columns()
+        self.next_write = -math.inf
+        self.writes = 0
+
+
+class RecorderCore:
+    """Buffers decoded bus messages and writes them to rerun RecordingStreams in columns.
+
+    rec: the RecordingStream (sinks already set), written at every `flush`; or `outputs`, a list
+    of (RecordingStream, period_s): each gets the same rows, sent at most every period_s (an .rrd
+    file every few seconds: few large chunks; a live viewer every flush). formation: the target
+    (bus Formation) if known; `set_formation` may supply it later. meta: extra JSON for
+    /meta/scenario (tolerance).
     """
 
-    def __init__(self, rec: rr.RecordingStream, formation: S.Formation | None = None,
-                 meta: dict | None = None, source: str = "rehearsal") -> None:
-        self.rec = rec
+    def __init__(self, rec: rr.RecordingStream | None = None, formation: S.Formation | None = None,
+                 meta: dict | None = None, source: str = "rehearsal",
+                 outputs: list[tuple[rr.RecordingStream, float]] | None = None) -> None:
+        if outputs is None:
+            if rec is None:
+                raise ValueError("RecorderCore needs rec or outputs")
+            outputs = [(rec, 0.0)]
+        self.outs = [_Output(r, p) for r, p in outputs]
+        self.rec = self.outs[0].rec
         self.received = collections.Counter()
         self.rejected = collections.Counter()
         self.logged = collections.Counter()
         self.meta_extra = dict(meta or {})
+        self.tolerance = self.meta_extra.get("tolerance")
         self.formation: S.Formation | None = None
         self.n: int | None = None
         self._states: dict[int, list[S.State]] = collections.defaultdict(list)
@@ -87,12 +112,15 @@ class RecorderCore:
         self._metrics: list[S.Metrics] = []
         self._alive: list[tuple[int, float, float, float]] = []  # agent, t_sim, t_wall, 1/0
         self._agents_seen: set[int] = set()
+        self._first_pose: dict[int, float] = {}  # agent -> t_sim of its first pose
+        self._desired_due: set[int] = set()  # first pose seen, desired arrows not yet written
         self._last_p: dict[int, np.ndarray] = {}
         self._P = np.full((0, 3), np.nan)  # latest position per agent id (NaN unknown), for arrow lengths
         self._last_flags: dict[int, int] = {}
         self._last_mode: dict[int, str] = {}
         self._last_seq: dict[int, int] = {}
-        self._trail: dict[int, collections.deque] = {}
+        self._trail_new: dict[int, list[np.ndarray]] = {}  # trail samples since the last trails row
+        self._trail_tail: dict[int, np.ndarray] = {}  # the last point of the last trails row
         self._trail_last_t: dict[int, float] = {}
         self._next_trail_t = -math.inf
         self.t_sim_first = math.nan
@@ -102,14 +130,15 @@ class RecorderCore:
         self.flushes = 0
         self.flush_s = 0.0
         self._dist_target: np.ndarray | None = None  # (n, n) |p*_i - p*_j|
-        L.log_statics(rec, 0, None, source)
+        for out in self.outs:
+            L.log_statics(out.rec, 0, None, source)
         if formation is not None:
             self.set_formation(formation)
 
     # ------------------------------------------------------------ inputs
 
     def set_formation(self, form: S.Formation) -> None:
-        """The target: desired bearings (static), the aligned target, arrow lengths, /meta/scenario."""
+        """The target: desired bearings, the aligned target, arrow lengths, /meta/scenario."""
         if self.formation is not None:
             return
         self.formation = form
@@ -126,15 +155,20 @@ class RecorderCore:
             "distance_targets": np.asarray(form.distance_targets).tolist(),
         }
         meta.update(self.meta_extra)
-        self.rec.log(L.SCENARIO_META, rr.TextDocument(json.dumps(meta), media_type="application/json"), static=True)
+        for out in self.outs:
+            out.rec.log(L.SCENARIO_META, rr.TextDocument(json.dumps(meta), media_type="application/json"), static=True)
         for i in range(n):
             self._agent_statics(i)
-        L.log_desired_bearings(self.rec, n, form.p_target, be, form.bearing_targets)
 
     def _agent_statics(self, i: int) -> None:
         if i not in self._agents_seen:
             self._agents_seen.add(i)
-            L.log_agent_statics(self.rec, i)
+            for out in self.outs:
+                L.log_agent_statics(out.rec, i)
+
+    def _add(self, writer, path: str, t_sim, t_wall, /, **cols) -> None:
+        for out in self.outs:
+            out.cols.add(writer, path, t_sim, t_wall, **cols)
 
     def on_message(self, kind: str, msg: Any) -> None:
         """A decoded message of `kind` (state/camera/share/event/metrics) arrived."""
@@ -190,8 +224,9 @@ class RecorderCore:
         return (sum(map(len, self._states.values())) + sum(map(len, self._cams.values())) + len(self._shares)
                 + len(self._events) + len(self._metrics) + len(self._alive))
 
-    def flush(self) -> None:
-        """Write everything buffered (states first: they set the positions arrows use)."""
+    def flush(self, force: bool = True) -> None:
+        """Turn everything buffered into columns (states first: they set the positions arrows use)
+        and send them to every output whose period has passed (all of them if `force`)."""
         t0 = time.perf_counter()
         states, self._states = self._states, collections.defaultdict(list)
         cams, self._cams = self._cams, collections.defaultdict(list)
@@ -203,6 +238,7 @@ class RecorderCore:
             rows.extend(self._write_states(i, states[i]))
         if rows:
             self._write_state_record(rows)
+        self._write_desired()
         for i in sorted(cams):
             self._write_cameras(i, cams[i])
         if shares:
@@ -217,6 +253,12 @@ class RecorderCore:
         if math.isfinite(self.t_sim_last) and self.t_sim_last >= self._next_trail_t and self._last_p:
             self._write_geometry(self.t_sim_last)
             self._next_trail_t = self.t_sim_last + L.TRAIL_PERIOD_S
+        now = time.monotonic()
+        for out in self.outs:
+            if len(out.cols) and (force or now >= out.next_write):
+                out.cols.write(out.rec)
+                out.writes += 1
+                out.next_write = now + out.period_s
         self.flushes += 1
         self.flush_s += time.perf_counter() - t0
 
@@ -225,24 +267,25 @@ class RecorderCore:
         T = len(sts)
         t = np.fromiter((s.t_sim for s in sts), float, T)
         tw = np.fromiter((s.t_wall for s in sts), float, T)
-        idx = L.time_columns(t, tw)
         p = np.array([s.p_ned for s in sts], dtype=float).reshape(T, 3)
         q = np.array([s.q_ned_body for s in sts], dtype=float).reshape(T, 4)
         ok = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1)
-        rec = self.rec
         if ok.any():
-            L.send_poses(rec, i, idx if ok.all() else L.time_columns(t[ok], tw[ok]), p[ok], q[ok])
-            last = np.flatnonzero(ok)[-1]
-            self._set_position(i, p[last])
-            self._trail_add(i, t[ok], p[ok])
+            k = np.flatnonzero(ok)
+            self._add(L.send_poses, L.agent_path(i), t[k], tw[k], p_ned=p[k], q_ned_body_wxyz=q[k])
+            if i not in self._first_pose:
+                self._first_pose[i] = float(t[k[0]])
+                self._add(L.send_first_pose, L.agent_path(i), t[k[:1]], tw[k[:1]], labels=[str(i)])
+                self._desired_due.add(i)
+            self._set_position(i, p[k[-1]])
+            self._trail_add(i, t[k], p[k])
         vw = np.array([(*s.v_body_cmd, *s.w_body_cmd) for s in sts], dtype=float).reshape(T, 6)
-        L.send_scalars(rec, L.setpoint_path(i), idx, vw)
-        g = np.array([(s.max_bearing_error, s.loop_latency, s.loop_period, s.stale, s.rejected, s.dropped) for s in sts],
-                     dtype=float).reshape(T, 6)
-        lat = g[:, 1]
-        L.send_scalars(rec, L.agent_series_path(i, "bearing_error"), idx, g[:, 0])
-        L.send_scalars(rec, L.agent_series_path(i, "latency"), idx, g[:, 1:3])
-        L.send_scalars(rec, L.link_path(i, "counters"), idx, g[:, 3:6])
+        self._add(L.send_scalars, L.setpoint_path(i), t, tw, values=vw)
+        g = np.array([(s.loop_latency, s.loop_period, s.stale, s.rejected, s.dropped) for s in sts],
+                     dtype=float).reshape(T, 5)
+        lat = g[:, 0]
+        self._add(L.send_scalars, L.latency_path(i), t, tw, values=g[:, 0:2] * 1e3)
+        self._add(L.send_scalars, L.link_path(i), t, tw, values=g[:, 2:5])
         self._latencies.append(lat[np.isfinite(lat)])
         out = []
         ev = self._events
@@ -271,12 +314,25 @@ class RecorderCore:
                         s.stale, s.dropped, s.loop_latency, s.loop_period, s.max_bearing_error))
         return out
 
+    def _write_desired(self) -> None:
+        """Desired arrows of the agents whose first pose came (once the formation is known)."""
+        form = self.formation
+        if form is None or not self._desired_due:
+            return
+        for i in sorted(self._desired_due):
+            if i < form.n:
+                vec = L.desired_vectors(i, form.p_target, form.bearing_edges, form.bearing_targets)
+                t = self._first_pose[i]
+                self._add(L.send_arrows, L.bearings_path(i, "desired"), [t], [time.time()], vectors=vec,
+                          counts=np.array([len(vec)]))
+        self._desired_due.clear()
+
     def _write_state_record(self, rows: list[tuple]) -> None:
         cols = list(zip(*rows))
         t = np.asarray(cols[2], float)
         tw = np.asarray(cols[3], float)
-        L.send_record(
-            self.rec, L.STATE_RECORD, L.time_columns(t, tw),
+        self._add(
+            L.send_record, L.STATE_RECORD, t, tw,
             agent=np.asarray(cols[0], np.int64), seq=np.asarray(cols[1], np.int64), t_sim=t,
             flags=np.asarray(cols[4], np.int64), mode=list(cols[5]),
             setpoints_sent=np.asarray(cols[6], np.int64), rejected=np.asarray(cols[7], np.int64),
@@ -319,19 +375,30 @@ class RecorderCore:
         ids = np.concatenate([c.ids for c in cams]) if counts.sum() else np.zeros(0, np.int64)
         b = np.concatenate([c.b_body for c in cams]).reshape(-1, 3) if counts.sum() else np.zeros((0, 3))
         lengths = self._arrow_lengths(i, ids) if len(ids) else np.zeros(0)
-        idx = L.time_columns(t, tw)
         # arrow from i towards j: -b_ij (b_ij points from j to i), body frame of i
-        L.send_arrows(self.rec, L.bearings_path(i, "measured"), idx, -b * lengths[:, None], counts)
+        vec = -b * (L.ARROW_FRACTION * lengths)[:, None]
+        first = self._first_pose.get(i, math.inf)
+        drawn = t >= first
+        path = L.bearings_path(i, "measured")
+        if drawn.all():
+            self._add(L.send_arrows, path, t, tw, vectors=vec, counts=counts)
+        else:  # rows older than the first pose: kept, not drawn (no pose to draw them from)
+            row = np.repeat(drawn, counts)
+            if (~drawn).any():
+                self._add(L.send_vectors_before_pose, path, t[~drawn], tw[~drawn], vectors=vec[~row],
+                          counts=counts[~drawn])
+            if drawn.any():
+                self._add(L.send_arrows, path, t[drawn], tw[drawn], vectors=vec[row], counts=counts[drawn])
         self.logged["camera"] += len(cams)
 
     def _write_shares(self, shares: list[S.Share]) -> None:
         T = len(shares)
         t = np.fromiter((s.t_sim for s in shares), float, T)
-        L.send_record(self.rec, L.SHARE_RECORD, L.time_columns(t),
-                      agent=np.fromiter((s.agent for s in shares), np.int64, T),
-                      seq=np.fromiter((s.seq for s in shares), np.int64, T), t_sim=t,
-                      t_meas=np.fromiter((s.t_meas for s in shares), float, T),
-                      count=np.fromiter((len(s.ids) for s in shares), np.int64, T))
+        self._add(L.send_record, L.SHARE_RECORD, t, None,
+                  agent=np.fromiter((s.agent for s in shares), np.int64, T),
+                  seq=np.fromiter((s.seq for s in shares), np.int64, T), t_sim=t,
+                  t_meas=np.fromiter((s.t_meas for s in shares), float, T),
+                  count=np.fromiter((len(s.ids) for s in shares), np.int64, T))
         self.logged["share"] += T
 
     def _write_metrics(self, ms: list[S.Metrics]) -> None:
@@ -339,15 +406,14 @@ class RecorderCore:
         t = np.fromiter((m.t_sim for m in ms), float, T)
         tw = np.full(T, time.time())
         cols = {name: np.fromiter((getattr(m, name) for m in ms), float, T) for name in L.METRIC_NAMES}
-        idx = L.time_columns(t, tw)
-        for name in L.METRIC_NAMES:
-            L.send_scalars(self.rec, L.metric_path(name), idx, cols[name])
+        self._add(L.send_scalars, L.METRIC_LOG10, t, tw,
+                  values=L.log10_errors(np.stack([cols[m] for m in L.ERROR_NAMES], axis=1), self.tolerance))
         c = np.array([m.centroid for m in ms], dtype=float).reshape(T, 3)
-        L.send_record(self.rec, L.METRIC_RECORD, idx, t_sim=t, **cols,
-                      centroid_x=c[:, 0], centroid_y=c[:, 1], centroid_z=c[:, 2],
-                      n_reporting=np.fromiter((m.n_reporting for m in ms), np.int64, T),
-                      worst_agent=np.fromiter((m.worst_agent for m in ms), np.int64, T),
-                      seq=np.fromiter((m.seq for m in ms), np.int64, T))
+        self._add(L.send_record, L.METRIC_RECORD, t, tw, t_sim=t, **cols,
+                  centroid_x=c[:, 0], centroid_y=c[:, 1], centroid_z=c[:, 2],
+                  n_reporting=np.fromiter((m.n_reporting for m in ms), np.int64, T),
+                  worst_agent=np.fromiter((m.worst_agent for m in ms), np.int64, T),
+                  seq=np.fromiter((m.seq for m in ms), np.int64, T))
         self.logged["metrics"] += T
 
     def _write_alive(self, alive: list[tuple[int, float, float, float]]) -> None:
@@ -355,48 +421,52 @@ class RecorderCore:
         for i, t, tw, v in alive:
             by_agent[i].append((t, tw, v))
         for i, rows in by_agent.items():
+            self._agent_statics(i)
             a = np.asarray(rows, float)
-            L.send_scalars(self.rec, L.link_path(i, "alive"), L.time_columns(a[:, 0], a[:, 1]), a[:, 2])
+            self._add(L.send_scalars, L.link_path(i, "alive"), a[:, 0], a[:, 1], values=a[:, 2])
 
     def _write_events(self, events: list[tuple[str, float, float, str, str]]) -> None:
         by_path: dict[str, list] = collections.defaultdict(list)
         for e in events:
             by_path[e[0]].append(e)
         for path, evs in by_path.items():
-            idx = L.time_columns(np.asarray([e[1] for e in evs], float), np.asarray([e[2] for e in evs], float))
-            L.send_text(self.rec, path, idx, [e[3] for e in evs], [e[4] for e in evs])
+            self._add(L.send_text, path, [e[1] for e in evs], [e[2] for e in evs],
+                      texts=[e[3] for e in evs], levels=[e[4] for e in evs])
             self.logged["event"] += sum(1 for e in evs if not e[0].startswith("events/recorder"))
         self.logged["recorder_event"] += sum(1 for e in events if e[0].startswith("events/recorder"))
 
     def _trail_add(self, i: int, t: np.ndarray, p: np.ndarray) -> None:
-        dq = self._trail.setdefault(i, collections.deque())
+        new = self._trail_new.setdefault(i, [])
         last = self._trail_last_t.get(i, -math.inf)
         for tk, pk in zip(t, p):
             if tk >= last + L.TRAIL_STEP_S:
-                dq.append((tk, pk.copy()))
+                new.append(pk.copy())
                 last = tk
         self._trail_last_t[i] = last
-        while dq and dq[0][0] < last - L.TRAIL_WINDOW_S:
-            dq.popleft()
 
     def _write_geometry(self, t: float) -> None:
-        """Trails, current bearing-graph edges and the similarity-aligned target, at sim time t."""
-        idx = L.time_columns(np.array([t]), np.array([time.time()]))
-        agents = sorted(self._trail)
-        strips = [np.array([pk for _, pk in self._trail[i]] + [self._last_p[i]]) for i in agents if i in self._last_p]
+        """A trails row (each agent's path since the last row), the current bearing-graph edges and
+        the similarity-aligned target, at sim time t."""
+        tw = [time.time()]
+        strips = []
+        for i in sorted(self._last_p):
+            pts = ([self._trail_tail[i]] if i in self._trail_tail else []) + self._trail_new.get(i, []) + [self._last_p[i]]
+            self._trail_new[i] = []
+            self._trail_tail[i] = self._last_p[i]
+            strip = np.array(pts)
+            if len(strip) >= 2:
+                strips.append(strip)
         if strips:
-            L.send_strips(self.rec, L.TRAILS, idx, [strips], color=L.COLOR_TRAIL)
+            self._add(L.send_strips, L.TRAILS, [t], tw, strips=[strips])
         form = self.formation
         if form is None or not all(i in self._last_p for i in range(form.n)):
             return
         p_now = np.array([self._last_p[i] for i in range(form.n)])
-        L.send_strips(self.rec, L.FORMATION_EDGES, idx, [L.edge_strips(p_now, form.bearing_edges)],
-                      color=L.COLOR_FORMATION)
+        self._add(L.send_strips, L.FORMATION_EDGES, [t], tw, strips=[L.edge_strips(p_now, form.bearing_edges)])
         p_fit = L.aligned_target(form.p_target, p_now)
-        L.send_points(self.rec, L.TARGET, idx, p_fit, [form.n], labels=[f"{i}*" for i in range(form.n)],
-                      color=L.COLOR_TARGET)
-        L.send_strips(self.rec, L.TARGET_EDGES, idx, [L.edge_strips(p_fit, form.bearing_edges)],
-                      color=L.COLOR_TARGET)
+        self._add(L.send_points, L.TARGET, [t], tw, points=p_fit, counts=np.array([form.n]),
+                  labels=[f"{i}*" for i in range(form.n)])
+        self._add(L.send_strips, L.TARGET_EDGES, [t], tw, strips=[L.edge_strips(p_fit, form.bearing_edges)])
 
     # ------------------------------------------------------------ summary
 
@@ -422,6 +492,7 @@ class RecorderCore:
             "latency_ms_p50": float(np.percentile(lat, 50) * 1e3) if len(lat) else None,
             "latency_ms_p99": float(np.percentile(lat, 99) * 1e3) if len(lat) else None,
             "flushes": int(self.flushes),
+            "writes": [int(o.writes) for o in self.outs],
             "flush_s": round(float(self.flush_s), 6),
             "formation": None if self.formation is None else self.formation.name,
         }
@@ -430,11 +501,12 @@ class RecorderCore:
     def log_summary(self, summary: dict) -> None:
         text = json.dumps(summary)
         t = self._now_sim()
-        self.rec.set_time(L.SIM_TIME, duration=t)
-        self.rec.set_time(L.WALL_TIME, timestamp=time.time())
-        self.rec.log(L.SUMMARY, rr.TextDocument(text, media_type="application/json"))
         flat = {f"{a}_{k}": v for a in ("received", "rejected", "logged") for k, v in summary[a].items()}
-        self.rec.log(L.SUMMARY, rr.AnyValues(**flat))
+        for out in self.outs:
+            out.rec.set_time(L.SIM_TIME, duration=t)
+            out.rec.set_time(L.WALL_TIME, timestamp=time.time())
+            out.rec.log(L.SUMMARY, rr.TextDocument(text, media_type="application/json"))
+            out.rec.log(L.SUMMARY, rr.AnyValues(**flat))
 
 
 # ---------------------------------------------------------------- the process
@@ -455,19 +527,22 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform in ("darwin", "win32")
 
 
-def open_recording(rrd: str | None, viewer: bool, serve_port: int | None,
-                   recording_id: str) -> tuple[rr.RecordingStream, list[str]]:
-    """A RecordingStream with every requested sink (file, spawned viewer, gRPC server) at once."""
+def open_recording(rrd: str | None, viewer: bool, serve_port: int | None, recording_id: str,
+                   write_period_s: float = 2.0, flush_period_s: float = 0.25
+                   ) -> tuple[list[tuple[rr.RecordingStream, float]], list[str]]:
+    """The recording's outputs, (RecordingStream, period_s) each, and notes for the user.
+
+    The .rrd file gets its own stream written every write_period_s (few large chunks: a small
+    file); the live sinks (spawned viewer, gRPC server) share one written every flush_period_s.
+    Both carry the same application and recording id, so they are the same recording."""
     from swarm_bridge.errors import UserError
 
-    rec = rr.RecordingStream(L.APP_ID, recording_id=recording_id)
-    sinks: list[Any] = []
+    live: list[Any] = []
     notes: list[str] = []
     if rrd:
         d = os.path.dirname(os.path.abspath(rrd))
         if not os.path.isdir(d):
             raise UserError(f"--rrd {rrd}: directory {d} does not exist")
-        sinks.append(rr.FileSink(rrd))
     if serve_port is not None:
         import socket
 
@@ -480,31 +555,40 @@ def open_recording(rrd: str | None, viewer: bool, serve_port: int | None,
             srv = rr.GrpcServerSink(bind_ip="127.0.0.1", port=int(serve_port))
         except Exception as e:
             raise UserError(f"--serve {serve_port}: cannot start the gRPC server: {' '.join(str(e).split())}") from None
-        sinks.append(srv)
+        live.append(srv)
         notes.append(f"serving gRPC at {getattr(srv, 'uri', f'rerun+http://127.0.0.1:{serve_port}/proxy')}")
+    live_rec = rr.RecordingStream(L.APP_ID, recording_id=recording_id) if (live or viewer) else None
     if viewer:
         if has_display():
             from swarm_bridge.procs import free_tcp_port
 
             port = free_tcp_port()
             try:
-                rr.spawn(port=port, connect=False, recording=rec)
+                rr.spawn(port=port, connect=False, recording=live_rec)
             except Exception as e:  # no GPU / broken display: keep recording to the other sinks
                 notes.append(f"viewer failed to start ({' '.join(str(e).split())[:120]}): --viewer ignored")
             else:
-                sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
+                live.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
                 notes.append(f"viewer spawned on port {port}")
         else:
             notes.append("no display: --viewer ignored (use --serve PORT and connect a viewer, or --rrd)")
-    if not sinks:
+    outputs: list[tuple[rr.RecordingStream, float]] = []
+    if rrd:
+        file_rec = rr.RecordingStream(L.APP_ID, recording_id=recording_id)
+        file_rec.set_sinks(rr.FileSink(rrd), default_blueprint=L.blueprint())
+        outputs.append((file_rec, float(write_period_s)))
+    if live:
+        live_rec.set_sinks(*live, default_blueprint=L.blueprint())
+        outputs.append((live_rec, float(flush_period_s)))
+    if not outputs:
         raise UserError("no usable sink: " + "; ".join(notes) if notes else "no sink: give --rrd FILE, --viewer and/or --serve PORT")
-    rec.set_sinks(*sinks, default_blueprint=L.blueprint())
-    return rec, notes
+    return outputs, notes
 
 
 def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: int | None = None,
                  connect: list[str] | None = None, config_file: str | None = None, run_id: str = "default",
                  scenario: Any = None, recording_id: str | None = None, flush_period_s: float = 0.25,
+                 write_period_s: float = 2.0,
                  formation_timeout_s: float = 30.0, drain_quiet_s: float = 0.2, drain_max_s: float = 2.0,
                  zid: str | None = None, out=sys.stdout, err=sys.stderr) -> int:
     """The `swarm-bridge record` process. Returns the exit code (0 after a signal)."""
@@ -518,14 +602,15 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
     stop = _Stop()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        rec, notes = open_recording(rrd, viewer, serve_port, recording_id or run_id)
+        outputs, notes = open_recording(rrd, viewer, serve_port, recording_id or run_id,
+                                        write_period_s=write_period_s, flush_period_s=flush_period_s)
     except BaseException:
         for s, h in old.items():
             signal.signal(s, h)
         raise
     for note in notes:
         print(f"swarm-bridge record: {note}", file=err, flush=True)
-    core = RecorderCore(rec, formation, meta=meta)
+    core = RecorderCore(formation=formation, meta=meta, outputs=outputs)
     inbox: collections.deque = collections.deque()
     subs: list[tuple[str, bus.BusSubscriber]] = []
     sess = None
@@ -578,7 +663,7 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
             _drain(inbox, core, subs)
             if time.monotonic() >= next_flush:
                 t0 = time.perf_counter()
-                core.flush()
+                core.flush(force=False)
                 cost = time.perf_counter() - t0
                 # flushing costs per call, not per row: flush less often when it gets expensive
                 period = max(flush_period_s, 4.0 * cost)
@@ -633,10 +718,12 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
             summary["write_error"] = write_error
         try:
             core.log_summary(summary)
-            rec.flush(timeout_sec=10.0)
+            for r, _ in outputs:
+                r.flush(timeout_sec=10.0)
         except Exception:
             pass
-        rec.disconnect()
+        for r, _ in outputs:
+            r.disconnect()
         if sess is not None:
             try:
                 sess.close()

@@ -33,7 +33,7 @@ from swarm_bridge.errors import UserError
 
 from . import layout as L
 
-__all__ = ["Recording", "load", "review", "plot", "FAILSAFE_FLAGS"]
+__all__ = ["Recording", "load", "review", "plot", "story", "view_entities", "FAILSAFE_FLAGS"]
 
 FAILSAFE_FLAGS = ("STALE", "HEARTBEAT_LOST", "MIN_SEPARATION", "GEOFENCE")  # the monitor's rule
 
@@ -390,10 +390,54 @@ def review(rec: Recording) -> dict[str, Any]:
     return out
 
 
+# ---------------------------------------------------------------- the viewer's views
+
+# What each view class draws: an entity shows in a view if it holds one of these with data
+VIEW_COMPONENTS = {
+    "3D": ("Transform3D:translation", "Arrows3D:vectors", "Points3D:positions", "LineStrips3D:strips"),
+    "TimeSeries": ("Scalars:scalars",),
+    "TextLog": ("TextLog:text",),
+}
+
+
+def view_entities(rec: Recording, bp=None) -> dict[str, list[str]]:
+    """For every view of the recording blueprint: the entities its query selects that hold data
+    the view draws (non-null rows of VIEW_COMPONENTS[class]). An empty list: an empty view."""
+    out: dict[str, list[str]] = {}
+    for name, cls, origin, exprs in L.view_queries(bp):
+        comps = VIEW_COMPONENTS.get(cls, ())
+        hits = []
+        for path, batches in rec.entities.items():
+            if not L.query_matches(exprs, origin, path):
+                continue
+            if any(c in rb.schema.names and rb.column(c).null_count < rb.num_rows for rb in batches for c in comps):
+                hits.append(path)
+        out[name] = sorted(hits)
+    return out
+
+
 # ---------------------------------------------------------------- figures
 
-def plot(rec: Recording, png: str) -> None:
-    """The seed's figures: trajectories with the (aligned) target, error norm over time."""
+def story(rec: Recording) -> dict[str, Any]:
+    """What the viewer's plots and event log show, from the exact ledger: the log10 error curves
+    of "formation errors (log10)" (`layout.log10_errors` of /metrics/record, the values the
+    recorder logs to /metrics/log10), the tolerance, and every /events row (t_sim, entity,
+    level, text). `plot` draws exactly this, so the figure and the viewer tell the same story."""
+    meta = _meta(rec)
+    ser = metric_series(rec)
+    tol = _tolerance(meta)
+    out: dict[str, Any] = {"tolerance": tol, "t": np.zeros(0), "log10": {}, "events": rec.events()}
+    if ser is not None:
+        errs = np.stack([np.asarray(ser[m], float) for m in L.ERROR_NAMES], axis=1)
+        lg = L.log10_errors(errs, tol)
+        out["t"] = np.asarray(ser["t_sim"], float)
+        out["log10"] = {m: lg[:, k] for k, m in enumerate(L.ERROR_NAMES)}
+    return out
+
+
+def plot(rec: Recording, png: str) -> dict[str, Any]:
+    """The seed's figures: trajectories with the (aligned) target; the viewer's log10 error
+    curves with the tolerance and the warnings marked; the event log. Returns the `story` drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -401,8 +445,10 @@ def plot(rec: Recording, png: str) -> None:
 
     meta = _meta(rec)
     agents = rec.pose_agents()
-    fig = plt.figure(figsize=(12, 5))
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    st = story(rec)
+    fig = plt.figure(figsize=(14, 7.5))
+    gs = fig.add_gridspec(2, 2, width_ratios=[1.1, 1.0], height_ratios=[1.4, 1.0])
+    ax = fig.add_subplot(gs[:, 0], projection="3d")
     finals = {}
     for i in agents:
         t, p, _ = rec.poses(i)
@@ -427,19 +473,31 @@ def plot(rec: Recording, png: str) -> None:
     ax.set_ylabel("east [m]")
     ax.set_zlabel("up [m]")
     ax.set_title(f"trajectories ({meta.get('name', '?')})")
-    ax2 = fig.add_subplot(1, 2, 2)
-    ser = metric_series(rec)
-    if ser is not None:
-        for name in ("bearing_error", "distance_error", "shape_error", "cost"):
-            y = np.asarray(ser[name], float)
-            if np.any(np.isfinite(y) & (y > 0)):
-                ax2.semilogy(ser["t_sim"], np.where(y > 0, y, np.nan), label=name)  # "error norm over time"
-        ax2.axhline(_tolerance(meta), c="k", ls=":", lw=0.8, label="tolerance")
-        ax2.legend(fontsize=8)
+    ax2 = fig.add_subplot(gs[0, 1])
+    for k, (name, y) in enumerate(st["log10"].items()):
+        if np.any(np.isfinite(y)):
+            ax2.plot(st["t"], y, label=f"log10 {name}", color=np.asarray(L.ERROR_COLORS[k]) / 255.0 * 0.85)
+    ax2.axhline(np.log10(st["tolerance"]), c="0.4", ls=":", lw=1.0, label="log10 tolerance")
+    warn = [e for e in st["events"] if e[2] in L.FAILSAFE_LEVELS]
+    for e in warn:
+        ax2.axvline(e[1], c="tab:red", lw=0.6, alpha=0.5)
+    if warn:
+        ax2.plot([], [], c="tab:red", lw=0.6, label=f"warnings ({len(warn)})")
+    ax2.legend(fontsize=7, loc="upper right")
     ax2.set_xlabel("sim time [s]")
-    ax2.set_ylabel("error")
-    ax2.set_title("error norms over time")
-    ax2.grid(True, which="both", alpha=0.3)
-    fig.subplots_adjust(left=0.02, right=0.97, bottom=0.1, top=0.92, wspace=0.15)  # tight_layout draws twice
+    ax2.set_ylabel("log10 error")
+    ax2.set_title("formation errors (log10), as in the viewer")
+    ax2.grid(True, alpha=0.3)
+    ax3 = fig.add_subplot(gs[1, 1])
+    ax3.axis("off")
+    shown = (warn + [e for e in st["events"] if e[2] not in L.FAILSAFE_LEVELS])[:14]
+    shown.sort(key=lambda e: e[1])
+    lines = [f"{e[1]:8.2f} s  {e[2]:<5} {e[0].removeprefix('/events/'):<16} {e[3]}"[:110] for e in shown]
+    more = len(st["events"]) - len(shown)
+    ax3.text(0.0, 1.0, "\n".join(lines + ([f"... and {more} more (review --json, or the viewer's events)"] if more else [])),
+             va="top", ha="left", family="monospace", fontsize=6.5, transform=ax3.transAxes)
+    ax3.set_title(f"events ({len(st['events'])}; warnings first)", fontsize=9, loc="left")
+    fig.subplots_adjust(left=0.02, right=0.98, bottom=0.07, top=0.94, wspace=0.2, hspace=0.3)
     fig.savefig(png, dpi=110)
     plt.close(fig)
+    return st

@@ -2,8 +2,8 @@
 
 `log_simulation(result, scenario, path)` writes one recording (application `swarm-bridge`,
 source "simulation") with the entities of `layout`: poses, measured and desired bearing
-arrows, trails, the similarity-aligned target, setpoints, per-agent bearing errors, the metric
-series (/metrics/<name> and the exact /metrics/record) and a few events, on the timelines
+arrows, trails, the similarity-aligned target, setpoints, the metric series (/metrics/log10
+for the plot and the exact /metrics/record) and a few events, on the timelines
 sim_time (the recorded sample times) and wall_time (the time of the call + sim_time: a batch
 simulation has no real clock). A rehearsal's .rrd and this one open side by side in one viewer.
 
@@ -11,7 +11,8 @@ What is logged, per recorded sample k (result.times[k]):
 - poses from result.trajectory_p / trajectory_R (run `run`); without a trajectory (many-run
   results) only the initial and final poses;
 - measured bearings b_ij = R_i^T (p_i - p_j) / r_ij (exact, at the logged poses), drawn as
-  -b_ij r_ij from i in the body frame of i, and the static desired -b*_ij d*_ij (as the recorder);
+  -b_ij ARROW_FRACTION r_ij from i in the body frame of i, and the desired -b*_ij ARROW_FRACTION
+  d*_ij from the first pose on (as the recorder);
 - setpoints (v_body, w_body) recomputed with the scenario's law at the logged poses, with the
   simulator's default uniform limit alpha = min(1, v_max / max_i |v_i|, w_max / max_i |w_i|);
   not logged in r3s1 mode;
@@ -57,7 +58,7 @@ def log_simulation(result: Any, scenario: Any, path: str, run: int = 0, recordin
         raise ValueError(f"run {run} out of range 0..{result.runs - 1}")
     rid = recording_id or f"sim-{scenario.name}-{int(time.time() * 1e3)}"
     rec = rr.RecordingStream(application_id, recording_id=rid)
-    rec.set_sinks(rr.FileSink(str(path)), default_blueprint=L.blueprint())
+    rec.set_sinks(rr.FileSink(str(path)), default_blueprint=L.blueprint(bus=False))
     try:
         _write(rec, result, scenario, run)
         rec.flush(timeout_sec=60.0)
@@ -71,16 +72,15 @@ def _write(rec: rr.RecordingStream, result: Any, scenario: Any, run: int) -> Non
     meta = L.scenario_meta(scenario)
     meta.update(tolerance=float(result.tolerance), steps=int(result.steps), scale_target=result.scale_target,
                 law=result.law, mode=result.mode, dt=float(result.dt), run=run, runs=int(result.runs))
-    L.log_statics(rec, n, meta, "simulation")
-    L.log_desired_bearings(rec, n, scenario.p_target, scenario.bearing_edges, scenario.bearing_targets)
+    L.log_statics(rec, n, meta, "simulation", bus=False)
     wall0 = time.time()
     times = np.asarray(result.times, dtype=float)
     idx = L.time_columns(times, wall0 + times)
 
     # metric series: exactly the arrays SimResult.summary(run) summarizes
     cols = {name: np.asarray(getattr(result, name)[run], dtype=float) for name in L.METRIC_NAMES}
-    for name in L.METRIC_NAMES:
-        L.send_scalars(rec, L.metric_path(name), idx, cols[name])
+    L.send_scalars(rec, L.METRIC_LOG10, idx,
+                   L.log10_errors(np.stack([cols[m] for m in L.ERROR_NAMES], axis=1), float(result.tolerance)))
     c = np.asarray(result.centroid[run], dtype=float)
     T = len(times)
     L.send_record(rec, L.METRIC_RECORD, idx, t_sim=times, **cols, centroid_x=c[:, 0], centroid_y=c[:, 1],
@@ -102,7 +102,6 @@ def _write(rec: rr.RecordingStream, result: Any, scenario: Any, run: int) -> Non
     be = np.asarray(scenario.bearing_edges, dtype=np.int64).reshape(-1, 2)
     bt = np.asarray(scenario.bearing_targets, dtype=float).reshape(-1, 3)
     b, r = metrics.bearings(P, Rm, be)  # (Tp, m, 3), (Tp, m)
-    err = np.linalg.norm(b - bt, axis=-1)  # (Tp, m)
 
     v = w = None
     if result.mode == "se3" and result.law in laws.LAWS:
@@ -115,37 +114,44 @@ def _write(rec: rr.RecordingStream, result: Any, scenario: Any, run: int) -> Non
             vk, wk = law(P[k], Rm[k], be, bt, de, dtg, c_.k_bearing, c_.k_distance)
             v[k], w[k] = _uniform_limit(vk, wk, c_.max_speed, c_.max_rate)
 
+    idx0 = L.time_columns(t_pose[:1], wall0 + t_pose[:1])
     for i in range(n):  # one set of entities per agent
-        L.send_poses(rec, i, idx_pose, P[:, i], q[:, i])
+        L.send_poses(rec, L.agent_path(i), idx_pose, P[:, i], q[:, i])
+        L.send_first_pose(rec, L.agent_path(i), idx0, [str(i)])
+        desired = L.desired_vectors(i, scenario.p_target, be, bt)
+        L.send_arrows(rec, L.bearings_path(i, "desired"), idx0, desired, [len(desired)])
         mine = np.flatnonzero(be[:, 0] == i)
         if len(mine):
             counts = np.full(Tp, len(mine))
-            lengths = r[:, mine][..., None]
+            lengths = L.ARROW_FRACTION * r[:, mine][..., None]
             L.send_arrows(rec, L.bearings_path(i, "measured"), idx_pose, (-b[:, mine] * lengths).reshape(-1, 3), counts)
-            L.send_scalars(rec, L.agent_series_path(i, "bearing_error"), idx_pose, err[:, mine].max(axis=1))
         if v is not None:
             L.send_scalars(rec, L.setpoint_path(i), idx_pose, np.concatenate([v[:, i], w[:, i]], axis=1))
 
-    # trails, current edges and the aligned target every TRAIL_PERIOD_S
+    # every TRAIL_PERIOD_S: a trails row (each agent's path since the previous row), the current
+    # edges and the aligned target
     frames = L.trail_samples(t_pose, L.TRAIL_PERIOD_S)
     trail_k = L.trail_samples(t_pose, L.TRAIL_STEP_S)
     rows_strips, rows_edges, rows_target, rows_target_edges = [], [], [], []
+    prev = None
     for k in frames:
         tk = t_pose[k]
-        sel = trail_k[(t_pose[trail_k] <= tk) & (t_pose[trail_k] >= tk - L.TRAIL_WINDOW_S)]
-        sel = np.r_[sel, k] if (len(sel) == 0 or sel[-1] != k) else sel
-        rows_strips.append([P[sel, i] for i in range(n)])
+        lo = -np.inf if prev is None else t_pose[prev]
+        sel = trail_k[(t_pose[trail_k] > lo) & (t_pose[trail_k] < tk)]
+        sel = np.r_[[] if prev is None else [prev], sel, k].astype(int)
+        rows_strips.append([P[sel, i] for i in range(n)] if len(sel) >= 2 else [])
+        prev = k
         rows_edges.append(L.edge_strips(P[k], be))
         fit = L.aligned_target(scenario.p_target, P[k])
         rows_target.append(fit)
         rows_target_edges.append(L.edge_strips(fit, be))
     if len(frames):
         idx_f = L.time_columns(t_pose[frames], wall0 + t_pose[frames])
-        L.send_strips(rec, L.TRAILS, idx_f, rows_strips, color=L.COLOR_TRAIL)
-        L.send_strips(rec, L.FORMATION_EDGES, idx_f, rows_edges, color=L.COLOR_FORMATION)
+        L.send_strips(rec, L.TRAILS, idx_f, rows_strips)
+        L.send_strips(rec, L.FORMATION_EDGES, idx_f, rows_edges)
         L.send_points(rec, L.TARGET, idx_f, np.concatenate(rows_target), np.full(len(frames), n),
-                      labels=[f"{i}*" for i in range(n)] * len(frames), color=L.COLOR_TARGET)
-        L.send_strips(rec, L.TARGET_EDGES, idx_f, rows_target_edges, color=L.COLOR_TARGET)
+                      labels=[f"{i}*" for i in range(n)] * len(frames))
+        L.send_strips(rec, L.TARGET_EDGES, idx_f, rows_target_edges)
 
     summary = result.summary(run)
     texts = [f"STARTED: simulation of {scenario.name}, law {result.law} ({result.mode}), run {run} of {result.runs}, "
