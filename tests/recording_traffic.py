@@ -11,14 +11,18 @@ live 100-vehicle rehearsal (100 agent processes) does not fit this 2-core machin
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 PRE_POSE_S = 0.5  # the agents' State carries no pose (NaN) before this: the autopilot pose is not in yet
 FLUSH_S = 0.5
 
 
-def record_like_a_rehearsal(scenario, path, duration: float = 3.0, write_period_s: float = 0.0):
-    """Write the recording; returns (core summary, sim result)."""
+def record_like_a_rehearsal(scenario, path, duration: float = 3.0, flush_s: float = FLUSH_S,
+                            write_s: float | None = None):
+    """Write the recording; returns (core summary, sim result). The core flushes every flush_s
+    and writes the file every write_s (default: at every flush) of the traffic's sim time."""
     import rerun as rr
 
     from controllers import metrics as M, simulator, so3
@@ -36,11 +40,13 @@ def record_like_a_rehearsal(scenario, path, duration: float = 3.0, write_period_
     rec = rr.RecordingStream(L.APP_ID, recording_id=f"traffic-{scenario.name}")
     rec.set_sinks(rr.FileSink(str(path)), default_blueprint=L.blueprint())
     core = RecorderCore(formation=S.Formation.from_scenario(scenario), meta={"tolerance": scenario.sim.tolerance},
-                        outputs=[(rec, write_period_s)])
+                        outputs=[(rec, math.inf)])  # written when this loop says so (sim time)
     wall0 = 1.8e9
     for i in range(n):
         core.on_liveliness(f"sb/run/alive/agent/{i}", True, wall0)
-    next_flush = FLUSH_S
+    next_flush = flush_s
+    write_s = flush_s if write_s is None else write_s
+    next_write = write_s
     for k, tk in enumerate(t):
         tw = wall0 + tk
         for i in range(n):
@@ -70,8 +76,11 @@ def record_like_a_rehearsal(scenario, path, duration: float = 3.0, write_period_
         if k == 1:
             core.on_message("event", S.Event(source=0, t_sim=tk, level=30, code=S.EventCode.HOLD, text="hold: test"))
         if tk >= next_flush:
-            core.flush()
-            next_flush = tk + FLUSH_S
+            write = tk >= next_write - 1e-9
+            core.flush(force=write)
+            next_flush = tk + flush_s
+            if write:
+                next_write = tk + write_s
     core.note("STOPPED: recorder (test traffic)")
     core.flush()
     summary = core.summary()
