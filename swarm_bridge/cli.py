@@ -16,6 +16,7 @@ COMMANDS: dict[str, str] = {
     "bench": "benchmarks printed side by side",
     "rehearse": "rehearse a scenario: SITL world + sensors + one agent process per vehicle + recorder",
     "agent": "the per-vehicle controller process (companion computer)",
+    "sensors": "ground-station cameras and ranges from every vehicle's MAVLink telemetry (real autopilots)",
     "router": "a router-mode Zenoh session for multi-machine setups",
     "record": "subscribe on the bus and record to rerun (.rrd, viewer, gRPC)",
     "review": "read an .rrd back: convergence, errors, failsafes, latency; plots",

@@ -271,7 +271,7 @@ def test_field_validation():
         (State(agent=1, t_sim=0.0, control_mode=7), "control_mode"),
         (State(agent=1, t_sim=math.nan), "finite"),
         (State(agent=1, t_sim=0.0, loop_latency=math.inf), "infinite"),
-        (Event(-4, 0.0), "out of range"),
+        (Event(-5, 0.0), "out of range"),
         (Event(0, 0.0, level=11), "level"),
         (Metrics(0.0, worst_agent=N), "out of range"),
         (Metrics(0.0, n_reporting=N + 1), "n_reporting"),

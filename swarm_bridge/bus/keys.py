@@ -22,7 +22,7 @@ import re
 
 __all__ = [
     "ROOT", "check_run_id", "prefix", "clock", "camera", "range_", "share", "state", "event",
-    "source_event", "metrics", "formation", "alive_agent", "alive_sitl", "alive_recorder",
+    "source_event", "metrics", "formation", "alive_agent", "alive_sitl", "alive_recorder", "pose", "alive_sensors",
     "all_agents", "alive_all", "agent_from_key", "KINDS",
 ]
 
@@ -71,8 +71,17 @@ def event(run_id: str, i: int | str) -> str:
 
 
 def source_event(run_id: str, source: str) -> str:
-    """Events of a non-agent process: source in {"sitl", "rehearsal", "recorder"} (or `*`)."""
+    """Events of a non-agent process: source in {"sitl", "rehearsal", "recorder", "sensors"} (or `*`)."""
     return f"{prefix(run_id)}/event/{source}"
+
+
+def pose(run_id: str, i: int | str) -> str:
+    """Agent i's pose in the shared NED frame (ground-station sensors)."""
+    return _agent(run_id, i, "pose")
+
+
+def alive_sensors(run_id: str = "default") -> str:
+    return f"{prefix(run_id)}/alive/sensors"
 
 
 def metrics(run_id: str = "default") -> str:

@@ -81,7 +81,8 @@ State (5), 256 + L bytes: agent i's state for recording and monitoring.
     256 L bytes flight_mode  utf-8   autopilot mode text, e.g. "OFFBOARD", "GUIDED"
 
 Event (6), 24 + L bytes:
-    0  i16 source       -            agent id, or SOURCE_SITL -1, SOURCE_REHEARSAL -2, SOURCE_RECORDER -3
+    0  i16 source       -            agent id, or SOURCE_SITL -1, SOURCE_REHEARSAL -2, SOURCE_RECORDER -3,
+                                     SOURCE_SENSORS -4
     2  u8  level        -            10 debug, 20 info, 30 warning, 40 error
     3  u8  reserved     -            0
     4  u16 code         -            EventCode (any u16 accepted; names for the known ones)
@@ -108,6 +109,14 @@ Formation (8), 8 + 8 (7n + 3m + k) + 4 (m + k) + La + Lb bytes: the target (quer
        m*3 f64 bearing_targets (unit, body of i), k f64 distance_targets (m, > 0),
        m*2 u16 bearing_edges (i, j), k*2 u16 distance_edges, La bytes name, Lb bytes law (utf-8)
 
+Pose (9), 112 bytes: a vehicle's pose in the shared NED frame (ground-station sensors).
+    0  u16 agent, 2 u16 flags (1 STALE, 2 EXTRAPOLATED), 4 u32 reserved (0), 8 u64 seq
+    16 f64 t_sim        s            bus clock: the pose's time
+    24 f64 t_wall       s (unix)     publish time
+    32 3f64 p_ned       m, shared NED
+    56 4f64 q_ned_body  (w,x,y,z)    body FRD -> shared NED (unit)
+    88 3f64 v_ned       m/s, shared NED
+
 API: each message is a dataclass with `.encode() -> bytes` and `Cls.decode(buf, n=None)`;
 `decode(buf, n=None)` dispatches on msg_type. `n` (when known) bounds every agent id. Decoding
 raises SchemaError (one line naming the message and field) on anything malformed; encoding
@@ -126,7 +135,8 @@ import numpy as np
 
 __all__ = [
     "SCHEMA_VERSION", "MAGIC", "SchemaError", "MsgType", "EventCode", "Level",
-    "Clock", "Camera", "Range", "Share", "State", "Event", "Metrics", "Formation",
+    "Clock", "Camera", "Range", "Share", "State", "Event", "Metrics", "Formation", "Pose",
+    "POSE_STALE", "POSE_EXTRAPOLATED", "SOURCE_SENSORS",
     "Message", "decode", "peek_type",
     "EDGE_BEARING", "EDGE_DISTANCE",
     "STATE_HOLD", "STATE_STALE", "STATE_HEARTBEAT_LOST", "STATE_MIN_SEPARATION", "STATE_GEOFENCE",
@@ -177,7 +187,7 @@ _STATE_FLAGS_ALL = sum(STATE_FLAG_NAMES)
 
 MODE_UNKNOWN, MODE_RIGID_BODY, MODE_MULTIROTOR = 0, 1, 2
 
-SOURCE_SITL, SOURCE_REHEARSAL, SOURCE_RECORDER = -1, -2, -3
+SOURCE_SITL, SOURCE_REHEARSAL, SOURCE_RECORDER, SOURCE_SENSORS = -1, -2, -3, -4
 
 
 class SchemaError(ValueError):
@@ -202,6 +212,7 @@ class MsgType(enum.IntEnum):
     EVENT = 6
     METRICS = 7
     FORMATION = 8
+    POSE = 9
 
 
 class Level(enum.IntEnum):
@@ -733,7 +744,7 @@ class Event:
         source, level, reserved, code, L, t_sim, t_wall = _EVENT.unpack_from(body, 0)
         if len(body) != _EVENT.size + L:
             raise SchemaError(f"Event.text: length {L} needs {_EVENT.size + L} body bytes, got {len(body)}", reason="length")
-        _check_id("Event.source", source, n, lo=SOURCE_RECORDER)
+        _check_id("Event.source", source, n, lo=SOURCE_SENSORS)
         if level not in _LEVELS:
             raise SchemaError(f"Event.level: unknown level {level} (10, 20, 30, 40)")
         if reserved:
@@ -873,10 +884,52 @@ class Formation:
         return cls(name, law, p, q, be, de, bt, dt)
 
 
+# ------------------------------------------------------------------ Pose
+
+_POSE = struct.Struct("<HHIQdd3d4d3d")  # 112 bytes
+POSE_STALE, POSE_EXTRAPOLATED = 1, 2
+
+
+@dataclass(slots=True)
+class Pose:
+    """A vehicle's pose in the shared NED frame: p_ned (3,) m, q_ned_body (4,) w, x, y, z body
+    FRD -> NED (unit), v_ned (3,) m/s at t_sim [s, bus clock]; flags POSE_STALE | POSE_EXTRAPOLATED."""
+
+    TYPE: ClassVar[MsgType] = MsgType.POSE
+    agent: int
+    seq: int
+    t_sim: float
+    t_wall: float
+    p_ned: np.ndarray
+    q_ned_body: np.ndarray
+    v_ned: np.ndarray
+    flags: int = 0
+
+    def encode(self) -> bytes:
+        return _pack_header(9, _POSE.size) + _POSE.pack(
+            self.agent, self.flags, 0, self.seq, self.t_sim, self.t_wall, *map(float, self.p_ned),
+            *map(float, self.q_ned_body), *map(float, self.v_ned))
+
+    @classmethod
+    def decode(cls, buf, n: int | None = None) -> "Pose":
+        body = _body(buf, cls)
+        if len(body) != _POSE.size:
+            raise SchemaError(f"Pose: body is {len(body)} bytes, expected {_POSE.size}", reason="length")
+        agent, flags, _reserved, seq, t_sim, t_wall, *f = _POSE.unpack_from(body, 0)
+        _check_id("Pose.agent", agent, n)
+        if flags & ~(POSE_STALE | POSE_EXTRAPOLATED):
+            raise SchemaError(f"Pose.flags: unknown bits {flags:#x}")
+        _finite("Pose.t_sim", t_sim)
+        _finite("Pose.t_wall", t_wall)
+        _finite("Pose.p_ned|v_ned", *f[0:3], *f[7:10])
+        _unit_q("Pose.q_ned_body", f[3:7])
+        return cls(agent, seq, t_sim, t_wall, np.array(f[0:3]), np.array(f[3:7]), np.array(f[7:10]), flags)
+
+
 # ------------------------------------------------------------------ dispatch
 
-Message = Union[Clock, Camera, Range, Share, State, Event, Metrics, Formation]
-_CLASSES: dict[MsgType, type] = {c.TYPE: c for c in (Clock, Camera, Range, Share, State, Event, Metrics, Formation)}
+Message = Union[Clock, Camera, Range, Share, State, Event, Metrics, Formation, Pose]
+_CLASSES: dict[MsgType, type] = {c.TYPE: c for c in (Clock, Camera, Range, Share, State, Event, Metrics, Formation, Pose)}
 
 
 def decode(buf, n: int | None = None) -> Message:

@@ -412,6 +412,18 @@ class BusSubscriber(_Declared):
 
 # ------------------------------------------------------------------ liveliness
 
+def release(*objs) -> None:
+    """Undeclare zenoh publishers / tokens / queryables (None skipped), then close sessions, never
+    raising: teardown in `finally` must reach every object (one may already be gone)."""
+    for obj in objs:
+        if obj is None:
+            continue
+        try:
+            (obj.close if isinstance(obj, zenoh.Session) else obj.undeclare)()
+        except Exception:
+            pass
+
+
 def declare_token(session: zenoh.Session, key_expr: str):
     """A liveliness token alive while the session (process) is; `undeclare()` to drop it."""
     return session.liveliness().declare_token(key_expr)

@@ -1,0 +1,125 @@
+"""`swarm-bridge sensors`: Camera and Range on the bus from the vehicles' own telemetry (ground station).
+
+    swarm-bridge sensors SCENARIO --vehicle I=URL [--vehicle ...] [--origin LAT,LON,ALT | --origin home:I]
+        [--zenoh-connect EP ...] [--zenoh-config F] [--run-id ID] [--seed N] [--speedup S]
+        [--clock-hz HZ | --no-clock] [--telemetry-hz HZ] [--hold-s S] [--max-extrapolation-s S]
+        [--stale-after-s S] [--pose-hz HZ] [--duration S] [--json]
+
+Every vehicle's pose comes over a MAVLink link of its own (URL: stub `udpout:127.0.0.1:BASE+I`,
+ArduCopter SITL `tcp:127.0.0.1:5762+10I`, PX4 SITL `udpout:127.0.0.1:18570+I`); docs/bus.md
+("Ground-station sensors") has the frames, the time base and the counters. Prints
+`swarm-bridge sensors: ready n=<n>` once its bus session is open. SIGINT/SIGTERM: clean stop,
+exit 0; `--json`: the counters as one JSON line on stdout at exit. Bad input: one line, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+
+from controllers.geodesy import Geodetic
+from controllers.scenario import load_scenario
+
+from ..errors import UserError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 via the dispatcher
+        raise UserError(message)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="swarm-bridge sensors", description=__doc__.split("\n\n")[0])
+    p.add_argument("scenario", help="built-in scenario name or TOML path (the same as the agents')")
+    p.add_argument("--vehicle", action="append", default=[], metavar="I=URL", required=True,
+                   help="agent I is the vehicle at pymavlink URL (one per agent)")
+    p.add_argument("--origin", default="home:0", metavar="LAT,LON,ALT|home:I",
+                   help="the shared NED origin: a geodetic point, or vehicle I's HOME_POSITION (default home:0); "
+                        "a negative latitude needs --origin=-35.36,...")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="EP")
+    p.add_argument("--zenoh-config", metavar="FILE")
+    p.add_argument("--run-id", default="default")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    p.add_argument("--speedup", type=float, default=1.0,
+                   help="bus seconds per wall second (only for a stub running faster than real time)")
+    p.add_argument("--clock-hz", type=float, default=50.0, help="bus Clock messages per second (default 50)")
+    p.add_argument("--no-clock", action="store_true", help="publish no Clock (someone else owns it)")
+    p.add_argument("--telemetry-hz", type=float, default=50.0,
+                   help="GLOBAL_POSITION_INT and ATTITUDE_QUATERNION rate asked of each vehicle (default 50)")
+    p.add_argument("--hold-s", type=float, default=0.03,
+                   help="measure an exposure this long after it, so the telemetry around it has arrived (default 0.03)")
+    p.add_argument("--max-extrapolation-s", type=float, default=0.05,
+                   help="extrapolate a pose past its newest sample by at most this (default 0.05)")
+    p.add_argument("--stale-after-s", type=float, default=0.5,
+                   help="a vehicle without telemetry for this long is stale: not measured, measures nothing (default 0.5)")
+    p.add_argument("--pose-hz", type=float, default=10.0, help="Pose messages per second per vehicle (default 10)")
+    p.add_argument("--duration", type=float, help="stop after this many bus seconds")
+    p.add_argument("--json", action="store_true", help="print the counters as one JSON line at exit")
+    return p
+
+
+def _origin(text: str) -> tuple[Geodetic | None, int]:
+    if text.startswith("home:"):
+        k = text[5:]
+        if not k.isdigit():
+            raise UserError(f"--origin: expected home:I or LAT,LON,ALT, got {text!r}")
+        return None, int(k)
+    try:
+        return Geodetic.parse(text), 0
+    except ValueError as e:
+        raise UserError(f"--origin: {e}") from None
+
+
+def _vehicles(items: list[str]) -> dict[int, str]:
+    out: dict[int, str] = {}
+    for it in items:
+        k, sep, url = it.partition("=")
+        if not sep or not k.strip().isdigit() or not url:
+            raise UserError(f"--vehicle: expected I=URL, got {it!r}")
+        if int(k) in out:
+            raise UserError(f"--vehicle: agent {int(k)} given twice")
+        out[int(k)] = url
+    return out
+
+
+def main(argv: list[str]) -> int:
+    args = _parser().parse_args(argv)
+    sc = load_scenario(args.scenario)
+    from ..bus.keys import check_run_id
+    from ..sensors import GroundSensors, SensorsOptions
+
+    try:
+        check_run_id(args.run_id)
+    except ValueError as e:
+        raise UserError(f"--run-id: {e}") from None
+    origin, home_k = _origin(args.origin)
+    opts = SensorsOptions(
+        scenario=sc, vehicles=_vehicles(args.vehicle), origin=origin, origin_home=home_k,
+        zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, run_id=args.run_id, seed=args.seed,
+        speedup=args.speedup, clock_hz=None if args.no_clock else args.clock_hz, telemetry_hz=args.telemetry_hz,
+        hold_s=args.hold_s, max_extrapolation_s=args.max_extrapolation_s, stale_after_s=args.stale_after_s,
+        pose_hz=args.pose_hz, duration_s=args.duration)
+    if args.duration is not None and not args.duration > 0:
+        raise UserError(f"--duration: must be > 0, got {args.duration:g}")
+    gs = GroundSensors(opts)
+    previous = {}
+
+    def on_signal(signum, frame):
+        gs.request_stop()
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        previous[s] = signal.signal(s, on_signal)
+    try:
+        with gs:
+            print(f"swarm-bridge sensors: ready n={sc.n}", flush=True)
+            code = gs.run()
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    if args.json:
+        print(json.dumps(gs.stats()), flush=True)
+    else:
+        print(f"swarm-bridge sensors: {json.dumps(gs.stats())}", file=sys.stderr, flush=True)
+    return code

@@ -1,0 +1,579 @@
+"""Ground-station sensors: Camera and Range on the bus from every vehicle's own MAVLink telemetry.
+
+What a camera on vehicle i would see of vehicle j, computed from where the autopilots say they
+are, with the stub's sensor model (controllers/measurement.py through bus.sensor_model), wire
+layout and exposure attitude. docs/bus.md ("Ground-station sensors") is the contract; in short:
+
+- One MAVLink link per vehicle (`TelemetryLink`, as a GCS: system 255, component 190), asking
+  for GLOBAL_POSITION_INT, ATTITUDE_QUATERNION and HOME_POSITION with SET_MESSAGE_INTERVAL.
+- Shared frame: local NED about one geodetic origin (given, or vehicle k's HOME_POSITION), from
+  the WGS-84 position (controllers/geodesy.py); attitude and velocity, which each autopilot
+  reports in its own local NED, rotated into it: R_origin_body = ned_rotation(lat, lon) R_local_body.
+- Time: bus time t = speedup x (monotonic - t_start); this process publishes the bus Clock.
+  Vehicle k's time_boot_ms maps to it by t = time_boot_ms / 1000 + o_k, o_k = the minimum of
+  t(receipt) - time_boot_ms / 1000 over the last OFFSET_WINDOW_S (`BootClock`).
+- Agent a's camera exposes on the stub's grid (`CameraGrid`); each exposure t_s is measured at
+  t_s + hold_s from the poses of every vehicle at t_s (controllers/tracks.py: interpolated, or
+  extrapolated by at most max_extrapolation_s). A vehicle without a pose at t_s, or whose last
+  telemetry is older than stale_after_s, measures nothing and is nobody's entry.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import select
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from controllers import geodesy, so3, tracks
+from controllers.geodesy import Geodetic
+
+from .bus import keys
+from .bus.schema import (
+    POSE_EXTRAPOLATED, POSE_STALE, SOURCE_SENSORS, Clock, Event, EventCode, Level, Pose,
+)
+from .bus.sensor_model import T_WALL, CameraGrid, SensorModel
+from .errors import UserError
+from .mavlink_link import mavlink, mavutil
+
+__all__ = ["SensorsOptions", "GroundSensors", "BootClock", "PoseTracks", "TelemetryLink", "OFFSET_WINDOW_S"]
+
+OFFSET_WINDOW_S = 5.0  # s of receipts over which the boot-clock offset is the minimum
+_REBOOT_JUMP_S = 1.0  # time_boot_ms going back by more than this: the autopilot rebooted
+GCS_SYSID, GCS_COMPID = 255, 190  # MAVLink's usual ground-station ids (QGroundControl, MAVSDK)
+_MSG_GPI, _MSG_ATTQ, _MSG_HOME = 33, 31, 242
+
+
+class BootClock:
+    """Maps a vehicle's time_boot_ms to bus time: t_bus = boot_ms / 1000 + offset, offset the
+    least t_recv - boot_ms / 1000 of the receipts in the last `window` bus seconds (the least
+    delayed sample bounds the offset from above; the window follows clock drift)."""
+
+    def __init__(self, window: float = OFFSET_WINDOW_S) -> None:
+        self.window = float(window)
+        self._d: collections.deque = collections.deque()  # (t_recv, offset) with increasing offsets
+        self._last_boot_s = -math.inf
+        self.resets = 0
+
+    def update(self, boot_ms: int, t_recv: float) -> None:
+        b = boot_ms / 1000.0
+        if b < self._last_boot_s - _REBOOT_JUMP_S:
+            self._d.clear()  # rebooted: a new boot clock
+            self.resets += 1
+        self._last_boot_s = b
+        off = t_recv - b
+        d = self._d
+        while d and d[-1][1] >= off:  # monotonic deque: the front is the window's minimum
+            d.pop()
+        d.append((t_recv, off))
+        while d[0][0] < t_recv - self.window:
+            d.popleft()
+
+    @property
+    def ready(self) -> bool:
+        return bool(self._d)
+
+    def to_bus(self, boot_ms: int) -> float:
+        return boot_ms / 1000.0 + self._d[0][1]
+
+
+class PoseTracks:
+    """The last L timestamped position and attitude samples of n vehicles, in the shared frame.
+
+    Positions: ts_p (n, L) bus s, p (n, L, 3) m NED, v (n, L, 3) m/s NED. Attitudes: ts_q (n, L),
+    q (n, L, 4) w, x, y, z body FRD -> shared NED, w (n, L, 3) rad/s body FRD. Rows ascend in
+    time; empty slots are -inf at the front. A sample older than the newest is dropped (counted)."""
+
+    def __init__(self, n: int, L: int = 32) -> None:
+        self.n, self.L = n, L
+        self.ts_p = np.full((n, L), -np.inf)
+        self.p = np.zeros((n, L, 3))
+        self.v = np.zeros((n, L, 3))
+        self.ts_q = np.full((n, L), -np.inf)
+        self.q = np.tile([1.0, 0.0, 0.0, 0.0], (n, L, 1))
+        self.w = np.zeros((n, L, 3))
+        self.out_of_order = np.zeros(n, dtype=np.int64)
+
+    @staticmethod
+    def _push(ts, arrays, i, t, values) -> bool:
+        if t <= ts[i, -1]:
+            return False
+        ts[i, :-1] = ts[i, 1:]
+        ts[i, -1] = t
+        for a, v in zip(arrays, values):
+            a[i, :-1] = a[i, 1:]
+            a[i, -1] = v
+        return True
+
+    def push_position(self, i: int, t: float, p_ned, v_ned) -> None:
+        if not self._push(self.ts_p, (self.p, self.v), i, t, (p_ned, v_ned)):
+            self.out_of_order[i] += 1
+
+    def push_attitude(self, i: int, t: float, q, w_body) -> None:
+        if not self._push(self.ts_q, (self.q, self.w), i, t, (q, w_body)):
+            self.out_of_order[i] += 1
+
+    def newest(self) -> np.ndarray:
+        """(n,) bus time of each vehicle's older of (newest position, newest attitude)."""
+        return np.minimum(self.ts_p[:, -1], self.ts_q[:, -1])
+
+    def at(self, t_q, max_gap: float, max_extrapolation: float):
+        """Poses at t_q (scalar or (n,)): -> (p (n, 3), R (n, 3, 3), q (n, 4), v (n, 3), status (n,)),
+        status the worse of the position's and the attitude's (controllers.tracks)."""
+        n = self.n
+        rows = np.arange(n)
+        kp, sp, st_p = tracks.bracket(self.ts_p, t_q, max_gap, max_extrapolation)
+        kq, sq, st_q = tracks.bracket(self.ts_q, t_q, max_gap, max_extrapolation)
+        k1p, k1q = np.minimum(kp + 1, self.L - 1), np.minimum(kq + 1, self.L - 1)
+        ip, iq = st_p == tracks.INTERPOLATED, st_q == tracks.INTERPOLATED
+        p0, v0 = self.p[rows, kp], self.v[rows, kp]
+        p = np.where(ip[:, None], tracks.lerp(p0, self.p[rows, k1p], np.where(ip, sp, 0.0)),
+                     p0 + v0 * np.where(ip, 0.0, sp)[:, None])
+        v = np.where(ip[:, None], tracks.lerp(v0, self.v[rows, k1p], np.where(ip, sp, 0.0)), v0)
+        q0 = self.q[rows, kq]
+        q = np.where(iq[:, None], tracks.slerp(q0, self.q[rows, k1q], np.where(iq, sq, 0.0)),
+                     tracks.extrapolate_q(q0, self.w[rows, kq], np.where(iq, 0.0, sq)))
+        q = q * np.where(q[:, :1] < 0, -1.0, 1.0)
+        R = so3.quat_wxyz_to_matrix(q)
+        return p, R, q, v, np.maximum(st_p, st_q)
+
+
+class TelemetryLink:
+    """One vehicle's MAVLink link, as a ground station (255/190): 1 Hz HEARTBEAT (MAV_TYPE_GCS),
+    streams asked for with MAV_CMD_SET_MESSAGE_INTERVAL (re-asked until acknowledged), HOME_POSITION
+    asked for with MAV_CMD_REQUEST_MESSAGE until it arrives. `poll()` -> the decoded messages."""
+
+    def __init__(self, url: str, rates_hz: dict[int, float]) -> None:
+        self.url = url
+        self.rates_hz = dict(rates_hz)
+        self.conn = None
+        self.target_system = 0
+        self.target_component = 0
+        self.acked: set[int] = set()
+        self.home_seen = False
+        self._t_hb = -math.inf
+        self._t_req = -math.inf
+        self._t_open_try = -math.inf
+        self.open_error: str | None = None
+        self.received = 0
+        self.bad_data = 0
+
+    def open(self, now: float) -> bool:
+        """Try to open (a TCP port may not be up yet: retried every second). -> open."""
+        if self.conn is not None:
+            return True
+        if now - self._t_open_try < 1.0:
+            return False
+        self._t_open_try = now
+        try:
+            self.conn = mavutil.mavlink_connection(self.url, source_system=GCS_SYSID, source_component=GCS_COMPID,
+                                                   dialect="common", autoreconnect=False)
+            self.conn.mav.robust_parsing = True
+            self.open_error = None
+        except Exception as e:  # refused TCP, bad URL: pymavlink raises bare OS / Value errors
+            self.open_error = f"{type(e).__name__}: {e}"
+            self.conn = None
+        return self.conn is not None
+
+    def fileno(self) -> int | None:
+        fd = getattr(self.conn, "fd", None) if self.conn is not None else None
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
+    def close(self) -> None:
+        if self.conn is not None:
+            try:
+                self.conn.close()
+            except Exception:
+                pass
+            self.conn = None
+
+    def service(self, now: float) -> None:
+        """Heartbeat and (re)requests; call every loop (cheap when nothing is due)."""
+        c = self.conn
+        if c is None:
+            return
+        try:
+            if now - self._t_hb >= 1.0 or (not self.target_system and now - self._t_hb >= 0.25):
+                c.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE)
+                self._t_hb = now
+            if self.target_system and now - self._t_req >= 1.0:
+                self._t_req = now
+                for msg_id, hz in self.rates_hz.items():
+                    if msg_id not in self.acked:
+                        c.mav.command_long_send(self.target_system, self.target_component,
+                                                mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(msg_id), 1e6 / hz,
+                                                0, 0, 0, 0, 0)
+                if not self.home_seen:
+                    c.mav.command_long_send(self.target_system, self.target_component,
+                                            mavlink.MAV_CMD_REQUEST_MESSAGE, 0, float(_MSG_HOME), 0, 0, 0, 0, 0, 0)
+        except OSError:
+            pass  # a TCP peer gone or a UDP port not there yet: the heartbeat retries
+
+    def poll(self) -> list:
+        out = []
+        c = self.conn
+        if c is None:
+            return out
+        for _ in range(10000):
+            try:
+                m = c.recv_msg()
+            except (OSError, ConnectionError):
+                break
+            if m is None:
+                break
+            t = m.get_type()
+            if t == "BAD_DATA":
+                self.bad_data += 1
+                continue
+            self.received += 1
+            if t == "HEARTBEAT":
+                if m.autopilot == mavlink.MAV_AUTOPILOT_INVALID or m.type == mavlink.MAV_TYPE_GCS:
+                    continue  # a GCS or companion on a shared link, not the vehicle
+                if not self.target_system:
+                    self.target_system, self.target_component = m.get_srcSystem(), m.get_srcComponent()
+                continue
+            if self.target_system and m.get_srcSystem() != self.target_system:
+                continue
+            if t == "COMMAND_ACK" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and m.result == 0:
+                # an ACK does not say which message: count the requests acknowledged in order
+                pending = [k for k in self.rates_hz if k not in self.acked]
+                if pending:
+                    self.acked.add(pending[0])
+                continue
+            if t == "HOME_POSITION":
+                self.home_seen = True
+            out.append(m)
+        return out
+
+
+@dataclass
+class SensorsOptions:
+    scenario: object
+    vehicles: dict[int, str]  # agent id -> pymavlink URL (every id 0..n-1)
+    origin: Geodetic | None = None  # None: the HOME_POSITION of vehicle `origin_home`
+    origin_home: int = 0
+    zenoh_connect: list[str] = field(default_factory=list)
+    zenoh_config: str | None = None
+    run_id: str = "default"
+    seed: int = 0
+    speedup: float = 1.0
+    clock_hz: float | None = 50.0  # None: publish no Clock
+    telemetry_hz: float = 50.0
+    hold_s: float = 0.03
+    max_extrapolation_s: float = 0.05
+    stale_after_s: float = 0.5
+    pose_hz: float = 10.0
+    duration_s: float | None = None
+    stats_period_s: float = 10.0
+    sink: Callable[[str, bytes], None] | None = None  # tests: (key, payload) instead of zenoh
+
+    def check(self) -> None:
+        n = self.scenario.n
+        if sorted(self.vehicles) != list(range(n)):
+            missing = sorted(set(range(n)) - set(self.vehicles))
+            raise UserError(f"--vehicle: scenario {self.scenario.name} has agents 0..{n - 1}; missing {missing}")
+        if not 0 <= self.origin_home < n:
+            raise UserError(f"--origin home:{self.origin_home}: no such vehicle (0..{n - 1})")
+        for name in ("speedup", "telemetry_hz", "pose_hz", "stale_after_s", "stats_period_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise UserError(f"--{name.replace('_', '-')}: must be > 0, got {v:g}")
+        for name in ("hold_s", "max_extrapolation_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise UserError(f"--{name.replace('_', '-')}: must be >= 0, got {v:g}")
+        if self.clock_hz is not None and not (math.isfinite(self.clock_hz) and self.clock_hz > 0):
+            raise UserError(f"--clock-hz: must be > 0, got {self.clock_hz:g}")
+
+
+class GroundSensors:
+    """The `swarm-bridge sensors` process. `with GroundSensors(opts) as gs: gs.run()`;
+    `request_stop()` (signal handlers) ends `run()` on the normal path; `stats()` the counters."""
+
+    def __init__(self, opts: SensorsOptions) -> None:
+        opts.check()
+        self.opts = o = opts
+        sc = o.scenario
+        self.n = n = sc.n
+        self.model = SensorModel(sc, o.seed)
+        self.grid = CameraGrid(n, sc.sensors.rate_hz, bool(sc.sensors.stagger))
+        self.latency = float(sc.sensors.latency_s)
+        self.tracks = PoseTracks(n)
+        self.clocks = [BootClock() for _ in range(n)]
+        rates = {_MSG_GPI: o.telemetry_hz, _MSG_ATTQ: o.telemetry_hz, _MSG_HOME: 1.0}
+        self.links = [TelemetryLink(o.vehicles[i], rates) for i in range(n)]
+        self.origin: Geodetic | None = o.origin
+        self.homes: list[Geodetic | None] = [None] * n
+        # the gap two samples may span and still be interpolated: a few telemetry periods
+        self.max_gap = 4.0 / o.telemetry_hz
+        self._stop = threading.Event()
+        self._t0 = time.monotonic()
+        self.session = None
+        self._pubs: dict[str, object] = {}
+        self._token = None
+        self._queue: collections.deque = collections.deque()
+        self._fresh = np.zeros(n, dtype=bool)
+        self._ever_fresh = np.zeros(n, dtype=bool)
+        self._clock_seq = 0
+        self._pose_seq = np.zeros(n, dtype=np.int64)
+        self._R_origin_local = np.full((n, 3, 3), np.nan)  # each vehicle's local NED -> shared NED
+        self._t_rx = np.full(n, -np.inf)  # bus time of each vehicle's newest telemetry receipt
+        self.counts = {
+            "exposures": np.zeros(n, dtype=np.int64),  # camera grid points of each agent
+            "measured": np.zeros(n, dtype=np.int64),  # exposures published (the vehicle fresh)
+            "stale": np.zeros(n, dtype=np.int64),  # exposures skipped: no pose / stale telemetry
+            "extrapolated": np.zeros(n, dtype=np.int64),  # exposures whose own pose was extrapolated
+            "telemetry": np.zeros(n, dtype=np.int64),  # GLOBAL_POSITION_INT + ATTITUDE_QUATERNION used
+            "no_fix": np.zeros(n, dtype=np.int64),  # GLOBAL_POSITION_INT without a position (lat = lon = 0)
+            "before_origin": np.zeros(n, dtype=np.int64),  # telemetry before the shared origin was known
+        }
+        self.published = 0
+        self.publish_errors = 0
+        self.last_error: str | None = None
+        self._cam_keys = [keys.camera(o.run_id, a) for a in range(n)]
+        self._rng_keys = [keys.range_(o.run_id, a) for a in range(n)]
+        self._pose_keys = [keys.pose(o.run_id, a) for a in range(n)]
+        self._clock_key = keys.clock(o.run_id)
+        self._event_key = keys.source_event(o.run_id, "sensors")
+
+    # ------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> "GroundSensors":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def start(self) -> None:
+        o = self.opts
+        if o.sink is None:
+            import zenoh
+
+            from .bus.session import declare_publisher, declare_token, open_session
+
+            mode = "client" if o.zenoh_connect and o.zenoh_config is None else None
+            self.session = open_session(mode=mode, connect=o.zenoh_connect, config_file=o.zenoh_config,
+                                        connect_timeout_s=10.0 if mode == "client" else None)
+            for k in self._cam_keys + self._rng_keys + self._pose_keys + [self._event_key]:
+                self._pubs[k] = declare_publisher(self.session, k)
+            self._pubs[self._clock_key] = self.session.declare_publisher(
+                self._clock_key, congestion_control=zenoh.CongestionControl.DROP, express=True)
+            self._token = declare_token(self.session, keys.alive_sensors(o.run_id))
+        self._t0 = time.monotonic()
+        now = self.now()
+        for link in self.links:
+            link.open(now)
+        src = "given" if self.origin is not None else f"HOME_POSITION of vehicle {o.origin_home}"
+        self.event(EventCode.STARTED, f"sensors: n={self.n} rate={self.opts.scenario.sensors.rate_hz:g} Hz "
+                   f"hold={o.hold_s:g} s origin {src}")
+
+    def close(self) -> None:
+        from .bus.session import release
+
+        for link in self.links:
+            link.close()
+        release(self._token, *self._pubs.values(), self.session)
+        self._pubs.clear()
+        self._token = self.session = None
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    def now(self) -> float:
+        """Bus time: speedup x monotonic seconds since start."""
+        return self.opts.speedup * (time.monotonic() - self._t0)
+
+    # ------------------------------------------------------------------ output
+    def _put(self, key: str, payload: bytes) -> None:
+        try:
+            if self.opts.sink is not None:
+                self.opts.sink(key, payload)
+            else:
+                self._pubs[key].put(payload)
+            self.published += 1
+        except Exception as e:  # the bus must not stop the measurements: count and go on
+            self.publish_errors += 1
+            self.last_error = f"{key}: {type(e).__name__}: {e}"
+
+    def event(self, code: int, text: str, level: int = Level.INFO) -> None:
+        self._put(self._event_key, Event(SOURCE_SENSORS, self.now(), int(level), int(code), text, time.time()).encode())
+
+    def stats(self) -> dict:
+        c = {k: v.tolist() for k, v in self.counts.items()}
+        return {"origin": None if self.origin is None else [self.origin.lat_deg, self.origin.lon_deg, self.origin.alt_m],
+                **c, "model": dict(self.model.counts), "missed_exposures": self.grid.missed,
+                "out_of_order": self.tracks.out_of_order.tolist(),
+                "link_bad_data": [lk.bad_data for lk in self.links],
+                "boot_clock_resets": [bc.resets for bc in self.clocks],
+                "published": self.published, "publish_errors": self.publish_errors}
+
+    # ------------------------------------------------------------------ telemetry in
+    def _on_message(self, i: int, m, t_recv: float) -> None:
+        t = m.get_type()
+        if t == "HOME_POSITION":
+            home = Geodetic(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
+            if self.homes[i] != home:
+                self.homes[i] = home
+                self.event(EventCode.GENERIC, f"vehicle {i} home {home.lat_deg:.7f},{home.lon_deg:.7f},{home.alt_m:.2f}")
+            if self.origin is None and i == self.opts.origin_home:
+                self.origin = home
+                self.event(EventCode.READY, f"shared origin = home of vehicle {i}: "
+                           f"{home.lat_deg:.7f},{home.lon_deg:.7f},{home.alt_m:.2f}")
+            return
+        if t not in ("GLOBAL_POSITION_INT", "ATTITUDE_QUATERNION"):
+            return
+        bc = self.clocks[i]
+        bc.update(m.time_boot_ms, t_recv)
+        if self.origin is None:
+            self.counts["before_origin"][i] += 1
+            return
+        t_s = bc.to_bus(m.time_boot_ms)
+        tr = self.tracks
+        if t == "GLOBAL_POSITION_INT":
+            if m.lat == 0 and m.lon == 0:
+                self.counts["no_fix"][i] += 1
+                return
+            lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3
+            p = geodesy.geodetic_to_ned(lat, lon, alt, self.origin)
+            self._R_origin_local[i] = geodesy.ned_rotation(lat, lon, self.origin)
+            v = self._R_origin_local[i] @ np.array([m.vx, m.vy, m.vz], dtype=float) * 0.01
+            tr.push_position(i, t_s, p, v)
+        else:
+            if not np.isfinite(self._R_origin_local[i, 0, 0]):
+                return  # no position yet: its local NED is not known
+            q = np.array([m.q1, m.q2, m.q3, m.q4], dtype=float)
+            nq = float(np.linalg.norm(q))
+            if not (math.isfinite(nq) and abs(nq - 1.0) < 1e-3):
+                return
+            R = self._R_origin_local[i] @ so3.quat_wxyz_to_matrix(q / nq)
+            tr.push_attitude(i, t_s, so3.matrix_to_quat_wxyz(R), (m.rollspeed, m.pitchspeed, m.yawspeed))
+        self.counts["telemetry"][i] += 1
+
+    def _read_links(self, wait_s: float) -> None:
+        fds = [fd for fd in (lk.fileno() for lk in self.links) if fd is not None]
+        if wait_s > 0:
+            if fds:
+                try:
+                    select.select(fds, [], [], wait_s)
+                except (OSError, ValueError):
+                    time.sleep(min(wait_s, 0.01))
+            else:
+                self._stop.wait(wait_s)
+        for i, lk in enumerate(self.links):
+            msgs = lk.poll()
+            if msgs:
+                t_recv = self.now()
+                for m in msgs:
+                    self._on_message(i, m, t_recv)
+
+    # ------------------------------------------------------------------ measurements out
+    def _measure(self, now: float) -> None:
+        o = self.opts
+        g = self.grid
+        if g.next is None:
+            g.start(now)
+        while g.next is not None and g.next + o.hold_s <= now:
+            due = g.due(g.next + 1e-12)
+            t_s = float(g.points(due).min())
+            due = due[g.points(due) <= t_s + 1e-9]
+            self._expose(due, t_s, now)
+            g.advance(due, t_s)
+
+    def _expose(self, due: np.ndarray, t_s: float, now: float) -> None:
+        o = self.opts
+        c = self.counts
+        p, R, _q, _v, status = self.tracks.at(t_s, self.max_gap, o.max_extrapolation_s)
+        fresh = (status != tracks.UNAVAILABLE) & (now - self._t_rx <= o.stale_after_s)
+        self._set_fresh(fresh)
+        c["exposures"][due] += 1
+        obs = due[fresh[due]]
+        c["stale"][due[~fresh[due]]] += 1
+        c["extrapolated"][obs[status[obs] == tracks.EXTRAPOLATED]] += 1
+        if len(obs):
+            c["measured"][obs] += 1
+            cams, rngs = self.model.sample_wire(t_s, p, R, self.grid.seq[obs].tolist(), agents=obs, valid=fresh)
+            self._queue.append((t_s + max(self.latency, 0.0), obs.tolist(), cams, rngs))
+
+    def _set_fresh(self, fresh: np.ndarray) -> None:
+        changed = np.flatnonzero(fresh != self._fresh)
+        for i in changed.tolist():
+            if fresh[i]:
+                self.event(EventCode.RESUMED, f"vehicle {i}: telemetry fresh, measured")
+            elif self._ever_fresh[i]:
+                self.event(EventCode.STALE, f"vehicle {i}: telemetry stale, not measured", Level.WARNING)
+        self._ever_fresh |= fresh
+        self._fresh = fresh.copy()
+
+    def _deliver(self, now: float) -> None:
+        q = self._queue
+        while q and now >= q[0][0]:
+            _, agents, cams, rngs = q.popleft()
+            stamp, join = T_WALL.pack, b"".join
+            for keys_, msgs in ((self._cam_keys, cams), (self._rng_keys, rngs)):
+                for a, (pre, cols) in zip(agents, msgs):
+                    self._put(keys_[a], join((pre, stamp(time.time()), cols)))
+
+    def _publish_poses(self, now: float) -> None:
+        o = self.opts
+        t = now - o.hold_s
+        p, _R, q, v, status = self.tracks.at(t, self.max_gap, o.max_extrapolation_s)
+        newest = self.tracks.newest()
+        for i in np.flatnonzero(np.isfinite(newest)).tolist():
+            if status[i] == tracks.UNAVAILABLE:
+                # the last known pose, flagged stale
+                p_i, q_i, v_i = self.tracks.p[i, -1], self.tracks.q[i, -1], self.tracks.v[i, -1]
+                flags, t_i = POSE_STALE, float(min(self.tracks.ts_p[i, -1], self.tracks.ts_q[i, -1]))
+            else:
+                p_i, q_i, v_i, t_i = p[i], q[i], v[i], t
+                flags = POSE_EXTRAPOLATED if status[i] == tracks.EXTRAPOLATED else 0
+            self._put(self._pose_keys[i], Pose(i, int(self._pose_seq[i]), t_i, time.time(), p_i, q_i, v_i, flags).encode())
+            self._pose_seq[i] += 1
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> int:
+        o = self.opts
+        clock_period = None if o.clock_hz is None else 1.0 / o.clock_hz
+        pose_period = 1.0 / o.pose_hz
+        next_clock = next_pose = 0.0
+        next_stats = o.stats_period_s
+        t_end = math.inf if o.duration_s is None else o.duration_s
+        while not self._stop.is_set():
+            now = self.now()
+            if now >= t_end:
+                break
+            for lk in self.links:
+                if lk.open(now):
+                    lk.service(now)
+            deadlines = [next_pose, next_stats, t_end, now + 0.02]
+            if clock_period is not None:
+                deadlines.append(next_clock)
+            if self.grid.next is not None:
+                deadlines.append(self.grid.next + o.hold_s)
+            if self._queue:
+                deadlines.append(self._queue[0][0])
+            wait = (min(deadlines) - now) / o.speedup
+            before = self.counts["telemetry"].copy()
+            self._read_links(max(0.0, wait))
+            self._t_rx[self.counts["telemetry"] != before] = self.now()
+            now = self.now()
+            if clock_period is not None and now >= next_clock:
+                self._put(self._clock_key, Clock(now, o.speedup, self._clock_seq, time.time()).encode())
+                self._clock_seq += 1
+                next_clock = (math.floor(now / clock_period + 1e-9) + 1) * clock_period
+            if self.origin is not None:
+                self._measure(now)
+                self._deliver(now)
+                if now >= next_pose:
+                    self._publish_poses(now)
+                    next_pose = (math.floor(now / pose_period + 1e-9) + 1) * pose_period
+            if now >= next_stats:
+                self.event(EventCode.GENERIC, "counters " + json.dumps(self.stats(), separators=(",", ":")))
+                next_stats = now + o.stats_period_s
+        self.event(EventCode.STOPPED, "sensors: stopped")
+        return 0
