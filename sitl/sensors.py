@@ -84,10 +84,12 @@ class SensorPublisher:
         self._pubs: dict[str, object] = {}
         self._flush_pubs: dict[str, object] = {}
         self._token = self._queryable = None
+        self._reliable = None
         self._started = False
         if session is not None:
             import zenoh
 
+            from swarm_bridge.bus.offloop import ReliableSender, stream_publisher
             from swarm_bridge.bus.session import declare_publisher, declare_token, serve_formation
 
             try:
@@ -97,13 +99,16 @@ class SensorPublisher:
                 # the whole batch at once: no message waits for a later one (measured in
                 # tests/bench/bench_sitl.py --zenoh: ~25-40 % less SITL CPU, sample -> subscriber
                 # not later). batch_bursts=False: every put express (one write per message).
+                # Measurements are streaming data (DROP: a link that cannot take them never holds
+                # the vehicle loop); events are reliable, put from a thread of their own.
                 for k in self._cam_keys + self._rng_keys:
-                    self._pubs[k] = declare_publisher(session, k, express=not batch_bursts)
+                    self._pubs[k] = stream_publisher(session, k, express=not batch_bursts)
                 self._pubs[self._event_key] = declare_publisher(session, self._event_key)
+                self._reliable = ReliableSender("sitl-events")
                 if batch_bursts:  # staggered: any agent's message may end a burst
                     last = (self._cam_keys + self._rng_keys) if self.grid.phase.any() else (self._cam_keys[-1], self._rng_keys[-1])
                     for k in last:
-                        self._flush_pubs[k] = declare_publisher(session, k, express=True)
+                        self._flush_pubs[k] = stream_publisher(session, k, express=True)
                 self._pubs[self._clock_key] = session.declare_publisher(
                     self._clock_key, congestion_control=zenoh.CongestionControl.DROP, express=True)
                 self._queryable = serve_formation(session, run_id, Formation.from_scenario(scenario))
@@ -199,8 +204,13 @@ class SensorPublisher:
     # ---------------------------------------------------------------- misc
 
     def event(self, t_sim: float, code: int, text: str, level: int = Level.INFO) -> None:
-        """Publish a SITL event (source SOURCE_SITL) on sb/<run>/event/sitl."""
-        self._put(self._event_key, Event(SOURCE_SITL, t_sim, level, code, text, time.time()).encode())
+        """Publish a SITL event (source SOURCE_SITL) on sb/<run>/event/sitl (reliable, off the loop)."""
+        payload = Event(SOURCE_SITL, t_sim, level, code, text, time.time()).encode()
+        if self._reliable is None:
+            self._put(self._event_key, payload)
+            return
+        self._reliable.put(self._pubs[self._event_key], payload)
+        self.published += 1
 
     @property
     def missed_samples(self) -> int:
@@ -220,6 +230,8 @@ class SensorPublisher:
         if self._closed:
             return
         self._closed = True
+        if self._reliable is not None:
+            self._reliable.close(timeout=2.0)
         for obj in [self._token, self._queryable, *self._pubs.values(), *self._flush_pubs.values()]:
             if obj is not None:
                 try:

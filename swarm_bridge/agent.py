@@ -452,6 +452,7 @@ class Agent:
         self.link = None
         self._subs: list = []
         self._pubs: dict = {}
+        self._reliable = None  # ReliableSender of the Events (start() makes it)
         self._token = None
         # latest bus data (written by zenoh callbacks under _lock)
         self.camera: Camera | None = None
@@ -536,6 +537,7 @@ class Agent:
 
     # ------------------------------------------------------------------ bus
     def start(self) -> None:
+        from .bus.offloop import ReliableSender, stream_publisher
         from .bus.session import BusSubscriber, declare_publisher, declare_token, open_session
         from .mavlink_link import VehicleLink
 
@@ -547,8 +549,12 @@ class Agent:
         mode = "client" if o.zenoh_connect and o.zenoh_config is None else None
         self.session = open_session(mode=mode, connect=o.zenoh_connect, config_file=o.zenoh_config,
                                     connect_timeout_s=10.0 if mode == "client" else None)
-        self._pubs = {k: declare_publisher(self.session, key) for k, key in
-                      (("share", keys.share(run, i)), ("state", keys.state(run, i)), ("event", keys.event(run, i)))}
+        # Share and State are streaming (DROP: a partitioned or stalled link never holds the
+        # control loop, a newer one supersedes); Events are reliable, put off the loop
+        self._pubs = {"share": stream_publisher(self.session, keys.share(run, i)),
+                      "state": stream_publisher(self.session, keys.state(run, i)),
+                      "event": declare_publisher(self.session, keys.event(run, i))}
+        self._reliable = ReliableSender(f"agent{i}-events")
         # Only the camera, which starts a tick, runs a callback in zenoh's receiving thread (direct:
         # decode, copy, wake). Range, Clock and the neighbours' Shares wait in zenoh's queues and
         # are decoded on this thread after each tick's send (`_drain_bus`): no GIL hand-off per
@@ -624,10 +630,9 @@ class Agent:
 
     def event(self, code: int, text: str, level: int = Level.INFO) -> None:
         t = self.t_clock if math.isfinite(self.t_clock) else math.nan
-        try:
-            self._pubs["event"].put(Event(self.i, t, int(level), int(code), text, time.time()).encode())
-        except Exception:
-            pass
+        pub = self._pubs.get("event")
+        if pub is not None and self._reliable is not None:
+            self._reliable.put(pub, Event(self.i, t, int(level), int(code), text, time.time()).encode())
         if level >= Level.WARNING:
             print(f"swarm-bridge agent {self.i}: {text}", file=sys.stderr, flush=True)
 
@@ -1160,6 +1165,9 @@ class Agent:
                 self.event(EventCode.STOPPED, text)
                 print(f"swarm-bridge agent {self.i}: {text}", file=sys.stderr, flush=True)
         finally:
+            if self._reliable is not None:  # the last events reach the bus before it closes
+                self._reliable.close(timeout=2.0)
+                self._reliable = None
             for s in self._subs:
                 s.close()
             self._subs = []

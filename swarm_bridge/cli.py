@@ -18,6 +18,7 @@ COMMANDS: dict[str, str] = {
     "agent": "the per-vehicle controller process (companion computer)",
     "sensors": "ground-station cameras and ranges from every vehicle's MAVLink telemetry (real autopilots)",
     "router": "a router-mode Zenoh session for multi-machine setups",
+    "monitor": "the formation monitor as a bus node (ground station): metrics, summary, lost agents",
     "record": "subscribe on the bus and record to rerun (.rrd, viewer, gRPC)",
     "review": "read an .rrd back: convergence, errors, failsafes, latency; plots",
 }

@@ -42,6 +42,9 @@ FAST_LEASE_MS = 1000  # transport/link/tx/lease: a hung peer is declared gone af
 FAST_KEEP_ALIVE = 4
 
 _DEFAULT_LISTEN = zenoh.Config().get_json("listen/endpoints")  # zenoh's per-mode defaults (all interfaces)
+_DATA_QUEUE = "transport/link/tx/queue/size/data"
+_DEFAULT_DATA_QUEUE = zenoh.Config().get_json(_DATA_QUEUE)
+DATA_QUEUE_BATCHES = 16  # zenoh's maximum (its default: 2)
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|unixpipe|serial|vsock)/[^\s]+$")
 
 
@@ -114,6 +117,10 @@ def zenoh_config(
             conf.insert_json5("listen/endpoints", json.dumps([]))
         if connect:
             conf.insert_json5("connect/endpoints", json.dumps(connect))
+        if conf.get_json(_DATA_QUEUE) == _DEFAULT_DATA_QUEUE:
+            # DROP (streaming) puts are dropped only when this queue is full: a few ms of a
+            # starved TX thread must not cost measurements, a partitioned link still drops
+            conf.insert_json5(_DATA_QUEUE, str(DATA_QUEUE_BATCHES))
         if connect_timeout_s is not None:
             conf.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_s * 1000)))
         if fast_lease:
@@ -167,10 +174,12 @@ def make_zid() -> str:
 def batch_towards(zids: Sequence[str], key_expr: str = "**") -> list[dict]:
     """`qos/network` rules for a router: PUTs on `key_expr` it forwards to the sessions `zids`
     lose the express flag, so they travel in batches (several messages per write and per
-    read on both sides) instead of one frame each: for a recorder, which needs throughput,
-    not per-message latency. Publishers and every other route keep their own QoS."""
+    read on both sides) instead of one frame each, and are BLOCK: for a recorder on the
+    router's machine, which needs throughput and every message (streaming data is DROP
+    elsewhere: a recorder that falls behind for a moment must not lose it; it queues).
+    Publishers and every other route keep their own QoS."""
     return [{"id": "batch_towards", "zids": list(zids), "messages": ["put"], "flows": ["egress"],
-             "key_exprs": [key_expr], "overwrite": {"express": False}}]
+             "key_exprs": [key_expr], "overwrite": {"express": False, "congestion_control": "block"}}]
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:

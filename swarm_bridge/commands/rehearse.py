@@ -55,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--run-id", default=None, help="bus run id, key prefix sb/<run-id>/ (default: a fresh one)")
     ap.add_argument("--seed", type=int, default=0, help="sensor noise seed passed to the SITL")
     ap.add_argument("--quiet", action="store_true", help="no live table")
+    ap.add_argument("--hosts", type=int, metavar="K", default=None,
+                    help="spread the run over a ground station and K agent hosts, built as network "
+                         "namespaces (root); see docs/deployment.md")
     return ap
 
 
@@ -91,6 +94,10 @@ def print_summary(summary: dict, stream) -> None:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
+    if args.hosts is not None:
+        from swarm_bridge.commands.rehearse_hosts import main_hosts
+
+        return main_hosts(args)
     from swarm_bridge.rehearsal import Rehearsal, RehearsalConfig, RehearsalError
 
     if args.no_record and (args.viewer or args.serve is not None):

@@ -1,8 +1,10 @@
-"""`swarm-bridge router --listen ENDPOINT [--listen ...] [--config FILE] [--fast-lease]`
+"""`swarm-bridge router --listen ENDPOINT [--listen ...] [--connect ENDPOINT ...] [--config FILE] [--fast-lease]`
 
 A router-mode Zenoh session (no zenohd is installable here): agents, the SITL world and the
 recorder on other machines connect to it as clients. Scouting is off; it routes only between
-the sessions that connect to its endpoints. SIGINT and SIGTERM stop it the same way; a port
+the sessions that connect to its endpoints and the routers it is told to `--connect` to (a
+companion computer's router linked to the ground station's; zenoh retries that link for as
+long as the router runs, so either side may restart). SIGINT and SIGTERM stop it the same way; a port
 already in use is one line on stderr and exit 2.
 """
 
@@ -13,7 +15,7 @@ import signal
 import sys
 import threading
 
-from swarm_bridge.bus.session import open_session
+from swarm_bridge.bus.session import batch_towards, open_session
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -21,6 +23,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default tcp/127.0.0.1:7447 "
                         "unless the config file has listen endpoints)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="another router to link to, e.g. tcp/10.0.0.1:7447 (repeatable)")
+    p.add_argument("--recorder-zid", action="append", default=[], metavar="HEX",
+                   help="zenoh id of a recorder on this machine (its `record --zenoh-id`): what is forwarded "
+                        "to it travels batched and reliable (repeatable)")
     p.add_argument("--config", metavar="FILE", help="zenoh json5 config (TLS, user/password auth, access control)")
     p.add_argument("--fast-lease", action="store_true", help="1 s transport lease: a hung client is dropped in ~1 s")
     return p
@@ -37,9 +44,12 @@ def main(argv: list[str]) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     session = None
     try:
-        session = open_session("router", listen=listen, config_file=args.config, fast_lease=args.fast_lease)
+        overrides = {"qos/network": batch_towards(args.recorder_zid)} if args.recorder_zid else None
+        session = open_session("router", listen=listen, connect=args.connect, config_file=args.config,
+                               fast_lease=args.fast_lease, overrides=overrides)
         where = ", ".join(listen) if listen else f"the endpoints of {args.config}"
-        print(f"swarm-bridge router: listening on {where}", flush=True)
+        linked = f", linked to {', '.join(args.connect)}" if args.connect else ""
+        print(f"swarm-bridge router: listening on {where}{linked}", flush=True)
         while not stop.wait(0.5):
             pass
         print("swarm-bridge router: stopping", file=sys.stderr, flush=True)

@@ -1,0 +1,66 @@
+"""`swarm-bridge rehearse --hosts K`: the rehearsal over a ground station and K agent hosts, each a
+network namespace made for the run (swarm_bridge.netns, needs root) and removed after it; the
+processes, routers and links of swarm_bridge.multihost. Same summary and exit codes as rehearse.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+
+from swarm_bridge.errors import UserError
+
+UNSUPPORTED = ("law", "viewer", "serve", "until_converged")
+
+
+def main_hosts(args) -> int:
+    from swarm_bridge.commands.rehearse import _json_default, print_summary
+    from swarm_bridge.multihost import HostsConfig, MultiHostRehearsal
+    from swarm_bridge.netns import NetnsError, NetnsLab, netns_available
+    from swarm_bridge.rehearsal import RehearsalError
+
+    if args.hosts < 1:
+        raise UserError(f"--hosts {args.hosts}: at least 1 agent host")
+    for name in UNSUPPORTED:
+        if getattr(args, name, None) not in (None, False):
+            raise UserError(f"--{name.replace('_', '-')} is not supported with --hosts")
+    reason = netns_available()
+    if reason:
+        raise UserError(f"--hosts needs network namespaces: {reason}")
+    cfg = HostsConfig(scenario=args.scenario, agent_hosts=args.hosts, duration=args.duration, speedup=args.speedup,
+                      autopilot=args.autopilot, airframe=args.airframe, seed=args.seed, run_dir=args.run_dir,
+                      run_id=args.run_id, record=not args.no_record, rrd=args.rrd)
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    failure = None
+    mh = None
+    try:
+        with NetnsLab(k=args.hosts) as lab:
+            mh = MultiHostRehearsal(cfg, lab, stop_event=stop)
+            try:
+                mh.start()
+                mh.run()
+            except (RehearsalError, NetnsError) as e:
+                failure = str(e)
+            finally:
+                mh.stop()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    summary = mh.summary()
+    if failure and "error" not in summary:
+        summary["error"] = failure.splitlines()[0]
+        summary["converged"] = False
+    out = sys.stderr if args.json else sys.stdout
+    if failure or mh.error:
+        print(f"swarm-bridge rehearse: {failure or mh.error}", file=sys.stderr)
+    print_summary(summary, out)
+    for k in ("hosts", "router_cpu_frac", "reporting_gaps", "agents_lost"):
+        print(f"  {k:22s} {summary.get(k)}", file=out)
+    if args.json:
+        print(json.dumps(summary, allow_nan=False, default=_json_default), flush=True)
+    if mh.interrupted and not summary.get("steps"):
+        return 130
+    return 0 if summary.get("converged") else 1
