@@ -39,7 +39,8 @@ MONITOR_READY = "swarm-bridge monitor: ready"
 
 class StateFeed:
     """Agents' States into a MonitorCore: rejects a State on another agent's key, keeps the newest
-    State per agent and the sequence offset of a restarted agent (its seq counts from 0 again)."""
+    State per agent and the sequence offset of a restarted agent (its seq counts from 0 again);
+    a whole flight's States reach the core only in its formation phase."""
 
     def __init__(self, core: MonitorCore):
         self.core = core
@@ -58,6 +59,8 @@ class StateFeed:
         if prev is not None and msg.seq < prev.seq:
             self.seq_offset[msg.agent] = self.seq_offset.get(msg.agent, 0) + prev.seq + 1
         self.last_state[msg.agent] = msg
+        if msg.flags & S.STATE_PHASES and not msg.flags & S.STATE_FORMATION:
+            return []  # a whole flight: the formation metrics cover its formation phase only
         return self.core.on_state(sample_from_state(msg), wall=time.monotonic() if wall is None else wall)
 
     def states_published(self) -> int:

@@ -50,7 +50,7 @@ from swarm_bridge.bus.session import make_zid
 from swarm_bridge.errors import UserError
 from swarm_bridge.monitor_node import MONITOR_READY
 from swarm_bridge.rehearsal import (RECORDER_READY, SITL_READY, RehearsalError, agent_ready_line, child_argv,
-                                    parse_recorder_counts, parse_sitl_stats)
+                                    parse_recorder_counts, parse_sitl_stats, sitl_figures)
 
 __all__ = ["HostsConfig", "MultiHostRehearsal", "ROUTER_READY", "split_agents"]
 
@@ -352,13 +352,9 @@ class MultiHostRehearsal:
             except KeyError:
                 pass
             try:
-                st = parse_sitl_stats(self.sup.get("sitl").log_path)
+                out.update(sitl_figures(parse_sitl_stats(self.sup.get("sitl").log_path)))
             except KeyError:
-                st = None
-            if st:
-                wall, sim = st.get("wall_s"), st.get("sim_s")
-                out["sitl_effective_speedup"] = round(sim / wall, 4) if wall else None
-                out["sitl_max_behind_s"] = st.get("max_behind_s")
+                pass
         wall = max(out["wall_time_s"], 1e-9)
         out["router_cpu_s"] = {k: round(v, 3) for k, v in self.cpu.items() if k.startswith("router")}
         out["router_cpu_frac"] = {k: round(v / wall, 4) for k, v in out["router_cpu_s"].items()}

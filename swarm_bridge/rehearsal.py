@@ -48,8 +48,9 @@ from swarm_bridge import procs
 from swarm_bridge.bus import keys
 from swarm_bridge.bus import schema as S
 from swarm_bridge.errors import UserError
-from swarm_bridge.monitor import (LiveTable, MonitorCore, converged_for, metrics_message, sample_from_state,
+from swarm_bridge.monitor import (LiveTable, MonitorCore, converged_for, metrics_message,
                                   summarize_rows)
+from swarm_bridge.monitor_node import StateFeed
 
 __all__ = ["RehearsalConfig", "Rehearsal", "RehearsalError", "scenario_toml", "child_argv"]
 
@@ -245,13 +246,11 @@ class Rehearsal:
         self._pub_metrics = None
         self._pub_event = None
         self.events: list[S.Event] = []
-        self.last_state: dict[int, S.State] = {}
-        self._seq_offset: dict[int, int] = {}
-        self.states_seen = 0  # State messages decoded at the hub (the monitor may skip pose-less ones)
+        self.feed = StateFeed(self.core)  # States decoded at the hub (the monitor may skip pose-less ones)
+        self.last_state: dict[int, S.State] = self.feed.last_state
         # (receipt wall time, agent, setpoints_sent, t_sim) and (state t_wall, loop_latency) per State (bench)
         self.state_log: deque = deque(maxlen=2_000_000)
         self.all_states: deque = deque(maxlen=2_000_000)
-        self.rejected_at_monitor = 0  # decoded at the hub but inconsistent (State on another agent's key)
         self._rejected_by_subs = 0  # schema rejections of the hub's subscribers, kept after they close
         self.agent_restarts = 0
         self.params_set: dict[str, float] = {}
@@ -546,25 +545,27 @@ class Rehearsal:
     def _handle(self, msg, key: str) -> None:
         """One decoded message from the hub's subscriptions: State -> monitor, Event, Clock."""
         if isinstance(msg, S.State):
-            if keys.agent_from_key(key) != msg.agent:
-                self.rejected_at_monitor += 1
+            rows = self.feed.on_state(msg, key)
+            if rows is None:  # on another agent's key: counted
                 return
-            self.states_seen += 1
-            prev = self.last_state.get(msg.agent)
-            if prev is not None and msg.seq < prev.seq:  # a restarted agent: seq from 0 again
-                self._seq_offset[msg.agent] = self._seq_offset.get(msg.agent, 0) + prev.seq + 1
-            self.last_state[msg.agent] = msg
             self.state_log.append((time.time(), msg.agent, msg.setpoints_sent, msg.t_sim))
             self.all_states.append((msg.t_wall, msg.loop_latency))
-            if msg.flags & S.STATE_PHASES and not msg.flags & S.STATE_FORMATION:
-                return  # a whole flight: the formation metrics cover its formation phase only
-            for row in self.core.on_state(sample_from_state(msg), wall=time.monotonic()):
+            for row in rows:
                 self._publish_row(row)
         elif isinstance(msg, S.Event):
             self.events.append(msg)
             self.core.on_event(msg.level)
         elif isinstance(msg, S.Clock):
             self.t_sim_clock = max(self.t_sim_clock, msg.t_sim)
+
+    @property
+    def states_seen(self) -> int:
+        return self.feed.states_seen
+
+    @property
+    def rejected_at_monitor(self) -> int:
+        """States decoded at the hub but inconsistent (on another agent's key)."""
+        return self.feed.rejected
 
     @property
     def payloads_rejected_at_hub(self) -> int:
@@ -726,17 +727,12 @@ class Rehearsal:
         out["states_received"] = self.states_seen
         out["states_used"] = lf.states_received
         # what the agents published, from their State sequence numbers (seq counts from 0 per process)
-        out["states_published"] = int(sum(st.seq + 1 + self._seq_offset.get(i, 0) for i, st in self.last_state.items()))
+        out["states_published"] = self.feed.states_published()
         out["loop_period_p50_ms"] = lf.loop_period_p50_ms if math.isfinite(lf.loop_period_p50_ms) else None
         out["failsafe_by_agent"] = [int(x) for x in self.core.failsafe_by_agent]
         if self.recorder_counts is not None:
             out.update({f"recorder_{k}": v for k, v in self.recorder_counts.items()})
-        st = self.sitl_stats()
-        if st:
-            wall, sim = st.get("wall_s"), st.get("sim_s")
-            out["sitl_effective_speedup"] = round(sim / wall, 4) if wall else None
-            out["sitl_max_behind_s"] = st.get("max_behind_s")
-            out["sitl_slipped_s"] = st.get("slipped_s")
+        out.update(sitl_figures(self.sitl_stats()))
         if self.cfg.record:
             out["rrd"] = str(self.rrd_path)
         out["run_dir"] = str(self.run_dir)
@@ -761,6 +757,15 @@ def parse_sitl_stats(log_path: Path) -> dict[str, Any] | None:
             except ValueError:
                 continue
     return None
+
+
+def sitl_figures(st: dict[str, Any] | None) -> dict[str, Any]:
+    """The summary's SITL keys from its `--stats` (parse_sitl_stats); {} without them."""
+    if not st:
+        return {}
+    wall, sim = st.get("wall_s"), st.get("sim_s")
+    return {"sitl_effective_speedup": round(sim / wall, 4) if wall else None,
+            "sitl_max_behind_s": st.get("max_behind_s"), "sitl_slipped_s": st.get("slipped_s")}
 
 
 def parse_recorder_counts(log_path: Path) -> dict[str, Any] | None:

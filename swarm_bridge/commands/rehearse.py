@@ -127,17 +127,23 @@ def main(argv: list[str]) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-    summary = rh.summary()
+    return report(args, rh.summary(), failure or rh.error, rh.interrupted and not rh.core.rows)
+
+
+def report(args, summary: dict, failure: str | None, interrupted_early: bool, extra: tuple[str, ...] = ()) -> int:
+    """Print the summary (table; --json: one JSON line last on stdout) -> the exit code."""
     if failure and "error" not in summary:
         summary["error"] = failure.splitlines()[0]
         summary["converged"] = False
     out = sys.stderr if args.json else sys.stdout
-    if failure or rh.error:
-        print(f"swarm-bridge rehearse: {failure or rh.error}", file=sys.stderr)
+    if failure:
+        print(f"swarm-bridge rehearse: {failure}", file=sys.stderr)
     print_summary(summary, out)
+    for k in extra:
+        print(f"  {k:22s} {summary.get(k)}", file=out)
     if args.json:
         print(json.dumps(summary, allow_nan=False, default=_json_default), flush=True)
-    if rh.interrupted and not rh.core.rows:
+    if interrupted_early:
         return 130
     return 0 if summary.get("converged") else 1
 

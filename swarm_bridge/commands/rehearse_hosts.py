@@ -5,9 +5,7 @@ processes, routers and links of swarm_bridge.multihost. Same summary and exit co
 
 from __future__ import annotations
 
-import json
 import signal
-import sys
 import threading
 
 from swarm_bridge.errors import UserError
@@ -16,7 +14,7 @@ UNSUPPORTED = ("law", "viewer", "serve", "until_converged")
 
 
 def main_hosts(args) -> int:
-    from swarm_bridge.commands.rehearse import _json_default, print_summary
+    from swarm_bridge.commands.rehearse import report
     from swarm_bridge.multihost import HostsConfig, MultiHostRehearsal
     from swarm_bridge.netns import NetnsError, NetnsLab, netns_available
     from swarm_bridge.rehearsal import RehearsalError
@@ -49,18 +47,5 @@ def main_hosts(args) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-    summary = mh.summary()
-    if failure and "error" not in summary:
-        summary["error"] = failure.splitlines()[0]
-        summary["converged"] = False
-    out = sys.stderr if args.json else sys.stdout
-    if failure or mh.error:
-        print(f"swarm-bridge rehearse: {failure or mh.error}", file=sys.stderr)
-    print_summary(summary, out)
-    for k in ("hosts", "router_cpu_frac", "reporting_gaps", "agents_lost"):
-        print(f"  {k:22s} {summary.get(k)}", file=out)
-    if args.json:
-        print(json.dumps(summary, allow_nan=False, default=_json_default), flush=True)
-    if mh.interrupted and not summary.get("steps"):
-        return 130
-    return 0 if summary.get("converged") else 1
+    return report(args, mh.summary(), failure or mh.error, mh.interrupted and not mh.summary().get("steps"),
+                  extra=("hosts", "router_cpu_frac", "reporting_gaps", "agents_lost"))
