@@ -49,6 +49,7 @@ from swarm_bridge.bus import keys
 from swarm_bridge.bus.session import make_zid
 from swarm_bridge.errors import UserError
 from swarm_bridge.monitor_node import MONITOR_READY
+from swarm_bridge.relay import READY as RELAY_READY
 from swarm_bridge.rehearsal import (RECORDER_READY, SITL_READY, RehearsalError, agent_ready_line, child_argv,
                                     parse_recorder_counts, parse_sitl_stats, sitl_figures)
 
@@ -90,6 +91,9 @@ class HostsConfig:
     ready_timeout: float = 60.0
     stop_grace: float = 5.0
     heartbeat_timeout_s: float = 4.0
+    # agent host -> one-way delay (ms) added to its network link by a user-space relay on the
+    # ground station (swarm_bridge.relay) between its router and the ground station's
+    link_delay_ms: dict[str, float] = field(default_factory=dict)
     # zenoh json5 files per role ("router-gs", "router-host", "client"): TLS/auth/ACL
     zenoh_configs: dict[str, str] = field(default_factory=dict)
     table_stream: Any = None
@@ -157,7 +161,8 @@ class MultiHostRehearsal:
             connect = []
             conf = self.cfg.zenoh_configs.get("router-gs")
         else:
-            listen, connect = [self._ep_local()], [f"tcp/{self.lab.gs_addr(host)}:{p}"]
+            gs_port = p + 1 if host in self.cfg.link_delay_ms else p  # through the relay
+            listen, connect = [self._ep_local()], [f"tcp/{self.lab.gs_addr(host)}:{gs_port}"]
             conf = self.cfg.zenoh_configs.get("router-host")
         args = [x for ep in listen for x in ("--listen", ep)] + [x for ep in connect for x in ("--connect", ep)]
         if host == "gs" and self.recorder_zid:
@@ -179,6 +184,10 @@ class MultiHostRehearsal:
         out.append(_Proc("monitor", "gs", child_argv(
             "swarm-bridge", "monitor", "--scenario", sc, *self._client_args(), "--airframe", c.airframe,
             "--status", str(self.status_path), "--summary", str(self.summary_path)), MONITOR_READY))
+        for h, ms in self.cfg.link_delay_ms.items():
+            out.append(_Proc(f"relay-{h}", "gs", procs.python_argv(
+                "swarm_bridge.relay", "--listen", f"{self.lab.gs_addr(h)}:{c.router_port + 1}",
+                "--to", f"127.0.0.1:{c.router_port}", "--delay-ms", repr(float(ms))), RELAY_READY))
         for h in self.lab.agent_hosts:
             out.append(_Proc(f"router-{h}", h, self.router_argv(h), ROUTER_READY))
             for i in self.placement[h]:

@@ -4,7 +4,8 @@ Each pair runs the same scenario, seed and speedup twice, in alternating order:
 - one host: `Rehearsal` (in-process hub router, every process its client on 127.0.0.1);
 - three hosts: `MultiHostRehearsal` on a `NetnsLab(k=2)`: ground-station router + recorder +
   monitor + SITL, two agent hosts with a router and 4 agents each, routers linked over veths.
-Printed per pair and as medians: time to converge (sim s) and the ratio three-host / one-host;
+With --delay-ms D, each pair also runs three hosts with D ms of one-way delay on every agent
+host's link (a user-space relay, swarm_bridge.relay: no netem here). Printed per pair and as medians: time to converge (sim s) and the ratio three-host / one-host;
 steady-state camera-to-setpoint latency p50/p99 (the agents' loop_latency once all are in
 control); the routers' CPU (fraction of a core over the run). The camera path crosses one router
 on one host (SITL -> hub -> agent) and two across hosts (SITL -> ground router -> host router ->
@@ -42,13 +43,14 @@ def one_host(duration: float, seed: int, speedup: float, run_dir: str) -> dict:
     return out
 
 
-def three_hosts(duration: float, seed: int, speedup: float, run_dir: str) -> dict:
+def three_hosts(duration: float, seed: int, speedup: float, run_dir: str, delay_ms: float = 0.0) -> dict:
     from swarm_bridge.multihost import HostsConfig, MultiHostRehearsal
     from swarm_bridge.netns import NetnsLab
 
     with NetnsLab(k=2) as lab:
+        delays = {h: delay_ms for h in lab.agent_hosts} if delay_ms > 0 else {}
         mh = MultiHostRehearsal(HostsConfig("cube8", duration=duration, seed=seed, speedup=speedup,
-                                            run_dir=run_dir), lab)
+                                            run_dir=run_dir, link_delay_ms=delays), lab)
         with mh:
             mh.run()
     s = mh.summary()
@@ -63,6 +65,8 @@ def main() -> int:
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--duration", type=float, default=25.0)
     ap.add_argument("--speedup", type=float, default=1.0)
+    ap.add_argument("--delay-ms", type=float, default=0.0,
+                    help="also a three-host run with this one-way delay on every agent host's link (relay)")
     a = ap.parse_args()
     from swarm_bridge.netns import netns_available
 
@@ -79,6 +83,9 @@ def main() -> int:
             d = tempfile.mkdtemp(prefix=f"bench-hosts-{which}-")
             fn = one_host if which == "one" else three_hosts
             pair[which] = fn(a.duration, 0, a.speedup, d)
+        if a.delay_ms > 0:
+            pair["delayed"] = three_hosts(a.duration, 0, a.speedup, tempfile.mkdtemp(prefix="bench-hosts-delay-"),
+                                          a.delay_ms)
         ratio = (pair["three"]["time_to_converge"] / pair["one"]["time_to_converge"]
                  if pair["one"]["time_to_converge"] and pair["three"]["time_to_converge"] else None)
         pair["ttc_ratio"] = ratio
@@ -96,6 +103,9 @@ def main() -> int:
         print(f"{key:28s}{med('one', key)!s:>12s}{med('three', key)!s:>14s}")
     print(f"{'ttc ratio three/one':28s}{'':>12s}{round(statistics.median(ratios), 4) if ratios else None!s:>14s}"
           f"   (each pair: {', '.join(f'{x:.3f}' for x in ratios)})")
+    if a.delay_ms > 0:
+        for key in ("time_to_converge", "latency_steady_p50_ms", "latency_steady_p99_ms"):
+            print(f"{key + f' +{a.delay_ms:g} ms link':28s}{'':>12s}{med('delayed', key)!s:>14s}")
     p50 = (med("three", "latency_steady_p50_ms") or 0) - (med("one", "latency_steady_p50_ms") or 0)
     p99 = (med("three", "latency_steady_p99_ms") or 0) - (med("one", "latency_steady_p99_ms") or 0)
     print(f"{'added by one router hop':28s}p50 {p50:+.3f} ms, p99 {p99:+.3f} ms")
