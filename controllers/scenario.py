@@ -43,9 +43,16 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["Scenario", "ScenarioError", "load_scenario", "builtin_names", "LAWS"]
+__all__ = ["Scenario", "ScenarioError", "load_scenario", "builtin_names", "LAWS", "MAX_AGENTS", "POSITION_LIMIT_M", "LIMITS"]
 
 LAWS = ("gradient", "bearing_only", "paper_literal")
+
+# One MAVLink system id per vehicle (1..254; 255 is the usual ground station): a scenario larger
+# than this cannot be flown by one SITL or one fleet, so it is refused where it enters.
+MAX_AGENTS = 254
+# Positions are local NED metres about one origin (flat earth): beyond 100 km the flat-earth
+# WGS84 conversion and float32 telemetry stop meaning anything, so coordinates are bounded.
+POSITION_LIMIT_M = 1.0e5
 
 
 class ScenarioError(ValueError):
@@ -290,6 +297,15 @@ def _array(source: str, key: str, value: Any, cols: int, dtype=float) -> np.ndar
     return a
 
 
+def _positions(source: str, key: str, value: Any) -> np.ndarray:
+    """An (N, 3) array of NED positions, every coordinate within +-POSITION_LIMIT_M."""
+    a = _array(source, key, value, 3)
+    if a.size and np.abs(a).max() > POSITION_LIMIT_M:
+        raise _err(source, key, f"coordinates must be within +-{POSITION_LIMIT_M:g} m of the origin, "
+                                f"got {np.abs(a).max():g}")
+    return a
+
+
 def _number(source: str, key: str, value: Any, lo: float | None = None, hi: float | None = None,
             lo_open: bool = False, allow_inf: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -299,7 +315,7 @@ def _number(source: str, key: str, value: Any, lo: float | None = None, hi: floa
         raise _err(source, key, "must be finite")
     if lo is not None and (v < lo or (lo_open and v == lo)):
         raise _err(source, key, f"must be {'>' if lo_open else '>='} {lo:g}, got {v:g}")
-    if hi is not None and v > hi:
+    if hi is not None and v > hi and not math.isinf(v):
         raise _err(source, key, f"must be <= {hi:g}, got {v:g}")
     return v
 
@@ -345,10 +361,12 @@ def _from_dict(doc: dict, source: str) -> Scenario:
     for req in ("positions", "bearing_edges"):
         if req not in f:
             raise _err(source, f"formation.{req}", "missing")
-    p_target = _array(source, "formation.positions", f["positions"], 3)
+    p_target = _positions(source, "formation.positions", f["positions"])
     n = p_target.shape[0]
     if n < 2:
         raise _err(source, "formation.positions", f"needs at least 2 agents, got {n}")
+    if n > MAX_AGENTS:
+        raise _err(source, "formation.positions", f"{n} agents, but MAVLink system ids allow at most {MAX_AGENTS}")
     R_target = _quats(source, "formation.attitudes", f["attitudes"], n) if "attitudes" in f else np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
     be = _edges(source, "formation.bearing_edges", f["bearing_edges"], n)
     de = _edges(source, "formation.distance_edges", f.get("distance_edges", []), n)
@@ -368,7 +386,7 @@ def _from_dict(doc: dict, source: str) -> Scenario:
         clash = sorted({"seed", "position_noise", "attitude_noise_deg", "scale"} & set(ini))
         if clash:
             raise _err(source, f"initial.{clash[0]}", "give either explicit initial.positions or a perturbation, not both")
-        p_init = _array(source, "initial.positions", ini["positions"], 3)
+        p_init = _positions(source, "initial.positions", ini["positions"])
         if p_init.shape[0] != n:
             raise _err(source, "initial.positions", f"needs {n} rows (one per agent), got {p_init.shape[0]}")
         for key, e in (("formation.bearing_edges", be), ("formation.distance_edges", de)):
@@ -384,9 +402,9 @@ def _from_dict(doc: dict, source: str) -> Scenario:
     seed = ini.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise _err(source, "initial.seed", "must be a non-negative integer")
-    pos_noise = _number(source, "initial.position_noise", ini.get("position_noise", 0.0), lo=0.0)
+    pos_noise = _number(source, "initial.position_noise", ini.get("position_noise", 0.0), lo=0.0, hi=1000.0)
     att_noise = _number(source, "initial.attitude_noise_deg", ini.get("attitude_noise_deg", 0.0), lo=0.0, hi=180.0)
-    scale = _number(source, "initial.scale", ini.get("scale", 1.0), lo=0.0, lo_open=True)
+    scale = _number(source, "initial.scale", ini.get("scale", 1.0), lo=0.0, lo_open=True, hi=10.0)
 
     control = _dataclass_section(source, doc, "control", ControlConfig)
     if control.law not in LAWS:
@@ -406,20 +424,24 @@ def _from_dict(doc: dict, source: str) -> Scenario:
 
 _BOOLS = frozenset({"stagger", "takeoff", "land_at_end"})
 
-# (lo, lo_open, hi, allow_inf) per numeric field
-_LIMITS: dict[str, tuple[float | None, bool, float | None, bool]] = {
-    "k_bearing": (0.0, False, None, False), "k_distance": (0.0, False, None, False),
-    "max_speed": (0.0, True, None, True), "max_rate": (0.0, True, None, True),
+# (lo, lo_open, hi, allow_inf) per numeric field: physically sensible bounds for a drone swarm
+# (speeds of a fast multirotor, rates of an aerobatic one, a day of simulated time), so nothing
+# downstream (telemetry packing, array sizes, integer conversions) meets a value it cannot hold.
+LIMITS: dict[str, tuple[float | None, bool, float | None, bool]] = {
+    "k_bearing": (0.0, False, 1000.0, False), "k_distance": (0.0, False, 1000.0, False),
+    "max_speed": (0.0, True, 100.0, False),  # m/s
+    "max_rate": (0.0, True, 35.0, False),  # rad/s (2000 deg/s)
     "rate_hz": (0.0, True, 10000.0, False),
     "share_rate_hz": (0.0, True, 10000.0, False), "state_rate_hz": (0.0, True, 10000.0, False),
-    "bearing_noise_deg": (0.0, False, 90.0, False), "range_noise_m": (0.0, False, None, False),
-    "fov_deg": (0.0, True, 360.0, False), "max_range_m": (0.0, True, None, True),
+    "bearing_noise_deg": (0.0, False, 90.0, False), "range_noise_m": (0.0, False, 1000.0, False),
+    "fov_deg": (0.0, True, 360.0, False),
+    "max_range_m": (0.0, True, 2 * POSITION_LIMIT_M, True),  # inf: unlimited
     "dropout": (0.0, False, 1.0, False), "latency_s": (0.0, False, 10.0, False),
-    "min_separation_m": (0.0, False, None, False), "stale_after_s": (0.0, True, None, False),
-    "duration": (0.0, True, None, False), "dt": (0.0, True, 1.0, False), "tolerance": (0.0, True, None, False),
-    "takeoff_altitude_m": (0.0, True, 1000.0, False), "preflight_timeout_s": (0.0, True, None, False),
-    "takeoff_timeout_s": (0.0, True, None, False), "wait_timeout_s": (0.0, True, None, False),
-    "land_timeout_s": (0.0, True, None, False),
+    "min_separation_m": (0.0, False, 1000.0, False), "stale_after_s": (0.0, True, 3600.0, False),
+    "duration": (0.0, True, 86400.0, False), "dt": (1e-5, False, 1.0, False), "tolerance": (0.0, True, 2.0, False),
+    "takeoff_altitude_m": (0.0, True, 1000.0, False), "preflight_timeout_s": (0.0, True, 3600.0, False),
+    "takeoff_timeout_s": (0.0, True, 3600.0, False), "wait_timeout_s": (0.0, True, 3600.0, False),
+    "land_timeout_s": (0.0, True, 3600.0, False),
 }
 
 
@@ -449,10 +471,10 @@ def _dataclass_section(source: str, doc: dict, section: str, cls):
                 raise _err(source, key, "must be true or false")
             kwargs[k] = v
         elif k in ("geofence_min", "geofence_max"):
-            a = _array(source, key, [v], 3)
+            a = _positions(source, key, [v])
             kwargs[k] = tuple(float(x) for x in a[0])
         else:
-            lo, lo_open, hi, allow_inf = _LIMITS[k]
+            lo, lo_open, hi, allow_inf = LIMITS[k]
             kwargs[k] = _number(source, key, v, lo=lo, hi=hi, lo_open=lo_open, allow_inf=allow_inf)
     if section == "safety":
         gmin, gmax = kwargs.get("geofence_min"), kwargs.get("geofence_max")

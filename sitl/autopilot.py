@@ -21,7 +21,13 @@ Rules implemented (see /work/shared/reference/mavlink.md):
   ignored, counted per reason, reported once per reason in a STATUSTEXT; the last valid command
   stays.
 - Commands: 400, 176, 511, 512, 520, 22 / 21 (multirotor) answered with a COMMAND_ACK addressed
-  to the sender's system/component; everything else UNSUPPORTED.
+  to the sender's system/component; everything else UNSUPPORTED. Every parameter a command uses
+  has a range (`_COMMANDS`, checked before the handler runs: enums and ids rounded as the
+  autopilots cast them, NaN only where it means "default", never inf); out of range -> DENIED.
+- Every other handled field is bounded by construction (setpoint vectors are finite-checked and
+  then limited by the World's max_speed / max_rate; PARAM_SET by each parameter's range). A
+  handler that still raised would be a bug: the message is dropped and counted
+  (`Vehicle.handler_errors`), the vehicle keeps serving.
 """
 
 from __future__ import annotations
@@ -33,8 +39,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from controllers import geodesy, so3
+from controllers.scenario import POSITION_LIMIT_M
 
-from .mav import FAST, Codec, mavlink
+from .mav import FAST, Codec, derive_key, mavlink
 from .world import W_BODY, W_YAW_RATE, World
 
 __all__ = ["Vehicle", "Fleet", "AUTOPILOTS", "px4_custom_mode", "PX4_MODES", "APM_MODES", "GeoOrigin"]
@@ -69,6 +76,7 @@ R_EARTH = geodesy.WGS84_A  # m, WGS-84 equatorial radius
 CLIMB_SPEED, LAND_SPEED = 1.5, 0.7  # m/s (PX4 MPC_TKO_SPEED, MPC_LAND_SPEED defaults)
 
 ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+_I32 = 2**31 - 1
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -125,11 +133,12 @@ _BAD_TEXT = {
 class Vehicle:
     """One simulated autopilot: MAVLink handling for row `i` of the fleet's World."""
 
-    def __init__(self, fleet: "Fleet", i: int, secret_key: bytes | None):
+    def __init__(self, fleet: "Fleet", i: int, fleet_secret: bytes | None):
         self.fleet = fleet
         self.i = i
         self.sysid = i + 1
-        self.codec = Codec(self.sysid, 1, secret_key)
+        # its own signing key: a frame signed for another vehicle does not verify here
+        self.codec = Codec(self.sysid, 1, None if fleet_secret is None else derive_key(fleet_secret, self.sysid))
         self.outbox: list[bytes] = []
         self.clients: dict[tuple, float] = {}  # addr -> last heard (wall, monotonic s)
         self.params = _params(fleet.autopilot, self.sysid, fleet.world.config.max_speed)
@@ -137,6 +146,7 @@ class Vehicle:
         self.mode = "AUTO.LOITER" if fleet.px4 else "STABILIZE"
         self.bad_setpoints: dict[str, int] = {}
         self.not_for_me = 0
+        self.handler_errors = 0
         self.commands: dict[int, int] = {}
         self.statustexts: list[str] = []
 
@@ -203,7 +213,10 @@ class Vehicle:
         for m in msgs:
             h = _HANDLERS.get(m.get_msgId())
             if h is not None:
-                h(self, m)
+                try:
+                    h(self, m)
+                except Exception:  # a bug, not the sender's problem: drop, count, keep serving
+                    self.handler_errors += 1
 
     def _for_me(self, msg) -> bool:
         ts = msg.target_system
@@ -310,19 +323,25 @@ class Vehicle:
 
     def _command(self, m, cmd: int, p) -> None:
         self.commands[cmd] = self.commands.get(cmd, 0) + 1
-        fn = _COMMANDS.get(cmd)
-        if fn is None or (cmd in (_CMD_TAKEOFF, _CMD_LAND) and not self.fleet.world.multirotor):
+        entry = _COMMANDS.get(cmd)
+        if entry is None or (cmd in (_CMD_TAKEOFF, _CMD_LAND) and not self.fleet.world.multirotor):
             self.ack(m, cmd, UNSUPPORTED)
             return
-        result, after = fn(self, p)
+        fn, spec = entry
+        args = _check_params(spec, p)
+        if args is None:  # a parameter out of its range: MAV_RESULT_DENIED ("invalid parameters")
+            self.ack(m, cmd, DENIED)
+            return
+        result, after = fn(self, args)
         self.ack(m, cmd, result)
         if after is not None:
             after()
 
-    # commands: return (result, optional callable run after the ACK)
+    # commands: take the checked params (see _COMMANDS), return (result, optional callable run
+    # after the ACK)
     def _cmd_arm(self, p):
         fl, w, i = self.fleet, self.fleet.world, self.i
-        arm = p[0] >= 0.5
+        arm = p[0] == 1
         force = abs(p[1] - _FORCE_MAGIC) < 0.5
         if arm:
             if w.armed[i]:
@@ -343,11 +362,10 @@ class Vehicle:
 
     def _cmd_set_mode(self, p):
         fl = self.fleet
-        base = int(p[0]) if math.isfinite(p[0]) else 0
-        if not base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if not p[0] & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return DENIED, None
         if fl.px4:
-            key = (int(p[1]) if math.isfinite(p[1]) else -1, int(p[2]) if math.isfinite(p[2]) else 0)
+            key = (p[1], 0 if math.isnan(p[2]) else p[2])
             name = _PX4_BY_NUM.get(key) or (_PX4_BY_NUM.get((key[0], 0)) if key[0] != 4 else None)
             if name is None:
                 return DENIED, None
@@ -362,8 +380,7 @@ class Vehicle:
             elif name not in _PX4_HOLD:
                 return DENIED, None
         else:
-            num = int(p[1]) if math.isfinite(p[1]) else -1
-            name = _APM_BY_NUM.get(num)
+            name = _APM_BY_NUM.get(p[1])
             if name is None:
                 return DENIED, None
             if name == "LAND" and not fl.world.multirotor:
@@ -376,19 +393,14 @@ class Vehicle:
 
     def _cmd_message_interval(self, p):
         fl = self.fleet
-        msg_id = int(p[0]) if math.isfinite(p[0]) else -1
-        s = fl.stream_index.get(msg_id)
+        s = fl.stream_index.get(p[0])
         if s is None:
             return UNSUPPORTED, None
-        us = p[1]
-        if not math.isfinite(us):
-            return DENIED, None
-        fl.set_interval(s, self.i, us)
+        fl.set_interval(s, self.i, p[1])
         return ACCEPTED, None
 
     def _cmd_request_message(self, p):
-        msg_id = int(p[0]) if math.isfinite(p[0]) else -1
-        builder = self.fleet.one_shot(msg_id)
+        builder = self.fleet.one_shot(p[0])
         if builder is None:
             return UNSUPPORTED, None
         return ACCEPTED, lambda: builder(self)
@@ -506,14 +518,65 @@ _HANDLERS = {
     20: Vehicle.on_param_request_read,
     23: Vehicle.on_param_set,
 }
+
+
+@dataclass(frozen=True)
+class Arg:
+    """The range of one used COMMAND_LONG / COMMAND_INT parameter (a float on the wire).
+
+    `integer`: an enum or id, rounded to the nearest integer first (as PX4's `lroundf` and
+    ArduPilot's casts take it), then checked against [lo, hi]. `nan`: NaN is allowed and passed
+    through (MAVLink's "unset: use the default"). Infinite values are never in range.
+    """
+
+    lo: float
+    hi: float
+    integer: bool = False
+    nan: bool = False
+
+
+def _check_params(spec: tuple, p) -> tuple | None:
+    """The 7 params with each used one (spec[k] an Arg) checked and, if integer, converted to
+    int; unused ones (spec[k] None) pass unchanged. -> None if any used param is out of range."""
+    out = list(p)
+    for k, a in enumerate(spec):
+        if a is None:
+            continue
+        x = p[k]
+        if math.isnan(x):
+            if not a.nan:
+                return None
+            continue
+        if not math.isfinite(x):
+            return None
+        if a.integer:
+            x = int(round(x))
+        if not a.lo <= x <= a.hi:
+            return None
+        out[k] = x
+    return tuple(out)
+
+
+_U8 = Arg(0, 255, integer=True)
+_MSG_ID = Arg(0, (1 << 24) - 1, integer=True)  # MAVLink 2 message ids are 24 bits
+_INTERVAL_US = Arg(-1.0, 3.6e9)  # -1 off, 0 default, else up to an hour between messages
+_ALT_M = Arg(-POSITION_LIMIT_M, POSITION_LIMIT_M, nan=True)  # NaN: the autopilot's default altitude
+
+
+def _spec(**used: Arg) -> tuple:
+    """A 7-parameter spec from p1=..., p7=... (unused parameters: None, ignored as autopilots do)."""
+    return tuple(used.get(f"p{k}") for k in range(1, 8))
+
+
+# command -> (handler, parameter ranges)
 _COMMANDS = {
-    _CMD_ARM: Vehicle._cmd_arm,
-    _CMD_SET_MODE: Vehicle._cmd_set_mode,
-    _CMD_MSG_INTERVAL: Vehicle._cmd_message_interval,
-    _CMD_REQ_MSG: Vehicle._cmd_request_message,
-    _CMD_REQ_CAPS: Vehicle._cmd_request_caps,
-    _CMD_TAKEOFF: Vehicle._cmd_takeoff,
-    _CMD_LAND: Vehicle._cmd_land,
+    _CMD_ARM: (Vehicle._cmd_arm, _spec(p1=Arg(0, 1, integer=True))),
+    _CMD_SET_MODE: (Vehicle._cmd_set_mode, _spec(p1=_U8, p2=_U8, p3=Arg(0, 255, integer=True, nan=True))),
+    _CMD_MSG_INTERVAL: (Vehicle._cmd_message_interval, _spec(p1=_MSG_ID, p2=_INTERVAL_US)),
+    _CMD_REQ_MSG: (Vehicle._cmd_request_message, _spec(p1=_MSG_ID)),
+    _CMD_REQ_CAPS: (Vehicle._cmd_request_caps, _spec()),
+    _CMD_TAKEOFF: (Vehicle._cmd_takeoff, _spec(p7=_ALT_M)),
+    _CMD_LAND: (Vehicle._cmd_land, _spec()),
 }
 
 
@@ -547,7 +610,9 @@ _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSO
 
 class Fleet:
     """All vehicles of one SITL process: their World, per-vehicle `Vehicle`s, vectorized timers
-    (setpoint ages, takeoff/land progress) and telemetry scheduling in sim-time ticks."""
+    (setpoint ages, takeoff/land progress) and telemetry scheduling in sim-time ticks.
+
+    `secret_key`: the fleet's signing secret; vehicle i signs with derive_key(secret, i + 1)."""
 
     def __init__(self, world: World, autopilot: str = "px4", secret_key: bytes | None = None,
                  origin: geodesy.Geodetic = GeoOrigin(), unix_start: float = 0.0,
@@ -837,8 +902,11 @@ class Fleet:
         w = self.world
         lat, lon, alt, R = self.geo()
         v_local = np.einsum("nij,nj->ni", R[idx], w.v_ned[idx])
-        cols = [np.round(lat[idx] * 1e7), np.round(lon[idx] * 1e7), np.round(alt[idx] * 1000),
-                np.round((alt[idx] - self.home_alt_m[idx]) * 1000)]
+        # int32 fields: lat/lon in 1e-7 deg, altitudes in mm (a vehicle 2147 km up would not fit)
+        cols = [np.clip(np.round(lat[idx] * 1e7), -900_000_000, 900_000_000),
+                np.round((np.mod(lon[idx] + 180.0, 360.0) - 180.0) * 1e7),
+                np.clip(np.round(alt[idx] * 1000), -_I32, _I32),
+                np.clip(np.round((alt[idx] - self.home_alt_m[idx]) * 1000), -_I32, _I32)]
         vcm = np.clip(np.round(v_local * 100), -32767, 32767)
         _, _, yaw = so3.matrix_to_euler_zyx(self.R_local_body(idx))
         hdg = np.round(np.degrees(yaw) * 100) % 36000

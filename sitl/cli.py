@@ -26,43 +26,37 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import signal
 import sys
 from dataclasses import asdict
 
+from controllers.scenario import LIMITS, POSITION_LIMIT_M
+from swarm_bridge.cli_args import Parser, non_negative, number, positive
+from swarm_bridge.errors import UserError
+
 __all__ = ["main", "build_parser"]
 
 
-class _ArgError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (argparse would print the usage too)
-        raise _ArgError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="swarm-sitl", description="Multi-vehicle kinematic SITL speaking MAVLink 2 (PX4 / ArduCopter flavour).")
+    p = Parser(prog="swarm-sitl", description="Multi-vehicle kinematic SITL speaking MAVLink 2 (PX4 / ArduCopter flavour).")
     p.add_argument("scenario", help="built-in scenario name or TOML path")
     p.add_argument("--base-port", type=int, default=14540, help="vehicle i listens on base+i (default 14540)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
     p.add_argument("--airframe", choices=("rigid-body", "multirotor"), default="rigid-body")
-    p.add_argument("--speedup", type=float, default=1.0, help="sim seconds per wall second (default 1.0)")
-    p.add_argument("--physics-hz", type=float, default=200.0)
+    p.add_argument("--speedup", type=positive(1000.0), default=1.0, help="sim seconds per wall second (default 1.0)")
+    p.add_argument("--physics-hz", type=number(1.0, False, 10000.0), default=200.0)
     p.add_argument("--signing-key-file", help="MAVLink 2 signing key: 32 raw bytes or 64 hex chars; signing then required")
     p.add_argument("--seed", type=int, default=0, help="seed for the sensor publisher's noise")
     p.add_argument("--push", metavar="HOST:PORT", help="also send vehicle i's traffic to HOST:(PORT+i)")
-    p.add_argument("--max-speed", type=float, help="vehicle speed limit m/s (default: scenario control.max_speed)")
-    p.add_argument("--max-rate", type=float, help="vehicle rate limit rad/s (default: scenario control.max_rate)")
-    p.add_argument("--response-time", type=float, help="first-order lag s (default 0 rigid-body, 0.3 multirotor)")
-    p.add_argument("--duration", type=float, help="stop after this many sim seconds")
+    p.add_argument("--max-speed", type=number(*LIMITS["max_speed"]), help="vehicle speed limit m/s (default: scenario control.max_speed)")
+    p.add_argument("--max-rate", type=number(*LIMITS["max_rate"]), help="vehicle rate limit rad/s (default: scenario control.max_rate)")
+    p.add_argument("--response-time", type=non_negative(10.0), help="first-order lag s (default 0 rigid-body, 0.3 multirotor)")
+    p.add_argument("--duration", type=positive(), help="stop after this many sim seconds")
     p.add_argument("--stats", action="store_true", help="print loop statistics as JSON on stderr at exit")
-    p.add_argument("--max-catchup", type=float, metavar="S",
+    p.add_argument("--max-catchup", type=positive(), metavar="S",
                    help="when more than S sim seconds behind, slip the clock instead of catching up (default: catch up)")
-    p.add_argument("--clock-hz", type=float, default=100.0, metavar="HZ",
+    p.add_argument("--clock-hz", type=positive(10000.0), default=100.0, metavar="HZ",
                    help="sim Clock messages per sim second on the bus (default 100)")
     p.add_argument("--zenoh-connect", nargs="+", action="extend", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-config", metavar="FILE")
@@ -91,19 +85,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _positive(name: str, v: float | None, allow_zero: bool = False) -> None:
-    if v is None:
-        return
-    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        raise _ArgError(f"{name} must be {'>= 0' if allow_zero else '> 0'} and finite, got {v}")
-
-
 def _parse_push(text: str | None) -> tuple[str, int] | None:
     if text is None:
         return None
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise _ArgError(f"--push must be HOST:PORT, got {text!r}")
+        raise UserError(f"--push must be HOST:PORT, got {text!r}")
     return host, int(port)
 
 
@@ -122,24 +109,27 @@ def _start_state(scenario, args):
         g = geodesy.Geodetic.parse(args.origin) if args.origin else GeoOrigin()
         origin = GeoOrigin(g.lat_deg, g.lon_deg, g.alt_m)
     except ValueError as e:
-        raise _ArgError(f"--origin: {e}") from None
+        raise UserError(f"--origin: {e}") from None
     for text in args.home:
         idx, sep, rest = text.partition("=")
         if not sep or not idx.strip().isdigit() or not 0 <= int(idx) < scenario.n:
-            raise _ArgError(f"--home must be I=LAT,LON[,ALT] with 0 <= I < {scenario.n}, got {text!r}")
+            raise UserError(f"--home must be I=LAT,LON[,ALT] with 0 <= I < {scenario.n}, got {text!r}")
         parts = rest.split(",")
         try:
             g = geodesy.Geodetic.parse(rest if len(parts) > 2 else rest + f",{origin.alt_m}")
         except ValueError as e:
-            raise _ArgError(f"--home {idx}: {e}") from None
+            raise UserError(f"--home {idx}: {e}") from None
         ned = geodesy.geodetic_to_ned(g.lat_deg, g.lon_deg, g.alt_m, origin)
+        if not np.abs(ned[:2]).max() <= POSITION_LIMIT_M:
+            raise UserError(f"--home {idx}: {np.hypot(*ned[:2]):.4g} m from --origin, more than the "
+                            f"{POSITION_LIMIT_M:g} m a local NED frame covers here")
         if len(parts) > 2 and abs(ned[2]) > 1.0:
-            raise _ArgError(f"--home {idx}: altitude {g.alt_m:g} m is {ned[2]:+.1f} m off the ground (the stub's ground "
+            raise UserError(f"--home {idx}: altitude {g.alt_m:g} m is {ned[2]:+.1f} m off the ground (the stub's ground "
                             f"is the tangent plane at --origin, altitude {origin.alt_m:g} m)")
         p0[int(idx), :2] = ned[:2]
     if args.on_ground:
         if args.airframe != "multirotor":
-            raise _ArgError("--on-ground needs --airframe multirotor (a rigid body has no ground)")
+            raise UserError("--on-ground needs --airframe multirotor (a rigid body has no ground)")
         p0[:, 2] = 0.0
     homes = p0.copy()
     homes[:, 2] = 0.0
@@ -150,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         return _main(argv)
-    except _ArgError as e:
+    except UserError as e:
         print(f"swarm-sitl: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -159,37 +149,27 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    _positive("--speedup", args.speedup)
-    _positive("--physics-hz", args.physics_hz)
-    _positive("--clock-hz", args.clock_hz)
-    _positive("--max-speed", args.max_speed)
-    _positive("--max-rate", args.max_rate)
-    _positive("--response-time", args.response_time, allow_zero=True)
-    _positive("--duration", args.duration)
     if not 0 < args.base_port < 65536:
-        raise _ArgError(f"--base-port must be in 1..65535, got {args.base_port}")
+        raise UserError(f"--base-port must be in 1..65535, got {args.base_port}")
     push = _parse_push(args.push)
 
     from controllers.scenario import ScenarioError, load_scenario
 
     from .mav import SigningKeyError, load_signing_key
-    from .server import MAX_VEHICLES, PortInUse, Sitl
+    from .server import PortInUse, Sitl
 
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as e:
-        raise _ArgError(str(e)) from None
-    if scenario.n > MAX_VEHICLES:
-        raise _ArgError(f"{scenario.source}: {scenario.n} vehicles, but MAVLink system ids allow at most "
-                        f"{MAX_VEHICLES} per process (sysid = i + 1)")
+        raise UserError(str(e)) from None
     if args.base_port + scenario.n - 1 > 65535:
-        raise _ArgError(f"--base-port {args.base_port} + {scenario.n} vehicles exceeds port 65535")
+        raise UserError(f"--base-port {args.base_port} + {scenario.n} vehicles exceeds port 65535")
     key = None
     if args.signing_key_file:
         try:
             key = load_signing_key(args.signing_key_file)
         except SigningKeyError as e:
-            raise _ArgError(str(e)) from None
+            raise UserError(str(e)) from None
     p0, R0, origin, homes_ned = _start_state(scenario, args)
     sitl = Sitl.create(
         p0, R0, autopilot=args.autopilot, airframe=args.airframe, physics_hz=args.physics_hz,
@@ -200,13 +180,11 @@ def _main(argv: list[str]) -> int:
         origin=origin, homes_ned=homes_ned, local_frame=args.local_frame,
     )
     if args.max_catchup is not None:
-        if not args.max_catchup > 0:
-            raise _ArgError(f"--max-catchup must be > 0, got {args.max_catchup:g}")
         sitl.max_catchup_s = args.max_catchup
     try:
         sitl.bind()
     except PortInUse as e:
-        raise _ArgError(str(e)) from None
+        raise UserError(str(e)) from None
 
     def _on_signal(signum, frame):
         sitl.stop()
@@ -215,8 +193,6 @@ def _main(argv: list[str]) -> int:
     pub = None
     try:
         if args.zenoh_connect or args.zenoh_config:
-            from swarm_bridge.errors import UserError
-
             from .sensors import SensorPublisher  # lazily: zenoh only when asked for
 
             try:
@@ -225,7 +201,7 @@ def _main(argv: list[str]) -> int:
                                            clock_hz=args.clock_hz, batch_bursts=not args.no_sensor_batching,
                                            cameras=not args.no_sensors, clock=not args.no_clock)
             except (UserError, ValueError) as e:  # BusError is a UserError
-                raise _ArgError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+                raise UserError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
             sitl.world.tick_hooks.append(pub.on_tick)
         a, b = sitl.ports
         print(f"swarm-sitl: ready n={scenario.n} ports={a}..{b}", flush=True)

@@ -8,19 +8,21 @@ Per-datagram parsing: MAVLink over UDP carries whole frames, so each datagram is
 own (`Codec.parse_datagram`). A truncated frame or random bytes therefore cannot swallow the
 next datagram's messages, as a stream parser's leftover partial header would.
 
-Signing key file format (`load_signing_key`): either exactly 32 raw bytes, or 64 hexadecimal
-characters (optionally surrounded by whitespace / a trailing newline). Anything else is an error.
+Signing (`swarm_bridge.mavlink_signing`, shared with the agent's link): the key file holds the
+fleet secret (32 raw bytes or 64 hex characters, a regular file, read with a bound); each vehicle
+signs and verifies with its own key derived from it and its system id, and verifies a signature
+before it advances the stream's timestamp.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
-import re
 import struct
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
+
+from swarm_bridge.mavlink_signing import SigningKeyError, derive_key, read_key_file, use_verified_signing
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -36,7 +38,7 @@ except Exception:  # pragma: no cover - fall back to pymavlink's implementation
         return c.crc
 
 __all__ = ["mavlink", "Codec", "ParseStats", "FastMsg", "load_signing_key", "SigningKeyError",
-           "signing_timestamp_now", "FAST"]
+           "signing_timestamp_now", "FAST", "derive_key"]
 
 _HDR2 = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid lo16, hi8
 
@@ -78,25 +80,9 @@ FAST = {c.id: FastMsg(c) for c in (
 _SIGNING_EPOCH_UNIX = 1420070400
 
 
-class SigningKeyError(ValueError):
-    """The signing key file is unreadable or not 32 bytes / 64 hex characters (one-line message)."""
-
-
 def load_signing_key(path: str | os.PathLike) -> bytes:
-    """Read a 32-byte MAVLink 2 signing key: raw 32 bytes, or 64 hex characters (+ whitespace)."""
-    p = Path(path)
-    try:
-        data = p.read_bytes()
-    except OSError as e:
-        raise SigningKeyError(f"{p}: cannot read signing key: {e.strerror or e}") from None
-    if len(data) == 32:
-        return bytes(data)
-    text = data.strip()
-    if len(text) == 64 and re.fullmatch(rb"[0-9a-fA-F]{64}", text):
-        return bytes.fromhex(text.decode())
-    raise SigningKeyError(
-        f"{p}: signing key must be 32 raw bytes or 64 hex characters, got {len(data)} bytes"
-    )
+    """The fleet secret from a key file (`swarm_bridge.mavlink_signing.read_key_file`)."""
+    return read_key_file(path)
 
 
 def signing_timestamp_now() -> int:
@@ -137,8 +123,9 @@ def _classify(reason: str) -> str:
 class Codec:
     """MAVLink 2 encoder/decoder of one vehicle (or one client): own sequence numbers and signing.
 
-    `secret_key`: 32 bytes -> outgoing messages are signed and incoming messages must carry a
-    valid signature (unsigned or wrongly signed ones are dropped and counted as 'signature').
+    `secret_key`: this link's 32-byte key (a vehicle's: `derive_key(fleet_secret, sysid)`) ->
+    outgoing messages are signed and incoming messages must carry a valid signature (unsigned
+    or wrongly signed ones are dropped and counted as 'signature').
     """
 
     def __init__(self, system_id: int, component_id: int = 1, secret_key: bytes | None = None, link_id: int = 0):
@@ -155,6 +142,7 @@ class Codec:
             s.link_id = link_id
             s.timestamp = signing_timestamp_now()
             s.allow_unsigned_callback = None  # nothing unsigned is accepted
+            use_verified_signing(self.mav)  # verify the signature before advancing the stream timestamp
 
     @property
     def system_id(self) -> int:

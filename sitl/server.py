@@ -26,12 +26,12 @@ import socket
 import time
 from dataclasses import dataclass
 
+from controllers.scenario import MAX_AGENTS as MAX_VEHICLES  # system ids 1..254 (255: the usual GCS)
+
 from .autopilot import Fleet, GeoOrigin
 from .world import World, WorldConfig
 
 __all__ = ["Sitl", "SitlStats", "PortInUse", "MAX_DATAGRAM", "MAX_VEHICLES"]
-
-MAX_VEHICLES = 254  # system ids 1..254 (MAVLink ids are one byte; 255 is the usual GCS id)
 
 MAX_DATAGRAM = 1400  # bytes per telemetry datagram
 _DRAIN_MAX = 64  # datagrams read from one socket per wake-up (fairness across vehicles)
@@ -59,6 +59,7 @@ class SitlStats:
     bad_frames: int = 0
     setpoints_accepted: int = 0
     setpoints_rejected: int = 0
+    handler_errors: int = 0  # messages whose handler raised (a bug; dropped, counted, never a crash)
 
 
 class Sitl:
@@ -281,5 +282,6 @@ class Sitl:
         st.bad_frames = sum(v.codec.stats.bad_total for v in self.fleet.vehicles)
         st.setpoints_accepted = self.fleet.setpoints_accepted
         st.setpoints_rejected = sum(sum(v.bad_setpoints.values()) for v in self.fleet.vehicles)
+        st.handler_errors = sum(v.handler_errors for v in self.fleet.vehicles)
         return st
 

@@ -403,7 +403,7 @@ class AgentOptions:
     mode: str = "rigid-body"
     law: str | None = None
     arm: bool = False
-    signing_key: bytes | None = None
+    signing_key: bytes | None = None  # the fleet secret; the link signs with derive_key(secret, agent_id + 1)
     heartbeat_timeout_s: float = 4.0
     connect_timeout_s: float = 30.0
     stale_after_s: float | None = None
@@ -540,11 +540,13 @@ class Agent:
         from .bus.offloop import ReliableSender, stream_publisher
         from .bus.session import BusSubscriber, declare_publisher, declare_token, open_session
         from .mavlink_link import VehicleLink
+        from .mavlink_signing import derive_key
 
         o = self.opts
         run, i, n = o.run_id, self.i, o.scenario.n
         keys.check_run_id(run)
-        self.link = VehicleLink(o.mavlink_url, source_system=i + 1, signing_key=o.signing_key,
+        link_key = None if o.signing_key is None else derive_key(o.signing_key, i + 1)  # vehicle i is system i + 1
+        self.link = VehicleLink(o.mavlink_url, source_system=i + 1, signing_key=link_key,
                                 flight=self.flying)  # bad URL: fail first
         mode = "client" if o.zenoh_connect and o.zenoh_config is None else None
         self.session = open_session(mode=mode, connect=o.zenoh_connect, config_file=o.zenoh_config,

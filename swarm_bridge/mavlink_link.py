@@ -31,6 +31,7 @@ mavlink = mavutil.mavlink  # the dialect module: message classes, MAV_* constant
 
 from swarm_bridge.errors import UserError  # noqa: E402
 from swarm_bridge.mavlink_fast import FAST_RX, frame_of, split_frames  # noqa: E402
+from swarm_bridge.mavlink_signing import read_key_file, use_verified_signing  # noqa: E402
 
 __all__ = [
     "mavlink",
@@ -68,21 +69,8 @@ def px4_main_mode(custom_mode: int) -> int:
 
 
 def read_signing_key(path: str | Path) -> bytes:
-    """A MAVLink 2 signing key file: 32 raw bytes, or 64 hex characters (whitespace ignored)."""
-    p = Path(path)
-    try:
-        data = p.read_bytes()
-    except OSError as e:
-        raise UserError(f"--signing-key-file {path}: cannot read: {e.strerror or e}") from None
-    if len(data) == 32:
-        return data
-    try:
-        text = data.decode("ascii").strip()
-        if len(text) == 64:
-            return bytes.fromhex(text)
-    except (UnicodeDecodeError, ValueError):
-        pass
-    raise UserError(f"--signing-key-file {path}: must hold 32 raw bytes or 64 hex characters, got {len(data)} bytes")
+    """The fleet's MAVLink 2 signing secret from a key file (`mavlink_signing.read_key_file`)."""
+    return read_key_file(path)
 
 
 @dataclass
@@ -137,6 +125,8 @@ class VehicleLink:
 
     def __init__(self, url: str, source_system: int = 1, signing_key: bytes | None = None,
                  heartbeat_period_s: float = 1.0, flight: bool = False) -> None:
+        """`signing_key`: this link's own 32-byte key (for a vehicle of a fleet:
+        `mavlink_signing.derive_key(fleet_secret, sysid)`); None: unsigned."""
         self.url = url
         self._wanted = _WANTED_FLIGHT if flight else _WANTED
         try:
@@ -153,6 +143,7 @@ class VehicleLink:
             # link_id 0, timestamps from our wall clock (pymavlink's default); unsigned input refused
             self.mav.signing.sign_outgoing = True
             self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+            use_verified_signing(self.mav)  # verify before advancing the stream timestamp
         self.tel = Telemetry()
         self.target_system = 0
         self.target_component = 0

@@ -23,9 +23,6 @@ distance_edges = [[0, 3], [2, 1], [4, 2]]
 seed = 3
 position_noise = 0.5
 attitude_noise_deg = 20.0
-[control]
-max_speed = inf
-max_rate = inf
 """
 
 
@@ -564,16 +561,18 @@ def test_read_signing_key_formats(tmp_path):
 
 @pytest.mark.timeout(60)
 def test_vehicle_link_signed_against_sitl(tmp_path):
-    """Same key both sides: heartbeat, ACKed SET_MESSAGE_INTERVAL, telemetry. Wrong key or no
-    key: the SITL drops our frames, so no HEARTBEAT ever comes back (LinkError)."""
+    """The vehicle's key derived from the fleet secret on both sides: heartbeat, ACKed
+    SET_MESSAGE_INTERVAL, telemetry. Wrong key, no key, the underived secret or another
+    vehicle's key: the SITL drops our frames, so no HEARTBEAT ever comes back (LinkError)."""
     from sitl.testing import SitlProcess, free_udp_base
     from swarm_bridge.mavlink_link import LinkError, VehicleLink, read_signing_key
+    from swarm_bridge.mavlink_signing import derive_key
 
     f = tmp_path / "pair2.toml"
     f.write_text(PAIR)
     kf = tmp_path / "key.hex"
     kf.write_text(os.urandom(32).hex() + "\n")
-    key = read_signing_key(kf)
+    key = derive_key(read_signing_key(kf), 2)  # vehicle 1 is system 2
     base = free_udp_base(2)
     with SitlProcess(str(f), "--base-port", str(base), "--signing-key-file", str(kf)):
         with VehicleLink(f"udpout:127.0.0.1:{base + 1}", signing_key=key) as link:
@@ -582,7 +581,8 @@ def test_vehicle_link_signed_against_sitl(tmp_path):
             assert link.request_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 50.0) == mavlink.MAV_RESULT_ACCEPTED
             _wait(lambda: link.poll(0.02) >= 0 and link.tel.q_ned_body is not None, 5, "signed telemetry")
             assert not link.mode_is_offboard()
-        for wrong in (bytes(32), None):
+        # another key, none, the fleet secret itself, or vehicle 1's key on vehicle 0's link
+        for wrong in (bytes(32), None, read_signing_key(kf), key):
             with VehicleLink(f"udpout:127.0.0.1:{base}", signing_key=wrong) as link:
                 with pytest.raises(LinkError, match="no vehicle HEARTBEAT"):
                     link.wait_heartbeat(1.5)

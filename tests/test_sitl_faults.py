@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from sitl.mav import SigningKeyError, load_signing_key
+from sitl.mav import SigningKeyError, derive_key, load_signing_key
 from sitl.testing import SitlProcess, free_udp_base, sitl_command
 from sitl_peer import Peer, command, make_sitl, mavlink, offboard, pump, rates_sp, settle, velocity_sp
 
@@ -126,7 +126,7 @@ def test_random_bytes_truncated_and_bad_crc_change_nothing():
 
 def test_signing_required_signed_accepted_unsigned_and_wrong_key_dropped():
     sitl = make_sitl(2, secret_key=KEY)
-    good = Peer(sitl.base_port, key=KEY)
+    good = Peer(sitl.base_port, key=derive_key(KEY, 1))
     unsigned = Peer(sitl.base_port)
     wrong = Peer(sitl.base_port, key=bytes(32))
     try:
@@ -171,6 +171,17 @@ def test_signing_key_file_formats(tmp_path):
             load_signing_key(f)
     with pytest.raises(SigningKeyError):
         load_signing_key(tmp_path / "missing.key")
+    fifo = tmp_path / "fifo.key"
+    os.mkfifo(fifo)
+    # not regular files: refused at once (a FIFO without a writer would block a plain open, and
+    # /dev/zero would be read forever)
+    for special in ("/dev/zero", str(fifo), str(tmp_path)):
+        with pytest.raises(SigningKeyError, match="regular file"):
+            load_signing_key(special)
+    big = tmp_path / "big.key"
+    big.write_bytes(bytes(10**6))
+    with pytest.raises(SigningKeyError, match="1000000 bytes"):
+        load_signing_key(big)
 
 
 def _run_cli(*args, timeout=30):
@@ -192,12 +203,22 @@ def test_user_errors_exit_2_with_one_line(tmp_path):
     big.write_text("[formation]\npositions = %s\nbearing_edges = [[0, 1]]\n" % [[i, 0, -5] for i in range(255)])
     bad_key = tmp_path / "k"
     bad_key.write_bytes(b"123")
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
     cases = [
         (("no_such_scenario",), "no_such_scenario"),
         ((str(tmp_path / "missing.toml"),), "missing.toml"),
         (("cube8", "--signing-key-file", str(bad_key)), "signing key"),
         (("cube8", "--signing-key-file", str(tmp_path / "nokey")), "nokey"),
+        (("cube8", "--signing-key-file", "/dev/zero"), "regular file"),
+        (("cube8", "--signing-key-file", str(fifo)), "regular file"),
+        (("cube8", "--physics-hz", "1e300"), "--physics-hz"),
+        (("cube8", "--max-speed", "inf"), "--max-speed"),
+        (("cube8", "--max-speed", "1e300"), "--max-speed"),
+        (("cube8", "--speedup", "nan"), "--speedup"),
+        (("cube8", "--no-such-flag"), "--no-such-flag"),
         (("cube8", "--speedup", "0"), "--speedup"),
+        (("cube8", "--duration", "-1"), "--duration"),
         (("cube8", "--push", "nohostport"), "--push"),
         ((str(big),), "at most 254"),
         (("cube8", "--zenoh-config", str(tmp_path / "nozenoh.json5")), "nozenoh"),
@@ -358,3 +379,55 @@ def test_two_setpoint_frames_in_one_datagram_decode_like_pymavlink():
             assert [g.get_type() for g in got] == ["SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET"]
     assert len(slow_calls) == corrupt == 50  # only the datagrams with a corrupt frame left the fast path
     assert fast.stats.messages == 2 * 200 - corrupt and fast.stats.bad_total >= corrupt
+
+
+def test_out_of_range_command_params_get_denied_and_the_vehicle_keeps_serving():
+    """A huge finite float where an integer is meant (the message-interval instance), NaN / inf
+    where no default exists, enums out of range: COMMAND_ACK DENIED, nothing changes; unknown
+    commands UNSUPPORTED; valid commands after them still work."""
+    sitl = make_sitl(2, airframe="multirotor")
+    peer = Peer(sitl.base_port)
+    try:
+        s_att = sitl.fleet.stream_index[30]
+        before = sitl.fleet.interval.copy()
+        denied = [
+            (511, 30, 1e30), (511, 30, math.inf), (511, 30, math.nan), (511, 30, -2.0), (511, 1e30, 1000.0),
+            (511, math.nan, 1000.0), (512, 1e30), (512, -1.0), (512, math.inf), (400, 2), (400, -1), (400, math.nan),
+            (400, 1e30), (176, 1, 1e10, 0), (176, 1, 6, math.inf), (176, math.nan, 6), (176, 256, 6), (22, 0, 0, 0, 0, 0, 0, 1e30),
+            (22, 0, 0, 0, 0, 0, 0, -math.inf),
+        ]
+        for cmd, *params in denied:
+            assert command(peer, sitl, cmd, *params) == 2, (cmd, params)  # MAV_RESULT_DENIED
+        assert command(peer, sitl, 31000, 1e30) == 3  # unknown command: UNSUPPORTED
+        assert command(peer, sitl, 511, 99999, 1000.0) == 3  # a stream this stub does not have
+        np.testing.assert_array_equal(sitl.fleet.interval, before)
+        assert not sitl.world.armed[0] and sitl.fleet.vehicles[0].mode == "AUTO.LOITER"
+        assert sitl.fleet.vehicles[0].handler_errors == 0
+        # the same commands in range are accepted
+        assert command(peer, sitl, 511, 30, 1e5) == 0
+        assert sitl.fleet.interval[s_att, 0] == round(0.1 / DT)
+        assert command(peer, sitl, 511, 30, 3.6e9) == 0  # an hour between messages: the upper bound
+        assert command(peer, sitl, 511, 30, -1) == 0 and sitl.fleet.interval[s_att, 0] == 0
+        assert command(peer, sitl, 400, 1) == 0 and sitl.world.armed[0]
+        assert command(peer, sitl, 22, 0, 0, 0, 0, 0, 0, math.nan) == 0  # NaN altitude: MIS_TAKEOFF_ALT
+    finally:
+        peer.close()
+        sitl.close()
+
+
+def test_telemetry_of_a_vehicle_far_away_still_packs():
+    """GLOBAL_POSITION_INT's int32 fields saturate instead of overflowing the packer."""
+    sitl = make_sitl(2)
+    peer = Peer(sitl.base_port)
+    try:
+        peer.mav.heartbeat_send(6, 8, 0, 0, 0)
+        pump(sitl)
+        sitl.world.p_ned[0] = (9e7, -4e7, -3e9)  # beyond the poles, around the earth, 3e6 km up
+        for _ in range(int(0.5 / DT)):
+            sitl.step()
+        g = peer.of_type("GLOBAL_POSITION_INT")[-1]
+        assert g.lat == 900_000_000 and -1_800_000_000 <= g.lon <= 1_800_000_000
+        assert g.relative_alt == 2**31 - 1
+    finally:
+        peer.close()
+        sitl.close()
