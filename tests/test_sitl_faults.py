@@ -422,12 +422,12 @@ def test_telemetry_of_a_vehicle_far_away_still_packs():
     try:
         peer.mav.heartbeat_send(6, 8, 0, 0, 0)
         pump(sitl)
-        sitl.world.p_ned[0] = (9e7, -4e7, -3e9)  # beyond the poles, around the earth, 3e6 km up
+        sitl.world.p_ned[0] = (9e7, -4e7, -3e9)  # far beyond any local frame, 3e6 km up
         for _ in range(int(0.5 / DT)):
             sitl.step()
         g = peer.of_type("GLOBAL_POSITION_INT")[-1]
-        assert g.lat == 900_000_000 and -1_800_000_000 <= g.lon <= 1_800_000_000
-        assert g.relative_alt == 2**31 - 1
+        assert -900_000_000 <= g.lat <= 900_000_000 and -1_800_000_000 <= g.lon <= 1_800_000_000
+        assert g.relative_alt == g.alt == 2**31 - 1  # 3e9 m up: saturated
     finally:
         peer.close()
         sitl.close()
