@@ -317,6 +317,7 @@ class GroundSensors:
         self.session = None
         self._pubs: dict[str, object] = {}
         self._token = None
+        self._reliable = None  # ReliableSender of the Events (start() makes it)
         self._queue: collections.deque = collections.deque()
         self._fresh = np.zeros(n, dtype=bool)
         self._ever_fresh = np.zeros(n, dtype=bool)
@@ -355,13 +356,18 @@ class GroundSensors:
         if o.sink is None:
             import zenoh
 
+            from .bus.offloop import ReliableSender, stream_publisher
             from .bus.session import declare_publisher, declare_token, open_session
 
             mode = "client" if o.zenoh_connect and o.zenoh_config is None else None
             self.session = open_session(mode=mode, connect=o.zenoh_connect, config_file=o.zenoh_config,
                                         connect_timeout_s=10.0 if mode == "client" else None)
-            for k in self._cam_keys + self._rng_keys + self._pose_keys + [self._event_key]:
-                self._pubs[k] = declare_publisher(self.session, k)
+            # measurements and poses are streaming (DROP: a partitioned host's link never holds
+            # them, nor, through the router, everybody else's); events reliable, off this loop
+            for k in self._cam_keys + self._rng_keys + self._pose_keys:
+                self._pubs[k] = stream_publisher(self.session, k)
+            self._pubs[self._event_key] = declare_publisher(self.session, self._event_key)
+            self._reliable = ReliableSender("sensors-events")
             self._pubs[self._clock_key] = self.session.declare_publisher(
                 self._clock_key, congestion_control=zenoh.CongestionControl.DROP, express=True)
             self._token = declare_token(self.session, keys.alive_sensors(o.run_id))
@@ -378,6 +384,9 @@ class GroundSensors:
 
         for link in self.links:
             link.close()
+        if self._reliable is not None:
+            self._reliable.close(timeout=2.0)
+            self._reliable = None
         release(self._token, *self._pubs.values(), self.session)
         self._pubs.clear()
         self._token = self.session = None
@@ -402,7 +411,12 @@ class GroundSensors:
             self.last_error = f"{key}: {type(e).__name__}: {e}"
 
     def event(self, code: int, text: str, level: int = Level.INFO) -> None:
-        self._put(self._event_key, Event(SOURCE_SENSORS, self.now(), int(level), int(code), text, time.time()).encode())
+        payload = Event(SOURCE_SENSORS, self.now(), int(level), int(code), text, time.time()).encode()
+        if self._reliable is None:
+            self._put(self._event_key, payload)
+            return
+        self._reliable.put(self._pubs[self._event_key], payload)
+        self.published += 1
 
     def stats(self) -> dict:
         c = {k: v.tolist() for k, v in self.counts.items()}
