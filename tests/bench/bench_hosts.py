@@ -106,9 +106,14 @@ def main() -> int:
     if a.delay_ms > 0:
         for key in ("time_to_converge", "latency_steady_p50_ms", "latency_steady_p99_ms"):
             print(f"{key + f' +{a.delay_ms:g} ms link':28s}{'':>12s}{med('delayed', key)!s:>14s}")
-    p50 = (med("three", "latency_steady_p50_ms") or 0) - (med("one", "latency_steady_p50_ms") or 0)
-    p99 = (med("three", "latency_steady_p99_ms") or 0) - (med("one", "latency_steady_p99_ms") or 0)
-    print(f"{'added by one router hop':28s}p50 {p50:+.3f} ms, p99 {p99:+.3f} ms")
+    def deltas(key):  # per pair, three hosts - one host (run back to back: less of the machine's drift)
+        return [r["three"][key] - r["one"][key] for r in rows if r["three"].get(key) is not None
+                and r["one"].get(key) is not None]
+
+    d50, d99 = deltas("latency_steady_p50_ms"), deltas("latency_steady_p99_ms")
+    if d50 and d99:
+        print(f"{'added by one router hop':28s}p50 {statistics.median(d50):+.3f} ms, p99 {statistics.median(d99):+.3f} ms"
+              f"   (median of the pairs' differences; p50 each pair: {', '.join(f'{x:+.2f}' for x in d50)})")
     cpu: dict[str, list] = {}
     for r in rows:
         for name, v in (r["three"].get("router_cpu_frac") or {}).items():
