@@ -54,6 +54,7 @@ from controllers.scenario import Scenario
 
 from . import setpoints as sp
 from .bus import keys
+from .bus.timegate import ADOPTED, JUMP, TimeGate
 from .bus.schema import (
     EDGE_BEARING, EDGE_DISTANCE, MODE_MULTIROTOR, MODE_RIGID_BODY, STATE_ARMED, STATE_HEARTBEAT_LOST,
     STATE_FLIGHT_FAILED, STATE_OFFBOARD, STATE_STALE, STATE_STOPPING, Camera, Clock, Event, EventCode, Level, Range, Share, State,
@@ -459,6 +460,8 @@ class Agent:
         self.rng: Range | None = None
         self.shares: dict[int, ShareEntry] = {}
         self.t_clock = -math.inf  # latest sim time from Clock
+        self._clock_gate = TimeGate(self.CLOCK_JUMP_S, confirm=3, sources=False)
+        self.time_jumps = 0  # Clocks / camera stamps dropped as time jumps (counted in State.rejected)
         self.t_clock_wall = -math.inf  # monotonic receipt of it
         self._t_sim_hi = -math.inf  # the largest sim time now_sim() returned (it never goes back)
         self._clock_period = 0.1  # sim s between Clocks (measured from them)
@@ -578,7 +581,7 @@ class Agent:
 
     @property
     def rejected(self) -> int:
-        return sum(s.rejected for s in self._subs)
+        return sum(s.rejected for s in self._subs) + self.time_jumps
 
     def _drain_bus(self, clock_only: bool = False) -> None:
         """Decode what the pull subscribers queued (every payload validated, rejects counted) and
@@ -592,6 +595,9 @@ class Agent:
     # zenoh thread (camera only): copy and wake; the other handlers run in _drain_bus
     def _on_camera(self, msg: Camera, key: str) -> None:
         if msg.agent != self.i:
+            return
+        if self.clock_seen and msg.t_sim > self.t_received() + self.CLOCK_JUMP_S:
+            self.time_jumps += 1  # an exposure far ahead of the sim clock: dropped, not adopted as "now"
             return
         with self._lock:
             self.camera = msg
@@ -617,6 +623,21 @@ class Agent:
             self.peer_states[msg.agent] = (int(msg.flags), time.monotonic())
 
     def _on_clock(self, msg: Clock, key: str) -> None:
+        # a Clock far ahead of where the last one and the wall clock put sim time is a jump: dropped
+        # and counted, adopted only when the next Clocks confirm it (swarm_bridge.bus.timegate)
+        expected = None
+        if math.isfinite(self.t_clock):
+            expected = self.t_clock + max(0.0, time.monotonic() - self.t_clock_wall) * self.speedup
+        verdict = self._clock_gate.check(msg.t_sim, ref=expected)
+        if verdict == JUMP:
+            self.time_jumps += 1
+            if self.time_jumps in (1, 10, 100, 1000):
+                self.event(EventCode.GENERIC, f"clock jump to t_sim={msg.t_sim:.6g} s dropped "
+                           f"(expected about {expected:.6g} s; {self.time_jumps} so far)", Level.WARNING)
+            return
+        if verdict == ADOPTED:
+            self.event(EventCode.GENERIC, f"sim clock jumped {self._clock_gate.last_jump[0]:.6g} -> "
+                       f"{msg.t_sim:.6g} s (confirmed by {self._clock_gate.confirm} Clocks)", Level.WARNING)
         with self._lock:
             if msg.t_sim > self.t_clock:
                 if math.isfinite(self.t_clock) and msg.t_sim - self.t_clock < 1.0:
@@ -644,6 +665,9 @@ class Agent:
     # slips or stalls stops the estimate there, instead of it running ahead (the estimate never
     # goes back, so running ahead would pause the control slots until the SITL caught up)
     CLOCK_EXTRAPOLATE_PERIODS = 1.5
+    # sim seconds a Clock (or a camera stamp) may lead the wall-clock extrapolation of the last
+    # Clock before it counts as a jump: far above any SITL catch-up burst or scheduling stall
+    CLOCK_JUMP_S = 5.0
 
     def now_sim(self) -> float:
         """Sim time: the last Clock extrapolated at its speedup (never decreasing, never behind

@@ -13,6 +13,12 @@ reported has a state with t_sim >= t_k, or once the newest t_sim seen passes t_k
 that stopped reporting, e.g. killed, then contributes its last pose and is not counted in
 n_reporting, which counts samples at most fresh_s older than t_k). Rows start at the first grid time at which all n agents have reported.
 
+Time jumps (`swarm_bridge.bus.timegate`): a State more than `max_jump_s` ahead of the newest
+accepted sim time is dropped and counted (`time_jumps`), unless States of 3 distinct agents
+confirm the new time (the whole swarm's clock jumped): then the grid skips to it (`skipped_s`,
+`jumps`) instead of emitting a row for every grid time in between. So each State costs at most
+(max_jump_s + wait_s) / grid_dt rows, whatever its timestamp.
+
 Link figures: counters are summed over agents, with a per-agent offset so a restarted agent
 (whose counters restart at 0) does not lower the totals. Failsafe events are the rising edges of
 the failsafe flags in State (STALE, HEARTBEAT_LOST, MIN_SEPARATION, GEOFENCE; HOLD is their
@@ -51,6 +57,7 @@ __all__ = [
 ]
 
 from swarm_bridge.bus import schema as S
+from swarm_bridge.bus.timegate import ADOPTED, JUMP, TimeGate
 
 # State flag bits are the bus schema's; failsafes are counted on their rising edges
 FLAG_NAMES = tuple(S.STATE_FLAG_NAMES[b] for b in sorted(S.STATE_FLAG_NAMES))
@@ -206,7 +213,8 @@ class MonitorCore:
     """Pure grid sampler and link accounting. No I/O, no clocks: everything comes in as samples."""
 
     def __init__(self, scenario, grid_dt: float = 0.1, wait_s: float = 0.5, fresh_s: float = 0.25,
-                 metrics_fn: MetricsFn | None = None, history_s: float = 3.0, mode: str = "se3"):
+                 metrics_fn: MetricsFn | None = None, history_s: float = 3.0, mode: str = "se3",
+                 max_jump_s: float = 30.0):
         self.scenario = scenario
         self.n = int(scenario.n)
         self.grid_dt = float(grid_dt)
@@ -246,6 +254,14 @@ class MonitorCore:
         self.states_rejected = 0
         self.nonfinite_setpoints = 0
         self.last_wall_seen = np.full(self.n, -math.inf)
+        self.time_gate = TimeGate(max_jump_s, confirm=min(3, self.n), sources=True)
+        self.skipped_s = 0.0  # grid time skipped over adopted jumps (no rows there)
+        self.jumps: list[tuple[float, float]] = []  # (from, to) sim times of adopted jumps
+
+    @property
+    def time_jumps(self) -> int:
+        """States dropped because their sim time leapt ahead (see the module docstring)."""
+        return self.time_gate.jumps
 
     # ------------------------------------------------------------ input
 
@@ -255,6 +271,11 @@ class MonitorCore:
         if not (0 <= i < self.n) or not all(map(math.isfinite, s.p_ned)) or not s.attitude_finite():
             self.states_rejected += 1
             return []
+        gate = self.time_gate.check(float(s.t_sim), source=i)
+        if gate == JUMP:
+            return []
+        if gate == ADOPTED:
+            self._skip_to(float(s.t_sim))
         self.states_received += 1
         if wall is not None:
             self.last_wall_seen[i] = wall
@@ -274,6 +295,15 @@ class MonitorCore:
             if s.t_sim < t_k - 1e-9 and self.t_newest < t_k + self.wait_s:
                 return []
         return self._emit_ready()
+
+    def _skip_to(self, t: float) -> None:
+        """The swarm's clock jumped to t: the grid goes on from t (the gap has no rows)."""
+        self.jumps.append(self.time_gate.last_jump)
+        if self._k_next is not None:
+            k_new = int(math.ceil(t / self.grid_dt - 1e-9))
+            if k_new > self._k_next:
+                self.skipped_s += (k_new - self._k_next) * self.grid_dt
+                self._k_next = k_new
 
     def on_event(self, level: int, warning_level: int = 30) -> None:
         """Count an Event at `level` (logging levels: 30 warning, 40 error)."""

@@ -47,6 +47,7 @@ from controllers.scenario import Scenario, load_scenario
 from swarm_bridge import procs
 from swarm_bridge.bus import keys
 from swarm_bridge.bus import schema as S
+from swarm_bridge.bus.timegate import JUMP, TimeGate
 from swarm_bridge.errors import UserError
 from swarm_bridge.monitor import (LiveTable, MonitorCore, converged_for, metrics_message,
                                   summarize_rows)
@@ -130,6 +131,11 @@ class RehearsalConfig:
     table_stream: Any = None  # None: no live table; else a text stream
     table_period_s: float = 0.5
     extra_agent_args: tuple[str, ...] = ()
+    # bus security (swarm_bridge.bus.security): "mtls" (default: a per-run CA, one certificate
+    # per process, access control per role), "usrpwd" (per-process passwords + the same access
+    # control, plain tcp), "none" (zenoh_config's own settings, or an open bus)
+    bus_auth: str = "mtls"
+    zenoh_config: str | None = None  # a zenoh json5 file every session starts from (hub: router, children: client)
     extra_sitl_args: tuple[str, ...] = ()
 
 
@@ -213,6 +219,14 @@ class Rehearsal:
             raise UserError(f"--duration {cfg.duration!r}: must be a positive number of sim seconds")
         if cfg.until_converged_s is not None and not (cfg.until_converged_s > 0 and math.isfinite(cfg.until_converged_s)):
             raise UserError(f"--until-converged {cfg.until_converged_s!r}: must be a positive number of sim seconds")
+        from swarm_bridge.bus.security import AUTH_MODES
+
+        if cfg.bus_auth not in AUTH_MODES:
+            raise UserError(f"--bus-auth {cfg.bus_auth!r}: one of {', '.join(AUTH_MODES)}")
+        if cfg.zenoh_config is not None:
+            from swarm_bridge.bus.session import zenoh_config
+
+            zenoh_config(mode="router", config_file=cfg.zenoh_config)  # BusError (one line) before anything starts
         if cfg.record and cfg.rrd is not None:
             parent = Path(cfg.rrd).resolve().parent
             if not parent.is_dir() or not os.access(parent, os.W_OK):
@@ -240,6 +254,8 @@ class Rehearsal:
         self.sup: procs.Supervisor | None = None
         self.hub = None
         self.hub_endpoint: str | None = None
+        self.creds = None  # RunCredentials of this run's bus (None: bus_auth "none")
+        self._bus_configs: dict[str, str] = {}  # role -> its client config file
         self.recorder_zid: str | None = None  # its zenoh id, named by the hub's batching rule
         self.base_port: int | None = None
         self._subs: list = []
@@ -257,6 +273,7 @@ class Rehearsal:
         self.metrics_published = 0
         self.t_first_row: float | None = None
         self.t_sim_clock = -math.inf
+        self._clock_gate = TimeGate(self.core.time_gate.max_jump_s, confirm=3, sources=False)
         self.wall_start = time.monotonic()
         self.wall_control_start: float | None = None
         self.stopped_codes: dict[str, int | None] = {}
@@ -284,16 +301,27 @@ class Rehearsal:
     def _open_hub(self) -> None:
         from swarm_bridge.bus.session import BusError, batch_towards, make_zid, open_session
 
-        overrides = None
+        overrides = {}
         if self.cfg.record and self.cfg.recorder_batched:
             self.recorder_zid = make_zid()
-            overrides = {"qos/network": batch_towards([self.recorder_zid], f"{keys.prefix(self.run_id)}/**")}
+            overrides["qos/network"] = batch_towards([self.recorder_zid], f"{keys.prefix(self.run_id)}/**")
+        scheme = "tcp"
+        if self.cfg.bus_auth != "none":
+            from swarm_bridge.bus import security
+
+            self.creds = security.RunCredentials.make(self.run_dir / "bus", self.run_id, security.roles(self.scenario.n),
+                                                      auth=self.cfg.bus_auth)
+            overrides.update(security.router_overrides(self.creds))
+            scheme = self.creds.scheme
+        elif self.cfg.zenoh_config is not None:
+            scheme = _file_scheme(self.cfg.zenoh_config)
         last: Exception | None = None
         for _ in range(5):
-            ep = procs.free_tcp_endpoint()
+            ep = scheme + procs.free_tcp_endpoint()[3:]
             try:
                 with _zenoh_runtime(self.cfg.hub_zenoh_runtime):
-                    self.hub = open_session(mode="router", listen=[ep], fast_lease=True, overrides=overrides)
+                    self.hub = open_session(mode="router", listen=[ep], config_file=self.cfg.zenoh_config,
+                                            fast_lease=True, overrides=overrides)
                 self.hub_endpoint = ep
                 break
             except BusError as e:  # the port was taken between probe and bind: try another
@@ -314,12 +342,36 @@ class Rehearsal:
         self._pub_metrics = declare_publisher(self.hub, keys.metrics(self.run_id))
         self._pub_event = declare_publisher(self.hub, keys.source_event(self.run_id, "rehearsal"))
 
-    def _common_bus_args(self) -> list[str]:
-        return ["--zenoh-connect", self.hub_endpoint, "--run-id", self.run_id]
+    def _common_bus_args(self, role: str) -> list[str]:
+        """--zenoh-connect, --run-id and (with bus security or a user config) --zenoh-config of
+        the child with bus `role` (see swarm_bridge.bus.security)."""
+        args = ["--zenoh-connect", self.hub_endpoint, "--run-id", self.run_id]
+        path = self.bus_config(role)
+        return args + (["--zenoh-config", path] if path else [])
+
+    def bus_config(self, role: str) -> str | None:
+        """The zenoh config file of a client with `role` (written once, 0600), or None when the
+        bus is open and no --zenoh-config was given."""
+        if role in self._bus_configs:
+            return self._bus_configs[role]
+        path = self.run_dir / "bus" / f"{role}.json5"
+        if self.creds is not None:
+            from swarm_bridge.bus.security import write_client_config
+
+            write_client_config(self.creds, role, path, base_config=self.cfg.zenoh_config)
+        elif self.cfg.zenoh_config is not None:
+            from swarm_bridge.bus.session import zenoh_config
+
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(str(zenoh_config(mode="client", config_file=self.cfg.zenoh_config)))
+        else:
+            return None
+        self._bus_configs[role] = str(path)
+        return str(path)
 
     def agent_argv(self, i: int) -> list[str]:
         return child_argv("swarm-bridge", "agent", "--scenario", self.scenario_arg, "--id", str(i),
-                          "--mavlink", self.mavlink_url(i), *self._common_bus_args(),
+                          "--mavlink", self.mavlink_url(i), *self._common_bus_args(f"agent-{i}"),
                           "--mode", self.cfg.airframe, "--arm",
                           "--connect-timeout", repr(float(self.cfg.ready_timeout) + 30.0), *self.cfg.extra_agent_args)
 
@@ -327,7 +379,7 @@ class Rehearsal:
         return child_argv("swarm-sitl", self.scenario_arg, "--base-port", str(self.base_port),
                           "--autopilot", self.cfg.autopilot, "--airframe", self.cfg.airframe,
                           "--speedup", repr(float(self.cfg.speedup)), "--seed", str(self.cfg.seed), "--stats",
-                          *self._common_bus_args(),
+                          *self._common_bus_args("sensors"),
                           *(["--max-catchup", repr(float(self.cfg.sitl_max_catchup_s))] if self.cfg.sitl_max_catchup_s else []),
                           "--clock-hz", repr(float(self.cfg.sitl_clock_hz)),
                           *self.cfg.extra_sitl_args)
@@ -337,7 +389,7 @@ class Rehearsal:
             ["--serve", str(self.cfg.serve_port)] if self.cfg.serve_port is not None else [])
         if self.recorder_zid is not None:
             extra += ["--zenoh-id", self.recorder_zid]
-        return child_argv("swarm-bridge", "record", "--rrd", str(self.rrd_path), *self._common_bus_args(),
+        return child_argv("swarm-bridge", "record", "--rrd", str(self.rrd_path), *self._common_bus_args("recorder"),
                           "--scenario", self.scenario_arg, *extra)
 
     def recorder_env(self) -> dict[str, str]:
@@ -556,7 +608,8 @@ class Rehearsal:
             self.events.append(msg)
             self.core.on_event(msg.level)
         elif isinstance(msg, S.Clock):
-            self.t_sim_clock = max(self.t_sim_clock, msg.t_sim)
+            if self._clock_gate.check(msg.t_sim) != JUMP:
+                self.t_sim_clock = max(self.t_sim_clock, msg.t_sim)
 
     @property
     def states_seen(self) -> int:
@@ -599,10 +652,11 @@ class Rehearsal:
             time.sleep(poll)
 
     def sim_elapsed(self) -> float:
-        """Sim seconds since the first monitor row (0 before it)."""
+        """Sim seconds flown since the first monitor row (0 before it); a time jump the monitor
+        skipped over does not count."""
         if self.t_first_row is None or not self.core.rows:
             return 0.0
-        return self.core.rows[-1].t_sim - self.t_first_row
+        return self.core.rows[-1].t_sim - self.t_first_row - self.core.skipped_s
 
     def run(self, duration: float | None = None) -> None:
         """Monitor until `duration` sim seconds after the first row (or a stop request).
@@ -726,6 +780,8 @@ class Rehearsal:
         out["vehicle_params"] = dict(self.params_set)
         out["states_received"] = self.states_seen
         out["states_used"] = lf.states_received
+        out["time_jumps"] = self.core.time_jumps + self._clock_gate.jumps  # timestamps dropped as jumps
+        out["time_jumps_adopted"] = len(self.core.jumps)
         # what the agents published, from their State sequence numbers (seq counts from 0 per process)
         out["states_published"] = self.feed.states_published()
         out["loop_period_p50_ms"] = lf.loop_period_p50_ms if math.isfinite(lf.loop_period_p50_ms) else None
@@ -742,6 +798,17 @@ class Rehearsal:
             out["error"] = self.error.splitlines()[0]
             out["converged"] = False
         return out
+
+
+def _file_scheme(path: str) -> str:
+    """`tls` when a zenoh config file sets TLS certificates, else `tcp` (the hub's endpoint)."""
+    import zenoh
+
+    try:
+        tls = json.loads(zenoh.Config.from_file(path).get_json("transport/link/tls"))
+    except Exception:
+        return "tcp"
+    return "tls" if tls.get("root_ca_certificate") or tls.get("listen_certificate") else "tcp"
 
 
 def parse_sitl_stats(log_path: Path) -> dict[str, Any] | None:

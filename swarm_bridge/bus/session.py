@@ -79,7 +79,8 @@ def zenoh_config(
 ) -> zenoh.Config:
     """A zenoh.Config with explicit endpoints and multicast + gossip scouting off.
 
-    mode: "peer" | "client" | "router"; None = the file's mode, else "peer". listen/connect: endpoints like "tcp/127.0.0.1:7447";
+    mode: "peer" | "client" | "router"; None = the file's mode, else "client" when only
+    `connect` endpoints are given (a process reaching a router), else "peer". listen/connect: endpoints like "tcp/127.0.0.1:7447";
     given ones replace the file's. config_file: a zenoh json5 config (TLS, auth, ACL ...),
     loaded first; a bad file raises BusError naming the file. fast_lease: transport lease 1 s,
     keep_alive 4 (a hung peer is detected in ~1 s instead of ~10 s). connect_timeout_s: how
@@ -106,7 +107,9 @@ def zenoh_config(
     connect = [check_endpoint(ep) for ep in connect]
     try:
         if mode is not None or _file_mode(conf) is None:
-            conf.insert_json5("mode", json.dumps(mode or "peer"))
+            # a file without a mode (e.g. only TLS or `transport/auth`) does not turn a process
+            # that connects to a router into a peer that receives nothing: connect-only -> client
+            conf.insert_json5("mode", json.dumps(mode or ("client" if connect and not listen else "peer")))
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
         if listen:

@@ -58,6 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--hosts", type=int, metavar="K", default=None,
                     help="spread the run over a ground station and K agent hosts, built as network "
                          "namespaces (root); see docs/deployment.md")
+    ap.add_argument("--bus-auth", default="mtls", choices=("mtls", "usrpwd", "none"),
+                    help="bus security: mtls (default: per-run CA and certificates, access control per "
+                         "process), usrpwd (per-process passwords, same access control), none (open bus, "
+                         "or --zenoh-config's own settings); see docs/security.md")
+    ap.add_argument("--zenoh-config", metavar="FILE", default=None,
+                    help="zenoh json5 config every bus session starts from (the hub runs it as a router, "
+                         "the children as clients); --bus-auth mtls/usrpwd replace its TLS, auth and ACL")
     return ap
 
 
@@ -106,7 +113,8 @@ def main(argv: list[str]) -> int:
     cfg = RehearsalConfig(
         scenario=args.scenario, duration=args.duration, until_converged_s=args.until_converged, speedup=args.speedup, rrd=args.rrd,
         record=not args.no_record, viewer=args.viewer, serve_port=args.serve, autopilot=args.autopilot, airframe=args.airframe, law=args.law,
-        run_dir=args.run_dir, run_id=args.run_id, seed=args.seed, table_stream=table_stream)
+        run_dir=args.run_dir, run_id=args.run_id, seed=args.seed, table_stream=table_stream,
+        bus_auth=args.bus_auth, zenoh_config=args.zenoh_config)
     stop = threading.Event()
 
     def on_signal(signum, frame):  # SIGINT and SIGTERM: one stop path
