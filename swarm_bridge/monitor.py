@@ -526,14 +526,17 @@ def samples_from(items: Iterable[AgentSample], core: MonitorCore) -> list[Metric
     return out
 
 
-def converged_for(rows: list[MetricsRow], tolerance: float, n: int) -> float:
+def converged_for(rows: list[MetricsRow], tolerance: float, n: int, max_gap_s: float = math.inf) -> float:
     """Sim seconds the newest rows have been converged without a break: 0.0 unless the last row is.
 
     A row counts when its bearing error is below `tolerance` and all `n` agents report in it (a
-    silent agent's frozen pose is not a converged formation). Walks back over the current streak.
+    silent agent's frozen pose is not a converged formation). Walks back over the current streak;
+    two rows more than `max_gap_s` apart (a skipped time jump) break it.
     """
     k = len(rows)
     while k > 0 and rows[k - 1].bearing_error < tolerance and rows[k - 1].n_reporting >= n:
+        if k < len(rows) and rows[k].t_sim - rows[k - 1].t_sim > max_gap_s:
+            break
         k -= 1
     return 0.0 if k == len(rows) else float(rows[-1].t_sim - rows[k].t_sim)
 

@@ -673,7 +673,8 @@ class Rehearsal:
             if self.t_first_row is not None and self.sim_elapsed() >= duration - 1e-9:
                 break
             if self.cfg.until_converged_s is not None and converged_for(
-                    self.core.rows, self.scenario.sim.tolerance, self.scenario.n) >= self.cfg.until_converged_s - 1e-9:
+                    self.core.rows, self.scenario.sim.tolerance, self.scenario.n,
+                    1.5 * self.cfg.grid_dt) >= self.cfg.until_converged_s - 1e-9:
                 self.ended_converged = True
                 break
             for c in self.sup.exited_unexpectedly():
