@@ -19,7 +19,7 @@ Layout (unknown keys are errors, every section optional except `[formation]`):
     [control]  law, k_bearing, k_distance, max_speed, max_rate, rate_hz, share_rate_hz, state_rate_hz
     [sensors]  bearing_noise_deg, range_noise_m, fov_deg, max_range_m, dropout, rate_hz, latency_s, stagger
     [safety]   min_separation_m, geofence_min, geofence_max, stale_after_s
-    [sim]      duration, dt, tolerance
+    [sim]      duration, dt, tolerance, allow_agent_loss
     [mission]  takeoff, takeoff_altitude_m, quorum, land_at_end, tolerance,
                preflight_timeout_s, takeoff_timeout_s, wait_timeout_s, land_timeout_s
 """
@@ -104,6 +104,7 @@ class SimConfig:
     duration: float = 60.0  # s
     dt: float = 0.005  # s
     tolerance: float = 1e-3  # convergence threshold on max_edges |b - b*|
+    allow_agent_loss: bool = False  # rehearse: an agent process dying does not fail the run
 
 
 @dataclass(frozen=True)
@@ -422,7 +423,7 @@ def _from_dict(doc: dict, source: str) -> Scenario:
     )
 
 
-_BOOLS = frozenset({"stagger", "takeoff", "land_at_end"})
+_BOOLS = frozenset({"stagger", "takeoff", "land_at_end", "allow_agent_loss"})
 
 # (lo, lo_open, hi, allow_inf) per numeric field: physically sensible bounds for a drone swarm
 # (speeds of a fast multirotor, rates of an aerobatic one, a day of simulated time), so nothing

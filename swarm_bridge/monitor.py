@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import io
 import math
+from array import array
 import sys
 import time
 from collections import deque
@@ -103,7 +104,7 @@ class AgentSample:
         return q is not None and all(map(math.isfinite, q))
 
 
-@dataclass
+@dataclass(slots=True)
 class MetricsRow:
     """One grid row: what a Metrics message carries."""
 
@@ -243,13 +244,13 @@ class MonitorCore:
         self.failsafe_events = 0
         self.failsafe_by_agent = np.zeros(self.n, dtype=np.int64)
         self.event_warnings = 0
-        self.latencies_s: list[float] = []
+        self.latencies_s = array("d")  # compact: one State each, for the whole run
         # steady state begins once every agent has reported a State in control (OFFBOARD, not HOLD):
         # the start-up transient (imports, first fills, mode switches) is reported apart
         self._in_control = np.zeros(self.n, dtype=bool)
         self.steady = False
         self.n_startup_latencies = 0
-        self.periods_s: list[float] = []
+        self.periods_s = array("d")
         self.states_received = 0
         self.states_rejected = 0
         self.nonfinite_setpoints = 0

@@ -136,6 +136,7 @@ class RehearsalConfig:
     # control, plain tcp), "none" (zenoh_config's own settings, or an open bus)
     bus_auth: str = "mtls"
     zenoh_config: str | None = None  # a zenoh json5 file every session starts from (hub: router, children: client)
+    keep_state_log: bool = False  # keep every State's receipt in state_log / all_states (benches)
     extra_sitl_args: tuple[str, ...] = ()
 
 
@@ -265,10 +266,14 @@ class Rehearsal:
         self.feed = StateFeed(self.core)  # States decoded at the hub (the monitor may skip pose-less ones)
         self.last_state: dict[int, S.State] = self.feed.last_state
         # (receipt wall time, agent, setpoints_sent, t_sim) and (state t_wall, loop_latency) per State (bench)
-        self.state_log: deque = deque(maxlen=2_000_000)
-        self.all_states: deque = deque(maxlen=2_000_000)
+        # (benches only: cfg.keep_state_log; else empty, so the hub's memory stays flat over long runs)
+        keep = 2_000_000 if cfg.keep_state_log else 0
+        self.state_log: deque = deque(maxlen=keep)
+        self.all_states: deque = deque(maxlen=keep)
         self._rejected_by_subs = 0  # schema rejections of the hub's subscribers, kept after they close
         self.agent_restarts = 0
+        self.dead_agents: dict[str, int | None] = {}  # agents that exited on their own (not restarted): exit code
+        self._dead_seen: set[tuple[str, int]] = set()
         self.params_set: dict[str, float] = {}
         self.metrics_published = 0
         self.t_first_row: float | None = None
@@ -556,6 +561,7 @@ class Rehearsal:
     def start_agent(self, i: int, wait: bool = True, timeout: float | None = None) -> procs.Child:
         """(Re)start agent i's process; wait for its ready line if `wait`."""
         ready = agent_ready_line(i) if wait else None
+        self.dead_agents.pop(f"agent{i}", None)
         for c in self.sup.children:  # an exited predecessor is superseded, not "unexpected" any more
             if c.name == f"agent{i}" and c.poll() is not None:
                 c.stopping = True
@@ -678,16 +684,14 @@ class Rehearsal:
                 self.ended_converged = True
                 break
             for c in self.sup.exited_unexpectedly():
-                if c.name in reported:
+                if id(c) in reported:
                     continue
-                reported.add(c.name)
-                self.emit(S.Level.ERROR, S.EventCode.STOPPED, f"{c.name} exited unexpectedly with code {c.poll()}")
+                reported.add(id(c))
+                self._note_dead(c)
                 if c.name in ("sitl", "recorder") or all(
                         not x.running for x in self.sup.children if x.name.startswith("agent")):
                     self.error = f"{c.name}: exited unexpectedly with code {c.poll()}\n{c.tail(15)}"
                     return
-                if self.table is not None:
-                    print(f"rehearse: {c.name} exited unexpectedly with code {c.poll()}", file=self.table.stream)
             if time.monotonic() > wall_guard:
                 self.error = (f"sim clock stalled: {self.sim_elapsed():.1f} of {duration:g} sim s after "
                               f"{time.monotonic() - self.wall_start:.0f} s wall")
@@ -698,6 +702,18 @@ class Rehearsal:
 
     # ------------------------------------------------------------ stopping
 
+    def _note_dead(self, c: procs.Child) -> None:
+        """A child exited on its own: an error event, one line on stderr (also with --quiet), and
+        (an agent) an entry in `dead_agents` until it is restarted."""
+        if c.name in self.dead_agents or (c.name, c.pid) in self._dead_seen:
+            return
+        self._dead_seen.add((c.name, c.pid))
+        self.emit(S.Level.ERROR, S.EventCode.STOPPED, f"{c.name} exited unexpectedly with code {c.poll()}")
+        stream = self.table.stream if self.table is not None else sys.stderr
+        print(f"rehearse: {c.name} exited unexpectedly with code {c.poll()}", file=stream, flush=True)
+        if c.name.startswith("agent"):
+            self.dead_agents[c.name] = c.poll()
+
     def stop(self) -> None:
         """The one stop path: agents (hold) -> SITL -> recorder; then the hub. Idempotent."""
         if self._stopped:
@@ -705,6 +721,9 @@ class Rehearsal:
         self._stopped = True
         try:
             if self.sup is not None:
+                for c in self.sup.exited_unexpectedly():  # died since the monitor last looked
+                    if c.name.startswith("agent") and c is self.sup.get(c.name):
+                        self._note_dead(c)
                 agents = [c for c in self.sup.children if c.name.startswith("agent")]
                 self.emit(S.Level.INFO, S.EventCode.STOPPING, "stopping agents")
                 # a whole flight lands on the stop request: give it the mission's land timeout
@@ -717,7 +736,7 @@ class Rehearsal:
                 time.sleep(0.2)  # let the last events reach the recorder before it stops
                 self.pump(0.0)
                 rec = [c for c in self.sup.children if c.name == "recorder"]
-                self.stopped_codes.update(self.sup.stop(rec, grace=max(self.cfg.stop_grace, 30.0)))  # it drains its queue
+                self.stopped_codes.update(self.sup.stop(rec, grace=max(self.cfg.stop_grace, 120.0)))  # it drains its queue
                 if rec:
                     self.recorder_counts = parse_recorder_counts(rec[-1].log_path)
                 self.sup.stop_all()  # anything else, never leaves a child behind
@@ -794,6 +813,8 @@ class Rehearsal:
             out["rrd"] = str(self.rrd_path)
         out["run_dir"] = str(self.run_dir)
         out["exit_codes"] = dict(self.stopped_codes)
+        out["dead_agents"] = {k: self.dead_agents[k] for k in sorted(self.dead_agents)}
+        out["agent_loss_allowed"] = bool(self.scenario.sim.allow_agent_loss)
         out["interrupted"] = self.interrupted
         if self.error:
             out["error"] = self.error.splitlines()[0]

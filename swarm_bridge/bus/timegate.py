@@ -51,7 +51,7 @@ class TimeGate:
         r = self.t_ref if ref is None else max(ref, self.t_ref)
         if not math.isfinite(r) or t <= r + self.max_jump_s:
             self.t_ref = max(self.t_ref, t)
-            if self._cand_src and t <= r:  # the old timeline goes on: a pending candidate loses one vote
+            if self._cand_src:  # the old timeline goes on: a pending candidate loses one vote
                 self._cand_src.pop(0)
             return OK
         if self._cand_src and abs(t - self._cand_t) <= self.max_jump_s:

@@ -1,7 +1,8 @@
 """`swarm-bridge rehearse [SCENARIO]`: rehearse a formation with the SITL, one agent process per
 vehicle, the bus and the recorder; live table; summary; exit 0 only if the formation converged.
 
-Exit codes: 0 converged, 1 not converged or the rehearsal failed (a child died, ...), 2 user error,
+Exit codes: 0 converged, 1 not converged, an agent process died (unless the scenario sets
+[sim] allow_agent_loss) or the rehearsal failed (a child died, ...), 2 user error,
 130 interrupted before any metrics. SIGINT and SIGTERM share one stop path (agents hold first).
 """
 
@@ -95,6 +96,10 @@ def print_summary(summary: dict, stream) -> None:
     if summary.get("rrd"):
         print(f"  {'rrd':22s} {summary['rrd']}", file=stream)
     print(f"  {'logs':22s} {summary.get('run_dir')}", file=stream)
+    dead = summary.get("dead_agents") or {}
+    if dead:
+        allowed = " (allowed by the scenario)" if summary.get("agent_loss_allowed") else ""
+        print(f"  {'dead_agents':22s} " + ", ".join(f"{k} (exit {v})" for k, v in dead.items()) + allowed, file=stream)
     if summary.get("error"):
         print(f"  {'error':22s} {summary['error']}", file=stream)
 
@@ -153,6 +158,8 @@ def report(args, summary: dict, failure: str | None, interrupted_early: bool, ex
         print(json.dumps(summary, allow_nan=False, default=_json_default), flush=True)
     if interrupted_early:
         return 130
+    if summary.get("dead_agents") and not summary.get("agent_loss_allowed"):
+        return 1  # a vehicle's controller died: not a successful rehearsal, converged or not
     return 0 if summary.get("converged") else 1
 
 

@@ -575,7 +575,9 @@ def open_recording(rrd: str | None, viewer: bool, serve_port: int | None, record
     outputs: list[tuple[rr.RecordingStream, float]] = []
     if rrd:
         file_rec = rr.RecordingStream(L.APP_ID, recording_id=recording_id)
-        file_rec.set_sinks(rr.FileSink(rrd), default_blueprint=L.blueprint())
+        # no footer while streaming: rerun keeps the footer's per-chunk manifest in memory until
+        # the sink closes (MB per minute, for ever); finalize_rrd adds it after a clean stop
+        file_rec.set_sinks(rr.FileSink(rrd, write_footer=False), default_blueprint=L.blueprint())
         outputs.append((file_rec, float(write_period_s)))
     if live:
         live_rec.set_sinks(*live, default_blueprint=L.blueprint())
@@ -729,6 +731,13 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
                 sess.close()
             except Exception:
                 pass
+        if rrd and write_error is None:
+            from .finalize import finalize_rrd
+
+            problem = finalize_rrd(rrd)
+            summary["footer"] = problem is None
+            if problem:
+                print(f"swarm-bridge record: {problem}", file=err, flush=True)
         for s, h in old.items():
             signal.signal(s, h)
         print(json.dumps({"recorder_summary": summary}), file=out, flush=True)

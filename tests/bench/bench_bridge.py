@@ -185,7 +185,7 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
     scn = lattice_scenario(n, tmp / f"lat{n}-{stagger}.toml", camera_hz=50.0, control_hz=50.0, duration=seconds,
                            stagger=stagger)
     cfg = RehearsalConfig(scenario=str(scn), speedup=1.0, duration=seconds, record=record,
-                          run_dir=str(tmp / f"lat{n}"), rrd=str(tmp / f"lat{n}.rrd"))
+                          run_dir=str(tmp / f"lat{n}"), rrd=str(tmp / f"lat{n}.rrd"), keep_state_log=True)
     rh = TappedRehearsal(cfg)
     cam_pub: list[list[float]] = [[] for _ in range(n)]
     hub_delay: list[float] = []  # camera publish (SITL) -> seen at the hub's subscriber
@@ -268,7 +268,8 @@ def _loadavg() -> float:
 def bench_swarm(tmp: Path, n: int, window: float = 8.0, record: bool = True) -> dict:
     scn = lattice_scenario(n, tmp / f"sw{n}.toml", camera_hz=30.0, control_hz=50.0, duration=window + 10)
     cfg = RehearsalConfig(scenario=str(scn), speedup=1.0, duration=window + 4.0, record=record,
-                          run_dir=str(tmp / f"sw{n}"), rrd=str(tmp / f"sw{n}.rrd"), ready_timeout=120.0)
+                          run_dir=str(tmp / f"sw{n}"), rrd=str(tmp / f"sw{n}.rrd"), ready_timeout=120.0,
+                          keep_state_log=True)
     rh = Rehearsal(cfg)
     per_agent: dict[int, list[tuple[float, int]]] = {i: [] for i in range(n)}
     ok_start = False

@@ -43,7 +43,8 @@ from swarm_bridge.rehearsal import Rehearsal, RehearsalConfig
 scn, run_dir, run_id = sys.argv[1], sys.argv[2], sys.argv[3]
 stop = threading.Event()
 signal.signal(signal.SIGTERM, lambda *a: stop.set())
-rh = Rehearsal(RehearsalConfig(scenario=scn, run_dir=run_dir, run_id=run_id, record=True), stop_event=stop)
+# an open bus (bus_auth "none"): the load generator below connects without credentials
+rh = Rehearsal(RehearsalConfig(scenario=scn, run_dir=run_dir, run_id=run_id, record=True, bus_auth="none"), stop_event=stop)
 try:
     rh.start_world()
     rec = rh.sup.get("recorder")
