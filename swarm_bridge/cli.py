@@ -21,6 +21,7 @@ COMMANDS: dict[str, str] = {
     "monitor": "the formation monitor as a bus node (ground station): metrics, summary, lost agents",
     "record": "subscribe on the bus and record to rerun (.rrd, viewer, gRPC)",
     "review": "read an .rrd back: convergence, errors, failsafes, latency; plots",
+    "credentials": "bus certificates and zenoh configs for a deployment across machines",
 }
 
 

@@ -16,8 +16,8 @@ Roles and what they may publish (all under `sb/<run>/`; every role may subscribe
 watch liveliness anywhere under the prefix, and receives what the router forwards):
 
     agent-<i>   agent/<i>/share, agent/<i>/state, agent/<i>/event; token alive/agent/<i>
-    sensors     clock, agent/*/camera, agent/*/range, event/sitl; token alive/sitl;
-                the formation queryable (declare + reply)
+    sensors     clock, agent/*/camera, agent/*/range, agent/*/pose, event/sitl, event/sensors;
+                tokens alive/sitl, alive/sensors; the formation queryable (declare + reply)
     recorder    event/recorder; token alive/recorder
     monitor     metrics, event/rehearsal, event/monitor; the formation queryable
     router      the hub itself (its own puts are local: metrics, rehearsal events)
@@ -37,6 +37,7 @@ that made the credentials (`RunCredentials.ca_key_path`), never handed to a clie
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import ipaddress
 import json
@@ -51,7 +52,7 @@ from . import keys
 __all__ = [
     "AUTH_MODES", "ROUTER", "SENSORS", "RECORDER", "MONITOR", "agent_role", "roles", "role_grants",
     "Identity", "RunCredentials", "acl", "router_overrides", "client_overrides", "write_client_config",
-    "nest", "SecurityError",
+    "nest", "SecurityError", "write_fleet",
 ]
 
 AUTH_MODES = ("mtls", "usrpwd", "none")
@@ -86,10 +87,12 @@ def role_grants(run_id: str, role: str) -> list[tuple[list[str], list[str]]]:
         i = int(role[6:])
         return [(["put"], [keys.share(run_id, i), keys.state(run_id, i), keys.event(run_id, i)]),
                 (["liveliness_token"], [keys.alive_agent(run_id, i)])]
-    if role == SENSORS:
+    if role == SENSORS:  # the SITL's sensors, or the ground-station `swarm-bridge sensors`
+        p = keys.prefix(run_id)
         return [(["put"], [keys.clock(run_id), keys.camera(run_id, "*"), keys.range_(run_id, "*"),
-                           keys.source_event(run_id, "sitl")]),
-                (["liveliness_token"], [keys.alive_sitl(run_id)]),
+                           f"{p}/agent/*/pose", keys.source_event(run_id, "sitl"),
+                           keys.source_event(run_id, "sensors")]),
+                (["liveliness_token"], [keys.alive_sitl(run_id), f"{p}/alive/sensors"]),
                 (["declare_queryable", "reply"], [keys.formation(run_id)])]
     if role == RECORDER:
         return [(["put"], [keys.source_event(run_id, "recorder")]),
@@ -345,3 +348,40 @@ def write_client_config(creds: RunCredentials, role: str, path: str | os.PathLik
     else:
         text = json.dumps(nest(flat), indent=1)
     return _write_private(Path(path), text.encode())
+
+
+def write_fleet(directory: str | os.PathLike, run_id: str, n: int, hosts: Sequence[str], *, port: int = 7447,
+                auth: str = "mtls", install_dir: str | os.PathLike | None = None,
+                valid_days: float = 30.0) -> dict[str, Path]:
+    """Credentials and every process's zenoh config for a deployment across machines.
+
+    Writes into `directory`: the run's CA (or password dictionary), one identity per role of an
+    n-vehicle swarm, `router.json5` (mode router, listening on `<scheme>/0.0.0.0:port`, the
+    access control) and `<role>.json5` for every other role (mode client, connecting to
+    `<scheme>/hosts[0]:port`). hosts: the router's addresses / DNS names as the clients reach it
+    (all go into its certificate). install_dir: where the files will be on the target machines
+    (the configs name files by absolute path; default: `directory` itself). Returns
+    {role: config path}. Copy to each machine only its own role's files plus `ca.pem`.
+    """
+    if not hosts:
+        raise SecurityError("write_fleet: give at least one router host (address or DNS name)")
+    d = Path(directory).resolve()
+    creds = RunCredentials.make(d, run_id, roles(n), auth=auth, hosts=hosts, valid_days=valid_days)
+    there = Path(install_dir) if install_dir is not None else d
+
+    def moved(p: Path | None) -> Path | None:
+        return None if p is None else there / p.name
+
+    placed = RunCredentials(there, run_id, auth, ca_path=moved(creds.ca_path),
+                            dictionary_path=moved(creds.dictionary_path),
+                            identities={r: dataclasses.replace(i, cert_path=moved(i.cert_path), key_path=moved(i.key_path))
+                                        for r, i in creds.identities.items()})
+    router = router_overrides(placed)
+    router.update({"mode": "router", "listen/endpoints": [f"{creds.scheme}/0.0.0.0:{int(port)}"],
+                   "scouting/multicast/enabled": False, "scouting/gossip/enabled": False})
+    out = {ROUTER: _write_private(d / "router.json5", json.dumps(nest(router), indent=1).encode())}
+    connect = [f"{creds.scheme}/{hosts[0]}:{int(port)}"]
+    for r in placed.identities:
+        if r != ROUTER:
+            out[r] = write_client_config(placed, r, d / f"{r}.json5", connect=connect)
+    return out

@@ -38,6 +38,7 @@ import numpy as np
 import rerun as rr
 
 from swarm_bridge.bus import schema as S
+from swarm_bridge.bus.timegate import JUMP, TimeGate
 
 from . import layout as L
 
@@ -125,6 +126,7 @@ class RecorderCore:
         self._next_trail_t = -math.inf
         self.t_sim_first = math.nan
         self.t_sim_last = math.nan
+        self._time_gate = TimeGate(30.0, confirm=3, sources=True)
         self._latencies: list[np.ndarray] = []  # loop latencies (s), kept as arrays (long runs)
         self.seq_gaps = 0
         self.flushes = 0
@@ -174,7 +176,7 @@ class RecorderCore:
         """A decoded message of `kind` (state/camera/share/event/metrics) arrived."""
         if kind == "state":
             self._states[msg.agent].append(msg)
-            self._see_time(msg.t_sim)
+            self._see_time(msg.t_sim, msg.agent)
         elif kind == "camera":
             self._cams[msg.agent].append(msg)
         elif kind == "share":
@@ -185,7 +187,7 @@ class RecorderCore:
             self._events.append((L.event_path(msg.source), t, msg.t_wall, text, level_name(msg.level)))
         elif kind == "metrics":
             self._metrics.append(msg)
-            self._see_time(msg.t_sim)
+            self._see_time(msg.t_sim, "metrics")
         else:
             raise ValueError(f"unknown message kind {kind!r}")
 
@@ -209,7 +211,11 @@ class RecorderCore:
         """A recorder event (start, stop, formation received, ...)."""
         self._events.append(("events/recorder", self._now_sim(), time.time(), text, level))
 
-    def _see_time(self, t: float) -> None:
+    def _see_time(self, t: float, source=None) -> None:
+        # every message is logged at its own stamp, but one far ahead of the others (a forged or
+        # corrupted clock) does not become the recorder's "now" (trails, events, geometry)
+        if self._time_gate.check(t, source) == JUMP:
+            return
         if math.isnan(self.t_sim_first):
             self.t_sim_first = t
         if math.isnan(self.t_sim_last) or t > self.t_sim_last:
@@ -438,6 +444,9 @@ class RecorderCore:
     def _trail_add(self, i: int, t: np.ndarray, p: np.ndarray) -> None:
         new = self._trail_new.setdefault(i, [])
         last = self._trail_last_t.get(i, -math.inf)
+        if len(t) and t[-1] < last - L.TRAIL_WINDOW_S:  # its clock went back (restart, or a jump before)
+            dq.clear()
+            last = -math.inf
         for tk, pk in zip(t, p):
             if tk >= last + L.TRAIL_STEP_S:
                 new.append(pk.copy())
@@ -489,6 +498,7 @@ class RecorderCore:
             "state_seq_gaps": int(self.seq_gaps),
             "t_sim_first": None if math.isnan(self.t_sim_first) else float(self.t_sim_first),
             "t_sim_last": None if math.isnan(self.t_sim_last) else float(self.t_sim_last),
+            "time_jumps": int(self._time_gate.jumps),
             "latency_ms_p50": float(np.percentile(lat, 50) * 1e3) if len(lat) else None,
             "latency_ms_p99": float(np.percentile(lat, 99) * 1e3) if len(lat) else None,
             "flushes": int(self.flushes),
