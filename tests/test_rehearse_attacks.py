@@ -163,3 +163,52 @@ def _recorder_summary(rh) -> dict:
     text = rh.sup.get("recorder").log_path.read_text()
     line = [ln for ln in text.splitlines() if ln.startswith('{"recorder_summary"')][-1]
     return json.loads(line)["recorder_summary"]
+
+
+def test_dead_agent_is_reported_and_fails_the_run(tmp_path, capsys):
+    import signal
+
+    from swarm_bridge.commands.rehearse import exit_code, print_summary
+
+    cfg = RehearsalConfig("tetra4", speedup=1.0, duration=8.0, record=False, run_dir=str(tmp_path / "run"))
+    with Rehearsal(cfg) as rh:
+        assert rh.wait_until(lambda: len(rh.core.rows) > 5, 60), "no metrics rows"
+        assert rh.agent(2).signal_group(signal.SIGKILL)  # nobody asked it to stop
+        rh.run()
+    s = rh.summary()
+    assert s["dead_agents"] == {"agent2": -signal.SIGKILL}
+    err = capsys.readouterr().err
+    assert "agent2 exited unexpectedly" in err  # said even without a live table (--quiet)
+    assert exit_code(s) == 1  # converged or not: a controller died
+    assert exit_code({**s, "agent_loss_allowed": True}) == (0 if s["converged"] else 1)
+    import io
+
+    buf = io.StringIO()
+    print_summary(s, buf)
+    assert "dead_agents" in buf.getvalue() and "agent2 (exit -9)" in buf.getvalue()
+
+
+def test_rehearse_zenoh_config_with_only_auth_still_flies(tmp_path):
+    """A user config with an auth section and no mode: the hub runs it as router, the children
+    as clients (explicitly), with the default mTLS on top; data flows and the swarm converges."""
+    f = tmp_path / "auth-only.json5"
+    f.write_text('{ transport: { auth: { usrpwd: { user: "ops", password: "secret" } } } }')
+    for extra in ((), ("--bus-auth", "none")):
+        p = subprocess.run(CLI + ["rehearse", "tetra4", "--duration", "6", "--speedup", "2", "--no-record", "--quiet",
+                                  "--json", "--zenoh-config", str(f), "--run-dir", str(tmp_path / f"run{len(extra)}"),
+                                  *extra], capture_output=True, text=True, timeout=240, env=_env(tmp_path))
+        s = json.loads(p.stdout.strip().splitlines()[-1])
+        assert s["steps"] > 20 and s["states_received"] > 100, (extra, p.stderr[-2000:])
+        assert p.returncode == (0 if s["converged"] else 1)
+        mode = json.loads(open(tmp_path / f"run{len(extra)}" / "bus" / "agent-0.json5").read())["mode"]
+        assert mode == "client"
+
+
+def test_rehearse_bad_zenoh_config_is_one_line_and_starts_nothing(tmp_path):
+    f = tmp_path / "bad.json5"
+    f.write_text("{ mode: 'router', transport: { nonsense: 1 } ")
+    p = subprocess.run(CLI + ["rehearse", "tetra4", "--zenoh-config", str(f), "--run-dir", str(tmp_path / "run")],
+                       capture_output=True, text=True, timeout=60, env=_env(tmp_path))
+    assert p.returncode == 2
+    assert len(p.stderr.strip().splitlines()) == 1 and "bad.json5" in p.stderr
+    assert not (tmp_path / "run" / "agent0.log").exists()

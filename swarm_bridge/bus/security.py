@@ -312,7 +312,7 @@ def router_overrides(creds: RunCredentials, n: int | None = None, *, acl_enabled
 def client_overrides(creds: RunCredentials, role: str) -> dict:
     """`zenoh_config(overrides=...)` for a client of the hub with `role`'s identity (mode client)."""
     ident = creds.identity(role)
-    out: dict = {"mode": "client"}
+    out: dict = {"mode": "client", "listen/endpoints": []}  # a client listens nowhere
     if creds.auth == "mtls":
         out["transport/link/tls"] = _tls(creds, ident, listen=False)
     else:

@@ -156,6 +156,12 @@ def report(args, summary: dict, failure: str | None, interrupted_early: bool, ex
         print(f"  {k:22s} {summary.get(k)}", file=out)
     if args.json:
         print(json.dumps(summary, allow_nan=False, default=_json_default), flush=True)
+    return exit_code(summary, interrupted_early)
+
+
+def exit_code(summary: dict, interrupted_early: bool = False) -> int:
+    """130 interrupted before any metrics; 1 an agent died (unless the scenario allows it) or not
+    converged; else 0."""
     if interrupted_early:
         return 130
     if summary.get("dead_agents") and not summary.get("agent_loss_allowed"):
