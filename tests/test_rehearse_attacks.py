@@ -212,3 +212,81 @@ def test_rehearse_bad_zenoh_config_is_one_line_and_starts_nothing(tmp_path):
     assert p.returncode == 2
     assert len(p.stderr.strip().splitlines()) == 1 and "bad.json5" in p.stderr
     assert not (tmp_path / "run" / "agent0.log").exists()
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        out.append(int(d))
+            except (OSError, ValueError, IndexError):
+                pass
+    return out
+
+
+def _hub_endpoint_of(pid: int, timeout: float = 90.0) -> str | None:
+    """The --zenoh-connect endpoint on the command line of one of `pid`'s children."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for c in _children(pid):
+            try:
+                argv = open(f"/proc/{c}/cmdline", "rb").read().split(b"\0")
+            except OSError:
+                continue
+            if b"--zenoh-connect" in argv:
+                return argv[argv.index(b"--zenoh-connect") + 1].decode()
+        time.sleep(0.2)
+    return None
+
+
+def test_sigterm_stops_rehearse_under_a_future_clock_flood(tmp_path):
+    """An open bus flooded with Clocks at +1e5 s (faster than the SITL's own): rehearse keeps
+    pumping (no unbounded loop anywhere) and SIGTERM stops it, children and all, with a summary."""
+    import signal
+
+    run_dir = tmp_path / "run"
+    p = subprocess.Popen(CLI + ["rehearse", "tetra4", "--bus-auth", "none", "--duration", "600", "--no-record",
+                                "--quiet", "--json", "--run-dir", str(run_dir), "--run-id", "flood"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(tmp_path))
+    try:
+        ep = _hub_endpoint_of(p.pid)
+        assert ep is not None, "no child with --zenoh-connect"
+        deadline = time.monotonic() + 90
+        while not (run_dir / "sitl.log").exists() or "ready" not in (run_dir / "sitl.log").read_text():
+            assert time.monotonic() < deadline, "SITL not ready"
+            time.sleep(0.2)
+        time.sleep(3.0)  # flying
+        stranger = open_session("client", connect=[ep])
+        try:
+            t_end = time.monotonic() + 4.0
+            k = 0
+            while time.monotonic() < t_end:
+                k += 1
+                stranger.put(keys.clock("flood"), S.Clock(seq=k, t_sim=1e5 + 0.01 * k, t_wall=time.time(),
+                                                          speedup=1.0).encode())
+                time.sleep(0.01)
+            t_sig = time.monotonic()
+            p.send_signal(signal.SIGTERM)
+            out, err = p.communicate(timeout=60)
+            stop_s = time.monotonic() - t_sig
+        finally:
+            stranger.close()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    assert stop_s < 40, f"rehearse took {stop_s:.0f} s to stop"
+    s = json.loads(out.strip().splitlines()[-1])
+    assert s["interrupted"] and s["metrics_published"] < 600 / 0.1  # bounded, whatever the clocks said
+    left = []
+    for d in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            argv = open(f"/proc/{d}/cmdline", "rb").read().split(b"\0")
+        except OSError:
+            continue
+        if b"--run-id" in argv and argv[argv.index(b"--run-id") + 1:][:1] == [b"flood"]:
+            left.append(int(d))
+    assert not left, f"children left running: {left}"
