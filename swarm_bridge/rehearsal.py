@@ -227,7 +227,12 @@ class Rehearsal:
         if cfg.zenoh_config is not None:
             from swarm_bridge.bus.session import zenoh_config
 
-            zenoh_config(mode="router", config_file=cfg.zenoh_config)  # BusError (one line) before anything starts
+            conf = zenoh_config(mode="router", config_file=cfg.zenoh_config)  # BusError (one line) before anything starts
+            usrpwd = json.loads(conf.get_json("transport/auth/usrpwd"))
+            if cfg.bus_auth == "none" and usrpwd.get("user") and not usrpwd.get("dictionary_file"):
+                # the hub (a router) would refuse every client: nothing would flow
+                raise UserError(f"--zenoh-config {cfg.zenoh_config}: transport/auth/usrpwd has a user but no "
+                                "dictionary_file, so the hub could authenticate no client (add one, or use --bus-auth)")
         if cfg.record and cfg.rrd is not None:
             parent = Path(cfg.rrd).resolve().parent
             if not parent.is_dir() or not os.access(parent, os.W_OK):

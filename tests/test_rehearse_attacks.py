@@ -193,9 +193,17 @@ def test_rehearse_zenoh_config_with_only_auth_still_flies(tmp_path):
     as clients (explicitly), with the default mTLS on top; data flows and the swarm converges."""
     f = tmp_path / "auth-only.json5"
     f.write_text('{ transport: { auth: { usrpwd: { user: "ops", password: "secret" } } } }')
-    for extra in ((), ("--bus-auth", "none")):
+    (tmp_path / "users.txt").write_text("ops:secret\n")
+    full = tmp_path / "auth-full.json5"  # what --bus-auth none needs: the router's dictionary too
+    full.write_text('{ transport: { auth: { usrpwd: { user: "ops", password: "secret", dictionary_file: "%s" } } } }'
+                    % (tmp_path / "users.txt"))
+    p = subprocess.run(CLI + ["rehearse", "tetra4", "--bus-auth", "none", "--zenoh-config", str(f),
+                              "--run-dir", str(tmp_path / "refused")], capture_output=True, text=True, timeout=60,
+                       env=_env(tmp_path))
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "dictionary_file" in p.stderr, p.stderr
+    for conf, extra in ((f, ()), (full, ("--bus-auth", "none"))):
         p = subprocess.run(CLI + ["rehearse", "tetra4", "--duration", "6", "--speedup", "2", "--no-record", "--quiet",
-                                  "--json", "--zenoh-config", str(f), "--run-dir", str(tmp_path / f"run{len(extra)}"),
+                                  "--json", "--zenoh-config", str(conf), "--run-dir", str(tmp_path / f"run{len(extra)}"),
                                   *extra], capture_output=True, text=True, timeout=240, env=_env(tmp_path))
         s = json.loads(p.stdout.strip().splitlines()[-1])
         assert s["steps"] > 20 and s["states_received"] > 100, (extra, p.stderr[-2000:])

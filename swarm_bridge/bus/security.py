@@ -64,6 +64,9 @@ _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_querya
 _READ_MESSAGES = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
 
 
+_NO_USRPWD = {"user": None, "password": None, "dictionary_file": None}
+
+
 class SecurityError(ValueError):
     """Credentials cannot be made or used (bad role, unwritable directory, missing package)."""
 
@@ -298,6 +301,7 @@ def router_overrides(creds: RunCredentials, n: int | None = None, *, acl_enabled
     if creds.auth == "mtls":
         out["transport/link/tls"] = _tls(creds, ident, listen=True)
         out["transport/link/protocols"] = ["tls"]
+        out["transport/auth/usrpwd"] = dict(_NO_USRPWD)  # the run's own auth replaces a base file's
         by = "cert_common_names"
     else:
         out["transport/auth/usrpwd"] = {"user": ident.user, "password": ident.password,
@@ -315,6 +319,7 @@ def client_overrides(creds: RunCredentials, role: str) -> dict:
     out: dict = {"mode": "client", "listen/endpoints": []}  # a client listens nowhere
     if creds.auth == "mtls":
         out["transport/link/tls"] = _tls(creds, ident, listen=False)
+        out["transport/auth/usrpwd"] = dict(_NO_USRPWD)
     else:
         out["transport/auth/usrpwd"] = {"user": ident.user, "password": ident.password}
     return out

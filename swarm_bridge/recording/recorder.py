@@ -444,8 +444,7 @@ class RecorderCore:
     def _trail_add(self, i: int, t: np.ndarray, p: np.ndarray) -> None:
         new = self._trail_new.setdefault(i, [])
         last = self._trail_last_t.get(i, -math.inf)
-        if len(t) and t[-1] < last - L.TRAIL_WINDOW_S:  # its clock went back (restart, or a jump before)
-            dq.clear()
+        if len(t) and t[-1] < last - L.TRAIL_STEP_S:  # its clock went back (a restart, or a jump before)
             last = -math.inf
         for tk, pk in zip(t, p):
             if tk >= last + L.TRAIL_STEP_S:
