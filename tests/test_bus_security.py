@@ -172,3 +172,28 @@ def test_config_without_mode_connects_as_client(tmp_path):
     f.write_text('{ transport: { auth: { usrpwd: { user: "u", password: "p" } } } }')
     assert json.loads(zenoh_config(connect=["tcp/127.0.0.1:7447"], config_file=f).get_json("mode")) == "client"
     assert json.loads(zenoh_config(listen=["tcp/127.0.0.1:7447"], config_file=f).get_json("mode")) == "peer"
+
+
+def test_linked_routers_each_enforce_their_clients_rules(tmp_path):
+    """Ground-station router <- a vehicle host's router <- agent 1 (several machines, one router
+    each): agent 1's own State crosses both routers, its forgery is dropped at its own router."""
+    creds = security.RunCredentials.make(tmp_path / "bus", RUN, security.roles(N))
+    gs_ep = "tls" + free_tcp_endpoint()[3:]
+    host_ep = "tls" + free_tcp_endpoint()[3:]
+    ov = security.router_overrides(creds)
+    gs = open_session("router", listen=[gs_ep], overrides=ov)
+    host = open_session("router", listen=[host_ep], connect=[gs_ep], overrides=ov)
+    a1 = open_session("client", connect=[host_ep], overrides=security.client_overrides(creds, "agent-1"))
+    try:
+        got: list[str] = []
+        sub = gs.declare_subscriber(f"sb/{RUN}/**", lambda s: got.append(str(s.key_expr)))
+        time.sleep(1.0)  # declarations propagate over both links
+        a1.put(keys.state(RUN, 2), b"forged")
+        a1.put(keys.state(RUN, 1), b"own")
+        assert _settle(lambda: keys.state(RUN, 1) in got)
+        time.sleep(0.3)
+        assert got == [keys.state(RUN, 1)]
+        sub.undeclare()
+    finally:
+        for s in (a1, host, gs):
+            s.close()

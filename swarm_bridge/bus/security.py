@@ -20,7 +20,8 @@ watch liveliness anywhere under the prefix, and receives what the router forward
                 tokens alive/sitl, alive/sensors; the formation queryable (declare + reply)
     recorder    event/recorder; token alive/recorder
     monitor     metrics, event/rehearsal, event/monitor; the formation queryable
-    router      the hub itself (its own puts are local: metrics, rehearsal events)
+    router      the hub (its own puts are local); a router linked to it may forward anything
+                under the prefix (it enforces the same rules on its own clients)
 
 Typical use (the rehearsal does this; a multi-host set-up writes the same files once and copies
 each process's directory to its machine):
@@ -84,7 +85,9 @@ def roles(n: int, *, monitor: bool = True) -> list[str]:
 def role_grants(run_id: str, role: str) -> list[tuple[list[str], list[str]]]:
     """What `role` may send into the bus besides reading: [(zenoh ACL messages, key exprs)].
 
-    The router role gets nothing: its own session's puts never cross a link."""
+    The router role may send everything under the run's prefix: another router linked to this
+    one (several machines, one router each) forwards its own clients' messages, which it has
+    checked against the same rules."""
     keys.check_run_id(run_id)
     if role.startswith("agent-") and role[6:].isdigit():
         i = int(role[6:])
@@ -105,7 +108,7 @@ def role_grants(run_id: str, role: str) -> list[tuple[list[str], list[str]]]:
                            keys.source_event(run_id, "monitor")]),
                 (["declare_queryable", "reply"], [keys.formation(run_id)])]
     if role == ROUTER:
-        return []
+        return [(list(_ALL_MESSAGES), [f"{keys.prefix(run_id)}/**"])]
     raise SecurityError(f"bus role {role!r}: one of router, sensors, recorder, monitor, agent-<i>")
 
 
@@ -210,7 +213,7 @@ class RunCredentials:
 
     def subjects(self) -> dict[str, list[str]]:
         """{role: [its subject name]} for `acl` (common name = user name = role)."""
-        return {r: [r] for r in self.identities if r != ROUTER}
+        return {r: [r] for r in self.identities}
 
     @property
     def scheme(self) -> str:
