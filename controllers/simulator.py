@@ -42,7 +42,7 @@ import numpy as np
 
 from . import laws, metrics, so3
 
-__all__ = ["SimResult", "simulate", "simulate_scenario", "default_record_every", "MODES"]
+__all__ = ["SimResult", "simulate", "simulate_scenario", "default_record_every", "memory_estimate", "MODES"]
 
 MODES = ("se3", "r3s1")
 SATURATIONS = ("uniform", "per_agent", "none")
@@ -244,6 +244,28 @@ class _Sensors:
         return b, r, weight
 
 
+def _record_interval(dt: float, runs: int, n: int, record_every: int | None) -> int:
+    """Steps between metric samples: `record_every`, else every 0.1 s (0.25 s when runs * n > 512)."""
+    if record_every is None:
+        return default_record_every(dt, 0.1 if runs * n <= 512 else 0.25)
+    return max(1, int(record_every))
+
+
+def memory_estimate(runs: int, n: int, m: int, duration: float, dt: float, record_every: int | None = None,
+                    trajectory: bool = False) -> int:
+    """Bytes `simulate` (with `Scenario.initial_states`) holds at its peak for `runs` runs of n
+    agents and m edges: the metric series (8 floats per run and sample), the trajectories
+    (12 n floats per run and sample), the list of sample steps, the states (initial, working,
+    final: 4 copies of 12 n floats per run) and one chunk's per-step arrays (a generous 16
+    floats per agent and per edge coordinate). An upper estimate, to refuse what cannot fit."""
+    steps = max(1, int(round(duration / dt)))
+    k_rec = _record_interval(dt, runs, n, record_every)
+    T = steps // k_rec + 2
+    floats = runs * T * (8 + (12 * n if trajectory else 0)) + 4 * runs * n * 12
+    floats += min(runs, default_chunk_runs(n)) * (12 * n + 6 * m) * 16
+    return 8 * floats + 40 * T
+
+
 def default_chunk_runs(n: int, agents_per_chunk: int = 1000) -> int:
     """Runs integrated together: about 1000 agents keeps every per-edge array in cache
     (measured: the stacked law on 1000 cube8 runs is 1.5-2.5x faster in chunks of 64-125 runs)."""
@@ -312,10 +334,7 @@ def simulate(
     if mode == "r3s1":
         R0 = so3.yaw_matrix(np.arctan2(R0[..., 1, 0], R0[..., 0, 0]))
     steps = max(1, int(round(duration / dt)))
-    if record_every is None:
-        k_rec = default_record_every(dt, 0.1 if runs * n <= 512 else 0.25)
-    else:
-        k_rec = max(1, int(record_every))
+    k_rec = _record_interval(dt, runs, n, record_every)
     rec_steps = list(range(0, steps + 1, k_rec))
     if rec_steps[-1] != steps:
         rec_steps.append(steps)

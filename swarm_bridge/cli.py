@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "record": "subscribe on the bus and record to rerun (.rrd, viewer, gRPC)",
     "review": "read an .rrd back: convergence, errors, failsafes, latency; plots",
     "credentials": "bus certificates and zenoh configs for a deployment across machines",
+    "signing": "the per-vehicle MAVLink 2 signing keys of a fleet secret (what SETUP_SIGNING sets)",
 }
 
 
@@ -40,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
-        print(f"swarm-bridge: error: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        print(f"swarm-bridge: error: unknown command {name!r} (one of: {', '.join(COMMANDS)}; "
+              f"swarm-bridge --help)", file=sys.stderr)
         return 2
     from controllers.scenario import ScenarioError
     from swarm_bridge.errors import UserError

@@ -93,7 +93,6 @@ def plot_simulation(result, scenario, path: str | Path, run: int = 0, title: str
     plot_series(ax2, result.times, series, result.tolerance)
     fig.suptitle(title or f"{scenario.name}: {result.law}, run {run}")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

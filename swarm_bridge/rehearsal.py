@@ -204,6 +204,22 @@ def child_argv(program: str, *args: str) -> list[str]:
     return [sys.executable, "-c", _BOOT.format(module=modules[program]), *args]
 
 
+def _check_tcp_port_free(port: int, flag: str) -> None:
+    """UserError unless 127.0.0.1:port (TCP) can be bound now (checked before any child starts)."""
+    import socket
+
+    if not 0 < port < 65536:
+        raise UserError(f"{flag} {port}: port must be 1..65535")
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as a server binds: TIME_WAIT is free
+    try:
+        s.bind(("127.0.0.1", port))
+    except OSError as e:
+        raise UserError(f"{flag} {port}: cannot listen on 127.0.0.1:{port}: {e.strerror or e}") from None
+    finally:
+        s.close()
+
+
 class Rehearsal:
     """One rehearsal's processes, hub and monitor. Use as a context manager (stop in __exit__)."""
 
@@ -250,8 +266,17 @@ class Rehearsal:
         except ValueError as e:
             raise UserError(f"--run-id: {e}") from None
         self._own_run_dir = cfg.run_dir is None
+        if cfg.serve_port is not None:
+            _check_tcp_port_free(cfg.serve_port, "--serve")
+        if cfg.run_dir and (Path(cfg.run_dir).exists() and not Path(cfg.run_dir).is_dir()):
+            raise UserError(f"--run-dir {cfg.run_dir}: exists and is not a directory")
         self.run_dir = Path(cfg.run_dir) if cfg.run_dir else Path(tempfile.mkdtemp(prefix="swarm-rehearse-"))
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise UserError(f"--run-dir {cfg.run_dir}: cannot create: {e.strerror or e}") from None
+        if not os.access(self.run_dir, os.W_OK | os.X_OK):
+            raise UserError(f"--run-dir {cfg.run_dir}: not writable")
         self.scenario_arg = self._scenario_file()
         # multirotor: the formation lives in R^3 x S^1 (level-frame bearings), as simulate --mode r3s1
         self.metrics_mode = "r3s1" if cfg.airframe == "multirotor" else "se3"

@@ -17,6 +17,8 @@ import signal
 import sys
 import time
 
+from swarm_bridge.cli_args import non_negative
+
 READY = "swarm-bridge relay: ready"
 
 
@@ -82,10 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="swarm-bridge relay", description=__doc__.split("\n\n")[0])
     ap.add_argument("--listen", type=_hostport, required=True, metavar="HOST:PORT")
     ap.add_argument("--to", type=_hostport, required=True, metavar="HOST:PORT")
-    ap.add_argument("--delay-ms", type=float, default=0.0, help="one-way delay added to every chunk (ms)")
+    ap.add_argument("--delay-ms", type=non_negative(60000.0), default=0.0, help="one-way delay added to every chunk (ms)")
     a = ap.parse_args(argv)
-    if not a.delay_ms >= 0:
-        ap.error("--delay-ms must be >= 0")
     loop = asyncio.new_event_loop()
     stop = asyncio.Event()
     for s in (signal.SIGINT, signal.SIGTERM):

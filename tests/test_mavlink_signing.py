@@ -153,3 +153,22 @@ def _poll_until(link, cond, timeout: float = 3.0) -> None:
         if cond():
             return
     raise AssertionError("condition not reached")
+
+
+def test_signing_command_prints_the_keys_swarm_sitl_uses(tmp_path):
+    """`swarm-bridge signing` prints exactly the key the stub's vehicle of that system id verifies with."""
+    import subprocess
+    import sys
+
+    kf = tmp_path / "fleet.key"
+    kf.write_text(FLEET.hex() + "\n")
+    r = subprocess.run([sys.executable, "-m", "swarm_bridge.cli", "signing", "--signing-key-file", str(kf),
+                        "--sysid", "1", "2"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    keys = [bytes.fromhex(line.split()[-1]) for line in r.stdout.splitlines()]
+    sitl = make_sitl(2, secret_key=FLEET)
+    try:
+        assert keys == [v.codec.mav.signing.secret_key for v in sitl.fleet.vehicles]
+        assert keys == [derive_key(FLEET, 1), derive_key(FLEET, 2)]
+    finally:
+        sitl.close()

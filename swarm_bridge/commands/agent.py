@@ -18,18 +18,14 @@ import signal
 from controllers.agent_law import AGENT_LAWS
 from controllers.scenario import load_scenario
 
+from ..cli_args import Parser, integer, positive
 from ..errors import UserError
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 via the dispatcher (argparse would add the usage)
-        raise UserError(message)
-
-
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="swarm-bridge agent", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="swarm-bridge agent", description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", required=True, help="built-in scenario name or TOML path (same as every agent)")
-    p.add_argument("--id", type=int, required=True, dest="agent_id", help="this agent's id (0-based)")
+    p.add_argument("--id", type=integer(0, 253), required=True, dest="agent_id", help="this agent's id (0-based)")
     p.add_argument("--mavlink", required=True,
                    help="pymavlink connection string: udpout:127.0.0.1:14540 (SITL), udpin:0.0.0.0:14540, /dev/ttyACM0, ...")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="EP",
@@ -40,11 +36,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--signing-key-file", metavar="F", help="MAVLink 2 signing key: 32 raw bytes or 64 hex chars")
     p.add_argument("--arm", action="store_true", help="arm after the mode switch")
     p.add_argument("--law", choices=AGENT_LAWS, help="override the scenario's control.law")
-    p.add_argument("--heartbeat-timeout", type=float, default=4.0, metavar="S",
+    p.add_argument("--heartbeat-timeout", type=positive(3600.0), default=4.0, metavar="S",
                    help="vehicle HEARTBEAT silence (wall s) that stops the agent with exit 3 (default 4)")
     p.add_argument("--no-reengage", action="store_true",
                    help="never re-request OFFBOARD/GUIDED after a failsafe caused by a pause of our own setpoints")
-    p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+    p.add_argument("--connect-timeout", type=positive(3600.0), default=30.0, metavar="S",
                    help="how long to wait for the vehicle and the first measurements (default 30)")
     p.add_argument("--flight", action="store_true", default=None,
                    help="fly the whole mission (preflight, arm, takeoff, wait for the swarm, formation, land on "
@@ -78,8 +74,6 @@ def main(argv: list[str]) -> int:
         check_run_id(args.run_id)
     except ValueError as e:
         raise UserError(f"--run-id: {e}") from None
-    if args.heartbeat_timeout <= 0 or args.connect_timeout <= 0:
-        raise UserError("--heartbeat-timeout and --connect-timeout must be > 0")
     key = read_signing_key(args.signing_key_file) if args.signing_key_file else None
     opts = AgentOptions(scenario=sc, agent_id=args.agent_id, mavlink_url=args.mavlink,
                         zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, run_id=args.run_id,

@@ -22,6 +22,7 @@ import numpy as np
 
 from controllers import laws, simulator, so3
 from controllers.scenario import load_scenario
+from swarm_bridge.cli_args import Parser
 
 
 def random_graph(n: int = 1000, m: int = 10_000, k: int = 1_000, seed: int = 0):
@@ -96,7 +97,7 @@ def bench_cube8_batch(runs: int, duration: float) -> dict[str, Any]:
 
 
 def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="swarm-bridge bench", description=__doc__.splitlines()[0])
+    ap = Parser(prog="swarm-bridge bench", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats; the 1,000-run item runs 3 s (x10 estimate)")
     ap.add_argument("--json", action="store_true", help="one JSON object as the last line of stdout")
     args = ap.parse_args(argv)

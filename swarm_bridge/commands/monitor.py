@@ -18,16 +18,12 @@ import sys
 import threading
 import time
 
+from swarm_bridge.cli_args import Parser, positive
 from swarm_bridge.errors import UserError
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        raise UserError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="swarm-bridge monitor", description="the formation monitor as a bus node")
+    ap = Parser(prog="swarm-bridge monitor", description="the formation monitor as a bus node")
     ap.add_argument("--scenario", required=True, help="scenario name or TOML path (the target formation)")
     ap.add_argument("--zenoh-connect", metavar="EP", action="append", default=[],
                     help="zenoh endpoint (router) to connect to, e.g. tcp/10.0.0.1:7447 (repeatable)")
@@ -35,8 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--run-id", default="default", help="bus run id (key prefix sb/<run-id>/)")
     ap.add_argument("--airframe", default="rigid-body", choices=("rigid-body", "multirotor"),
                     help="multirotor: metrics in R^3 x S^1 (level-frame bearings), as rehearse")
-    ap.add_argument("--grid-dt", type=float, default=0.1, help="sim seconds between metrics rows (default 0.1)")
-    ap.add_argument("--duration", type=float, default=None,
+    ap.add_argument("--grid-dt", type=positive(3600.0), default=0.1, help="sim seconds between metrics rows (default 0.1)")
+    ap.add_argument("--duration", type=positive(), default=None,
                     help="stop after this many sim seconds from the first row (default: until SIGINT/SIGTERM)")
     ap.add_argument("--summary", metavar="FILE", help="also write the summary JSON to FILE")
     ap.add_argument("--status", metavar="FILE",

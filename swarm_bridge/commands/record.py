@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import argparse
 
+from swarm_bridge.cli_args import Parser, port, positive
 from swarm_bridge.errors import UserError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="swarm-bridge record", description="record the bus to rerun")
+    ap = Parser(prog="swarm-bridge record", description="record the bus to rerun")
     ap.add_argument("--rrd", metavar="FILE", help="write an .rrd recording")
     ap.add_argument("--viewer", action="store_true", help="spawn a rerun viewer (if a display exists)")
-    ap.add_argument("--serve", metavar="PORT", type=int, help="serve the recording over gRPC on 127.0.0.1:PORT")
+    ap.add_argument("--serve", metavar="PORT", type=port, help="serve the recording over gRPC on 127.0.0.1:PORT")
     ap.add_argument("--zenoh-connect", metavar="EP", action="append", default=[],
                     help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
     ap.add_argument("--zenoh-config", metavar="F", help="zenoh json5 config file (TLS, auth, ...)")
@@ -31,10 +32,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--scenario", metavar="S", help="scenario name or file (else asked on the bus)")
     ap.add_argument("--recording-id", metavar="ID", help="rerun recording id (default: the run id)")
     ap.add_argument("--zenoh-id", metavar="HEX", help="this session's zenoh id (a router's per-peer QoS rules name it)")
-    ap.add_argument("--flush-period", type=float, default=0.25, metavar="S",
+    ap.add_argument("--flush-period", type=positive(60.0), default=0.25, metavar="S",
                     help="seconds between writes to the live sinks, --viewer/--serve (grows when writing gets "
                          "expensive)")
-    ap.add_argument("--write-period", type=float, default=2.0, metavar="S",
+    ap.add_argument("--write-period", type=positive(3600.0), default=2.0, metavar="S",
                     help="seconds between writes to the --rrd file (longer: fewer, larger chunks, a smaller file; "
                          "a SIGKILLed recorder loses at most this much)")
     return ap

@@ -14,35 +14,32 @@ import signal
 import sys
 import threading
 
+from controllers.scenario import LIMITS
+from swarm_bridge.cli_args import Parser, integer, number, port, positive
 from swarm_bridge.errors import UserError
 
 
 UNTIL_CONVERGED_HOLD_S = 3.0
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line via the dispatcher (exit 2), not usage + error
-        raise UserError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(
+    ap = Parser(
         prog="swarm-bridge rehearse",
         description="Rehearse a scenario: SITL world with its sensors, one `swarm-bridge agent` process per "
                     "vehicle over zenoh + MAVLink, the recorder, a live table and a summary. "
                     "Exit 0 only if the formation converged.")
     ap.add_argument("scenario", nargs="?", default="cube8", help="built-in name or TOML path (default cube8)")
-    ap.add_argument("--duration", type=float, default=None,
+    ap.add_argument("--duration", type=number(*LIMITS["duration"]), default=None,
                     help="sim seconds to fly once every agent reports (default: the scenario's [sim] duration)")
-    ap.add_argument("--until-converged", dest="until_converged", type=float, nargs="?", const=UNTIL_CONVERGED_HOLD_S,
+    ap.add_argument("--until-converged", dest="until_converged", type=positive(LIMITS["duration"][2]), nargs="?", const=UNTIL_CONVERGED_HOLD_S,
                     default=None, metavar="HOLD_S",
                     help="end the run once the formation has stayed converged (every agent reporting) for HOLD_S "
                          f"sim seconds (default {UNTIL_CONVERGED_HOLD_S:g}); --duration stays the cap")
-    ap.add_argument("--speedup", type=float, default=1.0, help="sim seconds per wall second (default 1)")
+    ap.add_argument("--speedup", type=positive(1000.0), default=1.0, help="sim seconds per wall second (default 1)")
     ap.add_argument("--rrd", default=None, help="write the recording to this .rrd file (default: in the run dir)")
     ap.add_argument("--no-record", action="store_true", help="do not start the recorder")
     ap.add_argument("--viewer", action="store_true", help="the recorder also spawns a rerun viewer (needs a display)")
-    ap.add_argument("--serve", type=int, metavar="PORT", default=None,
+    ap.add_argument("--serve", type=port, metavar="PORT", default=None,
                     help="the recorder also serves gRPC on 127.0.0.1:PORT (rerun rerun+http://127.0.0.1:PORT/proxy)")
     ap.add_argument("--json", action="store_true",
                     help="print one JSON summary as the last line of stdout (the live table goes to stderr)")
@@ -54,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override the scenario's control law")
     ap.add_argument("--run-dir", default=None, help="directory for per-process logs (default: a new temp dir)")
     ap.add_argument("--run-id", default=None, help="bus run id, key prefix sb/<run-id>/ (default: a fresh one)")
-    ap.add_argument("--seed", type=int, default=0, help="sensor noise seed passed to the SITL")
+    ap.add_argument("--seed", type=integer(0, 2**63 - 1), default=0, help="sensor noise seed passed to the SITL")
     ap.add_argument("--quiet", action="store_true", help="no live table")
     ap.add_argument("--hosts", type=int, metavar="K", default=None,
                     help="spread the run over a ground station and K agent hosts, built as network "

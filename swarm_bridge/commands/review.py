@@ -16,11 +16,12 @@ import shutil
 import subprocess
 import sys
 
+from swarm_bridge.cli_args import Parser
 from swarm_bridge.errors import UserError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="swarm-bridge review", description="review an .rrd recording")
+    ap = Parser(prog="swarm-bridge review", description="review an .rrd recording")
     ap.add_argument("file", metavar="FILE.rrd")
     ap.add_argument("--json", action="store_true", help="print the report as one JSON object")
     ap.add_argument("--plot", metavar="FILE.png", help="draw trajectories and error norms (matplotlib)")

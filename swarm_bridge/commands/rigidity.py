@@ -14,10 +14,11 @@ import json
 from typing import Any
 
 from controllers.scenario import load_scenario
+from swarm_bridge.cli_args import Parser
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="swarm-bridge rigidity", description=__doc__.splitlines()[0])
+    ap = Parser(prog="swarm-bridge rigidity", description=__doc__.splitlines()[0])
     ap.add_argument("scenario", help="built-in name (e.g. cube8) or path to a .toml file")
     ap.add_argument("--setting", choices=("se3", "r3s1"), default="se3",
                     help="se3: rigid bodies (default); r3s1: multirotors, yaw-only attitudes")

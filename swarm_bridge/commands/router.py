@@ -16,10 +16,11 @@ import sys
 import threading
 
 from swarm_bridge.bus.session import batch_towards, open_session
+from swarm_bridge.cli_args import Parser
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="swarm-bridge router", description=__doc__.split("\n\n")[1])
+    p = Parser(prog="swarm-bridge router", description=__doc__.split("\n\n")[1])
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default tcp/127.0.0.1:7447 "
                         "unless the config file has listen endpoints)")

@@ -22,16 +22,12 @@ import sys
 from controllers.geodesy import Geodetic
 from controllers.scenario import load_scenario
 
+from ..cli_args import Parser, integer, non_negative, positive
 from ..errors import UserError
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 via the dispatcher
-        raise UserError(message)
-
-
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="swarm-bridge sensors", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="swarm-bridge sensors", description=__doc__.split("\n\n")[0])
     p.add_argument("scenario", help="built-in scenario name or TOML path (the same as the agents')")
     p.add_argument("--vehicle", action="append", default=[], metavar="I=URL", required=True,
                    help="agent I is the vehicle at pymavlink URL (one per agent)")
@@ -41,21 +37,21 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="EP")
     p.add_argument("--zenoh-config", metavar="FILE")
     p.add_argument("--run-id", default="default")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
-    p.add_argument("--speedup", type=float, default=1.0,
+    p.add_argument("--seed", type=integer(0, 2**63 - 1), default=0, help="seed of the sensor noise")
+    p.add_argument("--speedup", type=positive(1000.0), default=1.0,
                    help="bus seconds per wall second (only for a stub running faster than real time)")
-    p.add_argument("--clock-hz", type=float, default=50.0, help="bus Clock messages per second (default 50)")
+    p.add_argument("--clock-hz", type=positive(10000.0), default=50.0, help="bus Clock messages per second (default 50)")
     p.add_argument("--no-clock", action="store_true", help="publish no Clock (someone else owns it)")
-    p.add_argument("--telemetry-hz", type=float, default=50.0,
+    p.add_argument("--telemetry-hz", type=positive(10000.0), default=50.0,
                    help="GLOBAL_POSITION_INT and ATTITUDE_QUATERNION rate asked of each vehicle (default 50)")
-    p.add_argument("--hold-s", type=float, default=0.03,
+    p.add_argument("--hold-s", type=non_negative(10.0), default=0.03,
                    help="measure an exposure this long after it, so the telemetry around it has arrived (default 0.03)")
-    p.add_argument("--max-extrapolation-s", type=float, default=0.05,
+    p.add_argument("--max-extrapolation-s", type=non_negative(10.0), default=0.05,
                    help="extrapolate a pose past its newest sample by at most this (default 0.05)")
-    p.add_argument("--stale-after-s", type=float, default=0.5,
+    p.add_argument("--stale-after-s", type=positive(3600.0), default=0.5,
                    help="a vehicle without telemetry for this long is stale: not measured, measures nothing (default 0.5)")
-    p.add_argument("--pose-hz", type=float, default=10.0, help="Pose messages per second per vehicle (default 10)")
-    p.add_argument("--duration", type=float, help="stop after this many bus seconds")
+    p.add_argument("--pose-hz", type=positive(10000.0), default=10.0, help="Pose messages per second per vehicle (default 10)")
+    p.add_argument("--duration", type=positive(), help="stop after this many bus seconds")
     p.add_argument("--json", action="store_true", help="print the counters as one JSON line at exit")
     return p
 

@@ -19,27 +19,28 @@ from typing import Any
 import numpy as np
 
 from controllers import laws, simulator
-from controllers.scenario import load_scenario
+from controllers.scenario import LIMITS, load_scenario
+from swarm_bridge.cli_args import Parser, check_memory, check_output_file, integer, number
 from swarm_bridge.errors import UserError
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = Parser(
         prog="swarm-bridge simulate", description=__doc__.splitlines()[0],
         epilog="Exit status: 0 when the simulation completed, converged or not (see `converged`); "
                "2 on a bad scenario file or flag.")
     ap.add_argument("scenario", help="built-in name (e.g. cube8) or path to a .toml file")
     ap.add_argument("--law", choices=sorted(laws.LAWS), help="override control.law")
-    ap.add_argument("--duration", type=float, help="seconds (default: sim.duration)")
-    ap.add_argument("--dt", type=float, help="integration step, seconds (default: sim.dt)")
-    ap.add_argument("--runs", type=int, default=1, help="initial conditions simulated together (default 1)")
-    ap.add_argument("--seed", type=int, help="override initial.seed (initial conditions and sensor noise)")
+    ap.add_argument("--duration", type=number(*LIMITS["duration"]), help="seconds (default: sim.duration)")
+    ap.add_argument("--dt", type=number(*LIMITS["dt"]), help="integration step, seconds (default: sim.dt)")
+    ap.add_argument("--runs", type=integer(1), default=1, help="initial conditions simulated together (default 1)")
+    ap.add_argument("--seed", type=integer(0, 2**63 - 1), help="override initial.seed (initial conditions and sensor noise)")
     ap.add_argument("--mode", choices=simulator.MODES, default="se3",
                     help="se3: rigid bodies (default); r3s1: multirotors, yaw-only attitudes")
     ap.add_argument("--saturation", choices=simulator.SATURATIONS, default="uniform",
                     help="how control.max_speed / max_rate apply (default uniform: one factor per run)")
     ap.add_argument("--ideal", action="store_true", help="ignore [sensors]: exact, complete measurements")
-    ap.add_argument("--record-every", type=int, metavar="K", help="metric sample every K steps")
+    ap.add_argument("--record-every", type=integer(1), metavar="K", help="metric sample every K steps")
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line of stdout")
     ap.add_argument("--plot", metavar="FILE.png", help="trajectories + error norms over time (run 0)")
     ap.add_argument("--rrd", metavar="FILE", help="log the simulation to a rerun .rrd file")
@@ -92,16 +93,9 @@ def _fmt(x: float | None, spec: str = ".3g") -> str:
 
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
-    if args.runs < 1:
-        raise UserError(f"--runs must be >= 1, got {args.runs}")
-    for name in ("duration", "dt"):
-        v = getattr(args, name)
-        if v is not None and not (math.isfinite(v) and v > 0):
-            raise UserError(f"--{name} must be a positive number, got {v}")
-    if args.seed is not None and args.seed < 0:
-        raise UserError(f"--seed must be >= 0, got {args.seed}")
-    if args.record_every is not None and args.record_every < 1:
-        raise UserError(f"--record-every must be >= 1, got {args.record_every}")
+    for flag in ("plot", "rrd"):  # checked before the run, and nothing is created for them
+        if getattr(args, flag):
+            check_output_file(getattr(args, flag), f"--{flag}")
     scenario = load_scenario(args.scenario)
     if args.seed is not None:
         scenario = scenario.with_overrides(initial_seed=args.seed)
@@ -111,6 +105,10 @@ def main(argv: list[str]) -> int:
     steps = max(1, int(round(duration / dt)))
     if args.dt is not None and args.dt > duration:
         raise UserError(f"--dt {args.dt} is longer than the duration {duration}")
+    trajectory = bool(args.plot or args.rrd) and args.runs <= 16
+    check_memory(simulator.memory_estimate(args.runs, scenario.n, len(scenario.bearing_edges) + len(scenario.distance_edges),
+                                           duration, dt, args.record_every, trajectory),
+                 f"{args.runs} run(s) of {duration:g} s at dt {dt:g}")
     sim_log = None
     if args.rrd:
         try:
@@ -123,7 +121,7 @@ def main(argv: list[str]) -> int:
     result = simulator.simulate_scenario(
         scenario, law=law, duration=duration, dt=dt, runs=args.runs, mode=args.mode,
         ideal_sensors=args.ideal, saturation=args.saturation, record_every=args.record_every,
-        trajectory=bool(args.plot or args.rrd) and args.runs <= 16, progress=progress,
+        trajectory=trajectory, progress=progress,
     )
     summary = result.summary()
     out: dict[str, Any] = {
