@@ -24,6 +24,7 @@ Rules implemented (see /work/shared/reference/mavlink.md):
   to the sender's system/component; everything else UNSUPPORTED. Every parameter a command uses
   has a range (`_COMMANDS`, checked before the handler runs: enums and ids rounded as the
   autopilots cast them, NaN only where it means "default", never inf); out of range -> DENIED.
+  HEARTBEAT cannot be stopped or slowed below 1 Hz (DENIED): it is the link's liveness.
 - Every other handled field is bounded by construction (setpoint vectors are finite-checked and
   then limited by the World's max_speed / max_rate; PARAM_SET by each parameter's range). A
   handler that still raised would be a bug: the message is dropped and counted
@@ -396,6 +397,10 @@ class Vehicle:
         s = fl.stream_index.get(p[0])
         if s is None:
             return UNSUPPORTED, None
+        if p[0] == 0 and not 0 <= p[1] <= 1e6:
+            # HEARTBEAT is the link's liveness (peers declare a vehicle lost after ~5 missed):
+            # one command must not silence it or slow it below 1 Hz
+            return DENIED, None
         fl.set_interval(s, self.i, p[1])
         return ACCEPTED, None
 

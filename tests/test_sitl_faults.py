@@ -395,6 +395,7 @@ def test_out_of_range_command_params_get_denied_and_the_vehicle_keeps_serving():
             (511, math.nan, 1000.0), (512, 1e30), (512, -1.0), (512, math.inf), (400, 2), (400, -1), (400, math.nan),
             (400, 1e30), (176, 1, 1e10, 0), (176, 1, 6, math.inf), (176, math.nan, 6), (176, 256, 6), (22, 0, 0, 0, 0, 0, 0, 1e30),
             (22, 0, 0, 0, 0, 0, 0, -math.inf),
+            (511, 0, -1), (511, 0, 5e6),  # HEARTBEAT off or below 1 Hz: the peers would declare the vehicle lost
         ]
         for cmd, *params in denied:
             assert command(peer, sitl, cmd, *params) == 2, (cmd, params)  # MAV_RESULT_DENIED
