@@ -405,6 +405,7 @@ class AgentOptions:
     law: str | None = None
     arm: bool = False
     signing_key: bytes | None = None  # the fleet secret; the link signs with derive_key(secret, agent_id + 1)
+    link_signing_key: bytes | None = None  # or the link's own key, already derived (overrides signing_key)
     heartbeat_timeout_s: float = 4.0
     connect_timeout_s: float = 30.0
     stale_after_s: float | None = None
@@ -548,7 +549,9 @@ class Agent:
         o = self.opts
         run, i, n = o.run_id, self.i, o.scenario.n
         keys.check_run_id(run)
-        link_key = None if o.signing_key is None else derive_key(o.signing_key, i + 1)  # vehicle i is system i + 1
+        link_key = o.link_signing_key
+        if link_key is None and o.signing_key is not None:
+            link_key = derive_key(o.signing_key, i + 1)  # vehicle i is system i + 1
         self.link = VehicleLink(o.mavlink_url, source_system=i + 1, signing_key=link_key,
                                 flight=self.flying)  # bad URL: fail first
         mode = "client" if o.zenoh_connect and o.zenoh_config is None else None

@@ -10,7 +10,8 @@ Frame (MAVLink 2, unsigned): magic 0xFD, len, incompat_flags, compat_flags, seq,
 msgid (3 bytes LE), payload (trailing zero bytes stripped), CRC-16/MCRF4XX over bytes 1.. of the
 header and the payload, then the message's crc_extra byte. Sent frames are byte for byte what
 pymavlink's `pack()` gives (tests/test_mavlink_fast.py checks it). Signed links keep pymavlink, which signs
-and checks signatures; so do MAVLink 1 frames and every other message.
+and checks signatures (with `mavlink_signing.check_signature`: verified before the stream
+timestamp advances); so do MAVLink 1 frames and every other message.
 """
 
 from __future__ import annotations

@@ -80,6 +80,13 @@ def test_signing_key_file_that_is_not_a_regular_file(fifo):
         assert time.monotonic() - t0 < 30
 
 
+def test_agent_signing_key_flags(tmp_path):
+    k = tmp_path / "k"
+    k.write_text("00" * 32)
+    _assert_one_line(*_run(*AGENT, "--signing-key-file", str(k), "--vehicle-key-file", str(k)), "not allowed with")
+    _assert_one_line(*_run(*AGENT, "--vehicle-key-file", "/dev/zero", timeout=30), "--vehicle-key-file /dev/zero")
+
+
 def test_unknown_subcommand_and_flags_one_line():
     err = _assert_one_line(*_run("nosuchcommand"), "nosuchcommand")
     assert "usage" not in err

@@ -1,7 +1,7 @@
 """`swarm-bridge agent`: one vehicle's controller process (runs on its companion computer).
 
     swarm-bridge agent --scenario S --id I --mavlink URL [--zenoh-connect EP ...] [--zenoh-config F]
-        [--run-id ID] [--mode rigid-body|multirotor] [--signing-key-file F] [--arm] [--law L]
+        [--run-id ID] [--mode rigid-body|multirotor] [--signing-key-file F | --vehicle-key-file F] [--arm] [--law L]
         [--flight] [--origin LAT,LON,ALT]
 
 Exit codes: 0 after SIGINT/SIGTERM (hold setpoints sent, closed cleanly); 3 when the vehicle's
@@ -33,7 +33,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-config", metavar="FILE", help="zenoh json5 config (TLS, auth, ACL)")
     p.add_argument("--run-id", default="default", help="bus key prefix sb/<run-id>/")
     p.add_argument("--mode", choices=("rigid-body", "multirotor"), default="rigid-body")
-    p.add_argument("--signing-key-file", metavar="F", help="MAVLink 2 signing key: 32 raw bytes or 64 hex chars")
+    keys = p.add_mutually_exclusive_group()
+    keys.add_argument("--signing-key-file", metavar="F",
+                      help="MAVLink 2 signing: the fleet secret (32 raw bytes or 64 hex chars); the link signs with "
+                           "the key derived for system id + 1 (docs/security.md)")
+    keys.add_argument("--vehicle-key-file", metavar="F",
+                      help="MAVLink 2 signing with this vehicle's own key (as `swarm-bridge signing` prints it), so "
+                           "the companion computer never holds the fleet secret")
     p.add_argument("--arm", action="store_true", help="arm after the mode switch")
     p.add_argument("--law", choices=AGENT_LAWS, help="override the scenario's control.law")
     p.add_argument("--heartbeat-timeout", type=positive(3600.0), default=4.0, metavar="S",
@@ -69,15 +75,17 @@ def main(argv: list[str]) -> int:
     from ..agent import Agent, AgentOptions
     from ..bus.keys import check_run_id
     from ..mavlink_link import read_signing_key
+    from ..mavlink_signing import read_key_file
 
     try:
         check_run_id(args.run_id)
     except ValueError as e:
         raise UserError(f"--run-id: {e}") from None
     key = read_signing_key(args.signing_key_file) if args.signing_key_file else None
+    link_key = read_key_file(args.vehicle_key_file, "--vehicle-key-file") if args.vehicle_key_file else None
     opts = AgentOptions(scenario=sc, agent_id=args.agent_id, mavlink_url=args.mavlink,
                         zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, run_id=args.run_id,
-                        mode=args.mode, law=args.law, arm=args.arm, signing_key=key,
+                        mode=args.mode, law=args.law, arm=args.arm, signing_key=key, link_signing_key=link_key,
                         heartbeat_timeout_s=args.heartbeat_timeout, reengage=not args.no_reengage,
                         connect_timeout_s=args.connect_timeout, flight=args.flight, origin=parse_origin(args.origin))
     agent = Agent(opts)
