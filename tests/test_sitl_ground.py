@@ -13,7 +13,8 @@ import pytest
 from controllers import geodesy, so3
 from controllers.scenario import load_scenario
 from sitl.autopilot import GeoOrigin
-from sitl.cli import _ArgError, _start_state, build_parser
+from sitl.cli import _start_state, build_parser
+from swarm_bridge.errors import UserError as _ArgError
 from sitl_peer import Peer, command, make_sitl, pump, velocity_sp
 
 
