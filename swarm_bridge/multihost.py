@@ -25,6 +25,10 @@ swarm_bridge.netns), so a partition of the network takes the bus away, not MAVLi
 field. The same binary messages on the same keys as on one host; the monitor is the standalone
 `swarm-bridge monitor` (its summary is this rehearsal's), the recorder `swarm-bridge record`.
 
+Security (`HostsConfig.secure`, the default): every link is mutual TLS from a per-run CA and
+every router enforces its access control (swarm_bridge.bus.router_links: each process may put
+only its role's keys; an agent host's router may forward only its own agents'), as on one host.
+
 The orchestrator (this process) runs outside the hosts and has no bus session: it sees the run
 through the monitor's status file and the processes' logs, as an operator sees a field run
 through the ground station. Every process runs in its host's namespace (`ip netns exec`), in a
@@ -94,8 +98,9 @@ class HostsConfig:
     # agent host -> one-way delay (ms) added to its network link by a user-space relay on the
     # ground station (swarm_bridge.relay) between its router and the ground station's
     link_delay_ms: dict[str, float] = field(default_factory=dict)
-    # zenoh json5 files per role ("router-gs", "router-host", "client"): TLS/auth/ACL
-    zenoh_configs: dict[str, str] = field(default_factory=dict)
+    # mutual TLS on every link (clients and router to router) and each router's access
+    # control, from a per-run CA (swarm_bridge.bus.router_links); False: plain tcp
+    secure: bool = True
     table_stream: Any = None
 
 
@@ -136,6 +141,15 @@ class MultiHostRehearsal:
         self.placement = dict(zip(lab.agent_hosts, split_agents(self.n, cfg.agent_hosts)))
         self.host_of = {i: h for h, ids in self.placement.items() for i in ids}
         self.recorder_zid = make_zid() if cfg.record else None  # named by the ground router's QoS rule
+        self.scheme = "tls" if cfg.secure else "tcp"
+        self.client_configs: dict[str, Path] = {}  # role -> zenoh json5 (secure)
+        self.router_configs: dict[str, Path] = {}  # host -> router json5 (secure)
+        if cfg.secure:
+            from swarm_bridge.bus.router_links import write_tree
+
+            tree = write_tree(self.run_dir / "bus", self.run_id, self.n, self.placement,
+                              [lab.gs_addr(h) for h in lab.agent_hosts])
+            self.client_configs, self.router_configs = dict(tree), dict(tree.router)
         self.sup: procs.Supervisor | None = None
         self.wall_start = time.monotonic()
         self.cpu: dict[str, float] = {}  # name -> CPU seconds used (read before the stop)
@@ -148,22 +162,22 @@ class MultiHostRehearsal:
     # ------------------------------------------------------------ the plan
 
     def _ep_local(self) -> str:
-        return f"tcp/127.0.0.1:{self.cfg.router_port}"
+        return f"{self.scheme}/127.0.0.1:{self.cfg.router_port}"
 
-    def _client_args(self, role: str = "client") -> list[str]:
-        conf = self.cfg.zenoh_configs.get(role)
+    def _client_args(self, role: str) -> list[str]:
+        conf = self.client_configs.get(role)
         return ["--zenoh-connect", self._ep_local(), *(["--zenoh-config", conf] if conf else []), "--run-id", self.run_id]
 
     def router_argv(self, host: str) -> list[str]:
         p = self.cfg.router_port
         if host == "gs":
-            listen = [self._ep_local()] + [f"tcp/{self.lab.gs_addr(h)}:{p}" for h in self.lab.agent_hosts]
+            listen = [self._ep_local()] + [f"{self.scheme}/{self.lab.gs_addr(h)}:{p}" for h in self.lab.agent_hosts]
             connect = []
-            conf = self.cfg.zenoh_configs.get("router-gs")
+            conf = self.router_configs.get("gs")
         else:
             gs_port = p + 1 if host in self.cfg.link_delay_ms else p  # through the relay
-            listen, connect = [self._ep_local()], [f"tcp/{self.lab.gs_addr(host)}:{gs_port}"]
-            conf = self.cfg.zenoh_configs.get("router-host")
+            listen, connect = [self._ep_local()], [f"{self.scheme}/{self.lab.gs_addr(host)}:{gs_port}"]
+            conf = self.router_configs.get(host)
         args = [x for ep in listen for x in ("--listen", ep)] + [x for ep in connect for x in ("--connect", ep)]
         if host == "gs" and self.recorder_zid:
             args += ["--recorder-zid", self.recorder_zid]
@@ -179,10 +193,10 @@ class MultiHostRehearsal:
         out = [_Proc("router-gs", "gs", self.router_argv("gs"), ROUTER_READY)]
         if c.record:
             out.append(_Proc("recorder", "gs", child_argv("swarm-bridge", "record", "--rrd", str(self.rrd_path),
-                                                          *self._client_args(), "--scenario", sc,
+                                                          *self._client_args("recorder"), "--scenario", sc,
                                                           "--zenoh-id", self.recorder_zid), RECORDER_READY))
         out.append(_Proc("monitor", "gs", child_argv(
-            "swarm-bridge", "monitor", "--scenario", sc, *self._client_args(), "--airframe", c.airframe,
+            "swarm-bridge", "monitor", "--scenario", sc, *self._client_args("monitor"), "--airframe", c.airframe,
             "--status", str(self.status_path), "--summary", str(self.summary_path)), MONITOR_READY))
         for h, ms in self.cfg.link_delay_ms.items():
             out.append(_Proc(f"relay-{h}", "gs", procs.python_argv(
@@ -195,7 +209,7 @@ class MultiHostRehearsal:
         out.append(_Proc("sitl", "gs", child_argv(
             "swarm-sitl", sc, "--host", "0.0.0.0", "--base-port", str(c.sitl_base_port), "--autopilot", c.autopilot,
             "--airframe", c.airframe, "--speedup", repr(float(c.speedup)), "--seed", str(c.seed), "--stats",
-            *self._client_args(), *(["--max-catchup", repr(float(c.sitl_max_catchup_s))] if c.sitl_max_catchup_s else []),
+            *self._client_args("sensors"), *(["--max-catchup", repr(float(c.sitl_max_catchup_s))] if c.sitl_max_catchup_s else []),
             "--clock-hz", repr(float(c.sitl_clock_hz))), SITL_READY))
         return out
 
@@ -203,7 +217,7 @@ class MultiHostRehearsal:
         h = self.host_of[i]
         mav = f"udpout:{self.lab.gs_vehicle_addr(h)}:{self.cfg.sitl_base_port + i}"
         return child_argv("swarm-bridge", "agent", "--scenario", self.cfg.scenario, "--id", str(i), "--mavlink", mav,
-                          *self._client_args(), "--mode", self.cfg.airframe, "--arm",
+                          *self._client_args(f"agent-{i}"), "--mode", self.cfg.airframe, "--arm",
                           "--heartbeat-timeout", repr(float(self.cfg.heartbeat_timeout_s)),
                           "--connect-timeout", repr(float(self.cfg.ready_timeout) + 30.0))
 
@@ -351,6 +365,7 @@ class MultiHostRehearsal:
         out: dict[str, Any] = dict(self.monitor_summary() or {"converged": False, "steps": 0})
         out["wall_time_s"] = round(time.monotonic() - self.wall_start, 3)
         out.update({"autopilot": self.cfg.autopilot, "airframe": self.cfg.airframe, "speedup": self.cfg.speedup})
+        out["bus_links"] = "mutual TLS + access control" if self.cfg.secure else "tcp"
         out["hosts"] = {"gs": ["router", "recorder", "monitor", "sitl"],
                         **{h: ["router", *(f"agent{i}" for i in ids)] for h, ids in self.placement.items()}}
         if self.sup is not None:

@@ -1,6 +1,7 @@
 """A cube8 formation across three hosts built as network namespaces (swarm_bridge.netns): the
 ground station (router, recorder, monitor, SITL) and two agent hosts (a router and 4 agents
-each), routers linked over veth pairs, MAVLink over each host's separate vehicle link.
+each), routers linked over veth pairs (mutual TLS from the run's CA, access control on every
+router), MAVLink over each host's separate vehicle link.
 
 (a) converged as on one host, every message the recorder received logged, the recording reviews
     as converged; (b) one agent host's network down for 5 s: its agents hold (stale) while their
@@ -74,6 +75,7 @@ def test_cube8_converges_across_three_hosts(lab, tmp_path):
     _no_child_left(mh)
     assert s.get("error") is None, s.get("error")
     assert s["converged"] is True and s["bearing_error"] < TOL
+    assert s["bus_links"] == "mutual TLS + access control"
     assert all(c == 0 for c in s["exit_codes"].values()), s["exit_codes"]
     # every message the recorder received was logged; every State the agents published arrived
     assert s["recorder_lost"] == 0 and s["recorder_received"] == s["recorder_logged"] > 0

@@ -109,6 +109,8 @@ def role_grants(run_id: str, role: str) -> list[tuple[list[str], list[str]]]:
                 (["declare_queryable", "reply"], [keys.formation(run_id)])]
     if role == ROUTER:
         return [(list(_ALL_MESSAGES), [f"{keys.prefix(run_id)}/**"])]
+    if role.startswith(f"{ROUTER}-") and len(role) > len(ROUTER) + 1:
+        return []  # one agent host's router: its rights are its agents' (swarm_bridge.bus.router_links)
     raise SecurityError(f"bus role {role!r}: one of router, sensors, recorder, monitor, agent-<i>")
 
 
