@@ -102,3 +102,34 @@ def test_simulation_recording_views(tmp_path, name):
     assert len(views) == 4
     for view, paths in views.items():
         assert paths, f"{name}: view {view!r} selects no entity with data"
+
+
+def _static(rec, path, component):
+    for rb in rec.batches(path):
+        if component in rb.schema.names and "sim_time" not in rb.schema.names:
+            return rb.column(component).to_pylist()[0]
+    return None
+
+
+def test_layers_are_told_apart_and_labels_do_not_collide(recordings):
+    """Measured vs desired arrows and formation vs target edges differ in colour and radius
+    (static styling, one toggle per subtree); the target's labels are stored but not shown, so
+    an agent's label `i` is never covered by `i*` at convergence."""
+    from swarm_bridge.recording import review as RV
+
+    sc, path, _, _ = recordings["cube8"]
+    rec = RV.load(path)
+    styles = {}
+    for layer, comp in (("/world/bearings/measured/0", "Arrows3D"), ("/world/bearings/desired/0", "Arrows3D"),
+                        ("/world/formation/edges", "LineStrips3D"), ("/world/target/edges", "LineStrips3D")):
+        styles[layer] = (_static(rec, layer, f"{comp}:colors"), _static(rec, layer, f"{comp}:radii"))
+        assert None not in styles[layer], layer
+    m, d = styles["/world/bearings/measured/0"], styles["/world/bearings/desired/0"]
+    f, t = styles["/world/formation/edges"], styles["/world/target/edges"]
+    assert m[0] != d[0] and m[1][0] > 2 * d[1][0]
+    assert f[0] != t[0] and f[1][0] > 2 * t[1][0]
+    assert _static(rec, "/world/target/points", "Points3D:show_labels") == [False]
+    labels = rec.column("/world/target/points", "Points3D:labels")
+    assert labels and labels[-1] == [f"{i}*" for i in range(sc.n)]
+    agent_labels = [v for v in rec.column("/world/agents/3", "Points3D:labels") if v]
+    assert agent_labels == [["3"]]  # one row, at the first pose
