@@ -38,7 +38,7 @@ def record_like_a_rehearsal(scenario, path, duration: float = 3.0, flush_s: floa
     n = scenario.n
     be = np.asarray(scenario.bearing_edges).reshape(-1, 2)
     rec = rr.RecordingStream(L.APP_ID, recording_id=f"traffic-{scenario.name}")
-    rec.set_sinks(rr.FileSink(str(path)), default_blueprint=L.blueprint())
+    rec.set_sinks(rr.FileSink(str(path)), default_blueprint=L.blueprint(p_start=P[0]))
     core = RecorderCore(formation=S.Formation.from_scenario(scenario), meta={"tolerance": scenario.sim.tolerance},
                         outputs=[(rec, math.inf)])  # written when this loop says so (sim time)
     wall0 = 1.8e9

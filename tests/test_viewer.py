@@ -102,8 +102,9 @@ def viewer(tmp_path_factory):
     try:
         from rerun.experimental import ViewerClient
 
+        exe = os.path.join(os.path.dirname(sys.executable), "rerun")  # the venv's viewer, PATH or not
         client = ViewerClient.spawn(port=free_tcp_port(), hide_welcome_screen=True, detach_process=False,
-                                    memory_limit="2GiB")
+                                    memory_limit="2GiB", executable_path=exe if os.path.exists(exe) else None)
         deadline = time.monotonic() + 60
         while True:
             try:

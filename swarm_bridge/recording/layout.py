@@ -192,9 +192,21 @@ def event_path(source: int) -> str:
 
 # ---------------------------------------------------------------- blueprint
 
-def blueprint(bus: bool = True) -> rrb.Blueprint:
+def eye(p_ned: np.ndarray) -> rrb.EyeControls3D:
+    """A 3D eye on positions p_ned (n, 3): looking at their centroid from the south-west and above,
+    far enough to see them all, NED up (-z) up. (Rerun's automatic eye frames whatever is drawn
+    when the view first shows: at t = 0 that is only the world origin, not the swarm.)"""
+    p = np.asarray(p_ned, float).reshape(-1, 3)
+    c = p.mean(axis=0)
+    r = max(1.5, float(np.max(np.linalg.norm(p - c, axis=1))))
+    d = np.array([-1.0, -0.8, -0.7])
+    return rrb.EyeControls3D(position=c + 3.0 * r * d / np.linalg.norm(d), look_target=c, eye_up=[0.0, 0.0, -1.0])
+
+
+def blueprint(bus: bool = True, p_start: np.ndarray | None = None) -> rrb.Blueprint:
     """The 3D world beside the error, setpoint, latency and link plots; the event log below.
     bus=False (a batch simulation: no loop latency, no link) leaves the latency and link plots out.
+    p_start (n, 3) NED: where the swarm starts, to point the 3D eye at (else rerun's automatic eye).
 
     Every query is a plain path or ends in `/**`, so it selects the same entities for any n."""
     errors = rrb.TimeSeriesView(origin="/metrics/log10", name="formation errors (log10)",
@@ -213,6 +225,7 @@ def blueprint(bus: bool = True) -> rrb.Blueprint:
             text_log_columns=["EntityPath", "LogLevel", "Body"]))
     world = rrb.Spatial3DView(
         origin="/world", name="world (NED)", contents=["+ /world/**"],
+        eye_controls=None if p_start is None else eye(p_start),
         overrides={"/" + TRAILS: rrb.VisibleTimeRanges(rrb.VisibleTimeRange(
             SIM_TIME, start=rrb.TimeRangeBoundary.cursor_relative(seconds=-TRAIL_WINDOW_S),
             end=rrb.TimeRangeBoundary.cursor_relative()))})

@@ -537,7 +537,7 @@ def has_display() -> bool:
 
 
 def open_recording(rrd: str | None, viewer: bool, serve_port: int | None, recording_id: str,
-                   write_period_s: float = 2.0, flush_period_s: float = 0.25
+                   write_period_s: float = 2.0, flush_period_s: float = 0.25, blueprint: Any = None
                    ) -> tuple[list[tuple[rr.RecordingStream, float]], list[str]]:
     """The recording's outputs, (RecordingStream, period_s) each, and notes for the user.
 
@@ -546,6 +546,7 @@ def open_recording(rrd: str | None, viewer: bool, serve_port: int | None, record
     Both carry the same application and recording id, so they are the same recording."""
     from swarm_bridge.errors import UserError
 
+    blueprint = L.blueprint() if blueprint is None else blueprint
     live: list[Any] = []
     notes: list[str] = []
     if rrd:
@@ -586,10 +587,10 @@ def open_recording(rrd: str | None, viewer: bool, serve_port: int | None, record
         file_rec = rr.RecordingStream(L.APP_ID, recording_id=recording_id)
         # no footer while streaming: rerun keeps the footer's per-chunk manifest in memory until
         # the sink closes (MB per minute, for ever); finalize_rrd adds it after a clean stop
-        file_rec.set_sinks(rr.FileSink(rrd, write_footer=False), default_blueprint=L.blueprint())
+        file_rec.set_sinks(rr.FileSink(rrd, write_footer=False), default_blueprint=blueprint)
         outputs.append((file_rec, float(write_period_s)))
     if live:
-        live_rec.set_sinks(*live, default_blueprint=L.blueprint())
+        live_rec.set_sinks(*live, default_blueprint=blueprint)
         outputs.append((live_rec, float(flush_period_s)))
     if not outputs:
         raise UserError("no usable sink: " + "; ".join(notes) if notes else "no sink: give --rrd FILE, --viewer and/or --serve PORT")
@@ -613,8 +614,10 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
     stop = _Stop()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
+        p_start = scenario.initial_state()[0] if scenario is not None else None
         outputs, notes = open_recording(rrd, viewer, serve_port, recording_id or run_id,
-                                        write_period_s=write_period_s, flush_period_s=flush_period_s)
+                                        write_period_s=write_period_s, flush_period_s=flush_period_s,
+                                        blueprint=L.blueprint(p_start=p_start))
     except BaseException:
         for s, h in old.items():
             signal.signal(s, h)

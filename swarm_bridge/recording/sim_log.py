@@ -58,7 +58,7 @@ def log_simulation(result: Any, scenario: Any, path: str, run: int = 0, recordin
         raise ValueError(f"run {run} out of range 0..{result.runs - 1}")
     rid = recording_id or f"sim-{scenario.name}-{int(time.time() * 1e3)}"
     rec = rr.RecordingStream(application_id, recording_id=rid)
-    rec.set_sinks(rr.FileSink(str(path)), default_blueprint=L.blueprint(bus=False))
+    rec.set_sinks(rr.FileSink(str(path)), default_blueprint=L.blueprint(bus=False, p_start=result.p0[run]))
     try:
         _write(rec, result, scenario, run)
         rec.flush(timeout_sec=60.0)
