@@ -17,6 +17,7 @@ COMMANDS: dict[str, str] = {
     "rehearse": "rehearse a scenario: SITL world + sensors + one agent process per vehicle + recorder",
     "agent": "the per-vehicle controller process (companion computer)",
     "sensors": "ground-station cameras and ranges from every vehicle's MAVLink telemetry (real autopilots)",
+    "fly": "the whole flight (takeoff, formation, landing) of vehicles already running",
     "router": "a router-mode Zenoh session for multi-machine setups",
     "monitor": "the formation monitor as a bus node (ground station): metrics, summary, lost agents",
     "record": "subscribe on the bus and record to rerun (.rrd, viewer, gRPC)",

@@ -167,6 +167,8 @@ class VehicleLink:
             pass
 
     def fileno(self) -> int | None:
+        if isinstance(self.conn, mavutil.mavtcp) and self.conn.port is None:
+            return None  # the peer closed the TCP connection (pymavlink dropped the socket)
         fd = getattr(self.conn, "fd", None)
         return fd if isinstance(fd, int) and fd >= 0 else None
 

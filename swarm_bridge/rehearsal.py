@@ -756,10 +756,7 @@ class Rehearsal:
                         self._note_dead(c)
                 agents = [c for c in self.sup.children if c.name.startswith("agent")]
                 self.emit(S.Level.INFO, S.EventCode.STOPPING, "stopping agents")
-                # a whole flight lands on the stop request: give it the mission's land timeout
-                flying = self.scenario.mission.takeoff or "--flight" in self.cfg.extra_agent_args
-                grace = self.scenario.mission.land_timeout_s + 10.0 if flying else None
-                self.stopped_codes.update(self.sup.stop(agents, grace=grace))
+                self.stopped_codes.update(self.sup.stop(agents, grace=self.agent_stop_grace()))
                 self.pump(0.0)
                 self.stopped_codes.update(self.sup.stop([c for c in self.sup.children if c.name == "sitl"]))
                 self.emit(S.Level.INFO, S.EventCode.STOPPED, "rehearsal stopped")
@@ -781,6 +778,11 @@ class Rehearsal:
                 except Exception:
                     pass
                 self.hub = None
+
+    def agent_stop_grace(self) -> float | None:
+        """A whole flight lands on the stop request: the mission's land timeout (else the default)."""
+        flying = self.scenario.mission.takeoff or "--flight" in self.cfg.extra_agent_args
+        return self.scenario.mission.land_timeout_s + 10.0 if flying else None
 
     def __enter__(self) -> "Rehearsal":
         try:

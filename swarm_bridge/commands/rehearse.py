@@ -43,7 +43,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the recorder also serves gRPC on 127.0.0.1:PORT (rerun rerun+http://127.0.0.1:PORT/proxy)")
     ap.add_argument("--json", action="store_true",
                     help="print one JSON summary as the last line of stdout (the live table goes to stderr)")
-    ap.add_argument("--autopilot", default="px4", choices=("px4", "ardupilot"))
+    ap.add_argument("--autopilot", default="px4", metavar="px4|ardupilot|LIST",
+                    help="the autopilot the stub plays (default px4); with --sitl-binary the real one, or a per-vehicle "
+                         "list px4,ardupilot,... (a mixed fleet)")
+    ap.add_argument("--sitl-binary", action="append", default=[], metavar="[KIND=]PATH",
+                    help="fly real autopilot SITL processes instead of the stub (ArduCopter `arducopter`, PX4 `bin/px4`; "
+                         "repeat as ardupilot=PATH px4=PATH for a mixed fleet): the whole flight, with the ground-station "
+                         "sensors (swarm_bridge.flight_rehearsal)")
     ap.add_argument("--airframe", default="rigid-body", choices=("rigid-body", "multirotor"),
                     help="SITL airframe; the agents use the matching --mode")
     ap.add_argument("--law", "--agents-law", dest="law", default=None,
@@ -78,11 +84,13 @@ def print_summary(summary: dict, stream) -> None:
     keys = ("converged", "time_to_converge", "bearing_error", "distance_error", "shape_error", "cost",
             "scale_initial", "scale_final", "centroid_drift", "steps", "wall_time_s", "setpoints_sent",
             "measurements_dropped", "payloads_rejected", "failsafe_events", "latency_steady_p50_ms",
-            "latency_steady_p99_ms", "latency_startup_p99_ms", "ended_converged")
+            "latency_steady_p99_ms", "latency_startup_p99_ms", "ended_converged", "landed", "phase_times_s",
+            "cpu_per_vehicle")
     print(f"rehearsal {summary.get('scenario')} (n={summary.get('n')}, law {summary.get('law')}, "
           f"{summary.get('autopilot')}, {summary.get('airframe')}, speedup {summary.get('speedup')}):", file=stream)
     for k in keys:
-        print(f"  {k:22s} {_fmt(summary.get(k))}", file=stream)
+        if k in summary or k in keys[:19]:
+            print(f"  {k:22s} {_fmt(summary.get(k))}", file=stream)
     for k, v in summary.items():
         if k.startswith("recorder_"):
             print(f"  {k:22s} {_fmt(v)}", file=stream)
@@ -126,7 +134,15 @@ def main(argv: list[str]) -> int:
     rh = None
     failure = None
     try:
-        rh = Rehearsal(cfg, stop_event=stop)  # UserError / ScenarioError -> exit 2 (dispatcher)
+        if args.sitl_binary:  # real autopilots: the whole flight
+            from swarm_bridge.flight_rehearsal import flight_rehearsal_from_args
+
+            rh = flight_rehearsal_from_args(cfg, args.autopilot, args.sitl_binary, stop)
+        else:
+            if args.autopilot not in ("px4", "ardupilot"):
+                raise UserError(f"--autopilot {args.autopilot!r}: the stub plays px4 or ardupilot (a per-vehicle list "
+                                "needs --sitl-binary)")
+            rh = Rehearsal(cfg, stop_event=stop)  # UserError / ScenarioError -> exit 2 (dispatcher)
         try:
             rh.start()
             rh.run()
@@ -163,6 +179,10 @@ def exit_code(summary: dict, interrupted_early: bool = False) -> int:
         return 130
     if summary.get("dead_agents") and not summary.get("agent_loss_allowed"):
         return 1  # a vehicle's controller died: not a successful rehearsal, converged or not
+    if "landed" in summary:  # a whole flight (rehearse --sitl-binary, fly): landed and no failsafe too
+        from swarm_bridge.flight_rehearsal import fly_ok
+
+        return 0 if fly_ok(summary) else 1
     return 0 if summary.get("converged") else 1
 
 
