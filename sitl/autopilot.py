@@ -244,7 +244,10 @@ class Vehicle:
             self._reject("frame")
             return
         mask = m.type_mask
-        vel_only = (mask & _POS_IGN) == _POS_IGN and (mask & _VEL_IGN) == 0 and (mask & _ACC_IGN) == _ACC_IGN \
+        # velocity, or PX4's position + velocity feed-forward (1472): a kinematic vehicle follows the
+        # feed-forward, so the position (the integral of the same velocities) is not needed here
+        pos = (mask & _POS_IGN) == 0 and fl.px4 and fl.world.multirotor
+        vel_only = ((mask & _POS_IGN) == _POS_IGN or pos) and (mask & _VEL_IGN) == 0 and (mask & _ACC_IGN) == _ACC_IGN \
             and (mask & _FORCE) == 0 and (mask & _YAW_IGN) and mask < 0x1000
         if not vel_only:
             self._reject("type_mask")

@@ -414,6 +414,7 @@ class AgentOptions:
     reengage: bool = True  # re-request the mode after a failsafe caused by our own setpoint gap
     flight: bool | None = None  # a whole flight (swarm_bridge.flight); None: the scenario's [mission] takeoff
     origin: object = None  # controllers.geodesy.Geodetic: the shared NED origin of a flight (None: own home)
+    px4_position_setpoints: bool = True  # PX4 flights: integrated position + velocity feed-forward (setpoints.py)
 
 
 class Agent:
@@ -514,6 +515,7 @@ class Agent:
                 raise UserError(str(e)) from None
         self.flight_flags = 0
         self.p_offset_ned = np.zeros(3)
+        self.position_target: sp.PositionIntegrator | None = None  # PX4 flights: set by swarm_bridge.flight
         self.peer_states: dict[int, tuple[int, float]] = {}
 
     # ------------------------------------------------------------------ context
@@ -747,8 +749,17 @@ class Agent:
 
     def _send(self, setp: sp.Setpoint) -> None:
         link = self.link
-        link.send_batch(sp.setpoint_messages(setp, link.time_boot_ms(), link.target_system, link.target_component,
-                                             link.autopilot or "px4"))
+        pi = self.position_target
+        if pi is not None and setp.yaw_rate is not None and link.tel.p_ned is not None:
+            # PX4 in a flight: integrated position + velocity feed-forward (swarm_bridge.setpoints)
+            mono = time.monotonic()
+            dt = mono - self._mono_last_send if math.isfinite(self._mono_last_send) else 0.0
+            p_sp = pi.step(setp.v_ned, link.tel.p_ned, dt * max(self.speedup, 1.0))
+            link.send_batch([sp.position_velocity_target_message(link.time_boot_ms(), link.target_system,
+                                                                 link.target_component, p_sp, setp.v_ned, setp.yaw_rate)])
+        else:
+            link.send_batch(sp.setpoint_messages(setp, link.time_boot_ms(), link.target_system, link.target_component,
+                                                 link.autopilot or "px4"))
         self.setpoints_sent += 1
         mono = time.monotonic()
         t = self.now_sim() if self.clock_seen else mono

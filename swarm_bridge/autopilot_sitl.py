@@ -258,6 +258,27 @@ class AutopilotFleet:
                         os.unlink(stale)
             self.children.append(self.sup.start(f"ap{i}", argv, env=env, cwd=wd))
 
+    def wait_ready(self, timeout_s: float = 30.0) -> None:
+        """Until every ArduCopter listens on its SERIAL0 and SERIAL1 ports (read from
+        /proc/net/tcp, without taking the one client slot each serial has); PX4's UDP links need
+        no wait. ChildError if an instance exits or does not listen in time."""
+        import time
+
+        want = {(i, 5760 + 10 * r.k) for i, r in enumerate(self.res) if r.kind == "ardupilot"}
+        want |= {(i, 5762 + 10 * r.k) for i, r in enumerate(self.res) if r.kind == "ardupilot"}
+        deadline = time.monotonic() + timeout_s
+        while want:
+            listening = _listening_tcp_ports()
+            want = {(i, p) for i, p in want if p not in listening}
+            for i, _ in want:
+                c = self.children[i]
+                if c.poll() is not None:
+                    raise procs.ChildError(c.name, f"exited with code {c.poll()} at start-up", c.tail())
+            if want and time.monotonic() > deadline:
+                i, p = min(want)
+                raise procs.ChildError(f"ap{i}", f"not listening on TCP {p} after {timeout_s:g} s", self.children[i].tail())
+            time.sleep(0.1)
+
     def alive(self, i: int) -> bool:
         return i < len(self.children) and self.children[i].poll() is None
 
@@ -279,6 +300,21 @@ class AutopilotFleet:
                                 os.unlink(p)
                             except OSError:
                                 pass
+
+
+def _listening_tcp_ports() -> set[int]:
+    """Local TCP ports in LISTEN state on this host (IPv4, /proc/net/tcp)."""
+    out = set()
+    try:
+        with open("/proc/net/tcp") as f:
+            next(f)
+            for line in f:
+                parts = line.split()
+                if len(parts) > 3 and parts[3] == "0A":
+                    out.add(int(parts[1].rsplit(":", 1)[1], 16))
+    except OSError:
+        pass
+    return out
 
 
 def cpu_seconds(pid: int) -> float:

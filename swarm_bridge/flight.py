@@ -357,8 +357,14 @@ class Flight:
         self.take_control()
 
     def take_control(self) -> None:
-        """Hold setpoints, then OFFBOARD / GUIDED (PX4 needs the stream before the switch)."""
+        """Hold setpoints, then OFFBOARD / GUIDED (PX4 needs the stream before the switch).
+        PX4 multirotor: from here on the setpoints carry the integrated position (setpoints.py)."""
         a, link = self.a, self.link
+        if link.autopilot == "px4" and a.opts.mode == "multirotor" and a.opts.px4_position_setpoints:
+            from .setpoints import PositionIntegrator
+
+            a.position_target = PositionIntegrator()
+            a.position_target.reset(link.tel.p_ned)
         self._wait(a.opts.hold_before_mode_s, hold=True)
         if not link.mode_is_offboard():
             self._command("mode", 176, (1.0, 4.0 if link.autopilot == "ardupilot" else 6.0), hold=True)

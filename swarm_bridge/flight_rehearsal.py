@@ -107,6 +107,7 @@ class FlightRehearsal(Rehearsal):
                                             self.run_dir, self.sup)
                 self._t_sitl_start = time.monotonic()
                 self.fleet.start()
+                self.fleet.wait_ready(self.cfg.ready_timeout)
                 self.emit(S.Level.INFO, S.EventCode.STARTED, "autopilots: " + ", ".join(
                     f"{i}:{k}#{self.fleet.instance(i)}" for i, k in enumerate(self.kinds)))
             elif self.origin is None:

@@ -19,6 +19,16 @@ Two modes (see /work/shared/reference/mavlink.md for what the autopilots accept)
   #84, frame 1, type_mask 1479 (velocity + yaw rate). ArduPilot needs the yaw rate present to
   keep its heading (it otherwise turns into the direction of travel).
 
+PX4 in a whole flight (multirotor): velocity-only setpoints leave PX4's position loop without a
+target (it is NaN in OFFBOARD), so the vehicle's slow velocity loop alone tracks the command and
+nothing holds the altitude or the position the command implies. Instead each #84 carries the
+integrated position with the velocity as feed-forward, type_mask 1472 (position + velocity + yaw
+rate): p_sp(t_k) = p_sp(t_k-1) + v_ned (t_k - t_k-1), kept within `leash_m` of the vehicle's
+position (`PositionIntegrator`), in the vehicle's own LOCAL_NED. PX4's position loop then
+commands v_ff + MPC_XY_P (p_sp - p) (MPC_Z_P vertically): a lagging vehicle is pulled onto the
+path the law asked for, and a hold (v = 0) holds position and altitude. ArduCopter keeps the
+velocity setpoints (its GUIDED velocity control tracks them within ~3 %).
+
 Limits (applied in this order by `apply_limits`): norm saturation of the command (speed, rate),
 then min-separation (no velocity component toward a neighbour nearer than min_separation_m),
 then the geofence box (no component leaving the box at/over its boundary). Both filters only
@@ -57,6 +67,9 @@ __all__ = [
     "hold_setpoint",
     "position_target_message",
     "attitude_target_message",
+    "position_velocity_target_message",
+    "PositionIntegrator",
+    "TYPE_MASK_POSITION_VELOCITY_YAW_RATE",
     "setpoint_messages",
 ]
 
@@ -65,7 +78,8 @@ MAV_FRAME_LOCAL_NED = 1
 _X, _Y, _Z, _VX, _VY, _VZ, _AX, _AY, _AZ, _FORCE, _YAW, _YAW_RATE = (1 << k for k in range(12))
 TYPE_MASK_VELOCITY = _X | _Y | _Z | _AX | _AY | _AZ | _YAW | _YAW_RATE  # 3527 = 0x0DC7 (FORCE bit clear)
 TYPE_MASK_VELOCITY_YAW_RATE = _X | _Y | _Z | _AX | _AY | _AZ | _YAW  # 1479 = 0x05C7
-assert TYPE_MASK_VELOCITY == 3527 and TYPE_MASK_VELOCITY_YAW_RATE == 1479
+TYPE_MASK_POSITION_VELOCITY_YAW_RATE = _AX | _AY | _AZ | _YAW  # 1472 = 0x05C0
+assert TYPE_MASK_VELOCITY == 3527 and TYPE_MASK_VELOCITY_YAW_RATE == 1479 and TYPE_MASK_POSITION_VELOCITY_YAW_RATE == 1472
 ATTITUDE_IGNORE = 128  # SET_ATTITUDE_TARGET: body rates + thrust, attitude ignored
 HOLD_THRUST = {"px4": 0.5, "ardupilot": 0.5, "generic": 0.5}
 _Q_IDENTITY = (1.0, 0.0, 0.0, 0.0)
@@ -263,6 +277,45 @@ def position_target_message(time_boot_ms: int, target_system: int, target_compon
     return mavlink.MAVLink_set_position_target_local_ned_message(
         int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, MAV_FRAME_LOCAL_NED, mask,
         0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, 0.0 if yaw_rate is None else float(yaw_rate))
+
+
+def position_velocity_target_message(time_boot_ms: int, target_system: int, target_component: int, p_ned, v_ned,
+                                     yaw_rate: float):
+    """#84, frame 1, type_mask 1472: position (local NED of the vehicle) + velocity feed-forward + yaw rate."""
+    x, y, z = (float(c) for c in p_ned)
+    vx, vy, vz = (float(c) for c in v_ned)
+    return mavlink.MAVLink_set_position_target_local_ned_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, MAV_FRAME_LOCAL_NED,
+        TYPE_MASK_POSITION_VELOCITY_YAW_RATE, x, y, z, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, float(yaw_rate))
+
+
+class PositionIntegrator:
+    """The integrated position of a velocity command: p_sp += v_ned dt, |p_sp - p| <= leash_m.
+
+    `reset(p)` anchors it at the vehicle's position (entering OFFBOARD, or a position that went
+    missing); `step(v_ned, p, dt)` -> p_sp (3,). dt is capped at max_dt_s (a pause of this process
+    must not throw the target ahead). The leash bounds what the position loop adds on top of the
+    feed-forward to MPC_XY_P * leash_m (0.95 * 0.5 m = 0.48 m/s at PX4's defaults).
+    """
+
+    def __init__(self, leash_m: float = 0.5, max_dt_s: float = 0.1) -> None:
+        self.leash_m = float(leash_m)
+        self.max_dt_s = float(max_dt_s)
+        self.p_sp: np.ndarray | None = None
+
+    def reset(self, p_ned) -> None:
+        self.p_sp = np.array(p_ned, dtype=float)
+
+    def step(self, v_ned, p_ned, dt: float) -> np.ndarray:
+        p = np.asarray(p_ned, dtype=float)
+        if self.p_sp is None or not np.all(np.isfinite(self.p_sp)):
+            self.reset(p)
+        self.p_sp = self.p_sp + np.asarray(v_ned, dtype=float) * min(max(float(dt), 0.0), self.max_dt_s)
+        d = self.p_sp - p
+        nd = math.sqrt(float(d @ d))
+        if nd > self.leash_m:
+            self.p_sp = p + d * (self.leash_m / nd)
+        return self.p_sp
 
 
 def attitude_target_message(time_boot_ms: int, target_system: int, target_component: int, w_body,

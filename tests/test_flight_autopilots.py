@@ -151,3 +151,38 @@ def test_one_autopilot_killed_mid_formation_the_others_fly_on_and_land(tmp_path)
     assert not s["landed"]  # vehicle 1 never landed under our control
     time.sleep(0.5)
     assert not (_autopilot_pids() - before)
+
+
+@need_sensors
+@need_ardupilot
+def test_fly_against_arducopter_started_by_hand_at_homes_it_is_not_told(tmp_path):
+    """4 ArduCopter SITL processes started outside swarm-bridge, 1.2 km from the default origin;
+    `swarm-bridge fly` finds the shared origin from vehicle 0's HOME_POSITION and flies them."""
+    from controllers.geodesy import Geodetic
+    from controllers.scenario import load_scenario
+    from swarm_bridge import procs
+    from swarm_bridge.autopilot_sitl import AutopilotFleet, homes_from_scenario, resolve_binaries
+
+    before = _autopilot_pids()
+    sc = load_scenario("tetra4")
+    elsewhere = Geodetic(-35.352, 149.170, 600.0)
+    with procs.Supervisor(tmp_path / "sitl") as sup:
+        fleet = AutopilotFleet(["ardupilot"] * 4, homes_from_scenario(sc, elsewhere),
+                               resolve_binaries([str(ARDUCOPTER)], ["ardupilot"]), tmp_path / "sitl", sup)
+        try:
+            fleet.start()
+            env = dict(os.environ, HOME=str(tmp_path))
+            args = ["fly", "tetra4", "--duration", "30", "--json", "--no-record", "--run-dir", str(tmp_path / "run")]
+            for i in range(4):
+                args += ["--vehicle", f"{i}={fleet.agent_url(i)}"]
+            p = subprocess.run(CLI + args, capture_output=True, text=True, timeout=480, env=env)
+        finally:
+            fleet.close()
+    lines = p.stdout.strip().splitlines()
+    assert lines, p.stderr[-3000:]
+    s = json.loads(lines[-1])
+    lat, lon, _ = (float(v) for v in s["origin"].split(","))
+    assert abs(lat - elsewhere.lat_deg) < 1e-4 and abs(lon - elsewhere.lon_deg) < 1e-4  # vehicle 0's home
+    _assert_whole_flight(p.returncode, s, p.stderr)
+    time.sleep(0.5)
+    assert not (_autopilot_pids() - before)

@@ -223,3 +223,32 @@ def test_limits_combined_never_violate_either():
         v, flags = sp.apply_limits(rng.normal(size=3), p, dirs, [0.1, 0.1], 0.3, lo, hi)
         assert np.all(dirs @ v <= 1e-9)
         assert not np.any((p >= hi) & (v > 0)) and not np.any((p <= lo) & (v < 0))
+
+
+def test_position_integrator_integrates_the_velocity_and_keeps_its_leash():
+    from swarm_bridge.setpoints import PositionIntegrator
+
+    pi = PositionIntegrator(leash_m=0.5, max_dt_s=0.1)
+    pi.reset([0.0, 0.0, -10.0])
+    v = np.array([0.2, -0.1, 0.05])
+    for _ in range(50):  # 1 s at 50 Hz, the vehicle on the path: exact integral
+        p_sp = pi.step(v, pi.p_sp, 0.02)
+    np.testing.assert_allclose(p_sp, [0.2, -0.1, -9.95], atol=1e-12)
+    # a vehicle that does not move: the target stops leash_m away, in the command's direction
+    p = np.array([0.0, 0.0, -10.0])
+    for _ in range(500):
+        p_sp = pi.step(v, p, 0.02)
+    assert abs(np.linalg.norm(p_sp - p) - 0.5) < 1e-12
+    np.testing.assert_allclose((p_sp - p) / 0.5, v / np.linalg.norm(v), atol=0.05)
+    # a pause of the sender does not throw the target ahead by more than max_dt_s of travel
+    pi.reset(p)
+    np.testing.assert_allclose(pi.step(v, p, 5.0), p + 0.1 * v, atol=1e-12)
+
+
+def test_position_velocity_message_type_mask_uses_position_velocity_and_yaw_rate():
+    from swarm_bridge.setpoints import position_velocity_target_message
+
+    m = position_velocity_target_message(5, 1, 1, [1.0, 2.0, -3.0], [0.1, 0.2, 0.3], 0.05)
+    assert m.type_mask == 1472 and m.coordinate_frame == 1
+    assert (m.x, m.y, m.z, m.vx, m.vy, m.vz, m.yaw_rate) == pytest.approx((1, 2, -3, 0.1, 0.2, 0.3, 0.05))
+    assert not m.type_mask & 0b111 and not m.type_mask & 0b111000 and m.type_mask & (1 << 10)

@@ -54,6 +54,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--origin", metavar="LAT,LON,ALT", default=None,
                    help="shared NED origin of a flight (degrees, metres AMSL): positions on the bus are about it "
                         "(default: this vehicle's home)")
+    p.add_argument("--px4-velocity-only", action="store_true",
+                   help="PX4 flights: velocity-only setpoints (type_mask 1479) instead of the integrated position "
+                        "with velocity feed-forward (1472); for comparison")
     return p
 
 
@@ -87,7 +90,8 @@ def main(argv: list[str]) -> int:
                         zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, run_id=args.run_id,
                         mode=args.mode, law=args.law, arm=args.arm, signing_key=key, link_signing_key=link_key,
                         heartbeat_timeout_s=args.heartbeat_timeout, reengage=not args.no_reengage,
-                        connect_timeout_s=args.connect_timeout, flight=args.flight, origin=parse_origin(args.origin))
+                        connect_timeout_s=args.connect_timeout, flight=args.flight, origin=parse_origin(args.origin),
+                        px4_position_setpoints=not args.px4_velocity_only)
     agent = Agent(opts)
     previous = {}
 
