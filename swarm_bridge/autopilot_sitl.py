@@ -239,7 +239,9 @@ class AutopilotFleet:
                     f"-I{k}", "--serial0", "tcp:0", "--sysid", str(i + 1),
                     "--home", f"{h.lat_deg:.8f},{h.lon_deg:.8f},{h.alt_m:.3f},{h.yaw_deg:.1f}", "-w"]
             return argv, {}, wd
-        etc = binary.parent.parent / "etc"
+        root = px4_root(self.run_dir, binary)
+        etc = root / "etc"
+        binary = root / "bin" / "px4"
         env = {"PX4_SIM_MODEL": "sihsim_quadx", "PX4_HOME_LAT": f"{h.lat_deg:.8f}", "PX4_HOME_LON": f"{h.lon_deg:.8f}",
                "PX4_HOME_ALT": f"{h.alt_m:.3f}"}
         return [str(binary), "-i", str(k), "-d", str(etc)], env, wd
@@ -300,6 +302,26 @@ class AutopilotFleet:
                                 os.unlink(p)
                             except OSError:
                                 pass
+
+
+def px4_root(run_dir: Path, binary: Path) -> Path:
+    """A PX4 tree the startup script can run from: bin/px4 and, beside it, its px4-<module>
+    commands as symlinks to px4 (a copied build may hold them as small files naming the target,
+    which the shell cannot execute), and etc/. Made once in <run_dir>/px4root."""
+    root = Path(run_dir) / "px4root"
+    if (root / "bin" / "px4").exists():
+        return root
+    (root / "bin").mkdir(parents=True, exist_ok=True)
+    (root / "bin" / "px4").symlink_to(binary.resolve())
+    for f in sorted(binary.parent.iterdir()):
+        if not f.name.startswith("px4-"):
+            continue
+        link = root / "bin" / f.name
+        # a symlink to px4 (or a file that only names it) -> a symlink to px4; scripts as they are
+        small = not f.is_symlink() and f.stat().st_size < 64 and f.read_bytes().strip() == b"px4"
+        link.symlink_to("px4" if f.is_symlink() or small else f.resolve())
+    (root / "etc").symlink_to((binary.parent.parent / "etc").resolve())
+    return root
 
 
 def _listening_tcp_ports() -> set[int]:

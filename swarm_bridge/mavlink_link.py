@@ -330,6 +330,9 @@ class VehicleLink:
             return
         tel.received += 1
         src_sys = msg.get_srcSystem()
+        if mtype.startswith("UNKNOWN_"):  # pymavlink sets no header on a message outside the dialect
+            buf = bytes(getattr(msg, "data", b"") or b"")
+            src_sys = buf[5] if buf[:1] == b"\xfd" and len(buf) > 5 else buf[3] if len(buf) > 3 else 0
         if self.target_system and src_sys != self.target_system:
             return  # another system on a shared link
         if mtype == "ATTITUDE_QUATERNION":

@@ -79,3 +79,25 @@ def test_whole_flight_against_the_stub(tmp_path, autopilot):
     assert s["failsafe_events"] == 0
     # the formation metrics cover the formation phase only (not the takeoff or the landing)
     assert s["bearing_error"] < 1e-2, s
+
+
+def test_ekf_status_report_is_decoded_outside_the_common_dialect():
+    """ArduPilot's EKF_STATUS_REPORT (193, ardupilotmega) reaches the link as pymavlink's
+    UNKNOWN_193 without a header: its flags come from the payload, its system id from the frame."""
+    import os
+
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink.dialects.v20 import ardupilotmega as apm
+
+    from swarm_bridge.mavlink_link import VehicleLink
+
+    for sysid, expect in ((3, 0x237), (4, None)):
+        m = apm.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        buf = apm.MAVLink_ekf_status_report_message(flags=0x237, velocity_variance=0.1, pos_horiz_variance=0.2,
+                                                   pos_vert_variance=0.3, compass_variance=0.0,
+                                                   terrain_alt_variance=0.0).pack(m)
+        with VehicleLink("udpout:127.0.0.1:9", flight=True) as link:
+            link.target_system = 3
+            for msg in link.mav.parse_buffer(buf):
+                link._handle(msg)
+            assert link.tel.ekf_flags == expect  # another system's report is not ours
