@@ -68,7 +68,9 @@ _PHASE_EVENT = {"preflight": EventCode.PHASE_PREFLIGHT, "arm": EventCode.PHASE_A
 
 # ESTIMATOR_STATUS_FLAGS (common) and EKF_STATUS_FLAGS (ardupilotmega) share bits 0-10
 ESTIMATE_NEEDED = 1 | 2 | 4 | 16 | 32  # attitude, vel horiz, vel vert, pos horiz abs, pos vert abs
-ESTIMATE_BAD = {"px4": 128 | 1024 | 2048,  # const pos mode, GPS glitch, accel error
+# PX4 v1.16 raises bits 0-9 together once its EKF is aligned (0x3ff, CONST_POS_MODE included, in
+# SIH with GPS): only its glitch and accelerometer bits say the estimate is bad
+ESTIMATE_BAD = {"px4": 1024 | 2048,  # GPS glitch, accel error
                 "ardupilot": 128 | 1024 | 32768}  # const pos mode, uninitialized, GPS glitching
 MAV_SYS_STATUS_PREARM_CHECK = 1 << 28
 MAV_LANDED_STATE_ON_GROUND, MAV_LANDED_STATE_IN_AIR, MAV_LANDED_STATE_TAKEOFF, MAV_LANDED_STATE_LANDING = 1, 2, 3, 4

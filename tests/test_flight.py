@@ -26,6 +26,7 @@ def test_estimate_needs_absolute_position_and_no_bad_bits():
     assert not estimate_ok("ardupilot", ESTIMATE_NEEDED | 32768)  # GPS glitching
     assert not estimate_ok("px4", ESTIMATE_NEEDED | 2048)  # accelerometer error
     assert estimate_ok("px4", ESTIMATE_NEEDED | 32768)  # not a PX4 bit
+    assert estimate_ok("px4", 0x3FF)  # what PX4 v1.16 SIH reports once aligned
 
 
 def test_takeoff_heights_follow_the_initial_positions_or_the_mission():
