@@ -6,7 +6,7 @@
         [--stale-after-s S] [--pose-hz HZ] [--duration S] [--json]
 
 Every vehicle's pose comes over a MAVLink link of its own (URL: stub `udpout:127.0.0.1:BASE+I`,
-ArduCopter SITL `tcp:127.0.0.1:5762+10I`, PX4 SITL `udpout:127.0.0.1:18570+I`); docs/bus.md
+ArduCopter SITL `tcp:127.0.0.1:5762+10I`; PX4 SITL's shared GCS port is not supported yet); docs/bus.md
 ("Ground-station sensors") has the frames, the time base and the counters. Prints
 `swarm-bridge sensors: ready n=<n>` once its bus session is open. SIGINT/SIGTERM: clean stop,
 exit 0; `--json`: the counters as one JSON line on stdout at exit. Bad input: one line, exit 2.
