@@ -1,7 +1,7 @@
 """`swarm-bridge sensors` against real ArduCopter SITL (ArduPilot master, ../shared/autopilots):
 two instances started at homes 20 m apart, each its own EKF origin; the sensors read them over
 SERIAL1 (TCP 5762 + 10 I), put them in one frame about vehicle 0's home, and measure the bearing
-and range between them. Needs the build: SWARM_ARDUCOPTER (path of `arducopter`) or the shared
+and range between them. Needs the build: SWARM_BRIDGE_ARDUCOPTER (path of `arducopter`) or the shared
 one; skipped with the reason otherwise. Instance numbers come from lock files under /tmp, so two
 test runs (or a flight) cannot share ports."""
 
@@ -24,16 +24,17 @@ import pytest
 
 from controllers import geodesy, so3
 from controllers.scenario import parse_scenario
+from swarm_bridge.autopilot_sitl import default_binary
 from swarm_bridge.bus.schema import Camera, Pose, Range, decode
 from swarm_bridge.sensors import GroundSensors, SensorsOptions
 
 ROOT = Path(__file__).resolve().parent.parent
-BINARY = Path(os.environ.get("SWARM_ARDUCOPTER", ROOT.parent / "shared" / "autopilots" / "ardupilot" / "arducopter"))
-PARM = Path(os.environ.get("SWARM_ARDUCOPTER_PARM", BINARY.parent / "copter.parm"))
+BINARY = default_binary("ardupilot") or ROOT.parent / "shared" / "autopilots" / "ardupilot" / "arducopter"
+PARM = Path(os.environ.get("SWARM_BRIDGE_ARDUCOPTER_PARM", BINARY.parent / "copter.parm"))
 
 pytestmark = pytest.mark.skipif(not (BINARY.is_file() and os.access(BINARY, os.X_OK) and PARM.is_file()),
-                                reason=f"no ArduCopter SITL build at {BINARY} (set SWARM_ARDUCOPTER to one; "
-                                       f"copter.parm beside it or SWARM_ARDUCOPTER_PARM)")
+                                reason=f"no ArduCopter SITL build at {BINARY} (set SWARM_BRIDGE_ARDUCOPTER to one; "
+                                       f"copter.parm beside it or SWARM_BRIDGE_ARDUCOPTER_PARM)")
 
 HOME0 = geodesy.Geodetic(-35.363261, 149.165230, 584.0)  # ArduPilot's CMAC
 EAST_M = 20.0
