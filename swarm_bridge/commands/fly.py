@@ -19,9 +19,7 @@ input; 130 interrupted before the formation.
 from __future__ import annotations
 
 import argparse
-import json
 import re
-import signal
 import sys
 import threading
 import time
@@ -113,8 +111,8 @@ def find_origin(url: str, timeout_s: float, stop: threading.Event):
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     from swarm_bridge.commands.agent import parse_origin
-    from swarm_bridge.commands.rehearse import _json_default, print_summary
-    from swarm_bridge.flight_rehearsal import FlightRehearsal, fly_ok
+    from swarm_bridge.commands.rehearse import report, run_through, stop_on_signals
+    from swarm_bridge.flight_rehearsal import FlightRehearsal
     from swarm_bridge.rehearsal import RehearsalConfig, RehearsalError
 
     urls = _pairs(args.vehicle, "--vehicle")
@@ -131,40 +129,16 @@ def main(argv: list[str]) -> int:
     cfg = RehearsalConfig(scenario=args.scenario, duration=args.duration, rrd=args.rrd, record=not args.no_record,
                           airframe=args.airframe, run_dir=args.run_dir, run_id=args.run_id, seed=args.seed,
                           table_stream=table_stream)
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    rh = None
-    failure = None
-    try:
-        origin = parse_origin(args.origin)
+    origin = parse_origin(args.origin)
+    with stop_on_signals() as stop:
         rh = FlightRehearsal(cfg, urls=urls, sensor_urls=sensor, origin=origin, stop_event=stop)
         if rh.origin is None:
             if 0 not in sensor:
                 raise UserError("--vehicle 0 is needed to find the shared origin (or give --origin)")
-            rh.origin = find_origin(sensor[0], args.origin_timeout, stop)
-        try:
-            rh.start()
-            rh.run()
-        except RehearsalError as e:
-            failure = str(e)
-        finally:
-            rh.stop()
-    except KeyboardInterrupt:
-        if rh is None or not rh.core.rows:
-            return 130
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-    summary = rh.summary()
-    if failure and "error" not in summary:
-        summary["error"] = failure.splitlines()[0]
-        summary["converged"] = False
-    out = sys.stderr if args.json else sys.stdout
-    if failure or rh.error:
-        print(f"swarm-bridge fly: {failure or rh.error}", file=sys.stderr)
-    print_summary(summary, out)
-    if args.json:
-        print(json.dumps(summary, allow_nan=False, default=_json_default), flush=True)
-    if rh.interrupted and not rh.core.rows:
-        return 130
-    return 0 if fly_ok(summary) else 1
+            try:
+                rh.origin = find_origin(sensor[0], args.origin_timeout, stop)
+            except KeyboardInterrupt:  # stopped before the flight began
+                return 130
+        failure = run_through(rh, (RehearsalError,))
+    return report(args, rh.summary(), failure or rh.error, rh.interrupted and not rh.core.rows,
+                  prog="swarm-bridge fly")

@@ -9,6 +9,7 @@ Exit codes: 0 converged, 1 not converged, an agent process died (unless the scen
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import sys
@@ -125,15 +126,7 @@ def main(argv: list[str]) -> int:
         record=not args.no_record, viewer=args.viewer, serve_port=args.serve, autopilot=args.autopilot, airframe=args.airframe, law=args.law,
         run_dir=args.run_dir, run_id=args.run_id, seed=args.seed, table_stream=table_stream,
         bus_auth=args.bus_auth, zenoh_config=args.zenoh_config)
-    stop = threading.Event()
-
-    def on_signal(signum, frame):  # SIGINT and SIGTERM: one stop path
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    rh = None
-    failure = None
-    try:
+    with stop_on_signals() as stop:
         if args.sitl_binary:  # real autopilots: the whole flight
             from swarm_bridge.flight_rehearsal import flight_rehearsal_from_args
 
@@ -143,27 +136,43 @@ def main(argv: list[str]) -> int:
                 raise UserError(f"--autopilot {args.autopilot!r}: the stub plays px4 or ardupilot (a per-vehicle list "
                                 "needs --sitl-binary)")
             rh = Rehearsal(cfg, stop_event=stop)  # UserError / ScenarioError -> exit 2 (dispatcher)
-        try:
-            rh.start()
-            rh.run()
-        except RehearsalError as e:
-            failure = str(e)
-        finally:
-            rh.stop()
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        failure = run_through(rh, (RehearsalError,))
     return report(args, rh.summary(), failure or rh.error, rh.interrupted and not rh.core.rows)
 
 
-def report(args, summary: dict, failure: str | None, interrupted_early: bool, extra: tuple[str, ...] = ()) -> int:
+@contextlib.contextmanager
+def stop_on_signals():
+    """An Event that SIGINT and SIGTERM set (one stop path); the old handlers come back on exit."""
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def run_through(rh, errors: tuple[type[BaseException], ...]) -> str | None:
+    """start() and run() a rehearsal, stop() it always; -> the text of a failure in `errors`, else None."""
+    try:
+        rh.start()
+        rh.run()
+    except errors as e:
+        return str(e)
+    finally:
+        rh.stop()
+    return None
+
+
+def report(args, summary: dict, failure: str | None, interrupted_early: bool, extra: tuple[str, ...] = (),
+           prog: str = "swarm-bridge rehearse") -> int:
     """Print the summary (table; --json: one JSON line last on stdout) -> the exit code."""
     if failure and "error" not in summary:
         summary["error"] = failure.splitlines()[0]
         summary["converged"] = False
     out = sys.stderr if args.json else sys.stdout
     if failure:
-        print(f"swarm-bridge rehearse: {failure}", file=sys.stderr)
+        print(f"{prog}: {failure}", file=sys.stderr)
     print_summary(summary, out)
     for k in extra:
         print(f"  {k:22s} {summary.get(k)}", file=out)

@@ -5,16 +5,13 @@ processes, routers and links of swarm_bridge.multihost. Same summary and exit co
 
 from __future__ import annotations
 
-import signal
-import threading
-
 from swarm_bridge.errors import UserError
 
 UNSUPPORTED = ("law", "viewer", "serve", "until_converged")
 
 
 def main_hosts(args) -> int:
-    from swarm_bridge.commands.rehearse import report
+    from swarm_bridge.commands.rehearse import report, run_through, stop_on_signals
     from swarm_bridge.multihost import HostsConfig, MultiHostRehearsal
     from swarm_bridge.netns import NetnsError, NetnsLab, netns_available
     from swarm_bridge.rehearsal import RehearsalError
@@ -30,22 +27,8 @@ def main_hosts(args) -> int:
     cfg = HostsConfig(scenario=args.scenario, agent_hosts=args.hosts, duration=args.duration, speedup=args.speedup,
                       autopilot=args.autopilot, airframe=args.airframe, seed=args.seed, run_dir=args.run_dir,
                       run_id=args.run_id, record=not args.no_record, rrd=args.rrd)
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    failure = None
-    mh = None
-    try:
-        with NetnsLab(k=args.hosts) as lab:
-            mh = MultiHostRehearsal(cfg, lab, stop_event=stop)
-            try:
-                mh.start()
-                mh.run()
-            except (RehearsalError, NetnsError) as e:
-                failure = str(e)
-            finally:
-                mh.stop()
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+    with stop_on_signals() as stop, NetnsLab(k=args.hosts) as lab:
+        mh = MultiHostRehearsal(cfg, lab, stop_event=stop)
+        failure = run_through(mh, (RehearsalError, NetnsError))
     return report(args, mh.summary(), failure or mh.error, mh.interrupted and not mh.summary().get("steps"),
                   extra=("hosts", "router_cpu_frac", "reporting_gaps", "agents_lost"))
