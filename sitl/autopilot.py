@@ -2,7 +2,8 @@
 
 A `Vehicle` owns its MAVLink codec, parameters, mode, counters and an outbox of encoded frames;
 it writes commands into the shared vectorized `World` (row `i`). The per-tick checks over all
-vehicles (setpoint timeouts, takeoff/land progress) are vectorized in `Fleet.tick_checks`.
+vehicles (setpoint timeouts, takeoff/land progress) are vectorized in `sitl.fleet.Fleet.tick_checks`;
+telemetry streams are built in `sitl.telemetry`, command parameter ranges are in `sitl.commands`.
 
 Rules implemented (see /work/shared/reference/mavlink.md):
 - PX4: HEARTBEAT autopilot MAV_AUTOPILOT_PX4, custom_mode = main << 16 | sub << 24. OFFBOARD is
@@ -36,16 +37,19 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import numpy as np
+from controllers import geodesy
 
-from controllers import geodesy, so3
-from controllers.scenario import POSITION_LIMIT_M
+from .commands import (ACCEPTED, ALT_M, DENIED, FAILED, INTERVAL_US, MSG_ID, U8, UNSUPPORTED, Arg, check_params,
+                       spec)
+from .mav import Codec, derive_key, mavlink
+from .world import W_BODY, W_YAW_RATE
 
-from .mav import FAST, Codec, derive_key, mavlink
-from .world import W_BODY, W_YAW_RATE, World
+if TYPE_CHECKING:
+    from .fleet import Fleet
 
-__all__ = ["Vehicle", "Fleet", "AUTOPILOTS", "px4_custom_mode", "PX4_MODES", "APM_MODES", "GeoOrigin"]
+__all__ = ["Vehicle", "AUTOPILOTS", "px4_custom_mode", "PX4_MODES", "APM_MODES", "GeoOrigin"]
 
 AUTOPILOTS = ("px4", "ardupilot")
 
@@ -76,8 +80,6 @@ _FORCE_MAGIC = 21196
 R_EARTH = geodesy.WGS84_A  # m, WGS-84 equatorial radius
 CLIMB_SPEED, LAND_SPEED = 1.5, 0.7  # m/s (PX4 MPC_TKO_SPEED, MPC_LAND_SPEED defaults)
 
-ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
-_I32 = 2**31 - 1
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -332,7 +334,7 @@ class Vehicle:
             self.ack(m, cmd, UNSUPPORTED)
             return
         fn, spec = entry
-        args = _check_params(spec, p)
+        args = check_params(spec, p)
         if args is None:  # a parameter out of its range: MAV_RESULT_DENIED ("invalid parameters")
             self.ack(m, cmd, DENIED)
             return
@@ -528,422 +530,13 @@ _HANDLERS = {
 }
 
 
-@dataclass(frozen=True)
-class Arg:
-    """The range of one used COMMAND_LONG / COMMAND_INT parameter (a float on the wire).
-
-    `integer`: an enum or id, rounded to the nearest integer first (as PX4's `lroundf` and
-    ArduPilot's casts take it), then checked against [lo, hi]. `nan`: NaN is allowed and passed
-    through (MAVLink's "unset: use the default"). Infinite values are never in range.
-    """
-
-    lo: float
-    hi: float
-    integer: bool = False
-    nan: bool = False
-
-
-def _check_params(spec: tuple, p) -> tuple | None:
-    """The 7 params with each used one (spec[k] an Arg) checked and, if integer, converted to
-    int; unused ones (spec[k] None) pass unchanged. -> None if any used param is out of range."""
-    out = list(p)
-    for k, a in enumerate(spec):
-        if a is None:
-            continue
-        x = p[k]
-        if math.isnan(x):
-            if not a.nan:
-                return None
-            continue
-        if not math.isfinite(x):
-            return None
-        if a.integer:
-            x = int(round(x))
-        if not a.lo <= x <= a.hi:
-            return None
-        out[k] = x
-    return tuple(out)
-
-
-_U8 = Arg(0, 255, integer=True)
-_MSG_ID = Arg(0, (1 << 24) - 1, integer=True)  # MAVLink 2 message ids are 24 bits
-_INTERVAL_US = Arg(-1.0, 3.6e9)  # -1 off, 0 default, else up to an hour between messages
-_ALT_M = Arg(-POSITION_LIMIT_M, POSITION_LIMIT_M, nan=True)  # NaN: the autopilot's default altitude
-
-
-def _spec(**used: Arg) -> tuple:
-    """A 7-parameter spec from p1=..., p7=... (unused parameters: None, ignored as autopilots do)."""
-    return tuple(used.get(f"p{k}") for k in range(1, 8))
-
-
 # command -> (handler, parameter ranges)
 _COMMANDS = {
-    _CMD_ARM: (Vehicle._cmd_arm, _spec(p1=Arg(0, 1, integer=True))),
-    _CMD_SET_MODE: (Vehicle._cmd_set_mode, _spec(p1=_U8, p2=_U8, p3=Arg(0, 255, integer=True, nan=True))),
-    _CMD_MSG_INTERVAL: (Vehicle._cmd_message_interval, _spec(p1=_MSG_ID, p2=_INTERVAL_US)),
-    _CMD_REQ_MSG: (Vehicle._cmd_request_message, _spec(p1=_MSG_ID)),
-    _CMD_REQ_CAPS: (Vehicle._cmd_request_caps, _spec()),
-    _CMD_TAKEOFF: (Vehicle._cmd_takeoff, _spec(p7=_ALT_M)),
-    _CMD_LAND: (Vehicle._cmd_land, _spec()),
+    _CMD_ARM: (Vehicle._cmd_arm, spec(p1=Arg(0, 1, integer=True))),
+    _CMD_SET_MODE: (Vehicle._cmd_set_mode, spec(p1=U8, p2=U8, p3=Arg(0, 255, integer=True, nan=True))),
+    _CMD_MSG_INTERVAL: (Vehicle._cmd_message_interval, spec(p1=MSG_ID, p2=INTERVAL_US)),
+    _CMD_REQ_MSG: (Vehicle._cmd_request_message, spec(p1=MSG_ID)),
+    _CMD_REQ_CAPS: (Vehicle._cmd_request_caps, spec()),
+    _CMD_TAKEOFF: (Vehicle._cmd_takeoff, spec(p7=ALT_M)),
+    _CMD_LAND: (Vehicle._cmd_land, spec()),
 }
-
-
-@dataclass(frozen=True)
-class Stream:
-    msg_id: int
-    name: str
-    default_hz: float
-
-
-# PX4-like default rates (Hz)
-STREAMS = (
-    Stream(0, "HEARTBEAT", 1.0),
-    Stream(1, "SYS_STATUS", 1.0),
-    Stream(2, "SYSTEM_TIME", 1.0),
-    Stream(245, "EXTENDED_SYS_STATE", 1.0),
-    Stream(242, "HOME_POSITION", 0.5),
-    Stream(30, "ATTITUDE", 20.0),
-    Stream(31, "ATTITUDE_QUATERNION", 10.0),
-    Stream(32, "LOCAL_POSITION_NED", 10.0),
-    Stream(33, "GLOBAL_POSITION_INT", 5.0),
-)
-
-_SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-            | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-            | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-            | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION
-            | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-            | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY)
-
-
-class Fleet:
-    """All vehicles of one SITL process: their World, per-vehicle `Vehicle`s, vectorized timers
-    (setpoint ages, takeoff/land progress) and telemetry scheduling in sim-time ticks.
-
-    `secret_key`: the fleet's signing secret; vehicle i signs with derive_key(secret, i + 1)."""
-
-    def __init__(self, world: World, autopilot: str = "px4", secret_key: bytes | None = None,
-                 origin: geodesy.Geodetic = GeoOrigin(), unix_start: float = 0.0,
-                 homes_ned: np.ndarray | None = None, local_frame: str = "shared"):
-        if autopilot not in AUTOPILOTS:
-            raise ValueError(f"autopilot must be one of {AUTOPILOTS}, got {autopilot!r}")
-        if local_frame not in LOCAL_FRAMES:
-            raise ValueError(f"local_frame must be one of {LOCAL_FRAMES}, got {local_frame!r}")
-        self.world = world
-        self.autopilot = autopilot
-        self.px4 = autopilot == "px4"
-        self.origin = origin
-        # each vehicle's home (its EKF origin on a real autopilot): world NED (n, 3) and geodetic;
-        # LOCAL_POSITION_NED is world NED ("shared") or relative to the own home ("home": as real
-        # PX4 / ArduPilot, whose local frames cannot be subtracted across vehicles)
-        self.home_ned = np.zeros((world.n, 3)) if homes_ned is None else np.array(homes_ned, dtype=float).reshape(world.n, 3)
-        self.home_lat, self.home_lon, self.home_alt_m = geodesy.ned_to_geodetic(self.home_ned, origin)
-        self.home_geo = [geodesy.Geodetic(float(a), float(b), float(c))
-                         for a, b, c in zip(self.home_lat, self.home_lon, self.home_alt_m)]
-        self.local_frame = local_frame
-        self._geo_tick = -1
-        self._geo = None
-        self.unix_start_us = int(unix_start * 1e6)
-        n = world.n
-        self.dt_ns = int(round(world.dt * 1e9))
-        if self.px4:
-            self.frames = {1, 8} | ({12} if not world.multirotor else set())
-        else:
-            self.frames = {1, 7, 8, 9}
-        self.last_v_t = np.full(n, -np.inf)
-        self.last_w_t = np.full(n, -np.inf)
-        self.has_v = np.zeros(n, dtype=bool)
-        self.has_w = np.zeros(n, dtype=bool)
-        self.timeout = np.full(n, 1.0 if self.px4 else 3.0)
-        self.auto_kind = np.zeros(n, dtype=np.int8)  # 0 none, 1 takeoff, 2 land
-        self.face_travel = np.zeros(n, dtype=bool)  # ArduCopter WP_YAW_BEHAVIOR on velocity setpoints
-        self.has_client = np.zeros(n, dtype=bool)  # telemetry is encoded only for vehicles someone hears
-        self.auto_z = np.zeros(n)
-        self.setpoints_accepted = 0
-        self.vehicles = [Vehicle(self, i, secret_key) for i in range(n)]
-        # telemetry schedule: interval [ticks] (0 = off) and next due tick, per stream and vehicle
-        self.streams = STREAMS
-        self.stream_index = {s.msg_id: k for k, s in enumerate(STREAMS)}
-        self.interval = np.zeros((len(STREAMS), n), dtype=np.int64)
-        for k, s in enumerate(STREAMS):
-            self.interval[k] = self._ticks(1e6 / s.default_hz)
-        self.next_due = np.zeros((len(STREAMS), n), dtype=np.int64)
-        self._builders = [getattr(self, "_tm_" + s.name.lower()) for s in STREAMS]
-
-    # -- scheduling -------------------------------------------------------------------------------
-    def _ticks(self, interval_us: float) -> int:
-        return max(1, int(round(interval_us * 1e-6 / self.world.dt)))
-
-    def set_interval(self, s: int, i: int, interval_us: float) -> None:
-        """SET_MESSAGE_INTERVAL semantics: -1 off, 0 default, else microseconds."""
-        if interval_us < 0:
-            self.interval[s, i] = 0
-        elif interval_us == 0:
-            self.interval[s, i] = self._ticks(1e6 / self.streams[s].default_hz)
-        else:
-            self.interval[s, i] = self._ticks(interval_us)
-        self.next_due[s, i] = self.world.tick
-
-    def param_changed(self, v: Vehicle, name: str) -> None:
-        if name in ("COM_OF_LOSS_T", "GUID_TIMEOUT"):
-            self.timeout[v.i] = v.params[name].value
-
-    def in_air(self, i: int) -> bool:
-        return self.world.p_ned[i, 2] < -0.05
-
-    # -- per tick ---------------------------------------------------------------------------------
-    def tick_checks(self) -> None:
-        """Before each physics step: setpoint timeouts and auto takeoff/land progress (vectorized)."""
-        w = self.world
-        t = w.t
-        f = w.follow
-        stale_v = f & self.has_v & (t - self.last_v_t > self.timeout)
-        stale_w = f & self.has_w & (t - self.last_w_t > self.timeout)
-        if stale_v.any() or stale_w.any():
-            for i in np.nonzero(stale_v | stale_w)[0]:
-                self._on_stale(int(i), bool(stale_v[i]), bool(stale_w[i]))
-        if self.auto_kind.any():
-            self._auto_progress()
-        if not self.px4 and w.multirotor:
-            # ArduCopter GUIDED on the ground (land complete) ignores velocity setpoints until a
-            # MAV_CMD_NAV_TAKEOFF (ModeGuided: is_disarmed_or_landed -> ground handling)
-            grounded = f & (w.p_ned[:, 2] >= 0.0) & (self.auto_kind == 0)
-            if grounded.any():
-                f[grounded] = False
-        ft = self.face_travel & f & ~w.decay
-        if ft.any():
-            self._face_travel(np.nonzero(ft)[0])
-
-    FACE_GAIN = 2.0  # 1/s: yaw rate = gain * heading error, clipped to max_rate
-    FACE_MIN_SPEED = 0.5  # m/s: below this horizontal speed the heading is kept
-
-    def _face_travel(self, idx: np.ndarray) -> None:
-        """psi_dot = clip(k wrap(atan2(v_e, v_n) - psi), +-max_rate) for a fast enough NED velocity command."""
-        w = self.world
-        v = w.cmd_v[idx]
-        err = np.mod(np.arctan2(v[:, 1], v[:, 0]) - w.yaw[idx] + np.pi, 2 * np.pi) - np.pi
-        rate = np.clip(self.FACE_GAIN * err, -w.config.max_rate, w.config.max_rate)
-        rate = np.where(np.hypot(v[:, 0], v[:, 1]) >= self.FACE_MIN_SPEED, rate, 0.0)
-        w.cmd_yaw_rate[idx] = rate
-        w.cmd_w_mode[idx] = W_YAW_RATE
-
-    def _on_stale(self, i: int, sv: bool, sw: bool) -> None:
-        w = self.world
-        veh = self.vehicles[i]
-        if not veh._following():
-            # setpoints streamed outside OFFBOARD/GUIDED (e.g. during a takeoff) just age out
-            self.has_v[i] = self.has_v[i] and not sv
-            self.has_w[i] = self.has_w[i] and not sw
-            return
-        if sv:
-            self.has_v[i] = False
-        if sw:
-            self.has_w[i] = False
-            if w.multirotor or w.cmd_w_mode[i] == W_BODY:
-                w.cmd_w[i] = 0.0
-                w.cmd_yaw_rate[i] = 0.0
-        if self.px4:
-            if not self.has_v[i] and not self.has_w[i]:
-                # offboard lost: failsafe hold
-                # COM_OBL_RC_ACT: 0 position mode, 4 land (multirotor); every other action holds here
-                act = int(veh.params["COM_OBL_RC_ACT"].value)
-                if act == 4 and w.multirotor:
-                    veh.set_mode("AUTO.LAND")
-                    veh.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, landing")
-                else:
-                    veh.set_mode("POSCTL" if act == 0 else "AUTO.LOITER")
-                    veh.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, holding position")
-            elif sv:
-                w.cmd_v[i] = 0.0
-                w.cmd_v_body[i] = False
-            elif sw and w.cmd_w_mode[i] == W_YAW_RATE:
-                w.cmd_yaw_rate[i] = 0.0
-        else:
-            if sv:
-                w.decay[i] = True  # GUID_TIMEOUT: velocity slows to a stop
-                veh.statustext(mavlink.MAV_SEVERITY_WARNING, "Guided: setpoint timeout, stopping")
-            if sw:
-                w.cmd_yaw_rate[i] = 0.0
-
-    def _auto_progress(self) -> None:
-        w = self.world
-        z = w.p_ned[:, 2]
-        for i in np.nonzero(self.auto_kind)[0]:
-            i = int(i)
-            err = self.auto_z[i] - z[i]  # NED: negative -> climb
-            if self.auto_kind[i] == 1:
-                if abs(err) < 0.05:
-                    self.auto_kind[i] = 0
-                    w.hold(i)
-                    veh = self.vehicles[i]
-                    if self.px4:
-                        veh.set_mode("AUTO.LOITER")
-                    else:
-                        w.follow[i] = True
-                else:
-                    w.cmd_v[i] = (0.0, 0.0, float(np.clip(2.0 * err, -CLIMB_SPEED, CLIMB_SPEED)))
-                    w.cmd_v_body[i] = False
-                    w.follow[i] = bool(w.armed[i])
-            else:
-                if z[i] >= 0.0:  # the world clamps at the ground z = 0
-                    self.auto_kind[i] = 0
-                    w.hold(i)
-                    w.armed[i] = False  # landed: auto-disarm
-                    w.follow[i] = False
-                else:
-                    w.cmd_v[i] = (0.0, 0.0, LAND_SPEED)
-                    w.cmd_v_body[i] = False
-                    w.follow[i] = bool(w.armed[i])
-
-    def telemetry(self) -> None:
-        """Encode every stream due at the current tick into the vehicles' outboxes."""
-        tick = self.world.tick
-        due_all = (self.next_due <= tick) & (self.interval > 0) & self.has_client
-        if not due_all.any():
-            return
-        for s in np.nonzero(due_all.any(axis=1))[0]:
-            idx = np.nonzero(due_all[s])[0]
-            self.next_due[s, idx] = tick + self.interval[s, idx]
-            self._builders[s](idx)
-
-    # -- telemetry builders (vectorized per stream over the due vehicles) ---------------------------
-    def _time_boot_ms(self) -> int:
-        return (self.world.tick * self.dt_ns // 1_000_000) & 0xFFFFFFFF
-
-    def _tm_heartbeat(self, idx) -> None:
-        w = self.world
-        ap = mavlink.MAV_AUTOPILOT_PX4 if self.px4 else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
-        for i in idx:
-            v = self.vehicles[i]
-            armed = bool(w.armed[i])
-            base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED \
-                | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-            if v.mode.startswith("AUTO"):
-                base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
-            if armed:
-                base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-            status = mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY
-            v.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, ap, base, v.custom_mode, status, 3))
-
-    def _tm_sys_status(self, idx) -> None:
-        for i in idx:
-            self.vehicles[i].send(mavlink.MAVLink_sys_status_message(
-                _SENSORS, _SENSORS, _SENSORS, 100, 16200, -1, 100, 0, 0, 0, 0, 0, 0, 0, 0, 0))
-
-    def _tm_system_time(self, idx) -> None:
-        tb = self._time_boot_ms()
-        unix_us = self.unix_start_us + self.world.tick * self.dt_ns // 1000
-        for i in idx:
-            self.vehicles[i].send(mavlink.MAVLink_system_time_message(unix_us, tb))
-
-    def _tm_extended_sys_state(self, idx) -> None:
-        z = self.world.p_ned[:, 2]
-        for i in idx:
-            if self.auto_kind[i] == 1:
-                ls = mavlink.MAV_LANDED_STATE_TAKEOFF
-            elif self.auto_kind[i] == 2:
-                ls = mavlink.MAV_LANDED_STATE_LANDING
-            else:
-                ls = mavlink.MAV_LANDED_STATE_IN_AIR if z[i] < -0.05 else mavlink.MAV_LANDED_STATE_ON_GROUND
-            self.vehicles[i].send(mavlink.MAVLink_extended_sys_state_message(0, ls))
-
-    def geo(self):
-        """Per vehicle, at the current tick (cached): (lat_deg, lon_deg, alt_m) (n,) of the true
-        position and R_here_world (n, 3, 3), world NED -> the vehicle's own local NED (the frame a
-        real autopilot reports attitude and velocity in; identity at the origin)."""
-        w = self.world
-        if self._geo_tick != w.tick:
-            lat, lon, alt = geodesy.ned_to_geodetic(w.p_ned, self.origin)
-            R = np.swapaxes(geodesy.ned_rotation(lat, lon, self.origin), -1, -2)
-            self._geo, self._geo_tick = (lat, lon, alt, R), w.tick
-        return self._geo
-
-    def R_local_body(self, idx) -> np.ndarray:
-        """(len(idx), 3, 3) attitude body FRD -> the vehicle's own local NED."""
-        return self.geo()[3][idx] @ self.world.R_ned_body[idx]
-
-    def _tm_home_position(self, idx) -> None:
-        tu = self.world.tick * self.dt_ns // 1000
-        for i in idx:
-            x, y, z = (0.0, 0.0, 0.0) if self.local_frame == "home" else self.home_ned[i].tolist()
-            self.vehicles[i].send(mavlink.MAVLink_home_position_message(
-                int(round(self.home_lat[i] * 1e7)), int(round(self.home_lon[i] * 1e7)),
-                int(round(self.home_alt_m[i] * 1000)), x, y, z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, tu))
-
-    def _tm_attitude(self, idx) -> None:
-        w = self.world
-        roll, pitch, yaw = so3.matrix_to_euler_zyx(self.R_local_body(idx))
-        rows = np.column_stack([roll, pitch, yaw, w.w_body[idx]]).tolist()
-        tb = self._time_boot_ms()
-        fm = FAST[30]
-        vs = self.vehicles
-        for k, i in enumerate(idx.tolist()):
-            vs[i].send_fast(fm, tb, *rows[k])
-
-    def _tm_attitude_quaternion(self, idx) -> None:
-        w = self.world
-        q = so3.matrix_to_quat_wxyz(self.R_local_body(idx))
-        rows = np.column_stack([q, w.w_body[idx]]).tolist()  # q1..q4 = w, x, y, z; body rates
-        tb = self._time_boot_ms()
-        fm = FAST[31]
-        vs = self.vehicles
-        for k, i in enumerate(idx.tolist()):
-            vs[i].send_fast(fm, tb, *rows[k], 0.0, 0.0, 0.0, 0.0)
-
-    def _tm_local_position_ned(self, idx) -> None:
-        w = self.world
-        if self.local_frame == "home":
-            lat, lon, alt, _ = self.geo()
-            p = np.stack([geodesy.geodetic_to_ned(lat[i], lon[i], alt[i], self.home_geo[i]) for i in idx])
-            o = self.origin
-            v = np.stack([geodesy.ned_rotation(o.lat_deg, o.lon_deg, self.home_geo[i]) @ w.v_ned[i] for i in idx])
-            rows = np.column_stack([p, v]).tolist()
-        else:
-            rows = np.column_stack([w.p_ned[idx], w.v_ned[idx]]).tolist()
-        tb = self._time_boot_ms()
-        fm = FAST[32]
-        vs = self.vehicles
-        for k, i in enumerate(idx.tolist()):
-            vs[i].send_fast(fm, tb, *rows[k])
-
-    def _tm_global_position_int(self, idx) -> None:
-        w = self.world
-        lat, lon, alt, R = self.geo()
-        v_local = np.einsum("nij,nj->ni", R[idx], w.v_ned[idx])
-        # int32 fields: lat/lon in 1e-7 deg, altitudes in mm (a vehicle 2147 km up would not fit)
-        cols = [np.clip(np.round(lat[idx] * 1e7), -900_000_000, 900_000_000),
-                np.round((np.mod(lon[idx] + 180.0, 360.0) - 180.0) * 1e7),
-                np.clip(np.round(alt[idx] * 1000), -_I32, _I32),
-                np.clip(np.round((alt[idx] - self.home_alt_m[idx]) * 1000), -_I32, _I32)]
-        vcm = np.clip(np.round(v_local * 100), -32767, 32767)
-        _, _, yaw = so3.matrix_to_euler_zyx(self.R_local_body(idx))
-        hdg = np.round(np.degrees(yaw) * 100) % 36000
-        rows = np.column_stack(cols + [vcm, hdg]).astype(np.int64).tolist()
-        tb = self._time_boot_ms()
-        fm = FAST[33]
-        vs = self.vehicles
-        for k, i in enumerate(idx.tolist()):
-            vs[i].send_fast(fm, tb, *rows[k])
-
-    def one_shot(self, msg_id: int):
-        """A builder for REQUEST_MESSAGE of `msg_id` (callable(vehicle)), or None if unsupported."""
-        if msg_id == 148:
-            return self._autopilot_version
-        s = self.stream_index.get(msg_id)
-        if s is None:
-            return None
-        b = self._builders[s]
-        return lambda v: b(np.array([v.i]))
-
-    def _autopilot_version(self, v: Vehicle) -> None:
-        caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
-        if self.px4:
-            caps |= mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-            sw = (1 << 24) | (15 << 16) | (0 << 8) | 255  # 1.15.0 release
-        else:
-            caps |= mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
-            sw = (4 << 24) | (5 << 16) | (0 << 8) | 255
-        v.send(mavlink.MAVLink_autopilot_version_message(
-            caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x5B000000 + v.sysid, [0] * 18))

@@ -28,7 +28,8 @@ from dataclasses import dataclass
 
 from controllers.scenario import MAX_AGENTS as MAX_VEHICLES  # system ids 1..254 (255: the usual GCS)
 
-from .autopilot import Fleet, GeoOrigin
+from .autopilot import GeoOrigin
+from .fleet import Fleet
 from .world import World, WorldConfig
 
 __all__ = ["Sitl", "SitlStats", "PortInUse", "MAX_DATAGRAM", "MAX_VEHICLES"]

@@ -1,0 +1,220 @@
+"""Telemetry of the SITL stub's fleet: the streams, their schedule in sim-time ticks, and the
+builders that encode each stream for the due vehicles (vectorized per stream).
+
+`TelemetryStreams` is the part of `sitl.fleet.Fleet` that encodes what the vehicles report; it
+reads the fleet's World, vehicles, homes and origin.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controllers import geodesy, so3
+
+from .mav import FAST, mavlink
+
+__all__ = ["Stream", "STREAMS", "TelemetryStreams"]
+
+_I32 = 2**31 - 1
+
+
+@dataclass(frozen=True)
+class Stream:
+    msg_id: int
+    name: str
+    default_hz: float
+
+
+# PX4-like default rates (Hz)
+STREAMS = (
+    Stream(0, "HEARTBEAT", 1.0),
+    Stream(1, "SYS_STATUS", 1.0),
+    Stream(2, "SYSTEM_TIME", 1.0),
+    Stream(245, "EXTENDED_SYS_STATE", 1.0),
+    Stream(242, "HOME_POSITION", 0.5),
+    Stream(30, "ATTITUDE", 20.0),
+    Stream(31, "ATTITUDE_QUATERNION", 10.0),
+    Stream(32, "LOCAL_POSITION_NED", 10.0),
+    Stream(33, "GLOBAL_POSITION_INT", 5.0),
+)
+
+_SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+            | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+            | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+            | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+            | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY)
+
+
+
+class TelemetryStreams:
+    """Stream scheduling (SET_MESSAGE_INTERVAL semantics) and the per-stream telemetry builders."""
+
+    def _ticks(self, interval_us: float) -> int:
+        return max(1, int(round(interval_us * 1e-6 / self.world.dt)))
+
+    def set_interval(self, s: int, i: int, interval_us: float) -> None:
+        """SET_MESSAGE_INTERVAL semantics: -1 off, 0 default, else microseconds."""
+        if interval_us < 0:
+            self.interval[s, i] = 0
+        elif interval_us == 0:
+            self.interval[s, i] = self._ticks(1e6 / self.streams[s].default_hz)
+        else:
+            self.interval[s, i] = self._ticks(interval_us)
+        self.next_due[s, i] = self.world.tick
+
+
+    def telemetry(self) -> None:
+        """Encode every stream due at the current tick into the vehicles' outboxes."""
+        tick = self.world.tick
+        due_all = (self.next_due <= tick) & (self.interval > 0) & self.has_client
+        if not due_all.any():
+            return
+        for s in np.nonzero(due_all.any(axis=1))[0]:
+            idx = np.nonzero(due_all[s])[0]
+            self.next_due[s, idx] = tick + self.interval[s, idx]
+            self._builders[s](idx)
+
+    # -- telemetry builders (vectorized per stream over the due vehicles) ---------------------------
+    def _time_boot_ms(self) -> int:
+        return (self.world.tick * self.dt_ns // 1_000_000) & 0xFFFFFFFF
+
+    def _tm_heartbeat(self, idx) -> None:
+        w = self.world
+        ap = mavlink.MAV_AUTOPILOT_PX4 if self.px4 else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+        for i in idx:
+            v = self.vehicles[i]
+            armed = bool(w.armed[i])
+            base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED \
+                | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+            if v.mode.startswith("AUTO"):
+                base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+            if armed:
+                base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+            status = mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY
+            v.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, ap, base, v.custom_mode, status, 3))
+
+    def _tm_sys_status(self, idx) -> None:
+        for i in idx:
+            self.vehicles[i].send(mavlink.MAVLink_sys_status_message(
+                _SENSORS, _SENSORS, _SENSORS, 100, 16200, -1, 100, 0, 0, 0, 0, 0, 0, 0, 0, 0))
+
+    def _tm_system_time(self, idx) -> None:
+        tb = self._time_boot_ms()
+        unix_us = self.unix_start_us + self.world.tick * self.dt_ns // 1000
+        for i in idx:
+            self.vehicles[i].send(mavlink.MAVLink_system_time_message(unix_us, tb))
+
+    def _tm_extended_sys_state(self, idx) -> None:
+        z = self.world.p_ned[:, 2]
+        for i in idx:
+            if self.auto_kind[i] == 1:
+                ls = mavlink.MAV_LANDED_STATE_TAKEOFF
+            elif self.auto_kind[i] == 2:
+                ls = mavlink.MAV_LANDED_STATE_LANDING
+            else:
+                ls = mavlink.MAV_LANDED_STATE_IN_AIR if z[i] < -0.05 else mavlink.MAV_LANDED_STATE_ON_GROUND
+            self.vehicles[i].send(mavlink.MAVLink_extended_sys_state_message(0, ls))
+
+    def geo(self):
+        """Per vehicle, at the current tick (cached): (lat_deg, lon_deg, alt_m) (n,) of the true
+        position and R_here_world (n, 3, 3), world NED -> the vehicle's own local NED (the frame a
+        real autopilot reports attitude and velocity in; identity at the origin)."""
+        w = self.world
+        if self._geo_tick != w.tick:
+            lat, lon, alt = geodesy.ned_to_geodetic(w.p_ned, self.origin)
+            R = np.swapaxes(geodesy.ned_rotation(lat, lon, self.origin), -1, -2)
+            self._geo, self._geo_tick = (lat, lon, alt, R), w.tick
+        return self._geo
+
+    def R_local_body(self, idx) -> np.ndarray:
+        """(len(idx), 3, 3) attitude body FRD -> the vehicle's own local NED."""
+        return self.geo()[3][idx] @ self.world.R_ned_body[idx]
+
+    def _tm_home_position(self, idx) -> None:
+        tu = self.world.tick * self.dt_ns // 1000
+        for i in idx:
+            x, y, z = (0.0, 0.0, 0.0) if self.local_frame == "home" else self.home_ned[i].tolist()
+            self.vehicles[i].send(mavlink.MAVLink_home_position_message(
+                int(round(self.home_lat[i] * 1e7)), int(round(self.home_lon[i] * 1e7)),
+                int(round(self.home_alt_m[i] * 1000)), x, y, z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, tu))
+
+    def _tm_attitude(self, idx) -> None:
+        w = self.world
+        roll, pitch, yaw = so3.matrix_to_euler_zyx(self.R_local_body(idx))
+        rows = np.column_stack([roll, pitch, yaw, w.w_body[idx]]).tolist()
+        tb = self._time_boot_ms()
+        fm = FAST[30]
+        vs = self.vehicles
+        for k, i in enumerate(idx.tolist()):
+            vs[i].send_fast(fm, tb, *rows[k])
+
+    def _tm_attitude_quaternion(self, idx) -> None:
+        w = self.world
+        q = so3.matrix_to_quat_wxyz(self.R_local_body(idx))
+        rows = np.column_stack([q, w.w_body[idx]]).tolist()  # q1..q4 = w, x, y, z; body rates
+        tb = self._time_boot_ms()
+        fm = FAST[31]
+        vs = self.vehicles
+        for k, i in enumerate(idx.tolist()):
+            vs[i].send_fast(fm, tb, *rows[k], 0.0, 0.0, 0.0, 0.0)
+
+    def _tm_local_position_ned(self, idx) -> None:
+        w = self.world
+        if self.local_frame == "home":
+            lat, lon, alt, _ = self.geo()
+            p = np.stack([geodesy.geodetic_to_ned(lat[i], lon[i], alt[i], self.home_geo[i]) for i in idx])
+            o = self.origin
+            v = np.stack([geodesy.ned_rotation(o.lat_deg, o.lon_deg, self.home_geo[i]) @ w.v_ned[i] for i in idx])
+            rows = np.column_stack([p, v]).tolist()
+        else:
+            rows = np.column_stack([w.p_ned[idx], w.v_ned[idx]]).tolist()
+        tb = self._time_boot_ms()
+        fm = FAST[32]
+        vs = self.vehicles
+        for k, i in enumerate(idx.tolist()):
+            vs[i].send_fast(fm, tb, *rows[k])
+
+    def _tm_global_position_int(self, idx) -> None:
+        w = self.world
+        lat, lon, alt, R = self.geo()
+        v_local = np.einsum("nij,nj->ni", R[idx], w.v_ned[idx])
+        # int32 fields: lat/lon in 1e-7 deg, altitudes in mm (a vehicle 2147 km up would not fit)
+        cols = [np.clip(np.round(lat[idx] * 1e7), -900_000_000, 900_000_000),
+                np.round((np.mod(lon[idx] + 180.0, 360.0) - 180.0) * 1e7),
+                np.clip(np.round(alt[idx] * 1000), -_I32, _I32),
+                np.clip(np.round((alt[idx] - self.home_alt_m[idx]) * 1000), -_I32, _I32)]
+        vcm = np.clip(np.round(v_local * 100), -32767, 32767)
+        _, _, yaw = so3.matrix_to_euler_zyx(self.R_local_body(idx))
+        hdg = np.round(np.degrees(yaw) * 100) % 36000
+        rows = np.column_stack(cols + [vcm, hdg]).astype(np.int64).tolist()
+        tb = self._time_boot_ms()
+        fm = FAST[33]
+        vs = self.vehicles
+        for k, i in enumerate(idx.tolist()):
+            vs[i].send_fast(fm, tb, *rows[k])
+
+    def one_shot(self, msg_id: int):
+        """A builder for REQUEST_MESSAGE of `msg_id` (callable(vehicle)), or None if unsupported."""
+        if msg_id == 148:
+            return self._autopilot_version
+        s = self.stream_index.get(msg_id)
+        if s is None:
+            return None
+        b = self._builders[s]
+        return lambda v: b(np.array([v.i]))
+
+    def _autopilot_version(self, v) -> None:
+        caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+        if self.px4:
+            caps |= mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+            sw = (1 << 24) | (15 << 16) | (0 << 8) | 255  # 1.15.0 release
+        else:
+            caps |= mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+            sw = (4 << 24) | (5 << 16) | (0 << 8) | 255
+        v.send(mavlink.MAVLink_autopilot_version_message(
+            caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x5B000000 + v.sysid, [0] * 18))
