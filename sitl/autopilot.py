@@ -40,8 +40,10 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from controllers import geodesy
+from swarm_bridge.autopilot_profiles import NAMES as AUTOPILOTS
+from swarm_bridge.autopilot_profiles import AutopilotProfile, profile, px4_custom_mode
 
-from .commands import (ACCEPTED, ALT_M, DENIED, FAILED, INTERVAL_US, MSG_ID, U8, UNSUPPORTED, Arg, check_params,
+from .commands import (ACCEPTED, ALT_M, DENIED, INTERVAL_US, MSG_ID, U8, UNSUPPORTED, Arg, check_params,
                        spec)
 from .mav import Codec, derive_key, mavlink
 from .world import W_BODY, W_YAW_RATE
@@ -49,25 +51,7 @@ from .world import W_BODY, W_YAW_RATE
 if TYPE_CHECKING:
     from .fleet import Fleet
 
-__all__ = ["Vehicle", "AUTOPILOTS", "px4_custom_mode", "PX4_MODES", "APM_MODES", "GeoOrigin"]
-
-AUTOPILOTS = ("px4", "ardupilot")
-
-# PX4 (main, sub) modes
-PX4_MODES = {
-    "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "AUTO.READY": (4, 1), "AUTO.TAKEOFF": (4, 2),
-    "AUTO.LOITER": (4, 3), "AUTO.MISSION": (4, 4), "AUTO.RTL": (4, 5), "AUTO.LAND": (4, 6),
-    "ACRO": (5, 0), "OFFBOARD": (6, 0), "STABILIZED": (7, 0),
-}
-_PX4_BY_NUM = {v: k for k, v in PX4_MODES.items()}
-# ArduCopter mode numbers
-APM_MODES = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6,
-             "CIRCLE": 7, "LAND": 9, "POSHOLD": 16, "BRAKE": 17, "GUIDED_NOGPS": 20}
-_APM_BY_NUM = {v: k for k, v in APM_MODES.items()}
-
-# modes that simply hold position here (no RC, no mission in a kinematic SITL)
-_PX4_HOLD = {"POSCTL", "ALTCTL", "AUTO.LOITER"}
-_APM_HOLD = {"STABILIZE", "ALT_HOLD", "LOITER", "POSHOLD", "BRAKE"}
+__all__ = ["Vehicle", "AUTOPILOTS", "px4_custom_mode", "GeoOrigin"]
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits (IGNORE flags)
 _POS_IGN, _VEL_IGN, _ACC_IGN, _FORCE, _YAW_IGN, _YAW_RATE_IGN = 0x7, 0x38, 0x1C0, 0x200, 0x400, 0x800
@@ -80,11 +64,6 @@ _FORCE_MAGIC = 21196
 R_EARTH = geodesy.WGS84_A  # m, WGS-84 equatorial radius
 CLIMB_SPEED, LAND_SPEED = 1.5, 0.7  # m/s (PX4 MPC_TKO_SPEED, MPC_LAND_SPEED defaults)
 
-
-
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    """PX4 HEARTBEAT.custom_mode: main mode in bits 16-23, sub mode in bits 24-31."""
-    return (int(main) << 16) | (int(sub) << 24)
 
 
 @dataclass(frozen=True)
@@ -108,21 +87,14 @@ class Param:
     hi: float
 
 
-def _params(autopilot: str, sysid: int, max_speed: float) -> dict[str, Param]:
-    if autopilot == "px4":
-        return {
-            "COM_OF_LOSS_T": Param(1.0, 9, 0.0, 60.0),
-            "COM_OBL_RC_ACT": Param(0, 6, 0, 7),
-            "MIS_TAKEOFF_ALT": Param(2.5, 9, 0.0, 1000.0),
-            "MPC_XY_VEL_MAX": Param(max_speed, 9, max_speed, max_speed),  # read-only: --max-speed
-            "MAV_SYS_ID": Param(sysid, 6, sysid, sysid),
-        }
-    return {
-        "GUID_TIMEOUT": Param(3.0, 9, 0.1, 5.0),
-        "WP_YAW_BEHAVIOR": Param(2, 2, 0, 3),  # != 0: face the direction of travel when yaw is ignored
-        "WPNAV_SPEED": Param(max_speed * 100.0, 9, max_speed * 100.0, max_speed * 100.0),  # read-only, cm/s
-        "SYSID_THISMAV": Param(sysid, 9, sysid, sysid),
-    }
+def _params(autopilot: str | AutopilotProfile, sysid: int, max_speed: float) -> dict[str, Param]:
+    """The parameters of one vehicle of flavour `autopilot` (its profile's, with the read-only
+    ones bound to the vehicle's system id and --max-speed)."""
+    out = {}
+    for ps in profile(autopilot).params:
+        value, lo, hi = ps.value_range(sysid, max_speed)
+        out[ps.name] = Param(value, ps.ptype, lo, hi)
+    return out
 
 
 _BAD_TEXT = {
@@ -144,9 +116,10 @@ class Vehicle:
         self.codec = Codec(self.sysid, 1, None if fleet_secret is None else derive_key(fleet_secret, self.sysid))
         self.outbox: list[bytes] = []
         self.clients: dict[tuple, float] = {}  # addr -> last heard (wall, monotonic s)
-        self.params = _params(fleet.autopilot, self.sysid, fleet.world.config.max_speed)
+        self.profile = fleet.profile
+        self.params = _params(fleet.profile, self.sysid, fleet.world.config.max_speed)
         self.param_names = list(self.params)
-        self.mode = "AUTO.LOITER" if fleet.px4 else "STABILIZE"
+        self.mode = fleet.profile.initial_mode
         self.bad_setpoints: dict[str, int] = {}
         self.not_for_me = 0
         self.handler_errors = 0
@@ -170,12 +143,10 @@ class Vehicle:
     # -- mode --------------------------------------------------------------------------------
     @property
     def custom_mode(self) -> int:
-        if self.fleet.px4:
-            return px4_custom_mode(*PX4_MODES[self.mode])
-        return APM_MODES[self.mode]
+        return self.profile.custom_mode(self.mode)
 
     def _following(self) -> bool:
-        return self.mode == ("OFFBOARD" if self.fleet.px4 else "GUIDED")
+        return self.mode == self.profile.offboard_mode
 
     def set_mode(self, mode: str) -> None:
         fl = self.fleet
@@ -184,24 +155,25 @@ class Vehicle:
         fl.auto_kind[i] = 0
         fl.face_travel[i] = False
         self.mode = mode
-        if mode in ("OFFBOARD", "GUIDED"):
+        prof = self.profile
+        if mode == prof.offboard_mode:
             w.follow[i] = bool(w.armed[i])
-            if fl.px4:
+            if prof.setpoints_outside_offboard:
                 # re-apply the stored setpoints; stale parts get zeroed by the tick checks
                 w.decay[i] = False
-        elif mode in ("AUTO.TAKEOFF",):
+        elif mode == prof.takeoff_mode:
             pass
         else:
             w.hold(i)
             w.follow[i] = False
             fl.has_v[i] = fl.has_w[i] = False
-        if mode == "AUTO.LAND" or mode == "LAND":
+        if mode == prof.land_mode:
             self._start_land()
 
     def setpoint_fresh(self) -> bool:
         fl = self.fleet
         t = fl.world.t
-        T = self.params["COM_OF_LOSS_T"].value if fl.px4 else self.params["GUID_TIMEOUT"].value
+        T = self.params[self.profile.setpoint_timeout_param].value
         return (t - fl.last_v_t[self.i] <= T) or (t - fl.last_w_t[self.i] <= T)
 
     # -- input -------------------------------------------------------------------------------
@@ -239,7 +211,8 @@ class Vehicle:
         if not self._for_me(m):
             return
         fl = self.fleet
-        if not fl.px4 and self.mode != "GUIDED":
+        prof = self.profile
+        if not prof.setpoints_outside_offboard and self.mode != prof.offboard_mode:
             return  # ArduCopter uses guided setpoints in GUIDED only
         frame = m.coordinate_frame
         if frame not in fl.frames:
@@ -248,16 +221,16 @@ class Vehicle:
         mask = m.type_mask
         # velocity, or PX4's position + velocity feed-forward (1472): a kinematic vehicle follows the
         # feed-forward, so the position (the integral of the same velocities) is not needed here
-        pos = (mask & _POS_IGN) == 0 and fl.px4 and fl.world.multirotor
+        pos = (mask & _POS_IGN) == 0 and prof.position_feedforward and fl.world.multirotor
         vel_only = ((mask & _POS_IGN) == _POS_IGN or pos) and (mask & _VEL_IGN) == 0 and (mask & _ACC_IGN) == _ACC_IGN \
             and (mask & _FORCE) == 0 and (mask & _YAW_IGN) and mask < 0x1000
         if not vel_only:
             self._reject("type_mask")
             return
         use_yaw_rate = not (mask & _YAW_RATE_IGN)
-        if not fl.px4:
+        if prof.yaw_behavior_param is not None:
             # ArduCopter: yaw and yaw rate ignored -> turn to face the direction of travel
-            fl.face_travel[self.i] = not use_yaw_rate and self.params["WP_YAW_BEHAVIOR"].value != 0
+            fl.face_travel[self.i] = not use_yaw_rate and self.params[prof.yaw_behavior_param].value != 0
         v = (m.vx, m.vy, m.vz)
         if not all(math.isfinite(x) for x in v) or (use_yaw_rate and not math.isfinite(m.yaw_rate)):
             self._reject("nan")
@@ -287,21 +260,22 @@ class Vehicle:
         if not self._for_me(m):
             return
         fl = self.fleet
-        if not fl.px4 and self.mode != "GUIDED":
+        prof = self.profile
+        if not prof.setpoints_outside_offboard and self.mode != prof.offboard_mode:
             return
         mask = m.type_mask
         w = fl.world
         if w.multirotor or not (mask & _ATT_IGN) or (mask & _RATES_IGN):
             self._reject("type_mask")
             return
-        if not fl.px4 and (mask & _THROTTLE_IGN):
+        if prof.attitude_strict and (mask & _THROTTLE_IGN):
             self._reject("type_mask")  # ArduCopter: thrust must not be ignored
             return
         rates = (m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate)
         if not all(math.isfinite(x) for x in rates):
             self._reject("nan")
             return
-        if not fl.px4:
+        if prof.attitude_strict:
             q = m.q
             nq = math.sqrt(sum(x * x for x in q)) if all(math.isfinite(x) for x in q) else float("nan")
             if not abs(nq - 1.0) < 1e-3:
@@ -352,7 +326,7 @@ class Vehicle:
         if arm:
             if w.armed[i]:
                 return ACCEPTED, None
-            if fl.px4 and self.mode == "OFFBOARD" and not self.setpoint_fresh():
+            if self.profile.offboard_needs_setpoints and self._following() and not self.setpoint_fresh():
                 return DENIED, None
             w.armed[i] = True
             w.follow[i] = self._following()
@@ -360,39 +334,29 @@ class Vehicle:
         if not w.armed[i]:
             return ACCEPTED, None
         if w.multirotor and fl.in_air(i) and not force:
-            return (DENIED if fl.px4 else FAILED), None
+            return self.profile.refusal, None
         w.armed[i] = False
         w.follow[i] = False
         fl.auto_kind[i] = 0
         return ACCEPTED, None
 
     def _cmd_set_mode(self, p):
-        fl = self.fleet
+        fl, prof = self.fleet, self.profile
         if not p[0] & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return DENIED, None
-        if fl.px4:
-            key = (p[1], 0 if math.isnan(p[2]) else p[2])
-            name = _PX4_BY_NUM.get(key) or (_PX4_BY_NUM.get((key[0], 0)) if key[0] != 4 else None)
-            if name is None:
+        name = prof.mode_by_number(p[1], 0 if math.isnan(p[2]) else p[2])
+        if name is None:
+            return DENIED, None
+        if name == prof.offboard_mode:
+            if prof.offboard_needs_setpoints and not self.setpoint_fresh():
                 return DENIED, None
-            if name == "OFFBOARD":
-                if not self.setpoint_fresh():
-                    return DENIED, None
-            elif name in ("AUTO.TAKEOFF", "AUTO.LAND"):
-                if not fl.world.multirotor:
-                    return DENIED, None
-                if name == "AUTO.TAKEOFF":
-                    return self._cmd_takeoff((math.nan,) * 7)
-            elif name not in _PX4_HOLD:
-                return DENIED, None
-        else:
-            name = _APM_BY_NUM.get(p[1])
-            if name is None:
-                return DENIED, None
-            if name == "LAND" and not fl.world.multirotor:
-                return FAILED, None
-            if name not in _APM_HOLD and name not in ("GUIDED", "LAND"):
-                return FAILED, None
+        elif name in (prof.takeoff_mode, prof.land_mode):
+            if not fl.world.multirotor:
+                return prof.refusal, None
+            if name == prof.takeoff_mode:
+                return self._cmd_takeoff((math.nan,) * 7)
+        elif name not in prof.hold_modes:
+            return prof.refusal, None
         if name != self.mode:
             self.set_mode(name)
         return ACCEPTED, None
@@ -419,21 +383,22 @@ class Vehicle:
         return ACCEPTED, lambda: self.fleet.one_shot(148)(self)
 
     def _cmd_takeoff(self, p):
-        fl, w, i = self.fleet, self.fleet.world, self.i
+        fl, w, i, prof = self.fleet, self.fleet.world, self.i, self.profile
         if not w.armed[i]:
-            return (DENIED if fl.px4 else FAILED), None
-        if not fl.px4 and self.mode != "GUIDED":
-            return FAILED, None
+            return prof.refusal, None
+        if prof.takeoff_in_offboard_only and self.mode != prof.offboard_mode:
+            return prof.refusal, None
         alt = p[6]
-        if fl.px4:
-            # PX4: param7 is AMSL; NaN -> MIS_TAKEOFF_ALT above home
-            rel = (alt - fl.home_alt_m[i]) if math.isfinite(alt) else self.params["MIS_TAKEOFF_ALT"].value
+        # param7: AMSL (PX4) or metres above home (ArduCopter); NaN -> the profile's default
+        # takeoff altitude parameter above home, or none (refused)
+        if math.isfinite(alt):
+            rel = alt - fl.home_alt_m[i] if prof.takeoff_alt_amsl else alt
         else:
-            rel = alt if math.isfinite(alt) else 0.0  # ArduCopter: metres above home
+            rel = self.params[prof.takeoff_alt_param].value if prof.takeoff_alt_param else 0.0
         if not rel > 0:
-            return (DENIED if fl.px4 else FAILED), None
-        if fl.px4:
-            self.mode = "AUTO.TAKEOFF"
+            return prof.refusal, None
+        if prof.takeoff_mode is not None:
+            self.mode = prof.takeoff_mode
         w.hold(i)
         w.follow[i] = True
         fl.has_v[i] = fl.has_w[i] = False
@@ -442,10 +407,9 @@ class Vehicle:
         return ACCEPTED, None
 
     def _cmd_land(self, p):
-        fl, w, i = self.fleet, self.fleet.world, self.i
-        if not w.armed[i]:
-            return (DENIED if fl.px4 else FAILED), None
-        self.set_mode("AUTO.LAND" if fl.px4 else "LAND")
+        if not self.fleet.world.armed[self.i]:
+            return self.profile.refusal, None
+        self.set_mode(self.profile.land_mode)
         return ACCEPTED, None
 
     def _start_land(self) -> None:
@@ -490,7 +454,7 @@ class Vehicle:
         if par is None:
             return
         fl = self.fleet
-        if par.ptype == 6 and fl.px4:
+        if par.ptype == 6 and self.profile.param_bytewise:
             val = float(struct.unpack("<i", struct.pack("<f", m.param_value))[0])  # bytewise INT32
         else:
             val = float(m.param_value)
@@ -504,7 +468,7 @@ class Vehicle:
     def _send_param(self, k: int) -> None:
         name = self.param_names[k]
         par = self.params[name]
-        if par.ptype == 6 and self.fleet.px4:
+        if par.ptype == 6 and self.profile.param_bytewise:
             v = struct.unpack("<f", struct.pack("<i", int(par.value)))[0]
         else:
             v = float(par.value)

@@ -33,6 +33,7 @@ from dataclasses import asdict
 from controllers.scenario import LIMITS, POSITION_LIMIT_M
 from swarm_bridge.cli_args import Parser, non_negative, number, positive
 from swarm_bridge.errors import UserError
+from swarm_bridge import autopilot_profiles
 
 __all__ = ["main", "build_parser"]
 
@@ -42,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="built-in scenario name or TOML path")
     p.add_argument("--base-port", type=int, default=14540, help="vehicle i listens on base+i (default 14540)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
+    p.add_argument("--autopilot", choices=autopilot_profiles.NAMES, default="px4")
     p.add_argument("--airframe", choices=("rigid-body", "multirotor"), default="rigid-body")
     p.add_argument("--speedup", type=positive(1000.0), default=1.0, help="sim seconds per wall second (default 1.0)")
     p.add_argument("--physics-hz", type=number(1.0, False, 10000.0), default=200.0)

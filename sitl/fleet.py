@@ -7,8 +7,9 @@ from __future__ import annotations
 import numpy as np
 
 from controllers import geodesy
+from swarm_bridge.autopilot_profiles import AutopilotProfile, profile
 
-from .autopilot import (AUTOPILOTS, CLIMB_SPEED, LAND_SPEED, LOCAL_FRAMES, GeoOrigin, Vehicle)
+from .autopilot import CLIMB_SPEED, LAND_SPEED, LOCAL_FRAMES, GeoOrigin, Vehicle
 from .mav import mavlink
 from .telemetry import STREAMS, TelemetryStreams
 from .world import W_BODY, W_YAW_RATE, World
@@ -22,16 +23,15 @@ class Fleet(TelemetryStreams):
 
     `secret_key`: the fleet's signing secret; vehicle i signs with derive_key(secret, i + 1)."""
 
-    def __init__(self, world: World, autopilot: str = "px4", secret_key: bytes | None = None,
+    def __init__(self, world: World, autopilot: str | AutopilotProfile = "px4", secret_key: bytes | None = None,
                  origin: geodesy.Geodetic = GeoOrigin(), unix_start: float = 0.0,
                  homes_ned: np.ndarray | None = None, local_frame: str = "shared"):
-        if autopilot not in AUTOPILOTS:
-            raise ValueError(f"autopilot must be one of {AUTOPILOTS}, got {autopilot!r}")
+        prof = profile(autopilot)  # ValueError naming the flavours
         if local_frame not in LOCAL_FRAMES:
             raise ValueError(f"local_frame must be one of {LOCAL_FRAMES}, got {local_frame!r}")
         self.world = world
-        self.autopilot = autopilot
-        self.px4 = autopilot == "px4"
+        self.profile = prof
+        self.autopilot = prof.name
         self.origin = origin
         # each vehicle's home (its EKF origin on a real autopilot): world NED (n, 3) and geodetic;
         # LOCAL_POSITION_NED is world NED ("shared") or relative to the own home ("home": as real
@@ -46,15 +46,12 @@ class Fleet(TelemetryStreams):
         self.unix_start_us = int(unix_start * 1e6)
         n = world.n
         self.dt_ns = int(round(world.dt * 1e9))
-        if self.px4:
-            self.frames = {1, 8} | ({12} if not world.multirotor else set())
-        else:
-            self.frames = {1, 7, 8, 9}
+        self.frames = set(prof.frames) | (set() if world.multirotor else set(prof.frames_rigid_body))
         self.last_v_t = np.full(n, -np.inf)
         self.last_w_t = np.full(n, -np.inf)
         self.has_v = np.zeros(n, dtype=bool)
         self.has_w = np.zeros(n, dtype=bool)
-        self.timeout = np.full(n, 1.0 if self.px4 else 3.0)
+        self.timeout = np.full(n, prof.param(prof.setpoint_timeout_param).default)
         self.auto_kind = np.zeros(n, dtype=np.int8)  # 0 none, 1 takeoff, 2 land
         self.face_travel = np.zeros(n, dtype=bool)  # ArduCopter WP_YAW_BEHAVIOR on velocity setpoints
         self.has_client = np.zeros(n, dtype=bool)  # telemetry is encoded only for vehicles someone hears
@@ -72,7 +69,7 @@ class Fleet(TelemetryStreams):
 
 
     def param_changed(self, v: Vehicle, name: str) -> None:
-        if name in ("COM_OF_LOSS_T", "GUID_TIMEOUT"):
+        if name == self.profile.setpoint_timeout_param:
             self.timeout[v.i] = v.params[name].value
 
     def in_air(self, i: int) -> bool:
@@ -91,7 +88,7 @@ class Fleet(TelemetryStreams):
                 self._on_stale(int(i), bool(stale_v[i]), bool(stale_w[i]))
         if self.auto_kind.any():
             self._auto_progress()
-        if not self.px4 and w.multirotor:
+        if self.profile.ground_ignores_setpoints and w.multirotor:
             # ArduCopter GUIDED on the ground (land complete) ignores velocity setpoints until a
             # MAV_CMD_NAV_TAKEOFF (ModeGuided: is_disarmed_or_landed -> ground handling)
             grounded = f & (w.p_ned[:, 2] >= 0.0) & (self.auto_kind == 0)
@@ -129,16 +126,19 @@ class Fleet(TelemetryStreams):
             if w.multirotor or w.cmd_w_mode[i] == W_BODY:
                 w.cmd_w[i] = 0.0
                 w.cmd_yaw_rate[i] = 0.0
-        if self.px4:
+        prof = self.profile
+        if prof.setpoint_loss_failsafe:
             if not self.has_v[i] and not self.has_w[i]:
-                # offboard lost: failsafe hold
-                # COM_OBL_RC_ACT: 0 position mode, 4 land (multirotor); every other action holds here
-                act = int(veh.params["COM_OBL_RC_ACT"].value)
-                if act == 4 and w.multirotor:
-                    veh.set_mode("AUTO.LAND")
+                # offboard lost: the failsafe action's mode (PX4 COM_OBL_RC_ACT: 0 position mode,
+                # 4 land for a multirotor); every other action holds here
+                act = int(veh.params[prof.failsafe_action_param].value) if prof.failsafe_action_param else None
+                mode = dict(prof.failsafe_modes).get(act, prof.failsafe_default_mode)
+                if mode == prof.land_mode and not w.multirotor:
+                    mode = prof.failsafe_default_mode
+                veh.set_mode(mode)
+                if mode == prof.land_mode:
                     veh.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, landing")
                 else:
-                    veh.set_mode("POSCTL" if act == 0 else "AUTO.LOITER")
                     veh.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, holding position")
             elif sv:
                 w.cmd_v[i] = 0.0
@@ -163,8 +163,8 @@ class Fleet(TelemetryStreams):
                     self.auto_kind[i] = 0
                     w.hold(i)
                     veh = self.vehicles[i]
-                    if self.px4:
-                        veh.set_mode("AUTO.LOITER")
+                    if self.profile.after_takeoff_mode is not None:
+                        veh.set_mode(self.profile.after_takeoff_mode)
                     else:
                         w.follow[i] = True
                 else:

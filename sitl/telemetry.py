@@ -83,7 +83,7 @@ class TelemetryStreams:
 
     def _tm_heartbeat(self, idx) -> None:
         w = self.world
-        ap = mavlink.MAV_AUTOPILOT_PX4 if self.px4 else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+        ap, mav_type = self.profile.mav_autopilot, self.profile.mav_type
         for i in idx:
             v = self.vehicles[i]
             armed = bool(w.armed[i])
@@ -94,7 +94,7 @@ class TelemetryStreams:
             if armed:
                 base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
             status = mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY
-            v.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, ap, base, v.custom_mode, status, 3))
+            v.send(mavlink.MAVLink_heartbeat_message(mav_type, ap, base, v.custom_mode, status, 3))
 
     def _tm_sys_status(self, idx) -> None:
         for i in idx:
@@ -210,11 +210,10 @@ class TelemetryStreams:
         caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
-        if self.px4:
+        if self.profile.param_bytewise:
             caps |= mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-            sw = (1 << 24) | (15 << 16) | (0 << 8) | 255  # 1.15.0 release
         else:
             caps |= mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
-            sw = (4 << 24) | (5 << 16) | (0 << 8) | 255
+        sw = self.profile.sw_version
         v.send(mavlink.MAVLink_autopilot_version_message(
             caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x5B000000 + v.sysid, [0] * 18))

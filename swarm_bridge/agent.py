@@ -910,11 +910,12 @@ class Agent:
                 raise LinkError(f"no fresh measurements / attitude within {o.connect_timeout_s:g} s")
         # ArduCopter turns to face its travel direction when a velocity setpoint ignores yaw
         # (WP_YAW_BEHAVIOR != 0), overriding the rigid-body mode's #82 body rates: own the heading
-        if autopilot == "ardupilot" and o.mode == "rigid-body":
+        yaw_param = link.profile.yaw_behavior_param
+        if yaw_param is not None and o.mode == "rigid-body":
             try:
-                got = link.set_param("WP_YAW_BEHAVIOR", 0, mavlink.MAV_PARAM_TYPE_INT8)
+                got = link.set_param(yaw_param, 0, mavlink.MAV_PARAM_TYPE_INT8)
                 if got != 0:
-                    self.event(EventCode.GENERIC, f"WP_YAW_BEHAVIOR stays {got:g}: the heading may follow travel",
+                    self.event(EventCode.GENERIC, f"{yaw_param} stays {got:g}: the heading may follow travel",
                                Level.WARNING)
             except LinkError as e:
                 self.event(EventCode.GENERIC, f"{e}: the heading may follow travel", Level.WARNING)

@@ -50,6 +50,7 @@ import numpy as np
 from controllers.geodesy import Geodetic, geodetic_to_ned
 from controllers.scenario import Scenario
 
+from .autopilot_profiles import PROFILES
 from .bus.schema import (
     STATE_AIRBORNE, STATE_FLIGHT_FAILED, STATE_FORMATION, STATE_HOLD, STATE_LANDED, STATE_LANDING, STATE_PHASES,
     STATE_PREFLIGHT, STATE_TAKEOFF, STATE_WAIT_SWARM, EventCode, Level,
@@ -68,17 +69,13 @@ _PHASE_EVENT = {"preflight": EventCode.PHASE_PREFLIGHT, "arm": EventCode.PHASE_A
 
 # ESTIMATOR_STATUS_FLAGS (common) and EKF_STATUS_FLAGS (ardupilotmega) share bits 0-10
 ESTIMATE_NEEDED = 1 | 2 | 4 | 16 | 32  # attitude, vel horiz, vel vert, pos horiz abs, pos vert abs
-# PX4 v1.16 raises bits 0-9 together once its EKF is aligned (0x3ff, CONST_POS_MODE included, in
-# SIH with GPS): only its glitch and accelerometer bits say the estimate is bad
-ESTIMATE_BAD = {"px4": 1024 | 2048,  # GPS glitch, accel error
-                "ardupilot": 128 | 1024 | 32768}  # const pos mode, uninitialized, GPS glitching
+# the bits that say an estimate is bad, per flavour (autopilot_profiles: estimator_bad_flags)
+ESTIMATE_BAD = {p.name: p.estimator_bad_flags for p in PROFILES}
 MAV_SYS_STATUS_PREARM_CHECK = 1 << 28
 MAV_LANDED_STATE_ON_GROUND, MAV_LANDED_STATE_IN_AIR, MAV_LANDED_STATE_TAKEOFF, MAV_LANDED_STATE_LANDING = 1, 2, 3, 4
 MSG_ESTIMATOR_STATUS, MSG_EKF_STATUS_REPORT = 230, 193
 MSG_GLOBAL_POSITION_INT, MSG_HOME_POSITION, MSG_EXTENDED_SYS_STATE, MSG_SYS_STATUS = 33, 242, 245, 1
 CMD_NAV_TAKEOFF, CMD_NAV_LAND = 22, 21
-ARDUPILOT_MODE_LAND = 9
-PX4_AUTO, PX4_AUTO_LAND, PX4_AUTO_TAKEOFF = 4, 6, 2
 
 
 class FlightFailure(Exception):
@@ -311,7 +308,7 @@ class Flight:
         if tel.home is None:
             return "no home position"
         if self._estimator:
-            flags = tel.ekf_flags if self.link.autopilot == "ardupilot" else tel.estimator_flags
+            flags = tel.ekf_flags if self.link.profile.estimator_from_ekf_report else tel.estimator_flags
             if flags is None or now - tel.t_estimator > 3.0:
                 return "no estimator status"
             if not estimate_ok(self.link.autopilot, flags):
@@ -335,10 +332,10 @@ class Flight:
 
         a, link, plan = self.a, self.link, self.plan
         self.enter("arm", "mode and arming")
-        ardupilot = link.autopilot == "ardupilot"
-        if ardupilot and not link.mode_is_offboard():
-            self._command("GUIDED", mavlink.MAV_CMD_DO_SET_MODE, (1.0, 4.0))
-            self._confirm(link.mode_is_offboard, "GUIDED")
+        prof = link.profile
+        if prof.takeoff_in_offboard_only and not link.mode_is_offboard():  # ArduCopter: takeoff in GUIDED
+            self._command(prof.offboard_mode, mavlink.MAV_CMD_DO_SET_MODE, prof.set_mode_params(prof.offboard_mode))
+            self._confirm(link.mode_is_offboard, prof.offboard_mode)
         if not link.tel.armed:
             self._command("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
             self._confirm(lambda: link.tel.armed, "arming")
@@ -346,7 +343,7 @@ class Flight:
         h = plan.height_m
         self.enter("takeoff", f"climbing to {h:.2f} m above home")
         home_alt = link.tel.home[2]
-        alt = h if ardupilot else home_alt + h  # ArduCopter: above home; PX4: AMSL
+        alt = home_alt + h if prof.takeoff_alt_amsl else h  # PX4: AMSL; ArduCopter: above home
         self._command("takeoff", CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, alt))
         t0 = time.monotonic()
         tol = max(0.3, 0.05 * h)
@@ -362,14 +359,14 @@ class Flight:
         """Hold setpoints, then OFFBOARD / GUIDED (PX4 needs the stream before the switch).
         PX4 multirotor: from here on the setpoints carry the integrated position (setpoints.py)."""
         a, link = self.a, self.link
-        if link.autopilot == "px4" and a.opts.mode == "multirotor" and a.opts.px4_position_setpoints:
+        if link.profile.position_feedforward and a.opts.mode == "multirotor" and a.opts.px4_position_setpoints:
             from .setpoints import PositionIntegrator
 
             a.position_target = PositionIntegrator()
             a.position_target.reset(link.tel.p_ned)
         self._wait(a.opts.hold_before_mode_s, hold=True)
         if not link.mode_is_offboard():
-            self._command("mode", 176, (1.0, 4.0 if link.autopilot == "ardupilot" else 6.0), hold=True)
+            self._command("mode", 176, link.profile.set_mode_params(link.profile.offboard_mode), hold=True)
             self._confirm(link.mode_is_offboard, "mode", hold=True)
         a.event(EventCode.MODE_CHANGE, f"mode {link.mode_name()} confirmed at {self.height():.2f} m")
 
@@ -397,7 +394,7 @@ class Flight:
         if not self._estimator:
             return
         tel = self.link.tel
-        flags = tel.ekf_flags if self.link.autopilot == "ardupilot" else tel.estimator_flags
+        flags = tel.ekf_flags if self.link.profile.estimator_from_ekf_report else tel.estimator_flags
         bad = flags is None or not estimate_ok(self.link.autopilot, flags) or time.monotonic() - tel.t_estimator > 3.0
         if not bad:
             self._t_bad_estimate = None
@@ -435,8 +432,7 @@ class Flight:
         self.enter("landing", f"from {self.height():.2f} m")
         ok = False
         for cmd, params in ((CMD_NAV_LAND, (0.0, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0)),
-                            (mavlink.MAV_CMD_DO_SET_MODE, (1.0, float(ARDUPILOT_MODE_LAND)) if link.autopilot == "ardupilot"
-                             else (1.0, float(PX4_AUTO), float(PX4_AUTO_LAND)))):
+                            (mavlink.MAV_CMD_DO_SET_MODE, link.profile.set_mode_params(link.profile.land_mode))):
             try:
                 ok = link.command_long(cmd, params) == mavlink.MAV_RESULT_ACCEPTED
             except LinkError:

@@ -29,6 +29,7 @@ from pymavlink import mavutil  # noqa: E402
 mavutil.set_dialect("common")
 mavlink = mavutil.mavlink  # the dialect module: message classes, MAV_* constants
 
+from swarm_bridge.autopilot_profiles import PROFILES, PX4, AutopilotProfile, profile_for_heartbeat  # noqa: E402
 from swarm_bridge.errors import UserError  # noqa: E402
 from swarm_bridge.mavlink_fast import FAST_RX, frame_of, split_frames  # noqa: E402
 from swarm_bridge.mavlink_signing import read_key_file, use_verified_signing  # noqa: E402
@@ -40,15 +41,9 @@ __all__ = [
     "Telemetry",
     "LinkError",
     "read_signing_key",
-    "PX4_MAIN_MODE_OFFBOARD",
-    "ARDUPILOT_MODE_GUIDED",
-    "px4_main_mode",
 ]
 
 COMP_ID_ONBOARD_COMPUTER = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
-PX4_MAIN_MODE_OFFBOARD = 6
-ARDUPILOT_MODE_GUIDED = 4
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 
 
@@ -61,11 +56,6 @@ _WANTED_FLIGHT = _WANTED | {1, 33, 193, 230, 242, 245, 253}
 
 class LinkError(Exception):
     """A MAVLink operation failed (no heartbeat, command refused, mode not confirmed)."""
-
-
-def px4_main_mode(custom_mode: int) -> int:
-    """PX4 packs the main mode in bits 16-23 of HEARTBEAT.custom_mode (sub mode in 24-31)."""
-    return (int(custom_mode) >> 16) & 0xFF
 
 
 def read_signing_key(path: str | Path) -> bytes:
@@ -124,9 +114,11 @@ class VehicleLink:
     """
 
     def __init__(self, url: str, source_system: int = 1, signing_key: bytes | None = None,
-                 heartbeat_period_s: float = 1.0, flight: bool = False) -> None:
+                 heartbeat_period_s: float = 1.0, flight: bool = False,
+                 profiles: tuple[AutopilotProfile, ...] = PROFILES) -> None:
         """`signing_key`: this link's own 32-byte key (for a vehicle of a fleet:
-        `mavlink_signing.derive_key(fleet_secret, sysid)`); None: unsigned."""
+        `mavlink_signing.derive_key(fleet_secret, sysid)`); None: unsigned. `profiles`: the
+        autopilot flavours a vehicle's HEARTBEAT.autopilot is matched against."""
         self.url = url
         self._wanted = _WANTED_FLIGHT if flight else _WANTED
         try:
@@ -151,7 +143,11 @@ class VehicleLink:
         self._t_hb_sent = -math.inf
         self.t_open = time.monotonic()
         self.sent = 0
-        self.autopilot: str | None = None  # "px4" | "ardupilot" | "generic"
+        self.profiles = tuple(profiles)
+        self.autopilot: str | None = None  # a profile's name, or "generic"
+        # how the vehicle is commanded: its flavour's profile; an autopilot no profile knows is
+        # commanded as PX4 (MAVLink's standard DO_SET_MODE and custom_mode packing)
+        self.profile: AutopilotProfile = PX4
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> "VehicleLink":
@@ -360,8 +356,9 @@ class VehicleLink:
             tel.custom_mode = msg.custom_mode
             tel.system_status = msg.system_status
             tel.autopilot_type = msg.autopilot
-            self.autopilot = {mavlink.MAV_AUTOPILOT_PX4: "px4",
-                              mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}.get(msg.autopilot, "generic")
+            prof = profile_for_heartbeat(msg.autopilot, self.profiles)
+            self.autopilot = "generic" if prof is None else prof.name
+            self.profile = PX4 if prof is None else prof
         elif mtype == "COMMAND_ACK":
             tel.acks[msg.command] = (msg.result, t)
         elif mtype == "PARAM_VALUE":
@@ -404,7 +401,7 @@ class VehicleLink:
     def wait_heartbeat(self, timeout_s: float = 10.0, stop=None) -> str:
         """Send our HEARTBEAT (so a udpin peer learns our address) until the vehicle's arrives.
 
-        -> autopilot name ("px4", "ardupilot", "generic"). `stop()` -> True aborts (LinkError).
+        -> autopilot name (a profile's, or "generic"). `stop()` -> True aborts (LinkError).
         """
         t0 = time.monotonic()
         while self.tel.heartbeats == 0:
@@ -419,24 +416,20 @@ class VehicleLink:
 
     # ------------------------------------------------------------------ modes and arming
     def mode_is_offboard(self) -> bool:
-        """PX4 OFFBOARD or ArduPilot GUIDED, from the latest HEARTBEAT.custom_mode."""
-        if self.autopilot == "ardupilot":
-            return self.tel.custom_mode == ARDUPILOT_MODE_GUIDED
-        return px4_main_mode(self.tel.custom_mode) == PX4_MAIN_MODE_OFFBOARD
+        """The profile's offboard mode (PX4 OFFBOARD, ArduPilot GUIDED) from the latest HEARTBEAT.custom_mode."""
+        return self.profile.is_offboard(self.tel.custom_mode)
 
     def mode_name(self) -> str:
-        if self.autopilot == "ardupilot":
-            return {ARDUPILOT_MODE_GUIDED: "GUIDED", 20: "GUIDED_NOGPS", 0: "STABILIZE", 5: "LOITER",
-                    9: "LAND"}.get(self.tel.custom_mode, f"MODE{self.tel.custom_mode}")
-        main = px4_main_mode(self.tel.custom_mode)
-        return {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
-                7: "STABILIZED"}.get(main, f"MODE{main}")
+        return self.profile.mode_name(self.tel.custom_mode)
+
+    def set_mode(self, name: str) -> int:
+        """DO_SET_MODE (176) to the profile's mode `name`: param1 = 1 (custom mode enabled), param2,
+        param3 its numbers (PX4 main, sub mode; ArduPilot mode number). -> MAV_RESULT of the ACK."""
+        return self.command_long(mavlink.MAV_CMD_DO_SET_MODE, self.profile.set_mode_params(name))
 
     def request_offboard(self) -> int:
-        """DO_SET_MODE (176): PX4 param1=1 (custom mode enabled), param2=6 OFFBOARD;
-        ArduPilot param1=1, param2=4 GUIDED. -> MAV_RESULT of the ACK."""
-        mode = ARDUPILOT_MODE_GUIDED if self.autopilot == "ardupilot" else PX4_MAIN_MODE_OFFBOARD
-        return self.command_long(mavlink.MAV_CMD_DO_SET_MODE, (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(mode)))
+        """DO_SET_MODE to the offboard mode (PX4 param2 = 6 OFFBOARD, ArduPilot param2 = 4 GUIDED)."""
+        return self.set_mode(self.profile.offboard_mode)
 
     def arm(self, arm: bool = True) -> int:
         """MAV_CMD_COMPONENT_ARM_DISARM (400), param1 1 arm / 0 disarm. -> MAV_RESULT."""

@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from controllers.scenario import load_scenario
-from swarm_bridge import procs
+from swarm_bridge import autopilot_profiles, procs
 from swarm_bridge.bus import keys
 from swarm_bridge.bus.session import make_zid
 from swarm_bridge.errors import UserError
@@ -120,7 +120,10 @@ class MultiHostRehearsal:
             raise UserError(f"--hosts {cfg.agent_hosts}: the lab has {lab.k} agent hosts")
         if not (cfg.speedup > 0 and math.isfinite(cfg.speedup)):
             raise UserError(f"--speedup {cfg.speedup!r}: must be a positive number")
-        if (cfg.autopilot == "px4" and cfg.speedup > 2.0) or (cfg.autopilot == "ardupilot" and cfg.airframe == "rigid-body"):
+        if cfg.autopilot not in autopilot_profiles.NAMES:
+            raise UserError(f"--autopilot {cfg.autopilot!r}: one of {', '.join(autopilot_profiles.NAMES)}")
+        prof = autopilot_profiles.profile(cfg.autopilot)
+        if (prof.setpoint_loss_failsafe and cfg.speedup > 2.0) or (prof.yaw_behavior_param and cfg.airframe == "rigid-body"):
             # these need vehicle parameters set over MAVLink before flight (Rehearsal.vehicle_params)
             raise UserError("--hosts: PX4 above --speedup 2 and ArduPilot rigid-body need vehicle parameters; "
                             "not supported across hosts yet")

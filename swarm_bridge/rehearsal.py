@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from controllers.scenario import Scenario, load_scenario
-from swarm_bridge import procs
+from swarm_bridge import autopilot_profiles, procs
 from swarm_bridge.bus import keys
 from swarm_bridge.bus import schema as S
 from swarm_bridge.bus.timegate import JUMP, TimeGate
@@ -55,7 +55,7 @@ from swarm_bridge.monitor_node import StateFeed
 
 __all__ = ["RehearsalConfig", "Rehearsal", "RehearsalError", "scenario_toml", "child_argv"]
 
-AUTOPILOTS = ("px4", "ardupilot")
+AUTOPILOTS = autopilot_profiles.NAMES
 AIRFRAMES = ("rigid-body", "multirotor")
 LAWS = ("gradient", "bearing_only", "paper_literal")
 
@@ -537,12 +537,13 @@ class Rehearsal:
         --speedup X > 2 gets COM_OF_LOSS_T = X / 2 s (0.5 s of wall time at the nominal speedup)
         unless cfg.scale_offboard_timeout is False."""
         params: dict[str, float] = {}
-        if self.cfg.autopilot == "ardupilot" and self.cfg.airframe == "rigid-body":
-            params["WP_YAW_BEHAVIOR"] = 0.0
-        if self.cfg.autopilot == "px4" and self.cfg.scale_offboard_timeout and self.cfg.speedup > 2.0:
+        prof = autopilot_profiles.profile(self.cfg.autopilot)
+        if prof.yaw_behavior_param is not None and self.cfg.airframe == "rigid-body":
+            params[prof.yaw_behavior_param] = 0.0
+        if prof.setpoint_loss_failsafe and self.cfg.scale_offboard_timeout and self.cfg.speedup > 2.0:
             # PX4's offboard-loss timeout (1 s sim) shrinks to 0.2 s of wall time at speedup 5, less
             # than a loaded host stalls a process: keep the wall-clock tolerance of speedup 2
-            params["COM_OF_LOSS_T"] = self.cfg.speedup / 2.0
+            params[prof.setpoint_timeout_param] = self.cfg.speedup / 2.0
         return params
 
     def configure_vehicles(self, timeout: float = 5.0) -> None:

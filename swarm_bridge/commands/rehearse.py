@@ -16,6 +16,7 @@ import sys
 import threading
 
 from controllers.scenario import LIMITS
+from swarm_bridge import autopilot_profiles
 from swarm_bridge.cli_args import Parser, integer, number, port, positive
 from swarm_bridge.errors import UserError
 
@@ -132,8 +133,9 @@ def main(argv: list[str]) -> int:
 
             rh = flight_rehearsal_from_args(cfg, args.autopilot, args.sitl_binary, stop)
         else:
-            if args.autopilot not in ("px4", "ardupilot"):
-                raise UserError(f"--autopilot {args.autopilot!r}: the stub plays px4 or ardupilot (a per-vehicle list "
+            if args.autopilot not in autopilot_profiles.NAMES:
+                raise UserError(f"--autopilot {args.autopilot!r}: the stub plays {' or '.join(autopilot_profiles.NAMES)} "
+                                "(a per-vehicle list "
                                 "needs --sitl-binary)")
             rh = Rehearsal(cfg, stop_event=stop)  # UserError / ScenarioError -> exit 2 (dispatcher)
         failure = run_through(rh, (RehearsalError,))
