@@ -156,7 +156,8 @@ def _main(argv: list[str]) -> int:
 
     from controllers.scenario import ScenarioError, load_scenario
 
-    from .mav import SigningKeyError, load_signing_key
+    from swarm_bridge.mavlink_signing import SigningKeyError, read_key_file
+
     from .server import PortInUse, Sitl
 
     try:
@@ -168,7 +169,7 @@ def _main(argv: list[str]) -> int:
     key = None
     if args.signing_key_file:
         try:
-            key = load_signing_key(args.signing_key_file)
+            key = read_key_file(args.signing_key_file)
         except SigningKeyError as e:
             raise UserError(str(e)) from None
     p0, R0, origin, homes_ned = _start_state(scenario, args)

@@ -17,16 +17,13 @@ before it advances the stream's timestamp.
 from __future__ import annotations
 
 import hashlib
-import os
 import struct
 import time
 from dataclasses import dataclass, field
 
-from swarm_bridge.mavlink_signing import SigningKeyError, derive_key, read_key_file, use_verified_signing
+from swarm_bridge.mavlink_signing import SigningKeyError, derive_key, use_verified_signing
 
-os.environ.setdefault("MAVLINK20", "1")
-
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink
 
 try:  # the C CRC pymavlink itself uses when available
     from fastcrc.crc16 import mcrf4xx as _mcrf4xx
@@ -37,7 +34,7 @@ except Exception:  # pragma: no cover - fall back to pymavlink's implementation
         c.accumulate(data)
         return c.crc
 
-__all__ = ["mavlink", "Codec", "ParseStats", "FastMsg", "load_signing_key", "SigningKeyError",
+__all__ = ["mavlink", "Codec", "ParseStats", "FastMsg", "SigningKeyError",
            "signing_timestamp_now", "FAST", "derive_key"]
 
 _HDR2 = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid lo16, hi8
@@ -78,11 +75,6 @@ FAST = {c.id: FastMsg(c) for c in (
 
 # 2015-01-01T00:00:00Z in Unix seconds: the MAVLink signing epoch (timestamps in 10 us units).
 _SIGNING_EPOCH_UNIX = 1420070400
-
-
-def load_signing_key(path: str | os.PathLike) -> bytes:
-    """The fleet secret from a key file (`swarm_bridge.mavlink_signing.read_key_file`)."""
-    return read_key_file(path)
 
 
 def signing_timestamp_now() -> int:

@@ -52,6 +52,7 @@ from controllers.agent_law import AgentInputs, agent_velocity, agent_velocity_r3
 from controllers.laws import level_bearing_targets
 from controllers.scenario import Scenario
 
+from . import setpoint_messages as spm
 from . import setpoints as sp
 from .bus import keys
 from .bus.timegate import ADOPTED, JUMP, TimeGate
@@ -755,11 +756,11 @@ class Agent:
             mono = time.monotonic()
             dt = mono - self._mono_last_send if math.isfinite(self._mono_last_send) else 0.0
             p_sp = pi.step(setp.v_ned, link.tel.p_ned, dt * max(self.speedup, 1.0))
-            link.send_batch([sp.position_velocity_target_message(link.time_boot_ms(), link.target_system,
-                                                                 link.target_component, p_sp, setp.v_ned, setp.yaw_rate)])
+            link.send_batch([spm.position_velocity_target_message(link.time_boot_ms(), link.target_system,
+                                                                  link.target_component, p_sp, setp.v_ned, setp.yaw_rate)])
         else:
-            link.send_batch(sp.setpoint_messages(setp, link.time_boot_ms(), link.target_system, link.target_component,
-                                                 link.autopilot or "px4"))
+            link.send_batch(spm.setpoint_messages(setp, link.time_boot_ms(), link.target_system, link.target_component,
+                                                  link.autopilot or "px4"))
         self.setpoints_sent += 1
         mono = time.monotonic()
         t = self.now_sim() if self.clock_seen else mono

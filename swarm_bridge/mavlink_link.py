@@ -1,10 +1,11 @@
 """The one adapter around pymavlink: MAVLink 2, the `common` dialect, a vehicle link.
 
-pymavlink picks its wire protocol from the environment at import time and keeps the dialect in
-a module global; this module sets both exactly once (MAVLINK20=1, dialect `common`) before
-anything imports `mavutil`, and everything else in swarm_bridge goes through it:
-`from swarm_bridge.mavlink_link import mavlink` for message classes and constants,
-`VehicleLink` for a connection.
+pymavlink's `mavutil` picks its wire protocol from the environment (MAVLINK20) and keeps the
+dialect in a module global, and sets MAVLINK_DIALECT when imported; importing this module does
+none of that. `use_mavlink2()` does it, once, for whoever opens a connection (`VehicleLink` and the
+ground-sensor endpoint call it in their constructors). Everything else in swarm_bridge goes
+through this module: `from swarm_bridge.mavlink_link import mavlink` for message classes and
+constants (the generated `common` dialect, imported directly), `VehicleLink` for a connection.
 
 VehicleLink(url): any pymavlink connection string (`udpout:127.0.0.1:14540` to a SITL vehicle,
 `udpin:0.0.0.0:14540`, `/dev/ttyACM0` or `serial:/dev/ttyUSB0:921600`). Our identity is an
@@ -20,27 +21,20 @@ import math
 import os
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
-os.environ["MAVLINK20"] = "1"  # before the first import of mavutil: MAVLink 2 framing
+from pymavlink.dialects.v20 import common as mavlink  # message classes, MAV_* constants
 
-from pymavlink import mavutil  # noqa: E402
-
-mavutil.set_dialect("common")
-mavlink = mavutil.mavlink  # the dialect module: message classes, MAV_* constants
-
-from swarm_bridge.autopilot_profiles import PROFILES, PX4, AutopilotProfile, profile_for_heartbeat  # noqa: E402
-from swarm_bridge.errors import UserError  # noqa: E402
-from swarm_bridge.mavlink_fast import FAST_RX, frame_of, split_frames  # noqa: E402
-from swarm_bridge.mavlink_signing import read_key_file, use_verified_signing  # noqa: E402
+from swarm_bridge.autopilot_profiles import PROFILES, PX4, AutopilotProfile, profile_for_heartbeat
+from swarm_bridge.errors import UserError
+from swarm_bridge.mavlink_fast import FAST_RX, frame_of, split_frames
+from swarm_bridge.mavlink_signing import use_verified_signing
 
 __all__ = [
     "mavlink",
-    "mavutil",
+    "use_mavlink2",
     "VehicleLink",
     "Telemetry",
     "LinkError",
-    "read_signing_key",
 ]
 
 COMP_ID_ONBOARD_COMPUTER = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
@@ -54,13 +48,26 @@ _WANTED = frozenset({0, 22, 31, 32, 77})  # HEARTBEAT, PARAM_VALUE, ATTITUDE_QUA
 _WANTED_FLIGHT = _WANTED | {1, 33, 193, 230, 242, 245, 253}
 
 
+def use_mavlink2():
+    """pymavlink's `mavutil` set to MAVLink 2 framing (MAVLINK20=1, read by its connections) and
+    the `common` dialect. Process-wide settings: called by the code that opens a connection,
+    never at import. -> the mavutil module."""
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil  # its import sets MAVLINK_DIALECT (default 'all') and that dialect
+
+    if mavutil.mavlink is not mavlink:
+        mavutil.set_dialect("common")
+    return mavutil
+
+
+def __getattr__(name: str):
+    if name == "mavutil":  # `from swarm_bridge.mavlink_link import mavutil`: set up on first use
+        return use_mavlink2()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 class LinkError(Exception):
     """A MAVLink operation failed (no heartbeat, command refused, mode not confirmed)."""
-
-
-def read_signing_key(path: str | Path) -> bytes:
-    """The fleet's MAVLink 2 signing secret from a key file (`mavlink_signing.read_key_file`)."""
-    return read_key_file(path)
 
 
 @dataclass
@@ -121,6 +128,7 @@ class VehicleLink:
         autopilot flavours a vehicle's HEARTBEAT.autopilot is matched against."""
         self.url = url
         self._wanted = _WANTED_FLIGHT if flight else _WANTED
+        self._mavutil = mavutil = use_mavlink2()
         try:
             self.conn = mavutil.mavlink_connection(url, source_system=source_system,
                                                    source_component=COMP_ID_ONBOARD_COMPUTER,
@@ -163,7 +171,7 @@ class VehicleLink:
             pass
 
     def fileno(self) -> int | None:
-        if isinstance(self.conn, mavutil.mavtcp) and self.conn.port is None:
+        if isinstance(self.conn, self._mavutil.mavtcp) and self.conn.port is None:
             return None  # the peer closed the TCP connection (pymavlink dropped the socket)
         fd = getattr(self.conn, "fd", None)
         return fd if isinstance(fd, int) and fd >= 0 else None

@@ -40,7 +40,7 @@ from .bus.schema import (
 )
 from .bus.sensor_model import T_WALL, CameraGrid, SensorModel
 from .errors import UserError
-from .mavlink_link import mavlink, mavutil
+from .mavlink_link import mavlink, use_mavlink2
 
 __all__ = ["SensorsOptions", "GroundSensors", "BootClock", "PoseTracks", "TelemetryLink", "OFFSET_WINDOW_S"]
 
@@ -172,7 +172,7 @@ class TelemetryLink:
             return False
         self._t_open_try = now
         try:
-            self.conn = mavutil.mavlink_connection(self.url, source_system=GCS_SYSID, source_component=GCS_COMPID,
+            self.conn = use_mavlink2().mavlink_connection(self.url, source_system=GCS_SYSID, source_component=GCS_COMPID,
                                                    dialect="common", autoreconnect=False)
             self.conn.mav.robust_parsing = True
             self.open_error = None

@@ -1,4 +1,8 @@
-"""Setpoint generation: the law's body-frame command -> limits -> MAVLink #84 / #82.
+"""Setpoint generation: the law's body-frame command -> limits -> plain setpoint values.
+
+Pure: numbers in, numbers out (`Setpoint`: v_ned, yaw rate, body rates, flags; `PositionIntegrator`:
+p_sp). The MAVLink messages that carry them (#84, #82) are built by the link's side,
+`swarm_bridge.setpoint_messages`.
 
 Frames: world = local NED, body = FRD, R_ned_body maps body -> NED (MAVLink quaternion w, x, y, z
 from ATTITUDE_QUATERNION). The level frame of an agent is its yaw-aligned frame:
@@ -10,7 +14,7 @@ Two modes (see /work/shared/reference/mavlink.md for what the autopilots accept)
 - rigid-body: v_ned = R_ned_body v_body sent as SET_POSITION_TARGET_LOCAL_NED (#84), frame 1
   (LOCAL_NED), type_mask 3527 (velocity only); body rates as SET_ATTITUDE_TARGET (#82) with
   type_mask 128 (ATTITUDE_IGNORE: rates + thrust), q = identity (ignored but unit length, which
-  ArduCopter requires), thrust = `HOLD_THRUST[autopilot]`:
+  ArduCopter requires), thrust = the autopilot profile's `hold_thrust`:
     ardupilot: 0.5 = zero climb rate (thrust is a climb-rate demand unless GUID_OPTIONS bit 3);
     px4: 0.5 = normalized collective thrust at MPC_THR_HOVER's default (a fully actuated airframe
     takes its translation from #84; the value only matters to a real multirotor, which should
@@ -45,14 +49,7 @@ import numpy as np
 
 from controllers import so3
 
-from .mavlink_link import mavlink
-
 __all__ = [
-    "MAV_FRAME_LOCAL_NED",
-    "TYPE_MASK_VELOCITY",
-    "TYPE_MASK_VELOCITY_YAW_RATE",
-    "ATTITUDE_IGNORE",
-    "HOLD_THRUST",
     "Setpoint",
     "velocity_ned_from_body",
     "level_frame",
@@ -65,24 +62,8 @@ __all__ = [
     "rigid_body_setpoint",
     "multirotor_setpoint",
     "hold_setpoint",
-    "position_target_message",
-    "attitude_target_message",
-    "position_velocity_target_message",
     "PositionIntegrator",
-    "TYPE_MASK_POSITION_VELOCITY_YAW_RATE",
-    "setpoint_messages",
 ]
-
-MAV_FRAME_LOCAL_NED = 1
-# SET_POSITION_TARGET_LOCAL_NED type_mask bits are IGNORE flags.
-_X, _Y, _Z, _VX, _VY, _VZ, _AX, _AY, _AZ, _FORCE, _YAW, _YAW_RATE = (1 << k for k in range(12))
-TYPE_MASK_VELOCITY = _X | _Y | _Z | _AX | _AY | _AZ | _YAW | _YAW_RATE  # 3527 = 0x0DC7 (FORCE bit clear)
-TYPE_MASK_VELOCITY_YAW_RATE = _X | _Y | _Z | _AX | _AY | _AZ | _YAW  # 1479 = 0x05C7
-TYPE_MASK_POSITION_VELOCITY_YAW_RATE = _AX | _AY | _AZ | _YAW  # 1472 = 0x05C0
-assert TYPE_MASK_VELOCITY == 3527 and TYPE_MASK_VELOCITY_YAW_RATE == 1479 and TYPE_MASK_POSITION_VELOCITY_YAW_RATE == 1472
-ATTITUDE_IGNORE = 128  # SET_ATTITUDE_TARGET: body rates + thrust, attitude ignored
-HOLD_THRUST = {"px4": 0.5, "ardupilot": 0.5, "generic": 0.5}
-_Q_IDENTITY = (1.0, 0.0, 0.0, 0.0)
 
 # flags: the bus State bitfield is the one definition (swarm_bridge.bus.schema)
 from .bus.schema import (  # noqa: E402
@@ -266,29 +247,6 @@ def hold_setpoint(mode: str, flags: int = 0) -> Setpoint:
     return Setpoint(v_ned=np.zeros(3), yaw_rate=None, w_body=np.zeros(3), flags=flags | FLAG_HOLD)
 
 
-# ------------------------------------------------------------------ MAVLink messages
-
-def position_target_message(time_boot_ms: int, target_system: int, target_component: int, v_ned,
-                            yaw_rate: float | None = None):
-    """#84 SET_POSITION_TARGET_LOCAL_NED, frame 1: velocity only (type_mask 3527) or velocity +
-    earth-frame yaw rate (type_mask 1479). Ignored fields are sent as 0."""
-    vx, vy, vz = (float(x) for x in v_ned)
-    mask = TYPE_MASK_VELOCITY if yaw_rate is None else TYPE_MASK_VELOCITY_YAW_RATE
-    return mavlink.MAVLink_set_position_target_local_ned_message(
-        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, MAV_FRAME_LOCAL_NED, mask,
-        0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, 0.0 if yaw_rate is None else float(yaw_rate))
-
-
-def position_velocity_target_message(time_boot_ms: int, target_system: int, target_component: int, p_ned, v_ned,
-                                     yaw_rate: float):
-    """#84, frame 1, type_mask 1472: position (local NED of the vehicle) + velocity feed-forward + yaw rate."""
-    x, y, z = (float(c) for c in p_ned)
-    vx, vy, vz = (float(c) for c in v_ned)
-    return mavlink.MAVLink_set_position_target_local_ned_message(
-        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, MAV_FRAME_LOCAL_NED,
-        TYPE_MASK_POSITION_VELOCITY_YAW_RATE, x, y, z, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, float(yaw_rate))
-
-
 class PositionIntegrator:
     """The integrated position of a velocity command: p_sp += v_ned dt, |p_sp - p| <= leash_m.
 
@@ -316,22 +274,3 @@ class PositionIntegrator:
         if nd > self.leash_m:
             self.p_sp = p + d * (self.leash_m / nd)
         return self.p_sp
-
-
-def attitude_target_message(time_boot_ms: int, target_system: int, target_component: int, w_body,
-                            thrust: float = 0.5):
-    """#82 SET_ATTITUDE_TARGET with ATTITUDE_IGNORE (128): body rates (FRD, rad/s) + thrust."""
-    p, q, r = (float(x) for x in w_body)
-    return mavlink.MAVLink_set_attitude_target_message(
-        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, ATTITUDE_IGNORE, list(_Q_IDENTITY),
-        p, q, r, float(thrust))
-
-
-def setpoint_messages(sp: Setpoint, time_boot_ms: int, target_system: int, target_component: int,
-                      autopilot: str = "px4") -> list:
-    """The messages one tick sends: [#84] (multirotor) or [#84, #82] (rigid-body)."""
-    msgs = [position_target_message(time_boot_ms, target_system, target_component, sp.v_ned, sp.yaw_rate)]
-    if sp.w_body is not None:
-        msgs.append(attitude_target_message(time_boot_ms, target_system, target_component, sp.w_body,
-                                            HOLD_THRUST.get(autopilot, 0.5)))
-    return msgs

@@ -545,7 +545,7 @@ def test_agents_fly_the_real_sitl_then_report_its_loss(tmp_path, autopilot, mode
 
 def test_read_signing_key_formats(tmp_path):
     from swarm_bridge.errors import UserError
-    from swarm_bridge.mavlink_link import read_signing_key
+    from swarm_bridge.mavlink_signing import read_key_file as read_signing_key
 
     key = bytes(range(32))
     (tmp_path / "raw").write_bytes(key)
@@ -565,7 +565,8 @@ def test_vehicle_link_signed_against_sitl(tmp_path):
     SET_MESSAGE_INTERVAL, telemetry. Wrong key, no key, the underived secret or another
     vehicle's key: the SITL drops our frames, so no HEARTBEAT ever comes back (LinkError)."""
     from sitl.testing import SitlProcess, free_udp_base
-    from swarm_bridge.mavlink_link import LinkError, VehicleLink, read_signing_key
+    from swarm_bridge.mavlink_link import LinkError, VehicleLink
+    from swarm_bridge.mavlink_signing import read_key_file as read_signing_key
     from swarm_bridge.mavlink_signing import derive_key
 
     f = tmp_path / "pair2.toml"
@@ -615,6 +616,7 @@ def test_send_batch_puts_both_setpoint_frames_in_one_datagram(signed):
     in order, with consecutive sequence numbers (and valid signatures when signing is on)."""
     import socket as _socket
 
+    from swarm_bridge import setpoint_messages as spm
     from swarm_bridge import setpoints as sp
     from swarm_bridge.mavlink_link import VehicleLink
 
@@ -625,7 +627,7 @@ def test_send_batch_puts_both_setpoint_frames_in_one_datagram(signed):
     try:
         with VehicleLink(f"udpout:127.0.0.1:{rx.getsockname()[1]}", source_system=3, signing_key=key) as link:
             setp = sp.rigid_body_setpoint(np.eye(3), np.array([0.5, -0.2, 0.1]), np.array([0.0, 0.0, 0.3]), 2.0, 1.0)
-            msgs = sp.setpoint_messages(setp, 1234, 3, 1, "px4")
+            msgs = spm.setpoint_messages(setp, 1234, 3, 1, "px4")
             assert len(msgs) == 2
             link.send_batch(msgs)
             data = rx.recv(65535)
@@ -637,7 +639,7 @@ def test_send_batch_puts_both_setpoint_frames_in_one_datagram(signed):
         got = r.parse_buffer(data)
         assert [m.get_type() for m in got] == ["SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET"]
         assert got[1].get_seq() == (got[0].get_seq() + 1) % 256
-        assert got[0].type_mask == sp.TYPE_MASK_VELOCITY == 3527 and got[0].coordinate_frame == 1
+        assert got[0].type_mask == spm.TYPE_MASK_VELOCITY == 3527 and got[0].coordinate_frame == 1
         assert np.allclose([got[0].vx, got[0].vy, got[0].vz], setp.v_ned, atol=1e-6)
         assert np.allclose([got[1].body_roll_rate, got[1].body_pitch_rate, got[1].body_yaw_rate], setp.w_body, atol=1e-6)
         assert all(m.get_signed() == signed for m in got)

@@ -89,7 +89,7 @@ def test_a_third_flavour_is_played_by_the_stub_and_flown_by_the_link():
     from sitl.server import Sitl
     from sitl.testing import SitlThread, free_udp_base
     from swarm_bridge.mavlink_link import VehicleLink, mavlink
-    from swarm_bridge.setpoints import position_target_message
+    from swarm_bridge.setpoint_messages import position_target_message
 
     base = free_udp_base(1)
     physics_hz = 200.0

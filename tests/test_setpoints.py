@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from controllers import so3
+from swarm_bridge import setpoint_messages as spm
 from swarm_bridge import setpoints as sp
 from swarm_bridge.mavlink_link import mavlink
 
@@ -39,18 +40,18 @@ def _strip(b: bytes) -> bytes:
 
 
 def test_type_mask_constants():
-    assert sp.TYPE_MASK_VELOCITY == 3527 == 0x0DC7
-    assert sp.TYPE_MASK_VELOCITY_YAW_RATE == 1479 == 0x05C7
-    assert sp.MAV_FRAME_LOCAL_NED == 1
-    assert sp.ATTITUDE_IGNORE == 128
+    assert spm.TYPE_MASK_VELOCITY == 3527 == 0x0DC7
+    assert spm.TYPE_MASK_VELOCITY_YAW_RATE == 1479 == 0x05C7
+    assert spm.MAV_FRAME_LOCAL_NED == 1
+    assert spm.ATTITUDE_IGNORE == 128
     # velocity bits are the only position/velocity/accel bits not ignored
-    assert sp.TYPE_MASK_VELOCITY & (8 | 16 | 32) == 0
-    assert sp.TYPE_MASK_VELOCITY & 2048 and not sp.TYPE_MASK_VELOCITY_YAW_RATE & 2048
+    assert spm.TYPE_MASK_VELOCITY & (8 | 16 | 32) == 0
+    assert spm.TYPE_MASK_VELOCITY & 2048 and not spm.TYPE_MASK_VELOCITY_YAW_RATE & 2048
 
 
 def test_position_target_bytes_velocity_only():
     v = (1.25, -0.5, 0.125)
-    msg = sp.position_target_message(123456, 7, 1, v)
+    msg = spm.position_target_message(123456, 7, 1, v)
     buf = msg.pack(_mav())
     # wire order: time_boot_ms, x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate, type_mask,
     # target_system, target_component, coordinate_frame
@@ -65,7 +66,7 @@ def test_position_target_bytes_velocity_only():
 
 
 def test_position_target_bytes_with_yaw_rate():
-    msg = sp.position_target_message(42, 3, 1, (0.5, 0.25, -1.0), yaw_rate=-0.375)
+    msg = spm.position_target_message(42, 3, 1, (0.5, 0.25, -1.0), yaw_rate=-0.375)
     buf = msg.pack(_mav(3))
     want = struct.pack("<IfffffffffffHBBB", 42, 0, 0, 0, 0.5, 0.25, -1.0, 0, 0, 0, 0, -0.375, 1479, 3, 1, 1)
     assert _payload(buf) == _strip(want)
@@ -74,7 +75,7 @@ def test_position_target_bytes_with_yaw_rate():
 
 
 def test_attitude_target_bytes():
-    msg = sp.attitude_target_message(99, 2, 1, (0.125, -0.25, 0.5), thrust=0.5)
+    msg = spm.attitude_target_message(99, 2, 1, (0.125, -0.25, 0.5), thrust=0.5)
     buf = msg.pack(_mav(2))
     # wire order: time_boot_ms, q[4], roll, pitch, yaw rates, thrust, target_system, target_component, type_mask
     want = struct.pack("<I4fffffBBB", 99, 1.0, 0, 0, 0, 0.125, -0.25, 0.5, 0.5, 2, 1, 128)
@@ -93,12 +94,12 @@ def test_rigid_body_messages_both_autopilots(autopilot):
     w_body = np.array([0.05, 0.02, -0.1])
     s = sp.rigid_body_setpoint(R, v_body, w_body, max_speed=2.0, max_rate=1.0)
     np.testing.assert_allclose(s.v_ned, R @ v_body, rtol=0, atol=1e-15)
-    msgs = sp.setpoint_messages(s, 10, 1, 1, autopilot)
+    msgs = spm.setpoint_messages(s, 10, 1, 1, autopilot)
     assert [m.get_type() for m in msgs] == ["SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET"]
     m84, m82 = (mavlink.MAVLink(None).decode(bytearray(m.pack(_mav(1)))) for m in msgs)
     assert (m84.coordinate_frame, m84.type_mask) == (1, 3527)
     np.testing.assert_allclose([m84.vx, m84.vy, m84.vz], R @ v_body, rtol=0, atol=1e-7)  # float32 wire
-    assert m82.type_mask == 128 and m82.thrust == sp.HOLD_THRUST[autopilot] == 0.5
+    assert m82.type_mask == 128 and m82.thrust == spm.HOLD_THRUST[autopilot] == 0.5
     np.testing.assert_allclose([m82.body_roll_rate, m82.body_pitch_rate, m82.body_yaw_rate], w_body, atol=1e-7)
 
 
@@ -107,7 +108,7 @@ def test_multirotor_messages_both_autopilots(autopilot):
     psi = 0.7
     v_level = np.array([0.4, 0.1, -0.2])
     s = sp.multirotor_setpoint(psi, v_level, 0.3, max_speed=2.0, max_rate=1.0)
-    msgs = sp.setpoint_messages(s, 10, 1, 1, autopilot)
+    msgs = spm.setpoint_messages(s, 10, 1, 1, autopilot)
     assert len(msgs) == 1
     d = mavlink.MAVLink(None).decode(bytearray(msgs[0].pack(_mav(1))))
     assert (d.coordinate_frame, d.type_mask) == (1, 1479)
@@ -122,7 +123,7 @@ def test_hold_setpoints():
     assert h.is_hold and np.all(h.v_ned == 0) and np.all(h.w_body == 0) and h.yaw_rate is None
     h = sp.hold_setpoint("multirotor")
     assert h.is_hold and np.all(h.v_ned == 0) and h.yaw_rate == 0.0 and h.w_body is None
-    m = sp.setpoint_messages(h, 0, 1, 1)
+    m = spm.setpoint_messages(h, 0, 1, 1)
     assert len(m) == 1 and m[0].type_mask == 1479 and (m[0].vx, m[0].vy, m[0].vz, m[0].yaw_rate) == (0, 0, 0, 0)
 
 
@@ -246,7 +247,7 @@ def test_position_integrator_integrates_the_velocity_and_keeps_its_leash():
 
 
 def test_position_velocity_message_type_mask_uses_position_velocity_and_yaw_rate():
-    from swarm_bridge.setpoints import position_velocity_target_message
+    from swarm_bridge.setpoint_messages import position_velocity_target_message
 
     m = position_velocity_target_message(5, 1, 1, [1.0, 2.0, -3.0], [0.1, 0.2, 0.3], 0.05)
     assert m.type_mask == 1472 and m.coordinate_frame == 1

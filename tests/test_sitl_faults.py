@@ -15,7 +15,8 @@ import time
 import numpy as np
 import pytest
 
-from sitl.mav import SigningKeyError, derive_key, load_signing_key
+from sitl.mav import SigningKeyError, derive_key
+from swarm_bridge.mavlink_signing import read_key_file as load_signing_key
 from sitl.testing import SitlProcess, free_udp_base, sitl_command
 from sitl_peer import Peer, command, make_sitl, mavlink, offboard, pump, rates_sp, settle, velocity_sp
 

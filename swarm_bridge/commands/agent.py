@@ -77,14 +77,13 @@ def main(argv: list[str]) -> int:
     sc = load_scenario(args.scenario)
     from ..agent import Agent, AgentOptions
     from ..bus.keys import check_run_id
-    from ..mavlink_link import read_signing_key
     from ..mavlink_signing import read_key_file
 
     try:
         check_run_id(args.run_id)
     except ValueError as e:
         raise UserError(f"--run-id: {e}") from None
-    key = read_signing_key(args.signing_key_file) if args.signing_key_file else None
+    key = read_key_file(args.signing_key_file) if args.signing_key_file else None
     link_key = read_key_file(args.vehicle_key_file, "--vehicle-key-file") if args.vehicle_key_file else None
     opts = AgentOptions(scenario=sc, agent_id=args.agent_id, mavlink_url=args.mavlink,
                         zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, run_id=args.run_id,

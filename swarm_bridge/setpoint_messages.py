@@ -1,0 +1,71 @@
+"""The MAVLink messages of a setpoint (`swarm_bridge.setpoints` values -> #84 / #82), as the link sends them.
+
+- #84 SET_POSITION_TARGET_LOCAL_NED, frame 1 (LOCAL_NED): velocity only (type_mask 3527),
+  velocity + earth-frame yaw rate (1479), or PX4's position + velocity feed-forward + yaw rate (1472).
+- #82 SET_ATTITUDE_TARGET, type_mask 128 (ATTITUDE_IGNORE: body rates + thrust), q = identity
+  (ignored but unit length, which ArduCopter requires), thrust = the profile's `hold_thrust`.
+Ignored fields are sent as 0. See /work/shared/reference/mavlink.md.
+"""
+
+from __future__ import annotations
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from .autopilot_profiles import PROFILES
+from .setpoints import Setpoint
+
+__all__ = ["MAV_FRAME_LOCAL_NED", "TYPE_MASK_VELOCITY", "TYPE_MASK_VELOCITY_YAW_RATE",
+           "TYPE_MASK_POSITION_VELOCITY_YAW_RATE", "ATTITUDE_IGNORE", "HOLD_THRUST", "position_target_message",
+           "position_velocity_target_message", "attitude_target_message", "setpoint_messages"]
+
+MAV_FRAME_LOCAL_NED = 1
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits are IGNORE flags.
+_X, _Y, _Z, _VX, _VY, _VZ, _AX, _AY, _AZ, _FORCE, _YAW, _YAW_RATE = (1 << k for k in range(12))
+TYPE_MASK_VELOCITY = _X | _Y | _Z | _AX | _AY | _AZ | _YAW | _YAW_RATE  # 3527 = 0x0DC7 (FORCE bit clear)
+TYPE_MASK_VELOCITY_YAW_RATE = _X | _Y | _Z | _AX | _AY | _AZ | _YAW  # 1479 = 0x05C7
+TYPE_MASK_POSITION_VELOCITY_YAW_RATE = _AX | _AY | _AZ | _YAW  # 1472 = 0x05C0
+assert TYPE_MASK_VELOCITY == 3527 and TYPE_MASK_VELOCITY_YAW_RATE == 1479 and TYPE_MASK_POSITION_VELOCITY_YAW_RATE == 1472
+ATTITUDE_IGNORE = 128  # SET_ATTITUDE_TARGET: body rates + thrust, attitude ignored
+# thrust that holds altitude with SET_ATTITUDE_TARGET, per flavour (an unknown autopilot: 0.5)
+HOLD_THRUST = {**{p.name: p.hold_thrust for p in PROFILES}, "generic": 0.5}
+_Q_IDENTITY = (1.0, 0.0, 0.0, 0.0)
+
+
+def position_target_message(time_boot_ms: int, target_system: int, target_component: int, v_ned,
+                            yaw_rate: float | None = None):
+    """#84 SET_POSITION_TARGET_LOCAL_NED, frame 1: velocity only (type_mask 3527) or velocity +
+    earth-frame yaw rate (type_mask 1479). Ignored fields are sent as 0."""
+    vx, vy, vz = (float(x) for x in v_ned)
+    mask = TYPE_MASK_VELOCITY if yaw_rate is None else TYPE_MASK_VELOCITY_YAW_RATE
+    return mavlink.MAVLink_set_position_target_local_ned_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, MAV_FRAME_LOCAL_NED, mask,
+        0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, 0.0 if yaw_rate is None else float(yaw_rate))
+
+
+def position_velocity_target_message(time_boot_ms: int, target_system: int, target_component: int, p_ned, v_ned,
+                                     yaw_rate: float):
+    """#84, frame 1, type_mask 1472: position (local NED of the vehicle) + velocity feed-forward + yaw rate."""
+    x, y, z = (float(c) for c in p_ned)
+    vx, vy, vz = (float(c) for c in v_ned)
+    return mavlink.MAVLink_set_position_target_local_ned_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, MAV_FRAME_LOCAL_NED,
+        TYPE_MASK_POSITION_VELOCITY_YAW_RATE, x, y, z, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, float(yaw_rate))
+
+
+def attitude_target_message(time_boot_ms: int, target_system: int, target_component: int, w_body,
+                            thrust: float = 0.5):
+    """#82 SET_ATTITUDE_TARGET with ATTITUDE_IGNORE (128): body rates (FRD, rad/s) + thrust."""
+    p, q, r = (float(x) for x in w_body)
+    return mavlink.MAVLink_set_attitude_target_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, ATTITUDE_IGNORE, list(_Q_IDENTITY),
+        p, q, r, float(thrust))
+
+
+def setpoint_messages(sp: Setpoint, time_boot_ms: int, target_system: int, target_component: int,
+                      autopilot: str = "px4") -> list:
+    """The messages one tick sends: [#84] (multirotor) or [#84, #82] (rigid-body)."""
+    msgs = [position_target_message(time_boot_ms, target_system, target_component, sp.v_ned, sp.yaw_rate)]
+    if sp.w_body is not None:
+        msgs.append(attitude_target_message(time_boot_ms, target_system, target_component, sp.w_body,
+                                            HOLD_THRUST.get(autopilot, 0.5)))
+    return msgs
