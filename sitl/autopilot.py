@@ -328,6 +328,9 @@ class Vehicle:
                 return ACCEPTED, None
             if self.profile.offboard_needs_setpoints and self._following() and not self.setpoint_fresh():
                 return DENIED, None
+            if fl.refuse_arm[i]:
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "PreArm: fault injected (--refuse-arm)")
+                return (DENIED if fl.px4 else FAILED), None
             w.armed[i] = True
             w.follow[i] = self._following()
             return ACCEPTED, None

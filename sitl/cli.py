@@ -6,6 +6,7 @@
                [--push HOST:PORT] [--max-speed M/S] [--max-rate RAD/S] [--response-time S]
                [--duration S] [--stats] [--origin LAT,LON,ALT] [--home I=LAT,LON[,ALT] ...]
                [--on-ground] [--local-frame shared|home] [--no-sensors] [--no-clock]
+               [--refuse-arm I ...]
 
 Vehicle i listens on UDP 127.0.0.1:(base + i) as system i + 1, component 1. `--push H:P` also
 sends vehicle i's traffic to H:(P + i). Prints `swarm-sitl: ready n=<n> ports=<a>..<b>` once
@@ -80,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "the vehicles' telemetry instead)")
     p.add_argument("--no-clock", action="store_true",
                    help="publish no sim Clock on the bus (whoever publishes the measurements owns the Clock)")
+    p.add_argument("--refuse-arm", type=int, action="append", default=[], metavar="I",
+                   help="fault injection: vehicle I refuses to arm (PX4 DENIED, ArduPilot FAILED, with a PreArm "
+                        "STATUSTEXT); repeatable")
     p.add_argument("--no-sensor-batching", action="store_true",
                    help="publish every camera/range message express (default: each burst of n messages "
                         "batched, flushed by its last one)")
@@ -183,6 +187,10 @@ def _main(argv: list[str]) -> int:
     )
     if args.max_catchup is not None:
         sitl.max_catchup_s = args.max_catchup
+    for i in args.refuse_arm:
+        if not 0 <= i < scenario.n:
+            raise UserError(f"--refuse-arm {i}: no such vehicle (0..{scenario.n - 1})")
+        sitl.fleet.refuse_arm[i] = True
     try:
         sitl.bind()
     except PortInUse as e:

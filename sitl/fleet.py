@@ -55,6 +55,7 @@ class Fleet(TelemetryStreams):
         self.auto_kind = np.zeros(n, dtype=np.int8)  # 0 none, 1 takeoff, 2 land
         self.face_travel = np.zeros(n, dtype=bool)  # ArduCopter WP_YAW_BEHAVIOR on velocity setpoints
         self.has_client = np.zeros(n, dtype=bool)  # telemetry is encoded only for vehicles someone hears
+        self.refuse_arm = np.zeros(n, dtype=bool)  # fault injection (swarm-sitl --refuse-arm): arming denied
         self.auto_z = np.zeros(n)
         self.setpoints_accepted = 0
         self.vehicles = [Vehicle(self, i, secret_key) for i in range(n)]

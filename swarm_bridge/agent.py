@@ -204,6 +204,7 @@ class AgentCore:
         self._in_cache = None  # (share entries, in-edge arrays)
         self._parts = (None, None)  # the (own, in) edge arrays of the last build_inputs
         self._law_cache = None  # (own, in, R_i, law output, max bearing error) of the last law run
+        self.out_of_formation: frozenset[int] = frozenset()  # peers a flight goes on without (swarm_bridge.flight)
 
     # ------------------------------------------------------------------ inputs
     def share_entry(self, share: Share) -> "ShareEntry | None":
@@ -248,7 +249,7 @@ class AgentCore:
         """The neighbours' share entries about i, in neighbour order (None: missing)."""
         out = []
         for j in self.tab.neighbours:
-            e = shares.get(j)
+            e = shares.get(j) if j not in self.out_of_formation else None
             if e is not None and not isinstance(e, ShareEntry):
                 e = self.share_entry(e)
             out.append(e)
@@ -350,6 +351,8 @@ class AgentCore:
             return c[1], c[2]
         if camera is not None and len(camera.ids):
             out = (_lookup(self.tab.n, camera.ids), camera.b_body)
+            if self.out_of_formation:  # a failed peer is no neighbour any more: its edges drop
+                out[0][list(self.out_of_formation)] = -1
         else:
             out = (np.full(self.tab.n, -1, np.intp), np.zeros((1, 3)))
         self._cam_cache = (camera, *out)

@@ -52,7 +52,7 @@ from controllers.scenario import Scenario
 
 from .autopilot_profiles import PROFILES
 from .bus.schema import (
-    STATE_AIRBORNE, STATE_FLIGHT_FAILED, STATE_FORMATION, STATE_HOLD, STATE_LANDED, STATE_LANDING, STATE_PHASES,
+    STATE_AIRBORNE, STATE_FLIGHT_FAILED, STATE_FORMATION, STATE_HEARTBEAT_LOST, STATE_HOLD, STATE_LANDED, STATE_LANDING, STATE_PHASES,
     STATE_PREFLIGHT, STATE_TAKEOFF, STATE_WAIT_SWARM, EventCode, Level,
 )
 
@@ -382,15 +382,23 @@ class Flight:
         plan = self.plan
         self.enter("wait_swarm", f"holding until {plan.quorum} of {self.a.core.tab.n} vehicles are airborne")
         t0 = time.monotonic()
+        n = self.a.core.tab.n
         while self._count() < plan.quorum:
+            failed = sum(1 for j, (flags, _) in self.a.peer_states.items()
+                         if j != self.a.i and flags & (STATE_FLIGHT_FAILED | STATE_HEARTBEAT_LOST))
+            if n - failed < plan.quorum:
+                raise FlightFailure(f"quorum {plan.quorum} out of reach: {failed} of {n} vehicles failed")
             if time.monotonic() - t0 > plan.wait_timeout_s:
                 raise FlightFailure(f"only {self._count()} of {plan.quorum} vehicles ready after {plan.wait_timeout_s:g} s")
             self.check()
             self._wait(0.05, hold=True)
 
     def check(self) -> None:
-        """Called every control-loop iteration: a lost estimate in the air ends the formation."""
+        """Called every control-loop iteration: a lost estimate in the air ends the formation;
+        peers that report FLIGHT_FAILED or HEARTBEAT_LOST leave this vehicle's formation (their
+        edges drop: the law goes on with the others)."""
         self._update_flags()
+        self._drop_failed_peers()
         if not self._estimator:
             return
         tel = self.link.tel
@@ -405,15 +413,25 @@ class Flight:
         elif now - self._t_bad_estimate > self.ESTIMATE_GRACE_S:
             raise FlightFailure(f"position estimate lost (flags {'none' if flags is None else hex(flags)})")
 
+    def _drop_failed_peers(self) -> None:
+        core = self.a.core
+        out = frozenset(j for j, (flags, _) in self.a.peer_states.items()
+                        if j != self.a.i and flags & (STATE_FLIGHT_FAILED | STATE_HEARTBEAT_LOST))
+        if out != core.out_of_formation:
+            core.out_of_formation = out
+            self.a.event(EventCode.GENERIC, f"formation without vehicle(s) {sorted(out)}: they failed or were lost",
+                         Level.WARNING)
+
     def finish(self) -> int:
         """After the formation, a stop request or a failure: land (or hold), confirm disarmed."""
         from .agent import _Stopped
 
         a, link = self.a, self.link
         try:
-            if self.airborne() and (self.plan.land_at_end or self.failed):
+            climbing = self.phase == "takeoff" and link.tel.armed  # stopped before it counts as airborne
+            if (self.airborne() or climbing) and (self.plan.land_at_end or self.failed):
                 self.land()
-            elif not self.airborne() and link.tel.armed and self.failed:
+            elif not self.airborne() and link.tel.armed and (self.failed or self.plan.land_at_end):
                 try:
                     link.arm(False)
                 except Exception:

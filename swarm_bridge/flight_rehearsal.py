@@ -11,21 +11,34 @@ live table, summary) with, in place of the stub SITL and its truth-fed sensors:
 - agents flying the whole mission (`swarm-bridge agent --flight --origin ...`, swarm_bridge.flight).
 
 Sequence: vehicles, sensors, agents (each: preflight, arm, takeoff, wait for the swarm); the
-monitor's rows start when every agent flies the formation (States outside the formation phase
-are recorded, not measured); `duration` sim seconds later the stop path asks every agent to land
-(SIGINT) and waits up to [mission] land_timeout_s for it, then stops the sensors and the
-autopilots. The summary adds `landed` (every vehicle's last State LANDED and disarmed), the
-per-phase wall times (`phase_times_s`: the slowest vehicle's, per phase) and the CPU per
-vehicle of each autopilot and of the agents; convergence is judged against [mission] tolerance.
+monitor's rows start when [mission] quorum agents (default all) fly the formation (States outside
+the formation phase are recorded, not measured); `duration` sim seconds later the stop path asks
+every agent to land (SIGINT) and waits up to [mission] land_timeout_s for it, then stops the
+sensors and the autopilots. The summary adds `landed` (every vehicle's last State LANDED and
+disarmed), the per-phase wall times (`phase_times_s`: the slowest vehicle's, per phase) and the
+CPU per vehicle of each autopilot and of the agents; convergence is judged against [mission]
+tolerance, on the vehicles that fly the formation.
+
+Faults: a vehicle that fails (FLIGHT_FAILED: a command refused, a phase timeout, its estimate
+lost, measurements stale too long) or is lost (its HEARTBEAT: HEARTBEAT_LOST, agent exit 3; its
+autopilot process gone) leaves the formation's metrics at once (`MonitorCore.exclude`) and is
+listed in `flight_failed` / `vehicles_lost`; the others go on. The run waits for the agents that
+can still fly, and fails (RehearsalError) only when fewer than the quorum can. Exit codes
+(`flight_exit_code`): 0 a clean flight; 3 completed with faults (the vehicles that flew
+converged and every vehicle not lost is on the ground, disarmed, but a vehicle failed or was lost
+or a failsafe fired); 1 the flight failed.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 
 from typing import Any
+
+import numpy as np
 
 from controllers.geodesy import Geodetic
 from swarm_bridge import procs
@@ -33,11 +46,14 @@ from swarm_bridge.bus import schema as S
 from swarm_bridge.monitor import summarize_rows
 from swarm_bridge.rehearsal import Rehearsal, RehearsalConfig, RehearsalError, agent_ready_line, child_argv
 
+from .agent import EXIT_HEARTBEAT_LOST
 from .autopilot_sitl import DEFAULT_ORIGIN, AutopilotFleet, cpu_seconds, homes_from_scenario
 from .errors import UserError
 from .flight import PHASES, takeoff_heights
 
-__all__ = ["FlightRehearsal", "SENSORS_READY"]
+__all__ = ["FlightRehearsal", "SENSORS_READY", "fly_ok", "flight_exit_code", "EXIT_DEGRADED"]
+
+EXIT_DEGRADED = 3  # the mission completed without some vehicles, or after a failsafe
 
 SENSORS_READY = "swarm-bridge sensors: ready"
 _PHASE_OF_CODE = {int(getattr(S.EventCode, "PHASE_" + p.upper())): p for p in PHASES}
@@ -89,10 +105,14 @@ class FlightRehearsal(Rehearsal):
     def sensors_argv(self) -> list[str]:
         vehicles = []
         for i in range(self.scenario.n):
-            vehicles += ["--vehicle", f"{i}={self.sensor_urls[i] if self.urls is not None else self.fleet.sensors_url(i)}"]
+            vehicles += ["--vehicle", f"{i}={self.sensors_url(i)}"]
         prefix = self.sensors_argv_prefix or child_argv("swarm-bridge", "sensors")
         return [*prefix, self.scenario_arg, *vehicles, f"--origin={self.origin_text()}", *self._common_bus_args("sensors"),
                 "--seed", str(self.cfg.seed)]
+
+    def sensors_url(self, i: int) -> str:
+        """The ground-station sensors' MAVLink link to vehicle i."""
+        return self.sensor_urls[i] if self.urls is not None else self.fleet.sensors_url(i)
 
     def configure_vehicles(self, timeout: float = 5.0) -> None:
         return  # real autopilots keep their own parameters (the stub's are set by Rehearsal)
@@ -128,8 +148,14 @@ class FlightRehearsal(Rehearsal):
                     except procs.ChildError as e:
                         if child.poll() is not None:
                             raise procs.ChildError(e.name, e.problem, e.log_tail) from None
-                if self._failed_agents() and len(pending) <= sc.n - (sc.mission.quorum or sc.n):
-                    break  # the quorum flies: the run goes on without the failed ones
+                failed = self._failed_agents()
+                able = sc.n - len(failed)
+                if able < (sc.mission.quorum or sc.n):
+                    raise procs.ChildError(f"agent{min(failed)}", f"only {able} of {sc.n} vehicles can fly "
+                                           f"([mission] quorum {sc.mission.quorum or sc.n}); failed: "
+                                           f"{self._failure_text(min(failed))}", "")
+                if pending <= failed:
+                    break  # every vehicle that can fly does: the run goes on without the failed ones
                 if time.monotonic() > deadline:
                     i = min(pending)
                     raise procs.ChildError(f"agent{i}", f"not flying the formation after {self.flight_timeout:g} s",
@@ -147,7 +173,39 @@ class FlightRehearsal(Rehearsal):
         return self.scenario.mission.land_timeout_s + 10.0
 
     def _failed_agents(self) -> set[int]:
-        return {e.source for e in self.events if e.code == S.EventCode.FLIGHT_FAILED and e.source >= 0}
+        """Vehicles out of the mission: FLIGHT_FAILED or HEARTBEAT_LOST (an Event or their State),
+        or their autopilot process gone."""
+        out = {e.source for e in self.events
+               if e.code in (S.EventCode.FLIGHT_FAILED, S.EventCode.HEARTBEAT_LOST) and e.source >= 0}
+        out |= {i for i, st in self.last_state.items() if st.flags & (S.STATE_FLIGHT_FAILED | S.STATE_HEARTBEAT_LOST)}
+        return out | self._lost_autopilots()
+
+    def _lost_autopilots(self) -> set[int]:
+        """Vehicles whose autopilot SITL process exited while the run was not stopping it."""
+        if self.fleet is None:
+            return set()
+        return {i for i, c in enumerate(self.fleet.children) if not c.stopping and c.poll() is not None}
+
+    def vehicles_lost(self) -> list[int]:
+        """Vehicles whose HEARTBEAT was lost (their agent said so) or whose autopilot process died."""
+        out = {e.source for e in self.events if e.code == S.EventCode.HEARTBEAT_LOST and e.source >= 0}
+        out |= {i for i, st in self.last_state.items() if st.flags & S.STATE_HEARTBEAT_LOST}
+        return sorted(out | self._lost_autopilots())
+
+    def _failure_text(self, i: int) -> str:
+        texts = [e.text for e in self.events if e.source == i
+                 and e.code in (S.EventCode.FLIGHT_FAILED, S.EventCode.HEARTBEAT_LOST)]
+        return f"vehicle {i}: {texts[0]}" if texts else f"vehicle {i}"
+
+    def _note_dead(self, c) -> None:
+        """A vehicle's autopilot or agent died: it leaves the formation's metrics at once."""
+        super()._note_dead(c)
+        for prefix in ("ap", "agent"):
+            if c.name.startswith(prefix) and c.name[len(prefix):].isdigit():
+                i = int(c.name[len(prefix):])
+                if self.core.exclude(i):
+                    self.emit(S.Level.ERROR, S.EventCode.FLIGHT_FAILED,
+                              f"vehicle {i} out of the formation: {c.name} exited with code {c.poll()}")
 
     def stop(self) -> None:
         if self._stopped:
@@ -198,8 +256,17 @@ class FlightRehearsal(Rehearsal):
 
     def landed(self) -> bool:
         n = self.scenario.n
-        return len(self.last_state) == n and all(
-            st.flags & S.STATE_LANDED and not st.flags & (S.STATE_ARMED | S.STATE_AIRBORNE) for st in self.last_state.values())
+        return len(self.landed_vehicles()) == n
+
+    def landed_vehicles(self) -> list[int]:
+        """Vehicles whose last State is LANDED and disarmed."""
+        return sorted(i for i, st in self.last_state.items()
+                      if st.flags & S.STATE_LANDED and not st.flags & (S.STATE_ARMED | S.STATE_AIRBORNE))
+
+    def on_ground(self) -> list[int]:
+        """Vehicles whose last State (its autopilot still heard) says disarmed and not airborne."""
+        return sorted(i for i, st in self.last_state.items()
+                      if not st.flags & (S.STATE_ARMED | S.STATE_AIRBORNE | S.STATE_HEARTBEAT_LOST))
 
     def summary(self) -> dict[str, Any]:
         out = super().summary()
@@ -211,7 +278,16 @@ class FlightRehearsal(Rehearsal):
             out["tolerance"] = tol
         out["autopilot"] = ",".join(self.kinds) if self.kinds else "running vehicles"
         out["landed"] = self.landed()
+        out["landed_vehicles"] = self.landed_vehicles()
+        out["on_ground"] = self.on_ground()
         out["flight_failed"] = sorted(self._failed_agents())
+        out["vehicles_lost"] = self.vehicles_lost()
+        out["formation_vehicles"] = np.flatnonzero(self.core.members()).tolist()
+        out["stale_ticks_by_agent"] = [int(self.last_state[i].stale) if i in self.last_state else 0
+                                       for i in range(self.scenario.n)]
+        sensors = self.sensors_counters()
+        if sensors is not None:
+            out["sensors"] = sensors
         out["phase_times_s"] = self.phase_times()
         out["cpu_per_vehicle"] = dict(self.cpu)
         if self.origin is not None:
@@ -221,10 +297,39 @@ class FlightRehearsal(Rehearsal):
         return out
 
 
+    def sensors_counters(self) -> dict | None:
+        """The ground-station sensors' newest counters (their periodic and final 'counters' Event)."""
+        for e in reversed(self.events):
+            if e.source == S.SOURCE_SENSORS and e.text.startswith("counters "):
+                try:
+                    c = json.loads(e.text[len("counters "):])
+                except ValueError:
+                    return None
+                return {k: c[k] for k in ("exposures", "measured", "stale") if k in c}
+        return None
+
+
 def fly_ok(summary: dict) -> bool:
     """The exit status of a whole flight: converged, landed, no failsafe, no failed vehicle."""
     return bool(summary.get("converged")) and bool(summary.get("landed")) and not summary.get("failsafe_events") \
         and not summary.get("flight_failed")
+
+
+def flight_exit_code(summary: dict) -> int:
+    """0 a clean flight (fly_ok); EXIT_DEGRADED (3) the mission completed with faults: the
+    vehicles that flew the formation converged, every vehicle not lost is on the ground and
+    disarmed, no rehearsal error and no agent died other than of a lost vehicle (exit 3), but a
+    vehicle failed or was lost or a failsafe fired; 1 otherwise (the flight failed)."""
+    if fly_ok(summary) and not summary.get("dead_agents"):
+        return 0
+    n = int(summary.get("n") or 0)
+    lost = set(summary.get("vehicles_lost") or ())
+    on_ground = set(summary.get("on_ground") or ())
+    crashed = any(code != EXIT_HEARTBEAT_LOST for code in (summary.get("dead_agents") or {}).values())
+    if summary.get("converged") and not summary.get("error") and not crashed \
+            and on_ground | lost >= set(range(n)) and summary.get("formation_vehicles"):
+        return EXIT_DEGRADED
+    return 1
 
 
 def flight_rehearsal_from_args(cfg: RehearsalConfig, autopilot: str, sitl_binaries: list[str], stop_event) -> FlightRehearsal:

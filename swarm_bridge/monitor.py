@@ -8,10 +8,18 @@ state of every agent at or before each grid time t_k = k * grid_dt (sim seconds)
 `controllers.metrics.summarize` over exactly the published series is the rehearsal's summary, and
 the recorder/review can reproduce it from the .rrd.
 
-Grid rule (deterministic given the states): row k is emitted once every agent that has ever
-reported has a state with t_sim >= t_k, or once the newest t_sim seen passes t_k + wait_s (an agent
-that stopped reporting, e.g. killed, then contributes its last pose and is not counted in
-n_reporting, which counts samples at most fresh_s older than t_k). Rows start at the first grid time at which all n agents have reported.
+Grid rule (deterministic given the states): row k is emitted once every member has a state with
+t_sim >= t_k, or once the newest t_sim seen passes t_k + wait_s (an agent that stopped reporting,
+e.g. killed, then contributes its last pose and is not counted in n_reporting, which counts
+samples at most fresh_s older than t_k). Members are the agents that have reported and are not
+excluded. Rows start at the first grid time at which `quorum` members (default all n) have
+reported.
+
+Excluded agents (`exclude(i)`: a whole flight's vehicle that failed or was lost) leave the
+formation: from then on each row is evaluated on the sub-formation of the members alone (the
+bearing and distance edges between members, their targets), so a flight's convergence is judged
+on the vehicles that fly it. An agent that reports later than the quorum joins the rows from its
+first state on.
 
 Time jumps (`swarm_bridge.bus.timegate`): a State more than `max_jump_s` ahead of the newest
 accepted sim time is dropped and counted (`time_jumps`), unless States of 3 distinct agents
@@ -181,6 +189,23 @@ def bearing_targets_for(scenario, mode: str = "se3") -> np.ndarray:
     return level_bearing_targets(scenario.p_target, np.arctan2(R_t[:, 1, 0], R_t[:, 0, 0]), scenario.bearing_edges)
 
 
+def sub_formation(scenario, idx: np.ndarray, mode: str = "se3") -> tuple:
+    """The formation of agents idx (k,) alone: (bearing_edges, bearing_targets, distance_edges,
+    distance_targets, p_target) with the edges between members only, renumbered 0..k-1."""
+    idx = np.asarray(idx, dtype=int)
+    new = np.full(int(scenario.n), -1)
+    new[idx] = np.arange(len(idx))
+
+    def keep(edges, targets):
+        e = np.asarray(edges, dtype=int).reshape(-1, 2)
+        m = (new[e[:, 0]] >= 0) & (new[e[:, 1]] >= 0)
+        return new[e[m]].reshape(-1, 2), np.asarray(targets)[m]
+
+    be, bt = keep(scenario.bearing_edges, bearing_targets_for(scenario, mode))
+    de, dt = keep(scenario.distance_edges, scenario.distance_targets)
+    return be, bt, de, dt, np.asarray(scenario.p_target)[idx]
+
+
 def default_metrics_fn(scenario, mode: str = "se3") -> MetricsFn:
     """Per-step metrics from controllers.metrics for `scenario`: (p (n,3), R (n,3,3)) -> dict.
 
@@ -215,9 +240,12 @@ class MonitorCore:
 
     def __init__(self, scenario, grid_dt: float = 0.1, wait_s: float = 0.5, fresh_s: float = 0.25,
                  metrics_fn: MetricsFn | None = None, history_s: float = 3.0, mode: str = "se3",
-                 max_jump_s: float = 30.0):
+                 max_jump_s: float = 30.0, quorum: int | None = None):
         self.scenario = scenario
         self.n = int(scenario.n)
+        self.quorum = self.n if quorum is None else max(1, min(int(quorum), self.n))
+        self.excluded = np.zeros(self.n, dtype=bool)
+        self._sub_cache: dict[tuple, tuple] = {}
         self.grid_dt = float(grid_dt)
         self.wait_s = float(wait_s)
         self.fresh_s = float(fresh_s)
@@ -306,6 +334,20 @@ class MonitorCore:
                 self.skipped_s += (k_new - self._k_next) * self.grid_dt
                 self._k_next = k_new
 
+    def exclude(self, i: int) -> bool:
+        """Agent i leaves the formation (failed, lost): rows from now on are evaluated without it.
+        -> True if it was not excluded before."""
+        if not 0 <= i < self.n or self.excluded[i]:
+            return False
+        self.excluded[i] = True
+        if not self.steady:
+            self.steady = bool((self._in_control | self.excluded).all())
+        return True
+
+    def members(self) -> np.ndarray:
+        """Agents in the formation: reported at least once and not excluded. (n,) bool"""
+        return self._ever & ~self.excluded
+
     def on_event(self, level: int, warning_level: int = 30) -> None:
         """Count an Event at `level` (logging levels: 30 warning, 40 error)."""
         if level >= warning_level:
@@ -328,7 +370,7 @@ class MonitorCore:
         self._last_flags[i] = int(s.flags)
         if not self.steady and (int(s.flags) & _IN_CONTROL_MASK) == FLAGS["OFFBOARD"]:
             self._in_control[i] = True
-            self.steady = bool(self._in_control.all())
+            self.steady = bool((self._in_control | self.excluded).all())
         if math.isfinite(s.latency_s):
             self.latencies_s.append(float(s.latency_s))
             if not self.steady:
@@ -352,15 +394,19 @@ class MonitorCore:
 
     def _emit_ready(self) -> list[MetricsRow]:
         out: list[MetricsRow] = []
-        if not self._ever.all():
+        members = self.members()
+        if not members.any():
             return out
         if self._k_next is None:
-            # first grid time at which every agent has a sample at or before it
-            t_first = max(h[0].t_sim for h in self._hist)
+            # the quorum among the agents not excluded (a failed one cannot hold the rows back)
+            if members.sum() < min(self.quorum, int((~self.excluded).sum())):
+                return out
+            # first grid time at which every member has a sample at or before it
+            t_first = max(self._hist[i][0].t_sim for i in np.flatnonzero(members))
             self._k_next = int(math.ceil(t_first / self.grid_dt - 1e-9))
         while True:
             t_k = self._k_next * self.grid_dt
-            all_past = bool(self._latest_t.min() >= t_k - 1e-9)
+            all_past = bool(self._latest_t[members].min() >= t_k - 1e-9)
             timed_out = self.t_newest >= t_k + self.wait_s
             if not (all_past or timed_out):
                 break
@@ -372,9 +418,24 @@ class MonitorCore:
         return out
 
     def _row(self, t_k: float) -> MetricsRow | None:
-        samples = [self._sample_at(i, t_k) for i in range(self.n)]
-        if any(s is None for s in samples):
+        if not self.excluded.any() and self._ever.all():
+            samples = [self._sample_at(i, t_k) for i in range(self.n)]
+            if any(s is None for s in samples):
+                return None
+            return self._evaluate(t_k, samples, None)
+        # a sub-formation: the members with a sample at t_k (a late joiner counts from its first)
+        idx, samples = [], []
+        for i in np.flatnonzero(self.members()).tolist():
+            s = self._sample_at(i, t_k)
+            if s is not None:
+                idx.append(i)
+                samples.append(s)
+        if len(idx) < 2:
             return None
+        return self._evaluate(t_k, samples, np.array(idx))
+
+    def _evaluate(self, t_k: float, samples: list[AgentSample], idx: np.ndarray | None) -> MetricsRow | None:
+        """The row of `samples`, one per agent of idx (None: all n agents in order)."""
         p = np.stack([s.p_ned for s in samples])
         fresh = [s for s in samples if s.R_ned_body is None]
         if fresh:  # one vectorized conversion for every quaternion not converted yet (cached per sample)
@@ -384,13 +445,27 @@ class MonitorCore:
         R = np.stack([s.R_ned_body for s in samples])
         # reporting: a sample within fresh_s of t_k (an agent that stopped keeps its last pose)
         n_rep = int(sum(1 for s in samples if s.t_sim >= t_k - self.fresh_s))
-        m = self.metrics_fn(p, R)
-        e_i = per_agent_bearing_error(p, level_attitudes(R) if self.mode == "r3s1" else R, self._be, self._bt, self.n)
+        R_err = level_attitudes(R) if self.mode == "r3s1" else R
+        if idx is None:
+            m = self.metrics_fn(p, R)
+            e_i = per_agent_bearing_error(p, R_err, self._be, self._bt, self.n)
+            worst = int(np.argmax(e_i)) if len(self._be) else -1
+        else:
+            key = tuple(idx.tolist())
+            sub = self._sub_cache.get(key)
+            if sub is None:
+                sub = self._sub_cache[key] = sub_formation(self.scenario, idx, self.mode)
+            be, bt, de, dt, p_t = sub
+            if not len(be) and not len(de):
+                return None
+            m = M.evaluate(p, R_err, be, bt, de, dt, p_t)
+            e_i = per_agent_bearing_error(p, R_err, be, bt, len(idx))
+            worst = int(idx[int(np.argmax(e_i))]) if len(be) else -1
         return MetricsRow(
             t_sim=float(t_k), bearing_error=float(m["bearing_error"]), distance_error=float(m["distance_error"]),
             cost=float(m["cost"]), shape_error=float(m["shape_error"]), scale=float(m["scale"]),
             centroid=np.asarray(m["centroid"], dtype=float).reshape(3), n_reporting=n_rep,
-            worst_agent=int(np.argmax(e_i)) if len(self._be) else -1,
+            worst_agent=worst,
         )
 
     # ------------------------------------------------------------ outputs

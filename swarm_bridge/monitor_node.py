@@ -40,7 +40,8 @@ MONITOR_READY = "swarm-bridge monitor: ready"
 class StateFeed:
     """Agents' States into a MonitorCore: rejects a State on another agent's key, keeps the newest
     State per agent and the sequence offset of a restarted agent (its seq counts from 0 again);
-    a whole flight's States reach the core only in its formation phase."""
+    a whole flight's States reach the core only in its formation phase, and a vehicle whose State
+    says FLIGHT_FAILED or HEARTBEAT_LOST leaves the formation's metrics (`MonitorCore.exclude`)."""
 
     def __init__(self, core: MonitorCore):
         self.core = core
@@ -59,6 +60,8 @@ class StateFeed:
         if prev is not None and msg.seq < prev.seq:
             self.seq_offset[msg.agent] = self.seq_offset.get(msg.agent, 0) + prev.seq + 1
         self.last_state[msg.agent] = msg
+        if msg.flags & S.STATE_PHASES and msg.flags & (S.STATE_FLIGHT_FAILED | S.STATE_HEARTBEAT_LOST):
+            self.core.exclude(msg.agent)  # out of the formation: its convergence is the others'
         if msg.flags & S.STATE_PHASES and not msg.flags & S.STATE_FORMATION:
             return []  # a whole flight: the formation metrics cover its formation phase only
         return self.core.on_state(sample_from_state(msg), wall=time.monotonic() if wall is None else wall)
@@ -117,7 +120,7 @@ class BusMonitor:
         self.run_id = keys.check_run_id(run_id)
         self.scenario = scenario
         self.n = int(scenario.n)
-        self.core = MonitorCore(scenario, grid_dt=grid_dt, mode=mode)
+        self.core = MonitorCore(scenario, grid_dt=grid_dt, mode=mode, quorum=scenario.mission.quorum)
         self.feed = StateFeed(self.core)
         self.events: list[S.Event] = []
         self.t_sim_clock = -math.inf

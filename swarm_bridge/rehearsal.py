@@ -280,7 +280,8 @@ class Rehearsal:
         self.scenario_arg = self._scenario_file()
         # multirotor: the formation lives in R^3 x S^1 (level-frame bearings), as simulate --mode r3s1
         self.metrics_mode = "r3s1" if cfg.airframe == "multirotor" else "se3"
-        self.core = MonitorCore(self.scenario, grid_dt=cfg.grid_dt, mode=self.metrics_mode)
+        self.core = MonitorCore(self.scenario, grid_dt=cfg.grid_dt, mode=self.metrics_mode,
+                                quorum=self.scenario.mission.quorum)
         self.table = LiveTable(cfg.table_stream, period_s=cfg.table_period_s) if cfg.table_stream is not None else None
         self.sup: procs.Supervisor | None = None
         self.hub = None

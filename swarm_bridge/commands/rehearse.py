@@ -3,7 +3,9 @@ vehicle, the bus and the recorder; live table; summary; exit 0 only if the forma
 
 Exit codes: 0 converged, 1 not converged, an agent process died (unless the scenario sets
 [sim] allow_agent_loss) or the rehearsal failed (a child died, ...), 2 user error,
-130 interrupted before any metrics. SIGINT and SIGTERM share one stop path (agents hold first).
+130 interrupted before any metrics. A whole flight (--sitl-binary, fly): 0 converged, landed,
+no failsafe, no vehicle failed; 3 completed with faults (the vehicles that flew converged and all
+are on the ground, but a vehicle failed or was lost, or a failsafe fired); 1 the flight failed. SIGINT and SIGTERM share one stop path (agents hold first).
 """
 
 from __future__ import annotations
@@ -188,12 +190,12 @@ def exit_code(summary: dict, interrupted_early: bool = False) -> int:
     converged; else 0."""
     if interrupted_early:
         return 130
+    if "landed" in summary:  # a whole flight (rehearse --sitl-binary, fly): landed, no failsafe, no fault
+        from swarm_bridge.flight_rehearsal import flight_exit_code
+
+        return flight_exit_code(summary)
     if summary.get("dead_agents") and not summary.get("agent_loss_allowed"):
         return 1  # a vehicle's controller died: not a successful rehearsal, converged or not
-    if "landed" in summary:  # a whole flight (rehearse --sitl-binary, fly): landed and no failsafe too
-        from swarm_bridge.flight_rehearsal import fly_ok
-
-        return 0 if fly_ok(summary) else 1
     return 0 if summary.get("converged") else 1
 
 
