@@ -61,6 +61,8 @@ class SitlStats:
     setpoints_accepted: int = 0
     setpoints_rejected: int = 0
     handler_errors: int = 0  # messages whose handler raised (a bug; dropped, counted, never a crash)
+    main_cpu_s: float = 0.0  # thread CPU of the loop (physics, MAVLink, tick hooks)
+    hooks_cpu_s: float = 0.0  # of which in the world's tick hooks (the simulated sensors)
 
 
 class Sitl:
@@ -250,6 +252,8 @@ class Sitl:
         k0 = world.tick
         end_tick = None if duration is None else k0 + int(round(duration / world.dt))
         t0 = time.monotonic()
+        c_start = time.thread_time()
+        h_start = world.hooks_cpu_s
         t_start = t0  # t0 moves when the clock slips (max_catchup_s); wall time counts from here
         st = self.stats
         k = 0
@@ -276,6 +280,8 @@ class Sitl:
                 t0 = time.monotonic() - k * period
                 st.slipped_s += behind
         wall = time.monotonic() - t_start
+        st.main_cpu_s = time.thread_time() - c_start
+        st.hooks_cpu_s = world.hooks_cpu_s - h_start
         st.ticks = k
         st.wall_s = wall
         st.sim_s = k * world.dt

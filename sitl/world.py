@@ -27,6 +27,7 @@ timeout) have their velocity command shrunk at `decel` m/s^2 toward zero.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -120,6 +121,7 @@ class World:
         tau = float(config.response_time)
         self._alpha = 1.0 if tau <= 0 else 1.0 - np.exp(-self.dt / tau)
         self.tick_hooks: list[Callable[[float, np.ndarray, np.ndarray], None]] = []
+        self.hooks_cpu_s = 0.0  # thread CPU spent in tick_hooks (the sensors), for --stats
         # exp(hat(w dt)) of the last step per vehicle: body rates change only when a setpoint
         # arrives (50 Hz vs 200 Hz physics), so most rows are reused (same input, same bits)
         self._wdt_last = np.full((n, 3), np.nan)
@@ -245,5 +247,7 @@ class World:
         self.tick += 1
         if self.tick_hooks:
             t = self.t
+            c0 = time.thread_time()
             for hook in self.tick_hooks:
                 hook(t, self.p_ned.copy(), self.R_ned_body.copy())
+            self.hooks_cpu_s += time.thread_time() - c0

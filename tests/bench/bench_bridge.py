@@ -181,11 +181,13 @@ def _percentiles_ms(x) -> tuple[float, float]:
     return float(np.percentile(x, 50) * 1e3), float(np.percentile(x, 99) * 1e3)
 
 
-def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = False, stagger: bool = True) -> dict:
+def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = False, stagger: bool = True,
+                  overrides: dict | None = None) -> dict:
     scn = lattice_scenario(n, tmp / f"lat{n}-{stagger}.toml", camera_hz=50.0, control_hz=50.0, duration=seconds,
                            stagger=stagger)
     cfg = RehearsalConfig(scenario=str(scn), speedup=1.0, duration=seconds, record=record,
-                          run_dir=str(tmp / f"lat{n}"), rrd=str(tmp / f"lat{n}.rrd"), keep_state_log=True)
+                          run_dir=str(tmp / f"lat{n}"), rrd=str(tmp / f"lat{n}.rrd"), keep_state_log=True,
+                          **(overrides or {}))
     rh = TappedRehearsal(cfg)
     cam_pub: list[list[float]] = [[] for _ in range(n)]
     hub_delay: list[float] = []  # camera publish (SITL) -> seen at the hub's subscriber
@@ -217,6 +219,7 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
         sub.undeclare()
     finally:
         rh.stop()  # the tap is a child too: stopped (SIGINT) with the others, writes its file
+    summ = rh.summary()
     arrivals = json.loads(arrivals_path.read_text())
     wire = []
     wire_by_agent = []
@@ -238,26 +241,58 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
     rate = len([x for i in range(n) for x in arrivals[i] if t_from <= x <= t_to]) / max(t_to - t_from, 1e-9) / n
     return {"n": n, "wire_p50_ms": p50, "wire_p99_ms": p99, "agent_p50_ms": a50, "agent_p99_ms": a99,
             "bus_p50_ms": h50, "bus_p99_ms": h99, "loadavg": _loadavg(), "wire_p50_by_agent_ms": wire_by_agent,
-            "setpoint_rate_hz": rate, "samples": len(wire)}
+            "setpoint_rate_hz": rate, "samples": len(wire),
+            **{k: summ.get(k) for k in ("latency_steady_p50_ms", "latency_steady_p99_ms", "latency_startup_p50_ms",
+                                        "latency_startup_p99_ms", "failsafe_events")}}
 
 
-def _cpu_s(pid: int) -> float:
-    """utime + stime of a process (and its reaped children), seconds."""
-    try:
-        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return math.nan
-    tck = os.sysconf("SC_CLK_TCK")
-    return (int(f[11]) + int(f[12])) / tck
+ZENOH_POOLS = ("rx", "tx", "app", "acc", "net")  # zenoh's runtime threads are named <pool>-<k>
 
 
-def _roles_cpu(rh) -> dict[str, float]:
-    """CPU seconds so far per role: hub (this process), sitl, recorder, agents (sum)."""
-    out = {"hub": _cpu_s(os.getpid()), "sitl": 0.0, "recorder": 0.0, "agents": 0.0}
+def _role_of(child_name: str) -> str:
+    return "agents" if child_name.startswith(("agent", "host")) else child_name
+
+
+def _roles_snap(rh) -> dict[str, dict]:
+    """Per-thread CPU ticks of every process of the rehearsal, by role (bench_hub.snap)."""
+    from bench_hub import snap
+
+    out = {"rehearse": {str(os.getpid()): snap(os.getpid())}}
     for c in rh.sup.children:
         if c.running:
-            role = "agents" if c.name.startswith("agent") else c.name
-            out[role] = out.get(role, 0.0) + _cpu_s(c.pid)
+            out.setdefault(_role_of(c.name), {})[str(c.pid)] = snap(c.pid)
+    return out
+
+
+def _roles_cores(a: dict, b: dict, secs: float, sitl_stats: dict | None = None) -> dict[str, float]:
+    """Cores per process kind between two `_roles_snap`s.
+
+    hub = the zenoh threads of the rehearse process, monitor = its Python threads; sensors = the
+    SITL's zenoh threads (they only publish the sensors and the clock) plus the share of its main
+    thread spent in the world's tick hooks (the sensor model and the puts; from the SITL's
+    --stats over the whole run); sitl = the rest of the SITL (physics, MAVLink)."""
+    hz = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    sitl_main = 0.0
+    for role, procs_ in b.items():
+        for pid, threads in procs_.items():
+            before = a.get(role, {}).get(pid, {})
+            for tid, (name, t) in threads.items():
+                v = (t - before.get(tid, (name, 0))[1]) / hz / secs
+                zenoh = name.split("-")[0] in ZENOH_POOLS and name.split("-")[-1].isdigit()
+                if role == "rehearse":
+                    kind = "hub" if zenoh else "monitor"
+                elif role == "sitl":
+                    kind = "sensors" if zenoh else "sitl"
+                    if tid == pid:
+                        sitl_main += v
+                else:
+                    kind = role
+                out[kind] = out.get(kind, 0.0) + v
+    if sitl_stats and sitl_stats.get("main_cpu_s"):
+        moved = sitl_main * min(1.0, sitl_stats.get("hooks_cpu_s", 0.0) / sitl_stats["main_cpu_s"])
+        out["sitl"] = out.get("sitl", 0.0) - moved
+        out["sensors"] = out.get("sensors", 0.0) + moved
     return out
 
 
@@ -265,11 +300,11 @@ def _loadavg() -> float:
     return float(Path("/proc/loadavg").read_text().split()[0])
 
 
-def bench_swarm(tmp: Path, n: int, window: float = 8.0, record: bool = True) -> dict:
+def bench_swarm(tmp: Path, n: int, window: float = 8.0, record: bool = True, overrides: dict | None = None) -> dict:
     scn = lattice_scenario(n, tmp / f"sw{n}.toml", camera_hz=30.0, control_hz=50.0, duration=window + 10)
     cfg = RehearsalConfig(scenario=str(scn), speedup=1.0, duration=window + 4.0, record=record,
                           run_dir=str(tmp / f"sw{n}"), rrd=str(tmp / f"sw{n}.rrd"), ready_timeout=120.0,
-                          keep_state_log=True)
+                          keep_state_log=True, **(overrides or {}))
     rh = Rehearsal(cfg)
     per_agent: dict[int, list[tuple[float, int]]] = {i: [] for i in range(n)}
     ok_start = False
@@ -278,11 +313,11 @@ def bench_swarm(tmp: Path, n: int, window: float = 8.0, record: bool = True) -> 
         ok_start = rh.wait_until(lambda: rh.t_first_row is not None, timeout=60)
         rh.wait_until(lambda: False, timeout=2.0)  # settle
         t0 = time.time()
-        cpu0 = _roles_cpu(rh)
+        cpu0 = _roles_snap(rh)
         load0 = _loadavg()
         rh.wait_until(lambda: False, timeout=window)
         t1 = time.time()
-        cpu1 = _roles_cpu(rh)
+        cpu1 = _roles_snap(rh)
         load1 = _loadavg()
     finally:
         rh.stop()
@@ -300,12 +335,13 @@ def bench_swarm(tmp: Path, n: int, window: float = 8.0, record: bool = True) -> 
         sim_speed.append((xs[-1][2] - xs[0][2]) / (xs[-1][0] - xs[0][0]))
     rates = np.asarray(rates)
     summ = rh.summary()
-    cores = {k: (cpu1[k] - cpu0.get(k, 0.0)) / (t1 - t0) for k in cpu1}
+    cores = _roles_cores(cpu0, cpu1, t1 - t0, rh.sitl_stats())
     return {"n": n, "cores": cores, "loadavg": (load0, load1), "started": ok_start, "rate_min_hz": float(rates.min()), "rate_median_hz": float(np.median(rates)),
             "rate_max_hz": float(rates.max()), "sim_rate_min_hz": float(np.min(sim_rates)),
             "sim_rate_median_hz": float(np.median(sim_rates)),
             "sim_per_wall": float(np.median(sim_speed)) if sim_speed else math.nan, "holds_50hz": bool(np.all(np.abs(rates - 50.0) <= 2.5)),
-            "latency_p99_ms": summ.get("latency_p99_ms"),
+            "latency_p99_ms": summ.get("latency_p99_ms"), "latency_steady_p99_ms": summ.get("latency_steady_p99_ms"),
+            "failsafe_events": summ.get("failsafe_events"), "recorder_lost": summ.get("recorder_lost"),
             "recorder_received": summ.get("recorder_received"), "recorder_logged": summ.get("recorder_logged")}
 
 
@@ -395,7 +431,8 @@ def main(argv=None) -> int:
                   f"logged {r['recorder_logged']}", flush=True)
             c = r["cores"]
             print(f"    CPU cores during the window: agents {c['agents']:.2f} ({c['agents'] / n:.3f} per agent), "
-                  f"sitl {c['sitl']:.2f}, recorder {c.get('recorder', 0):.2f}, hub+monitor {c['hub']:.2f}; "
+                  f"sitl {c['sitl']:.2f}, sensors {c.get('sensors', 0):.2f}, recorder {c.get('recorder', 0):.2f}, "
+                  f"hub {c['hub']:.2f}, monitor {c.get('monitor', 0):.2f}; "
                   f"load average {r['loadavg'][0]:.1f} -> {r['loadavg'][1]:.1f}", flush=True)
             if r["holds_50hz"]:
                 best = n
@@ -408,7 +445,7 @@ def main(argv=None) -> int:
         ref = next((r for r in reversed(rows) if r["holds_50hz"]), rows[0])
         c = ref["cores"]
         per_agent = c["agents"] / ref["n"]
-        fixed_per_agent = (c["sitl"] + c.get("recorder", 0.0) + c["hub"]) / ref["n"]  # these scale with n too
+        fixed_per_agent = sum(c.get(k, 0.0) for k in ("sitl", "sensors", "recorder", "hub", "monitor")) / ref["n"]  # these scale with n too
         ncpu = os.cpu_count() or 2
         print(f"CPU model from n={ref['n']}: {per_agent:.3f} core per agent + {fixed_per_agent:.3f} per vehicle in "
               f"sitl/recorder/hub -> at most ~{ncpu / (per_agent + fixed_per_agent):.0f} vehicles on {ncpu} idle cores")
