@@ -30,6 +30,7 @@ Shapes: lat, lon, alt broadcast together ((...,)); positions (..., 3).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,21 +115,35 @@ def R_ned_ecef(lat_deg, lon_deg) -> np.ndarray:
     """Rotation ECEF -> local NED at (lat, lon): (...,) -> (..., 3, 3); v_ned = R v_ecef."""
     phi, lam = np.radians(lat_deg), np.radians(lon_deg)
     sp, cp, sl, cl = np.sin(phi), np.cos(phi), np.sin(lam), np.cos(lam)
-    zero = np.zeros_like(sp * sl)
-    rows = [[-sp * cl, -sp * sl, cp + zero], [-sl + zero, cl + zero, zero], [-cp * cl, -cp * sl, -sp + zero]]
-    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+    R = np.empty(np.broadcast(sp, sl).shape + (3, 3))
+    R[..., 0, 0], R[..., 0, 1], R[..., 0, 2] = -sp * cl, -sp * sl, cp
+    R[..., 1, 0], R[..., 1, 1], R[..., 1, 2] = -sl, cl, 0.0
+    R[..., 2, 0], R[..., 2, 1], R[..., 2, 2] = -cp * cl, -cp * sl, -sp
+    return R
+
+
+@functools.lru_cache(maxsize=64)
+def _origin_frame(origin: Geodetic) -> tuple[np.ndarray, np.ndarray]:
+    """(R_ned_ecef (3, 3), ECEF position (3,)) of `origin`, computed once per origin (read-only):
+    the telemetry of every vehicle converts about the same origin at every tick."""
+    R = R_ned_ecef(origin.lat_deg, origin.lon_deg)
+    x = geodetic_to_ecef(origin.lat_deg, origin.lon_deg, origin.alt_m)
+    R.setflags(write=False)
+    x.setflags(write=False)
+    return R, x
 
 
 def geodetic_to_ned(lat_deg, lon_deg, alt_m, origin: Geodetic) -> np.ndarray:
     """Points (...,) geodetic -> (..., 3) NED metres about `origin` (exact)."""
-    d = geodetic_to_ecef(lat_deg, lon_deg, alt_m) - geodetic_to_ecef(origin.lat_deg, origin.lon_deg, origin.alt_m)
-    return np.einsum("ij,...j->...i", R_ned_ecef(origin.lat_deg, origin.lon_deg), d)
+    R0, x0 = _origin_frame(origin)
+    d = geodetic_to_ecef(lat_deg, lon_deg, alt_m) - x0
+    return np.einsum("ij,...j->...i", R0, d)
 
 
 def ned_to_geodetic(p_ned, origin: Geodetic) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(..., 3) NED metres about `origin` -> (lat_deg, lon_deg, alt_m), each (...,) (exact)."""
-    R = R_ned_ecef(origin.lat_deg, origin.lon_deg)
-    x = geodetic_to_ecef(origin.lat_deg, origin.lon_deg, origin.alt_m) + np.einsum("ji,...j->...i", R, p_ned)
+    R0, x0 = _origin_frame(origin)
+    x = x0 + np.einsum("ji,...j->...i", R0, p_ned)
     return ecef_to_geodetic(x)
 
 
@@ -136,4 +151,4 @@ def ned_rotation(lat_deg, lon_deg, origin: Geodetic) -> np.ndarray:
     """R_origin_here (..., 3, 3): maps vectors in the local NED at (lat, lon) into the NED about
     `origin`: R_ned_ecef(origin) R_ned_ecef(lat, lon)^T. Identity at the origin."""
     R_here = R_ned_ecef(lat_deg, lon_deg)
-    return np.einsum("ij,...kj->...ik", R_ned_ecef(origin.lat_deg, origin.lon_deg), R_here)
+    return np.einsum("ij,...kj->...ik", _origin_frame(origin)[0], R_here)
