@@ -50,6 +50,7 @@ import numpy as np
 from controllers.geodesy import Geodetic, geodetic_to_ned
 from controllers.scenario import Scenario
 
+from .agent.lifecycle import Phases, Stopped
 from .autopilot_profiles import PROFILES
 from .bus.schema import (
     STATE_AIRBORNE, STATE_FLIGHT_FAILED, STATE_FORMATION, STATE_HEARTBEAT_LOST, STATE_HOLD, STATE_LANDED, STATE_LANDING, STATE_PHASES,
@@ -128,7 +129,7 @@ class FlightPlan:
                    wait_timeout_s=m.wait_timeout_s, land_timeout_s=m.land_timeout_s)
 
 
-class Flight:
+class Flight(Phases):
     """The phases of one vehicle's flight, driving an `Agent` (its link, bus and control loop).
 
     `run()` returns the agent's exit code: 0 when the mission ended as planned (landed and
@@ -139,12 +140,13 @@ class Flight:
     ESTIMATE_GRACE_S = 1.0  # a bad estimate this long in the air ends the formation
     STATE_IDLE_PERIOD_S = 0.2  # State rate outside the control loop
 
+    PHASES = PHASES
+
     def __init__(self, agent, plan: FlightPlan, origin: Geodetic | None = None) -> None:
+        super().__init__()
         self.a = agent
         self.plan = plan
         self.origin = origin
-        self.phase = ""
-        self.t_phase: dict[str, float] = {}  # phase -> monotonic start
         self.failed = ""
         self._t_state = -math.inf
         self._t_hold = -math.inf
@@ -156,9 +158,8 @@ class Flight:
     def link(self):
         return self.a.link
 
-    def enter(self, phase: str, text: str) -> None:
-        self.phase = phase
-        self.t_phase[phase] = time.monotonic()
+    def enter(self, phase: str, text: str = "") -> None:
+        super().enter(phase)
         self.a.flight_flags = (self.a.flight_flags & ~STATE_PHASES) | _PHASE_FLAG[phase]
         self.a.event(_PHASE_EVENT[phase], f"{phase}: {text}")
         self._publish(force=True)
@@ -199,7 +200,7 @@ class Flight:
         if force or now - self._t_state >= self.STATE_IDLE_PERIOD_S:
             self._update_flags()
             self._t_state = now
-            self.a._publish_state(None)
+            self.a.reporter.publish_state(None)
 
     def _wait(self, dt: float = 0.05, stop_ok: bool = False, hold: bool = False) -> None:
         """One service step of a phase outside the control loop: link, bus, heartbeat, State,
@@ -224,7 +225,8 @@ class Flight:
         for _ in range(tries):
             try:
                 if hold:
-                    res = self.a._command(lambda: self.link.command_long(command, params), what)
+                    res = self.a.commander.command(lambda between: self.link.command_long(command, params, between=between),
+                                          what)
                 else:
                     res = self.link.command_long(command, params)
             except LinkError as e:
@@ -237,8 +239,6 @@ class Flight:
 
     # ------------------------------------------------------------------ the machine
     def run(self) -> int:
-        from .agent import _Stopped
-
         a = self.a
         try:
             self.preflight()
@@ -249,7 +249,7 @@ class Flight:
             self.wait_swarm()
             self.enter("formation", f"formation control ({self._count()} vehicles ready)")
             a._control_loop()
-        except _Stopped:
+        except Stopped:
             pass
         except FlightFailure as e:
             self.failed = str(e)
@@ -362,8 +362,8 @@ class Flight:
         if link.profile.position_feedforward and a.opts.mode == "multirotor" and a.opts.px4_position_setpoints:
             from .setpoints import PositionIntegrator
 
-            a.position_target = PositionIntegrator()
-            a.position_target.reset(link.tel.p_ned)
+            a.stream.position_target = PositionIntegrator()
+            a.stream.position_target.reset(link.tel.p_ned)
         self._wait(a.opts.hold_before_mode_s, hold=True)
         if not link.mode_is_offboard():
             self._command("mode", 176, link.profile.set_mode_params(link.profile.offboard_mode), hold=True)
@@ -424,8 +424,6 @@ class Flight:
 
     def finish(self) -> int:
         """After the formation, a stop request or a failure: land (or hold), confirm disarmed."""
-        from .agent import _Stopped
-
         a, link = self.a, self.link
         try:
             climbing = self.phase == "takeoff" and link.tel.armed  # stopped before it counts as airborne
@@ -439,7 +437,7 @@ class Flight:
             if self.failed:  # report until the mission is stopped
                 while True:
                     self._wait(0.1)
-        except _Stopped:
+        except Stopped:
             pass
         return 1 if self.failed else 0
 
@@ -472,12 +470,3 @@ class Flight:
         self.enter("landed", f"landed and disarmed after {time.monotonic() - t0:.1f} s")
         self._update_flags()
         self._publish(force=True)
-
-    def phase_durations(self) -> dict[str, float]:
-        """Wall seconds spent in each phase entered so far (the last one up to now)."""
-        order = [p for p in PHASES if p in self.t_phase]
-        out = {}
-        for k, p in enumerate(order):
-            end = self.t_phase[order[k + 1]] if k + 1 < len(order) else time.monotonic()
-            out[p] = round(end - self.t_phase[p], 3)
-        return out

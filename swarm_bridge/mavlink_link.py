@@ -214,10 +214,12 @@ class VehicleLink:
             self.send_heartbeat()
 
     def command_long(self, command: int, params: tuple[float, ...] = (), timeout_s: float = 1.5,
-                     retries: int = 3) -> int:
+                     retries: int = 3, between=None) -> int:
         """COMMAND_LONG with COMMAND_ACK wait (confirmation counter increments on retry).
 
-        Returns MAV_RESULT; raises LinkError when no ACK arrives after all retries.
+        `between()` runs after each poll while waiting (e.g. to keep streaming hold setpoints;
+        an exception it raises ends the wait). Returns MAV_RESULT; raises LinkError when no ACK
+        arrives after all retries.
         """
         p = list(params) + [0.0] * (7 - len(params))
         for attempt in range(retries):
@@ -225,6 +227,8 @@ class VehicleLink:
             self.mav.command_long_send(self.target_system, self.target_component, command, attempt, *p)
             while time.monotonic() - t_sent < timeout_s:
                 self.poll(wait_s=0.02)
+                if between is not None:
+                    between()
                 ack = self.tel.acks.get(command)
                 if ack is not None and ack[1] >= t_sent:
                     return ack[0]
@@ -430,18 +434,18 @@ class VehicleLink:
     def mode_name(self) -> str:
         return self.profile.mode_name(self.tel.custom_mode)
 
-    def set_mode(self, name: str) -> int:
+    def set_mode(self, name: str, between=None) -> int:
         """DO_SET_MODE (176) to the profile's mode `name`: param1 = 1 (custom mode enabled), param2,
         param3 its numbers (PX4 main, sub mode; ArduPilot mode number). -> MAV_RESULT of the ACK."""
-        return self.command_long(mavlink.MAV_CMD_DO_SET_MODE, self.profile.set_mode_params(name))
+        return self.command_long(mavlink.MAV_CMD_DO_SET_MODE, self.profile.set_mode_params(name), between=between)
 
-    def request_offboard(self) -> int:
+    def request_offboard(self, between=None) -> int:
         """DO_SET_MODE to the offboard mode (PX4 param2 = 6 OFFBOARD, ArduPilot param2 = 4 GUIDED)."""
-        return self.set_mode(self.profile.offboard_mode)
+        return self.set_mode(self.profile.offboard_mode, between=between)
 
-    def arm(self, arm: bool = True) -> int:
+    def arm(self, arm: bool = True, between=None) -> int:
         """MAV_CMD_COMPONENT_ARM_DISARM (400), param1 1 arm / 0 disarm. -> MAV_RESULT."""
-        return self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0,))
+        return self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0,), between=between)
 
     def wait_heartbeat_state(self, predicate, timeout_s: float = 3.0, between=None) -> bool:
         """Poll until predicate(self) holds on a HEARTBEAT received after now. `between()` runs
