@@ -276,6 +276,7 @@ class FlightRehearsal(Rehearsal):
             out["converged"] = bool(conv["converged"]) and not self.error
             out["time_to_converge"] = conv["time_to_converge"]
             out["tolerance"] = tol
+            out["bearing_error_initial"] = float(self.core.rows[0].bearing_error)  # at the formation's start
         out["autopilot"] = ",".join(self.kinds) if self.kinds else "running vehicles"
         out["landed"] = self.landed()
         out["landed_vehicles"] = self.landed_vehicles()
