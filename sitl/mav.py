@@ -1,8 +1,9 @@
-"""The one place pymavlink is imported: MAVLink 2, `common` dialect, set once.
+"""The one place `sitl/` imports pymavlink: MAVLink 2, the `common` dialect, a codec per vehicle.
 
 Everything in `sitl/` talks MAVLink through this module. It uses the generated dialect directly
-(a `MAVLink` codec object per vehicle over raw sockets), never `mavutil` connections: they set
-environment variables at import, sniff protocol versions and time out on the wall clock.
+(a `MAVLink` codec object per vehicle over raw sockets), never `mavutil` connections: they read
+environment variables, sniff protocol versions and time out on the wall clock. The hot frames are
+packed and read by `swarm_bridge.mavlink_fast`, the framing shared with the agent's link.
 
 Per-datagram parsing: MAVLink over UDP carries whole frames, so each datagram is parsed on its
 own (`Codec.parse_datagram`). A truncated frame or random bytes therefore cannot swallow the
@@ -16,58 +17,21 @@ before it advances the stream's timestamp.
 
 from __future__ import annotations
 
-import hashlib
-import struct
 import time
 from dataclasses import dataclass, field
 
-from swarm_bridge.mavlink_signing import SigningKeyError, derive_key, use_verified_signing
-
 from pymavlink.dialects.v20 import common as mavlink
 
-try:  # the C CRC pymavlink itself uses when available
-    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
-except Exception:  # pragma: no cover - fall back to pymavlink's implementation
-    def _mcrf4xx(data: bytes, crc: int = 0xFFFF) -> int:
-        c = mavlink.x25crc()
-        c.crc = crc
-        c.accumulate(data)
-        return c.crc
+from swarm_bridge.mavlink_fast import ALL_IDS, FastMsg, message_from_fields, pack_frame, rx_spec, sign_frame, split_frames
+from swarm_bridge.mavlink_signing import SigningKeyError, derive_key, use_verified_signing
 
-__all__ = ["mavlink", "Codec", "ParseStats", "FastMsg", "SigningKeyError",
-           "signing_timestamp_now", "FAST", "derive_key"]
+__all__ = ["mavlink", "Codec", "ParseStats", "FastMsg", "SigningKeyError", "signing_timestamp_now", "FAST", "derive_key"]
 
-_HDR2 = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid lo16, hi8
-
-
-class FastMsg:
-    """Pre-resolved layout of one message type for `Codec.encode_fast` (hot telemetry).
-
-    Values are given in WIRE order (pymavlink's `ordered_fieldnames`, arrays flattened); for the
-    messages in `FAST` wire order equals declaration order (checked here)."""
-
-    def __init__(self, cls):
-        self.cls = cls
-        self.id = cls.id
-        self.crc_extra = bytes([cls.crc_extra])
-        self.payload = cls.unpacker  # struct.Struct of the full MAVLink 2 payload, wire order
-        if list(cls.orders) != list(range(len(cls.orders))):
-            raise ValueError(f"{cls.msgname}: wire order differs from declaration order")
-
-
-def _rx_layout(cls) -> list[tuple[int, int]]:
-    """Constructor arguments of `cls` from its unpacked wire tuple t, as pymavlink's decode
-    builds them: per declared field (tip, L): t[tip] if L == 1, else list(t[tip:tip + L])."""
-    if any(f.startswith("char") for f in cls.fieldtypes):
-        raise ValueError(f"{cls.msgname}: char fields are not supported by the receive fast path")
-    lengths = cls.lengths
-    return [(sum(lengths[:o]), lengths[o]) for o in cls.orders]
-
-
-# receive fast path (the hot setpoint inputs): msg id -> (class, crc_extra byte, payload size,
-# constructor layout (see _rx_layout), True if no arrays (plain reorder))
-_FAST_RX = {c.id: (c, bytes([c.crc_extra]), c.unpacker.size, _rx_layout(c), sum(c.lengths) == len(c.lengths))
-            for c in (mavlink.MAVLink_set_position_target_local_ned_message, mavlink.MAVLink_set_attitude_target_message)}
+# receive fast path (the hot setpoint inputs): msg id -> (payload struct, crc_extra byte) for
+# split_frames, and msg id -> how the message object is built (rx_spec)
+_RX_CLASSES = (mavlink.MAVLink_set_position_target_local_ned_message, mavlink.MAVLink_set_attitude_target_message)
+_FAST_RX = {c.id: (c.unpacker, bytes((c.crc_extra,))) for c in _RX_CLASSES}
+_RX_SPEC = {c.id: rx_spec(c) for c in _RX_CLASSES}
 
 FAST = {c.id: FastMsg(c) for c in (
     mavlink.MAVLink_attitude_message, mavlink.MAVLink_attitude_quaternion_message,
@@ -149,23 +113,16 @@ class Codec:
 
     def encode_fast(self, fm: FastMsg, *wire_values) -> bytes:
         """Pack one message from wire-ordered values; byte-identical to pymavlink's pack
-        (MAVLink 2, trailing payload zeros truncated, CRC with crc_extra, optional signature)."""
-        payload = fm.payload.pack(*wire_values)
-        payload = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2: the first byte is never cut
+        (`mavlink_fast.pack_frame`, signed with this codec's key and stream timestamp)."""
         mav = self.mav
         key = self._key
-        msg_id = fm.id
-        body = _HDR2.pack(0xFD, len(payload), 1 if key is not None else 0, 0, mav.seq, mav.srcSystem,
-                          mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16) + payload
+        frame = pack_frame(fm.id, fm.payload.pack(*wire_values), mav.seq, mav.srcSystem, mav.srcComponent,
+                           0 if key is None else 1)
         mav.seq = (mav.seq + 1) & 0xFF
-        crc = _mcrf4xx(fm.crc_extra, _mcrf4xx(body[1:], 0xFFFF))
-        frame = body + crc.to_bytes(2, "little")
         if key is not None:
             sg = mav.signing
-            # signature = SHA-256(key + frame + link_id + timestamp48)[:6]
-            frame += bytes([sg.link_id]) + sg.timestamp.to_bytes(6, "little")
+            frame = sign_frame(frame, key, sg.link_id, sg.timestamp)
             sg.timestamp += 1
-            frame += hashlib.sha256(key + frame).digest()[:6]
         return frame
 
     @staticmethod
@@ -174,34 +131,15 @@ class Codec:
         a single-frame datagram fails its CRC (dropped, as pymavlink drops it); None otherwise
         (pymavlink parses the datagram: also when one frame of several is corrupt, so the good
         ones are kept exactly as it keeps them)."""
-        out = []
-        k, n = 0, len(data)
-        while k < n:
-            if n - k < 12 or data[k] != 0xFD or data[k + 2] != 0:
-                return None
-            end = k + 12 + data[k + 1]
-            if end > n:
-                return None
-            fr = _FAST_RX.get(data[k + 7] | (data[k + 8] << 8) | (data[k + 9] << 16))
-            if fr is None:
-                return None
-            cls, extra, size, layout, flat = fr
-            frame = data[k:end]
-            if _mcrf4xx(extra, _mcrf4xx(frame[1:-2], 0xFFFF)) != (frame[-2] | (frame[-1] << 8)):
-                return "crc" if k == 0 and end == n else None
-            payload = frame[10:-2]
-            if len(payload) < size:
-                payload += bytes(size - len(payload))  # MAVLink 2 truncated trailing zeros
-            t = cls.unpacker.unpack(payload[:size])
-            if flat:
-                m = cls(*[t[tip] for tip, _ in layout])
-            else:
-                m = cls(*[t[tip] if L == 1 else list(t[tip:tip + L]) for tip, L in layout])
-            m._header = mavlink.MAVLink_header(cls.id, 0, frame[3], frame[1], frame[4], frame[5], frame[6])
-            m._signed = False
-            out.append(m)
-            k = end
-        return out if out else None
+        starts: list[int] = []
+        fast, rest, bad = split_frames(data, ALL_IDS, _FAST_RX, starts)
+        if rest:
+            return None
+        if bad:
+            return "crc" if bad == 1 and not fast else None
+        if not fast:
+            return None
+        return [message_from_fields(_RX_SPEC[f[0]], f[3], data, k) for f, k in zip(fast, starts)]
 
     def parse_datagram(self, data: bytes) -> list:
         """Decode every whole frame of one datagram; drop and count the rest. Never raises."""

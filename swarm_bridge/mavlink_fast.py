@@ -1,62 +1,92 @@
-"""MAVLink 2 framing without pymavlink's objects, for the frames the control loop handles every tick.
+"""MAVLink 2 framing without pymavlink's objects: the one framer and frame reader of both sides.
 
-Per tick an agent sends SET_POSITION_TARGET_LOCAL_NED (#84) and, in rigid-body mode,
-SET_ATTITUDE_TARGET (#82), and reads ATTITUDE_QUATERNION (#31) and LOCAL_POSITION_NED (#32) at
-50 Hz. pymavlink builds a message object, a header object and a CRC object for each frame and
-walks a parser state machine for each one it reads; that is about a fifth of an agent's CPU when
-20+ processes share two cores. Here a frame is one struct pack or unpack and one CRC call.
+The hot frames go through here: the agent's SET_POSITION_TARGET_LOCAL_NED (#84) and
+SET_ATTITUDE_TARGET (#82) each tick and the telemetry it reads (#31, #32); the SITL stub's
+telemetry (`FastMsg`, signed or not) and the setpoints it reads. pymavlink builds a message
+object, a header object and a CRC object for each frame and walks a parser state machine for each
+one it reads; here a frame is one struct pack or unpack and one CRC call.
 
-Frame (MAVLink 2, unsigned): magic 0xFD, len, incompat_flags, compat_flags, seq, sysid, compid,
-msgid (3 bytes LE), payload (trailing zero bytes stripped), CRC-16/MCRF4XX over bytes 1.. of the
-header and the payload, then the message's crc_extra byte. Sent frames are byte for byte what
-pymavlink's `pack()` gives (tests/test_mavlink_fast.py checks it). Signed links keep pymavlink, which signs
-and checks signatures (with `mavlink_signing.check_signature`: verified before the stream
-timestamp advances); so do MAVLink 1 frames and every other message.
+Frame (MAVLink 2): magic 0xFD, len, incompat_flags, compat_flags, seq, sysid, compid, msgid
+(3 bytes LE), payload (trailing zero bytes stripped, the first never), CRC-16/MCRF4XX over bytes
+1.. of the header and the payload, then the message's crc_extra byte; signed (incompat bit 0):
+link id, 48-bit timestamp, 48-bit signature. Sent frames are byte for byte what pymavlink's
+`pack()` gives (tests/test_mavlink_fast.py, tests/test_sitl_protocol.py check it). Checking
+signatures on receipt stays with pymavlink (`mavlink_signing.check_signature`: verified before
+the stream timestamp advances); so do MAVLink 1 frames and every other message.
 """
 
 from __future__ import annotations
 
+import hashlib
 import struct
 
 from pymavlink.dialects.v20 import common as mavlink
 
 try:  # pymavlink's own fast CRC (a dependency of pymavlink)
-    from fastcrc.crc16 import mcrf4xx as _crc16
+    from fastcrc.crc16 import mcrf4xx as crc16
 except ImportError:  # pragma: no cover - the slow path still works
-    def _crc16(data: bytes, crc: int = 0xFFFF) -> int:
+    def crc16(data: bytes, crc: int = 0xFFFF) -> int:
         for b in data:
             tmp = b ^ (crc & 0xFF)
             tmp = (tmp ^ (tmp << 4)) & 0xFF
             crc = (crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)
         return crc & 0xFFFF
 
-__all__ = ["FAST_RX", "pack_frame", "frame_of", "split_frames"]
+__all__ = ["FAST_RX", "FastMsg", "ALL_IDS", "crc16", "pack_frame", "sign_frame", "frame_of", "split_frames",
+           "rx_spec", "message_from_fields"]
 
-_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid (lo 16, hi 8)
-_CRC = struct.Struct("<H")
+HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid (lo 16, hi 8)
 _SP84 = mavlink.MAVLink_set_position_target_local_ned_message
 _SP82 = mavlink.MAVLink_set_attitude_target_message
-_CRC_EXTRA_BYTE = {m.id: bytes((m.crc_extra,)) for m in (_SP84, _SP82, mavlink.MAVLink_attitude_quaternion_message,
+CRC_EXTRA = {msg_id: bytes((cls.crc_extra,)) for msg_id, cls in mavlink.mavlink_map.items()}
+
+# messages the agent's link reads here: msg id -> (payload struct, crc_extra byte)
+FAST_RX = {m.id: (m.unpacker, CRC_EXTRA[m.id]) for m in (mavlink.MAVLink_attitude_quaternion_message,
                                                            mavlink.MAVLink_local_position_ned_message)}
 
-# messages read here: msg id -> (payload struct, crc_extra byte)
-FAST_RX = {m.id: (m.unpacker, _CRC_EXTRA_BYTE[m.id]) for m in (mavlink.MAVLink_attitude_quaternion_message,
-                                                                mavlink.MAVLink_local_position_ned_message)}
+
+class _AllIds:
+    """`wanted` for split_frames that keeps every frame it does not decode itself."""
+
+    def __contains__(self, msg_id) -> bool:
+        return True
 
 
-def pack_frame(msg_id: int, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
-    """One unsigned MAVLink 2 frame of `payload` (full length; trailing zeros are stripped)."""
-    n = len(payload)
-    while n > 1 and payload[n - 1] == 0:
-        n -= 1
-    head = _HEADER.pack(0xFD, n, 0, 0, seq, sysid, compid, msg_id & 0xFFFF, msg_id >> 16)
-    body = payload[:n]
-    crc = _crc16(_CRC_EXTRA_BYTE[msg_id], _crc16(body, _crc16(head[1:], 0xFFFF)))
-    return b"".join((head, body, _CRC.pack(crc)))
+ALL_IDS = _AllIds()
+
+
+def pack_frame(msg_id: int, payload: bytes, seq: int, sysid: int, compid: int, incompat: int = 0) -> bytes:
+    """One MAVLink 2 frame of `payload` (full length; trailing zeros are stripped). `incompat` 1:
+    the signed flag (append the signature with `sign_frame`)."""
+    body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2: the first byte is never cut
+    frame = HEADER.pack(0xFD, len(body), incompat, 0, seq, sysid, compid, msg_id & 0xFFFF, msg_id >> 16) + body
+    return frame + crc16(CRC_EXTRA[msg_id], crc16(frame[1:], 0xFFFF)).to_bytes(2, "little")
+
+
+def sign_frame(frame: bytes, key: bytes, link_id: int, timestamp: int) -> bytes:
+    """A frame packed with incompat = 1, signed: + link_id, timestamp (48 bits, 10 us units since
+    2015-01-01), signature = SHA-256(key + frame + link_id + timestamp)[:6]."""
+    frame += bytes((link_id,)) + timestamp.to_bytes(6, "little")
+    return frame + hashlib.sha256(key + frame).digest()[:6]
+
+
+class FastMsg:
+    """Pre-resolved layout of one message type for packing from wire-ordered values (hot telemetry).
+
+    Values are given in WIRE order (pymavlink's `ordered_fieldnames`, arrays flattened); for the
+    messages used this way wire order equals declaration order (checked here)."""
+
+    def __init__(self, cls):
+        self.cls = cls
+        self.id = cls.id
+        self.crc_extra = CRC_EXTRA[cls.id]
+        self.payload = cls.unpacker  # struct.Struct of the full MAVLink 2 payload, wire order
+        if list(cls.orders) != list(range(len(cls.orders))):
+            raise ValueError(f"{cls.msgname}: wire order differs from declaration order")
 
 
 def frame_of(msg, seq: int, sysid: int, compid: int) -> bytes | None:
-    """The frame of a #84 or #82 message object (as setpoints.py builds them), else None."""
+    """The unsigned frame of a #84 or #82 message object (as setpoint_messages builds them), else None."""
     if type(msg) is _SP84:
         payload = _SP84.unpacker.pack(
             msg.time_boot_ms, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz, msg.yaw,
@@ -70,7 +100,31 @@ def frame_of(msg, seq: int, sysid: int, compid: int) -> bytes | None:
     return None
 
 
-def split_frames(data: bytes, wanted: frozenset, fast_rx: dict = FAST_RX) -> tuple[list, bytes, int]:
+def rx_spec(cls) -> tuple:
+    """How `message_from_fields` builds a `cls` from its unpacked wire tuple t, as pymavlink's
+    decode does: per declared field (tip, L): t[tip] if L == 1, else list(t[tip:tip + L]).
+    -> (cls, layout, flat: no arrays)."""
+    if any(f.startswith("char") for f in cls.fieldtypes):
+        raise ValueError(f"{cls.msgname}: char fields are not supported by the receive fast path")
+    lengths = cls.lengths
+    layout = [(sum(lengths[:o]), lengths[o]) for o in cls.orders]
+    return cls, layout, sum(lengths) == len(lengths)
+
+
+def message_from_fields(spec: tuple, t: tuple, data: bytes, k: int):
+    """The pymavlink message object of the frame at data[k:] (fields `t` from split_frames), with
+    the header pymavlink's parser would give it (unsigned)."""
+    cls, layout, flat = spec
+    if flat:
+        m = cls(*[t[tip] for tip, _ in layout])
+    else:
+        m = cls(*[t[tip] if L == 1 else list(t[tip:tip + L]) for tip, L in layout])
+    m._header = mavlink.MAVLink_header(cls.id, 0, data[k + 3], data[k + 1], data[k + 4], data[k + 5], data[k + 6])
+    m._signed = False
+    return m
+
+
+def split_frames(data: bytes, wanted, fast_rx: dict = FAST_RX, starts: list | None = None) -> tuple[list, bytes, int]:
     """Walk the frames of one datagram (MAVLink 2: 10-byte header, payload, CRC 2, signature 13
     if incompat bit 0; MAVLink 1: 6-byte header).
 
@@ -79,7 +133,9 @@ def split_frames(data: bytes, wanted: frozenset, fast_rx: dict = FAST_RX) -> tup
     `wanted`, concatenated, for pymavlink (signed frames, MAVLink 1, anything unparseable: the
     rest of the datagram from there is kept, so the dialect's parser counts it as BAD_DATA);
     bad = `fast_rx` frames dropped for a wrong CRC. Frames of other ids are skipped unparsed.
-    fast_rx={} only filters (a signed link: pymavlink checks every signature).
+    fast_rx={} only filters (a signed link: pymavlink checks every signature); wanted=ALL_IDS
+    keeps every other frame in `rest`. `starts`: if given, the offset of each `fast` frame is
+    appended to it.
     """
     fast, rest, bad = [], [], 0
     k, n = 0, len(data)
@@ -93,13 +149,15 @@ def split_frames(data: bytes, wanted: frozenset, fast_rx: dict = FAST_RX) -> tup
             if spec is not None and k + size <= n:
                 unpacker, extra = spec
                 end = k + 10 + plen
-                if _crc16(extra, _crc16(data[k + 1:end], 0xFFFF)) == (data[end] | (data[end + 1] << 8)):
+                if crc16(extra, crc16(data[k + 1:end], 0xFFFF)) == (data[end] | (data[end + 1] << 8)):
                     payload = data[k + 10:end]
                     if plen < unpacker.size:  # MAVLink 2 truncated the trailing zeros
                         payload = payload + bytes(unpacker.size - plen)
                     elif plen > unpacker.size:
                         payload = payload[:unpacker.size]
                     fast.append((msg_id, data[k + 5], data[k + 6], unpacker.unpack(payload)))
+                    if starts is not None:
+                        starts.append(k)
                 else:
                     bad += 1
                 k += size
