@@ -137,6 +137,8 @@ class Codec:
             return None
         if bad:
             return "crc" if bad == 1 and not fast else None
+        if len(fast) == 1:  # the common datagram: one #84
+            return [message_from_fields(_RX_SPEC[fast[0][0]], fast[0][3], data, 0)]
         if not fast:
             return None
         return [message_from_fields(_RX_SPEC[f[0]], f[3], data, k) for f, k in zip(fast, starts)]

@@ -18,6 +18,7 @@ the stream timestamp advances); so do MAVLink 1 frames and every other message.
 from __future__ import annotations
 
 import hashlib
+import operator
 import struct
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -38,6 +39,7 @@ __all__ = ["FAST_RX", "FastMsg", "ALL_IDS", "crc16", "pack_frame", "sign_frame",
 HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid (lo 16, hi 8)
 _SP84 = mavlink.MAVLink_set_position_target_local_ned_message
 _SP82 = mavlink.MAVLink_set_attitude_target_message
+_Header = mavlink.MAVLink_header
 CRC_EXTRA = {msg_id: bytes((cls.crc_extra,)) for msg_id, cls in mavlink.mavlink_map.items()}
 
 # messages the agent's link reads here: msg id -> (payload struct, crc_extra byte)
@@ -103,23 +105,24 @@ def frame_of(msg, seq: int, sysid: int, compid: int) -> bytes | None:
 def rx_spec(cls) -> tuple:
     """How `message_from_fields` builds a `cls` from its unpacked wire tuple t, as pymavlink's
     decode does: per declared field (tip, L): t[tip] if L == 1, else list(t[tip:tip + L]).
-    -> (cls, layout, flat: no arrays)."""
+    -> (cls, layout, pick): pick(t) gives the arguments directly when no field is an array, else None."""
     if any(f.startswith("char") for f in cls.fieldtypes):
         raise ValueError(f"{cls.msgname}: char fields are not supported by the receive fast path")
     lengths = cls.lengths
     layout = [(sum(lengths[:o]), lengths[o]) for o in cls.orders]
-    return cls, layout, sum(lengths) == len(lengths)
+    pick = operator.itemgetter(*[tip for tip, _ in layout]) if sum(lengths) == len(lengths) else None
+    return cls, layout, pick
 
 
 def message_from_fields(spec: tuple, t: tuple, data: bytes, k: int):
     """The pymavlink message object of the frame at data[k:] (fields `t` from split_frames), with
     the header pymavlink's parser would give it (unsigned)."""
-    cls, layout, flat = spec
-    if flat:
-        m = cls(*[t[tip] for tip, _ in layout])
+    cls, layout, pick = spec
+    if pick is not None:
+        m = cls(*pick(t))
     else:
         m = cls(*[t[tip] if L == 1 else list(t[tip:tip + L]) for tip, L in layout])
-    m._header = mavlink.MAVLink_header(cls.id, 0, data[k + 3], data[k + 1], data[k + 4], data[k + 5], data[k + 6])
+    m._header = _Header(cls.id, 0, data[k + 3], data[k + 1], data[k + 4], data[k + 5], data[k + 6])
     m._signed = False
     return m
 
