@@ -41,11 +41,12 @@ from typing import TYPE_CHECKING
 
 from controllers import geodesy
 from swarm_bridge.autopilot_profiles import NAMES as AUTOPILOTS
-from swarm_bridge.autopilot_profiles import AutopilotProfile, profile, px4_custom_mode
+from swarm_bridge.autopilot_profiles import px4_custom_mode
 
 from .commands import (ACCEPTED, ALT_M, DENIED, INTERVAL_US, MSG_ID, U8, UNSUPPORTED, Arg, check_params,
                        spec)
 from .mav import Codec, derive_key, mavlink
+from .params import _param_id, _params  # noqa: F401  (_params: tests/test_sitl_fuzz.py)
 from .world import W_BODY, W_YAW_RATE
 
 if TYPE_CHECKING:
@@ -77,24 +78,6 @@ class GeoOrigin(geodesy.Geodetic):
 
 
 LOCAL_FRAMES = ("shared", "home")
-
-
-@dataclass
-class Param:
-    value: float
-    ptype: int  # MAV_PARAM_TYPE: 6 INT32, 9 REAL32
-    lo: float
-    hi: float
-
-
-def _params(autopilot: str | AutopilotProfile, sysid: int, max_speed: float) -> dict[str, Param]:
-    """The parameters of one vehicle of flavour `autopilot` (its profile's, with the read-only
-    ones bound to the vehicle's system id and --max-speed)."""
-    out = {}
-    for ps in profile(autopilot).params:
-        value, lo, hi = ps.value_range(sysid, max_speed)
-        out[ps.name] = Param(value, ps.ptype, lo, hi)
-    return out
 
 
 _BAD_TEXT = {
@@ -476,12 +459,6 @@ class Vehicle:
         else:
             v = float(par.value)
         self.send(mavlink.MAVLink_param_value_message(name.encode(), v, par.ptype, len(self.param_names), k))
-
-
-def _param_id(raw) -> str:
-    if isinstance(raw, bytes):
-        raw = raw.decode(errors="replace")
-    return raw.split("\x00", 1)[0]
 
 
 _HANDLERS = {
