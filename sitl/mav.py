@@ -89,6 +89,7 @@ class Codec:
         self.mav.robust_parsing = True
         self.stats = ParseStats()
         self._key = None if secret_key is None else bytes(secret_key)
+        self._incompat = 0 if secret_key is None else 1  # MAVLINK_IFLAG_SIGNED
         if secret_key is not None:
             if len(secret_key) != 32:
                 raise SigningKeyError("signing key must be 32 bytes")
@@ -115,10 +116,10 @@ class Codec:
         """Pack one message from wire-ordered values; byte-identical to pymavlink's pack
         (`mavlink_fast.pack_frame`, signed with this codec's key and stream timestamp)."""
         mav = self.mav
-        key = self._key
         frame = pack_frame(fm.id, fm.payload.pack(*wire_values), mav.seq, mav.srcSystem, mav.srcComponent,
-                           0 if key is None else 1)
+                           self._incompat)
         mav.seq = (mav.seq + 1) & 0xFF
+        key = self._key
         if key is not None:
             sg = mav.signing
             frame = sign_frame(frame, key, sg.link_id, sg.timestamp)
