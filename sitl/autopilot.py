@@ -313,7 +313,7 @@ class Vehicle:
                 return DENIED, None
             if fl.refuse_arm[i]:
                 self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "PreArm: fault injected (--refuse-arm)")
-                return (DENIED if fl.px4 else FAILED), None
+                return self.profile.refusal, None
             w.armed[i] = True
             w.follow[i] = self._following()
             return ACCEPTED, None
