@@ -116,7 +116,9 @@ class MissionConfig:
     the ground at its home and flies preflight -> arm -> take off -> wait for the swarm ->
     formation -> land. takeoff_altitude_m: metres above home for every vehicle (None: each
     vehicle's own start altitude, -z of its [initial] position). quorum: airborne, reporting
-    vehicles needed before formation control starts (None: all n). land_at_end: land and
+    vehicles needed before formation control starts (None: all n); the monitor's rows start
+    with them, and convergence is judged on the vehicles that fly (a failed or lost one leaves
+    the metrics: docs/flying.md, Quorum). land_at_end: land and
     confirm disarmed when the agent is stopped (false: hold). tolerance: the convergence
     threshold on max |b - b*| for flights of real autopilots, whose position loops hold to a
     centimetre or two (a 2 m bearing is then good to ~0.01; [sim] tolerance is the stub's).

@@ -589,5 +589,6 @@ class GroundSensors:
             if now >= next_stats:
                 self.event(EventCode.GENERIC, "counters " + json.dumps(self.stats(), separators=(",", ":")))
                 next_stats = now + o.stats_period_s
+        self.event(EventCode.GENERIC, "counters " + json.dumps(self.stats(), separators=(",", ":")))  # the final ones
         self.event(EventCode.STOPPED, "sensors: stopped")
         return 0

@@ -166,3 +166,201 @@ def test_flight_exit_codes():
     assert flight_exit_code(dict(lost, on_ground=[0])) == 1  # a survivor still in the air
     assert flight_exit_code(dict(lost, dead_agents={"agent2": 1})) == 1  # an agent crashed, its vehicle flies on
     assert flight_exit_code(dict(lost, error="sensors: exited")) == 1
+
+
+# ------------------------------------------------------------------ real ArduCopter
+
+class PausableRelay:
+    """A TCP relay 127.0.0.1:port -> target that can stop delivering (paused: bytes read in
+    either direction are discarded, the connections stay up: a radio link that goes silent)."""
+
+    def __init__(self, target: tuple[str, int]) -> None:
+        self.target = target
+        self.paused = threading.Event()
+        self.dropped = 0
+        self._srv = socket.create_server(("127.0.0.1", 0))
+        self.port = self._srv.getsockname()[1]
+        self._socks: list[socket.socket] = [self._srv]
+        self._closed = False
+        self._threads = [threading.Thread(target=self._accept, daemon=True)]
+        self._threads[0].start()
+
+    def _accept(self) -> None:
+        while not self._closed:
+            try:
+                a, _ = self._srv.accept()
+                b = socket.create_connection(self.target, timeout=5.0)
+            except OSError:
+                continue
+            self._socks += [a, b]
+            for src, dst in ((a, b), (b, a)):
+                t = threading.Thread(target=self._pipe, args=(src, dst), daemon=True)
+                t.start()
+                self._threads.append(t)
+
+    def _pipe(self, src: socket.socket, dst: socket.socket) -> None:
+        try:
+            while not self._closed:
+                data = src.recv(65536)
+                if not data:
+                    break
+                if self.paused.is_set():
+                    self.dropped += len(data)
+                    continue
+                dst.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (src, dst):
+                try:
+                    s.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+    def close(self) -> None:
+        self._closed = True
+        for s in self._socks:
+            try:
+                s.close()
+            except OSError:
+                pass
+        for t in self._threads:
+            t.join(timeout=2.0)
+
+
+class _RelayedFlight(FlightRehearsal):
+    """The ArduCopter flight, with vehicle STALLED's sensor link through a PausableRelay."""
+
+    STALLED = 1
+
+    relay: PausableRelay | None = None
+
+    def sensors_url(self, i: int) -> str:
+        url = super().sensors_url(i)
+        if i != self.STALLED:
+            return url
+        host, port = url.split(":")[1:]
+        self.relay = PausableRelay((host, int(port)))
+        return f"tcp:127.0.0.1:{self.relay.port}"
+
+
+STALLED, KILLED = _RelayedFlight.STALLED, 2
+FORMATION_S = 60.0
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    if ARDUCOPTER is None:
+        pytest.skip("no ArduCopter SITL build (../shared/autopilots/ardupilot/arducopter or $SWARM_BRIDGE_ARDUCOPTER)")
+    tmp = tmp_path_factory.mktemp("ap_faults")
+    before = _autopilot_pids()
+    cfg = RehearsalConfig(scenario="tetra4", airframe="multirotor", duration=FORMATION_S, record=False,
+                          run_dir=str(tmp / "run"))
+    rh = _RelayedFlight(cfg, kinds=["ardupilot"] * 4, binaries={"ardupilot": ARDUCOPTER})
+    try:
+        rh.start()
+        assert rh.wait_until(lambda: len(rh.core.rows) >= 20, 30, watch=()), "no formation rows"
+        yield rh
+    finally:
+        rh.stop()
+        if rh.relay is not None:
+            rh.relay.close()
+    time.sleep(0.5)
+    assert not _autopilot_pids() - before, "ArduCopter processes left behind"
+    assert all(c.poll() is not None for c in rh.sup.children)
+
+
+def _fresh_states(rh, i, t_wall, k=3, timeout=10.0):
+    got = []
+
+    def pred():
+        st = rh.last_state.get(i)
+        if st is not None and st.t_wall > t_wall and (not got or st.seq != got[-1].seq):
+            got.append(st)
+        return len(got) >= k
+
+    assert rh.wait_until(pred, timeout, watch=()), f"agent {i}: no fresh State"
+    return got[-1]
+
+
+def _sensor_events(rh, code, t_wall):
+    return [e.text for e in rh.events if e.source == S.SOURCE_SENSORS and e.code == code and e.t_wall >= t_wall]
+
+
+@need_ardupilot
+def test_stalled_telemetry_holds_that_vehicle_and_recovers(flight):
+    from swarm_bridge.bus import keys
+    from swarm_bridge.bus.session import BusSubscriber
+
+    rh = flight
+    stale_before = rh.last_state[STALLED].stale
+    cams = BusSubscriber(rh.hub, keys.all_agents(rh.run_id, "camera"), n=rh.scenario.n, pull=True)
+    try:
+        t_pause = time.time()
+        rh.relay.paused.set()
+        held = lambda: (st := rh.last_state.get(STALLED)) is not None and st.t_wall > t_pause \
+            and st.flags & S.STATE_STALE and st.flags & S.STATE_HOLD  # noqa: E731
+        assert rh.wait_until(held, 5.0, watch=()), "the stalled vehicle's agent did not hold"
+        t_held = time.time() - t_pause
+        cams.poll()  # what was measured before the stall took effect
+        time.sleep(4.0)
+        seen = [(msg.agent, set(msg.ids.tolist())) for msg, _ in cams.poll()]
+        st = rh.last_state[STALLED]
+        assert np.all(np.nan_to_num(st.sp_v_ned) == 0.0), f"a stale agent sends {st.sp_v_ned}"
+        assert st.stale > stale_before
+        assert seen and all(a != STALLED and STALLED not in ids for a, ids in seen), \
+            "the stalled vehicle was measured, or measured others, from stale telemetry"
+        for i in (0, 2, 3):
+            st = _fresh_states(rh, i, t_pause + 1.0)
+            assert st.flags & S.STATE_OFFBOARD and not st.flags & (S.STATE_HOLD | S.STATE_STALE), (i, st.flags)
+            assert np.all(np.isfinite(st.sp_v_ned))
+        assert any(f"vehicle {STALLED}: telemetry stale" in t for t in _sensor_events(rh, S.EventCode.STALE, t_pause))
+        assert rh.relay.dropped > 0
+    finally:
+        t_resume = time.time()
+        rh.relay.paused.clear()
+        cams.close()
+    resumed = lambda: (st := rh.last_state.get(STALLED)) is not None and st.t_wall > t_resume + 0.2 \
+        and not st.flags & (S.STATE_STALE | S.STATE_HOLD)  # noqa: E731
+    assert rh.wait_until(resumed, 5.0, watch=()), "the stalled vehicle did not resume"
+    print(f"\nstall: held after {t_held:.2f} s, resumed after {time.time() - t_resume:.2f} s")
+    assert any(f"vehicle {STALLED}: telemetry fresh" in t for t in _sensor_events(rh, S.EventCode.RESUMED, t_resume))
+
+
+@need_ardupilot
+def test_killed_autopilot_the_others_fly_on(flight):
+    rh = flight
+    ap = rh.fleet.children[KILLED]
+    assert os.readlink(f"/proc/{ap.pid}/exe").endswith("arducopter")
+    t_kill = time.time()
+    os.kill(ap.pid, signal.SIGKILL)
+    agent = rh.agent(KILLED)
+    assert rh.wait_until(lambda: agent.poll() is not None, 10.0, watch=()), "its agent did not notice"
+    print(f"\nkill: agent {KILLED} exited {agent.poll()} after {time.time() - t_kill:.2f} s")
+    assert agent.poll() == 3  # heartbeat lost
+    assert rh.wait_until(lambda: any(e.source == KILLED and e.code == S.EventCode.HEARTBEAT_LOST for e in rh.events)
+                         and rh.core.excluded[KILLED], 5.0, watch=()), "HEARTBEAT_LOST not reported"
+    for i in (0, 1, 3):
+        st = _fresh_states(rh, i, time.time(), k=5)
+        assert st.flags & S.STATE_OFFBOARD and not st.flags & S.STATE_HOLD, (i, st.flags)
+        assert np.all(np.isfinite(st.sp_v_ned)) and rh.agent(i).running
+
+
+@need_ardupilot
+def test_after_the_faults_the_others_converge_land_and_the_run_says_so(flight):
+    rh = flight
+    rh.run()
+    rh.stop()
+    s = rh.summary()
+    print("\nsummary:", {k: s.get(k) for k in ("converged", "bearing_error", "time_to_converge", "flight_failed",
+                                               "vehicles_lost", "landed_vehicles", "on_ground", "formation_vehicles",
+                                               "failsafe_events", "measurements_dropped", "stale_ticks_by_agent",
+                                               "sensors", "dead_agents", "exit_codes", "phase_times_s")})
+    assert s["formation_vehicles"] == [0, 1, 3], s
+    assert s["vehicles_lost"] == [KILLED] and s["flight_failed"] == [KILLED], s
+    assert s["converged"] and s["bearing_error"] < s["tolerance"], s
+    assert s["landed_vehicles"] == [0, 1, 3] and s["on_ground"] == [0, 1, 3] and not s["landed"], s
+    assert s["dead_agents"] == {f"agent{KILLED}": 3}, s
+    assert s["stale_ticks_by_agent"][STALLED] > 0, s
+    assert s["sensors"]["stale"][STALLED] > 0 and s["sensors"]["stale"][KILLED] > 0, s
+    assert exit_code(s) == EXIT_DEGRADED, s
