@@ -63,19 +63,31 @@ class TelemetryStreams:
             self.interval[s, i] = self._ticks(1e6 / self.streams[s].default_hz)
         else:
             self.interval[s, i] = self._ticks(interval_us)
-        self.next_due[s, i] = self.world.tick
+        iv = max(1, int(self.interval[s, i]))
+        # the stream's grid (telemetry()), from the next tick on (this tick's telemetry has run)
+        self.next_due[s, i] = -(-(self.world.tick + 1) // iv) * iv
 
 
     def telemetry(self) -> None:
-        """Encode every stream due at the current tick into the vehicles' outboxes."""
+        """Encode every stream due at the current tick into the outboxes of the vehicles that
+        have a client.
+
+        Each stream runs on the grid of multiples of its interval in ticks, with or without a
+        client (as an autopilot's streams run whether anyone listens): every vehicle at the same
+        rate reports at the same ticks, however its agent's requests and connection were timed,
+        so a stream is built once per period for all of them instead of on most ticks for a few
+        (a builder's cost is per call, not per vehicle)."""
         tick = self.world.tick
-        due_all = (self.next_due <= tick) & (self.interval > 0) & self.has_client
+        due_all = (self.next_due <= tick) & (self.interval > 0)
         if not due_all.any():
             return
         for s in np.nonzero(due_all.any(axis=1))[0]:
-            idx = np.nonzero(due_all[s])[0]
-            self.next_due[s, idx] = tick + self.interval[s, idx]
-            self._builders[s](idx)
+            due = np.nonzero(due_all[s])[0]
+            iv = self.interval[s, due]
+            self.next_due[s, due] = (tick // iv + 1) * iv
+            idx = due[self.has_client[due]]
+            if len(idx):
+                self._builders[s](idx)
 
     # -- telemetry builders (vectorized per stream over the due vehicles) ---------------------------
     def _time_boot_ms(self) -> int:

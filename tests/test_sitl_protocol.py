@@ -52,9 +52,9 @@ def test_default_telemetry_rates_and_identity(px4):
     assert hb.autopilot == 12 and hb.type == 2 and hb.custom_mode == px4_custom_mode(4, 3)
     assert hb.custom_mode == (4 << 16) | (3 << 24) and not hb.base_mode & 128
     st = [m for m in msgs if m.get_type() == "SYSTEM_TIME"][-1]
-    # sim time, not wall time: streams start with the first tick after the client appeared
-    # (tick 3), 1 Hz -> ticks 3, 203 (402 ticks run)
-    assert sitl.world.tick == 402 and st.time_boot_ms == 203 * 5
+    # sim time, not wall time: every stream runs on the grid of its interval, whenever the
+    # client appeared (tick 3): 1 Hz -> ticks 200, 400 (402 ticks run)
+    assert sitl.world.tick == 402 and st.time_boot_ms == 400 * 5
 
 
 def test_command_acks_go_to_the_sender_with_truthful_results(px4):
