@@ -45,6 +45,7 @@ from typing import Any, Callable
 
 from controllers.scenario import Scenario, load_scenario
 from swarm_bridge import autopilot_profiles, procs
+from swarm_bridge.agent_hosts import ReadyLines, agent_groups, child_name
 from swarm_bridge.bus import keys
 from swarm_bridge.bus import schema as S
 from swarm_bridge.bus.timegate import JUMP, TimeGate
@@ -128,6 +129,7 @@ class RehearsalConfig:
     # on both sides per message; the recorder needs throughput, not latency). Agents unaffected.
     recorder_batched: bool = True
     agent_start_retries: int = 2  # restarts of an agent whose lifecycle failed (exit 1 before ready)
+    agents_per_process: int = 1  # k agents hosted per process (swarm_bridge.agent_hosts); 1: one per vehicle
     table_stream: Any = None  # None: no live table; else a text stream
     table_period_s: float = 0.5
     extra_agent_args: tuple[str, ...] = ()
@@ -303,6 +305,9 @@ class Rehearsal:
         self.all_states: deque = deque(maxlen=keep)
         self._rejected_by_subs = 0  # schema rejections of the hub's subscribers, kept after they close
         self.agent_restarts = 0
+        self.agent_groups = agent_groups(self.scenario.n, cfg.agents_per_process)
+        self._group_of = {i: g for g in self.agent_groups for i in g}
+        self._ready_lines = ReadyLines()
         self.dead_agents: dict[str, int | None] = {}  # agents that exited on their own (not restarted): exit code
         self._dead_seen: set[tuple[str, int]] = set()
         self.params_set: dict[str, float] = {}
@@ -345,8 +350,9 @@ class Rehearsal:
         if self.cfg.bus_auth != "none":
             from swarm_bridge.bus import security
 
-            self.creds = security.RunCredentials.make(self.run_dir / "bus", self.run_id, security.roles(self.scenario.n),
-                                                      auth=self.cfg.bus_auth)
+            hosts = [security.host_role(g) for g in self.agent_groups if len(g) > 1]
+            self.creds = security.RunCredentials.make(self.run_dir / "bus", self.run_id,
+                                                      security.roles(self.scenario.n) + hosts, auth=self.cfg.bus_auth)
             overrides.update(security.router_overrides(self.creds))
             scheme = self.creds.scheme
         elif self.cfg.zenoh_config is not None:
@@ -406,8 +412,16 @@ class Rehearsal:
         return str(path)
 
     def agent_argv(self, i: int) -> list[str]:
-        return child_argv("swarm-bridge", "agent", "--scenario", self.scenario_arg, "--id", str(i),
-                          "--mavlink", self.mavlink_url(i), *self._common_bus_args(f"agent-{i}"),
+        """The process of agent i's group: `swarm-bridge agent --id I`, or `--ids A-B` for a host."""
+        ids = self._group_of[i]
+        if len(ids) > 1:
+            from swarm_bridge.bus.security import host_role
+
+            who = ["--ids", f"{ids[0]}-{ids[-1]}", *(a for j in ids for a in ("--mavlink", self.mavlink_url(j))),
+                   *self._common_bus_args(host_role(ids))]
+        else:
+            who = ["--id", str(i), "--mavlink", self.mavlink_url(i), *self._common_bus_args(f"agent-{i}")]
+        return child_argv("swarm-bridge", "agent", "--scenario", self.scenario_arg, *who,
                           "--mode", self.cfg.airframe, "--arm",
                           "--connect-timeout", repr(float(self.cfg.ready_timeout) + 30.0), *self.cfg.extra_agent_args)
 
@@ -479,10 +493,10 @@ class Rehearsal:
             while not want <= w.alive:
                 if time.monotonic() > deadline:
                     missing = sorted(keys.agent_from_key(k) for k in want - w.alive)
-                    c = self.sup.get(f"agent{missing[0]}")
+                    c = self.agent(missing[0])
                     raise procs.ChildError(c.name, f"no bus liveliness token after {timeout:g} s", c.tail())
                 for i in ids:
-                    c = self.sup.get(f"agent{i}")
+                    c = self.agent(i)
                     if c.poll() is not None:
                         raise procs.ChildError(c.name, f"exited with code {c.poll()} during start-up", c.tail())
                 if self.stop_event.is_set():
@@ -494,19 +508,22 @@ class Rehearsal:
         each agent's ready line (its control loop runs)."""
         n = self.scenario.n
         try:
-            for i in range(n):
-                self.start_agent(i, wait=False)
+            for g in self.agent_groups:
+                self.start_agent(g[0], wait=False)
             self._wait_alive(list(range(n)), self.cfg.ready_timeout)
             self.sup.start("sitl", self.sitl_argv(), ready=SITL_READY, ready_timeout=self.cfg.ready_timeout)
             self.configure_vehicles()
             deadline = time.monotonic() + self.cfg.ready_timeout
             for i in range(n):
-                child = self.sup.get(f"agent{i}")
+                child = self.agent(i)
                 retries = self.cfg.agent_start_retries
                 while True:  # keep the monitor pumping while agents come up
                     self.pump(0.0)
                     try:
-                        child.wait_ready(agent_ready_line(i), timeout=0.05)
+                        if len(self._group_of[i]) > 1:
+                            self._ready_lines.wait(child, i, timeout=0.05)
+                        else:
+                            child.wait_ready(agent_ready_line(i), timeout=0.05)
                         break
                     except procs.ChildError as e:
                         code = child.poll()
@@ -516,7 +533,7 @@ class Rehearsal:
                             retries -= 1
                             self.agent_restarts += 1
                             self.emit(S.Level.WARNING, S.EventCode.STARTED,
-                                      f"agent{i} failed to start ({e.log_tail.splitlines()[-1] if e.log_tail else code}): restarting")
+                                      f"{child.name} failed to start ({e.log_tail.splitlines()[-1] if e.log_tail else code}): restarting")
                             child = self.start_agent(i, wait=False)
                             continue
                         if code is not None or time.monotonic() > deadline:
@@ -591,17 +608,24 @@ class Rehearsal:
         return f"udpout:127.0.0.1:{self.base_port + i}"
 
     def start_agent(self, i: int, wait: bool = True, timeout: float | None = None) -> procs.Child:
-        """(Re)start agent i's process; wait for its ready line if `wait`."""
-        ready = agent_ready_line(i) if wait else None
-        self.dead_agents.pop(f"agent{i}", None)
+        """(Re)start the process of agent i (and of the agents hosted with it); wait for its
+        ready line if `wait`."""
+        ids = self._group_of[i]
+        name = child_name(ids)
+        ready = agent_ready_line(i) if wait and len(ids) == 1 else None
+        self.dead_agents.pop(name, None)
         for c in self.sup.children:  # an exited predecessor is superseded, not "unexpected" any more
-            if c.name == f"agent{i}" and c.poll() is not None:
+            if c.name == name and c.poll() is not None:
                 c.stopping = True
-        return self.sup.start(f"agent{i}", self.agent_argv(i), ready=ready,
-                              ready_timeout=timeout or self.cfg.ready_timeout)
+        child = self.sup.start(name, self.agent_argv(i), ready=ready, ready_timeout=timeout or self.cfg.ready_timeout)
+        if wait and len(ids) > 1:
+            for j in ids:
+                self._ready_lines.wait(child, j, timeout or self.cfg.ready_timeout)
+        return child
 
     def agent(self, i: int) -> procs.Child:
-        return self.sup.get(f"agent{i}")
+        """The process running agent i (its own, or its host's)."""
+        return self.sup.get(child_name(self._group_of[i]))
 
     # ------------------------------------------------------------ bus I/O
 

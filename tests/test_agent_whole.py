@@ -96,7 +96,7 @@ class FakeWorld:
 
 def _opts(sc, i, world, run_id):
     return AgentOptions(scenario=sc, agent_id=i, mavlink_url="fake:", zenoh_connect=[world.endpoint], run_id=run_id,
-                        hold_before_mode_s=0.2, hold_min_messages=3, connect_timeout_s=20.0)
+                        arm=True, hold_before_mode_s=0.2, hold_min_messages=3, connect_timeout_s=20.0)
 
 
 def _run_lone(agent: Agent, codes: dict) -> None:
@@ -139,6 +139,7 @@ def test_whole_agents_on_perfect_links_converge_over_the_bus():
         assert all(world.states[i] for i in range(sc.n))
         st = world.states[0][-1]
         assert st.setpoints_sent > 0 and st.rejected == 0
+        assert all(link.offboard and link.armed for link in world.links)  # the lifecycle's mode and arming
     finally:
         for a in agents:
             a.request_stop()

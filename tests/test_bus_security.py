@@ -38,8 +38,8 @@ def _state(i, marker=7):
 class _Bus:
     """Router with the run's ACL + helpers to open clients as any role."""
 
-    def __init__(self, tmp, auth):
-        self.creds = security.RunCredentials.make(tmp / "bus", RUN, security.roles(N), auth=auth)
+    def __init__(self, tmp, auth, extra_roles=()):
+        self.creds = security.RunCredentials.make(tmp / "bus", RUN, security.roles(N) + list(extra_roles), auth=auth)
         self.ep = self.creds.scheme + free_tcp_endpoint()[3:]
         self.router = open_session("router", listen=[self.ep], overrides=security.router_overrides(self.creds))
         self.sessions = [self.router]
@@ -105,6 +105,40 @@ def test_each_role_publishes_only_its_own_keys(bus):
     time.sleep(0.3)
     assert (keys.state(RUN, 0), b"recorder") not in bus.at_router
     sub.undeclare()
+
+
+@pytest.mark.parametrize("auth", ["mtls", "usrpwd"])
+def test_an_agent_host_publishes_exactly_its_agents_keys(tmp_path, auth):
+    role = security.host_role([1, 2])
+    assert role == "agents-1-2"
+    with pytest.raises(security.SecurityError):
+        security.host_role([1, 3])
+    bus = _Bus(tmp_path, auth, extra_roles=[role])
+    try:
+        seen: list[tuple[str, bytes]] = []
+        obs = bus.client("recorder")
+        obs.declare_subscriber(f"sb/{RUN}/**", lambda s: seen.append((str(s.key_expr), s.payload.to_bytes())))
+        host = bus.client(role)
+        time.sleep(0.5)  # declarations reach the router
+        allowed = [keys.state(RUN, 1), keys.share(RUN, 1), keys.event(RUN, 1), keys.state(RUN, 2),
+                   keys.share(RUN, 2), keys.event(RUN, 2)]
+        denied = [keys.state(RUN, 0), keys.share(RUN, 0), keys.camera(RUN, 1), keys.range_(RUN, 2), keys.clock(RUN),
+                  keys.metrics(RUN), keys.source_event(RUN, "rehearsal")]
+        for k in allowed + denied:
+            host.put(k, b"host")
+        assert _settle(lambda: {(k, b"host") for k in allowed} <= set(seen))
+        time.sleep(0.5)  # anything denied would have arrived by now as well
+        for k in denied:
+            assert (k, b"host") not in seen and (k, b"host") not in bus.at_router, f"{role} -> {k}: not denied"
+        with LivelinessWatcher(bus.router, keys.alive_all(RUN)) as w:
+            tokens = [declare_token(host, keys.alive_agent(RUN, i)) for i in (0, 1, 2)]
+            assert w.wait(lambda alive: {keys.alive_agent(RUN, 1), keys.alive_agent(RUN, 2)} <= alive, 5.0)
+            time.sleep(0.3)
+            assert keys.alive_agent(RUN, 0) not in w.alive
+            for t in tokens:
+                t.undeclare()
+    finally:
+        bus.close()
 
 
 def test_liveliness_tokens_only_for_own_identity(bus):

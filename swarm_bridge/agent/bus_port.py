@@ -16,6 +16,7 @@ a set of its own.
 
 from __future__ import annotations
 
+import threading
 import time
 
 from ..bus import keys
@@ -43,22 +44,23 @@ class _Shared:
     def __init__(self) -> None:
         self.sub = None
         self.slots: list[_Slot] = []
+        self.lock = threading.Lock()  # hosted agents in their start-up drain from their own threads
 
     def dispatch(self, msg, key: str) -> None:
         for s in self.slots:
             s.handler(msg, key)
 
     def poll(self, slot: _Slot) -> None:
-        got = self.sub.poll()
-        if got and len(self.slots) > 1:
-            for s in self.slots:
-                if s is not slot:
-                    s.pending.extend(got)
-        handler = slot.handler
-        if slot.pending:
+        with self.lock:
+            got = self.sub.poll()
+            if got and len(self.slots) > 1:
+                for s in self.slots:
+                    if s is not slot:
+                        s.pending.extend(got)
             mine, slot.pending = slot.pending, []
-            for msg, key in mine:
-                handler(msg, key)
+        handler = slot.handler
+        for msg, key in mine:
+            handler(msg, key)
         for msg, key in got:
             handler(msg, key)
 

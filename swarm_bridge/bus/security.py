@@ -16,6 +16,8 @@ Roles and what they may publish (all under `sb/<run>/`; every role may subscribe
 watch liveliness anywhere under the prefix, and receives what the router forwards):
 
     agent-<i>   agent/<i>/share, agent/<i>/state, agent/<i>/event; token alive/agent/<i>
+    agents-<a>-<b>  a process hosting agents a..b (swarm_bridge.agent.host): exactly what
+                agent-a ... agent-b may, no more
     sensors     clock, agent/*/camera, agent/*/range, agent/*/pose, event/sitl, event/sensors;
                 tokens alive/sitl, alive/sensors; the formation queryable (declare + reply)
     recorder    event/recorder; token alive/recorder
@@ -51,7 +53,7 @@ from typing import Iterable, Sequence
 from . import keys
 
 __all__ = [
-    "AUTH_MODES", "ROUTER", "SENSORS", "RECORDER", "MONITOR", "agent_role", "roles", "role_grants",
+    "AUTH_MODES", "ROUTER", "SENSORS", "RECORDER", "MONITOR", "agent_role", "host_role", "roles", "role_grants",
     "Identity", "RunCredentials", "acl", "router_overrides", "client_overrides", "write_client_config",
     "nest", "SecurityError", "write_fleet",
 ]
@@ -77,6 +79,24 @@ def agent_role(i: int) -> str:
     return f"agent-{int(i)}"
 
 
+def host_role(ids: Sequence[int]) -> str:
+    """The role of one process hosting agents `ids` (consecutive, as the rehearsal groups them)."""
+    ids = sorted(int(i) for i in ids)
+    if not ids or ids != list(range(ids[0], ids[0] + len(ids))):
+        raise SecurityError(f"agent host role: ids must be consecutive, got {ids}")
+    return f"agents-{ids[0]}-{ids[-1]}"
+
+
+def _host_ids(role: str) -> range | None:
+    """agents-<a>-<b> -> range(a, b + 1); None if `role` is not one."""
+    if not role.startswith("agents-"):
+        return None
+    a, sep, b = role[7:].partition("-")
+    if not (sep and a.isdigit() and b.isdigit() and int(a) <= int(b)):
+        return None
+    return range(int(a), int(b) + 1)
+
+
 def roles(n: int, *, monitor: bool = True) -> list[str]:
     """Every role of an n-vehicle swarm: router, sensors, recorder, [monitor], agent-0..n-1."""
     return [ROUTER, SENSORS, RECORDER] + ([MONITOR] if monitor else []) + [agent_role(i) for i in range(n)]
@@ -93,6 +113,10 @@ def role_grants(run_id: str, role: str) -> list[tuple[list[str], list[str]]]:
         i = int(role[6:])
         return [(["put"], [keys.share(run_id, i), keys.state(run_id, i), keys.event(run_id, i)]),
                 (["liveliness_token"], [keys.alive_agent(run_id, i)])]
+    hosted = _host_ids(role)
+    if hosted is not None:  # the union of its agents' grants
+        grants = [role_grants(run_id, agent_role(i)) for i in hosted]
+        return [(["put"], [k for g in grants for k in g[0][1]]), (["liveliness_token"], [k for g in grants for k in g[1][1]])]
     if role == SENSORS:  # the SITL's sensors, or the ground-station `swarm-bridge sensors`
         p = keys.prefix(run_id)
         return [(["put"], [keys.clock(run_id), keys.camera(run_id, "*"), keys.range_(run_id, "*"),
@@ -111,7 +135,7 @@ def role_grants(run_id: str, role: str) -> list[tuple[list[str], list[str]]]:
         return [(list(_ALL_MESSAGES), [f"{keys.prefix(run_id)}/**"])]
     if role.startswith(f"{ROUTER}-") and len(role) > len(ROUTER) + 1:
         return []  # one agent host's router: its rights are its agents' (swarm_bridge.bus.router_links)
-    raise SecurityError(f"bus role {role!r}: one of router, sensors, recorder, monitor, agent-<i>")
+    raise SecurityError(f"bus role {role!r}: one of router, sensors, recorder, monitor, agent-<i>, agents-<a>-<b>")
 
 
 def acl(run_id: str, subjects: dict[str, Sequence[str]], *, by: str = "cert_common_names") -> dict:

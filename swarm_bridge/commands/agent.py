@@ -3,11 +3,17 @@
     swarm-bridge agent --scenario S --id I --mavlink URL [--zenoh-connect EP ...] [--zenoh-config F]
         [--run-id ID] [--mode rigid-body|multirotor] [--signing-key-file F | --vehicle-key-file F] [--arm] [--law L]
         [--flight] [--origin LAT,LON,ALT]
+    swarm-bridge agent --scenario S --ids 0-9 --mavlink URL0 ... --mavlink URL9 [...]
+
+--ids hosts several agents in one process (a large rehearsal; swarm_bridge.agent.host): each is
+its own agent (own link, measurements, Share, State), on one bus session and one loop. IDS is a
+list of ids and ranges (`0-9`, `0,2,5-7`); --mavlink is given once per id, in the order of IDS.
 
 Exit codes: 0 after SIGINT/SIGTERM (hold setpoints sent, closed cleanly); 3 when the vehicle's
 HEARTBEAT was lost (reported on the bus first); 1 when the vehicle refused the mode or arming;
 2 for bad input (one line on stderr). A whole flight (--flight or [mission] takeoff = true,
 swarm_bridge.flight) exits 0 once landed and disarmed after SIGINT/SIGTERM, 1 if the vehicle failed.
+A host of several agents exits 0 if every agent does, 3 if any lost its vehicle, else 1.
 """
 
 from __future__ import annotations
@@ -25,9 +31,13 @@ from ..errors import UserError
 def _parser() -> argparse.ArgumentParser:
     p = Parser(prog="swarm-bridge agent", description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", required=True, help="built-in scenario name or TOML path (same as every agent)")
-    p.add_argument("--id", type=integer(0, 253), required=True, dest="agent_id", help="this agent's id (0-based)")
-    p.add_argument("--mavlink", required=True,
-                   help="pymavlink connection string: udpout:127.0.0.1:14540 (SITL), udpin:0.0.0.0:14540, /dev/ttyACM0, ...")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--id", type=integer(0, 253), dest="agent_id", help="this agent's id (0-based)")
+    who.add_argument("--ids", type=id_list, metavar="IDS",
+                     help="host several agents in this process: ids and ranges, e.g. 0-9 or 0,2,5-7")
+    p.add_argument("--mavlink", required=True, action="append", metavar="URL",
+                   help="pymavlink connection string: udpout:127.0.0.1:14540 (SITL), udpin:0.0.0.0:14540, /dev/ttyACM0, "
+                        "...; with --ids once per id, in order")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="EP",
                    help="zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
     p.add_argument("--zenoh-config", metavar="FILE", help="zenoh json5 config (TLS, auth, ACL)")
@@ -60,6 +70,23 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def id_list(text: str) -> list[int]:
+    """'0-3,7' -> [0, 1, 2, 3, 7] (agent ids 0..253, each once, in the order given)."""
+    out: list[int] = []
+    for part in text.split(","):
+        lo, sep, hi = part.strip().partition("-")
+        try:
+            a, b = int(lo), int(hi) if sep else int(lo)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: ids and ranges such as 0-9 or 0,2,5-7") from None
+        if not (0 <= a <= b <= 253):
+            raise argparse.ArgumentTypeError(f"{part!r}: ids from 0 to 253, ranges low-high")
+        out.extend(range(a, b + 1))
+    if len(set(out)) != len(out):
+        raise argparse.ArgumentTypeError(f"{text!r}: an id appears twice")
+    return out
+
+
 def parse_origin(text: str | None, flag: str = "--origin"):
     """'LAT,LON,ALT' (degrees, metres AMSL) -> controllers.geodesy.Geodetic; UserError naming the flag."""
     if text is None:
@@ -76,6 +103,7 @@ def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     sc = load_scenario(args.scenario)
     from ..agent import Agent, AgentOptions
+    from ..agent.host import AgentHost, host_exit_code
     from ..bus.keys import check_run_id
     from ..mavlink_signing import read_key_file
 
@@ -85,23 +113,37 @@ def main(argv: list[str]) -> int:
         raise UserError(f"--run-id: {e}") from None
     key = read_key_file(args.signing_key_file) if args.signing_key_file else None
     link_key = read_key_file(args.vehicle_key_file, "--vehicle-key-file") if args.vehicle_key_file else None
-    opts = AgentOptions(scenario=sc, agent_id=args.agent_id, mavlink_url=args.mavlink,
-                        zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, run_id=args.run_id,
-                        mode=args.mode, law=args.law, arm=args.arm, signing_key=key, link_signing_key=link_key,
-                        heartbeat_timeout_s=args.heartbeat_timeout, reengage=not args.no_reengage,
-                        connect_timeout_s=args.connect_timeout, flight=args.flight, origin=parse_origin(args.origin),
-                        px4_position_setpoints=not args.px4_velocity_only)
-    agent = Agent(opts)
+    ids = args.ids if args.ids is not None else [args.agent_id]
+    if len(args.mavlink) != len(ids):
+        raise UserError(f"--mavlink: given {len(args.mavlink)} times for {len(ids)} agent(s); once per id")
+    if args.ids is not None and link_key is not None and len(ids) > 1:
+        raise UserError("--vehicle-key-file: one vehicle's key; with --ids give the fleet secret (--signing-key-file)")
+    origin = parse_origin(args.origin)
+    opts = [AgentOptions(scenario=sc, agent_id=i, mavlink_url=url,
+                         zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, run_id=args.run_id,
+                         mode=args.mode, law=args.law, arm=args.arm, signing_key=key, link_signing_key=link_key,
+                         heartbeat_timeout_s=args.heartbeat_timeout, reengage=not args.no_reengage,
+                         connect_timeout_s=args.connect_timeout, flight=args.flight, origin=origin,
+                         px4_position_setpoints=not args.px4_velocity_only) for i, url in zip(ids, args.mavlink)]
+    if args.ids is None:
+        runner = Agent(opts[0])
+    else:
+        for o in opts:
+            if not 0 <= o.agent_id < sc.n:
+                raise UserError(f"--ids {o.agent_id}: scenario {sc.name} has agents 0..{sc.n - 1}")
+        runner = AgentHost(opts, zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config)
     previous = {}
 
     def on_signal(signum, frame):
-        agent.request_stop()
+        runner.request_stop()
 
     for s in (signal.SIGINT, signal.SIGTERM):
         previous[s] = signal.signal(s, on_signal)
     try:
-        with agent:
-            return agent.run()
+        with runner:
+            if args.ids is None:
+                return runner.run()
+            return host_exit_code(runner.run())
     finally:
         for s, h in previous.items():
             signal.signal(s, h)

@@ -62,6 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--run-dir", default=None, help="directory for per-process logs (default: a new temp dir)")
     ap.add_argument("--run-id", default=None, help="bus run id, key prefix sb/<run-id>/ (default: a fresh one)")
     ap.add_argument("--seed", type=integer(0, 2**63 - 1), default=0, help="sensor noise seed passed to the SITL")
+    ap.add_argument("--agents-per-process", type=_agents_per_process, default=1, metavar="K|auto",
+                    help="host K agents in each agent process (each still its own agent: own link, measurements, "
+                         "Share, State); auto: one per process up to 16 vehicles, else two processes per core "
+                         "(default 1; docs/rehearsal.md)")
     ap.add_argument("--quiet", action="store_true", help="no live table")
     ap.add_argument("--hosts", type=int, metavar="K", default=None,
                     help="spread the run over a ground station and K agent hosts, built as network "
@@ -74,6 +78,18 @@ def build_parser() -> argparse.ArgumentParser:
                     help="zenoh json5 config every bus session starts from (the hub runs it as a router, "
                          "the children as clients); --bus-auth mtls/usrpwd replace its TLS, auth and ACL")
     return ap
+
+
+def _agents_per_process(text: str):
+    if text == "auto":
+        return "auto"
+    try:
+        k = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1 or auto, got {text!r}") from None
+    if not 1 <= k <= 254:
+        raise argparse.ArgumentTypeError(f"must be 1..254 or auto, got {k}")
+    return k
 
 
 def _fmt(v) -> str:
@@ -115,6 +131,8 @@ def print_summary(summary: dict, stream) -> None:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
+    if args.agents_per_process != 1 and (args.hosts is not None or args.sitl_binary):
+        raise UserError("--agents-per-process: one agent per process with --hosts and --sitl-binary")
     if args.hosts is not None:
         from swarm_bridge.commands.rehearse_hosts import main_hosts
 
@@ -128,7 +146,7 @@ def main(argv: list[str]) -> int:
         scenario=args.scenario, duration=args.duration, until_converged_s=args.until_converged, speedup=args.speedup, rrd=args.rrd,
         record=not args.no_record, viewer=args.viewer, serve_port=args.serve, autopilot=args.autopilot, airframe=args.airframe, law=args.law,
         run_dir=args.run_dir, run_id=args.run_id, seed=args.seed, table_stream=table_stream,
-        bus_auth=args.bus_auth, zenoh_config=args.zenoh_config)
+        bus_auth=args.bus_auth, zenoh_config=args.zenoh_config, agents_per_process=_resolve_k(args))
     with stop_on_signals() as stop:
         if args.sitl_binary:  # real autopilots: the whole flight
             from swarm_bridge.flight_rehearsal import flight_rehearsal_from_args
@@ -142,6 +160,18 @@ def main(argv: list[str]) -> int:
             rh = Rehearsal(cfg, stop_event=stop)  # UserError / ScenarioError -> exit 2 (dispatcher)
         failure = run_through(rh, (RehearsalError,))
     return report(args, rh.summary(), failure or rh.error, rh.interrupted and not rh.core.rows)
+
+
+def _resolve_k(args) -> int:
+    """--agents-per-process: auto from the swarm size and this machine's cores."""
+    if args.agents_per_process != "auto":
+        return args.agents_per_process
+    import os
+
+    from controllers.scenario import load_scenario
+    from swarm_bridge.agent_hosts import auto_k
+
+    return auto_k(load_scenario(args.scenario).n, len(os.sched_getaffinity(0)))
 
 
 @contextlib.contextmanager
