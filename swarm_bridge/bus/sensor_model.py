@@ -10,26 +10,19 @@ Used by the stub's truth sensors (sitl/sensors.py) and the ground station's tele
 
 from __future__ import annotations
 
-import struct
 
 import numpy as np
 
 from controllers import measurement
 from controllers.measurement import exposure_quats, sensor_pairs
 
+from .measurements import CAMERA_PAIR_BYTES, MEAS_BODY, MEAS_PREFIX, RANGE_PAIR_BYTES, T_WALL
 from .schema import MAGIC, SCHEMA_VERSION, Camera, MsgType, Range
 
 __all__ = ["SensorModel", "CameraGrid", "T_WALL"]
 
-# The wire layout of Camera / Range (docs/bus.md, swarm_bridge/bus/schema.py), split where the
-# publisher stamps t_wall_pub right before the put:
-#   prefix = header (magic, version, type, body_len) + agent u16, k u16, seq u64, t_sim f64
-#   t_wall_pub f64
-#   columns: Camera b (k, 3) f64, std (k,) f64, ids (k,) u16; Range r (k,) f64, std (k,) f64, ids u16
-_PREFIX = struct.Struct("<2sBBIHHQd")  # 28 bytes
-T_WALL = struct.Struct("<d")
-_T_WALL = T_WALL
-_MEAS_BODY = 28  # the schema's _MEAS (agent, k, seq, t_sim, t_wall_pub)
+_PREFIX, _T_WALL = MEAS_PREFIX, T_WALL
+_PAIR_BYTES = {MsgType.CAMERA: CAMERA_PAIR_BYTES, MsgType.RANGE: RANGE_PAIR_BYTES}
 
 
 class SensorModel:
@@ -124,14 +117,14 @@ class SensorModel:
         # kept pairs before each agent's first pair: agent m's run is off[m]:off[m + 1]
         off = np.concatenate(([0], np.cumsum(ok, dtype=np.int64)))[bounds].tolist()
         vw = 8 * width
-        per_pair = vw + 8 + 2
+        per_pair = _PAIR_BYTES[msg_type]
         pack = _PREFIX.pack
         out = []
         for m, a in enumerate(agents):
             lo, hi = off[m], off[m + 1]
             k = hi - lo
             tail = ext[m] if ext is not None else b""
-            out.append((pack(MAGIC, SCHEMA_VERSION, msg_type, _MEAS_BODY + per_pair * k + len(tail), int(a), k, seqs[m], t_sim),
+            out.append((pack(MAGIC, SCHEMA_VERSION, msg_type, MEAS_BODY + per_pair * k + len(tail), int(a), k, seqs[m], t_sim),
                         b"".join((vals[vw * lo:vw * hi], std_bytes * k, ids[2 * lo:2 * hi], tail))))
         return out
 

@@ -1,0 +1,214 @@
+"""What each vehicle publishes about itself: Share (what neighbours' head terms need), State (the
+agent's status row) and Pose (a pose in the shared NED frame).
+
+Layouts: swarm_bridge/bus/schema.py's docstring and docs/bus.md.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from dataclasses import field
+from typing import ClassVar
+
+import numpy as np
+
+from .codes import (
+    EDGE_DISTANCE, MODE_MULTIROTOR, MODE_UNKNOWN, MsgType, SchemaError, _STATE_FLAGS_ALL)
+from .wire import (
+    _all_finite, _body, _check_count, _check_id, _check_id_list, _check_unit_flat, _enc_text, _f64,
+    _f64s, _finite, _not_inf, _pack_header, _t3, _text, _u16, _u16s, _unit_q)
+
+
+# ------------------------------------------------------------------ Share
+
+_SHARE = struct.Struct("<HHQdd4d")  # 60 bytes
+
+
+@dataclass(slots=True)
+class Share:
+    """What agent j (`agent`) shares for its neighbours' head terms.
+
+    q_ned_body (4,) w,x,y,z attitude of j (body FRD -> NED); per out-edge (j, k) measured this
+    cycle: ids (k,), flags (k,) EDGE_BEARING | EDGE_DISTANCE, b_body (k, 3) b_jk in body of j,
+    r_m (k,) r_jk (NaN: no range), bstar_body (k, 3) b*_jk, dstar_m (k,) d*_jk (NaN unless a
+    distance edge). A head i of edge (j, i) reads b_ji, r_ji, R_j (and b*, d*) from here.
+    """
+
+    TYPE: ClassVar[MsgType] = MsgType.SHARE
+    agent: int
+    seq: int
+    t_sim: float
+    t_meas: float
+    q_ned_body: np.ndarray
+    ids: np.ndarray
+    flags: np.ndarray
+    b_body: np.ndarray
+    r_m: np.ndarray
+    bstar_body: np.ndarray
+    dstar_m: np.ndarray
+
+    def encode(self) -> bytes:
+        k = len(self.ids)
+        q = self.q_ned_body
+        head = _SHARE.pack(self.agent, k, self.seq, self.t_sim, self.t_meas, float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+        return b"".join((
+            _pack_header(4, _SHARE.size + 68 * k), head,
+            _f64(self.b_body, (k, 3)).tobytes(), _f64(self.bstar_body, (k, 3)).tobytes(),
+            _f64(self.r_m, (k,)).tobytes(), _f64(self.dstar_m, (k,)).tobytes(),
+            _u16(self.ids, k), _u16(self.flags, k)))
+
+    @classmethod
+    def decode(cls, buf, n: int | None = None) -> "Share":
+        body = _body(buf, cls)
+        if len(body) < _SHARE.size:
+            raise SchemaError(f"Share: body truncated ({len(body)} bytes < {_SHARE.size})", reason="length")
+        agent, k, seq, t_sim, t_meas, *q = _SHARE.unpack_from(body, 0)
+        _check_id("Share.agent", agent, n)
+        if not (math.isfinite(t_sim) and math.isfinite(t_meas)):
+            raise SchemaError("Share.t_sim/t_meas: not finite")
+        _unit_q("Share.q_ned_body", q)
+        _check_count("Share", body, _SHARE.size + 68 * k, k)
+        v = _f64s(body, _SHARE.size, 8 * k)  # b (k*3), bstar (k*3), r (k), dstar (k)
+        u = _u16s(body, _SHARE.size + 64 * k, 2 * k)
+        ids, flags = u[:k], u[k:]
+        if k:
+            bb = v[:6 * k]
+            if not _all_finite(bb):
+                raise SchemaError("Share.b/bstar: not finite")
+            _check_unit_flat("Share.b|bstar", bb, 2 * k)  # rows 0..k-1 b, k..2k-1 bstar
+            for x in v[6 * k:]:  # r, dstar: NaN allowed (compares False), else finite > 0
+                if x <= 0.0 or x == math.inf:
+                    raise SchemaError("Share.r/dstar: must be > 0 and finite, or NaN")
+            if not all(0 < fl <= 3 for fl in flags):
+                raise SchemaError("Share.flags: must be a nonzero combination of EDGE_BEARING (1) and EDGE_DISTANCE (2)")
+            for fl, dstar in zip(flags, v[7 * k:]):
+                if fl & EDGE_DISTANCE and dstar != dstar:
+                    raise SchemaError("Share.dstar: a distance edge needs d*")
+        _check_id_list("Share.id", ids, n, agent)
+        f = np.frombuffer(body, "<f8", 8 * k, _SHARE.size).copy()
+        return cls(agent, seq, t_sim, t_meas, np.array(q, dtype=np.float64), np.array(ids, dtype=np.int64),
+                   np.array(flags, dtype=np.int64), f[:3 * k].reshape(k, 3), f[6 * k:7 * k],
+                   f[3 * k:6 * k].reshape(k, 3), f[7 * k:])
+
+
+# ------------------------------------------------------------------ State
+
+_STATE_I = struct.Struct("<HBBIQQQQQ")  # 48 bytes
+_STATE_F = struct.Struct("<26d")  # 208 bytes
+_STATE_SIZE = _STATE_I.size + _STATE_F.size  # 256
+_NAN3 = (math.nan,) * 3
+_NAN4 = (math.nan,) * 4
+
+
+@dataclass(slots=True)
+class State:
+    """Agent i's state for recording/monitoring (see the module docstring for units and frames).
+
+    NaN in any float field except t_sim/t_wall means "not known yet"; flags is a STATE_* bitfield.
+    """
+
+    TYPE: ClassVar[MsgType] = MsgType.STATE
+    agent: int
+    seq: int = 0
+    t_sim: float = 0.0
+    t_wall: float = 0.0
+    t_meas: float = math.nan
+    p_ned: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    q_ned_body: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
+    v_body_cmd: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    w_body_cmd: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    sp_v_ned: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    sp_yaw_rate: float = math.nan
+    sp_body_rates: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    max_bearing_error: float = math.nan
+    loop_latency: float = math.nan
+    loop_period: float = math.nan
+    setpoints_sent: int = 0
+    rejected: int = 0
+    stale: int = 0
+    dropped: int = 0
+    flags: int = 0
+    control_mode: int = MODE_UNKNOWN
+    flight_mode: str = ""
+
+    def encode(self) -> bytes:
+        mode = _enc_text(self.flight_mode, 255)
+        q = self.q_ned_body
+        head = _STATE_I.pack(self.agent, self.control_mode, len(mode), self.flags, self.seq,
+                             self.setpoints_sent, self.rejected, self.stale, self.dropped)
+        floats = _STATE_F.pack(
+            self.t_sim, self.t_wall, self.t_meas, *_t3(self.p_ned),
+            float(q[0]), float(q[1]), float(q[2]), float(q[3]),
+            *_t3(self.v_body_cmd), *_t3(self.w_body_cmd), *_t3(self.sp_v_ned), self.sp_yaw_rate,
+            *_t3(self.sp_body_rates), self.max_bearing_error, self.loop_latency, self.loop_period)
+        return b"".join((_pack_header(5, _STATE_SIZE + len(mode)), head, floats, mode))
+
+    @classmethod
+    def decode(cls, buf, n: int | None = None) -> "State":
+        body = _body(buf, cls)
+        if len(body) < _STATE_SIZE:
+            raise SchemaError(f"State: body truncated ({len(body)} bytes < {_STATE_SIZE})", reason="length")
+        agent, cmode, L, flags, seq, sent, rejected, stale, dropped = _STATE_I.unpack_from(body, 0)
+        if len(body) != _STATE_SIZE + L:
+            raise SchemaError(f"State.flight_mode: length {L} needs {_STATE_SIZE + L} body bytes, got {len(body)}", reason="length")
+        _check_id("State.agent", agent, n)
+        if cmode > MODE_MULTIROTOR:
+            raise SchemaError(f"State.control_mode: unknown mode {cmode}")
+        if flags & ~_STATE_FLAGS_ALL:
+            raise SchemaError(f"State.flags: unknown bits 0x{flags & ~_STATE_FLAGS_ALL:x}")
+        f = _STATE_F.unpack_from(body, _STATE_I.size)
+        _finite("State.t_sim", f[0])
+        _finite("State.t_wall", f[1])
+        _not_inf("State", f)
+        _unit_q("State.q_ned_body", f[6:10], allow_nan=True)
+        text = _text("State", "flight_mode", body, _STATE_SIZE, L)
+        a = np.array(f, dtype=np.float64)
+        return cls(agent=agent, seq=seq, t_sim=f[0], t_wall=f[1], t_meas=f[2], p_ned=a[3:6], q_ned_body=a[6:10],
+                   v_body_cmd=a[10:13], w_body_cmd=a[13:16], sp_v_ned=a[16:19], sp_yaw_rate=f[19],
+                   sp_body_rates=a[20:23], max_bearing_error=f[23], loop_latency=f[24], loop_period=f[25],
+                   setpoints_sent=sent, rejected=rejected, stale=stale, dropped=dropped, flags=flags,
+                   control_mode=cmode, flight_mode=text)
+
+
+# ------------------------------------------------------------------ Pose
+
+_POSE = struct.Struct("<HHIQdd3d4d3d")  # 112 bytes
+POSE_STALE, POSE_EXTRAPOLATED = 1, 2
+
+
+@dataclass(slots=True)
+class Pose:
+    """A vehicle's pose in the shared NED frame: p_ned (3,) m, q_ned_body (4,) w, x, y, z body
+    FRD -> NED (unit), v_ned (3,) m/s at t_sim [s, bus clock]; flags POSE_STALE | POSE_EXTRAPOLATED."""
+
+    TYPE: ClassVar[MsgType] = MsgType.POSE
+    agent: int
+    seq: int
+    t_sim: float
+    t_wall: float
+    p_ned: np.ndarray
+    q_ned_body: np.ndarray
+    v_ned: np.ndarray
+    flags: int = 0
+
+    def encode(self) -> bytes:
+        return _pack_header(9, _POSE.size) + _POSE.pack(
+            self.agent, self.flags, 0, self.seq, self.t_sim, self.t_wall, *map(float, self.p_ned),
+            *map(float, self.q_ned_body), *map(float, self.v_ned))
+
+    @classmethod
+    def decode(cls, buf, n: int | None = None) -> "Pose":
+        body = _body(buf, cls)
+        if len(body) != _POSE.size:
+            raise SchemaError(f"Pose: body is {len(body)} bytes, expected {_POSE.size}", reason="length")
+        agent, flags, _reserved, seq, t_sim, t_wall, *f = _POSE.unpack_from(body, 0)
+        _check_id("Pose.agent", agent, n)
+        if flags & ~(POSE_STALE | POSE_EXTRAPOLATED):
+            raise SchemaError(f"Pose.flags: unknown bits {flags:#x}")
+        _finite("Pose.t_sim", t_sim)
+        _finite("Pose.t_wall", t_wall)
+        _finite("Pose.p_ned|v_ned", *f[0:3], *f[7:10])
+        _unit_q("Pose.q_ned_body", f[3:7])
+        return cls(agent, seq, t_sim, t_wall, np.array(f[0:3]), np.array(f[3:7]), np.array(f[7:10]), flags)
