@@ -1,8 +1,8 @@
 """The recorder: bus messages -> rerun, in the layout of `swarm_bridge.recording.layout`.
 
 Two parts:
-- `RecorderCore` (pure, one thread): `on_message(kind, msg)` buffers decoded bus messages,
-  `flush()` turns everything buffered into rerun columns (`send_columns`, ~100x cheaper per row
+- `RecorderCore` (pure, one thread; its per-kind writers are `scene_writers.SceneWriters`):
+  `on_message(kind, msg)` buffers decoded bus messages, `flush()` turns everything buffered into rerun columns (`send_columns`, ~100x cheaper per row
   than `rr.log`) and sends them to each output when its period has passed: the .rrd every
   `write_period_s` (2 s: one chunk per entity per write, since a chunk's schema costs ~1.5 KB
   whatever its rows, this is what keeps the file small), a live viewer every flush.
@@ -10,7 +10,7 @@ Two parts:
   State buffered is written (a pose row when the autopilot pose is known, and always a row of
   `/agents/state`, the ledger review counts); a stop by SIGINT/SIGTERM writes everything
   before closing. Only a SIGKILL loses the file's last write period.
-- `run_recorder(...)` (the process): opens the zenoh session, subscribes (State, Camera, Share,
+- `run_recorder(...)` (the process, in `recorder_process.py`): opens the zenoh session, subscribes (State, Camera, Share,
   Event, Metrics, liveliness), declares `alive/recorder`, asks for the formation, decodes what
   the pull-mode subscribers queued in batches on its main thread, flushes on a period, and on SIGINT/SIGTERM
   drains what is in flight, flushes, logs the summary and closes every sink (the .rrd gets its
@@ -26,10 +26,6 @@ from __future__ import annotations
 import collections
 import json
 import math
-import os
-import signal
-import sys
-import threading
 import time
 from typing import Any
 
@@ -42,12 +38,11 @@ from swarm_bridge.bus.timegate import JUMP, TimeGate
 
 from . import layout as L
 
+from .scene_writers import SceneWriters
 __all__ = ["RecorderCore", "run_recorder", "KINDS", "level_name"]
 
 KINDS = ("state", "camera", "share", "event", "metrics", "liveliness")
 _EXPECT = {"state": S.State, "camera": S.Camera, "share": S.Share, "event": S.Event, "metrics": S.Metrics}
-_FAILSAFE_BITS = {bit: name for bit, name in S.STATE_FLAG_NAMES.items()
-                  if name in ("HOLD", "STALE", "HEARTBEAT_LOST", "MIN_SEPARATION", "GEOFENCE")}
 
 
 def level_name(level: int) -> str:
@@ -80,7 +75,7 @@ class _Output:
         self.writes = 0
 
 
-class RecorderCore:
+class RecorderCore(SceneWriters):
     """Buffers decoded bus messages and writes them to rerun RecordingStreams in columns.
 
     rec: the RecordingStream (sinks already set), written at every `flush`; or `outputs`, a list
@@ -268,214 +263,6 @@ class RecorderCore:
         self.flushes += 1
         self.flush_s += time.perf_counter() - t0
 
-    def _write_states(self, i: int, sts: list[S.State]) -> list[tuple]:
-        self._agent_statics(i)
-        T = len(sts)
-        t = np.fromiter((s.t_sim for s in sts), float, T)
-        tw = np.fromiter((s.t_wall for s in sts), float, T)
-        p = np.array([s.p_ned for s in sts], dtype=float).reshape(T, 3)
-        q = np.array([s.q_ned_body for s in sts], dtype=float).reshape(T, 4)
-        ok = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1)
-        if ok.any():
-            k = np.flatnonzero(ok)
-            self._add(L.send_poses, L.agent_path(i), t[k], tw[k], p_ned=p[k], q_ned_body_wxyz=q[k])
-            if i not in self._first_pose:
-                self._first_pose[i] = float(t[k[0]])
-                self._add(L.send_first_pose, L.agent_path(i), t[k[:1]], tw[k[:1]], labels=[str(i)])
-                self._desired_due.add(i)
-            self._set_position(i, p[k[-1]])
-            self._trail_add(i, t[k], p[k])
-        vw = np.array([(*s.v_body_cmd, *s.w_body_cmd) for s in sts], dtype=float).reshape(T, 6)
-        self._add(L.send_scalars, L.setpoint_path(i), t, tw, values=vw)
-        g = np.array([(s.loop_latency, s.loop_period, s.stale, s.rejected, s.dropped) for s in sts],
-                     dtype=float).reshape(T, 5)
-        lat = g[:, 0]
-        self._add(L.send_scalars, L.latency_path(i), t, tw, values=g[:, 0:2] * 1e3)
-        self._add(L.send_scalars, L.link_path(i), t, tw, values=g[:, 2:5])
-        self._latencies.append(lat[np.isfinite(lat)])
-        out = []
-        ev = self._events
-        where = f"events/recorder/agent/{i}"
-        for s in sts:  # ledger rows + flag / mode / seq-gap events (a Python loop over messages, not math)
-            prev_seq = self._last_seq.get(i)
-            if prev_seq is not None and s.seq > prev_seq + 1:
-                missing = s.seq - prev_seq - 1
-                self.seq_gaps += missing
-                ev.append((where, s.t_sim, s.t_wall, f"DROP: agent {i} state seq {prev_seq} -> {s.seq} ({missing} missing)",
-                           "WARN"))
-            self._last_seq[i] = s.seq
-            prev_flags = self._last_flags.get(i)
-            if prev_flags is not None and prev_flags != s.flags:
-                for bit, name in _FAILSAFE_BITS.items():
-                    if (s.flags & bit) and not (prev_flags & bit):
-                        ev.append((where, s.t_sim, s.t_wall, f"FAILSAFE: agent {i} {name} set", "WARN"))
-                    elif (prev_flags & bit) and not (s.flags & bit):
-                        ev.append((where, s.t_sim, s.t_wall, f"FAILSAFE: agent {i} {name} cleared", "INFO"))
-            self._last_flags[i] = s.flags
-            prev_mode = self._last_mode.get(i)
-            if prev_mode != s.flight_mode:
-                ev.append((where, s.t_sim, s.t_wall, f"MODE: agent {i} {prev_mode or '-'} -> {s.flight_mode or '-'}", "INFO"))
-            self._last_mode[i] = s.flight_mode
-            out.append((i, s.seq, s.t_sim, s.t_wall, s.flags, s.flight_mode, s.setpoints_sent, s.rejected,
-                        s.stale, s.dropped, s.loop_latency, s.loop_period, s.max_bearing_error))
-        return out
-
-    def _write_desired(self) -> None:
-        """Desired arrows of the agents whose first pose came (once the formation is known)."""
-        form = self.formation
-        if form is None or not self._desired_due:
-            return
-        for i in sorted(self._desired_due):
-            if i < form.n:
-                vec = L.desired_vectors(i, form.p_target, form.bearing_edges, form.bearing_targets)
-                t = self._first_pose[i]
-                self._add(L.send_arrows, L.bearings_path(i, "desired"), [t], [time.time()], vectors=vec,
-                          counts=np.array([len(vec)]))
-        self._desired_due.clear()
-
-    def _write_state_record(self, rows: list[tuple]) -> None:
-        cols = list(zip(*rows))
-        t = np.asarray(cols[2], float)
-        tw = np.asarray(cols[3], float)
-        self._add(
-            L.send_record, L.STATE_RECORD, t, tw,
-            agent=np.asarray(cols[0], np.int64), seq=np.asarray(cols[1], np.int64), t_sim=t,
-            flags=np.asarray(cols[4], np.int64), mode=list(cols[5]),
-            setpoints_sent=np.asarray(cols[6], np.int64), rejected=np.asarray(cols[7], np.int64),
-            stale=np.asarray(cols[8], np.int64), dropped=np.asarray(cols[9], np.int64),
-            latency=np.asarray(cols[10], float), period=np.asarray(cols[11], float),
-            bearing_error=np.asarray(cols[12], float),
-        )
-        self.logged["state"] += len(rows)
-
-    def _set_position(self, i: int, p: np.ndarray) -> None:
-        self._last_p[i] = np.array(p, dtype=float)
-        if i >= len(self._P):
-            grown = np.full((max(i + 1, 2 * len(self._P)), 3), np.nan)
-            grown[:len(self._P)] = self._P
-            self._P = grown
-        self._P[i] = p
-
-    def _arrow_lengths(self, i: int, ids: np.ndarray) -> np.ndarray:
-        """L_ij = |p_j - p_i| from the latest poses; else the target distance d*_ij; else 1 m."""
-        P = self._P
-        ids = np.asarray(ids, np.int64)
-        pi = P[i] if i < len(P) else np.full(3, np.nan)
-        pj = np.full((len(ids), 3), np.nan)
-        known = ids < len(P)
-        pj[known] = P[ids[known]]
-        d = np.sqrt(np.sum((pj - pi) ** 2, axis=1))
-        if self._dist_target is not None and i < self.n:
-            fallback = np.ones(len(ids))
-            inside = ids < self.n
-            fallback[inside] = self._dist_target[i, ids[inside]]
-        else:
-            fallback = np.ones(len(ids))
-        return np.where(np.isfinite(d) & (d > 0), d, fallback)
-
-    def _write_cameras(self, i: int, cams: list[S.Camera]) -> None:
-        self._agent_statics(i)
-        t = np.fromiter((c.t_sim for c in cams), float, len(cams))
-        tw = np.fromiter((c.t_wall_pub for c in cams), float, len(cams))
-        counts = np.fromiter((len(c.ids) for c in cams), np.int64, len(cams))
-        ids = np.concatenate([c.ids for c in cams]) if counts.sum() else np.zeros(0, np.int64)
-        b = np.concatenate([c.b_body for c in cams]).reshape(-1, 3) if counts.sum() else np.zeros((0, 3))
-        lengths = self._arrow_lengths(i, ids) if len(ids) else np.zeros(0)
-        # arrow from i towards j: -b_ij (b_ij points from j to i), body frame of i
-        vec = -b * (L.ARROW_FRACTION * lengths)[:, None]
-        first = self._first_pose.get(i, math.inf)
-        drawn = t >= first
-        path = L.bearings_path(i, "measured")
-        if drawn.all():
-            self._add(L.send_arrows, path, t, tw, vectors=vec, counts=counts)
-        else:  # rows older than the first pose: kept, not drawn (no pose to draw them from)
-            row = np.repeat(drawn, counts)
-            if (~drawn).any():
-                self._add(L.send_vectors_before_pose, path, t[~drawn], tw[~drawn], vectors=vec[~row],
-                          counts=counts[~drawn])
-            if drawn.any():
-                self._add(L.send_arrows, path, t[drawn], tw[drawn], vectors=vec[row], counts=counts[drawn])
-        self.logged["camera"] += len(cams)
-
-    def _write_shares(self, shares: list[S.Share]) -> None:
-        T = len(shares)
-        t = np.fromiter((s.t_sim for s in shares), float, T)
-        self._add(L.send_record, L.SHARE_RECORD, t, None,
-                  agent=np.fromiter((s.agent for s in shares), np.int64, T),
-                  seq=np.fromiter((s.seq for s in shares), np.int64, T), t_sim=t,
-                  t_meas=np.fromiter((s.t_meas for s in shares), float, T),
-                  count=np.fromiter((len(s.ids) for s in shares), np.int64, T))
-        self.logged["share"] += T
-
-    def _write_metrics(self, ms: list[S.Metrics]) -> None:
-        T = len(ms)
-        t = np.fromiter((m.t_sim for m in ms), float, T)
-        tw = np.full(T, time.time())
-        cols = {name: np.fromiter((getattr(m, name) for m in ms), float, T) for name in L.METRIC_NAMES}
-        self._add(L.send_scalars, L.METRIC_LOG10, t, tw,
-                  values=L.log10_errors(np.stack([cols[m] for m in L.ERROR_NAMES], axis=1), self.tolerance))
-        c = np.array([m.centroid for m in ms], dtype=float).reshape(T, 3)
-        self._add(L.send_record, L.METRIC_RECORD, t, tw, t_sim=t, **cols,
-                  centroid_x=c[:, 0], centroid_y=c[:, 1], centroid_z=c[:, 2],
-                  n_reporting=np.fromiter((m.n_reporting for m in ms), np.int64, T),
-                  worst_agent=np.fromiter((m.worst_agent for m in ms), np.int64, T),
-                  seq=np.fromiter((m.seq for m in ms), np.int64, T))
-        self.logged["metrics"] += T
-
-    def _write_alive(self, alive: list[tuple[int, float, float, float]]) -> None:
-        by_agent: dict[int, list] = collections.defaultdict(list)
-        for i, t, tw, v in alive:
-            by_agent[i].append((t, tw, v))
-        for i, rows in by_agent.items():
-            self._agent_statics(i)
-            a = np.asarray(rows, float)
-            self._add(L.send_scalars, L.link_path(i, "alive"), a[:, 0], a[:, 1], values=a[:, 2])
-
-    def _write_events(self, events: list[tuple[str, float, float, str, str]]) -> None:
-        by_path: dict[str, list] = collections.defaultdict(list)
-        for e in events:
-            by_path[e[0]].append(e)
-        for path, evs in by_path.items():
-            self._add(L.send_text, path, [e[1] for e in evs], [e[2] for e in evs],
-                      texts=[e[3] for e in evs], levels=[e[4] for e in evs])
-            self.logged["event"] += sum(1 for e in evs if not e[0].startswith("events/recorder"))
-        self.logged["recorder_event"] += sum(1 for e in events if e[0].startswith("events/recorder"))
-
-    def _trail_add(self, i: int, t: np.ndarray, p: np.ndarray) -> None:
-        new = self._trail_new.setdefault(i, [])
-        last = self._trail_last_t.get(i, -math.inf)
-        if len(t) and t[-1] < last - L.TRAIL_STEP_S:  # its clock went back (a restart, or a jump before)
-            last = -math.inf
-        for tk, pk in zip(t, p):
-            if tk >= last + L.TRAIL_STEP_S:
-                new.append(pk.copy())
-                last = tk
-        self._trail_last_t[i] = last
-
-    def _write_geometry(self, t: float) -> None:
-        """A trails row (each agent's path since the last row), the current bearing-graph edges and
-        the similarity-aligned target, at sim time t."""
-        tw = [time.time()]
-        strips = []
-        for i in sorted(self._last_p):
-            pts = ([self._trail_tail[i]] if i in self._trail_tail else []) + self._trail_new.get(i, []) + [self._last_p[i]]
-            self._trail_new[i] = []
-            self._trail_tail[i] = self._last_p[i]
-            strip = np.array(pts)
-            if len(strip) >= 2:
-                strips.append(strip)
-        if strips:
-            self._add(L.send_strips, L.TRAILS, [t], tw, strips=[strips])
-        form = self.formation
-        if form is None or not all(i in self._last_p for i in range(form.n)):
-            return
-        p_now = np.array([self._last_p[i] for i in range(form.n)])
-        self._add(L.send_strips, L.FORMATION_EDGES, [t], tw, strips=[L.edge_strips(p_now, form.bearing_edges)])
-        p_fit = L.aligned_target(form.p_target, p_now)
-        self._add(L.send_points, L.TARGET, [t], tw, points=p_fit, counts=np.array([form.n]),
-                  labels=[f"{i}*" for i in range(form.n)])
-        self._add(L.send_strips, L.TARGET_EDGES, [t], tw, strips=[L.edge_strips(p_fit, form.bearing_edges)])
-
     # ------------------------------------------------------------ summary
 
     def summary(self, received: dict | None = None, rejected: dict | None = None) -> dict:
@@ -518,273 +305,5 @@ class RecorderCore:
             out.rec.log(L.SUMMARY, rr.AnyValues(**flat))
 
 
-# ---------------------------------------------------------------- the process
-
-class _Stop:
-    """SIGINT and SIGTERM share one stop path: they set this flag; the main loop exits."""
-
-    def __init__(self) -> None:
-        self.event = threading.Event()
-        self.signal: int | None = None
-
-    def __call__(self, signum, frame) -> None:
-        self.signal = signum
-        self.event.set()
-
-
-def has_display() -> bool:
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform in ("darwin", "win32")
-
-
-def open_recording(rrd: str | None, viewer: bool, serve_port: int | None, recording_id: str,
-                   write_period_s: float = 2.0, flush_period_s: float = 0.25, blueprint: Any = None
-                   ) -> tuple[list[tuple[rr.RecordingStream, float]], list[str]]:
-    """The recording's outputs, (RecordingStream, period_s) each, and notes for the user.
-
-    The .rrd file gets its own stream written every write_period_s (few large chunks: a small
-    file); the live sinks (spawned viewer, gRPC server) share one written every flush_period_s.
-    Both carry the same application and recording id, so they are the same recording."""
-    from swarm_bridge.errors import UserError
-
-    blueprint = L.blueprint() if blueprint is None else blueprint
-    live: list[Any] = []
-    notes: list[str] = []
-    if rrd:
-        d = os.path.dirname(os.path.abspath(rrd))
-        if not os.path.isdir(d):
-            raise UserError(f"--rrd {rrd}: directory {d} does not exist")
-    if serve_port is not None:
-        import socket
-
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:  # rerun only logs a bind failure
-            try:
-                probe.bind(("127.0.0.1", int(serve_port)))
-            except OSError as e:
-                raise UserError(f"--serve {serve_port}: cannot listen on 127.0.0.1:{serve_port}: {e.strerror}") from None
-        try:
-            srv = rr.GrpcServerSink(bind_ip="127.0.0.1", port=int(serve_port))
-        except Exception as e:
-            raise UserError(f"--serve {serve_port}: cannot start the gRPC server: {' '.join(str(e).split())}") from None
-        live.append(srv)
-        notes.append(f"serving gRPC at {getattr(srv, 'uri', f'rerun+http://127.0.0.1:{serve_port}/proxy')}")
-    live_rec = rr.RecordingStream(L.APP_ID, recording_id=recording_id) if (live or viewer) else None
-    if viewer:
-        if has_display():
-            from swarm_bridge.procs import free_tcp_port
-
-            port = free_tcp_port()
-            try:
-                rr.spawn(port=port, connect=False, recording=live_rec)
-            except Exception as e:  # no GPU / broken display: keep recording to the other sinks
-                notes.append(f"viewer failed to start ({' '.join(str(e).split())[:120]}): --viewer ignored")
-            else:
-                live.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
-                notes.append(f"viewer spawned on port {port}")
-        else:
-            notes.append("no display: --viewer ignored (use --serve PORT and connect a viewer, or --rrd)")
-    outputs: list[tuple[rr.RecordingStream, float]] = []
-    if rrd:
-        file_rec = rr.RecordingStream(L.APP_ID, recording_id=recording_id)
-        # no footer while streaming: rerun keeps the footer's per-chunk manifest in memory until
-        # the sink closes (MB per minute, for ever); finalize_rrd adds it after a clean stop
-        file_rec.set_sinks(rr.FileSink(rrd, write_footer=False), default_blueprint=blueprint)
-        outputs.append((file_rec, float(write_period_s)))
-    if live:
-        live_rec.set_sinks(*live, default_blueprint=blueprint)
-        outputs.append((live_rec, float(flush_period_s)))
-    if not outputs:
-        raise UserError("no usable sink: " + "; ".join(notes) if notes else "no sink: give --rrd FILE, --viewer and/or --serve PORT")
-    return outputs, notes
-
-
-def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: int | None = None,
-                 connect: list[str] | None = None, config_file: str | None = None, run_id: str = "default",
-                 scenario: Any = None, recording_id: str | None = None, flush_period_s: float = 0.25,
-                 write_period_s: float = 2.0,
-                 formation_timeout_s: float = 30.0, drain_quiet_s: float = 0.2, drain_max_s: float = 2.0,
-                 zid: str | None = None, out=sys.stdout, err=sys.stderr) -> int:
-    """The `swarm-bridge record` process. Returns the exit code (0 after a signal)."""
-
-    from swarm_bridge.bus import keys, session as bus
-
-    keys.check_run_id(run_id)
-    formation = S.Formation.from_scenario(scenario) if scenario is not None else None
-    meta = {"tolerance": float(scenario.sim.tolerance)} if scenario is not None else {}
-    meta["run_id"] = run_id
-    stop = _Stop()
-    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        p_start = scenario.initial_state()[0] if scenario is not None else None
-        outputs, notes = open_recording(rrd, viewer, serve_port, recording_id or run_id,
-                                        write_period_s=write_period_s, flush_period_s=flush_period_s,
-                                        blueprint=L.blueprint(p_start=p_start))
-    except BaseException:
-        for s, h in old.items():
-            signal.signal(s, h)
-        raise
-    for note in notes:
-        print(f"swarm-bridge record: {note}", file=err, flush=True)
-    core = RecorderCore(formation=formation, meta=meta, outputs=outputs)
-    inbox: collections.deque = collections.deque()
-    subs: list[tuple[str, bus.BusSubscriber]] = []
-    sess = None
-    token = watcher = None
-    code = 0
-    try:
-        # client of the hub (router) when given endpoints, like the agents and the SITL; a config
-        # file decides for itself
-        mode = "client" if connect and config_file is None else None
-        sess = bus.open_session(mode=mode, connect=list(connect or []), config_file=config_file,
-                                connect_timeout_s=10.0 if mode == "client" else None, zid=zid)
-        n = formation.n if formation is not None else None
-        topics = [("state", keys.all_agents(run_id, "state")), ("camera", keys.all_agents(run_id, "camera")),
-                  ("share", keys.all_agents(run_id, "share")), ("event", keys.all_agents(run_id, "event")),
-                  ("event", keys.source_event(run_id, "*")), ("metrics", keys.metrics(run_id))]
-        for kind, key in topics:
-            # pull mode: zenoh queues raw samples, the main loop decodes them in batches (no GIL
-            # hand-off per message; zenoh's threads never wait for Python)
-            subs.append((kind, bus.BusSubscriber(sess, key, expect=_EXPECT[kind], n=n, pull=True)))
-        watcher = bus.LivelinessWatcher(
-            sess, keys.alive_all(run_id),
-            on_put=lambda key: inbox.append(("alive", (key, True, time.time()))),
-            on_delete=lambda key: inbox.append(("alive", (key, False, time.time()))))
-        token = bus.declare_token(sess, keys.alive_recorder(run_id))
-        core.note(f"STARTED: recorder run {run_id} pid {os.getpid()}")
-        print("swarm-bridge record: ready", file=out, flush=True)
-
-        def ask_formation() -> None:
-            def on_reply(reply) -> None:
-                try:
-                    ok = reply.ok
-                    if ok is not None:
-                        inbox.append(("formation", ok.payload.to_bytes()))
-                except Exception:
-                    pass
-            try:
-                sess.get(keys.formation(run_id), on_reply, timeout=2.0)
-            except Exception:
-                pass
-
-        next_query = time.monotonic() if formation is None else math.inf
-        query_deadline = time.monotonic() + formation_timeout_s
-        next_flush = time.monotonic() + flush_period_s
-        period = flush_period_s
-        while not stop.event.is_set():
-            now = time.monotonic()
-            if core.formation is None and now >= next_query and now < query_deadline:
-                ask_formation()
-                next_query = now + 2.0
-            _drain(inbox, core, subs)
-            if time.monotonic() >= next_flush:
-                t0 = time.perf_counter()
-                core.flush(force=False)
-                cost = time.perf_counter() - t0
-                # flushing costs per call, not per row: flush less often when it gets expensive
-                period = max(flush_period_s, 4.0 * cost)
-                next_flush = time.monotonic() + period
-            stop.event.wait(0.01)
-        # in flight: keep draining until quiet (publishers may still be sending when we're told to stop)
-        t_end = time.monotonic() + drain_max_s
-        quiet_since = time.monotonic()
-        while time.monotonic() < t_end and time.monotonic() - quiet_since < drain_quiet_s:
-            if _drain(inbox, core, subs):
-                quiet_since = time.monotonic()
-            time.sleep(0.01)
-    except KeyboardInterrupt:
-        pass
-    except Exception as e:
-        from swarm_bridge.errors import UserError
-
-        if isinstance(e, UserError):
-            print(f"swarm-bridge record: error: {e}", file=err, flush=True)
-            code = 2
-        else:
-            raise
-    finally:
-        # the one stop path: everything queued into the core (undeclaring a pull subscriber
-        # discards what it still holds, so poll first), no new input, one last write, close
-        _drain(inbox, core, subs)
-        for _, s in subs:
-            s.close()
-        if watcher is not None:
-            watcher.close()
-        _drain(inbox, core, subs)
-        if token is not None:
-            try:
-                token.undeclare()
-            except Exception:
-                pass
-        received = collections.Counter()
-        rejected = collections.Counter()
-        for kind, s in subs:
-            received[kind] += s.received + s.rejected
-            rejected[kind] += s.rejected
-        core.note(f"STOPPED: recorder ({'signal ' + str(stop.signal) if stop.signal else 'exit'})")
-        write_error = None
-        try:
-            core.flush()
-        except Exception as e:  # still close the sinks and report (what was not written counts as lost)
-            write_error = f"{type(e).__name__}: {' '.join(str(e).split())[:200]}"
-        summary = core.summary(received, rejected)
-        summary["callback_errors"] = int(sum(s.callback_errors for _, s in subs))
-        summary["file"] = rrd
-        if write_error:
-            summary["write_error"] = write_error
-        try:
-            core.log_summary(summary)
-            for r, _ in outputs:
-                r.flush(timeout_sec=10.0)
-        except Exception:
-            pass
-        for r, _ in outputs:
-            r.disconnect()
-        if sess is not None:
-            try:
-                sess.close()
-            except Exception:
-                pass
-        if rrd and write_error is None:
-            from .finalize import finalize_rrd
-
-            problem = finalize_rrd(rrd)
-            summary["footer"] = problem is None
-            if problem:
-                print(f"swarm-bridge record: {problem}", file=err, flush=True)
-        for s, h in old.items():
-            signal.signal(s, h)
-        print(json.dumps({"recorder_summary": summary}), file=out, flush=True)
-    return code
-
-
-def _drain(inbox: collections.deque, core: RecorderCore, subs) -> int:
-    """Decode what the subscribers hold and move it, and what zenoh's threads queued (liveliness,
-    formation replies), into the core. Returns how many items."""
-    k = 0
-    on_message = core.on_message
-    for kind, sub in subs:
-        for msg, _key in sub.poll():
-            on_message(kind, msg)
-            k += 1
-    while True:
-        try:
-            kind, item = inbox.popleft()
-        except IndexError:
-            return k
-        k += 1
-        if kind == "alive":
-            key, alive, tw = item
-            core.on_liveliness(key, alive, tw)
-            core.received["liveliness"] += 1
-        elif kind == "formation":
-            try:
-                form = S.Formation.decode(item)
-            except S.SchemaError as e:
-                core.note(f"REJECTED_PAYLOAD: formation reply: {e}", "WARN")
-                continue
-            if core.formation is None:
-                core.set_formation(form)
-                for _, s in subs:
-                    s.n = form.n
-                core.note(f"formation {form.name!r} n={form.n} received")
-        else:
-            core.on_message(kind, item)
+# The recorder process, importable from here as before.
+from .recorder_process import has_display, open_recording, run_recorder  # noqa: E402, F401
