@@ -38,43 +38,30 @@ import tempfile
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-from controllers.scenario import Scenario, load_scenario
-from swarm_bridge import autopilot_profiles, procs
+from controllers.scenario import load_scenario
+from swarm_bridge import procs
 from swarm_bridge.agent_hosts import ReadyLines, agent_groups, child_name
 from swarm_bridge.bus import keys
 from swarm_bridge.bus import schema as S
-from swarm_bridge.bus.timegate import JUMP, TimeGate
+from swarm_bridge.bus.timegate import TimeGate
 from swarm_bridge.errors import UserError
-from swarm_bridge.monitor import (LiveTable, MonitorCore, converged_for, metrics_message,
-                                  summarize_rows)
+from swarm_bridge.monitor import LiveTable, MonitorCore, converged_for
 from swarm_bridge.monitor_node import StateFeed
 
+from .rehearsal_argv import RehearsalArgv
+# the configuration, the children's start lines and log figures: importable from here as before
+from .rehearsal_children import (  # noqa: F401
+    RECORDER_READY, SITL_READY, _check_tcp_port_free, _file_scheme, agent_ready_line, child_argv,
+    parse_recorder_counts, parse_sitl_stats, sitl_figures)
+from .rehearsal_config import (  # noqa: F401
+    AIRFRAMES, AUTOPILOTS, LAWS, ZENOH_RUNTIME_LEAN, RehearsalConfig, RehearsalError, dump_toml,
+    scenario_toml)
+from .rehearsal_monitoring import RehearsalMonitoring
+
 __all__ = ["RehearsalConfig", "Rehearsal", "RehearsalError", "scenario_toml", "child_argv"]
-
-AUTOPILOTS = autopilot_profiles.NAMES
-AIRFRAMES = ("rigid-body", "multirotor")
-LAWS = ("gradient", "bearing_only", "paper_literal")
-
-SITL_READY = "swarm-sitl: ready"
-RECORDER_READY = "swarm-bridge record: ready"
-
-
-def agent_ready_line(i: int) -> str:
-    return f"swarm-bridge agent {i}: ready"
-
-
-class RehearsalError(RuntimeError):
-    """The rehearsal could not run (a child failed to start, the SITL died, ...). One message,
-    possibly followed by the failing child's log tail."""
-
-
-ZENOH_RUNTIME_LEAN = ("(rx: (worker_threads: 1), tx: (worker_threads: 1), app: (worker_threads: 1), "
-                      "acc: (handover: app), net: (handover: app))")
 
 
 @contextlib.contextmanager
@@ -92,137 +79,7 @@ def _zenoh_runtime(spec: str | None):
         os.environ.pop("ZENOH_RUNTIME", None)
 
 
-@dataclass
-class RehearsalConfig:
-    """Everything `swarm-bridge rehearse` takes. duration None = the scenario's [sim] duration."""
-
-    scenario: str = "cube8"
-    duration: float | None = None
-    until_converged_s: float | None = None  # end once converged (every agent reporting) for this many sim s
-    speedup: float = 1.0
-    rrd: str | None = None
-    record: bool = True
-    viewer: bool = False  # recorder: also spawn a rerun viewer (where a display exists)
-    serve_port: int | None = None  # recorder: also serve gRPC on 127.0.0.1:PORT for a viewer
-    autopilot: str = "px4"
-    airframe: str = "rigid-body"
-    law: str | None = None
-    run_dir: str | None = None
-    run_id: str | None = None
-    seed: int = 0
-    grid_dt: float = 0.1
-    ready_timeout: float = 60.0
-    stop_grace: float = 5.0
-    scale_offboard_timeout: bool = True  # PX4 COM_OF_LOSS_T = speedup / 2 above speedup 2 (see vehicle_params)
-    sitl_max_catchup_s: float | None = 0.1  # SITL --max-catchup: slip instead of bursting sim time
-    # SITL --clock-hz: agents extrapolate sim time between Clocks (for at most 1.5 of their
-    # periods) to pace their control slots, so 10 Hz is enough and saves every agent 40
-    # messages per sim second against one Clock per slot.
-    sitl_clock_hz: float = 10.0
-    recorder_nice: int = 10  # os.nice() increment of the recorder process (0: same priority)
-    # ZENOH_RUNTIME of the hub (this process) and of the recorder: one worker thread per pool,
-    # accept/net work handed over to app (~15 % less CPU per message; a full hand-over deadlocks).
-    # None: zenoh's defaults. An explicit ZENOH_RUNTIME in the environment always wins.
-    hub_zenoh_runtime: str | None = ZENOH_RUNTIME_LEAN
-    recorder_zenoh_runtime: str | None = ZENOH_RUNTIME_LEAN
-    # the hub forwards to the recorder without the express flag (batched: fewer frames, less CPU
-    # on both sides per message; the recorder needs throughput, not latency). Agents unaffected.
-    recorder_batched: bool = True
-    agent_start_retries: int = 2  # restarts of an agent whose lifecycle failed (exit 1 before ready)
-    agents_per_process: int = 1  # k agents hosted per process (swarm_bridge.agent_hosts); 1: one per vehicle
-    table_stream: Any = None  # None: no live table; else a text stream
-    table_period_s: float = 0.5
-    extra_agent_args: tuple[str, ...] = ()
-    # bus security (swarm_bridge.bus.security): "mtls" (default: a per-run CA, one certificate
-    # per process, access control per role), "usrpwd" (per-process passwords + the same access
-    # control, plain tcp), "none" (zenoh_config's own settings, or an open bus)
-    bus_auth: str = "mtls"
-    zenoh_config: str | None = None  # a zenoh json5 file every session starts from (hub: router, children: client)
-    keep_state_log: bool = False  # keep every State's receipt in state_log / all_states (benches)
-    extra_sitl_args: tuple[str, ...] = ()
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def dump_toml(doc: dict) -> str:
-    """A scenario dict (scalars at the top, one level of tables of scalars/arrays) as TOML text."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict)]
-    for k, v in doc.items():
-        if isinstance(v, dict):
-            lines.append(f"\n[{k}]")
-            lines += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
-    return "\n".join(lines) + "\n"
-
-
-def scenario_toml(scn: Scenario) -> str:
-    """The TOML text the scenario was loaded from."""
-    if scn.source.startswith("<builtin "):
-        name = scn.source[len("<builtin "):-1]
-        return (resources.files("controllers") / "scenarios" / f"{name}.toml").read_text()
-    return Path(scn.source).read_text()
-
-
-# Children run in their own sessions (so a terminal's Ctrl-C reaches only the rehearsal, which
-# stops them in order); if the rehearsal itself dies without its stop path (SIGKILL, crash), a
-# watcher thread in each child sees its parent change and sends the child SIGTERM: its own clean
-# stop path runs, nothing is orphaned.
-_BOOT = """\
-import os, signal, sys, threading, time
-if os.environ.get("SWARM_BRIDGE_NICE"):
-    os.nice(int(os.environ["SWARM_BRIDGE_NICE"]))
-_parent = os.getppid()
-def _watch_parent():
-    while True:
-        time.sleep(0.5)
-        if os.getppid() != _parent:
-            os.kill(os.getpid(), signal.SIGTERM)
-            return
-threading.Thread(target=_watch_parent, name="parent-watch", daemon=True).start()
-from {module} import main
-sys.exit(main(sys.argv[1:]))
-"""
-
-
-def child_argv(program: str, *args: str) -> list[str]:
-    """argv running a console script's entry point with this interpreter (no PATH lookup), with a
-    parent-death watcher (see _BOOT)."""
-    modules = {"swarm-sitl": "sitl.cli", "swarm-bridge": "swarm_bridge.cli"}
-    if program not in modules:
-        raise ValueError(program)
-    return [sys.executable, "-c", _BOOT.format(module=modules[program]), *args]
-
-
-def _check_tcp_port_free(port: int, flag: str) -> None:
-    """UserError unless 127.0.0.1:port (TCP) can be bound now (checked before any child starts)."""
-    import socket
-
-    if not 0 < port < 65536:
-        raise UserError(f"{flag} {port}: port must be 1..65535")
-    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as a server binds: TIME_WAIT is free
-    try:
-        s.bind(("127.0.0.1", port))
-    except OSError as e:
-        raise UserError(f"{flag} {port}: cannot listen on 127.0.0.1:{port}: {e.strerror or e}") from None
-    finally:
-        s.close()
-
-
-class Rehearsal:
+class Rehearsal(RehearsalArgv, RehearsalMonitoring):
     """One rehearsal's processes, hub and monitor. Use as a context manager (stop in __exit__)."""
 
     def __init__(self, cfg: RehearsalConfig, stop_event: threading.Event | None = None):
@@ -326,19 +183,6 @@ class Rehearsal:
 
     # ------------------------------------------------------------ setup
 
-    def _scenario_file(self) -> str:
-        """The scenario argument for children: as given, or a TOML with the overrides applied."""
-        if self.cfg.law is None:
-            return self.cfg.scenario
-        from controllers.scenario import tomllib  # tomli on Python 3.10
-
-        doc = tomllib.loads(scenario_toml(self.scenario))
-        doc.setdefault("control", {})["law"] = self.cfg.law
-        path = self.run_dir / f"{self.scenario.name}-{self.cfg.law}.toml"
-        path.write_text(dump_toml(doc))
-        load_scenario(path)  # the children must parse it exactly as we do
-        return str(path)
-
     def _open_hub(self) -> None:
         from swarm_bridge.bus.session import BusError, batch_towards, make_zid, open_session
 
@@ -383,77 +227,6 @@ class Rehearsal:
 
         self._pub_metrics = declare_publisher(self.hub, keys.metrics(self.run_id))
         self._pub_event = declare_publisher(self.hub, keys.source_event(self.run_id, "rehearsal"))
-
-    def _common_bus_args(self, role: str) -> list[str]:
-        """--zenoh-connect, --run-id and (with bus security or a user config) --zenoh-config of
-        the child with bus `role` (see swarm_bridge.bus.security)."""
-        args = ["--zenoh-connect", self.hub_endpoint, "--run-id", self.run_id]
-        path = self.bus_config(role)
-        return args + (["--zenoh-config", path] if path else [])
-
-    def bus_config(self, role: str) -> str | None:
-        """The zenoh config file of a client with `role` (written once, 0600), or None when the
-        bus is open and no --zenoh-config was given."""
-        if role in self._bus_configs:
-            return self._bus_configs[role]
-        path = self.run_dir / "bus" / f"{role}.json5"
-        if self.creds is not None:
-            from swarm_bridge.bus.security import write_client_config
-
-            write_client_config(self.creds, role, path, base_config=self.cfg.zenoh_config)
-        elif self.cfg.zenoh_config is not None:
-            from swarm_bridge.bus.session import zenoh_config
-
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(str(zenoh_config(mode="client", config_file=self.cfg.zenoh_config)))
-        else:
-            return None
-        self._bus_configs[role] = str(path)
-        return str(path)
-
-    def agent_argv(self, i: int) -> list[str]:
-        """The process of agent i's group: `swarm-bridge agent --id I`, or `--ids A-B` for a host."""
-        ids = self._group_of[i]
-        if len(ids) > 1:
-            from swarm_bridge.bus.security import host_role
-
-            who = ["--ids", f"{ids[0]}-{ids[-1]}", *(a for j in ids for a in ("--mavlink", self.mavlink_url(j))),
-                   *self._common_bus_args(host_role(ids))]
-        else:
-            who = ["--id", str(i), "--mavlink", self.mavlink_url(i), *self._common_bus_args(f"agent-{i}")]
-        return child_argv("swarm-bridge", "agent", "--scenario", self.scenario_arg, *who,
-                          "--mode", self.cfg.airframe, "--arm",
-                          "--connect-timeout", repr(float(self.cfg.ready_timeout) + 30.0), *self.cfg.extra_agent_args)
-
-    def sitl_argv(self) -> list[str]:
-        return child_argv("swarm-sitl", self.scenario_arg, "--base-port", str(self.base_port),
-                          "--autopilot", self.cfg.autopilot, "--airframe", self.cfg.airframe,
-                          "--speedup", repr(float(self.cfg.speedup)), "--seed", str(self.cfg.seed), "--stats",
-                          *self._common_bus_args("sensors"),
-                          *(["--max-catchup", repr(float(self.cfg.sitl_max_catchup_s))] if self.cfg.sitl_max_catchup_s else []),
-                          "--clock-hz", repr(float(self.cfg.sitl_clock_hz)),
-                          *self.cfg.extra_sitl_args)
-
-    def recorder_argv(self) -> list[str]:
-        extra = (["--viewer"] if self.cfg.viewer else []) + (
-            ["--serve", str(self.cfg.serve_port)] if self.cfg.serve_port is not None else [])
-        if self.recorder_zid is not None:
-            extra += ["--zenoh-id", self.recorder_zid]
-        return child_argv("swarm-bridge", "record", "--rrd", str(self.rrd_path), *self._common_bus_args("recorder"),
-                          "--scenario", self.scenario_arg, *extra)
-
-    def recorder_env(self) -> dict[str, str]:
-        """Extra environment of the recorder: its nice increment, its ZENOH_RUNTIME."""
-        env = {}
-        if self.cfg.recorder_nice:
-            env["SWARM_BRIDGE_NICE"] = str(self.cfg.recorder_nice)
-        if self.cfg.recorder_zenoh_runtime and "ZENOH_RUNTIME" not in self.sup.env:
-            env["ZENOH_RUNTIME"] = self.cfg.recorder_zenoh_runtime
-        return env
-
-    @property
-    def rrd_path(self) -> Path:
-        return Path(self.cfg.rrd) if self.cfg.rrd else self.run_dir / "rehearsal.rrd"
 
     def start(self) -> "Rehearsal":
         """Open the hub and start recorder, agents and SITL. RehearsalError on any failure."""
@@ -547,23 +320,6 @@ class Rehearsal:
             self.error = str(e)
             raise RehearsalError(str(e)) from None
 
-    def vehicle_params(self) -> dict[str, float]:
-        """Parameters the rehearsal sets on every simulated vehicle before flight (as an operator
-        would with a ground station): ArduCopter with the rigid-body airframe gets
-        WP_YAW_BEHAVIOR = 0, so its heading follows the agent's body rates instead of turning to
-        face the direction of travel (velocity setpoints with yaw ignored, type_mask 3527). PX4 at
-        --speedup X > 2 gets COM_OF_LOSS_T = X / 2 s (0.5 s of wall time at the nominal speedup)
-        unless cfg.scale_offboard_timeout is False."""
-        params: dict[str, float] = {}
-        prof = autopilot_profiles.profile(self.cfg.autopilot)
-        if prof.yaw_behavior_param is not None and self.cfg.airframe == "rigid-body":
-            params[prof.yaw_behavior_param] = 0.0
-        if prof.setpoint_loss_failsafe and self.cfg.scale_offboard_timeout and self.cfg.speedup > 2.0:
-            # PX4's offboard-loss timeout (1 s sim) shrinks to 0.2 s of wall time at speedup 5, less
-            # than a loaded host stalls a process: keep the wall-clock tolerance of speedup 2
-            params[prof.setpoint_timeout_param] = self.cfg.speedup / 2.0
-        return params
-
     def configure_vehicles(self, timeout: float = 5.0) -> None:
         """PARAM_SET `vehicle_params()` on every vehicle and wait for each PARAM_VALUE echo."""
         params = self.vehicle_params()
@@ -603,10 +359,6 @@ class Rehearsal:
             for link in links:
                 link.close()
 
-    def mavlink_url(self, i: int) -> str:
-        """Agent i's MAVLink connection string (the bench overrides it to put a tap in between)."""
-        return f"udpout:127.0.0.1:{self.base_port + i}"
-
     def start_agent(self, i: int, wait: bool = True, timeout: float | None = None) -> procs.Child:
         """(Re)start the process of agent i (and of the agents hosted with it); wait for its
         ready line if `wait`."""
@@ -627,98 +379,7 @@ class Rehearsal:
         """The process running agent i (its own, or its host's)."""
         return self.sup.get(child_name(self._group_of[i]))
 
-    # ------------------------------------------------------------ bus I/O
-
-    def emit(self, level: int, code: int, text: str) -> None:
-        """Publish a rehearsal Event (source -2)."""
-        if self._pub_event is None:
-            return
-        t = self.t_sim_clock if math.isfinite(self.t_sim_clock) else math.nan
-        try:
-            self._pub_event.put(S.Event(S.SOURCE_REHEARSAL, t, int(level), int(code), text, time.time()).encode())
-        except Exception:
-            pass
-
-    def publish_raw(self, key: str, payload: bytes) -> None:
-        """Put raw bytes on the bus through the hub (fault injection in tests)."""
-        self.hub.put(key, payload)
-
-    def pump(self, timeout: float = 0.0) -> int:
-        """Decode what arrived, feed the monitor, publish completed rows; returns messages handled."""
-        if timeout > 0:
-            time.sleep(timeout)
-        handled = 0
-        for sub in self._subs:
-            for msg, key in sub.poll():
-                handled += 1
-                self._handle(msg, key)
-        if self.table is not None:
-            self.table.maybe_render(self.core, self.t_sim_clock)
-        return handled
-
-    def _handle(self, msg, key: str) -> None:
-        """One decoded message from the hub's subscriptions: State -> monitor, Event, Clock."""
-        if isinstance(msg, S.State):
-            rows = self.feed.on_state(msg, key)
-            if rows is None:  # on another agent's key: counted
-                return
-            self.state_log.append((time.time(), msg.agent, msg.setpoints_sent, msg.t_sim))
-            self.all_states.append((msg.t_wall, msg.loop_latency))
-            for row in rows:
-                self._publish_row(row)
-        elif isinstance(msg, S.Event):
-            self.events.append(msg)
-            self.core.on_event(msg.level)
-        elif isinstance(msg, S.Clock):
-            if self._clock_gate.check(msg.t_sim) != JUMP:
-                self.t_sim_clock = max(self.t_sim_clock, msg.t_sim)
-
-    @property
-    def states_seen(self) -> int:
-        return self.feed.states_seen
-
-    @property
-    def rejected_at_monitor(self) -> int:
-        """States decoded at the hub but inconsistent (on another agent's key)."""
-        return self.feed.rejected
-
-    @property
-    def payloads_rejected_at_hub(self) -> int:
-        """Malformed payloads the hub's subscribers and the monitor dropped (counted, never raised)."""
-        return self.rejected_at_monitor + self._rejected_by_subs + sum(s.rejected for s in self._subs)
-
-    def _publish_row(self, row) -> None:
-        if self.t_first_row is None:
-            self.t_first_row = row.t_sim
-            self.wall_control_start = time.monotonic()
-        try:
-            self._pub_metrics.put(metrics_message(row, self.metrics_published).encode())
-        except Exception:
-            pass
-        self.metrics_published += 1
-
     # ------------------------------------------------------------ running
-
-    def wait_until(self, predicate: Callable[[], bool], timeout: float, poll: float = 0.01,
-                   watch: tuple[str, ...] = ("sitl",)) -> bool:
-        """Pump the monitor until predicate() or `timeout` wall seconds; raise if a watched child died."""
-        deadline = time.monotonic() + timeout
-        while True:
-            self.pump(0.0)
-            if predicate():
-                return True
-            if self.stop_event.is_set() or time.monotonic() >= deadline:
-                return False
-            if watch:
-                self.sup.check(watch)
-            time.sleep(poll)
-
-    def sim_elapsed(self) -> float:
-        """Sim seconds flown since the first monitor row (0 before it); a time jump the monitor
-        skipped over does not count."""
-        if self.t_first_row is None or not self.core.rows:
-            return 0.0
-        return self.core.rows[-1].t_sim - self.t_first_row - self.core.skipped_s
 
     def run(self, duration: float | None = None) -> None:
         """Monitor until `duration` sim seconds after the first row (or a stop request).
@@ -805,11 +466,6 @@ class Rehearsal:
                     pass
                 self.hub = None
 
-    def agent_stop_grace(self) -> float | None:
-        """A whole flight lands on the stop request: the mission's land timeout (else the default)."""
-        flying = self.scenario.mission.takeoff or "--flight" in self.cfg.extra_agent_args
-        return self.scenario.mission.land_timeout_s + 10.0 if flying else None
-
     def __enter__(self) -> "Rehearsal":
         try:
             return self.start()
@@ -820,126 +476,3 @@ class Rehearsal:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    # ------------------------------------------------------------ results
-
-    def sitl_stats(self) -> dict[str, Any] | None:
-        if self.sup is None:
-            return None
-        try:
-            return parse_sitl_stats(self.sup.get("sitl").log_path)
-        except KeyError:
-            return None
-
-    def summary(self) -> dict[str, Any]:
-        """simulate's keys (over the published metrics series) + link figures + recorder counts."""
-        out: dict[str, Any]
-        if self.core.rows:
-            out = summarize_rows(self.core)
-        else:
-            out = {"converged": False, "time_to_converge": None, "bearing_error": None, "distance_error": None,
-                   "cost": None, "shape_error": None, "scale_initial": None, "scale_final": None,
-                   "centroid_drift": None, "steps": 0}
-        lf = self.core.link()
-        out["wall_time_s"] = round(time.monotonic() - self.wall_start, 3)
-        out.update(lf.as_dict())
-        out["payloads_rejected"] += self.payloads_rejected_at_hub
-        out["scenario"] = self.scenario.name
-        out["n"] = self.scenario.n
-        out["law"] = self.scenario.control.law
-        out["autopilot"] = self.cfg.autopilot
-        out["airframe"] = self.cfg.airframe
-        out["metrics_mode"] = self.metrics_mode
-        out["speedup"] = self.cfg.speedup
-        out["t_control_start"] = self.t_first_row
-        out["sim_duration"] = round(self.sim_elapsed(), 6)
-        out["ended_converged"] = self.ended_converged
-        out["metrics_published"] = self.metrics_published
-        out["agent_restarts"] = self.agent_restarts
-        out["vehicle_params"] = dict(self.params_set)
-        out["states_received"] = self.states_seen
-        out["states_used"] = lf.states_received
-        out["time_jumps"] = self.core.time_jumps + self._clock_gate.jumps  # timestamps dropped as jumps
-        out["time_jumps_adopted"] = len(self.core.jumps)
-        # what the agents published, from their State sequence numbers (seq counts from 0 per process)
-        out["states_published"] = self.feed.states_published()
-        out["loop_period_p50_ms"] = lf.loop_period_p50_ms if math.isfinite(lf.loop_period_p50_ms) else None
-        out["failsafe_by_agent"] = [int(x) for x in self.core.failsafe_by_agent]
-        if self.recorder_counts is not None:
-            out.update({f"recorder_{k}": v for k, v in self.recorder_counts.items()})
-        out.update(sitl_figures(self.sitl_stats()))
-        if self.cfg.record:
-            out["rrd"] = str(self.rrd_path)
-        out["run_dir"] = str(self.run_dir)
-        out["exit_codes"] = dict(self.stopped_codes)
-        out["dead_agents"] = {k: self.dead_agents[k] for k in sorted(self.dead_agents)}
-        out["agent_loss_allowed"] = bool(self.scenario.sim.allow_agent_loss)
-        out["interrupted"] = self.interrupted
-        if self.error:
-            out["error"] = self.error.splitlines()[0]
-            out["converged"] = False
-        return out
-
-
-def _file_scheme(path: str) -> str:
-    """`tls` when a zenoh config file sets TLS certificates, else `tcp` (the hub's endpoint)."""
-    import zenoh
-
-    try:
-        tls = json.loads(zenoh.Config.from_file(path).get_json("transport/link/tls"))
-    except Exception:
-        return "tcp"
-    return "tls" if tls.get("root_ca_certificate") or tls.get("listen_certificate") else "tcp"
-
-
-def parse_sitl_stats(log_path: Path) -> dict[str, Any] | None:
-    """The SITL's `--stats` JSON line (ticks, wall_s, sim_s, lag, max_behind_s, ...) from its log."""
-    try:
-        lines = Path(log_path).read_text(errors="replace").splitlines()
-    except OSError:
-        return None
-    for line in reversed(lines):
-        if line.startswith("{") and '"sim_s"' in line:
-            try:
-                return json.loads(line)
-            except ValueError:
-                continue
-    return None
-
-
-def sitl_figures(st: dict[str, Any] | None) -> dict[str, Any]:
-    """The summary's SITL keys from its `--stats` (parse_sitl_stats); {} without them."""
-    if not st:
-        return {}
-    wall, sim = st.get("wall_s"), st.get("sim_s")
-    return {"sitl_effective_speedup": round(sim / wall, 4) if wall else None,
-            "sitl_max_behind_s": st.get("max_behind_s"), "sitl_slipped_s": st.get("slipped_s")}
-
-
-def parse_recorder_counts(log_path: Path) -> dict[str, Any] | None:
-    """The recorder's counts from its exit line `{"recorder_summary": {...}}` in its log.
-
-    -> {received, rejected, logged, lost} totals over message kinds, plus `<kind>_received` /
-    `<kind>_logged` for state and metrics; None if the recorder printed no summary.
-    """
-    try:
-        lines = Path(log_path).read_text(errors="replace").splitlines()
-    except OSError:
-        return None
-    for line in reversed(lines):
-        start = line.find('{"recorder_summary"')
-        if start < 0:
-            continue
-        try:
-            doc = json.loads(line[start:])["recorder_summary"]
-        except (ValueError, KeyError, TypeError):
-            continue
-        out: dict[str, Any] = {}
-        for k in ("received", "rejected", "logged", "lost"):
-            d = doc.get(k) or {}
-            out[k] = int(sum(v for kind, v in d.items() if kind != "liveliness"))
-        for kind in ("state", "metrics", "event"):
-            for k in ("received", "logged"):
-                if kind in (doc.get(k) or {}):
-                    out[f"{kind}_{k}"] = int(doc[k][kind])
-        return out
-    return None

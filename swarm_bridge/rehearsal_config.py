@@ -1,0 +1,111 @@
+"""What a rehearsal takes: `RehearsalConfig` (everything `swarm-bridge rehearse` accepts), the choices
+it validates, the scenario written back as TOML for the children, and `RehearsalError`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from controllers.scenario import Scenario
+from swarm_bridge import autopilot_profiles
+
+
+AUTOPILOTS = autopilot_profiles.NAMES
+AIRFRAMES = ("rigid-body", "multirotor")
+LAWS = ("gradient", "bearing_only", "paper_literal")
+
+class RehearsalError(RuntimeError):
+    """The rehearsal could not run (a child failed to start, the SITL died, ...). One message,
+    possibly followed by the failing child's log tail."""
+
+
+ZENOH_RUNTIME_LEAN = ("(rx: (worker_threads: 1), tx: (worker_threads: 1), app: (worker_threads: 1), "
+                      "acc: (handover: app), net: (handover: app))")
+
+@dataclass
+class RehearsalConfig:
+    """Everything `swarm-bridge rehearse` takes. duration None = the scenario's [sim] duration."""
+
+    scenario: str = "cube8"
+    duration: float | None = None
+    until_converged_s: float | None = None  # end once converged (every agent reporting) for this many sim s
+    speedup: float = 1.0
+    rrd: str | None = None
+    record: bool = True
+    viewer: bool = False  # recorder: also spawn a rerun viewer (where a display exists)
+    serve_port: int | None = None  # recorder: also serve gRPC on 127.0.0.1:PORT for a viewer
+    autopilot: str = "px4"
+    airframe: str = "rigid-body"
+    law: str | None = None
+    run_dir: str | None = None
+    run_id: str | None = None
+    seed: int = 0
+    grid_dt: float = 0.1
+    ready_timeout: float = 60.0
+    stop_grace: float = 5.0
+    scale_offboard_timeout: bool = True  # PX4 COM_OF_LOSS_T = speedup / 2 above speedup 2 (see vehicle_params)
+    sitl_max_catchup_s: float | None = 0.1  # SITL --max-catchup: slip instead of bursting sim time
+    # SITL --clock-hz: agents extrapolate sim time between Clocks (for at most 1.5 of their
+    # periods) to pace their control slots, so 10 Hz is enough and saves every agent 40
+    # messages per sim second against one Clock per slot.
+    sitl_clock_hz: float = 10.0
+    recorder_nice: int = 10  # os.nice() increment of the recorder process (0: same priority)
+    # ZENOH_RUNTIME of the hub (this process) and of the recorder: one worker thread per pool,
+    # accept/net work handed over to app (~15 % less CPU per message; a full hand-over deadlocks).
+    # None: zenoh's defaults. An explicit ZENOH_RUNTIME in the environment always wins.
+    hub_zenoh_runtime: str | None = ZENOH_RUNTIME_LEAN
+    recorder_zenoh_runtime: str | None = ZENOH_RUNTIME_LEAN
+    # the hub forwards to the recorder without the express flag (batched: fewer frames, less CPU
+    # on both sides per message; the recorder needs throughput, not latency). Agents unaffected.
+    recorder_batched: bool = True
+    agent_start_retries: int = 2  # restarts of an agent whose lifecycle failed (exit 1 before ready)
+    agents_per_process: int = 1  # k agents hosted per process (swarm_bridge.agent_hosts); 1: one per vehicle
+    table_stream: Any = None  # None: no live table; else a text stream
+    table_period_s: float = 0.5
+    extra_agent_args: tuple[str, ...] = ()
+    # bus security (swarm_bridge.bus.security): "mtls" (default: a per-run CA, one certificate
+    # per process, access control per role), "usrpwd" (per-process passwords + the same access
+    # control, plain tcp), "none" (zenoh_config's own settings, or an open bus)
+    bus_auth: str = "mtls"
+    zenoh_config: str | None = None  # a zenoh json5 file every session starts from (hub: router, children: client)
+    keep_state_log: bool = False  # keep every State's receipt in state_log / all_states (benches)
+    extra_sitl_args: tuple[str, ...] = ()
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dump_toml(doc: dict) -> str:
+    """A scenario dict (scalars at the top, one level of tables of scalars/arrays) as TOML text."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict)]
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            lines.append(f"\n[{k}]")
+            lines += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+    return "\n".join(lines) + "\n"
+
+
+def scenario_toml(scn: Scenario) -> str:
+    """The TOML text the scenario was loaded from."""
+    if scn.source.startswith("<builtin "):
+        name = scn.source[len("<builtin "):-1]
+        return (resources.files("controllers") / "scenarios" / f"{name}.toml").read_text()
+    return Path(scn.source).read_text()
