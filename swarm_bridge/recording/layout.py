@@ -87,7 +87,7 @@ Styling (colours, radii, series names) is static, logged once per entity, never 
 A simulation writes the same entities except the bus-only ones (/agents/state, /agents/share,
 latency, link, /recorder/summary); its setpoints are the law recomputed at the logged poses.
 
-Blueprint (`blueprint()`): the 3D view of /world beside four plots (log10 formation errors,
+Blueprint (`blueprint()`, in blueprint.py; the column writers are in columns.py): the 3D view of /world beside four plots (log10 formation errors,
 setpoints, loop latency, link counters), the event log across the bottom; the time panel on
 sim_time. `view_queries` lists every view's query; `query_matches` evaluates one the way
 rerun 0.41 does (a plain path, or a trailing `/**`).
@@ -96,12 +96,11 @@ rerun 0.41 does (a plain path, or a trailing `/**`).
 from __future__ import annotations
 
 import json
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
 import rerun as rr
-import rerun.blueprint as rrb
 
 from controllers import so3
 
@@ -190,106 +189,6 @@ def event_path(source: int) -> str:
     return {-1: "events/sitl", -2: "events/rehearsal", -3: "events/recorder"}.get(source, f"events/source{source}")
 
 
-# ---------------------------------------------------------------- blueprint
-
-def eye(p_ned: np.ndarray) -> rrb.EyeControls3D:
-    """A 3D eye on positions p_ned (n, 3): looking at their centroid from the south-west and above,
-    far enough to see them all, NED up (-z) up. (Rerun's automatic eye frames whatever is drawn
-    when the view first shows: at t = 0 that is only the world origin, not the swarm.)"""
-    p = np.asarray(p_ned, float).reshape(-1, 3)
-    c = p.mean(axis=0)
-    r = max(1.5, float(np.max(np.linalg.norm(p - c, axis=1))))
-    d = np.array([-1.0, -0.8, -0.7])
-    return rrb.EyeControls3D(position=c + 3.0 * r * d / np.linalg.norm(d), look_target=c, eye_up=[0.0, 0.0, -1.0])
-
-
-def blueprint(bus: bool = True, p_start: np.ndarray | None = None) -> rrb.Blueprint:
-    """The 3D world beside the error, setpoint, latency and link plots; the event log below.
-    bus=False (a batch simulation: no loop latency, no link) leaves the latency and link plots out.
-    p_start (n, 3) NED: where the swarm starts, to point the 3D eye at (else rerun's automatic eye).
-
-    Every query is a plain path or ends in `/**`, so it selects the same entities for any n."""
-    errors = rrb.TimeSeriesView(origin="/metrics/log10", name="formation errors (log10)",
-                                contents=["+ /metrics/log10"], plot_legend=rrb.PlotLegend("RightTop"))
-    setpoints = rrb.TimeSeriesView(origin="/setpoints", name="setpoints (v m/s, w rad/s, body)",
-                                   contents=["+ /setpoints/**"], plot_legend=rrb.PlotLegend(visible=False))
-    latency = rrb.TimeSeriesView(origin="/latency", name="loop latency and period (ms)",
-                                 contents=["+ /latency/**"], plot_legend=rrb.PlotLegend(visible=False))
-    link = rrb.TimeSeriesView(origin="/link", name="link: stale, rejected, dropped, alive",
-                              contents=["+ /link/**"], plot_legend=rrb.PlotLegend(visible=False))
-    events = rrb.TextLogView(
-        origin="/events", name="events", contents=["+ /events/**"],
-        columns=rrb.TextLogColumns(
-            timeline_columns=[rrb.encodings.TimelineColumn(SIM_TIME), rrb.encodings.TimelineColumn(WALL_TIME, visible=False),
-                              rrb.encodings.TimelineColumn("log_time", visible=False)],
-            text_log_columns=["EntityPath", "LogLevel", "Body"]))
-    world = rrb.Spatial3DView(
-        origin="/world", name="world (NED)", contents=["+ /world/**"],
-        eye_controls=None if p_start is None else eye(p_start),
-        overrides={"/" + TRAILS: rrb.VisibleTimeRanges(rrb.VisibleTimeRange(
-            SIM_TIME, start=rrb.TimeRangeBoundary.cursor_relative(seconds=-TRAIL_WINDOW_S),
-            end=rrb.TimeRangeBoundary.cursor_relative()))})
-    return rrb.Blueprint(
-        rrb.Vertical(
-            rrb.Horizontal(world, rrb.Vertical(errors, setpoints, *((latency, link) if bus else ())),
-                           column_shares=[3, 2]),
-            events, row_shares=[3, 1]),
-        rrb.TimePanel(state="collapsed", timeline=SIM_TIME),
-        rrb.SelectionPanel(state="collapsed"),
-        rrb.BlueprintPanel(state="expanded"),
-    )
-
-
-def view_queries(bp: rrb.Blueprint | None = None) -> list[tuple[str, str, str, list[str]]]:
-    """Every view of the blueprint: (name, class, origin, query expressions)."""
-    bp = blueprint() if bp is None else bp
-    out: list[tuple[str, str, str, list[str]]] = []
-
-    def walk(part) -> None:
-        if isinstance(part, rrb.View):
-            contents = part.contents
-            exprs = [contents] if isinstance(contents, str) else list(contents)
-            out.append((part.name, part.class_identifier, str(part.origin), [str(e) for e in exprs]))
-        elif isinstance(part, rrb.Container):
-            for c in part.contents:
-                walk(c)
-
-    for part in bp.root_container.contents if isinstance(bp.root_container, rrb.Container) else [bp.root_container]:
-        walk(part)
-    return out
-
-
-def query_matches(exprs: Sequence[str], origin: str, entity: str) -> bool:
-    """Whether rerun 0.41's entity filter `exprs` (lines "+ path", "- path", path "x/**" or "x")
-    selects `entity`. `$origin` is substituted; the most specific matching rule wins, as rerun
-    does. ValueError for a `*` anywhere but a trailing `/**` (rerun does not support it)."""
-    entity = "/" + entity.strip("/")
-    best: tuple[int, bool] | None = None
-    for raw in exprs:
-        e = raw.strip()
-        include = not e.startswith("-")
-        path = e[1:].strip() if e[:1] in "+-" else e
-        path = path.replace("$origin", origin.rstrip("/") or "")
-        if not path.startswith("/"):
-            path = "/" + path
-        rec = path.endswith("/**")
-        base = path[:-3] if rec else path
-        if "*" in base:
-            raise ValueError(f"query {raw!r}: rerun 0.41 supports only a trailing /** wildcard")
-        base = "/" + base.strip("/") if base.strip("/") else "/"
-        if rec:
-            hit = entity == base or entity.startswith(base.rstrip("/") + "/")
-        else:
-            hit = entity == base
-        if hit:
-            spec = (2 * len(base.strip("/").split("/")) if base != "/" else 0) + (0 if rec else 1)
-            if best is None or spec >= best[0]:
-                best = (spec, include)
-    return bool(best and best[1])
-
-
-# ---------------------------------------------------------------- statics
-
 def scenario_meta(scenario: Any) -> dict:
     """The formation as JSON-ready data (from a controllers.scenario.Scenario)."""
     return {
@@ -349,156 +248,6 @@ def desired_vectors(i: int, p_target: np.ndarray, bearing_edges: np.ndarray, bea
 
 
 # ---------------------------------------------------------------- column writers
-# Every writer is `writer(rec, path, idx, **columns)`, `idx` the index columns of its rows from
-# `time_columns`. `Columns` buffers rows per (writer, entity) and writes each as one call.
-
-def time_columns(t_sim, t_wall=None) -> list[rr.TimeColumn]:
-    """sim_time (duration, s) and, if given, wall_time (timestamp, unix s) index columns."""
-    cols = [rr.TimeColumn(SIM_TIME, duration=np.asarray(t_sim, dtype=float))]
-    if t_wall is not None:
-        cols.append(rr.TimeColumn(WALL_TIME, timestamp=np.asarray(t_wall, dtype=float)))
-    return cols
-
-
-def send_poses(rec: rr.RecordingStream, path: str, idx, p_ned: np.ndarray, q_ned_body_wxyz: np.ndarray) -> None:
-    """Pose rows: p_ned (T, 3) metres, q_ned_body_wxyz (T, 4) w, x, y, z body -> NED.
-
-    Rerun takes x, y, z, w: this is where the project's w-first quaternions are converted.
-    """
-    q_xyzw = so3.quat_wxyz_to_xyzw(np.asarray(q_ned_body_wxyz, dtype=float).reshape(-1, 4))
-    rec.send_columns(
-        path, indexes=idx,
-        columns=rr.Transform3D.columns(translation=np.asarray(p_ned, float).reshape(-1, 3), quaternion=q_xyzw),
-    )
-
-
-def send_first_pose(rec: rr.RecordingStream, path: str, idx, labels: Sequence[str]) -> None:
-    """The agent's axes and label, one row each at its first pose time (body origin)."""
-    T = len(labels)
-    cols = [*rr.TransformAxes3D.columns(axis_length=np.full(T, AXIS_LENGTH_M, np.float32)),
-            *rr.Points3D.columns(positions=np.zeros((T, 3)), labels=list(labels), radii=np.full(T, RADIUS_LABEL),
-                                 colors=np.tile(np.asarray(COLOR_LABEL, np.uint8), (T, 1)))]
-    rec.send_columns(path, indexes=idx, columns=cols)
-
-
-def send_scalars(rec: rr.RecordingStream, path: str, idx, values: np.ndarray) -> None:
-    """(T,) or (T, k) float64 values -> one Scalars row per time (k series per row)."""
-    v = np.asarray(values, dtype=float)
-    if v.ndim == 1:
-        v = v[:, None]
-    rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=v))
-
-
-def _unit_lists(values: Any):
-    """(T,) values -> an arrow list<T> array with one value per row (what AnyValues stores).
-
-    Built from offsets 0..T directly: AnyValues.columns would wrap every value in a Python list
-    first (~20 us per row for a 13-field ledger)."""
-    import pyarrow as pa
-
-    if isinstance(values, np.ndarray) and values.dtype.kind in "fiub":
-        flat = pa.array(values)
-    else:
-        flat = pa.array(list(values), type=pa.string())
-    return pa.ListArray.from_arrays(pa.array(np.arange(len(flat) + 1, dtype=np.int32)), flat)
-
-
-def send_record(rec: rr.RecordingStream, path: str, idx, /, **fields: Any) -> None:
-    """AnyValues rows: each field a (T,) array (float64, int or str), stored without loss."""
-    cols = rr.AnyValues.columns(**{k: _unit_lists(v) for k, v in fields.items()})
-    rec.send_columns(path, indexes=idx, columns=cols)
-
-
-def send_arrows(rec: rr.RecordingStream, path: str, idx, vectors: np.ndarray, counts: np.ndarray) -> None:
-    """Arrow rows from the entity's origin: vectors (sum(counts), 3) concatenated; row k holds counts[k]."""
-    vectors = np.asarray(vectors, float).reshape(-1, 3)
-    cols = rr.Arrows3D.columns(vectors=vectors)
-    rec.send_columns(path, indexes=idx, columns=cols.partition(np.asarray(counts, int)))
-
-
-def send_vectors_before_pose(rec: rr.RecordingStream, path: str, idx, vectors: np.ndarray, counts: np.ndarray) -> None:
-    """Arrow rows kept but not drawn: AnyValues BEFORE_POSE, row k = counts[k] vectors flat (x, y, z)."""
-    import pyarrow as pa
-
-    flat = pa.array(np.asarray(vectors, float).reshape(-1))
-    offsets = np.r_[0, np.cumsum(3 * np.asarray(counts, np.int64))].astype(np.int32)
-    rec.send_columns(path, indexes=idx,
-                     columns=rr.AnyValues.columns(**{BEFORE_POSE: pa.ListArray.from_arrays(pa.array(offsets), flat)}))
-
-
-def send_strips(rec: rr.RecordingStream, path: str, idx, strips: Sequence[Sequence[np.ndarray]]) -> None:
-    """LineStrips3D rows: strips[k] = the list of (L, 3) strips at row k."""
-    flat = [np.asarray(s, float).reshape(-1, 3) for row in strips for s in row]
-    counts = np.array([len(row) for row in strips], dtype=int)
-    cols = rr.LineStrips3D.columns(strips=flat)
-    rec.send_columns(path, indexes=idx, columns=cols.partition(counts))
-
-
-def send_points(rec: rr.RecordingStream, path: str, idx, points: np.ndarray, counts: np.ndarray,
-                labels: Sequence[str] | None = None) -> None:
-    """Points3D rows: points (sum(counts), 3) concatenated."""
-    pts = np.asarray(points, float).reshape(-1, 3)
-    kw: dict[str, Any] = {}
-    if labels is not None:
-        kw["labels"] = list(labels)
-    cols = rr.Points3D.columns(positions=pts, **kw)
-    rec.send_columns(path, indexes=idx, columns=cols.partition(np.asarray(counts, int)))
-
-
-def send_text(rec: rr.RecordingStream, path: str, idx, texts: Sequence[str], levels: Sequence[str]) -> None:
-    rec.send_columns(path, indexes=idx, columns=rr.TextLog.columns(text=list(texts), level=list(levels)))
-
-
-def log10_errors(errors: np.ndarray, tolerance: float | None) -> np.ndarray:
-    """(T, 4) errors in ERROR_NAMES order -> (T, 5) log10 values plus log10 tolerance; NaN where <= 0."""
-    e = np.asarray(errors, float).reshape(-1, len(ERROR_NAMES))
-    tol = np.full((len(e), 1), np.nan if tolerance is None else float(tolerance))
-    v = np.concatenate([e, tol], axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(np.isfinite(v) & (v > 0), np.log10(np.where(v > 0, v, 1.0)), np.nan)
-
-
-class Columns:
-    """Rows buffered per (writer, entity), written as one `send_columns` per entity by `write`.
-
-    Each `add` gives the rows' times and the writer's keyword columns: numpy arrays (rows, or
-    flat values with a `counts` column) or lists, concatenated in arrival order on write. One
-    chunk per entity per write keeps the file small: a chunk costs ~1.5 KB of schema whatever
-    its rows."""
-
-    def __init__(self) -> None:
-        self._parts: dict[tuple[Callable, str], list[tuple[np.ndarray, np.ndarray | None, dict]]] = {}
-        self.rows = 0
-
-    def add(self, writer: Callable, path: str, t_sim, t_wall, /, **cols: Any) -> None:
-        t = np.atleast_1d(np.asarray(t_sim, float))
-        tw = None if t_wall is None else np.atleast_1d(np.asarray(t_wall, float))
-        self._parts.setdefault((writer, path), []).append((t, tw, cols))
-        self.rows += len(t)
-
-    def __len__(self) -> int:
-        return self.rows
-
-    def write(self, rec: rr.RecordingStream) -> int:
-        """Send everything buffered to `rec`; returns the number of rows."""
-        parts, self._parts = self._parts, {}
-        rows, self.rows = self.rows, 0
-        for (writer, path), pieces in parts.items():
-            t = np.concatenate([p[0] for p in pieces])
-            tws = [p[1] for p in pieces]
-            tw = None if any(x is None for x in tws) else np.concatenate(tws)
-            cols: dict[str, Any] = {}
-            for name in pieces[0][2]:
-                vals = [p[2][name] for p in pieces]
-                if isinstance(vals[0], np.ndarray):
-                    cols[name] = np.concatenate(vals) if len(vals) > 1 else vals[0]
-                else:
-                    cols[name] = [x for v in vals for x in v]
-            writer(rec, path, time_columns(t, tw), **cols)
-        return rows
-
-
-# ---------------------------------------------------------------- geometry helpers
 
 def aligned_target(p_target: np.ndarray, p_now: np.ndarray) -> np.ndarray:
     """The target formation moved onto the current one by the best similarity: (n, 3) NED.
@@ -529,3 +278,21 @@ def trail_samples(t: np.ndarray, step_s: float = TRAIL_STEP_S) -> np.ndarray:
         return np.zeros(0, int)
     bins = np.floor((t - t[0]) / step_s + 1e-9).astype(np.int64)
     return np.flatnonzero(np.r_[True, bins[1:] != bins[:-1]])
+
+
+# The blueprint and the column writers import this module's paths and styles; they are reachable
+# as layout.<name> (the one import path of every writer) without an import cycle.
+_MOVED = {name: "blueprint" for name in ("eye", "blueprint", "view_queries", "query_matches")}
+_MOVED.update({name: "columns" for name in (
+    "time_columns", "send_poses", "send_first_pose", "send_scalars", "send_record", "send_arrows",
+    "send_vectors_before_pose", "send_strips", "send_points", "send_text", "log10_errors", "Columns")})
+
+
+def __getattr__(name: str):
+    if name not in _MOVED:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f"{__package__}.{_MOVED[name]}"), name)
+    globals()[name] = value
+    return value
