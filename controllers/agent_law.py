@@ -14,7 +14,8 @@ The laws (see controllers/laws.py and docs/theory.md), in the body frame of i:
     w_i = -k_b sum_{(i,j) in E_B} b_ij x b*_ij
     v_i =  k_b [ sum_{(i,j) in E_B} s_ij P(b_ij) b*_ij - sum_{(j,i) in E_B} s_ji (R_i^T R_j) P(b_ji) b*_ji ]
          - k_d [ sum_{(i,j) in E_D} c_ij r_ij b_ij   - sum_{(j,i) in E_D} c_ji (R_i^T R_j) r_ji b_ji ]
-with s = 1/r for `gradient`, s = 1 for `bearing_only`, c = r^2/2 - d*^2/2, and
+with s the law's edge scale (controllers/law_registry.py: 1/r for `gradient`, 1 for
+`bearing_only`), the head sum only for laws with head terms, c = r^2/2 - d*^2/2, and
 R_i^T (p_i - p_j) = r_ij b_ij on an edge measured by i, R_i^T (p_i - p_j) = -R_i^T R_j r_ji b_ji on
 an edge measured by j. `paper_literal` is the seed's printed Eq. (4)/(20) (tail edges only, see
 `controllers.laws.paper_literal`). Each result equals row i of the stacked law to round-off.
@@ -35,6 +36,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from .law_registry import LAW_SPECS
+
 __all__ = [
     "AgentInputs",
     "AGENT_LAWS",
@@ -44,7 +47,7 @@ __all__ = [
     "level_inputs",
 ]
 
-AGENT_LAWS = ("gradient", "bearing_only", "paper_literal")
+AGENT_LAWS = LAW_SPECS  # every registered law has its per-agent form here
 
 _EMPTY_IDS = np.zeros(0, dtype=np.intp)
 _EMPTY_1 = np.zeros(0)
@@ -180,14 +183,15 @@ def agent_velocity(inputs: AgentInputs, law: str = "gradient", k_bearing: float 
     x = inputs
     R_i = x.R_i
     b, bs = x.b_out, x.bstar_out
-    if law == "paper_literal":
+    spec = LAW_SPECS.get(law)
+    if spec is None:
+        raise ValueError(f"unknown law {law!r}; expected one of {tuple(LAW_SPECS)}")
+    if spec.seed_printed:
         return _paper_literal(x, k_bearing, k_distance)
-    if law == "gradient":
-        s_out, s_in = 1.0 / x.r_out, 1.0 / x.r_in
-    elif law == "bearing_only":
-        s_out, s_in = None, None
+    if spec.needs_range:
+        s_out, s_in = spec.edge_scale(1.0 / x.r_out), spec.edge_scale(1.0 / x.r_in)
     else:
-        raise ValueError(f"unknown law {law!r}; expected one of {AGENT_LAWS}")
+        s_out, s_in = None, None
     v_body = np.zeros(3)
     v_world = np.zeros(3)
     if len(b):
@@ -202,7 +206,7 @@ def agent_velocity(inputs: AgentInputs, law: str = "gradient", k_bearing: float 
     else:
         w_body = np.zeros(3)
     bj = x.b_in
-    if len(bj):
+    if len(bj) and spec.head_terms:
         # head: -k_b sum s_ji R_j P(b_ji) b*_ji (world), rotated by R_i^T at the end
         bsj = x.bstar_in
         g = bsj - bj * np.einsum("hk,hk->h", bj, bsj)[:, None]

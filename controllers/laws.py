@@ -31,11 +31,14 @@ with one np.bincount per component over component-major edge arrays (see the not
 from __future__ import annotations
 
 import threading
+from collections.abc import Mapping
 from typing import Callable
 
 import numpy as np
 
+from . import law_registry as LR
 from . import so3
+from .law_registry import LawSpec
 
 __all__ = [
     "LAWS",
@@ -167,7 +170,7 @@ def cost(p, R, bearing_edges, bearing_targets, distance_edges=None, distance_tar
 # ------------------------------------------------------------------ the shared kernel
 
 def _kernel(
-    law: str,
+    spec: LawSpec,
     R: np.ndarray,
     i: np.ndarray,
     j: np.ndarray,
@@ -186,8 +189,8 @@ def _kernel(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-edge world-frame terms -> per-agent body velocities (v_body (n, 3), w_body (n, 3)).
 
-    i, j (m,) contiguous tails/heads; pbar_w (3, m) world unit vectors p_i - p_j (measured:
-    R_i b_ij); s (m,) 1/r for `gradient` and `paper_literal`, None for `bearing_only`;
+    spec: the law (controllers.law_registry). i, j (m,) contiguous tails/heads; pbar_w (3, m)
+    world unit vectors p_i - p_j (measured: R_i b_ij); s (m,) the edge scale, None for s = 1;
     bstar_body (3, m) b*_ij in the body of i; RiT (9, m) entries of R_i (row-major), or None
     to gather here; di, dj (k,); u_dist_w (3, k) world p_i - p_j on distance edges; d_star (k,);
     weights (m,) / (k,) in 0..1 (dropout) or None. May overwrite s, pbar_w and u_dist_w.
@@ -195,13 +198,11 @@ def _kernel(
     n = R.shape[0]
     m = i.shape[0]
     k = di.shape[0]
-    if law not in LAWS:
-        raise ValueError(f"unknown law {law!r}")
-    literal = law == "paper_literal"
+    literal = spec.seed_printed
     # W[c] holds every edge's component c: [tail v | head v | rotation | dist tail | dist head]
-    # (paper_literal: [tail v | rotation]); bins: [0, n) tail v, [n, 2n) head v (subtracted),
-    # [2n, 3n) rotation sums.
-    nb = 1 if literal else 2  # number of v blocks before the rotation block
+    # (no head block without head terms; the seed's printed law: [tail v | rotation]); bins:
+    # [0, n) tail v, [n, 2n) head v (subtracted), [2n, 3n) rotation sums.
+    nb = 2 if spec.head_terms else 1  # number of v blocks before the rotation block
     L = (nb + 1) * m + (0 if literal else 2 * k)
     W = _buf("W", (3, L))
     base = _buf("base", (L,), np.intp)
@@ -218,7 +219,7 @@ def _kernel(
             # b*_ij in the world frame: R_i b*_ij (so that R_i P(b) b* = P(pbar) R_i b*)
             bstar = np.einsum("abm,bm->am", RiT.reshape(3, 3, m), bstar_body, out=_buf("bstar_w", (3, m)))
         # P(pbar) b* = b* - pbar (pbar . b*): the world image of P(b_ij) b*_ij, times the edge
-        # scale sg = k (1/r for the gradient: d b / d p_i = R_i^T P(pbar) / r) (weight).
+        # scale sg = k s (s = 1/r for the gradient: d b / d p_i = R_i^T P(pbar) / r) (weight).
         dot = np.einsum("km,km->m", pbar_w, bstar, out=_buf("dot", (m,)))
         gain = -k_bearing if literal else k_bearing  # paper_literal: the seed's sign
         if s is None:
@@ -233,7 +234,7 @@ def _kernel(
         pbar_dot = np.multiply(pbar_w, dot, out=_buf("tmp3", (3, m)))
         g -= pbar_dot
         base[:m] = i
-        if not literal:
+        if spec.head_terms:
             W[:, m : 2 * m] = g  # head term: the opposite world vector at j (bins subtracted)
             np.add(j, n, out=base[m : 2 * m])
         # rotation: w_i = -k sum b_ij x b*_ij  <=>  R_i w_i = -k sum pbar_ij x (R_i b*_ij)
@@ -265,7 +266,7 @@ def _kernel(
                 S = np.bincount(dbase, np.concatenate([t[comp], t[comp]]), minlength=2 * n)
                 np.subtract(S[:n], S[n:], out=dist_lit[comp])
         else:
-            o = 3 * m
+            o = (nb + 1) * m
             np.multiply(u_dist_w, c, out=W[:, o : o + k])
             W[:, o + k :] = W[:, o : o + k]
             base[o : o + k] = di
@@ -299,16 +300,16 @@ _EPS3[0, 2, 1] = _EPS3[2, 1, 0] = _EPS3[1, 0, 2] = -1.0
 _EPS9T = np.ascontiguousarray(_EPS3.reshape(3, 9).T)  # (9, 3): outer(a, b).ravel() @ _EPS9T = a x b
 
 
-def _small_kernel(law, R, be, pbar_w, s, bstar_body, Ri, de, u_dist_w, d_star, k_bearing, k_distance,
+def _small_kernel(spec, R, be, pbar_w, s, bstar_body, Ri, de, u_dist_w, d_star, k_bearing, k_distance,
                   w_bearing, w_distance):
     """Same result as `_kernel` for small graphs, row-major (m, 3), dense incidence products.
 
-    be (m, 2), pbar_w (m, 3) world, s (m,) 1/r or None, bstar_body (m, 3), Ri (m, 3, 3) or
-    None, de (k, 2), u_dist_w (k, 3) world, d_star (k,).
+    be (m, 2), pbar_w (m, 3) world, s (m,) edge scale or None (s = 1), bstar_body (m, 3), Ri
+    (m, 3, 3) or None, de (k, 2), u_dist_w (k, 3) world, d_star (k,).
     """
     n = R.shape[0]
     m, k = be.shape[0], de.shape[0]
-    literal = law == "paper_literal"
+    literal = spec.seed_printed
     VW = np.zeros((n, 2, 3))  # world sums: [:, 0] velocity, [:, 1] rotation
     if m:
         bstar = bstar_body if literal else np.einsum("mab,mb->ma", R[be[:, 0]] if Ri is None else Ri, bstar_body)
@@ -318,7 +319,7 @@ def _small_kernel(law, R, be, pbar_w, s, bstar_body, Ri, de, u_dist_w, d_star, k
             sg = sg * w_bearing
         if np.ndim(sg):
             sg = sg[:, None]
-        # P(pbar) b* (scaled): tail +g, head -g (not for paper_literal); rotation -k pbar x b*
+        # P(pbar) b* (scaled): tail +g, head -g (with head terms); rotation -k pbar x b*
         g = sg * (bstar - pbar_w * np.einsum("mk,mk->m", pbar_w, bstar)[:, None])
         # sum_tail pbar x b* = eps_abc (sum_tail pbar_b b*_c): outer products summed per agent
         outer = (pbar_w[:, :, None] * bstar[:, None, :]).reshape(m, 9)
@@ -329,7 +330,7 @@ def _small_kernel(law, R, be, pbar_w, s, bstar_body, Ri, de, u_dist_w, d_star, k
         E[be[:, 0], ar] = 1.0
         VW[:, 1] = (E @ outer) @ _EPS9T
         VW[:, 1] *= -k_bearing
-        if not literal:
+        if spec.head_terms:
             E[be[:, 1], ar] = -1.0
         VW[:, 0] = E @ g
     dist_lit = None
@@ -353,7 +354,7 @@ def _small_kernel(law, R, be, pbar_w, s, bstar_body, Ri, de, u_dist_w, d_star, k
     return v_body, w_body
 
 
-def _law(name: str):
+def _law(spec: LawSpec):
     def law(p, R, bearing_edges, bearing_targets, distance_edges=None, distance_targets=None,
             k_bearing=1.0, k_distance=1.0):
         p = np.asarray(p, dtype=float)
@@ -371,7 +372,7 @@ def _law(name: str):
                 r = np.where(r > 0, r, 1.0)
             d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
             u_d = p[de[:, 0]] - p[de[:, 1]] if len(de) else _NO_VEC.T
-            return _small_kernel(name, R, be, u / r[:, None], None if name == "bearing_only" else 1.0 / r,
+            return _small_kernel(spec, R, be, u / r[:, None], spec.edge_scale(1.0 / r),
                                  np.asarray(bearing_targets, dtype=float).reshape(-1, 3), None, de,
                                  u_d, d_star, k_bearing, k_distance, wb, None)
         i, j = _ends(be, n, "bearing_edges")
@@ -393,15 +394,41 @@ def _law(name: str):
         pbar_w = np.multiply(u, inv_r, out=u)
         bt = _transpose("bstar_body", np.asarray(bearing_targets, dtype=float).reshape(-1, 3))
         d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
-        return _kernel(name, R, i, j, pbar_w, None if name == "bearing_only" else inv_r, bt,
+        return _kernel(spec, R, i, j, pbar_w, spec.edge_scale(inv_r), bt,
                        None, di, dj, u_dist, d_star, k_bearing, k_distance, wb, None)
 
-    law.__name__ = name
-    law.__qualname__ = name
+    law.__name__ = spec.name
+    law.__qualname__ = spec.name
+    law.__doc__ = f"The stacked `{spec.name}` law ({spec.summary}); see controllers/law_registry.py."
+    law.spec = spec
     return law
 
 
-gradient = _law("gradient")
+class _LawTable(Mapping):
+    """name -> law function for every law in controllers.law_registry (built on first use, so
+    a law registered later is here too)."""
+
+    def __init__(self, make: Callable[[LawSpec], Callable]) -> None:
+        self._make = make
+        self._built: dict[str, Callable] = {}
+
+    def __getitem__(self, name: str) -> Callable:
+        spec = LR.LAW_SPECS[name]
+        fn = self._built.get(name)
+        if fn is None or fn.spec is not spec:
+            fn = self._built[name] = self._make(spec)
+        return fn
+
+    def __iter__(self):
+        return iter(LR.LAW_SPECS)
+
+    def __len__(self) -> int:
+        return len(LR.LAW_SPECS)
+
+
+LAWS: Mapping[str, Callable] = _LawTable(_law)
+
+gradient = LAWS["gradient"]
 gradient.__doc__ = """Exact negative gradient of phi (tail and head terms, with 1/r).
 
     w_i = -k_b sum_{(i,j) in E_B} b_ij x b*_ij
@@ -411,7 +438,7 @@ gradient.__doc__ = """Exact negative gradient of phi (tail and head terms, with 
 Shapes: see the module docstring. Returns (v_body (n, 3), w_body (n, 3)).
 """
 
-bearing_only = _law("bearing_only")
+bearing_only = LAWS["bearing_only"]
 bearing_only.__doc__ = """`gradient` without the 1/r factors (Zhao-Zelazo style): needs no range.
 
     v_i = k_b [ sum_{(i,j)} P(b_ij) b*_ij - sum_{(j,i)} (R_i^T R_j) P(b_ji) b*_ji ] + distance term
@@ -419,7 +446,7 @@ bearing_only.__doc__ = """`gradient` without the 1/r factors (Zhao-Zelazo style)
 Each edge's term is the gradient's scaled by r > 0, so it is still a descent direction.
 """
 
-paper_literal = _law("paper_literal")
+paper_literal = LAWS["paper_literal"]
 paper_literal.__doc__ = """The seed's Eq. (4) and Eq. (20) as printed, kept to document their errors.
 
     v_i = sum_{(i,j)} -(1/r_ij) R_i^T P(pbar_ij) b*_ij  + sum (d - d*) e  (Eq. 20's sign)
@@ -428,7 +455,6 @@ Tail edges only, sign flipped, world-frame matrices applied to body-frame b*. No
 direction (see tests/test_laws.py and docs/theory.md).
 """
 
-LAWS: dict[str, Callable] = {"gradient": gradient, "bearing_only": bearing_only, "paper_literal": paper_literal}
 
 
 def from_measurements(
@@ -449,13 +475,12 @@ def from_measurements(
     """The stacked law from (possibly noisy) measurements instead of true positions.
 
     b_body (m, 3): measured unit bearings b_ij in the body frame of i; r (m,) measured ranges
-    (ignored by `bearing_only`, may be NaN there); u_dist_body (k, 3): measured relative
+    (not read by a law that needs no range, may be NaN there); u_dist_body (k, 3): measured relative
     position R_i^T (p_i - p_j) on distance edges, in the body frame of the tail i;
     bearing_weight / distance_weight: per-edge 0/1 (dropout) or None. R (n, 3, 3).
     With exact measurements this equals `LAWS[law](p, R, ...)` to round-off.
     """
-    if law not in LAWS:
-        raise ValueError(f"unknown law {law!r}")
+    spec = LR.spec(law)
     R = np.asarray(R, dtype=float)
     n = R.shape[0]
     wb = None if bearing_weight is None else np.asarray(bearing_weight, dtype=float).reshape(-1)
@@ -467,12 +492,12 @@ def from_measurements(
         _check_ids(de, n, "distance_edges")
         Ri = R[be[:, 0]]
         pbar_w = np.einsum("mab,mb->ma", Ri, np.asarray(b_body, dtype=float).reshape(-1, 3))  # R_i b_ij
-        s = None if law == "bearing_only" else 1.0 / np.asarray(r, dtype=float).reshape(-1)
+        s = spec.edge_scale(1.0 / np.asarray(r, dtype=float).reshape(-1)) if spec.needs_range else None
         if u_dist_body is None or len(de) == 0:
             u_d = np.zeros((len(de), 3))
         else:
             u_d = np.einsum("kab,kb->ka", R[de[:, 0]], np.asarray(u_dist_body, dtype=float).reshape(-1, 3))
-        return _small_kernel(law, R, be, pbar_w, s, np.asarray(bearing_targets, dtype=float).reshape(-1, 3), Ri,
+        return _small_kernel(spec, R, be, pbar_w, s, np.asarray(bearing_targets, dtype=float).reshape(-1, 3), Ri,
                              de, u_d, d_star, k_bearing, k_distance, wb, wd)
     i, j = _ends(be, n, "bearing_edges")
     di, dj = _ends(de, n, "distance_edges")
@@ -481,14 +506,14 @@ def from_measurements(
     RiT = _transpose("RiT", _rows("Ri", R9, i, 9))
     b_cm = _transpose("b_body", np.asarray(b_body, dtype=float).reshape(-1, 3))
     pbar_w = np.einsum("abm,bm->am", RiT.reshape(3, 3, m), b_cm, out=_buf("pbar", (3, m)))  # R_i b_ij
-    s = None if law == "bearing_only" else 1.0 / np.asarray(r, dtype=float).reshape(-1)
+    s = spec.edge_scale(1.0 / np.asarray(r, dtype=float).reshape(-1)) if spec.needs_range else None
     if u_dist_body is None or k == 0:
         u_d = np.zeros((3, k))
     else:
         Rd = np.ascontiguousarray(np.take(R9, di, axis=0).T).reshape(3, 3, k)
         u_d = np.einsum("abk,bk->ak", Rd, np.asarray(u_dist_body, dtype=float).reshape(-1, 3).T)
     bt = _transpose("bstar_body", np.asarray(bearing_targets, dtype=float).reshape(-1, 3))
-    return _kernel(law, R, i, j, pbar_w, s, bt, RiT, di, dj, u_d, d_star, k_bearing, k_distance, wb, wd)
+    return _kernel(spec, R, i, j, pbar_w, s, bt, RiT, di, dj, u_d, d_star, k_bearing, k_distance, wb, wd)
 
 
 def gradient_loop_reference(p, R, bearing_edges, bearing_targets, distance_edges=None, distance_targets=None,
@@ -530,7 +555,8 @@ def level_bearing_targets(p_target: np.ndarray, yaw_target: np.ndarray, bearing_
     return b
 
 
-def _law_r3s1(name: str):
+def _law_r3s1(spec: LawSpec):
+    name = spec.name
     se3_law = LAWS[name]
 
     def law(p, yaw, bearing_edges, bearing_targets, distance_edges=None, distance_targets=None,
@@ -544,6 +570,7 @@ def _law_r3s1(name: str):
 
     law.__name__ = f"{name}_r3s1"
     law.__qualname__ = law.__name__
+    law.spec = spec
     law.__doc__ = f"""R^3 x S^1 reduction of `{name}`: yaw-only attitudes, level-frame bearings.
 
     p (n, 3) world NED positions, yaw (n,) radians (about NED down), bearing_targets (m, 3) in
@@ -553,8 +580,7 @@ def _law_r3s1(name: str):
     return law
 
 
-gradient_r3s1 = _law_r3s1("gradient")
-bearing_only_r3s1 = _law_r3s1("bearing_only")
-paper_literal_r3s1 = _law_r3s1("paper_literal")
-LAWS_R3S1: dict[str, Callable] = {"gradient": gradient_r3s1, "bearing_only": bearing_only_r3s1,
-                                  "paper_literal": paper_literal_r3s1}
+LAWS_R3S1: Mapping[str, Callable] = _LawTable(_law_r3s1)
+gradient_r3s1 = LAWS_R3S1["gradient"]
+bearing_only_r3s1 = LAWS_R3S1["bearing_only"]
+paper_literal_r3s1 = LAWS_R3S1["paper_literal"]

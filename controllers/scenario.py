@@ -43,9 +43,11 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+from .law_registry import LAW_SPECS
+
 __all__ = ["Scenario", "ScenarioError", "load_scenario", "builtin_names", "LAWS", "MAX_AGENTS", "POSITION_LIMIT_M", "LIMITS"]
 
-LAWS = ("gradient", "bearing_only", "paper_literal")
+LAWS = LAW_SPECS  # the law names (controllers/law_registry.py)
 
 # One MAVLink system id per vehicle (1..254; 255 is the usual ground station): a scenario larger
 # than this cannot be flown by one SITL or one fleet, so it is refused where it enters.

@@ -11,13 +11,14 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from controllers.law_registry import LAW_SPECS
 from controllers.scenario import Scenario
 from swarm_bridge import autopilot_profiles
 
 
 AUTOPILOTS = autopilot_profiles.NAMES
 AIRFRAMES = ("rigid-body", "multirotor")
-LAWS = ("gradient", "bearing_only", "paper_literal")
+LAWS = LAW_SPECS  # the law names (controllers/law_registry.py)
 
 class RehearsalError(RuntimeError):
     """The rehearsal could not run (a child failed to start, the SITL died, ...). One message,

@@ -17,6 +17,7 @@ import signal
 import sys
 import threading
 
+from controllers import law_registry
 from controllers.scenario import LIMITS
 from swarm_bridge import autopilot_profiles
 from swarm_bridge.cli_args import Parser, integer, number, port, positive
@@ -57,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--airframe", default="rigid-body", choices=("rigid-body", "multirotor"),
                     help="SITL airframe; the agents use the matching --mode")
     ap.add_argument("--law", "--agents-law", dest="law", default=None,
-                    choices=("gradient", "bearing_only", "paper_literal"),
+                    choices=law_registry.names(),
                     help="override the scenario's control law")
     ap.add_argument("--run-dir", default=None, help="directory for per-process logs (default: a new temp dir)")
     ap.add_argument("--run-id", default=None, help="bus run id, key prefix sb/<run-id>/ (default: a fresh one)")

@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from controllers import simulator
+from controllers import law_registry, simulator
 from controllers.rigidity import rigidity_report
 from controllers.scenario import builtin_names, load_scenario
 
-LAWS = ("gradient", "bearing_only", "paper_literal")
+LAWS = law_registry.names()
 
 
 def _g(x, spec=".2g"):
