@@ -73,18 +73,20 @@ def run(tree: Path) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ref", default="HEAD~1", help="git revision to compare against (default HEAD~1)")
+    ap.add_argument("--ref-dir", default=None, help="an extracted tree to compare against instead of --ref")
     ap.add_argument("--rounds", type=int, default=5)
     a = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-laws-") as tmp:
-        ref = Path(tmp)
-        archive = subprocess.run(["git", "-C", str(HERE), "archive", a.ref], capture_output=True, check=True).stdout
-        subprocess.run(["tar", "-x", "-C", str(ref)], input=archive, check=True)
+        ref = Path(a.ref_dir or tmp)
+        if a.ref_dir is None:
+            archive = subprocess.run(["git", "-C", str(HERE), "archive", a.ref], capture_output=True, check=True).stdout
+            subprocess.run(["tar", "-x", "-C", str(ref)], input=archive, check=True)
         rows: dict[str, dict[str, list[float]]] = {}
         for _ in range(a.rounds):
             for name, tree in (("this", HERE), ("ref", ref)):
                 for k, v in run(tree).items():
                     rows.setdefault(k, {"this": [], "ref": []})[name].append(v)
-    print(f"{'kernel':<20}{'this us':>10}{'ref us':>10}{'this/ref':>10}   (ref = {a.ref}, {a.rounds} rounds)")
+    print(f"{'kernel':<20}{'this us':>10}{'ref us':>10}{'this/ref':>10}   (ref = {a.ref_dir or a.ref}, {a.rounds} rounds)")
     for k, d in rows.items():
         t, r = statistics.median(d["this"]), statistics.median(d["ref"])
         print(f"{k:<20}{t:>10.2f}{r:>10.2f}{t / r:>10.3f}")
