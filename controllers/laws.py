@@ -24,13 +24,14 @@ Implementation: per-edge terms are formed in the world frame (so the head term n
 relative-attitude product), summed per agent, and rotated into each agent's body frame once at
 the end. No Python loop over agents or edges. Two equivalent kernels (both tested): small graphs
 (n (m + k) < _SMALL) sum with dense one-hot incidence products (fewest numpy calls), larger ones
-with one np.bincount per component over component-major edge arrays (see the notes above
-`_kernel`). `gradient_loop_reference` is the plain per-edge loop used as the benchmark baseline.
+with one np.bincount per component over component-major edge arrays (layout rules in
+controllers/edge_arrays.py). `gradient_loop_reference` (controllers/law_reference.py) is the plain
+per-edge loop used as the benchmark baseline. Which terms a law has (edge scale, head terms) is
+its `LawSpec` in controllers/law_registry.py.
 """
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Mapping
 from typing import Callable
 
@@ -38,6 +39,9 @@ import numpy as np
 
 from . import law_registry as LR
 from . import so3
+from .edge_arrays import (
+    _NO_IDS, _NO_VEC, _buf, _check_ids, _edges, _ends, _gather, _matTvec, _rel, _rows, _transpose)
+from .law_reference import gradient_loop_reference  # noqa: F401  (importable from here)
 from .law_registry import LawSpec
 
 __all__ = [
@@ -57,93 +61,7 @@ __all__ = [
 ]
 
 
-# ------------------------------------------------------------------ small array kernels
-#
-# Performance notes (measured with tests/bench, n = 1000, m = 10,000 + 1,000):
-# - Per-edge arithmetic runs on component-major arrays (3, m), one contiguous row per x, y, z,
-#   where every numpy operation is a plain 1-D loop; rows are gathered with np.take on (n, 3) /
-#   (n, 9) stacks using contiguous index arrays (a strided index makes np.take ~5x slower).
-# - The per-agent sums are one np.bincount per component over the concatenation of every edge
-#   term (tail, head, rotation, distance) into disjoint bins, and one einsum rotates all sums
-#   into the body frames.
-# - Edge-sized temporaries (80-800 kB) live in a per-thread scratch workspace: freshly allocated
-#   arrays of that size come from mmap / a trimmed heap and cost a page fault per 4 kB on every
-#   call, which was half of the run time. The workspace is internal scratch only: every result
-#   returned is a fresh array, and the functions stay pure.
-
-_TLS = threading.local()
-_NO_IDS = np.zeros(0, dtype=np.intp)
-_NO_VEC = np.zeros((3, 0))
-
-
-def _buf(name: str, shape: tuple[int, ...], dtype=float) -> np.ndarray:
-    """Per-thread scratch array `name` of `shape` (contents undefined). Grows, never shrinks.
-    Small requests (< 16k elements, which malloc serves without page faults) get np.empty."""
-    size = 1
-    for d in shape:
-        size *= d
-    if size < 16384:
-        return np.empty(shape, dtype=dtype)
-    try:
-        pool = _TLS.pool
-    except AttributeError:
-        pool = _TLS.pool = {}
-    a = pool.get(name)
-    if a is None or a.size < size or a.dtype != dtype:
-        a = pool[name] = np.empty(size, dtype=dtype)
-    return a[:size].reshape(shape)
-
-
-def _matTvec(M: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """(..., 3, 3)^T @ (..., 3) -> (..., 3)."""
-    return np.einsum("...ji,...j->...i", M, x)
-
-
-def _gather(R: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """R[idx] for (n, 3, 3) stacks; np.take on the flattened rows is ~3x faster than fancy indexing."""
-    return np.take(R.reshape(-1, 9), idx, axis=0).reshape(-1, 3, 3)
-
-
-def _edges(e: np.ndarray | None) -> np.ndarray:
-    if e is None:
-        return np.zeros((0, 2), dtype=np.intp)
-    e = np.asarray(e)
-    if e.dtype != np.intp:
-        e = e.astype(np.intp)
-    return e.reshape(-1, 2)
-
-
-def _check_ids(e: np.ndarray, n: int, what: str) -> None:
-    if len(e) and (int(e.min()) < 0 or int(e.max()) >= n):
-        raise IndexError(f"{what}: agent id out of range [0, {n})")
-
-
-def _ends(e: np.ndarray | None, n: int, what: str) -> tuple[np.ndarray, np.ndarray]:
-    """Contiguous tail and head index arrays, checked to lie in [0, n) (the gathers below use
-    mode="clip", which would otherwise clamp a bad id silently)."""
-    e = _edges(e)
-    _check_ids(e, n, what)
-    return np.ascontiguousarray(e[:, 0]), np.ascontiguousarray(e[:, 1])
-
-
-def _rows(name: str, x: np.ndarray, idx: np.ndarray, width: int) -> np.ndarray:
-    """x[idx] for an (n, width) float array into scratch `name`: (len(idx), width)."""
-    return x.take(idx, axis=0, out=_buf(name, (idx.shape[0], width)), mode="clip")
-
-
-def _transpose(name: str, x: np.ndarray) -> np.ndarray:
-    """(m, c) -> contiguous (c, m) in scratch `name`."""
-    out = _buf(name, x.shape[::-1])
-    np.copyto(out, x.T)
-    return out
-
-
-def _rel(name: str, p: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-    """u = p_i - p_j per edge, component-major (3, m), in scratch `name`."""
-    pi = _rows("rel_i", p, i, 3)
-    np.subtract(pi, _rows("rel_j", p, j, 3), out=pi)
-    return _transpose(name, pi)
-
+# ------------------------------------------------------------------ measurements and cost
 
 def bearing_measurements(p: np.ndarray, R: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """b_ij = R_i^T (p_i - p_j) / r_ij and r_ij for each edge. -> (b (m, 3) body of i, r (m,))."""
@@ -456,7 +374,6 @@ direction (see tests/test_laws.py and docs/theory.md).
 """
 
 
-
 def from_measurements(
     law: str,
     R: np.ndarray,
@@ -514,37 +431,6 @@ def from_measurements(
         u_d = np.einsum("abk,bk->ak", Rd, np.asarray(u_dist_body, dtype=float).reshape(-1, 3).T)
     bt = _transpose("bstar_body", np.asarray(bearing_targets, dtype=float).reshape(-1, 3))
     return _kernel(spec, R, i, j, pbar_w, s, bt, RiT, di, dj, u_d, d_star, k_bearing, k_distance, wb, wd)
-
-
-def gradient_loop_reference(p, R, bearing_edges, bearing_targets, distance_edges=None, distance_targets=None,
-                            k_bearing=1.0, k_distance=1.0) -> tuple[np.ndarray, np.ndarray]:
-    """`gradient` as a plain per-edge Python loop: the reference and benchmark baseline.
-
-    Deliberately straightforward (one edge at a time, body-frame formulas of the docstring of
-    `gradient`, relative attitude R_i^T R_j formed per head edge): used by tests to check the
-    stacked kernel and by `swarm-bridge bench` as the "per-edge loop" side of the comparison.
-    Same signature and result as `gradient`.
-    """
-    p = np.asarray(p, dtype=float)
-    R = np.asarray(R, dtype=float)
-    n = p.shape[0]
-    v = np.zeros((n, 3))
-    w = np.zeros((n, 3))
-    for (a, c), bstar in zip(_edges(bearing_edges), np.asarray(bearing_targets, dtype=float).reshape(-1, 3)):
-        u = p[a] - p[c]
-        r = float(np.sqrt(u @ u))
-        b = R[a].T @ (u / r)  # b_ac in the body of a
-        g = (bstar - b * (b @ bstar)) / r  # (1/r) P(b) b*
-        v[a] += k_bearing * g  # tail term
-        v[c] -= k_bearing * (R[c].T @ R[a]) @ g  # head term: -(R_c^T R_a) (1/r) P(b_ac) b*_ac
-        w[a] -= k_bearing * np.cross(b, bstar)  # w_a = -k sum b x b*
-    if distance_edges is not None:
-        for (a, c), d in zip(_edges(distance_edges), np.asarray(distance_targets, dtype=float).reshape(-1)):
-            u = p[a] - p[c]
-            e = 0.5 * (u @ u) - 0.5 * d * d  # z^2/2 - d*^2/2
-            v[a] -= k_distance * e * (R[a].T @ u)
-            v[c] += k_distance * e * (R[c].T @ u)
-    return v, w
 
 
 # ------------------------------------------------------------------ R^3 x S^1 (multirotors)
