@@ -36,6 +36,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from . import so3
 from .law_registry import LAW_SPECS
 
 __all__ = [
@@ -266,11 +267,7 @@ def agent_velocity_r3s1(inputs: AgentInputs, law: str = "gradient", k_bearing: f
 
 def _yaw_only(R: np.ndarray) -> np.ndarray:
     """Rz(psi) with psi the yaw (ZYX) of R: (..., 3, 3) -> (..., 3, 3)."""
-    psi = np.arctan2(R[..., 1, 0], R[..., 0, 0])
-    c, s = np.cos(psi), np.sin(psi)
-    out = np.zeros(R.shape)
-    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1], out[..., 2, 2] = c, -s, s, c, 1.0
-    return out
+    return so3.yaw_matrix(so3.yaw_of(R))
 
 
 def level_inputs(inputs: AgentInputs, bstar_out_level: np.ndarray | None = None,

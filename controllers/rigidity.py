@@ -112,7 +112,7 @@ def rigidity_matrix(p: np.ndarray, R: np.ndarray, bearing_edges, distance_edges=
 
 def _yaw_only(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(Rz(psi), psi) with psi the ZYX yaw of each R: the yaw-aligned level frames."""
-    psi = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    psi = so3.yaw_of(R)
     return so3.yaw_matrix(psi), psi
 
 

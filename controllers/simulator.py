@@ -201,7 +201,7 @@ def simulate(
     if p0.shape != (runs, n, 3) or R0.shape != (runs, n, 3, 3):
         raise ValueError(f"p0 / R0 must have shapes (runs, n, 3) / (runs, n, 3, 3), got {p0.shape} / {R0.shape}")
     if mode == "r3s1":
-        R0 = so3.yaw_matrix(np.arctan2(R0[..., 1, 0], R0[..., 0, 0]))
+        R0 = so3.yaw_matrix(so3.yaw_of(R0))
     steps = max(1, int(round(duration / dt)))
     k_rec = _record_interval(dt, runs, n, record_every)
     rec_steps = list(range(0, steps + 1, k_rec))
@@ -267,7 +267,7 @@ def _integrate(p0, R0, sensors, out, p_final, R_final, *, be, bt, de, dtg, law, 
         yaw = None
     else:
         law_fn = laws.LAWS_R3S1[law]
-        yaw = np.arctan2(RR[:, 1, 0], RR[:, 0, 0])
+        yaw = so3.yaw_of(RR)
     # Only a range limit (no noise, dropout or cone): the exact law applies whenever every
     # edge is provably in range, |p_i - p_j| <= 2 max_i |p_i - c_run|; checked every step.
     range_only = (sensors.active and sensors.sigma_b == 0 and sensors.sigma_r == 0 and sensors.dropout == 0

@@ -205,8 +205,16 @@ def matrix_to_euler_zyx(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     R = np.asarray(R, dtype=float)
     pitch = -np.arcsin(np.clip(R[..., 2, 0], -1.0, 1.0))
     roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
-    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
-    return roll, pitch, yaw
+    return roll, pitch, yaw_of(R)
+
+
+def yaw_of(R: np.ndarray) -> np.ndarray:
+    """The Z-Y-X yaw psi = atan2(R_10, R_00) of R (..., 3, 3) body -> NED: (...,) rad about NED down.
+
+    Well defined unless the body x axis is vertical (|pitch| = 90 deg), where the Z-Y-X split
+    itself is singular; atan2(0, 0) = 0 there."""
+    R = np.asarray(R)
+    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
 
 
 def yaw_matrix(yaw: np.ndarray) -> np.ndarray:

@@ -243,7 +243,7 @@ class World:
             if (self.tick + 1) % _ORTHO_EVERY == 0:
                 R_new = so3.orthonormalize(R_new)
             self.R_ned_body = R_new
-            self.yaw = np.arctan2(R_new[:, 1, 0], R_new[:, 0, 0])
+            self.yaw = so3.yaw_of(R_new)
         self.tick += 1
         if self.tick_hooks:
             t = self.t

@@ -14,7 +14,7 @@ import numpy as np
 from controllers import metrics as M
 from controllers.laws import level_bearing_targets
 from controllers.metrics import bearing_errors
-from controllers.so3 import quat_wxyz_to_matrix, yaw_matrix
+from controllers.so3 import quat_wxyz_to_matrix, yaw_matrix, yaw_of
 from swarm_bridge.bus import schema as S
 
 
@@ -128,7 +128,7 @@ MetricsFn = Callable[[np.ndarray, np.ndarray], dict]
 def level_attitudes(R_ned_body: np.ndarray) -> np.ndarray:
     """The yaw-only part Rz(psi) of body -> NED attitudes (..., 3, 3): the R^3 x S^1 state."""
     R = np.asarray(R_ned_body, dtype=float)
-    return yaw_matrix(np.arctan2(R[..., 1, 0], R[..., 0, 0]))  # psi = atan2(R_10, R_00) (Z-Y-X)
+    return yaw_matrix(yaw_of(R))
 
 
 def bearing_targets_for(scenario, mode: str = "se3") -> np.ndarray:
@@ -136,7 +136,7 @@ def bearing_targets_for(scenario, mode: str = "se3") -> np.ndarray:
     if mode == "se3":
         return np.asarray(scenario.bearing_targets)
     R_t = np.asarray(scenario.R_target)
-    return level_bearing_targets(scenario.p_target, np.arctan2(R_t[:, 1, 0], R_t[:, 0, 0]), scenario.bearing_edges)
+    return level_bearing_targets(scenario.p_target, yaw_of(R_t), scenario.bearing_edges)
 
 
 def sub_formation(scenario, idx: np.ndarray, mode: str = "se3") -> tuple:

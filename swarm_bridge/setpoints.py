@@ -107,11 +107,10 @@ def velocity_ned_from_body(R_ned_body: np.ndarray, v_body: np.ndarray) -> np.nda
 def level_frame(R_ned_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Split R_ned_body = Rz(psi) R_tilt. -> (psi (...,) rad, R_tilt (..., 3, 3)).
 
-    psi = atan2(R[1,0], R[0,0]) is well defined unless the body x axis is vertical
-    (|theta| = 90 deg), where the Z-Y-X split itself is singular; atan2(0, 0) = 0 there.
+    psi = so3.yaw_of(R) (its singularity: see there).
     """
     R = np.asarray(R_ned_body, dtype=float)
-    psi = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    psi = so3.yaw_of(R)
     R_tilt = np.einsum("...ji,...jk->...ik", so3.yaw_matrix(psi), R)  # Rz(psi)^T R
     return psi, R_tilt
 

@@ -94,7 +94,7 @@ def test_registered_law_per_agent_equals_stacked_row(law, kernel_path, seed):
         vi, wi = agent_law.agent_velocity(x, law.name, 1.3, 0.7)
         _close(vi, v[i])
         _close(wi, w[i])
-    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    yaw = so3.yaw_of(R)
     v_l, yaw_rate = laws.LAWS_R3S1[law.name](p, yaw, be, bt, de, dt)
     x = agent_law.agent_inputs_from_state(p, so3.yaw_matrix(yaw), be, bt, de, dt, i=0)
     v0, r0 = agent_law.agent_velocity_r3s1(x, law.name)
