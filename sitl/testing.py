@@ -13,34 +13,20 @@ from __future__ import annotations
 import os
 import random
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 
+from swarm_bridge.procs import free_udp_block
+
 __all__ = ["free_udp_base", "SitlProcess", "SitlThread", "sitl_command"]
 
 
 def free_udp_base(n: int, host: str = "127.0.0.1", tries: int = 200) -> int:
     """A base port b such that UDP b .. b+n-1 are all bindable right now on `host`."""
-    rng = random.Random(os.getpid() ^ time.monotonic_ns())
-    for _ in range(tries):
-        base = rng.randrange(20000, 60000 - n)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind((host, base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError(f"no {n} consecutive free UDP ports found")
+    return free_udp_block(n, host, attempts=tries, rng=random.Random(os.getpid() ^ time.monotonic_ns()))
 
 
 def sitl_command(*args: str) -> list[str]:

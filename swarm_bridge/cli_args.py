@@ -85,6 +85,29 @@ def port(text: str) -> int:
     return integer(1, 65535)(text)
 
 
+def check_run_id(run_id: str, flag: str = "--run-id") -> str:
+    """run_id if it is a valid bus run id (swarm_bridge.bus.keys), else UserError naming the flag."""
+    from swarm_bridge.bus.keys import check_run_id as check
+
+    try:
+        return check(run_id)
+    except ValueError as e:
+        raise UserError(f"{flag}: {e}") from None
+
+
+def parse_origin(text: str | None, flag: str = "--origin"):
+    """'LAT,LON,ALT' (degrees, metres AMSL) -> controllers.geodesy.Geodetic (None for None);
+    UserError naming the flag."""
+    if text is None:
+        return None
+    from controllers.geodesy import Geodetic
+
+    try:
+        return Geodetic.parse(text)
+    except ValueError as e:
+        raise UserError(f"{flag}: {e}") from None
+
+
 def available_memory_bytes() -> int | None:
     """MemAvailable of /proc/meminfo (Linux), None where it is not known."""
     try:

@@ -23,12 +23,12 @@ from __future__ import annotations
 import json
 import os
 import re
-import socket
 from typing import Sequence
 
 import zenoh
 
 from swarm_bridge.errors import UserError
+from swarm_bridge.procs import free_tcp_endpoint  # noqa: F401  (importable from here)
 
 
 __all__ = [
@@ -182,14 +182,6 @@ def batch_towards(zids: Sequence[str], key_expr: str = "**") -> list[dict]:
     Publishers and every other route keep their own QoS."""
     return [{"id": "batch_towards", "zids": list(zids), "messages": ["put"], "flows": ["egress"],
              "key_exprs": [key_expr], "overwrite": {"express": False, "congestion_control": "block"}}]
-
-
-def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
-    """`tcp/127.0.0.1:PORT` with a port that was free a moment ago (bound to 0, then closed)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        port = s.getsockname()[1]
-    return f"tcp/{host}:{port}"
 
 
 # ------------------------------------------------------------------ publishing

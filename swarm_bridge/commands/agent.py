@@ -24,7 +24,7 @@ import signal
 from controllers.agent_law import AGENT_LAWS
 from controllers.scenario import load_scenario
 
-from ..cli_args import Parser, integer, positive
+from ..cli_args import Parser, check_run_id, integer, parse_origin, positive
 from ..errors import UserError
 
 
@@ -87,30 +87,14 @@ def id_list(text: str) -> list[int]:
     return out
 
 
-def parse_origin(text: str | None, flag: str = "--origin"):
-    """'LAT,LON,ALT' (degrees, metres AMSL) -> controllers.geodesy.Geodetic; UserError naming the flag."""
-    if text is None:
-        return None
-    from controllers.geodesy import Geodetic
-
-    try:
-        return Geodetic.parse(text)
-    except ValueError as e:
-        raise UserError(f"{flag}: {e}") from None
-
-
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     sc = load_scenario(args.scenario)
     from ..agent import Agent, AgentOptions
     from ..agent.host import AgentHost, host_exit_code
-    from ..bus.keys import check_run_id
     from ..mavlink_signing import read_key_file
 
-    try:
-        check_run_id(args.run_id)
-    except ValueError as e:
-        raise UserError(f"--run-id: {e}") from None
+    check_run_id(args.run_id)
     key = read_key_file(args.signing_key_file) if args.signing_key_file else None
     link_key = read_key_file(args.vehicle_key_file, "--vehicle-key-file") if args.vehicle_key_file else None
     ids = args.ids if args.ids is not None else [args.agent_id]

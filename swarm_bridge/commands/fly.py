@@ -110,7 +110,7 @@ def find_origin(url: str, timeout_s: float, stop: threading.Event):
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    from swarm_bridge.commands.agent import parse_origin
+    from swarm_bridge.cli_args import parse_origin
     from swarm_bridge.commands.rehearse import report, run_through, stop_on_signals
     from swarm_bridge.flight_rehearsal import FlightRehearsal
     from swarm_bridge.rehearsal import RehearsalConfig, RehearsalError

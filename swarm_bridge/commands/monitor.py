@@ -18,7 +18,7 @@ import sys
 import threading
 import time
 
-from swarm_bridge.cli_args import Parser, positive
+from swarm_bridge.cli_args import Parser, check_run_id, positive
 from swarm_bridge.errors import UserError
 
 
@@ -45,12 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     a = build_parser().parse_args(argv)
     from controllers.scenario import load_scenario
-    from swarm_bridge.bus import keys
 
-    try:
-        keys.check_run_id(a.run_id)
-    except ValueError as e:
-        raise UserError(f"--run-id: {e}") from None
+    check_run_id(a.run_id)
     if not a.grid_dt > 0:
         raise UserError(f"--grid-dt {a.grid_dt!r}: must be > 0")
     if a.duration is not None and not a.duration > 0:

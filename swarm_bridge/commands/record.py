@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 
-from swarm_bridge.cli_args import Parser, port, positive
+from swarm_bridge.cli_args import Parser, check_run_id, port, positive
 from swarm_bridge.errors import UserError
 
 
@@ -56,12 +56,7 @@ def main(argv: list[str]) -> int:
         from controllers.scenario import load_scenario
 
         scenario = load_scenario(a.scenario)
-    from swarm_bridge.bus import keys
-
-    try:
-        keys.check_run_id(a.run_id)
-    except ValueError as e:
-        raise UserError(f"--run-id: {e}") from None
+    check_run_id(a.run_id)
     from swarm_bridge.recording.recorder import run_recorder
 
     return run_recorder(rrd=a.rrd, viewer=a.viewer, serve_port=a.serve, connect=a.zenoh_connect,

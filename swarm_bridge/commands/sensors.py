@@ -22,7 +22,7 @@ import sys
 from controllers.geodesy import Geodetic
 from controllers.scenario import load_scenario
 
-from ..cli_args import Parser, integer, non_negative, positive
+from ..cli_args import Parser, check_run_id, integer, non_negative, parse_origin, positive
 from ..errors import UserError
 
 
@@ -62,10 +62,7 @@ def _origin(text: str) -> tuple[Geodetic | None, int]:
         if not k.isdigit():
             raise UserError(f"--origin: expected home:I or LAT,LON,ALT, got {text!r}")
         return None, int(k)
-    try:
-        return Geodetic.parse(text), 0
-    except ValueError as e:
-        raise UserError(f"--origin: {e}") from None
+    return parse_origin(text), 0
 
 
 def _vehicles(items: list[str]) -> dict[int, str]:
@@ -83,13 +80,9 @@ def _vehicles(items: list[str]) -> dict[int, str]:
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     sc = load_scenario(args.scenario)
-    from ..bus.keys import check_run_id
     from ..sensors import GroundSensors, SensorsOptions
 
-    try:
-        check_run_id(args.run_id)
-    except ValueError as e:
-        raise UserError(f"--run-id: {e}") from None
+    check_run_id(args.run_id)
     origin, home_k = _origin(args.origin)
     opts = SensorsOptions(
         scenario=sc, vehicles=_vehicles(args.vehicle), origin=origin, origin_home=home_k,
