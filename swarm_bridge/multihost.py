@@ -112,7 +112,7 @@ class _Proc:
     ready: str | None
 
 
-class MultiHostRehearsal:
+class MultiHostRehearsal(procs.StartStop):
     """The processes of a several-host rehearsal on a NetnsLab (see the module docstring)."""
 
     def __init__(self, cfg: HostsConfig, lab, stop_event: threading.Event | None = None):
@@ -343,16 +343,6 @@ class MultiHostRehearsal:
             sup.stop_all()
         finally:
             sup.stop_all()
-
-    def __enter__(self) -> "MultiHostRehearsal":
-        try:
-            return self.start()
-        except BaseException:
-            self.stop()
-            raise
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
 
     # ------------------------------------------------------------ results
 

@@ -39,6 +39,7 @@ __all__ = [
     "free_udp_block",
     "free_tcp_port",
     "free_tcp_endpoint",
+    "StartStop",
     "tail",
 ]
 
@@ -298,6 +299,22 @@ def _ephemeral_range() -> tuple[int, int]:
         return int(lo), int(hi)
     except (OSError, ValueError):
         return 32768, 60999
+
+
+class StartStop:
+    """`with x:` runs x.start() (which returns x), then x.stop() on exit; if start() fails half-way,
+    stop() undoes the partial setup before the error propagates (stop() must be safe to call
+    twice, and on a half-started object)."""
+
+    def __enter__(self):
+        try:
+            return self.start()
+        except BaseException:
+            self.stop()
+            raise
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
 
 
 def free_udp_block(n: int, host: str = "127.0.0.1", attempts: int = 200, rng: random.Random | None = None) -> int:

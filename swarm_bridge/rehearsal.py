@@ -79,7 +79,7 @@ def _zenoh_runtime(spec: str | None):
         os.environ.pop("ZENOH_RUNTIME", None)
 
 
-class Rehearsal(RehearsalArgv, RehearsalMonitoring):
+class Rehearsal(RehearsalArgv, RehearsalMonitoring, procs.StartStop):
     """One rehearsal's processes, hub and monitor. Use as a context manager (stop in __exit__)."""
 
     def __init__(self, cfg: RehearsalConfig, stop_event: threading.Event | None = None):
@@ -465,14 +465,4 @@ class Rehearsal(RehearsalArgv, RehearsalMonitoring):
                 except Exception:
                     pass
                 self.hub = None
-
-    def __enter__(self) -> "Rehearsal":
-        try:
-            return self.start()
-        except BaseException:
-            self.stop()
-            raise
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
 
