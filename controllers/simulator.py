@@ -19,7 +19,7 @@ Vectorization over runs: `runs` copies of the n-agent formation are ONE disjoint
 runs * n agents (edges of run r offset by r * n), so the stacked law is called once per step
 for all runs. No Python loop over agents, edges or runs inside a step. Large batches are cut
 into chunks of about 1000 agents (`default_chunk_runs`), integrated one after the other: the
-per-edge arrays then stay in cache (the stacked law is 1.5-2.5x faster per run there).
+per-edge arrays then stay in cache (`swarm-bridge bench` times the 1000-run batch).
 
 Sensors (optional, from a seeded generator): each bearing b_ij is perturbed in its tangent
 plane, b~ = normalize(b + sigma (I - b b^T) xi), xi ~ N(0, I) (sigma = angular std per axis,
@@ -136,8 +136,8 @@ def memory_estimate(runs: int, n: int, m: int, duration: float, dt: float, recor
 
 
 def default_chunk_runs(n: int, agents_per_chunk: int = 1000) -> int:
-    """Runs integrated together: about 1000 agents keeps every per-edge array in cache
-    (measured: the stacked law on 1000 cube8 runs is 1.5-2.5x faster in chunks of 64-125 runs)."""
+    """Runs integrated together: about 1000 agents keeps every per-edge array in cache (a
+    larger stacked graph spills them to memory on every step)."""
     return max(1, agents_per_chunk // max(1, n))
 
 

@@ -96,9 +96,9 @@ class SensorPublisher:
                 # A sample goes out as two bursts (n cameras, then n ranges). With batch_bursts the
                 # burst's puts are not express, so zenoh may pack them into few TCP writes, and the
                 # burst's last put goes through an express publisher of the same key, which sends
-                # the whole batch at once: no message waits for a later one (measured in
-                # tests/bench/bench_sitl.py --zenoh: ~25-40 % less SITL CPU, sample -> subscriber
-                # not later). batch_bursts=False: every put express (one write per message).
+                # the whole batch at once: no message waits for a later one, and the SITL spends
+                # less CPU per sample (tests/bench/bench_sitl.py --zenoh compares the two).
+                # batch_bursts=False: every put express (one write per message).
                 # Measurements are streaming data (DROP: a link that cannot take them never holds
                 # the vehicle loop); events are reliable, put from a thread of their own.
                 for k in self._cam_keys + self._rng_keys:

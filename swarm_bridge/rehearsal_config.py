@@ -57,7 +57,8 @@ class RehearsalConfig:
     sitl_clock_hz: float = 10.0
     recorder_nice: int = 10  # os.nice() increment of the recorder process (0: same priority)
     # ZENOH_RUNTIME of the hub (this process) and of the recorder: one worker thread per pool,
-    # accept/net work handed over to app (~15 % less CPU per message; a full hand-over deadlocks).
+    # accept/net work handed over to app (less CPU per message: tests/bench/bench_hub.py; a full
+    # hand-over deadlocks).
     # None: zenoh's defaults. An explicit ZENOH_RUNTIME in the environment always wins.
     hub_zenoh_runtime: str | None = ZENOH_RUNTIME_LEAN
     recorder_zenoh_runtime: str | None = ZENOH_RUNTIME_LEAN

@@ -59,7 +59,7 @@ def _unit_lists(values: Any):
     """(T,) values -> an arrow list<T> array with one value per row (what AnyValues stores).
 
     Built from offsets 0..T directly: AnyValues.columns would wrap every value in a Python list
-    first (~20 us per row for a 13-field ledger)."""
+    first (a Python object per value and row)."""
     import pyarrow as pa
 
     if isinstance(values, np.ndarray) and values.dtype.kind in "fiub":
@@ -129,8 +129,8 @@ class Columns:
 
     Each `add` gives the rows' times and the writer's keyword columns: numpy arrays (rows, or
     flat values with a `counts` column) or lists, concatenated in arrival order on write. One
-    chunk per entity per write keeps the file small: a chunk costs ~1.5 KB of schema whatever
-    its rows."""
+    chunk per entity per write keeps the file small: every chunk carries its schema whatever its
+    rows."""
 
     def __init__(self) -> None:
         self._parts: dict[tuple[Callable, str], list[tuple[np.ndarray, np.ndarray | None, dict]]] = {}

@@ -2,10 +2,11 @@
 
 Two parts:
 - `RecorderCore` (pure, one thread; its per-kind writers are `scene_writers.SceneWriters`):
-  `on_message(kind, msg)` buffers decoded bus messages, `flush()` turns everything buffered into rerun columns (`send_columns`, ~100x cheaper per row
-  than `rr.log`) and sends them to each output when its period has passed: the .rrd every
-  `write_period_s` (2 s: one chunk per entity per write, since a chunk's schema costs ~1.5 KB
-  whatever its rows, this is what keeps the file small), a live viewer every flush.
+  `on_message(kind, msg)` buffers decoded bus messages, `flush()` turns everything buffered into
+  rerun columns (`send_columns`: one call per entity instead of one `rr.log` per row) and sends
+  them to each output when its period has passed: the .rrd every `write_period_s` (2 s: one
+  chunk per entity per write, since every chunk carries its schema whatever its rows, this is
+  what keeps the file small; tests/bench/bench_recording_size.py), a live viewer every flush.
   `summary()` reports received / rejected / logged per message kind. Nothing is dropped: every
   State buffered is written (a pose row when the autopilot pose is known, and always a row of
   `/agents/state`, the ledger review counts); a stop by SIGINT/SIGTERM writes everything
