@@ -90,28 +90,28 @@ def _latency(pub_session, sub_session, count: int) -> np.ndarray:
     return out * 1e6
 
 
-def bench_latency(count: int) -> None:
+def _latency_via(count: int, listen_mode: str, client_mode: str | None = None) -> np.ndarray:
+    """One-way latencies between two sessions on a fresh endpoint: a listening `listen_mode`
+    session and one connecting to it, or (client_mode) two clients of a listening router."""
     from swarm_bridge.bus.session import free_tcp_endpoint, open_session
 
     ep = free_tcp_endpoint()
-    a = open_session("peer", listen=[ep])
-    b = open_session("peer", connect=[ep])
+    sessions = [open_session(listen_mode, listen=[ep])]
     try:
-        lat = _latency(a, b, count)
+        if client_mode is None:
+            sessions.append(open_session(listen_mode, connect=[ep]))
+        else:
+            sessions += [open_session(client_mode, connect=[ep]) for _ in range(2)]
+        return _latency(sessions[-2], sessions[-1], count)
     finally:
-        b.close()
-        a.close()
+        for sess in reversed(sessions):
+            sess.close()
+
+
+def bench_latency(count: int) -> None:
+    lat = _latency_via(count, "peer")
     print(f"peer -> peer             encode+put+decode one-way: p50 {np.percentile(lat, 50):7.1f} us  p99 {np.percentile(lat, 99):7.1f} us")
-    ep = free_tcp_endpoint()
-    r = open_session("router", listen=[ep])
-    c1 = open_session("client", connect=[ep])
-    c2 = open_session("client", connect=[ep])
-    try:
-        lat2 = _latency(c1, c2, count)
-    finally:
-        c2.close()
-        c1.close()
-        r.close()
+    lat2 = _latency_via(count, "router", "client")
     print(f"client -> router -> client                  one-way: p50 {np.percentile(lat2, 50):7.1f} us  p99 {np.percentile(lat2, 99):7.1f} us"
           f"  (p50 ratio to peer {np.percentile(lat2, 50) / np.percentile(lat, 50):.2f})")
 
