@@ -5,7 +5,11 @@ live table, summary) with, in place of the stub SITL and its truth-fed sensors:
 
 - the vehicles: N autopilot SITL processes (`swarm_bridge.autopilot_sitl`: ArduCopter, PX4 SIH, or
   a mix, one per vehicle at its home below its [initial] position about the shared origin) for
-  `rehearse --sitl-binary`, or the MAVLink URLs of vehicles already running for `fly`;
+  `rehearse --sitl-binary`; the MAVLink URLs of vehicles already running for `fly`; or the stub
+  playing PX4 or ArduPilot (`stub=True`: `rehearse` of a `[mission] takeoff = true` scenario)
+  the way a real autopilot runs: on the ground, disarmed, each vehicle's local frame about its
+  own home, its truth-fed sensors and its Clock off (`swarm-sitl --on-ground --local-frame home
+  --no-sensors --no-clock`), so every measurement comes from its MAVLink telemetry;
 - the ground-station sensors (`swarm-bridge sensors`): every vehicle's pose from its own
   telemetry in one NED frame about the shared origin, Camera/Range on the bus, and the Clock;
 - agents flying the whole mission (`swarm-bridge agent --flight --origin ...`, swarm_bridge.flight).
@@ -44,7 +48,7 @@ from controllers.geodesy import Geodetic
 from swarm_bridge import procs
 from swarm_bridge.bus import schema as S
 from swarm_bridge.monitor import summarize_rows
-from swarm_bridge.rehearsal import Rehearsal, RehearsalConfig, RehearsalError, agent_ready_line, child_argv
+from swarm_bridge.rehearsal import SITL_READY, Rehearsal, RehearsalConfig, RehearsalError, agent_ready_line, child_argv
 
 from .agent import EXIT_HEARTBEAT_LOST
 from .autopilot_sitl import DEFAULT_ORIGIN, AutopilotFleet, cpu_seconds, homes_from_scenario
@@ -65,21 +69,26 @@ class FlightRehearsal(Rehearsal):
 
     def __init__(self, cfg: RehearsalConfig, kinds: list[str] | None = None, binaries: dict | None = None,
                  urls: dict[int, str] | None = None, sensor_urls: dict[int, str] | None = None,
-                 origin: Geodetic | None = None, stop_event=None, sensors_argv_prefix: list[str] | None = None):
-        super().__init__(dataclasses.replace(cfg, autopilot=(kinds or ["px4"])[0]), stop_event=stop_event)
+                 origin: Geodetic | None = None, stop_event=None, sensors_argv_prefix: list[str] | None = None,
+                 stub: bool = False):
+        super().__init__(dataclasses.replace(cfg, autopilot=(kinds or [cfg.autopilot])[0]), stop_event=stop_event)
         sc = self.scenario
         try:
             takeoff_heights(sc)
         except ValueError as e:
             raise UserError(str(e)) from None
-        self.kinds = list(kinds or [])
+        self.stub = stub
+        self.kinds = list(kinds or ([self.cfg.autopilot] * sc.n if stub else []))
         self.binaries = binaries or {}
         self.urls = urls
         self.sensor_urls = sensor_urls or {}
         if urls is not None and sorted(urls) != list(range(sc.n)):
+            extra = sorted(set(urls) - set(range(sc.n)))
+            if extra:
+                raise UserError(f"--vehicle {extra[0]}: scenario {sc.name} has vehicles 0..{sc.n - 1}")
             missing = sorted(set(range(sc.n)) - set(urls))
-            raise UserError(f"--vehicle: scenario {sc.name} has {sc.n} vehicles; none given for "
-                            f"{missing[0] if missing else 'some'} (give --vehicle I=URL for I in 0..{sc.n - 1})")
+            raise UserError(f"--vehicle: scenario {sc.name} has {sc.n} vehicles; none given for {missing[0]} "
+                            f"(give --vehicle I=URL for I in 0..{sc.n - 1})")
         self.origin = origin
         self.fleet: AutopilotFleet | None = None
         self.sensors_argv_prefix = sensors_argv_prefix
@@ -90,7 +99,19 @@ class FlightRehearsal(Rehearsal):
 
     # ------------------------------------------------------------ processes
     def mavlink_url(self, i: int) -> str:
+        if self.stub:
+            return super().mavlink_url(i)
         return self.urls[i] if self.urls is not None else self.fleet.agent_url(i)
+
+    def sensors_url(self, i: int) -> str:
+        """The ground-station sensors' own link to vehicle i (the stub answers every client of a port)."""
+        if self.stub:
+            return super().mavlink_url(i)
+        return self.sensor_urls[i] if self.urls is not None else self.fleet.sensors_url(i)
+
+    def sitl_argv(self) -> list[str]:
+        return [*super().sitl_argv(), "--on-ground", "--local-frame", "home", "--no-sensors", "--no-clock",
+                f"--origin={self.origin_text()}"]
 
     def origin_text(self) -> str:
         o = self.origin
@@ -110,17 +131,17 @@ class FlightRehearsal(Rehearsal):
         return [*prefix, self.scenario_arg, *vehicles, f"--origin={self.origin_text()}", *self._common_bus_args("sensors"),
                 "--seed", str(self.cfg.seed)]
 
-    def sensors_url(self, i: int) -> str:
-        """The ground-station sensors' MAVLink link to vehicle i."""
-        return self.sensor_urls[i] if self.urls is not None else self.fleet.sensors_url(i)
-
     def configure_vehicles(self, timeout: float = 5.0) -> None:
-        return  # real autopilots keep their own parameters (the stub's are set by Rehearsal)
+        return  # the vehicles keep their own parameters (a multirotor flight sets none on the stub either)
 
     def start_agents(self) -> None:
         sc = self.scenario
         try:
-            if self.urls is None:
+            if self.stub:
+                if self.origin is None:
+                    self.origin = DEFAULT_ORIGIN
+                self.sup.start("sitl", self.sitl_argv(), ready=SITL_READY, ready_timeout=self.cfg.ready_timeout)
+            elif self.urls is None:
                 if self.origin is None:
                     self.origin = DEFAULT_ORIGIN
                 self.fleet = AutopilotFleet(self.kinds, homes_from_scenario(sc, self.origin), self.binaries,
@@ -160,7 +181,7 @@ class FlightRehearsal(Rehearsal):
                     i = min(pending)
                     raise procs.ChildError(f"agent{i}", f"not flying the formation after {self.flight_timeout:g} s",
                                            self.sup.get(f"agent{i}").tail())
-                self.sup.check(["sensors", "recorder"])
+                self.sup.check(["sensors", "recorder", *(["sitl"] if self.stub else [])])
                 if self.stop_event.is_set():
                     self.interrupted = True
                     return
@@ -168,6 +189,9 @@ class FlightRehearsal(Rehearsal):
         except procs.ChildError as e:
             self.error = str(e)
             raise RehearsalError(str(e)) from None
+
+    def convergence_tolerance(self) -> float:
+        return self.scenario.mission.tolerance
 
     def agent_stop_grace(self) -> float:
         return self.scenario.mission.land_timeout_s + 10.0
@@ -232,6 +256,8 @@ class FlightRehearsal(Rehearsal):
                 key = "agent"
             elif c.name == "sensors":
                 key = "sensors"
+            elif c.name == "sitl":
+                key = "stub"  # one process for every vehicle
             else:
                 continue
             cpu = cpu_seconds(c.pid)
@@ -277,7 +303,8 @@ class FlightRehearsal(Rehearsal):
             out["time_to_converge"] = conv["time_to_converge"]
             out["tolerance"] = tol
             out["bearing_error_initial"] = float(self.core.rows[0].bearing_error)  # at the formation's start
-        out["autopilot"] = ",".join(self.kinds) if self.kinds else "running vehicles"
+        out["autopilot"] = (f"{self.kinds[0]} (stub)" if self.stub else ",".join(self.kinds)) if self.kinds \
+            else "running vehicles"
         out["landed"] = self.landed()
         out["landed_vehicles"] = self.landed_vehicles()
         out["on_ground"] = self.on_ground()
@@ -306,7 +333,8 @@ class FlightRehearsal(Rehearsal):
                     c = json.loads(e.text[len("counters "):])
                 except ValueError:
                     return None
-                return {k: c[k] for k in ("exposures", "measured", "stale") if k in c}
+                return {k: c[k] for k in ("exposures", "measured", "stale", "extrapolated", "telemetry",
+                                          "publish_errors") if k in c}
         return None
 
 
@@ -331,6 +359,21 @@ def flight_exit_code(summary: dict) -> int:
             and on_ground | lost >= set(range(n)) and summary.get("formation_vehicles"):
         return EXIT_DEGRADED
     return 1
+
+
+def stub_flight_from_args(cfg: RehearsalConfig, stop_event) -> FlightRehearsal | None:
+    """`rehearse` of a `[mission] takeoff = true` scenario without --sitl-binary: the whole flight
+    against the stub playing cfg.autopilot through telemetry (FlightRehearsal(stub=True)); None
+    for an in-air start (today's rehearsal)."""
+    from controllers.scenario import load_scenario
+
+    if not load_scenario(cfg.scenario).mission.takeoff:
+        return None
+    if cfg.airframe != "multirotor":
+        raise UserError("[mission] takeoff: the whole flight (takeoff and landing) needs --airframe multirotor")
+    if cfg.speedup != 1.0:
+        raise UserError("--speedup: a whole flight runs in real time (its phase timeouts are wall seconds)")
+    return FlightRehearsal(cfg, stub=True, stop_event=stop_event)
 
 
 def flight_rehearsal_from_args(cfg: RehearsalConfig, autopilot: str, sitl_binaries: list[str], stop_event) -> FlightRehearsal:

@@ -381,6 +381,10 @@ class Rehearsal(RehearsalArgv, RehearsalMonitoring, procs.StartStop):
 
     # ------------------------------------------------------------ running
 
+    def convergence_tolerance(self) -> float:
+        """The max bearing error below which the formation counts as converged (--until-converged)."""
+        return self.scenario.sim.tolerance
+
     def run(self, duration: float | None = None) -> None:
         """Monitor until `duration` sim seconds after the first row (or a stop request).
 
@@ -396,7 +400,7 @@ class Rehearsal(RehearsalArgv, RehearsalMonitoring, procs.StartStop):
             if self.t_first_row is not None and self.sim_elapsed() >= duration - 1e-9:
                 break
             if self.cfg.until_converged_s is not None and converged_for(
-                    self.core.rows, self.scenario.sim.tolerance, self.scenario.n,
+                    self.core.rows, self.convergence_tolerance(), self.scenario.n,
                     1.5 * self.cfg.grid_dt) >= self.cfg.until_converged_s - 1e-9:
                 self.ended_converged = True
                 break

@@ -106,7 +106,7 @@ def print_summary(summary: dict, stream) -> None:
             "scale_initial", "scale_final", "centroid_drift", "steps", "wall_time_s", "setpoints_sent",
             "measurements_dropped", "payloads_rejected", "failsafe_events", "latency_steady_p50_ms",
             "latency_steady_p99_ms", "latency_startup_p99_ms", "ended_converged", "landed", "phase_times_s",
-            "cpu_per_vehicle")
+            "cpu_per_vehicle", "sensors", "origin")
     print(f"rehearsal {summary.get('scenario')} (n={summary.get('n')}, law {summary.get('law')}, "
           f"{summary.get('autopilot')}, {summary.get('airframe')}, speedup {summary.get('speedup')}):", file=stream)
     for k in keys:
@@ -158,7 +158,10 @@ def main(argv: list[str]) -> int:
                 raise UserError(f"--autopilot {args.autopilot!r}: the stub plays {' or '.join(autopilot_profiles.NAMES)} "
                                 "(a per-vehicle list "
                                 "needs --sitl-binary)")
-            rh = Rehearsal(cfg, stop_event=stop)  # UserError / ScenarioError -> exit 2 (dispatcher)
+            from swarm_bridge.flight_rehearsal import stub_flight_from_args
+
+            # [mission] takeoff: the whole flight, the stub on the ground, measured from its telemetry
+            rh = stub_flight_from_args(cfg, stop) or Rehearsal(cfg, stop_event=stop)  # UserError -> exit 2
         failure = run_through(rh, (RehearsalError,))
     return report(args, rh.summary(), failure or rh.error, rh.interrupted and not rh.core.rows)
 
