@@ -3,7 +3,7 @@
 The builds: ../shared/autopilots/px4/bin/px4 (or $SWARM_BRIDGE_PX4) and, for the mixed fleet,
 ../shared/autopilots/ardupilot/arducopter (or $SWARM_BRIDGE_ARDUCOPTER); each test is skipped,
 naming the missing build, where one does not exist. One flight per fleet (tetra4, 40 s of
-formation, ~3 min wall) serves two tests:
+formation; 93 s wall for PX4, 119 s mixed) serves two tests:
 
 - the flight itself: every vehicle took off, waited for the swarm, flew the formation, landed
   and disarmed, no vehicle failed, every agent exited 0, no autopilot process is left behind,
@@ -29,8 +29,8 @@ need_px4 = pytest.mark.skipif(PX4 is None, reason="no PX4 SITL build (../shared/
 pytestmark = pytest.mark.timeout(600)
 
 MIXED = "px4,ardupilot,px4,ardupilot"
-_PX4_LIMIT = ("PX4 SIH's own estimate moves the vehicles off the commanded path by 0.15-0.3 m (EKF velocity error "
-              "~0.25 m/s vs its ground truth): level-frame max |b - b*| stays above 0.01 (docs/flying.md)")
+_PX4_LIMIT = ("PX4 SIH's EKF2 velocity is off by ~0.3 m/s rms against SIH's ground truth, so its vehicles leave the "
+              "commanded path by 0.35-0.48 m rms: level-frame max |b - b*| stays at 0.2-0.3 (docs/flying.md)")
 _flights: dict[str, tuple] = {}
 
 
