@@ -334,7 +334,7 @@ class FlightRehearsal(Rehearsal):
                 except ValueError:
                     return None
                 return {k: c[k] for k in ("exposures", "measured", "stale", "extrapolated", "telemetry",
-                                          "publish_errors") if k in c}
+                                          "publish_errors", "rate_reasserts") if k in c}
         return None
 
 

@@ -218,6 +218,7 @@ class GroundSensors:
                 **c, "model": dict(self.model.counts), "missed_exposures": self.grid.missed,
                 "out_of_order": self.tracks.out_of_order.tolist(),
                 "link_bad_data": [lk.bad_data for lk in self.links],
+                "rate_reasserts": [lk.rate_reasserts for lk in self.links],
                 "boot_clock_resets": [bc.resets for bc in self.clocks],
                 "published": self.published, "publish_errors": self.publish_errors}
 

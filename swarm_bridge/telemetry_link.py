@@ -13,8 +13,12 @@ GCS_SYSID, GCS_COMPID = 255, 190  # MAVLink's usual ground-station ids (QGroundC
 _MSG_GPI, _MSG_ATTQ, _MSG_HOME = 33, 31, 242
 class TelemetryLink:
     """One vehicle's MAVLink link, as a ground station (255/190): 1 Hz HEARTBEAT (MAV_TYPE_GCS),
-    streams asked for with MAV_CMD_SET_MESSAGE_INTERVAL (re-asked until acknowledged), HOME_POSITION
-    asked for with MAV_CMD_REQUEST_MESSAGE until it arrives. `poll()` -> the decoded messages."""
+    streams asked for with MAV_CMD_SET_MESSAGE_INTERVAL (re-asked until acknowledged, and again when
+    a stream arrives at less than half its rate: on a link shared with another client, the stub's
+    UDP port for one, that client's own request sets the rate for both), HOME_POSITION asked for
+    with MAV_CMD_REQUEST_MESSAGE until it arrives. `poll()` -> the decoded messages."""
+
+    RATE_CHECK_S = 2.0  # window over which an acknowledged stream's rate is checked
 
     def __init__(self, url: str, rates_hz: dict[int, float]) -> None:
         self.url = url
@@ -30,6 +34,10 @@ class TelemetryLink:
         self.open_error: str | None = None
         self.received = 0
         self.bad_data = 0
+        self.rate_reasserts = 0  # streams asked for again because they arrived too slowly
+        self._count: dict[int, int] = {k: 0 for k in self.rates_hz}
+        self._t_rate = -math.inf
+        self._checked: set[int] = set()
 
     def open(self, now: float) -> bool:
         """Try to open (a TCP port may not be up yet: retried every second). -> open."""
@@ -69,6 +77,15 @@ class TelemetryLink:
             if now - self._t_hb >= 1.0 or (not self.target_system and now - self._t_hb >= 0.25):
                 c.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE)
                 self._t_hb = now
+            if now - self._t_rate >= self.RATE_CHECK_S:
+                for msg_id in self._checked:  # acknowledged for the whole window
+                    hz = self.rates_hz[msg_id]
+                    if msg_id in self.acked and hz >= 2.0 and self._count[msg_id] < 0.5 * hz * (now - self._t_rate):
+                        self.acked.discard(msg_id)
+                        self.rate_reasserts += 1
+                self._count = dict.fromkeys(self.rates_hz, 0)
+                self._checked = set(self.acked)
+                self._t_rate = now
             if self.target_system and now - self._t_req >= 1.0:
                 self._t_req = now
                 for msg_id, hz in self.rates_hz.items():
@@ -115,5 +132,8 @@ class TelemetryLink:
                 continue
             if t == "HOME_POSITION":
                 self.home_seen = True
+            msg_id = m.get_msgId()
+            if msg_id in self._count:
+                self._count[msg_id] += 1
             out.append(m)
         return out

@@ -24,6 +24,7 @@ from sitl.testing import SitlProcess, SitlThread, free_udp_base
 from swarm_bridge.bus import keys
 from swarm_bridge.bus.schema import Camera, Clock, Event, EventCode, Pose, Range, decode
 from swarm_bridge.sensors import BootClock, GroundSensors, PoseTracks, SensorsOptions
+from swarm_bridge.telemetry_link import TelemetryLink
 
 RUN = "gs"
 
@@ -215,6 +216,37 @@ def test_a_stalled_vehicle_is_not_measured_and_the_counters_show_it():
     assert any(c == EventCode.RESUMED and "vehicle 2" in t for c, t in codes)
     poses = [m for k, m in sink.of(Pose) if m.agent == stalled and t_stall + 0.5 < m.t_sim < t_resume - 0.1]
     assert not poses or all(m.flags & 1 for m in poses)
+
+
+def test_a_stream_another_client_slowed_is_asked_for_again():
+    """The stub keeps one rate per vehicle for all clients of its port: when another client (an
+    agent's preflight) asks for GLOBAL_POSITION_INT at 10 Hz, the sensors' link sees it arrive
+    at less than half its 50 Hz within one 2 s check window and asks for 50 Hz again."""
+    sc = load_scenario("pyramid5")
+    base = free_udp_base(sc.n)
+    sitl = _stub(sc, base)
+    opts = SensorsOptions(scenario=sc, vehicles={i: f"udpout:127.0.0.1:{base + i}" for i in range(sc.n)},
+                          run_id=RUN, sink=_Collect())
+    gs = GroundSensors(opts)
+    th = threading.Thread(target=gs.run, daemon=True)
+    s_gpi = sitl.fleet.stream_index[33]
+    with SitlThread(sitl), gs:
+        th.start()
+        time.sleep(2.0)
+        fast = int(sitl.fleet.interval[s_gpi, 1])
+        sitl.fleet.set_interval(s_gpi, 1, 1e5)  # what SET_MESSAGE_INTERVAL(33, 100 ms) from a second client does
+        slowed = int(sitl.fleet.interval[s_gpi, 1])
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 6.0 and int(sitl.fleet.interval[s_gpi, 1]) != fast:
+            time.sleep(0.05)
+        back_after = time.monotonic() - t0
+        gs.request_stop()
+        th.join(10.0)
+    assert slowed == 5 * fast  # 10 Hz against 50 Hz, in physics ticks
+    assert int(sitl.fleet.interval[s_gpi, 1]) == fast, "the 50 Hz stream was not asked for again"
+    # one full check window at the slow rate, then the next request (1 s cadence) and its effect
+    assert back_after < 2 * TelemetryLink.RATE_CHECK_S + 1.5, back_after
+    assert gs.links[1].rate_reasserts >= 1 and all(gs.links[i].rate_reasserts == 0 for i in (0, 2, 3, 4))
 
 
 def test_homes_km_apart_give_one_frame():
