@@ -138,6 +138,7 @@ class Flight(Phases):
 
     PEER_FRESH_S = 2.0  # a vehicle whose State is older than this is not counted as ready
     ESTIMATE_GRACE_S = 1.0  # a bad estimate this long in the air ends the formation
+    LINK_SILENT_S = 1.5  # no HEARTBEAT (1 Hz) this long: a stale estimator status is the link's, not the EKF's
     STATE_IDLE_PERIOD_S = 0.2  # State rate outside the control loop
 
     PHASES = PHASES
@@ -402,12 +403,14 @@ class Flight(Phases):
         if not self._estimator:
             return
         tel = self.link.tel
+        now = time.monotonic()
+        if now - tel.t_heartbeat > self.LINK_SILENT_S:
+            return  # the whole link is silent, not the estimate: the heartbeat timeout decides (exit 3)
         flags = tel.ekf_flags if self.link.profile.estimator_from_ekf_report else tel.estimator_flags
-        bad = flags is None or not estimate_ok(self.link.autopilot, flags) or time.monotonic() - tel.t_estimator > 3.0
+        bad = flags is None or not estimate_ok(self.link.autopilot, flags) or now - tel.t_estimator > 3.0
         if not bad:
             self._t_bad_estimate = None
             return
-        now = time.monotonic()
         if self._t_bad_estimate is None:
             self._t_bad_estimate = now
         elif now - self._t_bad_estimate > self.ESTIMATE_GRACE_S:
