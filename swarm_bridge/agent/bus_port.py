@@ -152,8 +152,8 @@ class BusPort:
     def drain(self, clock_only: bool = False) -> None:
         """Decode what the pull subscribers queued (every payload validated, rejects counted) and
         hand each valid message, oldest first, to its handlers. clock_only: just the Clock (what
-        the waits between ticks need to pace the slots; each poll of an empty queue costs ~20 us
-        on a loaded machine, and the control loop drains everything once per tick anyway)."""
+        the waits between ticks need to pace the slots; polling the empty queues is not free, and
+        the control loop drains everything once per tick anyway)."""
         for shared, slot in (self._pull_clock if clock_only else self._pull):
             shared.poll(slot)
 

@@ -177,7 +177,7 @@ class Agent(Scoped):
         cam_period = 1.0 / sc.sensors.rate_hz
         # synchronized shutters put every agent's camera tick on the cores at once: yield after the
         # send so the others' setpoints go first. Free-running cameras (the default, and real ones)
-        # do not queue, and the extra cache-cold wake-up would cost ~6 % of an agent's CPU
+        # do not queue, so they skip the extra wake-up (a cache-cold one, costly per tick)
         self.post_send_yield_s = 0.0 if sc.sensors.stagger else self.POST_SEND_YIELD_S
         # a neighbour's Share is fresh for 3 of its periods (or the measurement staleness if longer)
         share_stale_after = max(stale_after, 3.0 / min(sc.control.share_rate_hz, sc.sensors.rate_hz)

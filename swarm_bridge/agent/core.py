@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from controllers import so3
+from controllers import law_registry, so3
 from controllers.agent_law import AgentInputs, agent_velocity, agent_velocity_r3s1, level_inputs
 from controllers.laws import level_bearing_targets
 from controllers.scenario import Scenario
@@ -248,7 +248,7 @@ class AgentCore:
         self.box_min = sc.safety.geofence_min if geofence else None
         self.box_max = sc.safety.geofence_max if geofence else None
         self.tab = AgentTables.from_scenario(sc, i)
-        self.needs_range = self.law != "bearing_only"  # 1/r in gradient and paper_literal
+        self.needs_range = law_registry.spec(self.law).needs_range
         self._cam: _CameraIndex | None = None
         self._rng: _RangeIndex | None = None
         self._own: _OwnCache | None = None
@@ -384,7 +384,7 @@ class AgentCore:
             w_cmd = setp.w_body
         else:
             v_level, yaw_rate = law_out
-            psi = math.atan2(R_i[1, 0], R_i[0, 0])
+            psi = float(so3.yaw_of(R_i))
             setp = sp.multirotor_setpoint(psi, v_level, yaw_rate, self.max_speed, self.max_rate, **lim)
             w_cmd = R_i[2] * setp.yaw_rate  # R_i^T e3 psi_dot: body rates of a pure yaw motion
         return TickResult(setp, inputs, R_i.T @ setp.v_ned, w_cmd, err, dropped)
