@@ -463,10 +463,8 @@ class Rehearsal(RehearsalArgv, RehearsalMonitoring, procs.StartStop):
             for s in self._subs:
                 s.close()
             self._subs.clear()
-            if self.hub is not None:
-                try:
-                    self.hub.close()
-                except Exception:
-                    pass
-                self.hub = None
+            from swarm_bridge.bus.session import release
+
+            release(self.hub)  # never raises: teardown reaches the end
+            self.hub = None
 
