@@ -11,7 +11,7 @@ import zenoh
 
 from . import keys
 from .schema import Formation, SchemaError
-from .session import BusError
+from .errors import BusError
 
 
 # ------------------------------------------------------------------ queryables

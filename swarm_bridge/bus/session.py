@@ -27,7 +27,9 @@ from typing import Sequence
 
 import zenoh
 
-from swarm_bridge.errors import UserError
+from swarm_bridge.errors import UserError  # noqa: F401  (BusError is one)
+
+from .errors import BusError
 from swarm_bridge.procs import free_tcp_endpoint  # noqa: F401  (importable from here)
 
 
@@ -45,10 +47,6 @@ _DATA_QUEUE = "transport/link/tx/queue/size/data"
 _DEFAULT_DATA_QUEUE = zenoh.Config().get_json(_DATA_QUEUE)
 DATA_QUEUE_BATCHES = 16  # zenoh's maximum (its default: 2)
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|unixpipe|serial|vsock)/[^\s]+$")
-
-
-class BusError(UserError):
-    """A bus setup problem a user can fix (port in use, bad config file, unreachable router)."""
 
 
 def _zerr_line(e: BaseException) -> str:
@@ -207,7 +205,7 @@ def release(*objs) -> None:
             pass
 
 
-# The bus's other parts, importable from here as before (they import BusError from this module).
+# The bus's other parts, importable from here as before (none of them imports this module).
 from .subscriber import BusSubscriber  # noqa: E402
 from .liveliness import LivelinessWatcher, declare_token  # noqa: E402
 from .queryables import query_formation, serve, serve_formation  # noqa: E402

@@ -13,14 +13,16 @@ import signal
 import sys
 import threading
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import rerun as rr
 
 from swarm_bridge.bus import schema as S
 
 from . import layout as L
-from .recorder import _EXPECT, RecorderCore
+
+if TYPE_CHECKING:
+    from .recorder import RecorderCore
 
 
 # ---------------------------------------------------------------- the process
@@ -129,6 +131,8 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
         raise
     for note in notes:
         print(f"swarm-bridge record: {note}", file=err, flush=True)
+    from .recorder import _EXPECT, RecorderCore  # recorder re-exports this module: import it late
+
     core = RecorderCore(formation=formation, meta=meta, outputs=outputs)
     inbox: collections.deque = collections.deque()
     subs: list[tuple[str, bus.BusSubscriber]] = []
@@ -261,7 +265,7 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
     return code
 
 
-def _drain(inbox: collections.deque, core: RecorderCore, subs) -> int:
+def _drain(inbox: collections.deque, core: "RecorderCore", subs) -> int:
     """Decode what the subscribers hold and move it, and what zenoh's threads queued (liveliness,
     formation replies), into the core. Returns how many items."""
     k = 0
