@@ -18,8 +18,10 @@ scenario's [safety] geofence about it. Then as `rehearse --sitl-binary`: preflig
 wait for the swarm, formation for --duration seconds (default the scenario's [sim] duration),
 land; the live table, the summary, `--json` last line and the .rrd.
 
-Exit codes: 0 converged, landed and disarmed, no failsafe, no vehicle failed; 1 otherwise, or a
-vehicle unreachable; 2 bad input; 130 interrupted before the formation.
+Exit codes: 0 converged, landed and disarmed, no failsafe, no vehicle failed; 3 completed with
+faults (the vehicles that flew converged and every vehicle not lost is down and disarmed, but a
+vehicle failed or was lost, or a failsafe fired); 1 otherwise, or a vehicle unreachable; 2 bad
+input; 130 interrupted before the formation.
 """
 
 from __future__ import annotations
