@@ -8,7 +8,7 @@ STATE_AIRBORNE from the autopilot's landed state) and publishes an Event when it
 (EventCode.PHASE_*; the text says what the phase waits for or did). The agent keeps its
 heartbeat, its bus and its State going in every phase.
 
-- PREFLIGHT: the vehicle's HEARTBEAT (the agent's lifecycle has it), then a position estimate
+- PREFLIGHT (flight_checks.Preflight): the vehicle's HEARTBEAT (the agent's lifecycle has it), then a position estimate
   the autopilot itself calls valid, a home, position and attitude streams. The estimate: PX4's
   ESTIMATOR_STATUS.flags / ArduPilot's EKF_STATUS_REPORT.flags (same bit layout) must hold
   attitude, horizontal and vertical velocity, absolute horizontal and vertical position, and
@@ -47,15 +47,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.geodesy import Geodetic, geodetic_to_ned
+from controllers.geodesy import Geodetic
 from controllers.scenario import Scenario
 
 from .agent.lifecycle import Phases, Stopped
-from .autopilot_profiles import PROFILES
 from .bus.schema import (
     STATE_AIRBORNE, STATE_FLIGHT_FAILED, STATE_FORMATION, STATE_HEARTBEAT_LOST, STATE_HOLD, STATE_LANDED, STATE_LANDING, STATE_PHASES,
     STATE_PREFLIGHT, STATE_TAKEOFF, STATE_WAIT_SWARM, EventCode, Level,
 )
+from .flight_checks import ESTIMATE_BAD, ESTIMATE_NEEDED, FlightFailure, Preflight, estimate_ok
 
 __all__ = ["PHASES", "FlightPlan", "FlightFailure", "Flight", "estimate_ok", "takeoff_heights", "count_ready",
            "ESTIMATE_NEEDED", "ESTIMATE_BAD"]
@@ -68,24 +68,8 @@ _PHASE_EVENT = {"preflight": EventCode.PHASE_PREFLIGHT, "arm": EventCode.PHASE_A
                 "wait_swarm": EventCode.PHASE_WAIT_SWARM, "formation": EventCode.PHASE_FORMATION,
                 "landing": EventCode.PHASE_LANDING, "landed": EventCode.PHASE_LANDED}
 
-# ESTIMATOR_STATUS_FLAGS (common) and EKF_STATUS_FLAGS (ardupilotmega) share bits 0-10
-ESTIMATE_NEEDED = 1 | 2 | 4 | 16 | 32  # attitude, vel horiz, vel vert, pos horiz abs, pos vert abs
-# the bits that say an estimate is bad, per flavour (autopilot_profiles: estimator_bad_flags)
-ESTIMATE_BAD = {p.name: p.estimator_bad_flags for p in PROFILES}
-MAV_SYS_STATUS_PREARM_CHECK = 1 << 28
 MAV_LANDED_STATE_ON_GROUND, MAV_LANDED_STATE_IN_AIR, MAV_LANDED_STATE_TAKEOFF, MAV_LANDED_STATE_LANDING = 1, 2, 3, 4
-MSG_ESTIMATOR_STATUS, MSG_EKF_STATUS_REPORT = 230, 193
-MSG_GLOBAL_POSITION_INT, MSG_HOME_POSITION, MSG_EXTENDED_SYS_STATE, MSG_SYS_STATUS = 33, 242, 245, 1
 CMD_NAV_TAKEOFF, CMD_NAV_LAND = 22, 21
-
-
-class FlightFailure(Exception):
-    """This vehicle cannot go on with the mission (one line: what failed)."""
-
-
-def estimate_ok(autopilot: str, flags: int) -> bool:
-    """The autopilot's own estimator flags say: attitude, velocities and absolute position valid."""
-    return (flags & ESTIMATE_NEEDED) == ESTIMATE_NEEDED and not flags & ESTIMATE_BAD.get(autopilot, 128 | 1024)
 
 
 def takeoff_heights(sc: Scenario) -> np.ndarray:
@@ -107,6 +91,12 @@ def count_ready(peers: dict, now: float, fresh_s: float) -> int:
     peers j -> (flags, monotonic receive time). A State older than fresh_s does not count."""
     want = STATE_WAIT_SWARM | STATE_FORMATION
     return sum(1 for flags, t in peers.values() if now - t <= fresh_s and flags & STATE_AIRBORNE and flags & want)
+
+
+def failed_peers(peers: dict, i: int) -> frozenset[int]:
+    """The vehicles other than i whose newest State says FLIGHT_FAILED or HEARTBEAT_LOST:
+    peers j -> (flags, monotonic receive time)."""
+    return frozenset(j for j, (flags, _) in peers.items() if j != i and flags & (STATE_FLIGHT_FAILED | STATE_HEARTBEAT_LOST))
 
 
 @dataclass(frozen=True)
@@ -137,8 +127,6 @@ class Flight(Phases):
     failed (it then landed or stayed on the ground, and waited for the stop request)."""
 
     PEER_FRESH_S = 2.0  # a vehicle whose State is older than this is not counted as ready
-    ESTIMATE_GRACE_S = 1.0  # a bad estimate this long in the air ends the formation
-    LINK_SILENT_S = 1.5  # no HEARTBEAT (1 Hz) this long: a stale estimator status is the link's, not the EKF's
     STATE_IDLE_PERIOD_S = 0.2  # State rate outside the control loop
 
     PHASES = PHASES
@@ -151,8 +139,7 @@ class Flight(Phases):
         self.failed = ""
         self._t_state = -math.inf
         self._t_hold = -math.inf
-        self._t_bad_estimate: float | None = None
-        self._estimator = True  # the autopilot streams its estimator status (else: streams only)
+        self.checks = Preflight(self)
 
     # ------------------------------------------------------------------ bookkeeping
     @property
@@ -242,7 +229,7 @@ class Flight(Phases):
     def run(self) -> int:
         a = self.a
         try:
-            self.preflight()
+            self.checks.run()
             if not (self.airborne() and self.link.tel.armed):
                 self.arm_and_takeoff()
             else:
@@ -261,72 +248,6 @@ class Flight(Phases):
         peers = dict(self.a.peer_states)
         peers[self.a.i] = (self.a.flight_flags | (STATE_AIRBORNE if self.airborne() else 0), time.monotonic())
         return count_ready(peers, time.monotonic(), self.PEER_FRESH_S)
-
-    def preflight(self) -> None:
-        from .mavlink_link import LinkError, mavlink
-
-        link, plan = self.link, self.plan
-        self.enter("preflight", f"vehicle sysid {link.target_system} ({link.autopilot}): waiting for a valid "
-                                f"position estimate and home")
-        est = {"px4": MSG_ESTIMATOR_STATUS, "ardupilot": MSG_EKF_STATUS_REPORT}.get(link.autopilot)
-        for msg_id, hz in ((MSG_GLOBAL_POSITION_INT, 10.0), (MSG_HOME_POSITION, 1.0), (MSG_EXTENDED_SYS_STATE, 2.0),
-                           (MSG_SYS_STATUS, 2.0)) + (((est, 2.0),) if est else ()):
-            try:
-                res = link.request_message_interval(msg_id, hz)
-            except LinkError:
-                res = None
-            if msg_id == est and res != mavlink.MAV_RESULT_ACCEPTED:
-                self._estimator = False
-            self._wait(0.0)
-        if est is None or not self._estimator:
-            self._estimator = False
-            a_text = "no estimator status: judged by its position streams and home"
-            self.a.event(EventCode.GENERIC, f"preflight: {a_text}")
-        t0 = time.monotonic()
-        while True:
-            why = self.not_ready()
-            if not why:
-                break
-            if time.monotonic() - t0 > plan.preflight_timeout_s:
-                raise FlightFailure(f"not ready after {plan.preflight_timeout_s:g} s: {why}")
-            self._wait(0.1)
-        self.set_offset()
-        self.a.event(EventCode.GENERIC, f"preflight: ready after {time.monotonic() - t0:.1f} s (home "
-                                        f"{self.link.tel.home[0]:.7f}, {self.link.tel.home[1]:.7f}, "
-                                        f"{self.link.tel.home[2]:.2f} m; offset to the shared frame "
-                                        f"{np.round(self.a.p_offset_ned, 3).tolist()} m)")
-
-    def not_ready(self) -> str:
-        """'' when the vehicle may arm, else what is missing."""
-        tel = self.link.tel
-        now = time.monotonic()
-        if tel.q_ned_body is None or now - tel.t_attitude > 1.0:
-            return "no attitude stream"
-        if tel.p_ned is None or now - tel.t_position > 1.0:
-            return "no local position stream"
-        if tel.global_position is None or now - tel.t_global > 2.0:
-            return "no global position stream"
-        if tel.home is None:
-            return "no home position"
-        if self._estimator:
-            flags = tel.ekf_flags if self.link.profile.estimator_from_ekf_report else tel.estimator_flags
-            if flags is None or now - tel.t_estimator > 3.0:
-                return "no estimator status"
-            if not estimate_ok(self.link.autopilot, flags):
-                return f"estimate not valid (flags 0x{flags:x})"
-        if tel.sensors_health is not None and tel.sensors_present & MAV_SYS_STATUS_PREARM_CHECK \
-                and not tel.sensors_health & MAV_SYS_STATUS_PREARM_CHECK:
-            return "pre-arm checks failing"
-        return ""
-
-    def set_offset(self) -> None:
-        """p_shared = p_local + offset: the vehicle's local frame (its EKF origin) placed in the
-        shared NED frame about `origin` from HOME_POSITION (home geodetic and home local)."""
-        lat, lon, alt, x, y, z = self.link.tel.home
-        if self.origin is None:
-            self.a.p_offset_ned = np.zeros(3)
-            return
-        self.a.p_offset_ned = geodetic_to_ned(lat, lon, alt, self.origin) - np.array([x, y, z])
 
     def arm_and_takeoff(self) -> None:
         from .mavlink_link import mavlink
@@ -385,8 +306,7 @@ class Flight(Phases):
         t0 = time.monotonic()
         n = self.a.core.tab.n
         while self._count() < plan.quorum:
-            failed = sum(1 for j, (flags, _) in self.a.peer_states.items()
-                         if j != self.a.i and flags & (STATE_FLIGHT_FAILED | STATE_HEARTBEAT_LOST))
+            failed = len(failed_peers(self.a.peer_states, self.a.i))
             if n - failed < plan.quorum:
                 raise FlightFailure(f"quorum {plan.quorum} out of reach: {failed} of {n} vehicles failed")
             if time.monotonic() - t0 > plan.wait_timeout_s:
@@ -400,26 +320,11 @@ class Flight(Phases):
         edges drop: the law goes on with the others)."""
         self._update_flags()
         self._drop_failed_peers()
-        if not self._estimator:
-            return
-        tel = self.link.tel
-        now = time.monotonic()
-        if now - tel.t_heartbeat > self.LINK_SILENT_S:
-            return  # the whole link is silent, not the estimate: the heartbeat timeout decides (exit 3)
-        flags = tel.ekf_flags if self.link.profile.estimator_from_ekf_report else tel.estimator_flags
-        bad = flags is None or not estimate_ok(self.link.autopilot, flags) or now - tel.t_estimator > 3.0
-        if not bad:
-            self._t_bad_estimate = None
-            return
-        if self._t_bad_estimate is None:
-            self._t_bad_estimate = now
-        elif now - self._t_bad_estimate > self.ESTIMATE_GRACE_S:
-            raise FlightFailure(f"position estimate lost (flags {'none' if flags is None else hex(flags)})")
+        self.checks.check_estimate()
 
     def _drop_failed_peers(self) -> None:
         core = self.a.core
-        out = frozenset(j for j, (flags, _) in self.a.peer_states.items()
-                        if j != self.a.i and flags & (STATE_FLIGHT_FAILED | STATE_HEARTBEAT_LOST))
+        out = failed_peers(self.a.peer_states, self.a.i)
         if out != core.out_of_formation:
             core.out_of_formation = out
             self.a.event(EventCode.GENERIC, f"formation without vehicle(s) {sorted(out)}: they failed or were lost",
