@@ -52,7 +52,7 @@ from swarm_bridge.bus.timegate import ADOPTED, JUMP, TimeGate
 
 from .live_table import LiveTable
 from .monitor_samples import (  # noqa: F401  (the samples, rows and conversions: importable from here)
-    _IN_CONTROL_MASK, FAILSAFE_FLAGS, FLAG_NAMES, FLAGS, AgentSample, LinkFigures, MetricsFn, MetricsRow,
+    _IN_CONTROL_MASK, FAILSAFE_FLAGS, FLAG_NAMES, FLAGS, LINK_COUNTERS, AgentSample, LinkFigures, MetricsFn, MetricsRow,
     _percentiles_ms, bearing_targets_for, default_metrics_fn, level_attitudes, metrics_message,
     per_agent_bearing_error, sample_from_state, sub_formation)
 
@@ -95,9 +95,8 @@ class MonitorCore:
         self.t_newest = -math.inf
         self.rows: list[MetricsRow] = []
         # link accounting
-        self._counter_names = ("setpoints_sent", "payloads_rejected", "measurements_dropped", "stale_count")
-        self._last_counters = [[0, 0, 0, 0] for _ in range(self.n)]
-        self._offset = [[0, 0, 0, 0] for _ in range(self.n)]
+        self._last_counters = [[0] * len(LINK_COUNTERS) for _ in range(self.n)]
+        self._offset = [[0] * len(LINK_COUNTERS) for _ in range(self.n)]
         self._last_flags = [0] * self.n
         self._first_state = [True] * self.n
         self._failsafe_mask = sum(FLAGS[f] for f in FAILSAFE_FLAGS)
@@ -186,9 +185,9 @@ class MonitorCore:
             self.event_warnings += 1
 
     def _account(self, i: int, s: AgentSample) -> None:
-        c = [int(s.setpoints_sent), int(s.payloads_rejected), int(s.measurements_dropped), int(s.stale_count)]
+        c = [int(getattr(s, name)) for name in LINK_COUNTERS]
         last, off = self._last_counters[i], self._offset[i]
-        for k in range(4):
+        for k in range(len(c)):
             if c[k] < last[k]:  # counter went backwards: a new incarnation of the agent
                 off[k] += last[k]
         self._last_counters[i] = c
@@ -313,8 +312,7 @@ class MonitorCore:
         steady_p50, steady_p99 = _percentiles_ms(lat[k:])
         startup_p50, startup_p99 = _percentiles_ms(lat[:k])
         return LinkFigures(
-            setpoints_sent=int(tot[0]), payloads_rejected=int(tot[1]), measurements_dropped=int(tot[2]),
-            stale_count=int(tot[3]), failsafe_events=int(self.failsafe_events), event_warnings=self.event_warnings,
+            **{name: int(x) for name, x in zip(LINK_COUNTERS, tot)}, failsafe_events=int(self.failsafe_events), event_warnings=self.event_warnings,
             latency_p50_ms=float(np.percentile(lat, 50) * 1e3) if lat.size else math.nan,
             latency_p99_ms=float(np.percentile(lat, 99) * 1e3) if lat.size else math.nan,
             latency_steady_p50_ms=steady_p50, latency_steady_p99_ms=steady_p99,

@@ -6,7 +6,7 @@ from / to the bus messages.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Callable
 
 import numpy as np
@@ -25,8 +25,22 @@ FAILSAFE_FLAGS = ("STALE", "HEARTBEAT_LOST", "MIN_SEPARATION", "GEOFENCE")
 _IN_CONTROL_MASK = FLAGS["OFFBOARD"] | FLAGS["HOLD"]  # in control: OFFBOARD set, HOLD clear
 
 
+@dataclass(slots=True, kw_only=True)
+class LinkCounters:
+    """An agent's link counters, cumulative since its process started (summed over agents in
+    `LinkFigures`)."""
+
+    setpoints_sent: int = 0
+    payloads_rejected: int = 0
+    measurements_dropped: int = 0
+    stale_count: int = 0
+
+
+LINK_COUNTERS = tuple(f.name for f in fields(LinkCounters))
+
+
 @dataclass(slots=True)
-class AgentSample:
+class AgentSample(LinkCounters):
     """What the monitor keeps of one State message.
 
     p_ned (3,) metres, world NED; the attitude body FRD -> NED as R_ned_body (3, 3) or as the
@@ -39,10 +53,6 @@ class AgentSample:
     p_ned: np.ndarray
     R_ned_body: np.ndarray | None = None
     q_ned_body: np.ndarray | None = None
-    setpoints_sent: int = 0
-    payloads_rejected: int = 0
-    measurements_dropped: int = 0
-    stale_count: int = 0
     flags: int = 0
     latency_s: float = math.nan
     loop_period_s: float = math.nan
@@ -78,11 +88,7 @@ class MetricsRow:
 
 
 @dataclass
-class LinkFigures:
-    setpoints_sent: int = 0
-    measurements_dropped: int = 0
-    payloads_rejected: int = 0
-    stale_count: int = 0
+class LinkFigures(LinkCounters):
     failsafe_events: int = 0
     event_warnings: int = 0
     latency_p50_ms: float = math.nan

@@ -146,14 +146,11 @@ def open_session(
     mode: str | None = None,
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
-    config_file: str | os.PathLike | None = None,
-    fast_lease: bool = False,
-    connect_timeout_s: float | None = None,
-    zid: str | None = None,
-    overrides: dict | None = None,
+    **options,
 ) -> zenoh.Session:
-    """Open a zenoh session (see `zenoh_config`); one-line BusError on failure."""
-    conf = zenoh_config(mode, listen, connect, config_file, fast_lease, connect_timeout_s, zid, overrides)
+    """Open a zenoh session; one-line BusError on failure. options: `zenoh_config`'s other
+    keywords (config_file, fast_lease, connect_timeout_s, zid, overrides)."""
+    conf = zenoh_config(mode, listen, connect, **options)
     try:
         return zenoh.open(conf)
     except Exception as e:
