@@ -96,6 +96,7 @@ def test_fly_four_arducopters_started_by_hand(tmp_path):
     assert set(s["phase_times_s"]) >= {"preflight", "arm", "takeoff", "wait_swarm", "formation", "landing"}, s
     assert rrd.is_file() and rrd.stat().st_size > 0 and s["recorder_lost"] == 0
     assert code == 0, (s, err[-2000:])
+    assert "flight tetra4 (n=4" in err  # the table's title names a flight, not a rehearsal
 
 
 def test_fly_bad_input_is_one_line(tmp_path):

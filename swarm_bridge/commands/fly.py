@@ -275,4 +275,4 @@ def main(argv: list[str]) -> int:
         check_geofence(rh.scenario, homes, rh.origin)
         failure = run_through(rh, (RehearsalError,))
     return report(args, rh.summary(), failure or rh.error, rh.interrupted and not rh.core.rows,
-                  prog="swarm-bridge fly")
+                  prog="swarm-bridge fly", title="flight")

@@ -101,13 +101,13 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def print_summary(summary: dict, stream) -> None:
+def print_summary(summary: dict, stream, title: str = "rehearsal") -> None:
     keys = ("converged", "time_to_converge", "bearing_error", "distance_error", "shape_error", "cost",
             "scale_initial", "scale_final", "centroid_drift", "steps", "wall_time_s", "setpoints_sent",
             "measurements_dropped", "payloads_rejected", "failsafe_events", "latency_steady_p50_ms",
             "latency_steady_p99_ms", "latency_startup_p99_ms", "ended_converged", "landed", "phase_times_s",
             "cpu_per_vehicle", "sensors", "origin")
-    print(f"rehearsal {summary.get('scenario')} (n={summary.get('n')}, law {summary.get('law')}, "
+    print(f"{title} {summary.get('scenario')} (n={summary.get('n')}, law {summary.get('law')}, "
           f"{summary.get('autopilot')}, {summary.get('airframe')}, speedup {summary.get('speedup')}):", file=stream)
     for k in keys:
         if k in summary or k in keys[:19]:
@@ -203,7 +203,7 @@ def run_through(rh, errors: tuple[type[BaseException], ...]) -> str | None:
 
 
 def report(args, summary: dict, failure: str | None, interrupted_early: bool, extra: tuple[str, ...] = (),
-           prog: str = "swarm-bridge rehearse") -> int:
+           prog: str = "swarm-bridge rehearse", title: str = "rehearsal") -> int:
     """Print the summary (table; --json: one JSON line last on stdout) -> the exit code."""
     if failure and "error" not in summary:
         summary["error"] = failure.splitlines()[0]
@@ -211,7 +211,7 @@ def report(args, summary: dict, failure: str | None, interrupted_early: bool, ex
     out = sys.stderr if args.json else sys.stdout
     if failure:
         print(f"{prog}: {failure}", file=sys.stderr)
-    print_summary(summary, out)
+    print_summary(summary, out, title)
     for k in extra:
         print(f"  {k:22s} {summary.get(k)}", file=out)
     if args.json:
