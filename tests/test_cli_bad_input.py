@@ -1,6 +1,6 @@
 """Bad input through the real command lines (subprocess): one line on stderr naming the flag or
 field, exit 2, no traceback, nothing created, nothing started, and never a hang (each call has a
-timeout: a FIFO or /dev/zero as a key file used to block or read forever)."""
+timeout: a FIFO or /dev/zero as a key file must not block or read forever)."""
 
 from __future__ import annotations
 
