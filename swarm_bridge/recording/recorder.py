@@ -1,7 +1,7 @@
 """The recorder: bus messages -> rerun, in the layout of `swarm_bridge.recording.layout`.
 
 Two parts:
-- `RecorderCore` (pure, one thread; its per-kind writers are `scene_writers.SceneWriters`):
+- `RecorderCore` (pure, one thread; it owns a `scene_writers.SceneWriter`, which turns each kind's rows into columns):
   `on_message(kind, msg)` buffers decoded bus messages, `flush()` turns everything buffered into
   rerun columns (`send_columns`: one call per entity instead of one `rr.log` per row) and sends
   them to each output when its period has passed: the .rrd every `write_period_s` (2 s: one
@@ -38,8 +38,8 @@ from swarm_bridge.bus import schema as S
 from swarm_bridge.bus.timegate import JUMP, TimeGate
 
 from . import layout as L
+from .scene_writers import SceneWriter
 
-from .scene_writers import SceneWriters
 __all__ = ["RecorderCore", "run_recorder", "KINDS", "level_name"]
 
 KINDS = ("state", "camera", "share", "event", "metrics", "liveliness")
@@ -76,7 +76,7 @@ class _Output:
         self.writes = 0
 
 
-class RecorderCore(SceneWriters):
+class RecorderCore:
     """Buffers decoded bus messages and writes them to rerun RecordingStreams in columns.
 
     rec: the RecordingStream (sinks already set), written at every `flush`; or `outputs`, a list
@@ -99,35 +99,19 @@ class RecorderCore(SceneWriters):
         self.rejected = collections.Counter()
         self.logged = collections.Counter()
         self.meta_extra = dict(meta or {})
-        self.tolerance = self.meta_extra.get("tolerance")
+        self.scene = SceneWriter(self.outs, self.logged, self.meta_extra.get("tolerance"))
         self.formation: S.Formation | None = None
-        self.n: int | None = None
         self._states: dict[int, list[S.State]] = collections.defaultdict(list)
         self._cams: dict[int, list[S.Camera]] = collections.defaultdict(list)
         self._shares: list[S.Share] = []
         self._events: list[tuple[str, float, float, str, str]] = []  # path, t_sim, t_wall, text, level
         self._metrics: list[S.Metrics] = []
         self._alive: list[tuple[int, float, float, float]] = []  # agent, t_sim, t_wall, 1/0
-        self._agents_seen: set[int] = set()
-        self._first_pose: dict[int, float] = {}  # agent -> t_sim of its first pose
-        self._desired_due: set[int] = set()  # first pose seen, desired arrows not yet written
-        self._last_p: dict[int, np.ndarray] = {}
-        self._P = np.full((0, 3), np.nan)  # latest position per agent id (NaN unknown), for arrow lengths
-        self._last_flags: dict[int, int] = {}
-        self._last_mode: dict[int, str] = {}
-        self._last_seq: dict[int, int] = {}
-        self._trail_new: dict[int, list[np.ndarray]] = {}  # trail samples since the last trails row
-        self._trail_tail: dict[int, np.ndarray] = {}  # the last point of the last trails row
-        self._trail_last_t: dict[int, float] = {}
-        self._next_trail_t = -math.inf
         self.t_sim_first = math.nan
         self.t_sim_last = math.nan
         self._time_gate = TimeGate(30.0, confirm=3, sources=True)
-        self._latencies: list[np.ndarray] = []  # loop latencies (s), kept as arrays (long runs)
-        self.seq_gaps = 0
         self.flushes = 0
         self.flush_s = 0.0
-        self._dist_target: np.ndarray | None = None  # (n, n) |p*_i - p*_j|
         for out in self.outs:
             L.log_statics(out.rec, 0, None, source)
         if formation is not None:
@@ -140,11 +124,9 @@ class RecorderCore(SceneWriters):
         if self.formation is not None:
             return
         self.formation = form
-        self.n = form.n
+        self.scene.set_formation(form)
         n = form.n
         be = np.asarray(form.bearing_edges, dtype=np.int64).reshape(-1, 2)
-        d = form.p_target[:, None, :] - form.p_target[None, :, :]
-        self._dist_target = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
         meta = {
             "name": form.name, "law": form.law, "n": n,
             "p_target": np.asarray(form.p_target).tolist(), "q_target": np.asarray(form.q_target).tolist(),
@@ -156,17 +138,7 @@ class RecorderCore(SceneWriters):
         for out in self.outs:
             out.rec.log(L.SCENARIO_META, rr.TextDocument(json.dumps(meta), media_type="application/json"), static=True)
         for i in range(n):
-            self._agent_statics(i)
-
-    def _agent_statics(self, i: int) -> None:
-        if i not in self._agents_seen:
-            self._agents_seen.add(i)
-            for out in self.outs:
-                L.log_agent_statics(out.rec, i)
-
-    def _add(self, writer, path: str, t_sim, t_wall, /, **cols) -> None:
-        for out in self.outs:
-            out.cols.add(writer, path, t_sim, t_wall, **cols)
+            self.scene.agent_statics(i)
 
     def on_message(self, kind: str, msg: Any) -> None:
         """A decoded message of `kind` (state/camera/share/event/metrics) arrived."""
@@ -235,26 +207,25 @@ class RecorderCore(SceneWriters):
         shares, self._shares = self._shares, []
         metrics, self._metrics = self._metrics, []
         alive, self._alive = self._alive, []
+        scene = self.scene
         rows: list[tuple] = []
         for i in sorted(states):
-            rows.extend(self._write_states(i, states[i]))
+            rows.extend(scene.write_states(i, states[i], self._events))
         if rows:
-            self._write_state_record(rows)
-        self._write_desired()
+            scene.write_state_record(rows)
+        scene.write_desired()
         for i in sorted(cams):
-            self._write_cameras(i, cams[i])
+            scene.write_cameras(i, cams[i])
         if shares:
-            self._write_shares(shares)
+            scene.write_shares(shares)
         if metrics:
-            self._write_metrics(metrics)
+            scene.write_metrics(metrics)
         if alive:
-            self._write_alive(alive)
+            scene.write_alive(alive)
         events, self._events = self._events, []  # after states: they add flag/mode events
         if events:
-            self._write_events(events)
-        if math.isfinite(self.t_sim_last) and self.t_sim_last >= self._next_trail_t and self._last_p:
-            self._write_geometry(self.t_sim_last)
-            self._next_trail_t = self.t_sim_last + L.TRAIL_PERIOD_S
+            scene.write_events(events)
+        scene.write_geometry(self.t_sim_last)
         now = time.monotonic()
         for out in self.outs:
             if len(out.cols) and (force or now >= out.next_write):
@@ -274,15 +245,15 @@ class RecorderCore(SceneWriters):
             rec.update(received)
         if rejected:
             rej.update(rejected)
-        lat = np.concatenate(self._latencies) if self._latencies else np.zeros(0)
+        lat = np.concatenate(self.scene.latencies) if self.scene.latencies else np.zeros(0)
         out = {
             "received": {k: int(rec.get(k, 0)) for k in KINDS},
             "rejected": {k: int(rej.get(k, 0)) for k in KINDS},
             "logged": {k: int(self.logged.get(k, 0)) for k in KINDS},
             "lost": {k: int(rec.get(k, 0) - rej.get(k, 0) - self.logged.get(k, 0)) for k in KINDS if k != "liveliness"},
             "recorder_events": int(self.logged.get("recorder_event", 0)),
-            "agents": sorted(self._agents_seen),
-            "state_seq_gaps": int(self.seq_gaps),
+            "agents": sorted(self.scene.agents_seen),
+            "state_seq_gaps": int(self.scene.seq_gaps),
             "t_sim_first": None if math.isnan(self.t_sim_first) else float(self.t_sim_first),
             "t_sim_last": None if math.isnan(self.t_sim_last) else float(self.t_sim_last),
             "time_jumps": int(self._time_gate.jumps),

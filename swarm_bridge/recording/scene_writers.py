@@ -1,6 +1,10 @@
-"""The recorder's writers: buffered bus messages -> rerun columns, per kind (poses and state rows,
+"""The recorder's writer: buffered bus messages -> rerun columns, per kind (poses and state rows,
 camera bearings, shares, metrics, liveliness, events, trails and the aligned target), in the
 layout of `swarm_bridge.recording.layout`.
+
+`SceneWriter` holds what the rows are drawn from (the target, the latest poses, trails, the
+last flags, mode and seq per agent) and adds columns to every output's `Columns`;
+`RecorderCore` buffers the messages and decides when each output's columns are sent.
 """
 
 from __future__ import annotations
@@ -19,13 +23,56 @@ _FAILSAFE_BITS = {bit: name for bit, name in S.STATE_FLAG_NAMES.items()
                   if name in ("HOLD", "STALE", "HEARTBEAT_LOST", "MIN_SEPARATION", "GEOFENCE")}
 
 
-class SceneWriters:
-    """The writing half of `RecorderCore` (a mixin: it reads the buffers and caches RecorderCore
-    sets up); each method turns one kind's buffered rows into columns through `self._add`.
+class SceneWriter:
+    """Turns one kind's buffered rows at a time into columns of every output (`outs`: objects
+    with `.rec`, a RecordingStream, and `.cols`, its `layout.Columns`). `logged`: the recorder's
+    rows-written counter per kind, incremented here. tolerance: the scenario's convergence
+    tolerance (the log10 error plots), or None.
     """
 
-    def _write_states(self, i: int, sts: list[S.State]) -> list[tuple]:
-        self._agent_statics(i)
+    def __init__(self, outs: list, logged: collections.Counter, tolerance: float | None = None) -> None:
+        self.outs = outs
+        self.logged = logged
+        self.tolerance = tolerance
+        self.formation: S.Formation | None = None
+        self.n: int | None = None
+        self.agents_seen: set[int] = set()
+        self.latencies: list[np.ndarray] = []  # loop latencies (s), kept as arrays (long runs)
+        self.seq_gaps = 0
+        self._first_pose: dict[int, float] = {}  # agent -> t_sim of its first pose
+        self._desired_due: set[int] = set()  # first pose seen, desired arrows not yet written
+        self._last_p: dict[int, np.ndarray] = {}
+        self._P = np.full((0, 3), np.nan)  # latest position per agent id (NaN unknown), for arrow lengths
+        self._last_flags: dict[int, int] = {}
+        self._last_mode: dict[int, str] = {}
+        self._last_seq: dict[int, int] = {}
+        self._trail_new: dict[int, list[np.ndarray]] = {}  # trail samples since the last trails row
+        self._trail_tail: dict[int, np.ndarray] = {}  # the last point of the last trails row
+        self._trail_last_t: dict[int, float] = {}
+        self._next_trail_t = -math.inf
+        self._dist_target: np.ndarray | None = None  # (n, n) |p*_i - p*_j|
+
+    def set_formation(self, form: S.Formation) -> None:
+        """The target the desired arrows, arrow lengths and the aligned target are drawn from."""
+        self.formation = form
+        self.n = form.n
+        d = form.p_target[:, None, :] - form.p_target[None, :, :]
+        self._dist_target = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
+
+    def agent_statics(self, i: int) -> None:
+        if i not in self.agents_seen:
+            self.agents_seen.add(i)
+            for out in self.outs:
+                L.log_agent_statics(out.rec, i)
+
+    def _add(self, writer, path: str, t_sim, t_wall, /, **cols) -> None:
+        for out in self.outs:
+            out.cols.add(writer, path, t_sim, t_wall, **cols)
+
+    def write_states(self, i: int, sts: list[S.State], events: list) -> list[tuple]:
+        """Poses, setpoint / latency / link scalars and trail samples of agent i's States; the flag,
+        mode and seq-gap events they show are appended to `events`. -> their `/agents/state` rows."""
+        self.agent_statics(i)
         T = len(sts)
         t = np.fromiter((s.t_sim for s in sts), float, T)
         tw = np.fromiter((s.t_wall for s in sts), float, T)
@@ -48,9 +95,9 @@ class SceneWriters:
         lat = g[:, 0]
         self._add(L.send_scalars, L.latency_path(i), t, tw, values=g[:, 0:2] * 1e3)
         self._add(L.send_scalars, L.link_path(i), t, tw, values=g[:, 2:5])
-        self._latencies.append(lat[np.isfinite(lat)])
+        self.latencies.append(lat[np.isfinite(lat)])
         out = []
-        ev = self._events
+        ev = events
         where = f"events/recorder/agent/{i}"
         for s in sts:  # ledger rows + flag / mode / seq-gap events (a Python loop over messages, not math)
             prev_seq = self._last_seq.get(i)
@@ -76,7 +123,7 @@ class SceneWriters:
                         s.stale, s.dropped, s.loop_latency, s.loop_period, s.max_bearing_error))
         return out
 
-    def _write_desired(self) -> None:
+    def write_desired(self) -> None:
         """Desired arrows of the agents whose first pose came (once the formation is known)."""
         form = self.formation
         if form is None or not self._desired_due:
@@ -89,7 +136,7 @@ class SceneWriters:
                           counts=np.array([len(vec)]))
         self._desired_due.clear()
 
-    def _write_state_record(self, rows: list[tuple]) -> None:
+    def write_state_record(self, rows: list[tuple]) -> None:
         cols = list(zip(*rows))
         t = np.asarray(cols[2], float)
         tw = np.asarray(cols[3], float)
@@ -129,8 +176,8 @@ class SceneWriters:
             fallback = np.ones(len(ids))
         return np.where(np.isfinite(d) & (d > 0), d, fallback)
 
-    def _write_cameras(self, i: int, cams: list[S.Camera]) -> None:
-        self._agent_statics(i)
+    def write_cameras(self, i: int, cams: list[S.Camera]) -> None:
+        self.agent_statics(i)
         t = np.fromiter((c.t_sim for c in cams), float, len(cams))
         tw = np.fromiter((c.t_wall_pub for c in cams), float, len(cams))
         counts = np.fromiter((len(c.ids) for c in cams), np.int64, len(cams))
@@ -153,7 +200,7 @@ class SceneWriters:
                 self._add(L.send_arrows, path, t[drawn], tw[drawn], vectors=vec[row], counts=counts[drawn])
         self.logged["camera"] += len(cams)
 
-    def _write_shares(self, shares: list[S.Share]) -> None:
+    def write_shares(self, shares: list[S.Share]) -> None:
         T = len(shares)
         t = np.fromiter((s.t_sim for s in shares), float, T)
         self._add(L.send_record, L.SHARE_RECORD, t, None,
@@ -163,7 +210,7 @@ class SceneWriters:
                   count=np.fromiter((len(s.ids) for s in shares), np.int64, T))
         self.logged["share"] += T
 
-    def _write_metrics(self, ms: list[S.Metrics]) -> None:
+    def write_metrics(self, ms: list[S.Metrics]) -> None:
         T = len(ms)
         t = np.fromiter((m.t_sim for m in ms), float, T)
         tw = np.full(T, time.time())
@@ -178,16 +225,16 @@ class SceneWriters:
                   seq=np.fromiter((m.seq for m in ms), np.int64, T))
         self.logged["metrics"] += T
 
-    def _write_alive(self, alive: list[tuple[int, float, float, float]]) -> None:
+    def write_alive(self, alive: list[tuple[int, float, float, float]]) -> None:
         by_agent: dict[int, list] = collections.defaultdict(list)
         for i, t, tw, v in alive:
             by_agent[i].append((t, tw, v))
         for i, rows in by_agent.items():
-            self._agent_statics(i)
+            self.agent_statics(i)
             a = np.asarray(rows, float)
             self._add(L.send_scalars, L.link_path(i, "alive"), a[:, 0], a[:, 1], values=a[:, 2])
 
-    def _write_events(self, events: list[tuple[str, float, float, str, str]]) -> None:
+    def write_events(self, events: list[tuple[str, float, float, str, str]]) -> None:
         by_path: dict[str, list] = collections.defaultdict(list)
         for e in events:
             by_path[e[0]].append(e)
@@ -208,9 +255,12 @@ class SceneWriters:
                 last = tk
         self._trail_last_t[i] = last
 
-    def _write_geometry(self, t: float) -> None:
-        """A trails row (each agent's path since the last row), the current bearing-graph edges and
-        the similarity-aligned target, at sim time t."""
+    def write_geometry(self, t: float) -> None:
+        """Every TRAIL_PERIOD_S of sim time: a trails row (each agent's path since the last row),
+        the current bearing-graph edges and the similarity-aligned target, at sim time t."""
+        if not (math.isfinite(t) and t >= self._next_trail_t and self._last_p):
+            return
+        self._next_trail_t = t + L.TRAIL_PERIOD_S
         tw = [time.time()]
         strips = []
         for i in sorted(self._last_p):
