@@ -27,13 +27,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 from dataclasses import asdict
 
 from controllers.scenario import LIMITS, POSITION_LIMIT_M
-from swarm_bridge.cli_args import Parser, non_negative, number, positive
+from swarm_bridge.cli_args import Parser, non_negative, number, parse_origin, positive
 from swarm_bridge.errors import UserError
+from swarm_bridge.procs import stop_on_signals
 from swarm_bridge import autopilot_profiles
 
 __all__ = ["main", "build_parser"]
@@ -110,11 +110,8 @@ def _start_state(scenario, args):
 
     p0, R0 = scenario.initial_state(0)
     p0 = np.array(p0, dtype=float)
-    try:
-        g = geodesy.Geodetic.parse(args.origin) if args.origin else GeoOrigin()
-        origin = GeoOrigin(g.lat_deg, g.lon_deg, g.alt_m)
-    except ValueError as e:
-        raise UserError(f"--origin: {e}") from None
+    g = parse_origin(args.origin) if args.origin else GeoOrigin()
+    origin = GeoOrigin(g.lat_deg, g.lon_deg, g.alt_m)
     for text in args.home:
         idx, sep, rest = text.partition("=")
         if not sep or not idx.strip().isdigit() or not 0 <= int(idx) < scenario.n:
@@ -196,36 +193,31 @@ def _main(argv: list[str]) -> int:
     except PortInUse as e:
         raise UserError(str(e)) from None
 
-    def _on_signal(signum, frame):
-        sitl.stop()
-
-    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     pub = None
-    try:
-        if args.zenoh_connect or args.zenoh_config:
-            from .sensors import SensorPublisher  # lazily: zenoh only when asked for
-
-            try:
-                pub = SensorPublisher.open(scenario, connect=list(args.zenoh_connect), config_file=args.zenoh_config,
-                                           run_id=args.run_id, seed=args.seed, speedup=args.speedup,
-                                           clock_hz=args.clock_hz, batch_bursts=not args.no_sensor_batching,
-                                           cameras=not args.no_sensors, clock=not args.no_clock)
-            except (UserError, ValueError) as e:  # BusError is a UserError
-                raise UserError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
-            sitl.world.tick_hooks.append(pub.on_tick)
-        a, b = sitl.ports
-        print(f"swarm-sitl: ready n={scenario.n} ports={a}..{b}", flush=True)
-        stats = sitl.run(duration=args.duration)
-        if args.stats:
-            print(json.dumps(asdict(stats)), file=sys.stderr, flush=True)
-    finally:
+    with stop_on_signals(sitl.stop):
         try:
-            if pub is not None:
-                pub.close()
+            if args.zenoh_connect or args.zenoh_config:
+                from .sensors import SensorPublisher  # lazily: zenoh only when asked for
+
+                try:
+                    pub = SensorPublisher.open(scenario, connect=list(args.zenoh_connect), config_file=args.zenoh_config,
+                                               run_id=args.run_id, seed=args.seed, speedup=args.speedup,
+                                               clock_hz=args.clock_hz, batch_bursts=not args.no_sensor_batching,
+                                               cameras=not args.no_sensors, clock=not args.no_clock)
+                except (UserError, ValueError) as e:  # BusError is a UserError
+                    raise UserError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+                sitl.world.tick_hooks.append(pub.on_tick)
+            a, b = sitl.ports
+            print(f"swarm-sitl: ready n={scenario.n} ports={a}..{b}", flush=True)
+            stats = sitl.run(duration=args.duration)
+            if args.stats:
+                print(json.dumps(asdict(stats)), file=sys.stderr, flush=True)
         finally:
-            sitl.close()
-            for s, h in old.items():
-                signal.signal(s, h)
+            try:
+                if pub is not None:
+                    pub.close()
+            finally:
+                sitl.close()
     return 0
 
 

@@ -27,10 +27,12 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Iterator, Sequence
 
 __all__ = [
     "ChildError",
@@ -40,6 +42,7 @@ __all__ = [
     "free_tcp_port",
     "free_tcp_endpoint",
     "StartStop",
+    "stop_on_signals",
     "tail",
 ]
 
@@ -315,6 +318,25 @@ class StartStop:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+@contextmanager
+def stop_on_signals(on_stop: Callable[[], None] | None = None) -> Iterator[threading.Event]:
+    """An Event that SIGINT and SIGTERM set, calling on_stop() too (one stop path for both
+    signals); the previous handlers come back on exit."""
+    stop = threading.Event()
+
+    def handler(signum, frame) -> None:
+        stop.set()
+        if on_stop is not None:
+            on_stop()
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def free_udp_block(n: int, host: str = "127.0.0.1", attempts: int = 200, rng: random.Random | None = None) -> int:

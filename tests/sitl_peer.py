@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import time
+from contextlib import contextmanager
 
 os.environ["MAVLINK20"] = "1"
 
@@ -62,6 +63,29 @@ def make_sitl(n: int = 2, p0=None, R0=None, **kw) -> Sitl:
     return s
 
 
+@contextmanager
+def sitl_and_peers(n: int = 2, peers=(0,), **kw):
+    """`make_sitl(n, **kw)` and one Peer per entry of `peers` (a vehicle index, or (index, key)
+    for a signing peer); yields (sitl, peer, ...) and closes them all on exit, also on failure."""
+    sitl = make_sitl(n, **kw)
+    opened: list[Peer] = []
+    try:
+        for spec in peers:
+            i, key = spec if isinstance(spec, tuple) else (spec, None)
+            opened.append(Peer(sitl.base_port + i, key=key))
+        yield (sitl, *opened)
+    finally:
+        for p in opened:
+            p.close()
+        sitl.close()
+
+
+def run_for(sitl: Sitl, seconds: float) -> None:
+    """Step the hand-stepped SITL through `seconds` of sim time (whole physics steps)."""
+    for _ in range(int(round(seconds / sitl.world.dt))):
+        sitl.step()
+
+
 def pump(sitl: Sitl, quiet: float = 0.03, limit: float = 2.0) -> None:
     """Handle datagrams until none arrived for `quiet` s (no sim time passes)."""
     t_end = time.monotonic() + limit
@@ -102,10 +126,10 @@ def rates_sp(peer: Peer, w, target: int = 1, mask: int = 128, thrust: float = 0.
     peer.mav.set_attitude_target_send(0, target, 1, mask, [1.0, 0.0, 0.0, 0.0], w[0], w[1], w[2], thrust)
 
 
-def offboard(peer: Peer, sitl: Sitl, autopilot: str = "px4") -> None:
+def offboard(peer: Peer, sitl: Sitl, autopilot: str = "px4", target: int = 1) -> None:
     """Arm and enter OFFBOARD (px4) / GUIDED (ardupilot); asserts both ACCEPTED."""
-    assert command(peer, sitl, 400, 1) == 0
+    assert command(peer, sitl, 400, 1, target=target) == 0
     if autopilot == "px4":
-        assert command(peer, sitl, 176, 1, 6, 0) == 0
+        assert command(peer, sitl, 176, 1, 6, 0, target=target) == 0
     else:
-        assert command(peer, sitl, 176, 1, 4) == 0
+        assert command(peer, sitl, 176, 1, 4, target=target) == 0

@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 import pytest
+from waits import wait_for
 
 from swarm_bridge.bus import keys, security
 from swarm_bridge.bus import schema as S
@@ -66,15 +67,6 @@ def bus(request, tmp_path):
         b.close()
 
 
-def _settle(pred, timeout=5.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
-
-
 def test_each_role_publishes_only_its_own_keys(bus):
     seen: list[tuple[str, bytes]] = []
     obs = bus.client("recorder")
@@ -95,7 +87,7 @@ def test_each_role_publishes_only_its_own_keys(bus):
     for who, s, k in allowed + denied:
         s.put(k, who.encode())
     want = {(k, who.encode()) for who, _, k in allowed}
-    assert _settle(lambda: want <= set(seen) and want <= set(bus.at_router))
+    assert wait_for(lambda: want <= set(seen) and want <= set(bus.at_router))
     time.sleep(0.5)  # anything denied would have arrived by now as well
     for who, _, k in denied:
         assert (k, who.encode()) not in seen, f"{who} -> {k}: a denied put reached a subscriber"
@@ -126,7 +118,7 @@ def test_an_agent_host_publishes_exactly_its_agents_keys(tmp_path, auth):
                   keys.metrics(RUN), keys.source_event(RUN, "rehearsal")]
         for k in allowed + denied:
             host.put(k, b"host")
-        assert _settle(lambda: {(k, b"host") for k in allowed} <= set(seen))
+        assert wait_for(lambda: {(k, b"host") for k in allowed} <= set(seen))
         time.sleep(0.5)  # anything denied would have arrived by now as well
         for k in denied:
             assert (k, b"host") not in seen and (k, b"host") not in bus.at_router, f"{role} -> {k}: not denied"
@@ -161,7 +153,7 @@ def test_forged_messages_never_decode_at_the_router(bus):
     a1.put(keys.state(RUN, 2), _state(2, marker=666))
     a1.put(keys.clock(RUN), _clock(1e5))
     a1.put(keys.state(RUN, 1), _state(1, marker=1))
-    assert _settle(lambda: any(k == keys.state(RUN, 1) for k, _ in bus.at_router))
+    assert wait_for(lambda: any(k == keys.state(RUN, 1) for k, _ in bus.at_router))
     time.sleep(0.3)
     got = [S.decode(p) for _, p in bus.at_router]
     assert [(type(m).__name__, m.agent, m.seq) for m in got] == [("State", 1, 1)]
@@ -224,7 +216,7 @@ def test_linked_routers_each_enforce_their_clients_rules(tmp_path):
         time.sleep(1.0)  # declarations propagate over both links
         a1.put(keys.state(RUN, 2), b"forged")
         a1.put(keys.state(RUN, 1), b"own")
-        assert _settle(lambda: keys.state(RUN, 1) in got)
+        assert wait_for(lambda: keys.state(RUN, 1) in got)
         time.sleep(0.3)
         assert got == [keys.state(RUN, 1)]
         sub.undeclare()

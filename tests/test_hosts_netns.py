@@ -55,26 +55,30 @@ def _agents(st: dict, ids) -> dict[int, dict]:
     return {i: st["agents"][str(i)] for i in ids if str(i) in st.get("agents", {})}
 
 
-def _no_child_left(mh: MultiHostRehearsal) -> None:
-    assert not [c.name for c in mh.sup.children if c.group_alive()]
-
-
-def _none_died(mh: MultiHostRehearsal) -> None:
-    """No process exited on its own (every exit code is from the stop path, 0)."""
+def _run_to_end(mh: MultiHostRehearsal) -> None:
+    """Run for the rest of the duration; no process exited on its own (every exit code is from
+    the stop path, 0)."""
+    mh.run()
     died = {c.name: c.poll() for c in mh.sup.exited_unexpectedly() if c.name not in mh.killed}
     assert not died, f"exited on their own: {died}"
+
+
+def _stopped_summary(mh: MultiHostRehearsal, converged: bool = True) -> dict:
+    """The stopped run's summary: no child left, no error, and (converged) the formation converged."""
+    s = mh.summary()
+    assert not [c.name for c in mh.sup.children if c.group_alive()]
+    assert s.get("error") is None, s.get("error")
+    if converged:
+        assert s["converged"] is True and s["bearing_error"] < TOL
+    return s
 
 
 def test_cube8_converges_across_three_hosts(lab, tmp_path):
     from swarm_bridge.recording.review import load, review
 
     with MultiHostRehearsal(_cfg(tmp_path, duration=20.0), lab) as mh:
-        mh.run()
-        _none_died(mh)
-    s = mh.summary()
-    _no_child_left(mh)
-    assert s.get("error") is None, s.get("error")
-    assert s["converged"] is True and s["bearing_error"] < TOL
+        _run_to_end(mh)
+    s = _stopped_summary(mh)
     assert s["bus_links"] == "mutual TLS + access control"
     assert all(c == 0 for c in s["exit_codes"].values()), s["exit_codes"]
     # every message the recorder received was logged; every State the agents published arrived
@@ -117,12 +121,8 @@ def test_partition_of_one_host_holds_it_and_reconverges(lab, tmp_path):
             assert a1[i]["setpoints_sent"] - b1[i]["setpoints_sent"] >= RATE_HZ * (down_s - 1.5) * 0.8, (b1[i], a1[i])
             # ... and those ticks were holds for stale measurements
             assert a1[i]["stale"] - b1[i]["stale"] >= RATE_HZ * (down_s - 1.5) * 0.8, (b1[i], a1[i])
-        mh.run()
-        _none_died(mh)
-    s = mh.summary()
-    _no_child_left(mh)
-    assert s.get("error") is None, s.get("error")
-    assert s["converged"] is True and s["bearing_error"] < TOL
+        _run_to_end(mh)
+    s = _stopped_summary(mh)
     assert s["time_to_converge"] > before["t_sim_clock"] - s["t_control_start"]
     # the partition is in the summary: a gap with only the other host's agents reporting
     gaps = [g for g in s["reporting_gaps"] if g["n_reporting_min"] == len(ids2)]
@@ -145,12 +145,8 @@ def test_ground_station_router_restart(lab, tmp_path):
         after = mh.status()
         held = [i for i in range(8) if after["agents"][str(i)]["stale"] > before["agents"][str(i)]["stale"]]
         assert held == list(range(8)), (before["agents"], after["agents"])  # all held while the bus was gone
-        mh.run()
-        _none_died(mh)
-    s = mh.summary()
-    _no_child_left(mh)
-    assert s.get("error") is None, s.get("error")
-    assert s["converged"] is True and s["bearing_error"] < TOL
+        _run_to_end(mh)
+    s = _stopped_summary(mh)
     assert all(c == 0 for c in s["exit_codes"].values()), s["exit_codes"]
     assert time.monotonic() - t_back < 200
 
@@ -164,14 +160,11 @@ def test_agent_host_lost_is_reported_and_the_rest_go_on(lab, tmp_path):
         assert sorted(killed) == sorted([f"router-{h2}"] + [f"agent{i}" for i in ids2])
         assert mh.wait_status(lambda st: set(st["agents_alive"]) == set(ids1), 10), mh.status()
         t_kill = mh.status()["t_sim_clock"]
-        mh.run()
-        _none_died(mh)
+        _run_to_end(mh)
         st = mh.status()
         # the other host's agents are still flying and reporting
         assert all(a["t_sim"] > t_kill + 5.0 for a in _agents(st, ids1).values())
-    s = mh.summary()
-    _no_child_left(mh)
-    assert s.get("error") is None, s.get("error")
+    s = _stopped_summary(mh, converged=False)
     assert s["agents_lost"] == ids2 and s["peer_lost_events"] >= len(ids2)
     assert s["reporting_gaps"] and s["reporting_gaps"][-1]["n_reporting_min"] == len(ids1)
     assert all(s["exit_codes"][f"agent{i}"] == 0 for i in ids1), s["exit_codes"]

@@ -7,6 +7,7 @@ round-off ~eps |phi| / h ~ 1e-10, so relative 1e-6 (the issue's bar) leaves a wi
 
 import numpy as np
 import pytest
+from finite_differences import central_differences_se3
 
 from controllers import agent_law, laws, so3
 
@@ -40,22 +41,8 @@ def _random_config(seed, n=6, density=0.6, with_distance=True):
 
 
 def _fd_gradient(p, R, be, bt, de, dt, h=H):
-    """Central FD of phi: world positions, and body rotations R_i exp(hat(eps_i))."""
-    n = len(p)
-    g_p, g_eps = np.zeros((n, 3)), np.zeros((n, 3))
-    for a in range(n):
-        for c in range(3):
-            e = np.zeros(3)
-            e[c] = h
-            pp, pm = p.copy(), p.copy()
-            pp[a] += e
-            pm[a] -= e
-            g_p[a, c] = (laws.cost(pp, R, be, bt, de, dt) - laws.cost(pm, R, be, bt, de, dt)) / (2 * h)
-            Rp, Rm = R.copy(), R.copy()
-            Rp[a] = R[a] @ so3.exp(e)
-            Rm[a] = R[a] @ so3.exp(-e)
-            g_eps[a, c] = (laws.cost(p, Rp, be, bt, de, dt) - laws.cost(p, Rm, be, bt, de, dt)) / (2 * h)
-    return g_p, g_eps
+    """Central FD of phi: world positions, and body rotations R_i exp(hat(eps_i)). -> (n, 3) each"""
+    return central_differences_se3(lambda pp, RR: laws.cost(pp, RR, be, bt, de, dt), p, R, h)
 
 
 def _descent_velocity(R, g_p, g_eps):

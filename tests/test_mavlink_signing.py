@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-from sitl_peer import Peer, command, make_sitl, mavlink, pump
+from sitl_peer import command, make_sitl, mavlink, pump, sitl_and_peers
 from swarm_bridge.mavlink_signing import KEY_LABEL, check_signature, derive_key
 
 FLEET = bytes(range(100, 132))
@@ -66,10 +66,8 @@ def test_check_signature_verifies_before_advancing():
 
 
 def test_forged_signature_does_not_lock_a_peer_out_of_the_stub():
-    sitl = make_sitl(2, secret_key=FLEET)
-    good = Peer(sitl.base_port, key=derive_key(FLEET, 1))
-    attacker = Peer(sitl.base_port)  # no key: only copies of what it saw on the wire
-    try:
+    # attacker: no key, only copies of what it saw on the wire
+    with sitl_and_peers(2, [(0, derive_key(FLEET, 1)), 0], secret_key=FLEET) as (sitl, good, attacker):
         assert command(good, sitl, 511, 30, 1e5) == 0
         seen = good.mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(good.mav)
         for _ in range(3):
@@ -79,18 +77,11 @@ def test_forged_signature_does_not_lock_a_peer_out_of_the_stub():
         assert not sitl.world.armed[0]
         assert command(good, sitl, 400, 1) == 0  # the legitimate peer is still heard
         assert sitl.world.armed[0]
-    finally:
-        good.close()
-        attacker.close()
-        sitl.close()
 
 
 def test_signed_command_replayed_to_another_vehicle_is_rejected():
-    sitl = make_sitl(2, secret_key=FLEET)
-    p0 = Peer(sitl.base_port, key=derive_key(FLEET, 1))
-    p1 = Peer(sitl.base_port + 1, key=derive_key(FLEET, 2))
-    replayer = Peer(sitl.base_port + 1)
-    try:
+    peers = [(0, derive_key(FLEET, 1)), (1, derive_key(FLEET, 2)), 1]
+    with sitl_and_peers(2, peers, secret_key=FLEET) as (sitl, p0, p1, replayer):
         # broadcast ARM (target system 0: addressed to whoever receives it), captured on vehicle 0's link
         frame = p0.mav.command_long_encode(0, 0, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(p0.mav)
         p0.raw(frame)
@@ -102,10 +93,6 @@ def test_signed_command_replayed_to_another_vehicle_is_rejected():
         assert sitl.fleet.vehicles[1].codec.stats.bad.get("signature") == 1
         assert replayer.drain() == []  # not a client of vehicle 1 either
         assert command(p1, sitl, 400, 1, target=2) == 0 and sitl.world.armed[1]  # its own key works
-    finally:
-        for p in (p0, p1, replayer):
-            p.close()
-        sitl.close()
 
 
 def test_forged_signature_does_not_lock_the_vehicle_out_of_the_agent_link():

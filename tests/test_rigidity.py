@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from finite_differences import central_differences_se3
 
 from controllers import rigidity, so3
 from controllers.scenario import load_scenario
@@ -43,19 +44,8 @@ def test_rigidity_matrix_matches_finite_differences():
         return np.concatenate([rigidity.distance_function(pp, de), rigidity.bearing_function(pp, RR, be).ravel()])
 
     h = 1e-6
-    M_fd = np.zeros_like(M)
-    for a in range(5):
-        for c in range(3):
-            e = np.zeros(3)
-            e[c] = h
-            pp, pm = p.copy(), p.copy()
-            pp[a] += e
-            pm[a] -= e
-            M_fd[:, 3 * a + c] = (f(pp, R) - f(pm, R)) / (2 * h)
-            Rp, Rm = R.copy(), R.copy()
-            Rp[a] = R[a] @ so3.exp(e)
-            Rm[a] = R[a] @ so3.exp(-e)
-            M_fd[:, 15 + 3 * a + c] = (f(p, Rp) - f(p, Rm)) / (2 * h)
+    d_p, d_eps = central_differences_se3(f, p, R, h)  # (rows, 5, 3) each
+    M_fd = np.hstack([d_p.reshape(len(M), 15), d_eps.reshape(len(M), 15)])
     assert np.max(np.abs(M - M_fd)) < 1e-8 * np.max(np.abs(M))
 
 

@@ -18,21 +18,14 @@ import pytest
 from sitl.mav import SigningKeyError, derive_key
 from swarm_bridge.mavlink_signing import read_key_file as load_signing_key
 from sitl.testing import SitlProcess, free_udp_base, sitl_command
-from sitl_peer import Peer, command, make_sitl, mavlink, offboard, pump, rates_sp, settle, velocity_sp
+from sitl_peer import Peer, command, mavlink, offboard, pump, rates_sp, run_for, settle, sitl_and_peers, velocity_sp
 
 DT = 0.005
 KEY = bytes(range(32))
 
 
-def _run(sitl, seconds):
-    for _ in range(int(round(seconds / sitl.world.dt))):
-        sitl.step()
-
-
 def test_nan_inf_frame_and_mask_rejected_counted_reported_once():
-    sitl = make_sitl(2)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2) as (sitl, peer):
         v_ok = (0.5, 0.25, -0.125)  # exact in float32
         velocity_sp(peer, 1, v_ok)
         pump(sitl)
@@ -53,7 +46,7 @@ def test_nan_inf_frame_and_mask_rejected_counted_reported_once():
         assert veh.bad_setpoints == {"nan": 5, "frame": 4, "type_mask": 7}
         np.testing.assert_array_equal(sitl.world.cmd_v[0], v_ok)  # last valid command kept
         assert sitl.world.cmd_w_mode[0] == 0
-        _run(sitl, 0.5)
+        run_for(sitl, 0.5)
         texts = [m.text for m in peer.of_type("STATUSTEXT")]
         assert sorted(texts) == sorted(["setpoint ignored: NaN/inf in a used field",
                                         "setpoint ignored: unsupported coordinate_frame",
@@ -65,9 +58,6 @@ def test_nan_inf_frame_and_mask_rejected_counted_reported_once():
         pump(sitl)
         assert sum(veh.bad_setpoints.values()) == 16
         np.testing.assert_array_equal(sitl.world.cmd_v[0], [0.25, 0, 0])
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def _frames(peer: Peer, rng) -> list[bytes]:
@@ -86,10 +76,8 @@ def _frames(peer: Peer, rng) -> list[bytes]:
 
 def test_random_bytes_truncated_and_bad_crc_change_nothing():
     rng = np.random.default_rng(7)
-    sitl = make_sitl(2, p0=np.array([[0.0, 0.0, -10.0]] * 2))  # same start: same float rounding
-    p0 = Peer(sitl.base_port)
-    p1 = Peer(sitl.base_port + 1)
-    try:
+    # same start: same float rounding
+    with sitl_and_peers(2, (0, 1), p0=np.array([[0.0, 0.0, -10.0]] * 2)) as (sitl, p0, p1):
         for peer in (p0, p1):
             peer.mav.set_position_target_local_ned_send(0, peer is p0 and 1 or 2, 1, 1, 3527, 0, 0, 0, 0.5, -0.25, 0, 0, 0, 0, 0, 0)
         pump(sitl)
@@ -119,30 +107,23 @@ def test_random_bytes_truncated_and_bad_crc_change_nothing():
         msgs = settle(p0, sitl)
         assert any(m.get_type() == "COMMAND_ACK" and m.command == 400 for m in msgs)
         assert not w.armed[0]
-    finally:
-        p0.close()
-        p1.close()
-        sitl.close()
 
 
 def test_signing_required_signed_accepted_unsigned_and_wrong_key_dropped():
-    sitl = make_sitl(2, secret_key=KEY)
-    good = Peer(sitl.base_port, key=derive_key(KEY, 1))
-    unsigned = Peer(sitl.base_port)
-    wrong = Peer(sitl.base_port, key=bytes(32))
-    try:
+    peers = [(0, derive_key(KEY, 1)), 0, (0, bytes(32))]
+    with sitl_and_peers(2, peers, secret_key=KEY) as (sitl, good, unsigned, wrong):
         for p in (unsigned, wrong):
             p.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
             p.mav.set_position_target_local_ned_send(0, 1, 1, 1, 3527, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0)
         pump(sitl)
-        _run(sitl, 1.1)
+        run_for(sitl, 1.1)
         assert not sitl.world.armed[0] and sitl.fleet.setpoints_accepted == 0
         st = sitl.fleet.vehicles[0].codec.stats
         assert st.bad.get("signature") == 4
         assert unsigned.drain() == [] and wrong.drain() == []  # rejected senders are not clients
         assert command(good, sitl, 400, 1) == 0
         assert sitl.world.armed[0]
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         msgs = good.drain()
         assert len(msgs) > 20  # telemetry accepted by a verifying receiver: it is signed
         assert good.c.mav.signing.goodsig_count >= len(msgs) and good.c.mav.signing.badsig_count == 0
@@ -153,10 +134,6 @@ def test_signing_required_signed_accepted_unsigned_and_wrong_key_dropped():
         good.raw(frame)
         pump(sitl)
         assert st.bad.get("signature") == 5 and not sitl.world.armed[0]
-    finally:
-        for p in (good, unsigned, wrong):
-            p.close()
-        sitl.close()
 
 
 def test_signing_key_file_formats(tmp_path):
@@ -386,9 +363,7 @@ def test_out_of_range_command_params_get_denied_and_the_vehicle_keeps_serving():
     """A huge finite float where an integer is meant (the message-interval instance), NaN / inf
     where no default exists, enums out of range: COMMAND_ACK DENIED, nothing changes; unknown
     commands UNSUPPORTED; valid commands after them still work."""
-    sitl = make_sitl(2, airframe="multirotor")
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2, airframe="multirotor") as (sitl, peer):
         s_att = sitl.fleet.stream_index[30]
         before = sitl.fleet.interval.copy()
         denied = [
@@ -412,16 +387,11 @@ def test_out_of_range_command_params_get_denied_and_the_vehicle_keeps_serving():
         assert command(peer, sitl, 511, 30, -1) == 0 and sitl.fleet.interval[s_att, 0] == 0
         assert command(peer, sitl, 400, 1) == 0 and sitl.world.armed[0]
         assert command(peer, sitl, 22, 0, 0, 0, 0, 0, 0, math.nan) == 0  # NaN altitude: MIS_TAKEOFF_ALT
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def test_telemetry_of_a_vehicle_far_away_still_packs():
     """GLOBAL_POSITION_INT's int32 fields saturate instead of overflowing the packer."""
-    sitl = make_sitl(2)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2) as (sitl, peer):
         peer.mav.heartbeat_send(6, 8, 0, 0, 0)
         pump(sitl)
         sitl.world.p_ned[0] = (9e7, -4e7, -3e9)  # far beyond any local frame, 3e6 km up
@@ -430,6 +400,3 @@ def test_telemetry_of_a_vehicle_far_away_still_packs():
         g = peer.of_type("GLOBAL_POSITION_INT")[-1]
         assert -900_000_000 <= g.lat <= 900_000_000 and -1_800_000_000 <= g.lon <= 1_800_000_000
         assert g.relative_alt == g.alt == 2**31 - 1  # 3e9 m up: saturated
-    finally:
-        peer.close()
-        sitl.close()

@@ -15,45 +15,35 @@ from controllers.scenario import load_scenario
 from sitl.autopilot import GeoOrigin
 from sitl.cli import _start_state, build_parser
 from swarm_bridge.errors import UserError as _ArgError
-from sitl_peer import Peer, command, make_sitl, pump, velocity_sp
-
-
-def _run(sitl, seconds):
-    for _ in range(int(round(seconds / sitl.world.dt))):
-        sitl.step()
+from sitl_peer import command, pump, run_for, sitl_and_peers, velocity_sp
 
 
 def test_ardupilot_guided_takeoff_from_the_ground_then_land_and_disarm():
     p0 = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
-    sitl = make_sitl(2, p0=p0, autopilot="ardupilot", airframe="multirotor", response_time=0.1)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2, p0=p0, autopilot="ardupilot", airframe="multirotor", response_time=0.1) as (sitl, peer):
         assert command(peer, sitl, 176, 1, 4) == 0  # GUIDED
         assert command(peer, sitl, 22, 0, 0, 0, 0, 0, 0, 5.0) == 4  # disarmed: FAILED
         assert command(peer, sitl, 400, 1) == 0
         # landed in GUIDED: velocity setpoints do not lift it (ArduCopter needs NAV_TAKEOFF)
         velocity_sp(peer, 1, (1.0, 0.0, -1.0), yaw_rate=0.0)
         pump(sitl)
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         assert sitl.world.p_ned[0].tolist() == [0.0, 0.0, 0.0]
         assert command(peer, sitl, 22, 0, 0, 0, 0, 0, 0, 5.0) == 0  # 5 m above home
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         assert peer.of_type("EXTENDED_SYS_STATE")[-1].landed_state == 3  # TAKEOFF
-        _run(sitl, 5.0)
+        run_for(sitl, 5.0)
         assert abs(sitl.world.p_ned[0, 2] + 5.0) < 0.05
         # in the air, GUIDED velocity setpoints are followed
         velocity_sp(peer, 1, (1.0, 0.0, 0.0), yaw_rate=0.0)
         pump(sitl)
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         assert sitl.world.p_ned[0, 0] > 0.5
         assert command(peer, sitl, 176, 1, 9) == 0  # LAND
-        _run(sitl, 9.0)
+        run_for(sitl, 9.0)
         assert sitl.world.p_ned[0, 2] == 0.0 and not sitl.world.armed[0]
         hb = peer.of_type("HEARTBEAT")[-1]
         assert hb.custom_mode == 9 and not hb.base_mode & 128
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def _decode_global(g):
@@ -65,14 +55,12 @@ def test_global_position_is_exact_geodesy_km_from_the_origin_and_attitude_is_loc
     # vehicle 1 two km north-east: flat-earth would be off by d^2 / 2R ~ 0.6 m vertically alone
     p0 = np.array([[0.0, 0.0, -10.0], [1500.0, 1300.0, -10.0]])
     homes = p0 * [1, 1, 0]
-    sitl = make_sitl(2, p0=p0, origin=origin, homes_ned=homes, local_frame="home")
-    peers = [Peer(sitl.base_port + i) for i in range(2)]
-    try:
+    with sitl_and_peers(2, range(2), p0=p0, origin=origin, homes_ned=homes, local_frame="home") as (sitl, *peers):
         for i, p in enumerate(peers):
             p.mav.heartbeat_send(6, 8, 0, 0, 0)
             assert command(p, sitl, 512, 242, target=i + 1) == 0
         pump(sitl)
-        _run(sitl, 0.25)
+        run_for(sitl, 0.25)
         for i, p in enumerate(peers):
             g = p.of_type("GLOBAL_POSITION_INT")[-1]
             lat, lon, alt = _decode_global(g)
@@ -98,10 +86,6 @@ def test_global_position_is_exact_geodesy_km_from_the_origin_and_attitude_is_loc
         tilt = np.arccos(np.clip(geodesy.ned_rotation(*_decode_global(peers[1].of_type("GLOBAL_POSITION_INT")[-1])[:2],
                                                       origin)[2, 2], -1, 1))
         assert abs(tilt - math.hypot(1500.0, 1300.0) / 6.37e6) < 2e-6  # d / R of the two verticals
-    finally:
-        for p in peers:
-            p.close()
-        sitl.close()
 
 
 def _args(*argv):

@@ -12,7 +12,7 @@ import pytest
 
 from controllers import so3
 from sitl.world import GRAVITY, World, WorldConfig
-from sitl_peer import Peer, command, make_sitl, offboard, pump, rates_sp, settle, velocity_sp
+from sitl_peer import command, offboard, pump, rates_sp, run_for, settle, sitl_and_peers, velocity_sp
 
 DT = 0.005
 
@@ -26,23 +26,16 @@ def rng():
     return np.random.default_rng(42)
 
 
-def _run(sitl, seconds):
-    for _ in range(int(round(seconds / sitl.world.dt))):
-        sitl.step()
-
-
 def test_constant_body_rate_matches_so3_exp(rng):
     R0 = _random_R(rng, 2)
-    sitl = make_sitl(2, R0=R0, max_rate=10.0)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2, R0=R0, max_rate=10.0) as (sitl, peer):
         w = np.array([0.3, -0.2, 0.5]).astype(np.float32).astype(float)  # rates travel as float32
         rates_sp(peer, w)
         velocity_sp(peer, 1, (0, 0, 0))
         pump(sitl)
         offboard(peer, sitl)
         p0 = sitl.world.p_ned.copy()
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         R_expected = R0[0] @ so3.exp(w * 1.0)
         assert np.max(np.abs(sitl.world.R_ned_body[0] - R_expected)) < 1e-9
         # the other vehicle got nothing: it has not moved
@@ -56,16 +49,11 @@ def test_constant_body_rate_matches_so3_exp(rng):
         k = int(round(tb / 1000 / DT))
         R_at = R0[0] @ so3.exp(w * k * DT)
         assert np.max(np.abs(R_wire - R_at)) < 1e-6
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def test_local_ned_velocity_is_a_straight_line(rng):
     R0 = _random_R(rng, 2)
-    sitl = make_sitl(2, R0=R0)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2, R0=R0) as (sitl, peer):
         v = np.array([1.2, -0.7, 0.4]).astype(np.float32).astype(float)
         velocity_sp(peer, 1, v)
         pump(sitl)
@@ -79,37 +67,27 @@ def test_local_ned_velocity_is_a_straight_line(rng):
         np.testing.assert_allclose(sitl.world.R_ned_body[0], so3.orthonormalize(R0[0]), atol=1e-15)
         lp = peer.of_type("LOCAL_POSITION_NED")[-1]
         assert np.allclose([lp.vx, lp.vy, lp.vz], v, atol=1e-6)
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def test_frame8_is_rotated_by_yaw_only(rng):
     roll, pitch, yaw = 0.3, -0.25, 1.1
     R0 = np.stack([so3.euler_zyx_to_matrix(roll, pitch, yaw), np.eye(3)])
-    sitl = make_sitl(2, R0=R0)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2, R0=R0) as (sitl, peer):
         v_body = np.array([1.0, 0.5, 0.2]).astype(np.float32).astype(float)
         velocity_sp(peer, 8, v_body)
         pump(sitl)
         offboard(peer, sitl)
         p0 = sitl.world.p_ned[0].copy()
-        _run(sitl, 0.5)
+        run_for(sitl, 0.5)
         d = sitl.world.p_ned[0] - p0
         expected = so3.yaw_matrix(yaw) @ v_body * 0.5
         np.testing.assert_allclose(d, expected, atol=1e-12)
         full = R0[0] @ v_body * 0.5  # the spec's full-attitude reading: not what autopilots do
         assert np.linalg.norm(d - full) > 0.05
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def test_frame12_body_frd_follows_the_body_while_rotating(rng):
-    sitl = make_sitl(2, max_rate=10.0)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2, max_rate=10.0) as (sitl, peer):
         v_body = np.array([1.0, 0.0, 0.0])
         w = np.array([0.0, 0.0, 0.8]).astype(np.float32).astype(float)
         velocity_sp(peer, 12, v_body)
@@ -118,22 +96,17 @@ def test_frame12_body_frd_follows_the_body_while_rotating(rng):
         offboard(peer, sitl)
         p0 = sitl.world.p_ned[0].copy()
         T = 0.5
-        _run(sitl, T)
+        run_for(sitl, T)
         # p_{k+1} = p_k + R_k v dt with R_k = exp(w k dt): the discrete sum, exactly
         k = np.arange(int(round(T / DT)))
         Rk = so3.exp(w[None, :] * (k * DT)[:, None])
         expected = p0 + DT * np.einsum("kij,j->i", Rk, v_body)
         np.testing.assert_allclose(sitl.world.p_ned[0], expected, atol=1e-12)
-    finally:
-        peer.close()
-        sitl.close()
 
 
 @pytest.mark.parametrize("loss_t", [1.0, 0.37])
 def test_setpoint_loss_holds_within_com_of_loss_t_plus_one_tick(loss_t):
-    sitl = make_sitl(2)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2) as (sitl, peer):
         if loss_t != 1.0:
             peer.mav.param_set_send(1, 1, b"COM_OF_LOSS_T", loss_t, mavutil_real32())
             msgs = settle(peer, sitl)
@@ -162,12 +135,9 @@ def test_setpoint_loss_holds_within_com_of_loss_t_plus_one_tick(loss_t):
         assert any("offboard lost" in t for t in texts)
         hb = peer.of_type("HEARTBEAT")[-1]
         sitl.step()
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         hb = peer.of_type("HEARTBEAT")[-1]
         assert hb.custom_mode == (3 << 16)  # POSCTL, visible in the next HEARTBEAT
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def mavutil_real32() -> int:
@@ -175,39 +145,32 @@ def mavutil_real32() -> int:
 
 
 def test_offboard_refused_until_setpoints_streamed():
-    sitl = make_sitl(2)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2) as (sitl, peer):
         assert command(peer, sitl, 400, 1) == 0
         assert command(peer, sitl, 176, 1, 6, 0) == 2  # DENIED: no setpoints yet
         velocity_sp(peer, 1, (0.5, 0, 0))
         pump(sitl)
-        _run(sitl, 1.2)  # older than COM_OF_LOSS_T: still not streaming
+        run_for(sitl, 1.2)  # older than COM_OF_LOSS_T: still not streaming
         assert command(peer, sitl, 176, 1, 6, 0) == 2
         velocity_sp(peer, 1, (0.5, 0, 0))
         pump(sitl)
         assert command(peer, sitl, 176, 1, 6, 0) == 0
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         hb = peer.of_type("HEARTBEAT")[-1]
         assert hb.custom_mode == (6 << 16) and hb.autopilot == 12 and hb.base_mode & 128
         # arming in OFFBOARD needs streaming setpoints too
         assert command(peer, sitl, 400, 0) == 0
-        _run(sitl, 1.5)
+        run_for(sitl, 1.5)
         assert sitl.fleet.vehicles[0].mode == "OFFBOARD"
         assert command(peer, sitl, 400, 1) == 2
         velocity_sp(peer, 1, (0.5, 0, 0))
         pump(sitl)
         assert command(peer, sitl, 400, 1) == 0
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def test_multirotor_tilt_follows_acceleration_through_lag():
     tau = 0.4
-    sitl = make_sitl(2, airframe="multirotor", response_time=tau)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2, airframe="multirotor", response_time=tau) as (sitl, peer):
         velocity_sp(peer, 1, (2.0, 1.0, 0.0), yaw_rate=0.0)
         pump(sitl)
         offboard(peer, sitl)
@@ -231,63 +194,47 @@ def test_multirotor_tilt_follows_acceleration_through_lag():
         velocity_sp(peer, 12, (1.0, 0, 0))
         pump(sitl)
         assert sitl.fleet.vehicles[0].bad_setpoints == {"type_mask": 1, "frame": 1}
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def test_multirotor_yaw_rate_is_earth_frame_psi_dot():
-    sitl = make_sitl(2, airframe="multirotor", response_time=0.0)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2, airframe="multirotor", response_time=0.0) as (sitl, peer):
         velocity_sp(peer, 1, (0.0, 0.0, 0.0), yaw_rate=0.5)
         pump(sitl)
         offboard(peer, sitl)
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         _, _, yaw = so3.matrix_to_euler_zyx(sitl.world.R_ned_body[0])
         assert abs(yaw - 0.5) < 1e-9  # 0.5 is exact in float32
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def test_rigid_body_yaw_rate_keeps_roll_and_pitch():
     roll, pitch, yaw = 0.2, 0.1, -0.4
     R0 = np.stack([so3.euler_zyx_to_matrix(roll, pitch, yaw), np.eye(3)])
-    sitl = make_sitl(2, R0=R0)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2, R0=R0) as (sitl, peer):
         velocity_sp(peer, 1, (0, 0, 0), yaw_rate=0.6)
         pump(sitl)
         offboard(peer, sitl)
-        _run(sitl, 0.5)
+        run_for(sitl, 0.5)
         r, p, y = so3.matrix_to_euler_zyx(sitl.world.R_ned_body[0])
         yr = float(np.float32(0.6))  # travels as float32
         np.testing.assert_allclose([r, p, y], [roll, pitch, yaw + yr * 0.5], atol=1e-9)
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def test_ardupilot_guided_timeout_decays_to_a_stop():
-    sitl = make_sitl(2, autopilot="ardupilot")
-    peer = Peer(sitl.base_port)
-    try:
-        assert command(peer, sitl, 400, 1) == 0
-        assert command(peer, sitl, 176, 1, 4) == 0  # GUIDED
+    with sitl_and_peers(2, autopilot="ardupilot") as (sitl, peer):
+        offboard(peer, sitl, "ardupilot")  # GUIDED
         velocity_sp(peer, 9, (2.0, 0.0, 0.0))  # BODY_OFFSET_NED: yaw-rotated velocity
         pump(sitl)
         x0 = sitl.world.p_ned[0, 0]
-        _run(sitl, 3.0)  # GUID_TIMEOUT default 3 s: still moving at 2 m/s
+        run_for(sitl, 3.0)  # GUID_TIMEOUT default 3 s: still moving at 2 m/s
         assert abs(sitl.world.v_ned[0, 0] - 2.0) < 1e-12
         assert abs(sitl.world.p_ned[0, 0] - x0 - 6.0) < 2.0 * DT + 1e-9
-        _run(sitl, 0.4)
+        run_for(sitl, 0.4)
         v = sitl.world.v_ned[0, 0]
         assert 0.0 < v < 2.0 - 0.3 * 2.5  # decaying at 2.5 m/s^2
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         assert sitl.world.v_ned[0, 0] == 0.0
         assert sitl.fleet.vehicles[0].mode == "GUIDED"
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         hb = peer.of_type("HEARTBEAT")[-1]
         assert hb.autopilot == 3 and hb.custom_mode == 4
         # ArduCopter frames: 7 accepted, 12 rejected (ignored, counted)
@@ -296,9 +243,6 @@ def test_ardupilot_guided_timeout_decays_to_a_stop():
         pump(sitl)
         assert sitl.fleet.vehicles[0].bad_setpoints == {"frame": 1}
         np.testing.assert_array_equal(sitl.world.cmd_v[0], [0.0, 1.0, 0.0])
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def test_world_direct_api_matches_seed_integration(rng):
@@ -336,12 +280,10 @@ def test_world_direct_api_matches_seed_integration(rng):
 
 @pytest.mark.parametrize("airframe", ["multirotor", "rigid-body"])
 def test_ardupilot_faces_direction_of_travel_unless_yaw_rate_sent(airframe):
-    sitl = make_sitl(3, autopilot="ardupilot", airframe=airframe, response_time=0.0, max_rate=1.0)
-    peers = [Peer(sitl.base_port + i) for i in range(3)]
-    try:
+    kw = dict(autopilot="ardupilot", airframe=airframe, response_time=0.0, max_rate=1.0)
+    with sitl_and_peers(3, range(3), **kw) as (sitl, *peers):
         for i, p in enumerate(peers):
-            assert command(p, sitl, 400, 1, target=i + 1) == 0
-            assert command(p, sitl, 176, 1, 4, target=i + 1) == 0
+            offboard(p, sitl, "ardupilot", target=i + 1)
         peers[2].mav.param_set_send(3, 1, b"WP_YAW_BEHAVIOR", 0, 2)
         settle(peers[2], sitl)
         velocity_sp(peers[0], 1, (0.0, 2.0, 0.0), target=1)  # yaw ignored: turns east
@@ -350,16 +292,12 @@ def test_ardupilot_faces_direction_of_travel_unless_yaw_rate_sent(airframe):
         pump(sitl)
         # 1 rad/s until the error is 0.5 rad (t = 1.07 s), then err' = -2 err: 0.5 exp(-2 * 1.83) = 0.013 rad
         # left at 2.9 s (before GUID_TIMEOUT = 3 s stops the setpoint, and the turn with it)
-        _run(sitl, 2.9)
+        run_for(sitl, 2.9)
         yaw = np.array(so3.matrix_to_euler_zyx(sitl.world.R_ned_body)[2])
         assert 0.005 < math.pi / 2 - yaw[0] < 0.02
         assert abs(yaw[1]) < 1e-12 and abs(yaw[2]) < 1e-12
         # every vehicle still went east at 2 m/s (LOCAL_NED velocity, independent of heading)
         np.testing.assert_allclose(sitl.world.v_ned[:, 1], 2.0, atol=1e-12)
-    finally:
-        for p in peers:
-            p.close()
-        sitl.close()
 
 
 def test_rigid_body_step_is_bit_identical_to_the_plain_integration(rng):

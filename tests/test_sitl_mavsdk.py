@@ -21,16 +21,7 @@ from mavsdk.plugins.telemetry import FlightMode, Telemetry  # noqa: E402
 from controllers import so3  # noqa: E402
 from controllers.scenario import load_scenario  # noqa: E402
 from sitl.testing import SitlProcess, free_udp_base  # noqa: E402
-
-
-def _wait(pred, timeout, step=0.05):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        v = pred()
-        if v is not None and v is not False:
-            return v
-        time.sleep(step)
-    return pred()
+from waits import wait_for  # noqa: E402
 
 
 def _ned(tel):
@@ -52,11 +43,11 @@ def test_mavsdk_offboard_velocity_body_and_hold():
             assert system is not None, "MAVSDK did not discover the vehicle"
             assert system.get_system_id() == vehicle + 1
             tel, act, off = Telemetry(system), Action(system), Offboard(system)
-            p_start = _wait(lambda: (lambda pv: pv[0] if abs(pv[0][2]) > 1.0 else None)(_ned(tel)), 5.0)
+            p_start = wait_for(lambda: (lambda pv: pv[0] if abs(pv[0][2]) > 1.0 else None)(_ned(tel)), 5.0, step=0.05)
             assert p_start is not None, "no LOCAL_POSITION_NED telemetry"
             assert not tel.armed()
             act.arm()
-            assert _wait(tel.armed, 3.0)
+            assert wait_for(tel.armed, 3.0, step=0.05)
             off.set_velocity_body(VelocityBodyYawspeed(1.0, 0.0, 0.0, 0.0))
             time.sleep(0.2)  # PX4 wants setpoints streaming before OFFBOARD
             p0, _ = _ned(tel)
@@ -67,7 +58,7 @@ def test_mavsdk_offboard_velocity_body_and_hold():
             time.sleep(t_start + 3.0 - time.monotonic())
             off.stop()
             flown = time.monotonic() - t_start
-            assert _wait(lambda: tel.flight_mode() == FlightMode.HOLD, 2.5)
+            assert wait_for(lambda: tel.flight_mode() == FlightMode.HOLD, 2.5, step=0.05)
             time.sleep(0.3)
             p1, v1 = _ned(tel)
             d = p1 - p0
@@ -98,7 +89,7 @@ def test_mavsdk_udpin_with_push():
             assert system is not None and system.get_system_id() == 6
             act, tel = Action(system), Telemetry(system)
             act.arm()
-            assert _wait(tel.armed, 3.0)
+            assert wait_for(tel.armed, 3.0, step=0.05)
         finally:
             mav.destroy() if hasattr(mav, "destroy") else None
 
@@ -114,14 +105,14 @@ def test_mavsdk_with_the_ardupilot_flavour():
             assert system is not None
             tel, act, off = Telemetry(system), Action(system), Offboard(system)
             act.arm()
-            assert _wait(tel.armed, 3.0)
+            assert wait_for(tel.armed, 3.0, step=0.05)
             off.set_velocity_body(VelocityBodyYawspeed(1.0, 0.0, 0.0, 0.0))
             off.start()
-            assert _wait(lambda: tel.flight_mode() == FlightMode.OFFBOARD, 2.0)
+            assert wait_for(lambda: tel.flight_mode() == FlightMode.OFFBOARD, 2.0, step=0.05)
             v = _ned(tel)[1]
             assert abs(np.linalg.norm(v) - 1.0) < 1e-3 and abs(v[2]) < 1e-6
             off.stop()
-            assert _wait(lambda: tel.flight_mode() == FlightMode.HOLD, 2.0)
+            assert wait_for(lambda: tel.flight_mode() == FlightMode.HOLD, 2.0, step=0.05)
             assert np.linalg.norm(_ned(tel)[1]) < 1e-6
         finally:
             mav.destroy() if hasattr(mav, "destroy") else None

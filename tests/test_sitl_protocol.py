@@ -11,34 +11,24 @@ import numpy as np
 import pytest
 
 from sitl.autopilot import GeoOrigin, R_EARTH, px4_custom_mode
-from sitl_peer import Peer, command, make_sitl, pump, settle, velocity_sp
+from sitl_peer import Peer, command, offboard, pump, run_for, settle, sitl_and_peers, velocity_sp
 
 DT = 0.005
 
 
-def _run(sitl, seconds):
-    for _ in range(int(round(seconds / sitl.world.dt))):
-        sitl.step()
-
-
 @pytest.fixture
 def px4():
-    sitl = make_sitl(3)
-    peer = Peer(sitl.base_port + 1)  # vehicle 1: sysid 2
-    try:
+    with sitl_and_peers(3, (1,)) as (sitl, peer):  # vehicle 1: sysid 2
         yield sitl, peer
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def test_default_telemetry_rates_and_identity(px4):
     sitl, peer = px4
-    _run(sitl, 0.01)  # becomes a client only after sending something valid
+    run_for(sitl, 0.01)  # becomes a client only after sending something valid
     assert peer.drain() == []
     peer.mav.heartbeat_send(6, 8, 0, 0, 0)
     pump(sitl)
-    _run(sitl, 2.0)
+    run_for(sitl, 2.0)
     msgs = peer.drain()
     count = {}
     for m in msgs:
@@ -66,7 +56,7 @@ def test_command_acks_go_to_the_sender_with_truthful_results(px4):
     assert command(peer, sitl, 176, 1, 1, 0, target=2) == 2  # MANUAL: DENIED (no RC)
     assert command(peer, sitl, 176, 0, 3, 0, target=2) == 2  # custom-mode flag missing: DENIED
     assert command(peer, sitl, 176, 1, 3, 0, target=2) == 0  # POSCTL
-    _run(sitl, 1.0)
+    run_for(sitl, 1.0)
     hb = peer.of_type("HEARTBEAT")[-1]
     assert hb.custom_mode == 3 << 16 and hb.base_mode & 128
     assert command(peer, sitl, 400, 0, target=2) == 0  # disarm
@@ -92,12 +82,12 @@ def test_set_message_interval_and_request_message(px4):
     assert command(peer, sitl, 511, 9999, 1000, target=2) == 3  # unknown message: UNSUPPORTED
     peer.drain()
     peer.got.clear()
-    _run(sitl, 1.0)
+    run_for(sitl, 1.0)
     assert len(peer.of_type("LOCAL_POSITION_NED")) == 50
     assert peer.of_type("ATTITUDE") == []
     assert command(peer, sitl, 511, 32, 0, target=2) == 0  # back to the default 10 Hz
     peer.got.clear()
-    _run(sitl, 1.0)
+    run_for(sitl, 1.0)
     assert len(peer.of_type("LOCAL_POSITION_NED")) == 10
     assert command(peer, sitl, 512, 148, target=2) == 0
     av = peer.of_type("AUTOPILOT_VERSION")
@@ -134,7 +124,7 @@ def test_params_list_read_set(px4):
 
 def test_ping_timesync_in_sim_time(px4):
     sitl, peer = px4
-    _run(sitl, 0.25)
+    run_for(sitl, 0.25)
     peer.mav.ping_send(123456, 7, 0, 0)
     peer.mav.timesync_send(0, 987654321)
     msgs = settle(peer, sitl)
@@ -148,7 +138,7 @@ def test_global_position_from_the_geodetic_origin(px4):
     sitl, peer = px4
     peer.mav.heartbeat_send(6, 8, 0, 0, 0)
     pump(sitl)
-    _run(sitl, 0.2)
+    run_for(sitl, 0.2)
     g = peer.of_type("GLOBAL_POSITION_INT")[-1]
     o = GeoOrigin()
     p = sitl.world.p_ned[1]
@@ -162,37 +152,30 @@ def test_global_position_from_the_geodetic_origin(px4):
 def test_multirotor_takeoff_and_land():
     n = 2
     p0 = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])  # on the ground
-    sitl = make_sitl(n, p0=p0, airframe="multirotor", response_time=0.1)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(n, p0=p0, airframe="multirotor", response_time=0.1) as (sitl, peer):
         assert command(peer, sitl, 22, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 2  # disarmed: DENIED
         assert command(peer, sitl, 400, 1) == 0
         assert command(peer, sitl, 22, 0, 0, 0, math.nan, math.nan, math.nan, 488.0 + 4.0) == 0  # AMSL
         assert sitl.fleet.vehicles[0].mode == "AUTO.TAKEOFF"
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         es = peer.of_type("EXTENDED_SYS_STATE")[-1]
         assert es.landed_state == 3  # TAKEOFF
-        _run(sitl, 5.0)
+        run_for(sitl, 5.0)
         assert abs(sitl.world.p_ned[0, 2] + 4.0) < 0.1
         assert sitl.fleet.vehicles[0].mode == "AUTO.LOITER"
         assert command(peer, sitl, 400, 0) == 2  # disarm in the air: DENIED
         assert command(peer, sitl, 21) == 0  # land
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         assert peer.of_type("EXTENDED_SYS_STATE")[-1].landed_state == 4  # LANDING
-        _run(sitl, 7.0)
+        run_for(sitl, 7.0)
         assert sitl.world.p_ned[0, 2] == 0.0 and not sitl.world.armed[0]
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         assert peer.of_type("EXTENDED_SYS_STATE")[-1].landed_state == 1  # ON_GROUND
         assert sitl.world.p_ned[1].tolist() == [5.0, 0.0, 0.0]
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def test_ardupilot_modes_and_setpoints_only_in_guided():
-    sitl = make_sitl(2, autopilot="ardupilot")
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2, autopilot="ardupilot") as (sitl, peer):
         assert command(peer, sitl, 400, 1) == 0
         velocity_sp(peer, 1, (1.0, 0, 0))  # STABILIZE: ignored, not an error
         pump(sitl)
@@ -202,15 +185,12 @@ def test_ardupilot_modes_and_setpoints_only_in_guided():
         assert command(peer, sitl, 176, 1, 3) == 4  # AUTO: FAILED (no mission)
         velocity_sp(peer, 1, (1.0, 0, 0))
         pump(sitl)
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         assert abs(sitl.world.p_ned[0, 0] - 1.0) < 1e-9
         peer.mav.param_request_list_send(1, 1)
         names = {m.param_id for m in settle(peer, sitl) if m.get_type() == "PARAM_VALUE"}
         assert "GUID_TIMEOUT" in names and "COM_OF_LOSS_T" not in names
         assert peer.of_type("HEARTBEAT")[-1].custom_mode == 4
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def test_fast_encoder_is_byte_identical_to_pymavlink():
@@ -243,26 +223,20 @@ def test_fast_encoder_is_byte_identical_to_pymavlink():
 
 
 def test_px4_offboard_loss_action_land_for_multirotor():
-    sitl = make_sitl(2, airframe="multirotor", response_time=0.0)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2, airframe="multirotor", response_time=0.0) as (sitl, peer):
         as_float = struct.unpack("<f", struct.pack("<i", 4))[0]  # PX4 INT32, bytewise in the float
         peer.mav.param_set_send(1, 1, b"COM_OBL_RC_ACT", as_float, 6)
         pv = [m for m in settle(peer, sitl) if m.get_type() == "PARAM_VALUE"]
         assert struct.unpack("<i", struct.pack("<f", pv[-1].param_value))[0] == 4
         velocity_sp(peer, 1, (1.0, 0.0, 0.0), yaw_rate=0.0)
         pump(sitl)
-        assert command(peer, sitl, 400, 1) == 0
-        assert command(peer, sitl, 176, 1, 6, 0) == 0
-        _run(sitl, 1.1)
+        offboard(peer, sitl)
+        run_for(sitl, 1.1)
         assert sitl.fleet.vehicles[0].mode == "AUTO.LAND"
         assert any("landing" in m.text for m in peer.of_type("STATUSTEXT"))
         z = sitl.world.p_ned[0, 2]
-        _run(sitl, 1.0)
+        run_for(sitl, 1.0)
         assert abs(sitl.world.p_ned[0, 2] - (z + 0.7)) < 1e-9  # descending at the land speed
-    finally:
-        peer.close()
-        sitl.close()
 
 
 def test_in_process_sitl_thread_runs_paced_and_stops():
@@ -271,9 +245,7 @@ def test_in_process_sitl_thread_runs_paced_and_stops():
 
     from sitl.testing import SitlThread
 
-    sitl = make_sitl(2, speedup=4.0)
-    peer = Peer(sitl.base_port)
-    try:
+    with sitl_and_peers(2, speedup=4.0) as (sitl, peer):
         with SitlThread(sitl) as st:
             peer.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
             t_end = time.monotonic() + 5.0
@@ -288,6 +260,3 @@ def test_in_process_sitl_thread_runs_paced_and_stops():
             assert sitl.world.t >= 1.0 and sitl.world.armed[0]
         assert not st.thread.is_alive()
         assert sitl.stats.ticks == sitl.world.tick and sitl.socks == []
-    finally:
-        peer.close()
-        sitl.close()
