@@ -1,5 +1,6 @@
 """The SITL stub's fleet: every vehicle of one process, their World, and the per-tick checks
-(setpoint timeouts, takeoff/land progress), vectorized over vehicles.
+(setpoint timeouts, takeoff/land progress), vectorized over vehicles. Telemetry is the fleet's
+`telemetry` (`sitl.telemetry.Telemetry`).
 """
 
 from __future__ import annotations
@@ -9,17 +10,18 @@ import numpy as np
 from controllers import geodesy
 from swarm_bridge.autopilot_profiles import AutopilotProfile, profile
 
-from .autopilot import CLIMB_SPEED, LAND_SPEED, LOCAL_FRAMES, GeoOrigin, Vehicle
+from .autopilot import LOCAL_FRAMES, GeoOrigin, Vehicle
+from .flight_modes import AUTO_NONE, AUTO_TAKEOFF, CLIMB_SPEED, LAND_SPEED
 from .mav import mavlink
-from .telemetry import STREAMS, TelemetryStreams
+from .telemetry import Telemetry
 from .world import W_BODY, W_YAW_RATE, World
 
 __all__ = ["Fleet"]
 
 
-class Fleet(TelemetryStreams):
+class Fleet:
     """All vehicles of one SITL process: their World, per-vehicle `Vehicle`s, vectorized timers
-    (setpoint ages, takeoff/land progress) and telemetry scheduling in sim-time ticks.
+    (setpoint ages, takeoff/land progress) and their `Telemetry` (streams in sim-time ticks).
 
     `secret_key`: the fleet's signing secret; vehicle i signs with derive_key(secret, i + 1)."""
 
@@ -41,8 +43,6 @@ class Fleet(TelemetryStreams):
         self.home_geo = [geodesy.Geodetic(float(a), float(b), float(c))
                          for a, b, c in zip(self.home_lat, self.home_lon, self.home_alt_m)]
         self.local_frame = local_frame
-        self._geo_tick = -1
-        self._geo = None
         self.unix_start_us = int(unix_start * 1e6)
         n = world.n
         self.dt_ns = int(round(world.dt * 1e9))
@@ -52,22 +52,14 @@ class Fleet(TelemetryStreams):
         self.has_v = np.zeros(n, dtype=bool)
         self.has_w = np.zeros(n, dtype=bool)
         self.timeout = np.full(n, prof.param(prof.setpoint_timeout_param).default)
-        self.auto_kind = np.zeros(n, dtype=np.int8)  # 0 none, 1 takeoff, 2 land
+        self.auto_kind = np.zeros(n, dtype=np.int8)  # AUTO_NONE, AUTO_TAKEOFF, AUTO_LAND
         self.face_travel = np.zeros(n, dtype=bool)  # ArduCopter WP_YAW_BEHAVIOR on velocity setpoints
         self.has_client = np.zeros(n, dtype=bool)  # telemetry is encoded only for vehicles someone hears
         self.refuse_arm = np.zeros(n, dtype=bool)  # fault injection (swarm-sitl --refuse-arm): arming denied
         self.auto_z = np.zeros(n)
         self.setpoints_accepted = 0
         self.vehicles = [Vehicle(self, i, secret_key) for i in range(n)]
-        # telemetry schedule: interval [ticks] (0 = off) and next due tick, per stream and vehicle
-        self.streams = STREAMS
-        self.stream_index = {s.msg_id: k for k, s in enumerate(STREAMS)}
-        self.interval = np.zeros((len(STREAMS), n), dtype=np.int64)
-        for k, s in enumerate(STREAMS):
-            self.interval[k] = self._ticks(1e6 / s.default_hz)
-        self.next_due = np.zeros((len(STREAMS), n), dtype=np.int64)
-        self._builders = [getattr(self, "_tm_" + s.name.lower()) for s in STREAMS]
-
+        self.telemetry = Telemetry(self)
 
     def param_changed(self, v: Vehicle, name: str) -> None:
         if name == self.profile.setpoint_timeout_param:
@@ -92,7 +84,7 @@ class Fleet(TelemetryStreams):
         if self.profile.ground_ignores_setpoints and w.multirotor:
             # ArduCopter GUIDED on the ground (land complete) ignores velocity setpoints until a
             # MAV_CMD_NAV_TAKEOFF (ModeGuided: is_disarmed_or_landed -> ground handling)
-            grounded = f & (w.p_ned[:, 2] >= 0.0) & (self.auto_kind == 0)
+            grounded = f & (w.p_ned[:, 2] >= 0.0) & (self.auto_kind == AUTO_NONE)
             if grounded.any():
                 f[grounded] = False
         ft = self.face_travel & f & ~w.decay
@@ -115,7 +107,7 @@ class Fleet(TelemetryStreams):
     def _on_stale(self, i: int, sv: bool, sw: bool) -> None:
         w = self.world
         veh = self.vehicles[i]
-        if not veh._following():
+        if not veh.modes.following():
             # setpoints streamed outside OFFBOARD/GUIDED (e.g. during a takeoff) just age out
             self.has_v[i] = self.has_v[i] and not sv
             self.has_w[i] = self.has_w[i] and not sw
@@ -136,7 +128,7 @@ class Fleet(TelemetryStreams):
                 mode = dict(prof.failsafe_modes).get(act, prof.failsafe_default_mode)
                 if mode == prof.land_mode and not w.multirotor:
                     mode = prof.failsafe_default_mode
-                veh.set_mode(mode)
+                veh.modes.set_mode(mode)
                 if mode == prof.land_mode:
                     veh.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, landing")
                 else:
@@ -159,13 +151,13 @@ class Fleet(TelemetryStreams):
         for i in np.nonzero(self.auto_kind)[0]:
             i = int(i)
             err = self.auto_z[i] - z[i]  # NED: negative -> climb
-            if self.auto_kind[i] == 1:
+            if self.auto_kind[i] == AUTO_TAKEOFF:
                 if abs(err) < 0.05:
-                    self.auto_kind[i] = 0
+                    self.auto_kind[i] = AUTO_NONE
                     w.hold(i)
                     veh = self.vehicles[i]
                     if self.profile.after_takeoff_mode is not None:
-                        veh.set_mode(self.profile.after_takeoff_mode)
+                        veh.modes.set_mode(self.profile.after_takeoff_mode)
                     else:
                         w.follow[i] = True
                 else:
@@ -174,7 +166,7 @@ class Fleet(TelemetryStreams):
                     w.follow[i] = bool(w.armed[i])
             else:
                 if z[i] >= 0.0:  # the world clamps at the ground z = 0
-                    self.auto_kind[i] = 0
+                    self.auto_kind[i] = AUTO_NONE
                     w.hold(i)
                     w.armed[i] = False  # landed: auto-disarm
                     w.follow[i] = False

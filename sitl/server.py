@@ -232,7 +232,7 @@ class Sitl:
         """One physics tick: timers, physics (+ tick hooks), telemetry due at the new tick."""
         self.fleet.tick_checks()
         self.world.step()
-        self.fleet.telemetry()
+        self.fleet.telemetry.send_due()
         if self.socks:
             self.flush_all()
         else:

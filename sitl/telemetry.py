@@ -1,21 +1,26 @@
 """Telemetry of the SITL stub's fleet: the streams, their schedule in sim-time ticks, and the
 builders that encode each stream for the due vehicles (vectorized per stream).
 
-`TelemetryStreams` is the part of `sitl.fleet.Fleet` that encodes what the vehicles report; it
-reads the fleet's World, vehicles, homes and origin.
+`Telemetry` is owned by `sitl.fleet.Fleet` (`fleet.telemetry`) and encodes what the vehicles
+report; it reads the fleet's World, vehicles, homes and origin.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from controllers import geodesy, so3
 
+from .flight_modes import AUTO_LAND, AUTO_TAKEOFF
 from .mav import FAST, mavlink
 
-__all__ = ["Stream", "STREAMS", "TelemetryStreams"]
+if TYPE_CHECKING:
+    from .fleet import Fleet
+
+__all__ = ["Stream", "STREAMS", "Telemetry"]
 
 _I32 = 2**31 - 1
 
@@ -49,8 +54,29 @@ _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSO
 
 
 
-class TelemetryStreams:
-    """Stream scheduling (SET_MESSAGE_INTERVAL semantics) and the per-stream telemetry builders."""
+class Telemetry:
+    """Stream scheduling (SET_MESSAGE_INTERVAL semantics) and the per-stream telemetry builders of
+    every vehicle of `fleet` (whose vehicles exist when this is built).
+
+    `interval[s, i]`: stream s of vehicle i every that many ticks (0 = off); `next_due[s, i]`: the
+    tick it is due next."""
+
+    def __init__(self, fleet: "Fleet"):
+        self.fleet = fleet
+        self.world = fleet.world
+        self.vehicles = fleet.vehicles
+        self.profile = fleet.profile
+        self.dt_ns = fleet.dt_ns
+        self._geo_tick = -1
+        self._geo = None
+        n = self.world.n
+        self.streams = STREAMS
+        self.stream_index = {s.msg_id: k for k, s in enumerate(STREAMS)}
+        self.interval = np.zeros((len(STREAMS), n), dtype=np.int64)
+        for k, s in enumerate(STREAMS):
+            self.interval[k] = self._ticks(1e6 / s.default_hz)
+        self.next_due = np.zeros((len(STREAMS), n), dtype=np.int64)
+        self._builders = [getattr(self, "_tm_" + s.name.lower()) for s in STREAMS]
 
     def _ticks(self, interval_us: float) -> int:
         return max(1, int(round(interval_us * 1e-6 / self.world.dt)))
@@ -68,7 +94,7 @@ class TelemetryStreams:
         self.next_due[s, i] = -(-(self.world.tick + 1) // iv) * iv
 
 
-    def telemetry(self) -> None:
+    def send_due(self) -> None:
         """Encode every stream due at the current tick into the outboxes of the vehicles that
         have a client.
 
@@ -85,7 +111,7 @@ class TelemetryStreams:
             due = np.nonzero(due_all[s])[0]
             iv = self.interval[s, due]
             self.next_due[s, due] = (tick // iv + 1) * iv
-            idx = due[self.has_client[due]]
+            idx = due[self.fleet.has_client[due]]
             if len(idx):
                 self._builders[s](idx)
 
@@ -101,12 +127,13 @@ class TelemetryStreams:
             armed = bool(w.armed[i])
             base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED \
                 | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-            if v.mode.startswith("AUTO"):
+            modes = v.modes
+            if modes.mode.startswith("AUTO"):
                 base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
             if armed:
                 base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
             status = mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY
-            v.send(mavlink.MAVLink_heartbeat_message(mav_type, ap, base, v.custom_mode, status, 3))
+            v.send(mavlink.MAVLink_heartbeat_message(mav_type, ap, base, modes.custom_mode, status, 3))
 
     def _tm_sys_status(self, idx) -> None:
         for i in idx:
@@ -115,16 +142,17 @@ class TelemetryStreams:
 
     def _tm_system_time(self, idx) -> None:
         tb = self._time_boot_ms()
-        unix_us = self.unix_start_us + self.world.tick * self.dt_ns // 1000
+        unix_us = self.fleet.unix_start_us + self.world.tick * self.dt_ns // 1000
         for i in idx:
             self.vehicles[i].send(mavlink.MAVLink_system_time_message(unix_us, tb))
 
     def _tm_extended_sys_state(self, idx) -> None:
         z = self.world.p_ned[:, 2]
+        auto_kind = self.fleet.auto_kind
         for i in idx:
-            if self.auto_kind[i] == 1:
+            if auto_kind[i] == AUTO_TAKEOFF:
                 ls = mavlink.MAV_LANDED_STATE_TAKEOFF
-            elif self.auto_kind[i] == 2:
+            elif auto_kind[i] == AUTO_LAND:
                 ls = mavlink.MAV_LANDED_STATE_LANDING
             else:
                 ls = mavlink.MAV_LANDED_STATE_IN_AIR if z[i] < -0.05 else mavlink.MAV_LANDED_STATE_ON_GROUND
@@ -136,8 +164,8 @@ class TelemetryStreams:
         real autopilot reports attitude and velocity in; identity at the origin)."""
         w = self.world
         if self._geo_tick != w.tick:
-            lat, lon, alt = geodesy.ned_to_geodetic(w.p_ned, self.origin)
-            R = np.swapaxes(geodesy.ned_rotation(lat, lon, self.origin), -1, -2)
+            lat, lon, alt = geodesy.ned_to_geodetic(w.p_ned, self.fleet.origin)
+            R = np.swapaxes(geodesy.ned_rotation(lat, lon, self.fleet.origin), -1, -2)
             self._geo, self._geo_tick = (lat, lon, alt, R), w.tick
         return self._geo
 
@@ -146,48 +174,45 @@ class TelemetryStreams:
         return self.geo()[3][idx] @ self.world.R_ned_body[idx]
 
     def _tm_home_position(self, idx) -> None:
+        fl = self.fleet
         tu = self.world.tick * self.dt_ns // 1000
         for i in idx:
-            x, y, z = (0.0, 0.0, 0.0) if self.local_frame == "home" else self.home_ned[i].tolist()
+            x, y, z = (0.0, 0.0, 0.0) if fl.local_frame == "home" else fl.home_ned[i].tolist()
             self.vehicles[i].send(mavlink.MAVLink_home_position_message(
-                int(round(self.home_lat[i] * 1e7)), int(round(self.home_lon[i] * 1e7)),
-                int(round(self.home_alt_m[i] * 1000)), x, y, z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, tu))
+                int(round(fl.home_lat[i] * 1e7)), int(round(fl.home_lon[i] * 1e7)),
+                int(round(fl.home_alt_m[i] * 1000)), x, y, z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, tu))
+
+    def _send_rows(self, msg_id: int, idx, rows: list, *tail) -> None:
+        """One frame of `msg_id` (fast-packed) per vehicle idx[k]: (time_boot_ms, *rows[k], *tail)."""
+        tb = self._time_boot_ms()
+        fm = FAST[msg_id]
+        vs = self.vehicles
+        for k, i in enumerate(idx.tolist()):
+            vs[i].send_fast(fm, tb, *rows[k], *tail)
 
     def _tm_attitude(self, idx) -> None:
         w = self.world
         roll, pitch, yaw = so3.matrix_to_euler_zyx(self.R_local_body(idx))
         rows = np.column_stack([roll, pitch, yaw, w.w_body[idx]]).tolist()
-        tb = self._time_boot_ms()
-        fm = FAST[30]
-        vs = self.vehicles
-        for k, i in enumerate(idx.tolist()):
-            vs[i].send_fast(fm, tb, *rows[k])
+        self._send_rows(30, idx, rows)
 
     def _tm_attitude_quaternion(self, idx) -> None:
         w = self.world
         q = so3.matrix_to_quat_wxyz(self.R_local_body(idx))
         rows = np.column_stack([q, w.w_body[idx]]).tolist()  # q1..q4 = w, x, y, z; body rates
-        tb = self._time_boot_ms()
-        fm = FAST[31]
-        vs = self.vehicles
-        for k, i in enumerate(idx.tolist()):
-            vs[i].send_fast(fm, tb, *rows[k], 0.0, 0.0, 0.0, 0.0)
+        self._send_rows(31, idx, rows, 0.0, 0.0, 0.0, 0.0)  # no covariance
 
     def _tm_local_position_ned(self, idx) -> None:
-        w = self.world
-        if self.local_frame == "home":
+        w, fl = self.world, self.fleet
+        if fl.local_frame == "home":
             lat, lon, alt, _ = self.geo()
-            p = np.stack([geodesy.geodetic_to_ned(lat[i], lon[i], alt[i], self.home_geo[i]) for i in idx])
-            o = self.origin
-            v = np.stack([geodesy.ned_rotation(o.lat_deg, o.lon_deg, self.home_geo[i]) @ w.v_ned[i] for i in idx])
+            p = np.stack([geodesy.geodetic_to_ned(lat[i], lon[i], alt[i], fl.home_geo[i]) for i in idx])
+            o = fl.origin
+            v = np.stack([geodesy.ned_rotation(o.lat_deg, o.lon_deg, fl.home_geo[i]) @ w.v_ned[i] for i in idx])
             rows = np.column_stack([p, v]).tolist()
         else:
             rows = np.column_stack([w.p_ned[idx], w.v_ned[idx]]).tolist()
-        tb = self._time_boot_ms()
-        fm = FAST[32]
-        vs = self.vehicles
-        for k, i in enumerate(idx.tolist()):
-            vs[i].send_fast(fm, tb, *rows[k])
+        self._send_rows(32, idx, rows)
 
     def _tm_global_position_int(self, idx) -> None:
         w = self.world
@@ -197,16 +222,12 @@ class TelemetryStreams:
         cols = [np.clip(np.round(lat[idx] * 1e7), -900_000_000, 900_000_000),
                 np.round((np.mod(lon[idx] + 180.0, 360.0) - 180.0) * 1e7),
                 np.clip(np.round(alt[idx] * 1000), -_I32, _I32),
-                np.clip(np.round((alt[idx] - self.home_alt_m[idx]) * 1000), -_I32, _I32)]
+                np.clip(np.round((alt[idx] - self.fleet.home_alt_m[idx]) * 1000), -_I32, _I32)]
         vcm = np.clip(np.round(v_local * 100), -32767, 32767)
         _, _, yaw = so3.matrix_to_euler_zyx(self.R_local_body(idx))
         hdg = np.round(np.degrees(yaw) * 100) % 36000
         rows = np.column_stack(cols + [vcm, hdg]).astype(np.int64).tolist()
-        tb = self._time_boot_ms()
-        fm = FAST[33]
-        vs = self.vehicles
-        for k, i in enumerate(idx.tolist()):
-            vs[i].send_fast(fm, tb, *rows[k])
+        self._send_rows(33, idx, rows)
 
     def one_shot(self, msg_id: int):
         """A builder for REQUEST_MESSAGE of `msg_id` (callable(vehicle)), or None if unsupported."""

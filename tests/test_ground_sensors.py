@@ -191,12 +191,12 @@ def test_a_stalled_vehicle_is_not_measured_and_the_counters_show_it():
         time.sleep(2.0)
         t_stall = gs.now()
         before = gs.stats()
-        saved = sitl.fleet.interval[:, stalled].copy()
-        sitl.fleet.interval[:, stalled] = 0  # vehicle 2's telemetry stops
+        saved = sitl.fleet.telemetry.interval[:, stalled].copy()
+        sitl.fleet.telemetry.interval[:, stalled] = 0  # vehicle 2's telemetry stops
         time.sleep(1.5)
         t_resume = gs.now()
-        sitl.fleet.interval[:, stalled] = saved
-        sitl.fleet.next_due[:, stalled] = sitl.world.tick
+        sitl.fleet.telemetry.interval[:, stalled] = saved
+        sitl.fleet.telemetry.next_due[:, stalled] = sitl.world.tick
         time.sleep(1.0)
         gs.request_stop()
         th.join(10.0)
@@ -229,21 +229,21 @@ def test_a_stream_another_client_slowed_is_asked_for_again():
                           run_id=RUN, sink=_Collect())
     gs = GroundSensors(opts)
     th = threading.Thread(target=gs.run, daemon=True)
-    s_gpi = sitl.fleet.stream_index[33]
+    s_gpi = sitl.fleet.telemetry.stream_index[33]
     with SitlThread(sitl), gs:
         th.start()
         time.sleep(2.0)
-        fast = int(sitl.fleet.interval[s_gpi, 1])
-        sitl.fleet.set_interval(s_gpi, 1, 1e5)  # what SET_MESSAGE_INTERVAL(33, 100 ms) from a second client does
-        slowed = int(sitl.fleet.interval[s_gpi, 1])
+        fast = int(sitl.fleet.telemetry.interval[s_gpi, 1])
+        sitl.fleet.telemetry.set_interval(s_gpi, 1, 1e5)  # what SET_MESSAGE_INTERVAL(33, 100 ms) from a second client does
+        slowed = int(sitl.fleet.telemetry.interval[s_gpi, 1])
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 6.0 and int(sitl.fleet.interval[s_gpi, 1]) != fast:
+        while time.monotonic() - t0 < 6.0 and int(sitl.fleet.telemetry.interval[s_gpi, 1]) != fast:
             time.sleep(0.05)
         back_after = time.monotonic() - t0
         gs.request_stop()
         th.join(10.0)
     assert slowed == 5 * fast  # 10 Hz against 50 Hz, in physics ticks
-    assert int(sitl.fleet.interval[s_gpi, 1]) == fast, "the 50 Hz stream was not asked for again"
+    assert int(sitl.fleet.telemetry.interval[s_gpi, 1]) == fast, "the 50 Hz stream was not asked for again"
     # one full check window at the slow rate, then the next request (1 s cadence) and its effect
     assert back_after < 2 * TelemetryLink.RATE_CHECK_S + 1.5, back_after
     assert gs.links[1].rate_reasserts >= 1 and all(gs.links[i].rate_reasserts == 0 for i in (0, 2, 3, 4))

@@ -364,8 +364,8 @@ def test_out_of_range_command_params_get_denied_and_the_vehicle_keeps_serving():
     where no default exists, enums out of range: COMMAND_ACK DENIED, nothing changes; unknown
     commands UNSUPPORTED; valid commands after them still work."""
     with sitl_and_peers(2, airframe="multirotor") as (sitl, peer):
-        s_att = sitl.fleet.stream_index[30]
-        before = sitl.fleet.interval.copy()
+        s_att = sitl.fleet.telemetry.stream_index[30]
+        before = sitl.fleet.telemetry.interval.copy()
         denied = [
             (511, 30, 1e30), (511, 30, math.inf), (511, 30, math.nan), (511, 30, -2.0), (511, 1e30, 1000.0),
             (511, math.nan, 1000.0), (512, 1e30), (512, -1.0), (512, math.inf), (400, 2), (400, -1), (400, math.nan),
@@ -377,14 +377,14 @@ def test_out_of_range_command_params_get_denied_and_the_vehicle_keeps_serving():
             assert command(peer, sitl, cmd, *params) == 2, (cmd, params)  # MAV_RESULT_DENIED
         assert command(peer, sitl, 31000, 1e30) == 3  # unknown command: UNSUPPORTED
         assert command(peer, sitl, 511, 99999, 1000.0) == 3  # a stream this stub does not have
-        np.testing.assert_array_equal(sitl.fleet.interval, before)
+        np.testing.assert_array_equal(sitl.fleet.telemetry.interval, before)
         assert not sitl.world.armed[0] and sitl.fleet.vehicles[0].mode == "AUTO.LOITER"
         assert sitl.fleet.vehicles[0].handler_errors == 0
         # the same commands in range are accepted
         assert command(peer, sitl, 511, 30, 1e5) == 0
-        assert sitl.fleet.interval[s_att, 0] == round(0.1 / DT)
+        assert sitl.fleet.telemetry.interval[s_att, 0] == round(0.1 / DT)
         assert command(peer, sitl, 511, 30, 3.6e9) == 0  # an hour between messages: the upper bound
-        assert command(peer, sitl, 511, 30, -1) == 0 and sitl.fleet.interval[s_att, 0] == 0
+        assert command(peer, sitl, 511, 30, -1) == 0 and sitl.fleet.telemetry.interval[s_att, 0] == 0
         assert command(peer, sitl, 400, 1) == 0 and sitl.world.armed[0]
         assert command(peer, sitl, 22, 0, 0, 0, 0, 0, 0, math.nan) == 0  # NaN altitude: MIS_TAKEOFF_ALT
 
