@@ -631,7 +631,7 @@ def test_send_batch_puts_both_setpoint_frames_in_one_datagram(signed):
             assert len(msgs) == 2
             link.send_batch(msgs)
             data = rx.recv(65535)
-            assert link.sent == 2
+            assert link.port.sent == 2
         r = mavlink.MAVLink(None)
         r.robust_parsing = True
         if signed:
@@ -752,5 +752,5 @@ def test_vehicle_link_param_set_on_ardupilot_sitl(tmp_path):
             assert link.wait_heartbeat(10) == "ardupilot"
             assert link.set_param("WP_YAW_BEHAVIOR", 0, mavlink.MAV_PARAM_TYPE_INT8) == 0.0
             assert link.request_offboard() == mavlink.MAV_RESULT_ACCEPTED
-            assert link.wait_heartbeat_state(lambda lk: lk.mode_is_offboard(), 5.0)
+            assert link.commands.wait_heartbeat_state(lambda c: c.mode_is_offboard(), 5.0)
             assert link.tel.custom_mode == 4 and link.mode_name() == "GUIDED"

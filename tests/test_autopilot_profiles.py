@@ -129,6 +129,6 @@ def test_a_third_flavour_is_played_by_the_stub_and_flown_by_the_link():
         assert not link.mode_is_offboard() and link.tel.armed
         assert "Failsafe: offboard lost, holding position" in sitl.fleet.vehicles[0].statustexts
         # its land mode descends and disarms on the ground
-        assert link.set_mode("DESCEND") == mavlink.MAV_RESULT_ACCEPTED
+        assert link.commands.set_mode("DESCEND") == mavlink.MAV_RESULT_ACCEPTED
         assert _wait(lambda: not link.tel.armed, 3.0 / 0.7 + 5.0, link)
         assert link.tel.p_ned[2] == pytest.approx(0.0, abs=1e-9) and link.mode_name() == "DESCEND"

@@ -98,7 +98,7 @@ def test_ekf_status_report_is_decoded_outside_the_common_dialect():
                                                    pos_vert_variance=0.3, compass_variance=0.0,
                                                    terrain_alt_variance=0.0).pack(m)
         with VehicleLink("udpout:127.0.0.1:9", flight=True) as link:
-            link.target_system = 3
+            link.receiver.target_system = 3
             for msg in link.mav.parse_buffer(buf):
-                link._handle(msg)
+                link.receiver.handle(msg)
             assert link.tel.ekf_flags == expect  # another system's report is not ours

@@ -112,7 +112,7 @@ def test_forged_signature_does_not_lock_the_vehicle_out_of_the_agent_link():
     tx.signing.timestamp = signing_timestamp_now()
     try:
         with VehicleLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", source_system=3, signing_key=key) as link:
-            link.send_heartbeat()
+            link.port.send_heartbeat()
             _, link_addr = vehicle.recvfrom(65535)  # where the link listens
 
             def hb() -> bytes:

@@ -5,7 +5,10 @@ Calls timed (best of 9 repeats of 20000 calls, microseconds per call):
 - the stub's telemetry packing, `Codec.encode_fast` (#32 LOCAL_POSITION_NED, #31, and #31 signed);
 - the stub's setpoint reading, `Codec.parse_datagram` of one #84, and of #84 + #82 in one datagram;
 - the agent link's setpoint framing, `mavlink_fast.frame_of(#84)`, and its telemetry reading,
-  `mavlink_fast.split_frames` of a #31 + #32 datagram.
+  `mavlink_fast.split_frames` of a #31 + #32 datagram;
+- the agent's per-tick calls on a real `VehicleLink` over loopback UDP: `poll()` of one #31 + #32
+  datagram (its sendto from the peer included), `send_batch([#84, #82])`, and the fields a
+  setpoint is addressed with (`time_boot_ms()`, `target_system`, `target_component`, `autopilot`).
 
     .venv/bin/python tests/bench/bench_framing.py                       # this tree
     .venv/bin/python tests/bench/bench_framing.py --trees OLD NEW       # side by side: NEW / OLD
@@ -47,7 +50,38 @@ def measure() -> dict[str, float]:
         "link frame_of #84": lambda: frame_of(sp84, 3, 1, 191),
         "link split_frames #31+#32": lambda: split_frames(tel, _WANTED),
     }
-    return {name: min(timeit.repeat(f, number=20000, repeat=9)) / 20000 * 1e6 for name, f in cases.items()}
+    res = {name: min(timeit.repeat(f, number=20000, repeat=9)) / 20000 * 1e6 for name, f in cases.items()}
+    res.update(_link_calls(sp84, sp82, tel))
+    return res
+
+
+def _link_calls(sp84, sp82, tel: bytes) -> dict[str, float]:
+    import socket
+
+    from swarm_bridge.mavlink_link import VehicleLink
+
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer.bind(("127.0.0.1", 0))
+    try:
+        with VehicleLink(f"udpout:127.0.0.1:{peer.getsockname()[1]}", source_system=3) as link:
+            link.send_batch([sp84])
+            _, addr = peer.recvfrom(65535)  # where the link listens
+
+            def poll():
+                peer.sendto(tel, addr)
+                link.poll()
+
+            def fields():
+                return link.time_boot_ms(), link.target_system, link.target_component, link.autopilot
+
+            cases = {
+                "link poll #31+#32 datagram": poll,
+                "link send_batch #84+#82": lambda: link.send_batch([sp84, sp82]),
+                "link setpoint address fields": fields,
+            }
+            return {name: min(timeit.repeat(f, number=20000, repeat=9)) / 20000 * 1e6 for name, f in cases.items()}
+    finally:
+        peer.close()
 
 
 def main() -> int:
