@@ -18,7 +18,8 @@ with s the law's edge scale (controllers/law_registry.py: 1/r for `gradient`, 1 
 `bearing_only`), the head sum only for laws with head terms, c = r^2/2 - d*^2/2, and
 R_i^T (p_i - p_j) = r_ij b_ij on an edge measured by i, R_i^T (p_i - p_j) = -R_i^T R_j r_ji b_ji on
 an edge measured by j. `paper_literal` is the seed's printed Eq. (4)/(20) (tail edges only, see
-`controllers.laws.paper_literal`). Each result equals row i of the stacked law to round-off.
+`controllers.laws.paper_literal`). The terms are controllers/law_terms.py's, the stacked kernels'
+own, summed over i's edges: each result equals row i of the stacked law to round-off.
 
 All inputs are flat arrays over agent i's own edges, so they map 1:1 onto bus messages; the
 computation is vectorized over those edges (no Python loop), and `agent_velocity` does no
@@ -36,6 +37,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from . import law_terms as T
 from . import so3
 from .law_registry import LAW_SPECS
 
@@ -169,87 +171,75 @@ def _check_rot(name: str, R: np.ndarray, single: bool = False) -> None:
         raise ValueError(f"AgentInputs.{name}: not a rotation matrix (|R^T R - I| = {err:.2g})")
 
 
-def _sum_cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """sum_k a_k x b_k for (k, 3) arrays, via M = a^T b: (sum a x b)_0 = M12 - M21, etc."""
-    M = a.T @ b
-    return np.array([M[1, 2] - M[2, 1], M[2, 0] - M[0, 2], M[0, 1] - M[1, 0]])
-
-
 def agent_velocity(inputs: AgentInputs, law: str = "gradient", k_bearing: float = 1.0,
                    k_distance: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Agent i's body-frame command (v_body (3,), w_body (3,)) for `law` (see module docstring).
 
-    No validation (hot path): `inputs` must have consistent shapes (see AgentInputs.checked).
+    The law's terms (controllers/law_terms.py) summed over agent i's own edges. No validation
+    (hot path): `inputs` must have consistent shapes (see AgentInputs.checked).
     """
     x = inputs
-    R_i = x.R_i
-    b, bs = x.b_out, x.bstar_out
     spec = LAW_SPECS.get(law)
     if spec is None:
         raise ValueError(f"unknown law {law!r}; expected one of {tuple(LAW_SPECS)}")
-    if spec.seed_printed:
-        return _paper_literal(x, k_bearing, k_distance)
-    if spec.needs_range:
-        s_out, s_in = spec.edge_scale(1.0 / x.r_out), spec.edge_scale(1.0 / x.r_in)
-    else:
-        s_out, s_in = None, None
-    v_body = np.zeros(3)
-    v_world = np.zeros(3)
-    if len(b):
-        # tail: sum s P(b) b* = sum s b* - sum s (b . b*) b
-        dot = np.einsum("ak,ak->a", b, bs)
-        if s_out is None:
-            v_body = bs.sum(axis=0) - dot @ b
-        else:
-            v_body = s_out @ bs - (s_out * dot) @ b
-        v_body *= k_bearing
-        w_body = -k_bearing * _sum_cross(b, bs)  # w_i = -k_b sum b_ij x b*_ij
-    else:
-        w_body = np.zeros(3)
-    bj = x.b_in
-    if len(bj) and spec.head_terms:
-        # head: -k_b sum s_ji R_j P(b_ji) b*_ji (world), rotated by R_i^T at the end
-        bsj = x.bstar_in
-        g = bsj - bj * np.einsum("hk,hk->h", bj, bsj)[:, None]
-        if s_in is not None:
-            g *= s_in[:, None]
-        v_world -= k_bearing * np.einsum("hab,hb->a", x.R_in, g)
-    if len(x.b_dist_out):
-        # tail distance: -k_d c r b_ij  with  c = r^2/2 - d*^2/2  (R_i^T (p_i - p_j) = r b_ij)
-        r = x.r_dist_out
-        cr = (0.5 * (r * r - x.dstar_out * x.dstar_out)) * r
-        v_body = v_body - k_distance * (cr @ x.b_dist_out)
-    if len(x.b_dist_in):
-        # head distance: -k_d c (p_i - p_j) = +k_d c R_j r_ji b_ji (world)
-        r = x.r_dist_in
-        cr = (0.5 * (r * r - x.dstar_in * x.dstar_in)) * r
-        v_world += k_distance * np.einsum("gab,gb->a", x.R_dist_in, cr[:, None] * x.b_dist_in)
-    return v_body + R_i.T @ v_world, w_body
-
-
-def _paper_literal(x: AgentInputs, k_bearing: float, k_distance: float) -> tuple[np.ndarray, np.ndarray]:
-    """The seed's Eq. (4) + Eq. (20) as printed, agent i's row (tail edges only, frames mixed):
-        v_i = sum_{(i,j)} -(1/r) R_i^T P(pbar_ij) b*_ij + sum_{E_D at i} c (p_i - p_other) [world!]
-        w_i = sum_{(i,j)} -R_i^T hat(pbar_ij) b*_ij,   pbar_ij = R_i b_ij.
-    """
+    k_pos, k_rot, k_dist = T.gains(spec, k_bearing, k_distance)
     R_i = x.R_i
-    v_body = np.zeros(3)
-    w_body = np.zeros(3)
-    if len(x.b_out):
-        pbar = x.b_out @ R_i.T  # world unit vectors p_i - p_j
-        bs = x.bstar_out
-        g = bs - pbar * np.einsum("ak,ak->a", pbar, bs)[:, None]
-        v_body = -k_bearing * (R_i.T @ ((1.0 / x.r_out) @ g))
-        w_body = -k_bearing * (R_i.T @ _sum_cross(pbar, bs))
+    dist = len(x.b_dist_out) or len(x.b_dist_in)
+    if spec.seed_printed:
+        # the seed's Eq. (4) / (20) as printed: bearing terms from the world pbar_ij = R_i b_ij
+        # and the body b*_ij, rotated by R_i^T once summed; its distance terms stay world vectors
+        v_world, w_world = _tail_sums(spec, x.b_out @ R_i.T, x, k_pos, k_rot)
+        v_body, w_body = R_i.T @ v_world, R_i.T @ w_world
+        if dist:
+            f_out, f_in_world = _distance_sums(x, k_dist)
+            v_body += R_i @ f_out + f_in_world
+        return v_body, w_body
+    v_body, w_body = _tail_sums(spec, x.b_out, x, k_pos, k_rot)
+    v_world = None  # head terms, world frame
+    if spec.head_terms and len(x.b_in):
+        # -sum_j R_j g_ji, g_ji in the body of j
+        g = T.project(x.b_in, x.bstar_in, _edge_scale(spec, x.r_in))
+        v_world = -k_pos * np.einsum("hab,hb->a", x.R_in, g)
+    if dist:
+        f_out, f_in_world = _distance_sums(x, k_dist)
+        v_body = v_body + f_out
+        v_world = f_in_world if v_world is None else v_world + f_in_world
+    if v_world is not None:
+        v_body = v_body + R_i.T @ v_world
+    return v_body, w_body
+
+
+def _edge_scale(spec, r: np.ndarray) -> np.ndarray | None:
+    """s per bearing edge from ranges r (None for s = 1: the ranges are not read)."""
+    return spec.edge_scale(1.0 / r) if spec.needs_range else None
+
+
+def _tail_sums(spec, b: np.ndarray, x: AgentInputs, k_pos: float, k_rot: float) -> tuple[np.ndarray, np.ndarray]:
+    """(sum_j g_ij, sum_j h_ij) over i's out bearing edges, from b (a, 3) (b_ij, or the seed's
+    pbar_ij) and b*_ij, in the frame of b; k_pos, k_rot from `law_terms.gains`. -> ((3,), (3,))."""
+    if not len(b):
+        return np.zeros(3), np.zeros(3)
+    bs = x.bstar_out
+    g = T.project(b, bs)
+    s = _edge_scale(spec, x.r_out)
+    v = (np.add.reduce(g, axis=0) if s is None else s @ g) * k_pos
+    # b^T b* = sum_j b_ij b*_ij^T: the rotation terms summed before their contraction
+    w = T.cross_of_outer((b.T @ bs).ravel()) * k_rot
+    return v, w
+
+
+def _distance_sums(x: AgentInputs, k_dist: float) -> tuple[np.ndarray, np.ndarray]:
+    """(sum_{(i,j) in E_D} f_ij [body of i], -sum_{(j,i) in E_D} R_j f_ji [world]) with
+    u_ij = r_ij b_ij (body of i) and u_ji = r_ji b_ji (body of j). -> ((3,), (3,))."""
+    f_out, f_in = np.zeros(3), np.zeros(3)
     if len(x.b_dist_out):
         r = x.r_dist_out
-        cr = (0.5 * (r * r - x.dstar_out * x.dstar_out)) * r
-        v_body = v_body + k_distance * (R_i @ (cr @ x.b_dist_out))
+        f_out = (T.distance_factor(r * r, x.dstar_out, k_dist) * r) @ x.b_dist_out
     if len(x.b_dist_in):
         r = x.r_dist_in
-        cr = (0.5 * (r * r - x.dstar_in * x.dstar_in)) * r
-        v_body = v_body - k_distance * np.einsum("gab,gb->a", x.R_dist_in, cr[:, None] * x.b_dist_in)
-    return v_body, w_body
+        c_r = T.distance_factor(r * r, x.dstar_in, k_dist) * r
+        f_in = -np.einsum("gab,gb->a", x.R_dist_in, c_r[:, None] * x.b_dist_in)
+    return f_out, f_in
 
 
 def agent_velocity_r3s1(inputs: AgentInputs, law: str = "gradient", k_bearing: float = 1.0,

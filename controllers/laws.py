@@ -20,9 +20,10 @@ with p (n, 3) world positions, R (n, 3, 3) attitudes body -> world, bearing_edge
 bearing_targets (m, 3) unit b*_ij in the body frame of i, distance_edges (k, 2) int,
 distance_targets (k,) metres.
 
-Implementation: per-edge terms are formed in the world frame (so the head term needs no
-relative-attitude product), summed per agent, and rotated into each agent's body frame once at
-the end. No Python loop over agents or edges. Two equivalent kernels (both tested): small graphs
+Implementation: the law's per-edge terms (written once, in controllers/law_terms.py) are formed in
+the world frame (so the head term needs no relative-attitude product), summed per agent, and
+rotated into each agent's body frame once at the end. No Python loop over agents or edges. Two
+equivalent kernels (both tested), which differ only in how they sum the terms: small graphs
 (n (m + k) < _SMALL) sum with dense one-hot incidence products (fewest numpy calls), larger ones
 with one np.bincount per component over component-major edge arrays (layout rules in
 controllers/edge_arrays.py). `gradient_loop_reference` (controllers/law_reference.py) is the plain
@@ -38,6 +39,7 @@ from typing import Callable
 import numpy as np
 
 from . import law_registry as LR
+from . import law_terms as T
 from . import so3
 from .edge_arrays import (
     _NO_IDS, _NO_VEC, _buf, _check_ids, _edges, _ends, _gather, _matTvec, _rel, _rows, _transpose)
@@ -93,7 +95,7 @@ def _kernel(
     i: np.ndarray,
     j: np.ndarray,
     pbar_w: np.ndarray,
-    s: np.ndarray | None,
+    inv_r: np.ndarray | None,
     bstar_body: np.ndarray,
     RiT: np.ndarray | None,
     di: np.ndarray,
@@ -105,96 +107,63 @@ def _kernel(
     w_bearing: np.ndarray | None,
     w_distance: np.ndarray | None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-edge world-frame terms -> per-agent body velocities (v_body (n, 3), w_body (n, 3)).
+    """The law's terms (controllers/law_terms.py) summed per agent with np.bincount, component-major.
 
     spec: the law (controllers.law_registry). i, j (m,) contiguous tails/heads; pbar_w (3, m)
-    world unit vectors p_i - p_j (measured: R_i b_ij); s (m,) the edge scale, None for s = 1;
-    bstar_body (3, m) b*_ij in the body of i; RiT (9, m) entries of R_i (row-major), or None
-    to gather here; di, dj (k,); u_dist_w (3, k) world p_i - p_j on distance edges; d_star (k,);
-    weights (m,) / (k,) in 0..1 (dropout) or None. May overwrite s, pbar_w and u_dist_w.
+    world unit vectors p_i - p_j (measured: R_i b_ij); inv_r (m,) 1 / r_ij (None if the law
+    reads no range); bstar_body (3, m) b*_ij in the body of i; RiT (9, m) entries of R_i
+    (row-major), or None to gather here; di, dj (k,); u_dist_w (3, k) world p_i - p_j on
+    distance edges; d_star (k,); weights (m,) / (k,) in 0..1 (dropout) or None. May overwrite
+    inv_r. -> (v_body (n, 3), w_body (n, 3)).
     """
     n = R.shape[0]
     m = i.shape[0]
     k = di.shape[0]
     literal = spec.seed_printed
-    # W[c] holds every edge's component c: [tail v | head v | rotation | dist tail | dist head]
-    # (no head block without head terms; the seed's printed law: [tail v | rotation]); bins:
-    # [0, n) tail v, [n, 2n) head v (subtracted), [2n, 3n) rotation sums.
-    nb = 2 if spec.head_terms else 1  # number of v blocks before the rotation block
-    L = (nb + 1) * m + (0 if literal else 2 * k)
+    # W[c] holds every edge's component c: [tail g | head g | rotation h | dist f tail | dist f
+    # head] (no head block without head terms); bins: [0, n) tail g and f, [n, 2n) head g and f
+    # (subtracted), [2n, 3n) rotation; the seed's printed distance terms, added to the body
+    # velocity unrotated, go to [3n, 4n) and [4n, 5n) (subtracted) instead.
+    nb = 2 if spec.head_terms else 1  # number of g blocks before the rotation block
+    k_pos, k_rot, k_dist = T.gains(spec, k_bearing, k_distance)
+    L = (nb + 1) * m + 2 * k
     W = _buf("W", (3, L))
     base = _buf("base", (L,), np.intp)
     if m:
         if literal:
-            # Eq. (4) as printed, tail edges only, frames mixed as in the seed:
-            #   v_i = sum -(1/r) R_i^T P(pbar_ij) b*_ij,  w_i = sum -R_i^T hat(pbar_ij) b*_ij
-            # with b*_ij (body) fed to world-frame matrices. R_i^T is common to all of i's tail
-            # edges, so it is applied once to the per-agent sums (the rotation below).
-            bstar = bstar_body
+            bstar = bstar_body  # the seed's frame mixing: world P(pbar), hat(pbar) on body b*
         else:
             if RiT is None:
                 RiT = _transpose("RiT", _rows("Ri", R.reshape(n, 9), i, 9))
-            # b*_ij in the world frame: R_i b*_ij (so that R_i P(b) b* = P(pbar) R_i b*)
+            # R_i b*_ij: the world image of the terms is P(pbar) R_i b* and pbar x R_i b*
             bstar = np.einsum("abm,bm->am", RiT.reshape(3, 3, m), bstar_body, out=_buf("bstar_w", (3, m)))
-        # P(pbar) b* = b* - pbar (pbar . b*): the world image of P(b_ij) b*_ij, times the edge
-        # scale sg = k s (s = 1/r for the gradient: d b / d p_i = R_i^T P(pbar) / r) (weight).
-        dot = np.einsum("km,km->m", pbar_w, bstar, out=_buf("dot", (m,)))
-        gain = -k_bearing if literal else k_bearing  # paper_literal: the seed's sign
-        if s is None:
-            sg = np.full(m, float(gain)) if w_bearing is None else gain * w_bearing
-        else:
-            sg = np.multiply(s, gain, out=s)
-            if w_bearing is not None:
-                sg *= w_bearing
-        g = W[:, :m]
-        np.multiply(bstar, sg, out=g)
-        dot *= sg
-        pbar_dot = np.multiply(pbar_w, dot, out=_buf("tmp3", (3, m)))
-        g -= pbar_dot
+        sg = T.edge_gain(k_pos, spec.edge_scale(inv_r), w_bearing)
+        T.project(pbar_w, bstar, sg, axis=0, out=W[:, :m],
+                  dot_out=_buf("dot", (m,)), tmp=_buf("tmp3", (3, m)))
         base[:m] = i
         if spec.head_terms:
-            W[:, m : 2 * m] = g  # head term: the opposite world vector at j (bins subtracted)
+            W[:, m : 2 * m] = W[:, :m]  # the head's g: the same world vector, its bins subtracted
             np.add(j, n, out=base[m : 2 * m])
-        # rotation: w_i = -k sum b_ij x b*_ij  <=>  R_i w_i = -k sum pbar_ij x (R_i b*_ij)
-        a0, a1, a2 = pbar_w
-        b0, b1, b2 = bstar
-        h = W[:, nb * m : (nb + 1) * m]
-        t = _buf("tmp1", (m,))
-        for (x1, y1, x2, y2), hc in zip(((a1, b2, a2, b1), (a2, b0, a0, b2), (a0, b1, a1, b0)), h):
-            np.multiply(x1, y1, out=hc)  # 3 components, not a loop over edges
-            hc -= np.multiply(x2, y2, out=t)
-        if w_bearing is None:
-            h *= -k_bearing
-        else:
-            h *= -k_bearing * w_bearing
+        h = T.cross(pbar_w, bstar, axis=0, out=W[:, nb * m : (nb + 1) * m], tmp=_buf("tmp1", (m,)))
+        h *= T.edge_gain(k_rot, None, w_bearing)
         np.add(i, 2 * n, out=base[nb * m : (nb + 1) * m])
-    dist_lit = None
     if k:
-        # -grad_{p_i} 1/2 (z^2/2 - d*^2/2)^2 = -(z^2/2 - d*^2/2) (p_i - p_j), opposite at j.
-        c = -k_distance * (0.5 * np.einsum("km,km->m", u_dist_w, u_dist_w) - 0.5 * d_star * d_star)
-        if w_distance is not None:
-            c = c * w_distance
-        if literal:
-            # Eq. (20)'s distance term as printed: + E^T J(e)^T (d - d*), the sign of ascent, a
-            # world-frame vector added to the body-frame velocity (so not rotated below).
-            t = -c * u_dist_w
-            dist_lit = np.empty((3, n))
-            dbase = np.concatenate([di, dj + n])
-            for comp in range(3):  # 3 components, not a loop over edges
-                S = np.bincount(dbase, np.concatenate([t[comp], t[comp]]), minlength=2 * n)
-                np.subtract(S[:n], S[n:], out=dist_lit[comp])
-        else:
-            o = (nb + 1) * m
-            np.multiply(u_dist_w, c, out=W[:, o : o + k])
-            W[:, o + k :] = W[:, o : o + k]
-            base[o : o + k] = di
-            np.add(dj, n, out=base[o + k :])
+        c = T.distance_factor(T.dot(u_dist_w, u_dist_w, axis=0), d_star,
+                              T.edge_gain(k_dist, None, w_distance))
+        o = (nb + 1) * m
+        np.multiply(u_dist_w, c, out=W[:, o : o + k])
+        W[:, o + k :] = W[:, o : o + k]
+        np.add(di, 3 * n if literal else 0, out=base[o : o + k])
+        np.add(dj, 4 * n if literal else n, out=base[o + k :])
     # VW[0] = world v sums (tail - head), VW[1] = world rotation sums; component-major (2, 3, n)
     VW = np.empty((2, 3, n))
+    dist_lit = np.empty((3, n)) if literal and k else None
     for comp in range(3):  # 3 components, not a loop over edges
-        S = np.bincount(base, W[comp], minlength=3 * n)
+        S = np.bincount(base, W[comp], minlength=(5 if dist_lit is not None else 3) * n)
         np.subtract(S[:n], S[n : 2 * n], out=VW[0, comp])
-        VW[1, comp] = S[2 * n :]
+        VW[1, comp] = S[2 * n : 3 * n]
+        if dist_lit is not None:
+            np.subtract(S[3 * n : 4 * n], S[4 * n :], out=dist_lit[comp])
     # body = R^T world, for both at once, component-major: out[q, a, :] = sum_b R[:, b, a] VW[q, b, :]
     # (an elementwise einsum over contiguous rows: a batched matmul of 1000 3x3 blocks would go
     # through BLAS once per block, with its threading overhead)
@@ -212,59 +181,53 @@ def _kernel(
 # bincount kernel: every numpy call costs ~1 us, and a simulation step of a small formation is
 # dominated by call count (cube8: n = 8, m = 32).
 _SMALL = 5_000
-_EPS3 = np.zeros((3, 3, 3))
-_EPS3[0, 1, 2] = _EPS3[1, 2, 0] = _EPS3[2, 0, 1] = 1.0
-_EPS3[0, 2, 1] = _EPS3[2, 1, 0] = _EPS3[1, 0, 2] = -1.0
-_EPS9T = np.ascontiguousarray(_EPS3.reshape(3, 9).T)  # (9, 3): outer(a, b).ravel() @ _EPS9T = a x b
 
 
-def _small_kernel(spec, R, be, pbar_w, s, bstar_body, Ri, de, u_dist_w, d_star, k_bearing, k_distance,
+def _small_kernel(spec, R, be, pbar_w, inv_r, bstar_body, Ri, de, u_dist_w, d_star, k_bearing, k_distance,
                   w_bearing, w_distance):
-    """Same result as `_kernel` for small graphs, row-major (m, 3), dense incidence products.
+    """The law's terms (controllers/law_terms.py) summed per agent with dense incidence products.
 
-    be (m, 2), pbar_w (m, 3) world, s (m,) edge scale or None (s = 1), bstar_body (m, 3), Ri
-    (m, 3, 3) or None, de (k, 2), u_dist_w (k, 3) world, d_star (k,).
+    Same result as `_kernel`, row-major: be (m, 2), pbar_w (m, 3) world, inv_r (m,) 1 / r or
+    None (no range read; may be overwritten), bstar_body (m, 3), Ri (m, 3, 3) or None, de (k, 2),
+    u_dist_w (k, 3) world, d_star (k,).
     """
     n = R.shape[0]
     m, k = be.shape[0], de.shape[0]
     literal = spec.seed_printed
+    k_pos, k_rot, k_dist = T.gains(spec, k_bearing, k_distance)
     VW = np.zeros((n, 2, 3))  # world sums: [:, 0] velocity, [:, 1] rotation
     if m:
+        # R_i b*_ij (the seed's printed law: b*_ij as it is, its frame mixing)
         bstar = bstar_body if literal else np.einsum("mab,mb->ma", R[be[:, 0]] if Ri is None else Ri, bstar_body)
-        gain = -k_bearing if literal else k_bearing
-        sg = gain if s is None else gain * s
-        if w_bearing is not None:
-            sg = sg * w_bearing
-        if np.ndim(sg):
-            sg = sg[:, None]
-        # P(pbar) b* (scaled): tail +g, head -g (with head terms); rotation -k pbar x b*
-        g = sg * (bstar - pbar_w * np.einsum("mk,mk->m", pbar_w, bstar)[:, None])
-        # sum_tail pbar x b* = eps_abc (sum_tail pbar_b b*_c): outer products summed per agent
-        outer = (pbar_w[:, :, None] * bstar[:, None, :]).reshape(m, 9)
-        if w_bearing is not None:
-            outer *= w_bearing[:, None]
+        g = T.project(pbar_w, bstar, T.edge_gain(k_pos, spec.edge_scale(inv_r), w_bearing))
+        # rotation: per-agent sums of the outer products pbar b*^T, contracted once
+        O = T.outer(pbar_w, bstar)
+        wr = T.edge_gain(k_rot, None, w_bearing)
+        weighted = isinstance(wr, np.ndarray)
+        if weighted:
+            O *= wr[:, None]
         E = np.zeros((n, m))
         ar = np.arange(m)
         E[be[:, 0], ar] = 1.0
-        VW[:, 1] = (E @ outer) @ _EPS9T
-        VW[:, 1] *= -k_bearing
+        VW[:, 1] = T.cross_of_outer(E @ O)
+        if not weighted:
+            VW[:, 1] *= wr
         if spec.head_terms:
             E[be[:, 1], ar] = -1.0
         VW[:, 0] = E @ g
     dist_lit = None
     if k:
-        c = -k_distance * (0.5 * np.einsum("kc,kc->k", u_dist_w, u_dist_w) - 0.5 * d_star * d_star)
-        if w_distance is not None:
-            c = c * w_distance
+        c = T.distance_factor(T.dot(u_dist_w, u_dist_w), d_star,
+                              T.edge_gain(k_dist, None, w_distance))
         ED = np.zeros((n, k))
         ar = np.arange(k)
         ED[de[:, 0], ar] = 1.0
         ED[de[:, 1], ar] = -1.0
-        t = ED @ (c[:, None] * u_dist_w)
+        f = ED @ (c[:, None] * u_dist_w)
         if literal:
-            dist_lit = -t  # Eq. (20) as printed: ascent, world vector added to the body velocity
+            dist_lit = f  # the seed's Eq. (20): a world vector added to the body velocity
         else:
-            VW[:, 0] += t
+            VW[:, 0] += f
     out = np.matmul(VW, R)  # out[a, q] = (R_a^T VW[a, q])^T
     v_body, w_body = out[:, 0], out[:, 1]
     if dist_lit is not None:
@@ -283,14 +246,14 @@ def _law(spec: LawSpec):
             _check_ids(be, n, "bearing_edges")
             _check_ids(de, n, "distance_edges")
             u = p[be[:, 0]] - p[be[:, 1]]
-            r = np.sqrt(np.einsum("mk,mk->m", u, u))
+            r = np.sqrt(T.dot(u, u))
             wb = None
             if not r.all():  # coincident agents: no bearing; drop the edge (weight 0), never 0/0
                 wb = (r > 0).astype(float)
                 r = np.where(r > 0, r, 1.0)
             d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
             u_d = p[de[:, 0]] - p[de[:, 1]] if len(de) else _NO_VEC.T
-            return _small_kernel(spec, R, be, u / r[:, None], spec.edge_scale(1.0 / r),
+            return _small_kernel(spec, R, be, u / r[:, None], 1.0 / r if spec.needs_range else None,
                                  np.asarray(bearing_targets, dtype=float).reshape(-1, 3), None, de,
                                  u_d, d_star, k_bearing, k_distance, wb, None)
         i, j = _ends(be, n, "bearing_edges")
@@ -312,7 +275,7 @@ def _law(spec: LawSpec):
         pbar_w = np.multiply(u, inv_r, out=u)
         bt = _transpose("bstar_body", np.asarray(bearing_targets, dtype=float).reshape(-1, 3))
         d_star = np.zeros(0) if distance_targets is None else np.asarray(distance_targets, dtype=float).reshape(-1)
-        return _kernel(spec, R, i, j, pbar_w, spec.edge_scale(inv_r), bt,
+        return _kernel(spec, R, i, j, pbar_w, inv_r, bt,
                        None, di, dj, u_dist, d_star, k_bearing, k_distance, wb, None)
 
     law.__name__ = spec.name
@@ -409,12 +372,12 @@ def from_measurements(
         _check_ids(de, n, "distance_edges")
         Ri = R[be[:, 0]]
         pbar_w = np.einsum("mab,mb->ma", Ri, np.asarray(b_body, dtype=float).reshape(-1, 3))  # R_i b_ij
-        s = spec.edge_scale(1.0 / np.asarray(r, dtype=float).reshape(-1)) if spec.needs_range else None
+        inv_r = 1.0 / np.asarray(r, dtype=float).reshape(-1) if spec.needs_range else None
         if u_dist_body is None or len(de) == 0:
             u_d = np.zeros((len(de), 3))
         else:
             u_d = np.einsum("kab,kb->ka", R[de[:, 0]], np.asarray(u_dist_body, dtype=float).reshape(-1, 3))
-        return _small_kernel(spec, R, be, pbar_w, s, np.asarray(bearing_targets, dtype=float).reshape(-1, 3), Ri,
+        return _small_kernel(spec, R, be, pbar_w, inv_r, np.asarray(bearing_targets, dtype=float).reshape(-1, 3), Ri,
                              de, u_d, d_star, k_bearing, k_distance, wb, wd)
     i, j = _ends(be, n, "bearing_edges")
     di, dj = _ends(de, n, "distance_edges")
@@ -423,14 +386,14 @@ def from_measurements(
     RiT = _transpose("RiT", _rows("Ri", R9, i, 9))
     b_cm = _transpose("b_body", np.asarray(b_body, dtype=float).reshape(-1, 3))
     pbar_w = np.einsum("abm,bm->am", RiT.reshape(3, 3, m), b_cm, out=_buf("pbar", (3, m)))  # R_i b_ij
-    s = spec.edge_scale(1.0 / np.asarray(r, dtype=float).reshape(-1)) if spec.needs_range else None
+    inv_r = 1.0 / np.asarray(r, dtype=float).reshape(-1) if spec.needs_range else None
     if u_dist_body is None or k == 0:
         u_d = np.zeros((3, k))
     else:
         Rd = np.ascontiguousarray(np.take(R9, di, axis=0).T).reshape(3, 3, k)
         u_d = np.einsum("abk,bk->ak", Rd, np.asarray(u_dist_body, dtype=float).reshape(-1, 3).T)
     bt = _transpose("bstar_body", np.asarray(bearing_targets, dtype=float).reshape(-1, 3))
-    return _kernel(spec, R, i, j, pbar_w, s, bt, RiT, di, dj, u_d, d_star, k_bearing, k_distance, wb, wd)
+    return _kernel(spec, R, i, j, pbar_w, inv_r, bt, RiT, di, dj, u_d, d_star, k_bearing, k_distance, wb, wd)
 
 
 # ------------------------------------------------------------------ R^3 x S^1 (multirotors)
