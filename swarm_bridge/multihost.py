@@ -124,7 +124,7 @@ class MultiHostRehearsal(procs.StartStop):
             raise UserError(f"--autopilot {cfg.autopilot!r}: one of {', '.join(autopilot_profiles.NAMES)}")
         prof = autopilot_profiles.profile(cfg.autopilot)
         if (prof.setpoint_loss_failsafe and cfg.speedup > 2.0) or (prof.yaw_behavior_param and cfg.airframe == "rigid-body"):
-            # these need vehicle parameters set over MAVLink before flight (Rehearsal.vehicle_params)
+            # these need vehicle parameters set over MAVLink before flight (swarm_bridge.rehearsal_params)
             raise UserError("--hosts: PX4 above --speedup 2 and ArduPilot rigid-body need vehicle parameters; "
                             "not supported across hosts yet")
         self.cfg = cfg

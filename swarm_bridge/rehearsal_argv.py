@@ -1,36 +1,65 @@
-"""The command lines, bus settings and vehicle parameters of a rehearsal's children.
+"""The command lines of a rehearsal's children and their bus settings: `ChildArgs`, pure (it
+starts nothing; the only files it writes are the children's bus config files and the scenario
+with overrides, in the run directory).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable, Sequence
 
-from controllers.scenario import load_scenario
-from swarm_bridge import autopilot_profiles
+from controllers.geodesy import Geodetic
+from controllers.scenario import Scenario, load_scenario
 
+from .agent_hosts import agent_groups
 from .rehearsal_children import child_argv
-from .rehearsal_config import dump_toml, scenario_toml
+from .rehearsal_config import RehearsalConfig, dump_toml, scenario_toml
 
 
-class RehearsalArgv:
-    """What `Rehearsal` hands its children (a mixin: it reads the configuration, scenario, run
-    directory and bus security `Rehearsal.__init__` sets up).
-    """
+def scenario_file(cfg: RehearsalConfig, scenario: Scenario, run_dir: Path) -> str:
+    """The scenario argument for children: as given, or a TOML with the --law override applied."""
+    if cfg.law is None:
+        return cfg.scenario
+    from controllers.scenario import tomllib  # tomli on Python 3.10
 
-    def _scenario_file(self) -> str:
-        """The scenario argument for children: as given, or a TOML with the overrides applied."""
-        if self.cfg.law is None:
-            return self.cfg.scenario
-        from controllers.scenario import tomllib  # tomli on Python 3.10
+    doc = tomllib.loads(scenario_toml(scenario))
+    doc.setdefault("control", {})["law"] = cfg.law
+    path = run_dir / f"{scenario.name}-{cfg.law}.toml"
+    path.write_text(dump_toml(doc))
+    load_scenario(path)  # the children must parse it exactly as we do
+    return str(path)
 
-        doc = tomllib.loads(scenario_toml(self.scenario))
-        doc.setdefault("control", {})["law"] = self.cfg.law
-        path = self.run_dir / f"{self.scenario.name}-{self.cfg.law}.toml"
-        path.write_text(dump_toml(doc))
-        load_scenario(path)  # the children must parse it exactly as we do
-        return str(path)
 
-    def _common_bus_args(self, role: str) -> list[str]:
+def stub_url(base_port: int, i: int) -> str:
+    """The MAVLink connection string of the stub's vehicle i (every client of its port is answered)."""
+    return f"udpout:127.0.0.1:{base_port + i}"
+
+
+def origin_text(o: Geodetic) -> str:
+    """`lat,lon,alt` as the children's --origin takes it."""
+    return f"{o.lat_deg:.8f},{o.lon_deg:.8f},{o.alt_m:.3f}"
+
+
+class ChildArgs:
+    """The argv of every child of one rehearsal: agents (alone, or k hosted in one process),
+    the stub SITL, the recorder and the ground-station sensors, each with its bus role's
+    settings (`hub_endpoint`, `creds` and `recorder_zid` are the hub's, set when it opens)."""
+
+    def __init__(self, cfg: RehearsalConfig, scenario: Scenario, scenario_arg: str, run_id: str, run_dir: Path):
+        self.cfg = cfg
+        self.scenario = scenario
+        self.scenario_arg = scenario_arg
+        self.run_id = run_id
+        self.run_dir = run_dir
+        self.groups = agent_groups(scenario.n, cfg.agents_per_process)
+        self.group_of = {i: g for g in self.groups for i in g}
+        self.hub_endpoint: str | None = None
+        self.creds = None  # RunCredentials of this run's bus (None: bus_auth "none")
+        self.recorder_zid: str | None = None  # the recorder's zenoh id (the hub batches towards it)
+        self._bus_configs: dict[str, str] = {}  # role -> its client config file
+
+    # ------------------------------------------------------------ bus
+    def bus_args(self, role: str) -> list[str]:
         """--zenoh-connect, --run-id and (with bus security or a user config) --zenoh-config of
         the child with bus `role` (see swarm_bridge.bus.security)."""
         args = ["--zenoh-connect", self.hub_endpoint, "--run-id", self.run_id]
@@ -57,70 +86,73 @@ class RehearsalArgv:
         self._bus_configs[role] = str(path)
         return str(path)
 
-    def agent_argv(self, i: int) -> list[str]:
-        """The process of agent i's group: `swarm-bridge agent --id I`, or `--ids A-B` for a host."""
-        ids = self._group_of[i]
+    # ------------------------------------------------------------ children
+    def agent(self, i: int, url_of: Callable[[int], str]) -> list[str]:
+        """The process of agent i's group: `swarm-bridge agent --id I`, or `--ids A-B` for a host;
+        url_of(j): agent j's MAVLink connection string."""
+        ids = self.group_of[i]
         if len(ids) > 1:
             from swarm_bridge.bus.security import host_role
 
-            who = ["--ids", f"{ids[0]}-{ids[-1]}", *(a for j in ids for a in ("--mavlink", self.mavlink_url(j))),
-                   *self._common_bus_args(host_role(ids))]
+            who = ["--ids", f"{ids[0]}-{ids[-1]}", *(a for j in ids for a in ("--mavlink", url_of(j))),
+                   *self.bus_args(host_role(ids))]
         else:
-            who = ["--id", str(i), "--mavlink", self.mavlink_url(i), *self._common_bus_args(f"agent-{i}")]
+            who = ["--id", str(i), "--mavlink", url_of(i), *self.bus_args(f"agent-{i}")]
         return child_argv("swarm-bridge", "agent", "--scenario", self.scenario_arg, *who,
                           "--mode", self.cfg.airframe, "--arm",
                           "--connect-timeout", repr(float(self.cfg.ready_timeout) + 30.0), *self.cfg.extra_agent_args)
 
-    def sitl_argv(self) -> list[str]:
-        return child_argv("swarm-sitl", self.scenario_arg, "--base-port", str(self.base_port),
-                          "--autopilot", self.cfg.autopilot, "--airframe", self.cfg.airframe,
-                          "--speedup", repr(float(self.cfg.speedup)), "--seed", str(self.cfg.seed), "--stats",
-                          *self._common_bus_args("sensors"),
-                          *(["--max-catchup", repr(float(self.cfg.sitl_max_catchup_s))] if self.cfg.sitl_max_catchup_s else []),
-                          "--clock-hz", repr(float(self.cfg.sitl_clock_hz)),
-                          *self.cfg.extra_sitl_args)
+    def flight_agent(self, i: int, url: str, origin: Geodetic) -> list[str]:
+        """Agent i flying the whole mission (swarm_bridge.flight) from the ground, about `origin`."""
+        return child_argv("swarm-bridge", "agent", "--scenario", self.scenario_arg, "--id", str(i),
+                          "--mavlink", url, *self.bus_args(f"agent-{i}"), "--mode", self.cfg.airframe,
+                          "--flight", f"--origin={origin_text(origin)}",
+                          "--connect-timeout", repr(float(self.cfg.ready_timeout)), *self.cfg.extra_agent_args)
 
-    def recorder_argv(self) -> list[str]:
+    def sitl(self, base_port: int, on_ground_about: Geodetic | None = None) -> list[str]:
+        """The stub SITL; `on_ground_about`: playing a real autopilot the way it runs (on the
+        ground, disarmed, each vehicle's local frame about its own home, no truth-fed sensors and
+        no Clock: every measurement comes from its telemetry) about that shared origin."""
+        c = self.cfg
+        argv = child_argv("swarm-sitl", self.scenario_arg, "--base-port", str(base_port),
+                          "--autopilot", c.autopilot, "--airframe", c.airframe,
+                          "--speedup", repr(float(c.speedup)), "--seed", str(c.seed), "--stats",
+                          *self.bus_args("sensors"),
+                          *(["--max-catchup", repr(float(c.sitl_max_catchup_s))] if c.sitl_max_catchup_s else []),
+                          "--clock-hz", repr(float(c.sitl_clock_hz)), *c.extra_sitl_args)
+        if on_ground_about is not None:
+            argv += ["--on-ground", "--local-frame", "home", "--no-sensors", "--no-clock",
+                     f"--origin={origin_text(on_ground_about)}"]
+        return argv
+
+    def sensors(self, urls: Sequence[str], origin: Geodetic, prefix: list[str] | None = None) -> list[str]:
+        """The ground-station sensors (`swarm-bridge sensors`): vehicle i's pose from its own
+        link urls[i], in one NED frame about `origin`. prefix: a different command (tests)."""
+        vehicles = [a for i, url in enumerate(urls) for a in ("--vehicle", f"{i}={url}")]
+        return [*(prefix or child_argv("swarm-bridge", "sensors")), self.scenario_arg, *vehicles,
+                f"--origin={origin_text(origin)}", *self.bus_args("sensors"), "--seed", str(self.cfg.seed)]
+
+    def recorder(self) -> list[str]:
         extra = (["--viewer"] if self.cfg.viewer else []) + (
             ["--serve", str(self.cfg.serve_port)] if self.cfg.serve_port is not None else [])
         if self.recorder_zid is not None:
             extra += ["--zenoh-id", self.recorder_zid]
-        return child_argv("swarm-bridge", "record", "--rrd", str(self.rrd_path), *self._common_bus_args("recorder"),
+        return child_argv("swarm-bridge", "record", "--rrd", str(self.rrd_path), *self.bus_args("recorder"),
                           "--scenario", self.scenario_arg, *extra)
 
-    def recorder_env(self) -> dict[str, str]:
-        """Extra environment of the recorder: its nice increment, its ZENOH_RUNTIME."""
+    def recorder_env(self, inherited: dict[str, str]) -> dict[str, str]:
+        """Extra environment of the recorder: its nice increment, its ZENOH_RUNTIME (unless the
+        children's `inherited` environment sets one)."""
         env = {}
         if self.cfg.recorder_nice:
             env["SWARM_BRIDGE_NICE"] = str(self.cfg.recorder_nice)
-        if self.cfg.recorder_zenoh_runtime and "ZENOH_RUNTIME" not in self.sup.env:
+        if self.cfg.recorder_zenoh_runtime and "ZENOH_RUNTIME" not in inherited:
             env["ZENOH_RUNTIME"] = self.cfg.recorder_zenoh_runtime
         return env
 
     @property
     def rrd_path(self) -> Path:
         return Path(self.cfg.rrd) if self.cfg.rrd else self.run_dir / "rehearsal.rrd"
-
-    def vehicle_params(self) -> dict[str, float]:
-        """Parameters the rehearsal sets on every simulated vehicle before flight (as an operator
-        would with a ground station): ArduCopter with the rigid-body airframe gets
-        WP_YAW_BEHAVIOR = 0, so its heading follows the agent's body rates instead of turning to
-        face the direction of travel (velocity setpoints with yaw ignored, type_mask 3527). PX4 at
-        --speedup X > 2 gets COM_OF_LOSS_T = X / 2 s (0.5 s of wall time at the nominal speedup)
-        unless cfg.scale_offboard_timeout is False."""
-        params: dict[str, float] = {}
-        prof = autopilot_profiles.profile(self.cfg.autopilot)
-        if prof.yaw_behavior_param is not None and self.cfg.airframe == "rigid-body":
-            params[prof.yaw_behavior_param] = 0.0
-        if prof.setpoint_loss_failsafe and self.cfg.scale_offboard_timeout and self.cfg.speedup > 2.0:
-            # PX4's offboard-loss timeout (1 s sim) shrinks to 0.2 s of wall time at speedup 5, less
-            # than a loaded host stalls a process: keep the wall-clock tolerance of speedup 2
-            params[prof.setpoint_timeout_param] = self.cfg.speedup / 2.0
-        return params
-
-    def mavlink_url(self, i: int) -> str:
-        """Agent i's MAVLink connection string (the bench overrides it to put a tap in between)."""
-        return f"udpout:127.0.0.1:{self.base_port + i}"
 
     def agent_stop_grace(self) -> float | None:
         """A whole flight lands on the stop request: the mission's land timeout (else the default)."""

@@ -1,11 +1,14 @@
 """What a rehearsal takes: `RehearsalConfig` (everything `swarm-bridge rehearse` accepts), the choices
-it validates, the scenario written back as TOML for the children, and `RehearsalError`.
+it validates (`check_config`), its run directory (`open_run_dir`), the scenario written back as TOML
+for the children, and `RehearsalError`.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
+import tempfile
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -14,6 +17,7 @@ from typing import Any
 from controllers.law_registry import LAW_SPECS
 from controllers.scenario import Scenario
 from swarm_bridge import autopilot_profiles
+from swarm_bridge.errors import UserError
 
 
 AUTOPILOTS = autopilot_profiles.NAMES
@@ -111,3 +115,59 @@ def scenario_toml(scn: Scenario) -> str:
         name = scn.source[len("<builtin "):-1]
         return (resources.files("controllers") / "scenarios" / f"{name}.toml").read_text()
     return Path(scn.source).read_text()
+
+
+def _positive(value: Any) -> bool:
+    return value > 0 and math.isfinite(value)
+
+
+def check_config(cfg: RehearsalConfig) -> None:
+    """UserError (one line naming the option) for a configuration no rehearsal can run, before
+    anything starts."""
+    if cfg.autopilot not in AUTOPILOTS:
+        raise UserError(f"--autopilot {cfg.autopilot!r}: one of {', '.join(AUTOPILOTS)}")
+    if cfg.airframe not in AIRFRAMES:
+        raise UserError(f"--airframe {cfg.airframe!r}: one of {', '.join(AIRFRAMES)}")
+    if cfg.law is not None and cfg.law not in LAWS:
+        raise UserError(f"--law {cfg.law!r}: one of {', '.join(LAWS)}")
+    if not _positive(cfg.speedup):
+        raise UserError(f"--speedup {cfg.speedup!r}: must be a positive number")
+    if cfg.duration is not None and not _positive(cfg.duration):
+        raise UserError(f"--duration {cfg.duration!r}: must be a positive number of sim seconds")
+    if cfg.until_converged_s is not None and not _positive(cfg.until_converged_s):
+        raise UserError(f"--until-converged {cfg.until_converged_s!r}: must be a positive number of sim seconds")
+    from swarm_bridge.bus.security import AUTH_MODES
+
+    if cfg.bus_auth not in AUTH_MODES:
+        raise UserError(f"--bus-auth {cfg.bus_auth!r}: one of {', '.join(AUTH_MODES)}")
+    if cfg.zenoh_config is not None:
+        from swarm_bridge.bus.session import zenoh_config
+
+        conf = zenoh_config(mode="router", config_file=cfg.zenoh_config)  # BusError (one line) before anything starts
+        usrpwd = json.loads(conf.get_json("transport/auth/usrpwd"))
+        if cfg.bus_auth == "none" and usrpwd.get("user") and not usrpwd.get("dictionary_file"):
+            # the hub (a router) would refuse every client: nothing would flow
+            raise UserError(f"--zenoh-config {cfg.zenoh_config}: transport/auth/usrpwd has a user but no "
+                            "dictionary_file, so the hub could authenticate no client (add one, or use --bus-auth)")
+    if cfg.record and cfg.rrd is not None:
+        parent = Path(cfg.rrd).resolve().parent
+        if not parent.is_dir() or not os.access(parent, os.W_OK):
+            raise UserError(f"--rrd {cfg.rrd}: directory {parent} does not exist or is not writable")
+    if cfg.serve_port is not None:
+        from .rehearsal_children import _check_tcp_port_free
+
+        _check_tcp_port_free(cfg.serve_port, "--serve")
+
+
+def open_run_dir(cfg: RehearsalConfig) -> Path:
+    """cfg.run_dir, created if needed, or a fresh temporary directory; UserError if unusable."""
+    if cfg.run_dir and (Path(cfg.run_dir).exists() and not Path(cfg.run_dir).is_dir()):
+        raise UserError(f"--run-dir {cfg.run_dir}: exists and is not a directory")
+    run_dir = Path(cfg.run_dir) if cfg.run_dir else Path(tempfile.mkdtemp(prefix="swarm-rehearse-"))
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"--run-dir {cfg.run_dir}: cannot create: {e.strerror or e}") from None
+    if not os.access(run_dir, os.W_OK | os.X_OK):
+        raise UserError(f"--run-dir {cfg.run_dir}: not writable")
+    return run_dir

@@ -330,7 +330,7 @@ def test_stalled_telemetry_holds_that_vehicle_and_recovers(flight):
 @need_ardupilot
 def test_killed_autopilot_the_others_fly_on(flight):
     rh = flight
-    ap = rh.fleet.children[KILLED]
+    ap = rh.vehicles.fleet.children[KILLED]
     assert os.readlink(f"/proc/{ap.pid}/exe").endswith("arducopter")
     t_kill = time.time()
     os.kill(ap.pid, signal.SIGKILL)

@@ -101,7 +101,7 @@ def test_defaults_refuse_strangers_and_drop_another_agents_forgeries(tmp_path):
         mallory = open_session("client", connect=[rh.hub_endpoint],
                                overrides=security.client_overrides(rh.creds, "agent-1"))
         flood = threading.Thread(target=_flood, args=(mallory, rh.run_id, scn,
-                                                      lambda: max(rh.t_sim_clock, 0.0), stop, sent), daemon=True)
+                                                      lambda: max(rh.monitor.t_sim_clock, 0.0), stop, sent), daemon=True)
         flood.start()
         try:
             rh.run()

@@ -8,6 +8,7 @@ import pytest
 from controllers.scenario import load_scenario
 from swarm_bridge.cli import main as cli_main
 from swarm_bridge.rehearsal import Rehearsal, RehearsalConfig, dump_toml, scenario_toml
+from swarm_bridge.rehearsal_params import vehicle_params
 
 
 @pytest.mark.parametrize("argv, needle", [
@@ -68,4 +69,4 @@ def test_dump_toml_roundtrips_every_value_kind(tmp_path):
 def test_vehicle_params_before_flight(autopilot, airframe, speedup, want, tmp_path):
     rh = Rehearsal(RehearsalConfig("tetra4", autopilot=autopilot, airframe=airframe, speedup=speedup,
                                    record=False, run_dir=str(tmp_path)))
-    assert rh.vehicle_params() == want
+    assert vehicle_params(rh.cfg) == want

@@ -94,7 +94,7 @@ def test_malformed_payloads_dropped_and_counted(rh):
         cam([float("nan"), 0.0, 0.0]),  # NaN bearing
     ]
     for g in garbage:
-        rh.publish_raw(keys.camera(run, 0), g)
+        rh.hub.put(keys.camera(run, 0), g)  # through the hub
     t_sent = time.time()
     want = before.rejected + len(garbage)
     assert rh.wait_until(lambda: rh.last_state[0].rejected >= want and rh.last_state[0].t_wall > t_sent, 10), \
@@ -135,7 +135,7 @@ def test_killed_agent_vehicle_holds_others_fly_then_it_rejoins(rh):
 
         # restart -> it rejoins
         t_restart = time.time()
-        rh.start_agent(victim, wait=True, timeout=30)
+        rh.agents.start(victim, wait=True, timeout=30)
         assert _probe_until(probe, lambda l: l.mode_is_offboard(), 10), "vehicle 1 not back in OFFBOARD"
         st = _states_after(rh, victim, t_restart, k=10)
         assert st.flags & S.STATE_OFFBOARD and np.all(np.isfinite(st.sp_v_ned))

@@ -50,12 +50,13 @@ try:
     rec = rh.sup.get("recorder")
     print(json.dumps({"endpoint": rh.hub_endpoint, "recorder_pid": rec.pid}), flush=True)
     while not stop.is_set():   # Rehearsal.run()'s loop
-        rh.pump(0.0)
+        rh.monitor.pump(0.0)
         time.sleep(0.01)
 finally:
     rh.stop()
-print(json.dumps({"states_seen": rh.states_seen, "metrics_published": rh.metrics_published,
-                  "rows": len(rh.core.rows), "rejected_at_monitor": rh.rejected_at_monitor,
+m = rh.monitor
+print(json.dumps({"states_seen": m.states_seen, "metrics_published": m.metrics_published,
+                  "rows": len(rh.core.rows), "rejected_at_monitor": m.rejected_at_monitor,
                   "recorder": rh.recorder_counts}), flush=True)
 """
 

@@ -51,7 +51,7 @@ def main(argv=None) -> int:
 
     def sample(rh):
         while not stop.wait(a.every):
-            t = rh.sim_elapsed() if rh.t_first_row is not None else -1.0
+            t = rh.monitor.sim_elapsed() if rh.t_first_row is not None else -1.0
             procs = {"hub": os.getpid()}
             for c in list(rh.sup.children):
                 if c.poll() is None:
