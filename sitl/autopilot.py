@@ -36,6 +36,8 @@ Rules implemented (see /work/shared/reference/mavlink.md):
   has a range (`sitl.commands.COMMANDS`, checked before the handler runs: enums and ids rounded as
   the autopilots cast them, NaN only where it means "default", never inf); out of range -> DENIED.
   HEARTBEAT cannot be stopped or slowed below 1 Hz (DENIED): it is the link's liveness.
+  SET_MESSAGE_INTERVAL is kept per requester (source system/component): a stream runs at the
+  fastest rate any client of the port asked for, off only when every requester turned it off.
 - Every other handled field is bounded by construction (setpoint vectors are finite-checked and
   then limited by the World's max_speed / max_rate; PARAM_SET by each parameter's range). A
   handler that still raised would be a bug: the message is dropped and counted

@@ -97,6 +97,9 @@ class CommandHandler:
         self.modes = vehicle.modes
         self.params = vehicle.params
         self.received: dict[int, int] = {}  # command id -> how many arrived
+        # stream -> {(sysid, compid) of a requester: its interval in us (-1 off, 0 default)}
+        self.intervals: dict[int, dict[tuple[int, int], float]] = {}
+        self._src = (0, 0)  # the sender of the command being handled
 
     def on_command_long(self, m) -> None:
         self.handle(m, m.command, (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7))
@@ -112,6 +115,7 @@ class CommandHandler:
             v.ack(m, cmd, UNSUPPORTED)
             return
         fn, ranges = entry
+        self._src = (m.get_srcSystem(), m.get_srcComponent())
         args = check_params(ranges, p)
         if args is None:  # a parameter out of its range: MAV_RESULT_DENIED ("invalid parameters")
             v.ack(m, cmd, DENIED)
@@ -177,7 +181,14 @@ class CommandHandler:
             # HEARTBEAT is the link's liveness (peers declare a vehicle lost after ~5 missed):
             # one command must not silence it or slow it below 1 Hz
             return DENIED, None
-        tm.set_interval(s, self.i, p[1])
+        # One port serves every client (the agent, the ground-station sensors): each stream runs at
+        # the fastest rate any of them asked for, as if each had a link of its own, so one
+        # client's slower request never starves another.
+        asked = self.intervals.setdefault(s, {})
+        asked[self._src] = p[1]
+        default_us = 1e6 / tm.streams[s].default_hz
+        us = min((default_us if a == 0 else math.inf if a < 0 else a) for a in asked.values())
+        tm.set_interval(s, self.i, -1 if us == math.inf else us)
         return ACCEPTED, None
 
     def request_message(self, p):

@@ -99,6 +99,30 @@ def test_set_message_interval_and_request_message(px4):
     assert command(peer, sitl, 512, 12345, target=2) == 3
 
 
+def test_each_client_gets_at_least_the_rate_it_asked_for(px4):
+    """Two clients of one port (a GCS 255/190 and a companion 1/191): a stream runs at the
+    fastest rate either asked for, and stops only when both turned it off."""
+    sitl, gcs = px4
+    companion = Peer(sitl.base_port + 1, sysid=1, compid=191)
+    try:
+        def count(name: str) -> int:
+            gcs.drain()
+            gcs.got.clear()
+            run_for(sitl, 1.0)
+            return len(gcs.of_type(name))
+
+        assert command(gcs, sitl, 511, 33, 20000, target=2) == 0  # GLOBAL_POSITION_INT 50 Hz
+        assert command(companion, sitl, 511, 33, 100000, target=2) == 0  # the other wants 10 Hz
+        assert count("GLOBAL_POSITION_INT") == 50
+        assert command(gcs, sitl, 511, 33, -1, target=2) == 0  # one turns it off: the other's 10 Hz
+        assert count("GLOBAL_POSITION_INT") == 10
+        companion.drain()  # every client hears every ACK: skip the one addressed to the GCS
+        assert command(companion, sitl, 511, 33, -1, target=2) == 0
+        assert count("GLOBAL_POSITION_INT") == 0
+    finally:
+        companion.close()
+
+
 def test_params_list_read_set(px4):
     sitl, peer = px4
     peer.mav.param_request_list_send(2, 1)
