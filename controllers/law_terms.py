@@ -98,11 +98,13 @@ def project(b: np.ndarray, bstar: np.ndarray, gain=None, *, axis: int = -1, out=
     or pbar_ij and R_i b*_ij in the world); gain: None (1), a float or (m,). dot_out (m,) and
     tmp (shaped like b): scratch. -> the terms, shaped like b (in `out` when given).
     """
-    if out is None and axis:  # row-major, fresh arrays: no out= keywords, the fewest calls
-        g = bstar - b * dot(b, bstar)[:, None]
-    else:
-        d = dot(b, bstar, axis=axis, out=dot_out)
-        g = np.subtract(bstar, np.multiply(b, _along(d, axis), out=tmp), out=out)
+    if out is None and axis:  # row-major, fresh arrays: the fewest calls (`dot`, inlined)
+        g = bstar - b * ((b * bstar) @ _ONES3)[:, None]
+        if gain is not None:
+            g *= gain[:, None] if isinstance(gain, np.ndarray) else gain
+        return g
+    d = dot(b, bstar, axis=axis, out=dot_out)
+    g = np.subtract(bstar, np.multiply(b, _along(d, axis), out=tmp), out=out)
     if gain is not None:
         g *= _along(gain, axis)
     return g

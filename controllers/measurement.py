@@ -56,6 +56,12 @@ class SensorSpec:
     max_range_m: float = math.inf
     dropout: float = 0.0
 
+    @property
+    def exact(self) -> bool:
+        """Noise-free, omnidirectional, unlimited range, no dropout: every measurement, exact."""
+        return (self.sigma_rad == 0 and self.sigma_m == 0 and self.cos_half_fov == -math.inf
+                and self.max_range_m == math.inf and self.dropout == 0)
+
     @classmethod
     def from_config(cls, s) -> "SensorSpec":
         """From a scenario's [sensors] (controllers.scenario.SensorConfig)."""

@@ -10,6 +10,7 @@ import math
 import numpy as np
 
 from . import laws
+from .measurement import SensorSpec
 
 
 def _saturate(v: np.ndarray, w: np.ndarray, runs: int, max_speed: float, max_rate: float,
@@ -103,14 +104,13 @@ def _offset_edges(e: np.ndarray, runs: int, n: int) -> np.ndarray:
 class _Sensors:
     """Noisy / partial measurements for the stacked graph, from one seeded generator."""
 
-    def __init__(self, rng: np.random.Generator, bearing_noise_rad: float, range_noise_m: float,
-                 dropout: float, fov_deg: float, max_range_m: float):
+    def __init__(self, rng: np.random.Generator, spec: SensorSpec):
         self.rng = rng
-        self.sigma_b = float(bearing_noise_rad)
-        self.sigma_r = float(range_noise_m)
-        self.dropout = float(dropout)
-        self.cos_half_fov = math.cos(math.radians(fov_deg) / 2.0) if fov_deg < 360.0 else None
-        self.max_range = float(max_range_m)
+        self.sigma_b = float(spec.sigma_rad)
+        self.sigma_r = float(spec.sigma_m)
+        self.dropout = float(spec.dropout)
+        self.cos_half_fov = None if spec.cos_half_fov == -math.inf else float(spec.cos_half_fov)
+        self.max_range = float(spec.max_range_m)
 
     @property
     def active(self) -> bool:

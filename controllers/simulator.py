@@ -41,6 +41,7 @@ from typing import Any, Callable
 import numpy as np
 
 from . import laws, metrics, so3
+from .measurement import SensorSpec
 from .sim_steps import _exp_so3, _offset_edges, _saturate, _Sensors  # noqa: F401  (tests reach them here)
 
 __all__ = ["SimResult", "simulate", "simulate_scenario", "default_record_every", "memory_estimate", "MODES"]
@@ -160,11 +161,7 @@ def simulate(
     tolerance: float = 1e-3,
     p_target: np.ndarray | None = None,
     mode: str = "se3",
-    bearing_noise_rad: float = 0.0,
-    range_noise_m: float = 0.0,
-    dropout: float = 0.0,
-    fov_deg: float = 360.0,
-    max_range_m: float = math.inf,
+    sensors: SensorSpec | None = None,
     seed: int = 0,
     record_every: int | None = None,
     trajectory: bool = False,
@@ -176,7 +173,8 @@ def simulate(
     p0 (runs, n, 3) or (n, 3) NED m; R0 (runs, n, 3, 3) or (n, 3, 3) body->NED;
     bearing_edges (m, 2), bearing_targets (m, 3) b*_ij in the body frame of i (in r3s1 mode:
     in the yaw-aligned level frame, see `laws.level_bearing_targets`); distance_edges (k, 2),
-    distance_targets (k,) m. law: a key of `laws.LAWS`, or (se3, exact sensors only) a callable
+    distance_targets (k,) m. sensors: the sensor model's parameters (controllers.measurement.SensorSpec;
+    None: exact, full measurements). law: a key of `laws.LAWS`, or (se3, exact sensors only) a callable
     with the laws' signature f(p, R, be, bt, de, dt, k_bearing, k_distance) -> (v_body, w_body). mode: "se3" or "r3s1" (R0 is reduced
     to its yaw). steps = round(duration / dt). Metrics every `record_every` steps (default:
     every 0.1 s, 0.25 s when runs * n > 512) and at the last step. Runs are integrated in
@@ -184,8 +182,9 @@ def simulate(
     runs never interact, so results do not depend on the chunking (noise aside: chunk c draws
     from default_rng([seed, c])). progress(fraction) is called about 100 times.
     """
+    sensors = SensorSpec() if sensors is None else sensors
     if callable(law):
-        if mode != "se3" or bearing_noise_rad or range_noise_m or dropout or fov_deg < 360 or math.isfinite(max_range_m):
+        if mode != "se3" or not sensors.exact:
             raise ValueError("a callable law needs mode='se3' and exact sensors")
     elif law not in laws.LAWS:
         raise ValueError(f"unknown law {law!r} (one of: {', '.join(laws.LAWS)})")
@@ -229,13 +228,12 @@ def simulate(
     )
     t_wall = time.perf_counter()
     for c, (a, b) in enumerate(chunks):
-        sensors = _Sensors(np.random.default_rng([seed, c]), bearing_noise_rad, range_noise_m, dropout,
-                           fov_deg, max_range_m)
+        chunk_sensors = _Sensors(np.random.default_rng([seed, c]), sensors)
         sub = None
         if progress is not None:
             def sub(f, a=a, b=b):
                 progress((a + f * (b - a)) / runs)
-        _integrate(p0[a:b], R0[a:b], sensors, {k: v[a:b] for k, v in series.items()}, p_final[a:b],
+        _integrate(p0[a:b], R0[a:b], chunk_sensors, {k: v[a:b] for k, v in series.items()}, p_final[a:b],
                    R_final[a:b], progress=sub, **common)
     wall = time.perf_counter() - t_wall
     if progress is not None:
@@ -351,10 +349,6 @@ control.max_speed / max_rate are applied (see `_saturate`).
         bt = laws.level_bearing_targets(scenario.p_target, yaw_t, scenario.bearing_edges)
     else:
         bt = scenario.bearing_targets
-    sensor_kw: dict[str, Any] = {}
-    if not ideal_sensors:
-        sensor_kw = dict(bearing_noise_rad=math.radians(s.bearing_noise_deg), range_noise_m=s.range_noise_m,
-                         dropout=s.dropout, fov_deg=s.fov_deg, max_range_m=s.max_range_m)
     result = simulate(
         p0, R0, scenario.bearing_edges, bt, scenario.distance_edges, scenario.distance_targets,
         law=law or c.law, duration=duration or scenario.sim.duration, dt=dt or scenario.sim.dt,
@@ -364,7 +358,7 @@ control.max_speed / max_rate are applied (see `_saturate`).
         per_agent_saturation=saturation == "per_agent",
         tolerance=scenario.sim.tolerance, p_target=scenario.p_target, mode=mode,
         seed=scenario.initial_seed if seed is None else seed, record_every=record_every,
-        trajectory=trajectory, progress=progress, **sensor_kw,
+        sensors=None if ideal_sensors else SensorSpec.from_config(s), trajectory=trajectory, progress=progress,
     )
     result.info.update(scenario=scenario.name, runs_first=first_run)
     return result

@@ -2,11 +2,14 @@
 controllers.law_registry, run in both stacked kernels, the measured-sensor path, the simulator
 and the per-agent law, and match the registry's equation evaluated edge by edge."""
 
+import math
+
 import numpy as np
 import pytest
 
 from controllers import agent_law, law_registry, laws, simulator, so3
 from controllers.law_registry import LawSpec
+from controllers.measurement import SensorSpec
 
 TEST_LAWS = [
     LawSpec("inverse_square_test", range_exponent=2, summary="edge scale 1/r^2 (test only)"),
@@ -111,7 +114,8 @@ def test_registered_law_runs_in_the_simulator(law):
     # one explicit Euler step: p <- p + R v dt (the simulator's integrator, exactly)
     _close(res.p[0], p + np.einsum("nij,nj->ni", R, v) * step)
     # through the sensor model (a cone just under 360 deg sees everything): the measured path
-    res_m = simulator.simulate(p, R, be, bt, de, dt, law=law.name, duration=step, dt=step, fov_deg=359.99)
+    cone = SensorSpec(cos_half_fov=math.cos(math.radians(359.99) / 2.0))
+    res_m = simulator.simulate(p, R, be, bt, de, dt, law=law.name, duration=step, dt=step, sensors=cone)
     _close(res_m.p[0], res.p[0])
 
 

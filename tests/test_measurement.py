@@ -119,3 +119,9 @@ def test_sensor_pairs_union_sorted():
     pairs = ms.sensor_pairs(np.array([[2, 0], [0, 1]]), np.array([[0, 1], [1, 2]]))
     assert pairs.tolist() == [[0, 1], [1, 2], [2, 0]]
     assert ms.sensor_pairs(np.zeros((0, 2)), np.zeros((0, 2))).shape == (0, 2)
+
+
+def test_exact_spec_is_the_default_and_any_effect_makes_it_inexact():
+    assert ms.SensorSpec().exact
+    for kw in ({"sigma_rad": 0.01}, {"sigma_m": 0.1}, {"cos_half_fov": 0.0}, {"max_range_m": 5.0}, {"dropout": 0.1}):
+        assert not ms.SensorSpec(**kw).exact, kw
