@@ -19,7 +19,8 @@ from typing import Callable
 
 from swarm_bridge.errors import UserError
 
-__all__ = ["Parser", "number", "positive", "non_negative", "integer", "port", "check_memory", "check_output_file"]
+__all__ = ["Parser", "number", "positive", "non_negative", "integer", "port", "check_memory", "check_output_file",
+           "check_run_id", "parse_origin", "parse_vehicle_urls"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -106,6 +107,20 @@ def parse_origin(text: str | None, flag: str = "--origin"):
         return Geodetic.parse(text)
     except ValueError as e:
         raise UserError(f"{flag}: {e}") from None
+
+
+def parse_vehicle_urls(items: list[str], flag: str) -> dict[int, str]:
+    """Repeated `I=URL` flag values (I the 0-based vehicle id) -> {I: URL}; UserError naming the
+    flag for a malformed item or an id given twice."""
+    out: dict[int, str] = {}
+    for it in items:
+        i, sep, url = it.partition("=")
+        if not sep or not i.strip().isdigit() or not url:
+            raise UserError(f"{flag} {it!r}: expected I=URL (I the 0-based vehicle id)")
+        if int(i) in out:
+            raise UserError(f"{flag}: vehicle {int(i)} given twice")
+        out[int(i)] = url
+    return out
 
 
 def available_memory_bytes() -> int | None:

@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 import pytest
+from waits import wait_for
 
 from controllers.scenario import load_scenario
 from swarm_bridge.bus import keys
@@ -122,7 +123,7 @@ def test_bus_monitor_publishes_the_core_rows_and_reports_lost_agents(router):
         with BusMonitor(mon_s, run, scn, grid_dt=0.1) as mon:
             tokens = [declare_token(s, keys.alive_agent(run, i)) for i, s in enumerate(ag_s)]
             pubs = [declare_publisher(s, keys.state(run, i)) for i, s in enumerate(ag_s)]
-            assert _wait(lambda: (mon.pump(), len(mon.agents_alive) == scn.n)[1], 5)
+            assert wait_for(lambda: (mon.pump(), len(mon.agents_alive) == scn.n)[1], 5)
             sent = []
             for k in range(30):  # 3 s of sim time at 10 Hz; agent 3 stops after 1 s
                 for i in range(scn.n):
@@ -132,10 +133,10 @@ def test_bus_monitor_publishes_the_core_rows_and_reports_lost_agents(router):
                     pubs[i].put(st.encode())
                     sent.append(st)
             # rows up to the last grid time every agent passed, and those the wait rule closes
-            assert _wait(lambda: (mon.pump(), len(mon.core.rows) >= 25)[1], 5)
+            assert wait_for(lambda: (mon.pump(), len(mon.core.rows) >= 25)[1], 5)
             ref_rows = list(mon.core.rows)
             tokens[3].undeclare()
-            assert _wait(lambda: (mon.pump(), mon.agents_alive == {0, 1, 2})[1], 5)
+            assert wait_for(lambda: (mon.pump(), mon.agents_alive == {0, 1, 2})[1], 5)
             summary = mon.summary()
         got = _wait_list(metrics, len(mon.core.rows))  # published: exactly the core's rows
         rows = mon.core.rows
@@ -153,15 +154,6 @@ def test_bus_monitor_publishes_the_core_rows_and_reports_lost_agents(router):
     finally:
         for s in [mon_s, *ag_s]:
             s.close()
-
-
-def _wait(pred, timeout):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
 
 
 def _wait_list(sub, k, timeout=5.0):

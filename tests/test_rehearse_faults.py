@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 import pytest
+from waits import states_after
 
 from swarm_bridge.bus import keys
 from swarm_bridge.bus import schema as S
@@ -42,20 +43,6 @@ def rh(tmp_path_factory):
     assert all(c.poll() is not None for c in r.sup.children)
 
 
-def _states_after(rh, i, t_wall, k=3, timeout=10.0):
-    """Wait until agent i has published k states stamped after wall time t_wall; return the latest."""
-    got = []
-
-    def pred():
-        st = rh.last_state.get(i)
-        if st is not None and st.t_wall > t_wall and (not got or st.seq != got[-1].seq):
-            got.append(st)
-        return len(got) >= k
-
-    assert rh.wait_until(pred, timeout), f"agent {i}: no fresh state"
-    return got[-1]
-
-
 def _probe(rh, i):
     from swarm_bridge.mavlink_link import VehicleLink
 
@@ -76,7 +63,7 @@ def _probe_until(link, pred, timeout):
 
 def test_malformed_payloads_dropped_and_counted(rh):
     run = rh.run_id
-    before = _states_after(rh, 0, time.time(), k=1)
+    before = states_after(rh, 0, time.time(), k=1)
     def cam(b):
         return S.Camera(agent=0, seq=10**9, t_sim=0.0, t_wall_pub=time.time(), ids=np.array([1]),
                         b_body=np.array([b]), std_rad=np.array([0.0])).encode()
@@ -101,7 +88,7 @@ def test_malformed_payloads_dropped_and_counted(rh):
         f"agent 0 counted {rh.last_state[0].rejected - before.rejected} of {len(garbage)} malformed payloads"
     assert rh.last_state[0].rejected == want  # exactly those, nothing else
     assert rh.agent(0).running
-    st = _states_after(rh, 0, time.time(), k=5)
+    st = states_after(rh, 0, time.time(), k=5)
     assert np.all(np.isfinite(st.sp_v_ned)) and not st.flags & S.STATE_HOLD
     assert rh.summary()["payloads_rejected"] >= len(garbage)  # the rehearsal's link figure
 
@@ -123,7 +110,7 @@ def test_killed_agent_vehicle_holds_others_fly_then_it_rejoins(rh):
         p_hold = np.array(probe.tel.p_ned)
         # the others keep flying with finite setpoints
         for i in (0, 2, 3):
-            st = _states_after(rh, i, t_kill + 0.5, k=5)
+            st = states_after(rh, i, t_kill + 0.5, k=5)
             assert np.all(np.isfinite(st.sp_v_ned)), f"agent {i}: setpoint {st.sp_v_ned}"
             assert st.flags & S.STATE_OFFBOARD and not st.flags & S.STATE_HEARTBEAT_LOST
             assert rh.agent(i).running
@@ -137,7 +124,7 @@ def test_killed_agent_vehicle_holds_others_fly_then_it_rejoins(rh):
         t_restart = time.time()
         rh.agents.start(victim, wait=True, timeout=30)
         assert _probe_until(probe, lambda l: l.mode_is_offboard(), 10), "vehicle 1 not back in OFFBOARD"
-        st = _states_after(rh, victim, t_restart, k=10)
+        st = states_after(rh, victim, t_restart, k=10)
         assert st.flags & S.STATE_OFFBOARD and np.all(np.isfinite(st.sp_v_ned))
         assert rh.wait_until(lambda: rh.core.rows[-1].n_reporting == rh.scenario.n, 10)
     finally:

@@ -24,6 +24,7 @@ import sys
 
 import numpy as np
 import pytest
+from child_procs import communicate_and_stop
 
 from controllers.scenario import load_scenario
 from controllers.simulator import simulate_scenario
@@ -43,16 +44,7 @@ def _rehearse(tmp_path, *args, timeout=150):
     proc = subprocess.Popen(CLI + ["rehearse", *args, "--json", "--run-dir", str(tmp_path / "run")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(tmp_path),
                             start_new_session=True)
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:  # the rehearsal hung: SIGTERM runs its stop path; SIGKILL if that hangs too
-            proc.send_signal(15)  # (its children notice a dead parent and stop themselves)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, 9)
-                proc.wait(10)
+    out, err = communicate_and_stop(proc, timeout, grace_s=30)
     lines = out.strip().splitlines()
     assert lines, f"no stdout; stderr:\n{err[-3000:]}"
     return proc.returncode, json.loads(lines[-1]), err

@@ -181,21 +181,7 @@ class BusPort:
         for key, slot in self._mine:
             self.subs.remove(key, slot)
         self._mine, self._pull, self._pull_clock = [], [], []
-        for p in self.pubs.values():
-            try:
-                p.undeclare()
-            except Exception:
-                pass
-        self.pubs = {}
-        if self.token is not None:
-            try:
-                self.token.undeclare()
-            except Exception:
-                pass
-            self.token = None
-        if self.owns_session and self.session is not None:
-            try:
-                self.session.close()
-            except Exception:
-                pass
-        self.session = None
+        from ..bus.session import release
+
+        release(*self.pubs.values(), self.token, self.session if self.owns_session else None)
+        self.pubs, self.token, self.session = {}, None, None

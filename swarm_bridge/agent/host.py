@@ -178,10 +178,8 @@ class AgentHost(Scoped):
             if self.subs is not None:
                 self.subs.close()
                 self.subs = None
-            if self.session is not None:
-                try:
-                    self.session.close()
-                except Exception:
-                    pass
-                self.session = None
+            from ..bus.session import release
+
+            release(self.session)
+            self.session = None
             self.waker.close()

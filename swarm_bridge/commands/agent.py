@@ -19,13 +19,13 @@ A host of several agents exits 0 if every agent does, 3 if any lost its vehicle,
 from __future__ import annotations
 
 import argparse
-import signal
 
 from controllers.agent_law import AGENT_LAWS
 from controllers.scenario import load_scenario
 
 from ..cli_args import Parser, check_run_id, integer, parse_origin, positive
 from ..errors import UserError
+from ..procs import stop_on_signals
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -116,18 +116,7 @@ def main(argv: list[str]) -> int:
             if not 0 <= o.agent_id < sc.n:
                 raise UserError(f"--ids {o.agent_id}: scenario {sc.name} has agents 0..{sc.n - 1}")
         runner = AgentHost(opts, zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config)
-    previous = {}
-
-    def on_signal(signum, frame):
-        runner.request_stop()
-
-    for s in (signal.SIGINT, signal.SIGTERM):
-        previous[s] = signal.signal(s, on_signal)
-    try:
-        with runner:
-            if args.ids is None:
-                return runner.run()
-            return host_exit_code(runner.run())
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+    with stop_on_signals(runner.request_stop), runner:
+        if args.ids is None:
+            return runner.run()
+        return host_exit_code(runner.run())

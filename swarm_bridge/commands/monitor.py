@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 import time
 
 from swarm_bridge.cli_args import Parser, check_run_id, positive
 from swarm_bridge.errors import UserError
+from swarm_bridge.procs import stop_on_signals
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,58 +53,51 @@ def main(argv: list[str]) -> int:
     if not (a.zenoh_connect or a.zenoh_config):
         raise UserError("no bus: give --zenoh-connect EP (the router) or --zenoh-config FILE")
     scenario = load_scenario(a.scenario)
-    from swarm_bridge.bus.session import open_session
+    from swarm_bridge.bus.session import open_session, release
     from swarm_bridge.monitor import LiveTable
     from swarm_bridge.monitor_node import MONITOR_READY, BusMonitor
 
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    session = mon = None
-    try:
-        mode = "client" if a.zenoh_config is None else None
-        session = open_session(mode, connect=a.zenoh_connect, config_file=a.zenoh_config, connect_timeout_s=10.0)
-        mon = BusMonitor(session, a.run_id, scenario, grid_dt=a.grid_dt,
-                         mode="r3s1" if a.airframe == "multirotor" else "se3")
-        table = LiveTable(sys.stderr) if a.table else None
-        print(MONITOR_READY, flush=True)
-        next_status, alive_seen = 0.0, None
-        while not stop.wait(0.02):
-            mon.pump()
-            alive = len(mon.agents_alive)
-            if alive != alive_seen:  # the operator sees hosts come and go
-                print(f"swarm-bridge monitor: agents alive {alive}/{mon.n}", flush=True)
-                alive_seen = alive
-            if a.status and time.monotonic() >= next_status:
-                write_status(a.status, mon)
-                next_status = time.monotonic() + 0.25
-            if table is not None:
-                table.maybe_render(mon.core, mon.t_sim_clock)
-            if a.duration is not None and mon.t_first_row is not None and mon.sim_elapsed() >= a.duration - 1e-9:
-                break
-        t_end = time.monotonic() + 0.3  # what is in flight when the stop came
-        while time.monotonic() < t_end:
-            mon.pump()
-            time.sleep(0.02)
-        mon.close()
-        if a.status:
-            write_status(a.status, mon)
-        summary = mon.summary()
-        line = json.dumps({"monitor_summary": summary})
-        print(line, flush=True)
-        if a.summary:
-            with open(a.summary, "w") as f:
-                f.write(json.dumps(summary, indent=1) + "\n")
-        return 0 if summary.get("converged") else 1
-    finally:
-        if mon is not None:
+    with stop_on_signals() as stop:
+        session = mon = None
+        try:
+            mode = "client" if a.zenoh_config is None else None
+            session = open_session(mode, connect=a.zenoh_connect, config_file=a.zenoh_config, connect_timeout_s=10.0)
+            mon = BusMonitor(session, a.run_id, scenario, grid_dt=a.grid_dt,
+                             mode="r3s1" if a.airframe == "multirotor" else "se3")
+            table = LiveTable(sys.stderr) if a.table else None
+            print(MONITOR_READY, flush=True)
+            next_status, alive_seen = 0.0, None
+            while not stop.wait(0.02):
+                mon.pump()
+                alive = len(mon.agents_alive)
+                if alive != alive_seen:  # the operator sees hosts come and go
+                    print(f"swarm-bridge monitor: agents alive {alive}/{mon.n}", flush=True)
+                    alive_seen = alive
+                if a.status and time.monotonic() >= next_status:
+                    write_status(a.status, mon)
+                    next_status = time.monotonic() + 0.25
+                if table is not None:
+                    table.maybe_render(mon.core, mon.t_sim_clock)
+                if a.duration is not None and mon.t_first_row is not None and mon.sim_elapsed() >= a.duration - 1e-9:
+                    break
+            t_end = time.monotonic() + 0.3  # what is in flight when the stop came
+            while time.monotonic() < t_end:
+                mon.pump()
+                time.sleep(0.02)
             mon.close()
-        if session is not None:
-            try:
-                session.close()
-            except Exception:
-                pass
-        for s, h in old.items():
-            signal.signal(s, h)
+            if a.status:
+                write_status(a.status, mon)
+            summary = mon.summary()
+            line = json.dumps({"monitor_summary": summary})
+            print(line, flush=True)
+            if a.summary:
+                with open(a.summary, "w") as f:
+                    f.write(json.dumps(summary, indent=1) + "\n")
+            return 0 if summary.get("converged") else 1
+        finally:
+            if mon is not None:
+                mon.close()
+            release(session)
 
 
 def write_status(path: str, mon) -> None:

@@ -11,17 +11,15 @@ are on the ground, but a vehicle failed or was lost, or a failsafe fired); 1 the
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import signal
 import sys
-import threading
 
 from controllers import law_registry
 from controllers.scenario import LIMITS
 from swarm_bridge import autopilot_profiles
 from swarm_bridge.cli_args import Parser, integer, number, port, positive
 from swarm_bridge.errors import UserError
+from swarm_bridge.procs import stop_on_signals
 
 
 UNTIL_CONVERGED_HOLD_S = 3.0
@@ -176,18 +174,6 @@ def _resolve_k(args) -> int:
     from swarm_bridge.agent_hosts import auto_k
 
     return auto_k(load_scenario(args.scenario).n, len(os.sched_getaffinity(0)))
-
-
-@contextlib.contextmanager
-def stop_on_signals():
-    """An Event that SIGINT and SIGTERM set (one stop path); the old handlers come back on exit."""
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield stop
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
 
 
 def run_through(rh, errors: tuple[type[BaseException], ...]) -> str | None:

@@ -11,7 +11,8 @@ UNSUPPORTED = ("law", "viewer", "serve", "until_converged")
 
 
 def main_hosts(args) -> int:
-    from swarm_bridge.commands.rehearse import report, run_through, stop_on_signals
+    from swarm_bridge.commands.rehearse import report, run_through
+    from swarm_bridge.procs import stop_on_signals
     from swarm_bridge.multihost import HostsConfig, MultiHostRehearsal
     from swarm_bridge.netns import NetnsError, NetnsLab, netns_available
     from swarm_bridge.rehearsal import RehearsalError

@@ -11,12 +11,11 @@ already in use is one line on stderr and exit 2.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 
 from swarm_bridge.bus.session import batch_towards, open_session
 from swarm_bridge.cli_args import Parser
+from swarm_bridge.procs import stop_on_signals
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,26 +36,19 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     listen = args.listen or ([] if args.config else ["tcp/127.0.0.1:7447"])
-    stop = threading.Event()
-
-    def on_signal(signum, frame) -> None:  # SIGINT and SIGTERM: one stop path
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     session = None
-    try:
-        overrides = {"qos/network": batch_towards(args.recorder_zid)} if args.recorder_zid else None
-        session = open_session("router", listen=listen, connect=args.connect, config_file=args.config,
-                               fast_lease=args.fast_lease, overrides=overrides)
-        where = ", ".join(listen) if listen else f"the endpoints of {args.config}"
-        linked = f", linked to {', '.join(args.connect)}" if args.connect else ""
-        print(f"swarm-bridge router: listening on {where}{linked}", flush=True)
-        while not stop.wait(0.5):
-            pass
-        print("swarm-bridge router: stopping", file=sys.stderr, flush=True)
-        return 0
-    finally:
-        if session is not None:
-            session.close()
-        for s, h in old.items():
-            signal.signal(s, h)
+    with stop_on_signals() as stop:
+        try:
+            overrides = {"qos/network": batch_towards(args.recorder_zid)} if args.recorder_zid else None
+            session = open_session("router", listen=listen, connect=args.connect, config_file=args.config,
+                                   fast_lease=args.fast_lease, overrides=overrides)
+            where = ", ".join(listen) if listen else f"the endpoints of {args.config}"
+            linked = f", linked to {', '.join(args.connect)}" if args.connect else ""
+            print(f"swarm-bridge router: listening on {where}{linked}", flush=True)
+            while not stop.wait(0.5):
+                pass
+            print("swarm-bridge router: stopping", file=sys.stderr, flush=True)
+            return 0
+        finally:
+            if session is not None:
+                session.close()

@@ -16,14 +16,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 
 from controllers.geodesy import Geodetic
 from controllers.scenario import load_scenario
 
-from ..cli_args import Parser, check_run_id, integer, non_negative, parse_origin, positive
+from ..cli_args import Parser, check_run_id, integer, non_negative, parse_origin, parse_vehicle_urls, positive
 from ..errors import UserError
+from ..procs import stop_on_signals
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -65,18 +65,6 @@ def _origin(text: str) -> tuple[Geodetic | None, int]:
     return parse_origin(text), 0
 
 
-def _vehicles(items: list[str]) -> dict[int, str]:
-    out: dict[int, str] = {}
-    for it in items:
-        k, sep, url = it.partition("=")
-        if not sep or not k.strip().isdigit() or not url:
-            raise UserError(f"--vehicle: expected I=URL, got {it!r}")
-        if int(k) in out:
-            raise UserError(f"--vehicle: agent {int(k)} given twice")
-        out[int(k)] = url
-    return out
-
-
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     sc = load_scenario(args.scenario)
@@ -85,7 +73,7 @@ def main(argv: list[str]) -> int:
     check_run_id(args.run_id)
     origin, home_k = _origin(args.origin)
     opts = SensorsOptions(
-        scenario=sc, vehicles=_vehicles(args.vehicle), origin=origin, origin_home=home_k,
+        scenario=sc, vehicles=parse_vehicle_urls(args.vehicle, "--vehicle"), origin=origin, origin_home=home_k,
         zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, run_id=args.run_id, seed=args.seed,
         speedup=args.speedup, clock_hz=None if args.no_clock else args.clock_hz, telemetry_hz=args.telemetry_hz,
         hold_s=args.hold_s, max_extrapolation_s=args.max_extrapolation_s, stale_after_s=args.stale_after_s,
@@ -93,20 +81,9 @@ def main(argv: list[str]) -> int:
     if args.duration is not None and not args.duration > 0:
         raise UserError(f"--duration: must be > 0, got {args.duration:g}")
     gs = GroundSensors(opts)
-    previous = {}
-
-    def on_signal(signum, frame):
-        gs.request_stop()
-
-    for s in (signal.SIGINT, signal.SIGTERM):
-        previous[s] = signal.signal(s, on_signal)
-    try:
-        with gs:
-            print(f"swarm-bridge sensors: ready n={sc.n}", flush=True)
-            code = gs.run()
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+    with stop_on_signals(gs.request_stop), gs:
+        print(f"swarm-bridge sensors: ready n={sc.n}", flush=True)
+        code = gs.run()
     if args.json:
         print(json.dumps(gs.stats()), flush=True)
     else:
