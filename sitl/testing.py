@@ -38,12 +38,15 @@ class SitlProcess:
     """`with SitlProcess("cube8", "--base-port", str(p)) as sp:` -> sp.proc, sp.ready_line.
 
     Raises RuntimeError (with the process's stderr) if it exits before printing its ready line.
+    `cwd`: the source tree whose `sitl` runs (`python -m` puts it first on sys.path; default:
+    this one), e.g. a benchmark comparing two trees.
     """
 
-    def __init__(self, *args: str, timeout: float = 20.0, env: dict | None = None):
+    def __init__(self, *args: str, timeout: float = 20.0, env: dict | None = None, cwd: str | None = None):
         self.args = [str(a) for a in args]
         self.timeout = timeout
         self.env = env
+        self.cwd = str(Path(__file__).resolve().parent.parent) if cwd is None else str(cwd)
         self.proc: subprocess.Popen | None = None
         self.ready_line = ""
         self._err: list[str] = []
@@ -72,7 +75,7 @@ class SitlProcess:
         env.setdefault("PYTHONUNBUFFERED", "1")
         self.proc = subprocess.Popen(
             sitl_command(*self.args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            start_new_session=True, env=env, cwd=str(Path(__file__).resolve().parent.parent),
+            start_new_session=True, env=env, cwd=self.cwd,
         )
         # drain stderr from the start (a full pipe would block the SITL), stdout after the ready line
         t = threading.Thread(target=self._drain, args=(self.proc.stderr, self._err), daemon=True)

@@ -36,7 +36,10 @@ except ImportError:  # pragma: no cover - the slow path still works
 __all__ = ["FAST_RX", "FastMsg", "ALL_IDS", "crc16", "pack_frame", "sign_frame", "frame_of", "split_frames",
            "rx_spec", "message_from_fields"]
 
-HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid (lo 16, hi 8)
+# the header after the magic byte: len, incompat, compat, seq, sysid, compid, msgid (lo 16, hi 8); the
+# CRC covers exactly these bytes, the payload and the crc_extra byte, so it is one call over one buffer
+_HEADER_AFTER_MAGIC = struct.Struct("<BBBBBBHB")
+_CRC = struct.Struct("<H")
 _SP84 = mavlink.MAVLink_set_position_target_local_ned_message
 _SP82 = mavlink.MAVLink_set_attitude_target_message
 _Header = mavlink.MAVLink_header
@@ -61,8 +64,8 @@ def pack_frame(msg_id: int, payload: bytes, seq: int, sysid: int, compid: int, i
     """One MAVLink 2 frame of `payload` (full length; trailing zeros are stripped). `incompat` 1:
     the signed flag (append the signature with `sign_frame`)."""
     body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2: the first byte is never cut
-    frame = HEADER.pack(0xFD, len(body), incompat, 0, seq, sysid, compid, msg_id & 0xFFFF, msg_id >> 16) + body
-    return frame + crc16(CRC_EXTRA[msg_id], crc16(frame[1:], 0xFFFF)).to_bytes(2, "little")
+    covered = _HEADER_AFTER_MAGIC.pack(len(body), incompat, 0, seq, sysid, compid, msg_id & 0xFFFF, msg_id >> 16) + body
+    return b"\xfd" + covered + _CRC.pack(crc16(covered + CRC_EXTRA[msg_id]))
 
 
 def sign_frame(frame: bytes, key: bytes, link_id: int, timestamp: int) -> bytes:
@@ -152,7 +155,7 @@ def split_frames(data: bytes, wanted, fast_rx: dict = FAST_RX, starts: list | No
             if spec is not None and k + size <= n:
                 unpacker, extra = spec
                 end = k + 10 + plen
-                if crc16(extra, crc16(data[k + 1:end], 0xFFFF)) == (data[end] | (data[end + 1] << 8)):
+                if crc16(data[k + 1:end] + extra) == (data[end] | (data[end + 1] << 8)):
                     payload = data[k + 10:end]
                     if plen < unpacker.size:  # MAVLink 2 truncated the trailing zeros
                         payload = payload + bytes(unpacker.size - plen)
@@ -174,4 +177,4 @@ def split_frames(data: bytes, wanted, fast_rx: dict = FAST_RX, starts: list | No
         if msg_id in wanted:
             rest.append(data[k:k + size])
         k += size
-    return fast, b"".join(rest), bad
+    return fast, b"".join(rest) if rest else b"", bad

@@ -98,19 +98,20 @@ def main() -> int:
             for k, v in res.items():
                 print(f"{k:30s} {v:8.3f} us")
         return 0
-    best: dict[str, dict[str, float]] = {t: {} for t in a.trees}
+    # keyed by position: OLD OLD (the same tree twice) measures the noise band
+    best: list[dict[str, float]] = [{}, {}]
     for _ in range(a.rounds):
-        for tree in a.trees:
+        for b, tree in zip(best, a.trees):
             env = dict(os.environ, PYTHONPATH=os.path.abspath(tree))
             out = subprocess.run([sys.executable, os.path.abspath(__file__), "--json"], cwd=tree, env=env,
                                  capture_output=True, text=True, check=True)
             for k, v in json.loads(out.stdout.splitlines()[-1]).items():
-                best[tree][k] = min(best[tree].get(k, v), v)
-    old, new = a.trees
+                b[k] = min(b.get(k, v), v)
+    old, new = best
     print(f"load average {os.getloadavg()[0]:.2f}; best of {a.rounds} alternating rounds, us per call")
     print(f"{'call':30s} {'old':>8s} {'new':>8s} {'new/old':>8s}")
-    for k in best[old]:
-        print(f"{k:30s} {best[old][k]:8.3f} {best[new][k]:8.3f} {best[new][k] / best[old][k]:8.2f}")
+    for k in old:
+        print(f"{k:30s} {old[k]:8.3f} {new[k]:8.3f} {new[k] / old[k]:8.2f}")
     return 0
 
 

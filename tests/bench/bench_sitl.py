@@ -39,6 +39,12 @@ wall time the sample's delivery tick was due), the hop (subscriber arrival - t_w
 the router) and their sum (due -> subscriber: what an agent waits), each p50/p99.
 
     .venv/bin/python tests/bench/bench_sitl.py --zenoh [--sizes 16,32,64] [--window 8] [--warmup 3]
+
+Side by side, `--trees OLD NEW [--rounds 3]` (either case): each size is run with OLD's and NEW's
+`swarm-sitl` (its tree first on sys.path), alternating, `--rounds` times, driven by the same load
+generator (this file's); the table gives per tree the median SITL CPU seconds per sim second (whole
+process and main thread) and NEW / OLD of the medians and of the best runs. OLD OLD measures the
+noise band. Run it under /work/heavy.lock: the ratios only mean something from one run.
 """
 
 from __future__ import annotations
@@ -222,13 +228,21 @@ def _results(lg, sp) -> tuple[dict, dict]:
     return json.loads(lg.stdout.strip().splitlines()[-1]), stats
 
 
-def run_size(n: int, window: float, warmup: float, rate: float, tmp: Path) -> dict:
+def _tree_kw(tree: str | None) -> dict:
+    """SitlProcess keywords that run `tree`'s swarm-sitl (None: this tree's)."""
+    if tree is None:
+        return {}
+    tree = os.path.abspath(tree)
+    return {"cwd": tree, "env": dict(os.environ, PYTHONPATH=tree)}
+
+
+def run_size(n: int, window: float, warmup: float, rate: float, tmp: Path, tree: str | None = None) -> dict:
     from sitl.testing import SitlProcess, free_udp_base
 
     scen = tmp / f"bench{n}.toml"
     write_scenario(n, scen)
     base = free_udp_base(n)
-    with SitlProcess(str(scen), "--base-port", str(base), "--stats", "--max-speed", "5") as sp:
+    with SitlProcess(str(scen), "--base-port", str(base), "--stats", "--max-speed", "5", **_tree_kw(tree)) as sp:
         lg = subprocess.run(
             [sys.executable, __file__, "--loadgen", "--base", str(base), "--n", str(n), "--rate", str(rate),
              "--warmup", str(warmup), "--window", str(window), "--sitl-pid", str(sp.proc.pid)],
@@ -297,7 +311,7 @@ def _pct(x: list[float], q: float) -> float:
 
 
 def run_zenoh_size(n: int, window: float, warmup: float, rate: float, tmp: Path, clock_hz: float = 50.0,
-                   sitl_args: tuple[str, ...] = ()) -> dict:
+                   sitl_args: tuple[str, ...] = (), tree: str | None = None) -> dict:
     """One size of the zenoh case (module docstring): SITL + sensors on a router, fake agents."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bench_bridge import lattice_scenario
@@ -312,7 +326,8 @@ def run_zenoh_size(n: int, window: float, warmup: float, rate: float, tmp: Path,
     base = free_udp_base(n)
     try:
         with SitlProcess(str(scen), "--base-port", str(base), "--stats", "--zenoh-connect", hub.endpoint,
-                         "--run-id", run_id, "--clock-hz", repr(clock_hz), "--seed", "0", *sitl_args) as sp:
+                         "--run-id", run_id, "--clock-hz", repr(clock_hz), "--seed", "0", *sitl_args,
+                         **_tree_kw(tree)) as sp:
             lg = subprocess.run(
                 [sys.executable, __file__, "--loadgen", "--attitude", "--base", str(base), "--n", str(n),
                  "--rate", str(rate), "--warmup", str(warmup), "--window", str(window),
@@ -342,8 +357,55 @@ def run_zenoh_size(n: int, window: float, warmup: float, rate: float, tmp: Path,
     res["sitl_overall_lag"] = stats.get("lag", float("nan"))
     res["setpoints_accepted_total"] = stats.get("setpoints_accepted", 0)
     res["accepted_ratio"] = res["setpoints_accepted_total"] / max(1, res["setpoints_sent_total"])
+    res["cpu_per_sim_s"] = res["sitl_cpu"] / max(1e-9, 1.0 - res["lag"])
     res["pass"] = abs(res["lag"]) < 0.01 and res["accepted_ratio"] >= 0.99 and res["offboard_acks"] == n
     return res
+
+
+def main_trees(a) -> int:
+    """--trees OLD NEW: both trees' SITL per size, alternating, `a.rounds` times (module docstring)."""
+    import statistics
+
+    sizes = [int(x) for x in a.sizes.split(",")]
+    case = "zenoh (sensors on a router)" if a.zenoh else "MAVLink only"
+    print(f"# swarm-sitl side by side, {case}: OLD {a.trees[0]}  NEW {a.trees[1]}; {a.rate:g} Hz setpoints and "
+          f"telemetry per vehicle; window {a.window:g} s after {a.warmup:g} s; {a.rounds} alternating rounds; "
+          f"loadavg at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print("# CPU = SITL CPU seconds per sim second (whole process / main thread), median of the rounds")
+    print(f"{'n':>4} {'old CPU':>8} {'new CPU':>8} {'new/old':>7} {'best n/o':>8} {'old main':>8} {'new main':>8} "
+          f"{'new/old':>7} {'old lag %':>9} {'new lag %':>9}  pass old/new")
+    results = []
+    with tempfile.TemporaryDirectory() as td:
+        for n in sizes:
+            runs: list[list[dict]] = [[], []]
+            for r in range(a.rounds):
+                for j in ((0, 1) if r % 2 == 0 else (1, 0)):
+                    if a.zenoh:
+                        res = run_zenoh_size(n, a.window, a.warmup, a.rate, Path(td), a.clock_hz, tuple(a.sitl_arg),
+                                             tree=a.trees[j])
+                    else:
+                        res = run_size(n, a.window, a.warmup, a.rate, Path(td), tree=a.trees[j])
+                    runs[j].append(res)
+
+            def med(j, key):
+                return statistics.median(r[key] for r in runs[j])
+
+            def main_per_sim(r):
+                return r["sitl_main_cpu"] / max(1e-9, 1.0 - r["lag"])
+
+            cpu = [med(j, "cpu_per_sim_s") for j in (0, 1)]
+            best = [min(r["cpu_per_sim_s"] for r in runs[j]) for j in (0, 1)]
+            main = [statistics.median(main_per_sim(r) for r in runs[j]) for j in (0, 1)]
+            lag = [med(j, "lag") for j in (0, 1)]
+            ok = ["".join("y" if r["pass"] else "n" for r in runs[j]) for j in (0, 1)]
+            print(f"{n:>4} {cpu[0]:>8.3f} {cpu[1]:>8.3f} {cpu[1] / cpu[0]:>7.3f} {best[1] / best[0]:>8.3f} "
+                  f"{main[0]:>8.3f} {main[1]:>8.3f} {main[1] / main[0]:>7.3f} {100 * lag[0]:>9.3f} {100 * lag[1]:>9.3f}  "
+                  f"{ok[0]}/{ok[1]}", flush=True)
+            results.append({"n": n, "old": runs[0], "new": runs[1]})
+    print(f"# loadavg at end {os.getloadavg()[0]:.2f}")
+    if a.json:
+        print(json.dumps(results))
+    return 0
 
 
 def main_zenoh(a) -> int:
@@ -388,6 +450,8 @@ def main(argv=None) -> int:
     ap.add_argument("--clock-hz", type=float, default=50.0, help="--zenoh: swarm-sitl --clock-hz (rehearsal: 50)")
     ap.add_argument("--sitl-arg", action="append", default=[],
                     help="--zenoh: extra swarm-sitl argument (repeatable), e.g. --sitl-arg=--no-sensor-batching")
+    ap.add_argument("--trees", nargs=2, metavar=("OLD", "NEW"), help="two source trees' SITL side by side")
+    ap.add_argument("--rounds", type=int, default=3, help="--trees: alternating rounds per size")
     ap.add_argument("--loadgen", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--attitude", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--base", type=int, help=argparse.SUPPRESS)
@@ -397,6 +461,9 @@ def main(argv=None) -> int:
     if a.loadgen:
         print(json.dumps(loadgen(a.base, a.n, a.rate, a.warmup, a.window, a.sitl_pid, a.attitude)), flush=True)
         return 0
+    if a.trees:
+        a.sizes = a.sizes or ("32" if a.zenoh else "100,200")
+        return main_trees(a)
     if a.zenoh:
         a.sizes = a.sizes or "16,32,64"
         return main_zenoh(a)
