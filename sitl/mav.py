@@ -139,10 +139,14 @@ class Codec:
         if bad:
             return "crc" if bad == 1 and not fast else None
         if len(fast) == 1:  # the common datagram: one #84
-            return [message_from_fields(_RX_SPEC[fast[0][0]], fast[0][3], data, 0)]
+            (msg_id, _, _, fields), = fast
+            return [message_from_fields(_RX_SPEC[msg_id], fields, data, 0)]
         if not fast:
             return None
-        return [message_from_fields(_RX_SPEC[f[0]], f[3], data, k) for f, k in zip(fast, starts)]
+        out = []
+        for (msg_id, _, _, fields), k in zip(fast, starts):
+            out.append(message_from_fields(_RX_SPEC[msg_id], fields, data, k))
+        return out
 
     def parse_datagram(self, data: bytes) -> list:
         """Decode every whole frame of one datagram; drop and count the rest. Never raises."""

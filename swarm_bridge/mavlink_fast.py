@@ -107,26 +107,30 @@ def frame_of(msg, seq: int, sysid: int, compid: int) -> bytes | None:
 
 def rx_spec(cls) -> tuple:
     """How `message_from_fields` builds a `cls` from its unpacked wire tuple t, as pymavlink's
-    decode does: per declared field (tip, L): t[tip] if L == 1, else list(t[tip:tip + L]).
-    -> (cls, layout, pick): pick(t) gives the arguments directly when no field is an array, else None."""
+    decode does: per declared field at wire index tip with length L: t[tip] if L == 1, else
+    list(t[tip:tip + L]).
+    -> (cls, arrays, pick): arrays = ((tip, L), ...) of the array fields, whose lists are appended
+    to t; pick(t + lists) gives the constructor's arguments in declared order."""
     if any(f.startswith("char") for f in cls.fieldtypes):
         raise ValueError(f"{cls.msgname}: char fields are not supported by the receive fast path")
     lengths = cls.lengths
     layout = [(sum(lengths[:o]), lengths[o]) for o in cls.orders]
-    pick = operator.itemgetter(*[tip for tip, _ in layout]) if sum(lengths) == len(lengths) else None
-    return cls, layout, pick
+    arrays = tuple((tip, L) for tip, L in layout if L > 1)
+    n_flat, idx = sum(lengths), []
+    for tip, L in layout:
+        idx.append(tip if L == 1 else n_flat + arrays.index((tip, L)))
+    pick = operator.itemgetter(*idx) if len(idx) > 1 else (lambda t: (t[idx[0]],))
+    return cls, arrays, pick
 
 
 def message_from_fields(spec: tuple, t: tuple, data: bytes, k: int):
     """The pymavlink message object of the frame at data[k:] (fields `t` from split_frames), with
-    the header pymavlink's parser would give it (unsigned)."""
-    cls, layout, pick = spec
-    if pick is not None:
-        m = cls(*pick(t))
-    else:
-        m = cls(*[t[tip] if L == 1 else list(t[tip:tip + L]) for tip, L in layout])
+    the header pymavlink's parser would give it (unsigned: the constructor's _signed = False)."""
+    cls, arrays, pick = spec
+    for tip, L in arrays:
+        t += (list(t[tip:tip + L]),)
+    m = cls(*pick(t))
     m._header = _Header(cls.id, 0, data[k + 3], data[k + 1], data[k + 4], data[k + 5], data[k + 6])
-    m._signed = False
     return m
 
 
@@ -156,12 +160,12 @@ def split_frames(data: bytes, wanted, fast_rx: dict = FAST_RX, starts: list | No
                 unpacker, extra = spec
                 end = k + 10 + plen
                 if crc16(data[k + 1:end] + extra) == (data[end] | (data[end + 1] << 8)):
-                    payload = data[k + 10:end]
-                    if plen < unpacker.size:  # MAVLink 2 truncated the trailing zeros
-                        payload = payload + bytes(unpacker.size - plen)
-                    elif plen > unpacker.size:
-                        payload = payload[:unpacker.size]
-                    fast.append((msg_id, data[k + 5], data[k + 6], unpacker.unpack(payload)))
+                    full = unpacker.size
+                    if plen >= full:  # (longer: extension fields this dialect's struct does not read)
+                        fields = unpacker.unpack_from(data, k + 10)
+                    else:  # MAVLink 2 truncated the trailing zeros
+                        fields = unpacker.unpack(data[k + 10:end] + bytes(full - plen))
+                    fast.append((msg_id, data[k + 5], data[k + 6], fields))
                     if starts is not None:
                         starts.append(k)
                 else:

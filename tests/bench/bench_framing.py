@@ -1,7 +1,7 @@
 """MAVLink framing benchmark: per-call cost of the hot framing calls of both sides, and the ratio
 between two source trees measured side by side in one run.
 
-Calls timed (best of 9 repeats of 20000 calls, microseconds per call):
+Calls timed (best of 9 repeats of 20000 calls, thread CPU microseconds per call):
 - the stub's telemetry packing, `Codec.encode_fast` (#32 LOCAL_POSITION_NED, #31, and #31 signed);
 - the stub's setpoint reading, `Codec.parse_datagram` of one #84, and of #84 + #82 in one datagram;
 - the agent link's setpoint framing, `mavlink_fast.frame_of(#84)`, and its telemetry reading,
@@ -25,6 +25,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 import timeit
 
 
@@ -50,7 +51,7 @@ def measure() -> dict[str, float]:
         "link frame_of #84": lambda: frame_of(sp84, 3, 1, 191),
         "link split_frames #31+#32": lambda: split_frames(tel, _WANTED),
     }
-    res = {name: min(timeit.repeat(f, number=20000, repeat=9)) / 20000 * 1e6 for name, f in cases.items()}
+    res = {name: _per_call_us(f) for name, f in cases.items()}
     res.update(_link_calls(sp84, sp82, tel))
     return res
 
@@ -79,15 +80,21 @@ def _link_calls(sp84, sp82, tel: bytes) -> dict[str, float]:
                 "link send_batch #84+#82": lambda: link.send_batch([sp84, sp82]),
                 "link setpoint address fields": fields,
             }
-            return {name: min(timeit.repeat(f, number=20000, repeat=9)) / 20000 * 1e6 for name, f in cases.items()}
+            return {name: _per_call_us(f) for name, f in cases.items()}
     finally:
         peer.close()
+
+
+def _per_call_us(f) -> float:
+    """Best of 9 repeats of 20000 calls, in thread CPU microseconds per call: on a shared machine
+    a preempted repeat would count another process's time slice as wall time."""
+    return min(timeit.repeat(f, number=20000, repeat=9, timer=time.thread_time)) / 20000 * 1e6
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trees", nargs=2, metavar=("OLD", "NEW"), help="two source trees to compare")
-    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if not a.trees:
