@@ -57,7 +57,11 @@ class _Shared:
                 for s in self.slots:
                     if s is not slot:
                         s.pending.extend(got)
-            mine, slot.pending = slot.pending, []
+            mine = slot.pending
+            if mine:
+                slot.pending = []
+        if not (mine or got):
+            return
         handler = slot.handler
         for msg, key in mine:
             handler(msg, key)

@@ -206,6 +206,7 @@ class Agent(Scoped):
         self.latencies: deque = deque(maxlen=100000)
         self._used_cam_seq = -1
         self._exposure = None  # (camera message, R_i at its exposure)
+        self._law_held = None  # (camera, range, fresh shares) the law runs on until the next camera
         self._latency_unreported = math.nan
         self.exit_code = EXIT_OK
         self.ready = False
@@ -294,7 +295,7 @@ class Agent(Scoped):
                 select.select(rl, [], [], wait_s)
             except (InterruptedError, ValueError):
                 pass
-        self.waker.clear()
+            self.waker.clear()  # (without a wait nobody selects on it: a control-loop step skips the read)
         if mavlink_wakes or time.monotonic() - self._mono_polled >= 0.1:
             self._poll_link()
         # the Clocks move now_sim() on; in the control loop (mavlink_wakes False) the rest waits
@@ -395,6 +396,14 @@ class Agent(Scoped):
             cam, rng = inbox.camera, inbox.rng
         t_now = inbox.t_received()
         stale = inbox.stale()
+        # the law runs once per own camera message, with the range and the neighbours' Shares
+        # held at that moment: a tick between two camera messages (a fill) repeats that law
+        # output (AgentCore reuses it for the same objects) and only the limits see the newer
+        # position. A Share received in between enters with the next camera message
+        held = self._law_held
+        if cam is None or held is None or held[0] is not cam:
+            held = self._law_held = (cam, rng, inbox.fresh_shares(t_now))
+        rng, shares = held[1], held[2]
         # R_i the bearings are expressed in: the camera's exposure attitude when it carries one,
         # else the autopilot's newest. A multirotor's tilt follows its commanded acceleration, so
         # it jumps when a new setpoint lands; bearings de-rotated with an attitude from the other
@@ -406,7 +415,7 @@ class Agent(Scoped):
             R_i = self._exposure[1]
         else:
             R_i = attitude_of(link.tel)
-        res = self.core.tick(R_i, self._p_ned(), cam, rng, inbox.fresh_shares(t_now), stale=stale)
+        res = self.core.tick(R_i, self._p_ned(), cam, rng, shares, stale=stale)
         self.stream.send(link, res.setpoint, self.now_sim() if self.clock.seen else None, self.clock.speedup)
         t_sent = time.time()
         new_camera = cam is not None and cam.seq != self._used_cam_seq

@@ -178,6 +178,19 @@ class BusSubscriber(_Declared):
         """
         if not self.pull:
             return self.drain()
+        if not self._queue and self._sub is not None and limit is None:
+            # the common case of a poll every control tick: nothing queued (one call into zenoh)
+            try:
+                sample = self._try_recv()
+            except Exception:
+                return []
+            if sample is None:
+                return []
+            got = self._decode(sample)
+            out = [got] if got is not None else []
+            self.received += len(out)
+            self._pull(out, None)
+            return out
         out: list[tuple[Message, str]] = []
         if self._queue:  # decoded by get() and not handed out yet
             out.extend(self._queue)

@@ -171,7 +171,7 @@ def main(argv=None) -> int:
         best = {label: 0 for label, _ in trees}
         going = {label: True for label, _ in trees}
         for n in [int(x) for x in a.sizes.split(",")]:
-            if not any(going.values()):
+            if not any(going.values()) and not a.keep_going:
                 break
             for label, tree in trees:
                 if not going[label] and not a.keep_going:
