@@ -21,6 +21,11 @@ server holds /tmp/px4_lock-<k>.
   `udpin:127.0.0.1:14540+k`), GCS 18570 + k (the sensors, `udpout:`), and 14280, 14030, 13030,
   13280, 19450, 19410 + k; files /tmp/px4-sock-<k>, /tmp/px4_lock-<k>. MAV_SYS_ID = k + 1 (set
   by its startup script). SIH has no heading parameter: it starts facing north.
+  With `px4_rtk` (rehearse --px4-gnss rtk) PX4 SIH's own GPS is replaced by an RTK-grade fix of
+  SIH's ground truth: one `gnss` child (`python -m sitl.px4_gnss`, the simulated receiver; its
+  docstring says why) serves every PX4 instance over SIH's MAVLink link (19450 + k -> 19410 + k),
+  and each instance starts with PX4_RTK_PARAMS (environment PX4_PARAM_*, applied by PX4's
+  startup script).
 
 Homes come from the scenario: vehicle i stands below its [initial] position, placed about the
 shared origin (`homes_from_scenario`), heading its initial yaw.
@@ -43,6 +48,7 @@ from controllers.scenario import Scenario
 
 from . import procs
 from .errors import UserError
+from .rehearsal_children import PX4_GNSS_READY, child_argv
 
 __all__ = ["KINDS", "DEFAULT_ORIGIN", "Home", "homes_from_scenario", "parse_autopilots", "resolve_binaries",
            "AutopilotFleet", "default_binary"]
@@ -53,6 +59,18 @@ _ENV_BINARY = {"ardupilot": "SWARM_BRIDGE_ARDUCOPTER", "px4": "SWARM_BRIDGE_PX4"
 _SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "autopilots"
 _DEFAULT_BINARY = {"ardupilot": _SHARED / "ardupilot" / "arducopter", "px4": _SHARED / "px4" / "bin" / "px4"}
 PX4_MAX_INSTANCE = 9
+# PX4 parameters of a SIH instance fed by the RTK receiver (sitl/px4_gnss.py):
+# - MAV_USEHILGPS 1: take HIL_GPS outside HIL mode (from the vehicle's own system id);
+# - SENS_EN_GPSSIM 2: sensor_gps_sim not started (the startup script starts it only for 1; 0 is
+#   the parameter's default, which `param set` drops, and the airframe's set-default 1 then wins);
+# - EKF2_GPS_P_NOISE / EKF2_GPS_V_NOISE: floors under the receiver's reported eph (0.02 m) and
+#   PX4's fixed HIL_GPS speed accuracy (0.25 m/s), so EKF2 weights the fix as the RTK fix it is;
+# - EKF2_ACC_NOISE / EKF2_GYR_NOISE: SIH v1.16's IMU noise under thrust, per 4 ms sample,
+#   (0.5, 1.7, 1.4) m/s^2 and (0.14, 0.07, 0.03) rad/s, is far above EKF2's defaults (0.35, 0.015):
+#   with the defaults EKF2 trusts its inertial prediction and its tilt drifts (1.0 and 0.1 are the
+#   parameters' maxima).
+PX4_RTK_PARAMS = {"MAV_USEHILGPS": "1", "SENS_EN_GPSSIM": "2", "EKF2_GPS_P_NOISE": "0.01",
+                  "EKF2_GPS_V_NOISE": "0.05", "EKF2_ACC_NOISE": "1.0", "EKF2_GYR_NOISE": "0.1"}
 ARDUPILOT_MAX_INSTANCE = 60
 
 
@@ -209,14 +227,16 @@ class AutopilotFleet:
     """N autopilot SITL children of one rehearsal (see the module docstring)."""
 
     def __init__(self, kinds: list[str], homes: list[Home], binaries: dict[str, Path], run_dir: Path,
-                 sup: procs.Supervisor) -> None:
+                 sup: procs.Supervisor, px4_rtk: bool = False) -> None:
         self.kinds = list(kinds)
+        self.px4_rtk = px4_rtk
         self.homes = homes
         self.binaries = binaries
         self.run_dir = Path(run_dir)
         self.sup = sup
         self.res: list[_Reservation] = []
-        self.children: list[procs.Child] = []
+        self.children: list[procs.Child] = []  # vehicle i's autopilot process
+        self.gnss: procs.Child | None = None  # the RTK receiver of every PX4 instance
 
     def instance(self, i: int) -> int:
         return self.res[i].k
@@ -244,6 +264,8 @@ class AutopilotFleet:
         binary = root / "bin" / "px4"
         env = {"PX4_SIM_MODEL": "sihsim_quadx", "PX4_HOME_LAT": f"{h.lat_deg:.8f}", "PX4_HOME_LON": f"{h.lon_deg:.8f}",
                "PX4_HOME_ALT": f"{h.alt_m:.3f}"}
+        if self.px4_rtk:
+            env.update({f"PX4_PARAM_{k}": v for k, v in PX4_RTK_PARAMS.items()})
         return [str(binary), "-i", str(k), "-d", str(etc)], env, wd
 
     def start(self) -> None:
@@ -259,6 +281,10 @@ class AutopilotFleet:
                     if os.path.exists(stale):  # left by a crashed run; the reservation says it is not live
                         os.unlink(stale)
             self.children.append(self.sup.start(f"ap{i}", argv, env=env, cwd=wd))
+        px4 = [r.k for r in self.res if r.kind == "px4"]
+        if px4 and self.px4_rtk:
+            self.gnss = self.sup.start("gnss", child_argv("px4-gnss", *[f"--instance={k}" for k in px4]),
+                                       ready=PX4_GNSS_READY, ready_timeout=15.0)
 
     def wait_ready(self, timeout_s: float = 30.0) -> None:
         """Until every ArduCopter listens on its SERIAL0 and SERIAL1 ports (read from
@@ -288,7 +314,7 @@ class AutopilotFleet:
         """Stop every instance (SIGINT, SIGTERM, SIGKILL to its process group) and release the
         instance numbers. Idempotent; the supervisor's own stop_all would stop them too."""
         try:
-            alive = [c for c in self.children if c.poll() is None]
+            alive = [c for c in self.children + ([self.gnss] if self.gnss else []) if c.poll() is None]
             if alive:
                 self.sup.stop(alive, grace=5.0)
         finally:

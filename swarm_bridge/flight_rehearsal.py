@@ -67,7 +67,7 @@ class FlightRehearsal(Rehearsal):
     def __init__(self, cfg: RehearsalConfig, kinds: list[str] | None = None, binaries: dict | None = None,
                  urls: dict[int, str] | None = None, sensor_urls: dict[int, str] | None = None,
                  origin: Geodetic | None = None, stop_event=None, sensors_argv_prefix: list[str] | None = None,
-                 stub: bool = False):
+                 stub: bool = False, px4_gnss: str = "sih"):
         if cfg.agents_per_process != 1:
             raise UserError("--agents-per-process: a whole flight runs one agent per process")
         super().__init__(dataclasses.replace(cfg, autopilot=(kinds or [cfg.autopilot])[0]), stop_event=stop_event)
@@ -77,7 +77,7 @@ class FlightRehearsal(Rehearsal):
         except ValueError as e:
             raise UserError(str(e)) from None
         kinds = list(kinds or ([self.cfg.autopilot] * sc.n if stub else []))
-        self.vehicles = FlightVehicles(sc, kinds, binaries, urls, sensor_urls, stub=stub)
+        self.vehicles = FlightVehicles(sc, kinds, binaries, urls, sensor_urls, stub=stub, px4_rtk=px4_gnss == "rtk")
         self.status = FlightStatus(sc.n, self.events, self.last_state, self.vehicles.lost)
         self.origin = origin
         self.sensors_argv_prefix = sensors_argv_prefix
@@ -176,7 +176,8 @@ def stub_flight_from_args(cfg: RehearsalConfig, stop_event) -> FlightRehearsal |
     return FlightRehearsal(cfg, stub=True, stop_event=stop_event)
 
 
-def flight_rehearsal_from_args(cfg: RehearsalConfig, autopilot: str, sitl_binaries: list[str], stop_event) -> FlightRehearsal:
+def flight_rehearsal_from_args(cfg: RehearsalConfig, autopilot: str, sitl_binaries: list[str], stop_event,
+                               px4_gnss: str = "sih") -> FlightRehearsal:
     """`rehearse --sitl-binary`: the FlightRehearsal of real autopilot SITL processes."""
     from controllers.scenario import load_scenario
 
@@ -188,4 +189,5 @@ def flight_rehearsal_from_args(cfg: RehearsalConfig, autopilot: str, sitl_binari
         raise UserError("--sitl-binary: ArduCopter and PX4 SIH are multirotors: use --airframe multirotor")
     if cfg.speedup != 1.0:
         raise UserError("--speedup: real autopilot SITL runs in real time (speedup 1)")
-    return FlightRehearsal(cfg, kinds=kinds, binaries=resolve_binaries(sitl_binaries, kinds), stop_event=stop_event)
+    return FlightRehearsal(cfg, kinds=kinds, binaries=resolve_binaries(sitl_binaries, kinds), stop_event=stop_event,
+                           px4_gnss=px4_gnss)

@@ -34,7 +34,8 @@ class FlightVehicles:
     -> MAVLink URL of a running vehicle and sensor_urls: its second link; stub: the stub."""
 
     def __init__(self, scenario: Scenario, kinds: list[str], binaries: dict | None = None,
-                 urls: dict[int, str] | None = None, sensor_urls: dict[int, str] | None = None, stub: bool = False):
+                 urls: dict[int, str] | None = None, sensor_urls: dict[int, str] | None = None, stub: bool = False,
+                 px4_rtk: bool = False):
         n = scenario.n
         if urls is not None and sorted(urls) != list(range(n)):
             extra = sorted(set(urls) - set(range(n)))
@@ -49,6 +50,7 @@ class FlightVehicles:
         self.urls = urls
         self.sensor_urls = sensor_urls or {}
         self.stub = stub
+        self.px4_rtk = px4_rtk  # PX4 SIH with the RTK receiver of its ground truth (AutopilotFleet)
         self.fleet: AutopilotFleet | None = None
         self.base_port: int | None = None  # the stub's
 
@@ -71,7 +73,8 @@ class FlightVehicles:
         if self.stub:
             sup.start("sitl", args.sitl(base_port, on_ground_about=origin), ready=SITL_READY, ready_timeout=ready_timeout)
         elif self.urls is None:
-            self.fleet = AutopilotFleet(self.kinds, homes_from_scenario(self.scenario, origin), self.binaries, run_dir, sup)
+            self.fleet = AutopilotFleet(self.kinds, homes_from_scenario(self.scenario, origin), self.binaries, run_dir, sup,
+                                        px4_rtk=self.px4_rtk)
             self.fleet.start()
             self.fleet.wait_ready(ready_timeout)
             note("autopilots: " + ", ".join(f"{i}:{k}#{self.fleet.instance(i)}" for i, k in enumerate(self.kinds)))
@@ -116,6 +119,8 @@ def cpu_per_vehicle(children: list[procs.Child], kinds: list[str]) -> dict[str, 
             key = "agent"
         elif c.name in ("sensors", "sitl"):
             key = "stub" if c.name == "sitl" else "sensors"
+        elif c.name == "gnss":
+            key = "px4_gnss"  # one process for every PX4 vehicle
         else:
             continue
         cpu = cpu_seconds(c.pid)

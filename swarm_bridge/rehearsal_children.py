@@ -13,6 +13,7 @@ from swarm_bridge.errors import UserError
 
 
 SITL_READY = "swarm-sitl: ready"
+PX4_GNSS_READY = "px4-gnss: ready"  # sitl/px4_gnss.py, PX4 SIH's RTK receiver
 RECORDER_READY = "swarm-bridge record: ready"
 
 
@@ -44,7 +45,7 @@ sys.exit(main(sys.argv[1:]))
 def child_argv(program: str, *args: str) -> list[str]:
     """argv running a console script's entry point with this interpreter (no PATH lookup), with a
     parent-death watcher (see _BOOT)."""
-    modules = {"swarm-sitl": "sitl.cli", "swarm-bridge": "swarm_bridge.cli"}
+    modules = {"swarm-sitl": "sitl.cli", "swarm-bridge": "swarm_bridge.cli", "px4-gnss": "sitl.px4_gnss"}
     if program not in modules:
         raise ValueError(program)
     return [sys.executable, "-c", _BOOT.format(module=modules[program]), *args]

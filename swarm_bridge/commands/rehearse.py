@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fly real autopilot SITL processes instead of the stub (ArduCopter `arducopter`, PX4 `bin/px4`; "
                          "repeat as ardupilot=PATH px4=PATH for a mixed fleet): the whole flight, with the ground-station "
                          "sensors (swarm_bridge.flight_rehearsal)")
+    ap.add_argument("--px4-gnss", default="sih", choices=("sih", "rtk"),
+                    help="PX4 SIH's GNSS with --sitl-binary: sih = its own GPS model (default); rtk = an RTK-grade fix "
+                         "of SIH's ground truth (sitl/px4_gnss.py; docs/flying.md, PX4 SIH)")
     ap.add_argument("--airframe", default="rigid-body", choices=("rigid-body", "multirotor"),
                     help="SITL airframe; the agents use the matching --mode")
     ap.add_argument("--law", "--agents-law", dest="law", default=None,
@@ -150,7 +153,7 @@ def main(argv: list[str]) -> int:
         if args.sitl_binary:  # real autopilots: the whole flight
             from swarm_bridge.flight_rehearsal import flight_rehearsal_from_args
 
-            rh = flight_rehearsal_from_args(cfg, args.autopilot, args.sitl_binary, stop)
+            rh = flight_rehearsal_from_args(cfg, args.autopilot, args.sitl_binary, stop, px4_gnss=args.px4_gnss)
         else:
             if args.autopilot not in autopilot_profiles.NAMES:
                 raise UserError(f"--autopilot {args.autopilot!r}: the stub plays {' or '.join(autopilot_profiles.NAMES)} "
