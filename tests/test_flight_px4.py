@@ -10,9 +10,9 @@ formation; 93 s wall for PX4, 119 s mixed) serves two tests:
   and the formation law reduced the level-frame bearing error (a gradient flow of the bearing
   potential decreases it);
 - convergence to [mission] tolerance with 0 failsafes and exit 0 (the issue's bar). On PX4 SIH
-  this is not reached (docs/flying.md, "PX4 SIH: what limits the formation"): marked xfail
-  strict, so it reports as an expected failure until a change makes it pass, and then fails
-  until the mark is removed.
+  this is not reached (docs/flying.md, "PX4 SIH: its IMU noise, and the RTK receiver a formation
+  needs"): marked xfail strict, so it reports as an expected failure until a change makes it
+  pass, and then fails until the mark is removed.
 """
 
 from __future__ import annotations
@@ -29,8 +29,9 @@ need_px4 = pytest.mark.skipif(PX4 is None, reason="no PX4 SITL build (../shared/
 pytestmark = pytest.mark.timeout(600)
 
 MIXED = "px4,ardupilot,px4,ardupilot"
-_PX4_LIMIT = ("PX4 SIH's EKF2 velocity is off by ~0.3 m/s rms against SIH's ground truth, so its vehicles leave the "
-              "commanded path by 0.35-0.48 m rms: level-frame max |b - b*| stays at 0.2-0.3 (docs/flying.md)")
+_PX4_LIMIT = ("PX4 v1.16.2 SIH's IMU noise under thrust (gyro 0.14 rad/s, accelerometer 1.7 m/s^2 per 4 ms sample) and "
+              "its GPS model (0.9 m, 0.4 m/s) leave EKF2's tilt off by 31-49 mrad: a vehicle holding a position wanders "
+              "0.4-0.6 m, and level-frame max |b - b*| stays at 0.2-0.3 (docs/flying.md)")
 _flights: dict[str, tuple] = {}
 
 
