@@ -144,17 +144,9 @@ def resolve_binaries(specs: list[str], kinds: list[str]) -> dict[str, Path]:
     return out
 
 
-def _tcp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-            return True
-        except OSError:
-            return False
-
-
-def _udp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+def _port_free(port: int, sock_type: int) -> bool:
+    """Whether 127.0.0.1:port can be bound now (sock_type: socket.SOCK_STREAM or SOCK_DGRAM)."""
+    with socket.socket(socket.AF_INET, sock_type) as s:
         try:
             s.bind(("127.0.0.1", port))
             return True
@@ -216,7 +208,8 @@ def reserve_instance(kind: str, taken: set[int]) -> _Reservation:
             os.close(fd)
             continue
         tcp, udp = _ports(kind, k)
-        if all(map(_tcp_free, tcp)) and all(map(_udp_free, udp)) and not (kind == "px4" and _px4_server_running(k)):
+        free = all(_port_free(p, socket.SOCK_STREAM) for p in tcp) and all(_port_free(p, socket.SOCK_DGRAM) for p in udp)
+        if free and not (kind == "px4" and _px4_server_running(k)):
             return _Reservation(kind, k, fd)
         fcntl.flock(fd, fcntl.LOCK_UN)
         os.close(fd)

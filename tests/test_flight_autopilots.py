@@ -16,6 +16,7 @@ import sys
 import time
 
 import pytest
+from child_procs import autopilot_pids, communicate_and_stop
 
 from swarm_bridge.autopilot_sitl import default_binary
 
@@ -36,36 +37,14 @@ need_sensors = pytest.mark.skipif(not _sensors_available(), reason="swarm-bridge
                                   "#11 part 1) is not in this tree")
 
 
-def _autopilot_pids() -> set[int]:
-    out = set()
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                exe = os.readlink(f"/proc/{d}/exe")
-            except OSError:
-                continue
-            if exe.endswith("/arducopter") or exe.endswith("/px4"):
-                out.add(int(d))
-    return out
-
-
 def _fly(tmp_path, *args, timeout=540):
     env = dict(os.environ, HOME=str(tmp_path))
-    before = _autopilot_pids()
+    before = autopilot_pids()
     proc = subprocess.Popen(CLI + ["rehearse", *args, "--json", "--no-record", "--run-dir", str(tmp_path / "run")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(15)
-            try:
-                proc.wait(120)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, 9)
-                proc.wait(10)
+    out, err = communicate_and_stop(proc, timeout)
     time.sleep(0.5)
-    left = _autopilot_pids() - before
+    left = autopilot_pids() - before
     assert not left, f"autopilot processes left behind: {left}"
     lines = out.strip().splitlines()
     assert lines, f"no stdout; stderr:\n{err[-3000:]}"

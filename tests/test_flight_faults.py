@@ -26,6 +26,8 @@ import time
 
 import numpy as np
 import pytest
+from child_procs import autopilot_pids
+from waits import states_after
 
 from controllers.geodesy import Geodetic
 from swarm_bridge.autopilot_sitl import default_binary
@@ -48,18 +50,6 @@ def _scenario(tmp_path, mission: str = "") -> str:
     path = tmp_path / "tetra4.toml"
     path.write_text(scenario_toml(load_scenario("tetra4")) + ("\n[mission]\n" + mission if mission else ""))
     return str(path)
-
-
-def _autopilot_pids() -> set[int]:
-    out = set()
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                if os.readlink(f"/proc/{d}/exe").endswith("/arducopter"):
-                    out.add(int(d))
-            except OSError:
-                pass
-    return out
 
 
 # ------------------------------------------------------------------ the monitor's sub-formation
@@ -253,7 +243,7 @@ def flight(tmp_path_factory):
     if ARDUCOPTER is None:
         pytest.skip("no ArduCopter SITL build (../shared/autopilots/ardupilot/arducopter or $SWARM_BRIDGE_ARDUCOPTER)")
     tmp = tmp_path_factory.mktemp("ap_faults")
-    before = _autopilot_pids()
+    before = autopilot_pids(("arducopter",))
     cfg = RehearsalConfig(scenario="tetra4", airframe="multirotor", duration=FORMATION_S, record=False,
                           run_dir=str(tmp / "run"))
     rh = _RelayedFlight(cfg, kinds=["ardupilot"] * 4, binaries={"ardupilot": ARDUCOPTER})
@@ -266,21 +256,8 @@ def flight(tmp_path_factory):
         if rh.relay is not None:
             rh.relay.close()
     time.sleep(0.5)
-    assert not _autopilot_pids() - before, "ArduCopter processes left behind"
+    assert not autopilot_pids(("arducopter",)) - before, "ArduCopter processes left behind"
     assert all(c.poll() is not None for c in rh.sup.children)
-
-
-def _fresh_states(rh, i, t_wall, k=3, timeout=10.0):
-    got = []
-
-    def pred():
-        st = rh.last_state.get(i)
-        if st is not None and st.t_wall > t_wall and (not got or st.seq != got[-1].seq):
-            got.append(st)
-        return len(got) >= k
-
-    assert rh.wait_until(pred, timeout, watch=()), f"agent {i}: no fresh State"
-    return got[-1]
 
 
 def _sensor_events(rh, code, t_wall):
@@ -311,7 +288,7 @@ def test_stalled_telemetry_holds_that_vehicle_and_recovers(flight):
         assert seen and all(a != STALLED and STALLED not in ids for a, ids in seen), \
             "the stalled vehicle was measured, or measured others, from stale telemetry"
         for i in (0, 2, 3):
-            st = _fresh_states(rh, i, t_pause + 1.0)
+            st = states_after(rh, i, t_pause + 1.0, watch=())
             assert st.flags & S.STATE_OFFBOARD and not st.flags & (S.STATE_HOLD | S.STATE_STALE), (i, st.flags)
             assert np.all(np.isfinite(st.sp_v_ned))
         assert any(f"vehicle {STALLED}: telemetry stale" in t for t in _sensor_events(rh, S.EventCode.STALE, t_pause))
@@ -341,7 +318,7 @@ def test_killed_autopilot_the_others_fly_on(flight):
     assert rh.wait_until(lambda: any(e.source == KILLED and e.code == S.EventCode.HEARTBEAT_LOST for e in rh.events)
                          and rh.core.excluded[KILLED], 5.0, watch=()), "HEARTBEAT_LOST not reported"
     for i in (0, 1, 3):
-        st = _fresh_states(rh, i, time.time(), k=5)
+        st = states_after(rh, i, time.time(), k=5, watch=())
         assert st.flags & S.STATE_OFFBOARD and not st.flags & S.STATE_HOLD, (i, st.flags)
         assert np.all(np.isfinite(st.sp_v_ned)) and rh.agent(i).running
 

@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 import pytest
+from child_procs import communicate_and_stop
 
 from controllers.geodesy import Geodetic, geodetic_to_ned, ned_to_geodetic
 from swarm_bridge import procs
@@ -42,16 +43,7 @@ def _run(args, tmp_path, timeout):
     env = dict(os.environ, HOME=str(tmp_path))
     proc = subprocess.Popen(CLI + ["fly", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                             start_new_session=True)
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(15)
-            try:
-                proc.communicate(timeout=120)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, 9)
-                proc.wait(10)
+    out, err = communicate_and_stop(proc, timeout)
     time.sleep(0.5)
     try:  # nothing fly started may outlive it (its children share its session's process group)
         os.killpg(proc.pid, 0)

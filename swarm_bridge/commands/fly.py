@@ -70,18 +70,6 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _pairs(items: list[str], flag: str) -> dict[int, str]:
-    out: dict[int, str] = {}
-    for it in items:
-        i, sep, url = it.partition("=")
-        if not sep or not i.strip().isdigit() or not url:
-            raise UserError(f"{flag} {it!r}: expected I=URL (I the 0-based vehicle id)")
-        if int(i) in out:
-            raise UserError(f"{flag}: vehicle {int(i)} given twice")
-        out[int(i)] = url
-    return out
-
-
 def sensor_link_for(url: str) -> str | None:
     """The second link of a SITL vehicle from its agent link (ArduCopter SERIAL0 -> SERIAL1, PX4
     offboard -> GCS); None when there is no such convention (give --sensor-link)."""
@@ -233,13 +221,14 @@ def check_geofence(sc, homes: dict[int, Geodetic], origin: Geodetic) -> None:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    from swarm_bridge.cli_args import parse_origin
-    from swarm_bridge.commands.rehearse import report, run_through, stop_on_signals
+    from swarm_bridge.cli_args import parse_origin, parse_vehicle_urls
+    from swarm_bridge.commands.rehearse import report, run_through
+    from swarm_bridge.procs import stop_on_signals
     from swarm_bridge.flight_rehearsal import FlightRehearsal
     from swarm_bridge.rehearsal import RehearsalConfig, RehearsalError
 
-    urls = _pairs(args.vehicle, "--vehicle")
-    sensor = _pairs(args.sensor_link, "--sensor-link")
+    urls = parse_vehicle_urls(args.vehicle, "--vehicle")
+    sensor = parse_vehicle_urls(args.sensor_link, "--sensor-link")
     extra = sorted(set(sensor) - set(urls))
     if extra:
         raise UserError(f"--sensor-link {extra[0]}: no --vehicle {extra[0]}=URL")
