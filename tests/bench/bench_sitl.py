@@ -228,6 +228,19 @@ def _results(lg, sp) -> tuple[dict, dict]:
     return json.loads(lg.stdout.strip().splitlines()[-1]), stats
 
 
+def _judged(res: dict, stats: dict, n: int) -> dict:
+    """res with the SITL's own figures (its --stats line) and the verdict: real time (lag < 1 %),
+    >= 99 % of the setpoints sent accepted, every vehicle in offboard."""
+    res["sitl_max_behind_s"] = stats.get("max_behind_s", float("nan"))
+    res["sitl_overall_lag"] = stats.get("lag", float("nan"))
+    res["setpoints_accepted_total"] = stats.get("setpoints_accepted", 0)
+    res["accepted_ratio"] = res["setpoints_accepted_total"] / max(1, res["setpoints_sent_total"])
+    # CPU seconds per sim second: what real time costs, even when a loaded machine starves the SITL
+    res["cpu_per_sim_s"] = res["sitl_cpu"] / max(1e-9, 1.0 - res["lag"])
+    res["pass"] = abs(res["lag"]) < 0.01 and res["accepted_ratio"] >= 0.99 and res["offboard_acks"] == n
+    return res
+
+
 def _tree_kw(tree: str | None) -> dict:
     """SitlProcess keywords that run `tree`'s swarm-sitl (None: this tree's)."""
     if tree is None:
@@ -249,14 +262,7 @@ def run_size(n: int, window: float, warmup: float, rate: float, tmp: Path, tree:
             capture_output=True, text=True, timeout=warmup + window + 60)
         sp.stop(signal.SIGTERM)
     res, stats = _results(lg, sp)
-    res["sitl_max_behind_s"] = stats.get("max_behind_s", float("nan"))
-    res["sitl_overall_lag"] = stats.get("lag", float("nan"))
-    res["setpoints_accepted_total"] = stats.get("setpoints_accepted", 0)
-    res["accepted_ratio"] = res["setpoints_accepted_total"] / max(1, res["setpoints_sent_total"])
-    # CPU seconds per sim second: what real time costs, even when a loaded machine starves the SITL
-    res["cpu_per_sim_s"] = res["sitl_cpu"] / max(1e-9, 1.0 - res["lag"])
-    res["pass"] = abs(res["lag"]) < 0.01 and res["accepted_ratio"] >= 0.99 and res["offboard_acks"] == n
-    return res
+    return _judged(res, stats, n)
 
 
 # ----------------------------------------------------------------------------- zenoh case
@@ -353,13 +359,7 @@ def run_zenoh_size(n: int, window: float, warmup: float, rate: float, tmp: Path,
     res["camera_put_delay_ms"] = (1e3 * _pct(put_delay, 0.5), 1e3 * _pct(put_delay, 0.99))
     res["camera_arrival_ms"] = (1e3 * _pct(arrive, 0.5), 1e3 * _pct(arrive, 0.99))
     res["camera_hop_ms"] = (1e3 * _pct(hop, 0.5), 1e3 * _pct(hop, 0.99))
-    res["sitl_max_behind_s"] = stats.get("max_behind_s", float("nan"))
-    res["sitl_overall_lag"] = stats.get("lag", float("nan"))
-    res["setpoints_accepted_total"] = stats.get("setpoints_accepted", 0)
-    res["accepted_ratio"] = res["setpoints_accepted_total"] / max(1, res["setpoints_sent_total"])
-    res["cpu_per_sim_s"] = res["sitl_cpu"] / max(1e-9, 1.0 - res["lag"])
-    res["pass"] = abs(res["lag"]) < 0.01 and res["accepted_ratio"] >= 0.99 and res["offboard_acks"] == n
-    return res
+    return _judged(res, stats, n)
 
 
 def main_trees(a) -> int:
