@@ -19,7 +19,11 @@ Printed: per n, cores and cores per vehicle of hub and recorder (and the per-thr
 publish rate the load actually held, and the recorder's counts.
 
     flock /tmp/bench.lock .venv/bin/python tests/bench/bench_hub.py [--agents 16 32 64]
-        [--state-hz 20] [--share-hz 15] [--clock-hz 10] [--camera-hz 30] [--range-hz 30]
+        [--state-hz 20] [--share-hz 15] [--clock-hz 10] [--camera-hz 30] [--range-hz 30] [--ab REF]
+
+`--ab REF`: per size, the hub and recorder of git REF (a detached worktree, removed afterwards)
+and of this tree, alternating `--rounds` times under this file's load, and a table of the medians
+NEW vs OLD.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[2]
 
 HUB = r"""
 import json, signal, sys, threading, time
@@ -61,7 +66,7 @@ print(json.dumps({"states_seen": m.states_seen, "metrics_published": m.metrics_p
 """
 
 LOAD = r"""
-import heapq, json, math, sys, time
+import heapq, json, math, struct, sys, time
 import numpy as np
 import zenoh
 from controllers.scenario import load_scenario
@@ -76,18 +81,18 @@ in_ids = [be[be[:, 1] == i, 0] for i in range(n)]
 P = np.asarray(scn.p_target) * 1.05
 q = np.array([1.0, 0.0, 0.0, 0.0])
 # sinks: agent i's subscriptions live in session i % sinks
-got = [0]
-def count(_s):
-    got[0] += 1
+# sinks: agent i's subscriptions live in session i % sinks. Their samples go to ring channels
+# that nobody reads (zenoh's own threads deliver and drop): the router forwards what it forwards
+# in a rehearsal while no Python runs per delivery in this process
 sink_sessions = [bus.open_session(mode="client", connect=[ep]) for _ in range(sinks)]
 sink_subs = []
 for i in range(n):
     s = sink_sessions[i % sinks]
     ks = [keys.camera(run, i), keys.range_(run, i)] + [keys.share(run, int(j)) for j in in_ids[i]]
     for k in ks:
-        sink_subs.append(s.declare_subscriber(k, zenoh.handlers.Callback(count, indirect=False)))
+        sink_subs.append(s.declare_subscriber(k, zenoh.handlers.RingChannel(1)))
 for s in sink_sessions:
-    sink_subs.append(s.declare_subscriber(keys.clock(run), zenoh.handlers.Callback(count, indirect=False)))
+    sink_subs.append(s.declare_subscriber(keys.clock(run), zenoh.handlers.RingChannel(1)))
 pub_s = bus.open_session(mode="client", connect=[ep])
 w = bus.LivelinessWatcher(pub_s, keys.alive_recorder(run))
 assert w.wait(lambda a: len(a) > 0, 60), "recorder not alive"
@@ -97,19 +102,16 @@ def pub(key):
     if p is None:
         p = pubs[key] = bus.declare_publisher(pub_s, key)
     return p
-seq = {}
-def nxt(kind, i):
-    k = seq.get((kind, i), 0); seq[(kind, i)] = k + 1; return k
-def payload(kind, i, t):
+def encoded(kind, i, t):
+    # one realistic payload of `kind` (pose near the target, phase t)
     if kind == "clock":
-        return S.Clock(seq=nxt(kind, -1), t_sim=t, t_wall=time.time(), speedup=1.0).encode()
+        return S.Clock(seq=0, t_sim=t, t_wall=time.time(), speedup=1.0).encode()
     p = P[i] + 0.01 * math.sin(t + i)
     if kind == "state":
-        k = nxt(kind, i)
-        return S.State(agent=i, seq=k, t_sim=t, t_wall=time.time(), t_meas=t, p_ned=p, q_ned_body=q,
+        return S.State(agent=i, seq=0, t_sim=t, t_wall=time.time(), t_meas=t, p_ned=p, q_ned_body=q,
                        v_body_cmd=np.full(3, 0.1), w_body_cmd=np.zeros(3), sp_v_ned=np.full(3, 0.1), sp_yaw_rate=0.0,
                        sp_body_rates=np.zeros(3), max_bearing_error=0.05, loop_latency=0.003, loop_period=0.02,
-                       setpoints_sent=k, flags=S.STATE_OFFBOARD | S.STATE_ARMED, control_mode=S.MODE_RIGID_BODY,
+                       setpoints_sent=0, flags=S.STATE_OFFBOARD | S.STATE_ARMED, control_mode=S.MODE_RIGID_BODY,
                        flight_mode="OFFBOARD").encode()
     ids = out_ids[i]
     u = p - P[ids]
@@ -117,13 +119,43 @@ def payload(kind, i, t):
     b = u / r[:, None]
     m = len(ids)
     if kind == "camera":
-        return S.Camera(agent=i, seq=nxt(kind, i), t_sim=t, t_wall_pub=time.time(), ids=ids, b_body=b,
+        return S.Camera(agent=i, seq=0, t_sim=t, t_wall_pub=time.time(), ids=ids, b_body=b,
                         std_rad=np.full(m, 0.01)).encode()
     if kind == "range":
-        return S.Range(agent=i, seq=nxt(kind, i), t_sim=t, t_wall_pub=time.time(), ids=ids, r_m=r,
+        return S.Range(agent=i, seq=0, t_sim=t, t_wall_pub=time.time(), ids=ids, r_m=r,
                        std_m=np.full(m, 0.05)).encode()
-    return S.Share(agent=i, seq=nxt(kind, i), t_sim=t, t_meas=t, q_ned_body=q, ids=ids,
+    return S.Share(agent=i, seq=0, t_sim=t, t_meas=t, q_ned_body=q, ids=ids,
                    flags=np.ones(m, np.int64), b_body=b, r_m=r, bstar_body=b, dstar_m=np.full(m, np.nan)).encode()
+# Payloads are encoded once (VARIANTS poses per sender) and only their counters and clocks are
+# rewritten per put, so this process keeps the rates at n = 100 on two cores. Payload offsets of
+# (seq u64, t_sim f64, t_wall f64 or None, t_meas f64 or None): swarm_bridge/bus/schema.py's layouts
+# (+ 8 for the header); checked against decode() below.
+OFFSETS = {"clock": (8, 16, 24, None), "camera": (12, 20, 28, None), "range": (12, 20, 28, None),
+           "share": (12, 20, None, 28), "state": (16, 56, 64, 72)}
+VARIANTS = 8
+templates = {}
+seq = {}
+def payload(kind, i, t):
+    tl = templates.get((kind, i))
+    if tl is None:
+        tl = templates[(kind, i)] = [bytearray(encoded(kind, max(i, 0), 2 * math.pi * v / VARIANTS)) for v in range(VARIANTS)]
+    k = seq.get((kind, i), 0)
+    seq[(kind, i)] = k + 1
+    buf = tl[k % VARIANTS]
+    o_seq, o_t, o_wall, o_meas = OFFSETS[kind]
+    struct.pack_into("<Q", buf, o_seq, k)
+    struct.pack_into("<d", buf, o_t, t)
+    if o_wall is not None:
+        struct.pack_into("<d", buf, o_wall, time.time())
+    if o_meas is not None:
+        struct.pack_into("<d", buf, o_meas, t)
+    return bytes(buf)
+for kind in ("clock", "camera", "range", "share", "state"):
+    m = S.decode(payload(kind, 0 if kind != "clock" else -1, 1.25), n)
+    assert m.seq == 0 and m.t_sim == 1.25, (kind, m)
+    m = S.decode(payload(kind, 0 if kind != "clock" else -1, 2.5), n)
+    assert m.seq == 1 and m.t_sim == 2.5, (kind, m)
+    seq.clear()
 key_of = {"state": keys.state, "share": keys.share, "camera": keys.camera, "range": keys.range_}
 heap = []
 for kind, hz in rates.items():
@@ -157,7 +189,7 @@ while True:
     sent += 1
 wall = time.monotonic() - t0
 time.sleep(0.5)
-print(json.dumps({"sent": sent, "wall": wall, "max_late_s": late, "sink_received": got[0]}), flush=True)
+print(json.dumps({"sent": sent, "wall": wall, "max_late_s": late}), flush=True)
 pub_s.close()
 for s in sink_sessions:
     s.close()
@@ -199,16 +231,18 @@ def group(c: collections.Counter) -> str:
     return " ".join(f"{k} {v:.3f}" for k, v in g.most_common(6) if v >= 0.002)
 
 
-def run_one(n: int, a, tmp: Path, py: str) -> dict:
+def run_one(n: int, a, tmp: Path, py: str, tree: Path | None = None) -> dict:
+    """One size: the hub (with its recorder) of `tree` (None: this tree), this file's load."""
     from bench_bridge import lattice_scenario
 
     scn = lattice_scenario(n, tmp / f"lattice{n}.toml", camera_hz=a.camera_hz, control_hz=50.0)
     run_id = f"bh{n}"
-    run_dir = tmp / f"run{n}"
-    run_dir.mkdir()
-    env = dict(os.environ)
+    run_dir = Path(tempfile.mkdtemp(prefix=f"run{n}-", dir=tmp))
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    hub_env = env if tree is None else dict(os.environ, PYTHONPATH=str(tree))
     hub = subprocess.Popen([py, "-c", HUB, str(scn), str(run_dir), run_id], stdout=subprocess.PIPE,
-                           stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
+                           stderr=subprocess.PIPE, text=True, env=hub_env, cwd=str(tree or ROOT),
+                           start_new_session=True)
     load = None
     try:
         first = json.loads(hub.stdout.readline() or "{}")
@@ -263,7 +297,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--profile", metavar="DIR", help="py-spy raw profiles of hub and recorder into DIR")
+    ap.add_argument("--ab", metavar="REF", help="side by side: the hub and recorder of git REF (a temporary worktree) "
+                    "and of this tree, alternating, --rounds times per size, under the same load")
+    ap.add_argument("--rounds", type=int, default=2, help="--ab: alternating rounds per size")
     a = ap.parse_args(argv)
+    if a.ab:
+        return main_ab(a)
     res = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in a.agents:
@@ -290,6 +329,48 @@ def main(argv=None) -> int:
         print(json.dumps([{"n": r["n"], "hub": sum(r["cpu"]["hub"].values()),
                            "recorder": sum(r["cpu"]["recorder"].values()), "load": r["load"],
                            "recorder_counts": r["hub"]["recorder"]} for r in res]))
+    return 0
+
+
+def _cores(r: dict) -> tuple[float, float, float]:
+    """(hub, its Python threads, recorder) cores of one run."""
+    hub = r["cpu"]["hub"]
+    return sum(hub.values()), sum(v for k, v in hub.items() if k.endswith("*")), sum(r["cpu"]["recorder"].values())
+
+
+def main_ab(a) -> int:
+    """--ab REF: each size with REF's hub + recorder and this tree's, alternating (module docstring)."""
+    import statistics
+
+    from ref_tree import ref_worktree
+
+    print(f"# hub + recorder side by side: OLD {a.ab}, NEW this tree; state {a.state_hz:g} Hz, share {a.share_hz:g} Hz, "
+          f"camera {a.camera_hz:g} Hz, range {a.range_hz:g} Hz, clock {a.clock_hz:g} Hz; {a.rounds} rounds; "
+          f"loadavg at start {os.getloadavg()[0]:.2f}", flush=True)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp, ref_worktree(a.ab) as old:
+        for n in a.agents:
+            runs: dict[str, list] = {"old": [], "new": []}
+            for k in range(a.rounds):
+                for label in (("old", "new") if k % 2 == 0 else ("new", "old")):
+                    r = run_one(n, a, Path(tmp), sys.executable, old if label == "old" else None)
+                    runs[label].append(r)
+                    hub, py_, rec = _cores(r)
+                    rc = r["hub"]["recorder"] or {}
+                    ld = r["load"]
+                    print(f"n={n:3d} {label}: hub {hub:.3f} (python {py_:.3f}; {group(r['cpu']['hub'])}) | recorder {rec:.3f} "
+                          f"| load {ld.get('sent', 0) / max(ld.get('wall', 1), 1e-9):.0f} puts/s, max late "
+                          f"{ld.get('max_late_s', 0) * 1e3:.0f} ms | recorder received {rc.get('received')} logged "
+                          f"{rc.get('logged')} lost {rc.get('lost')}", flush=True)
+            med = {lb: [statistics.median(_cores(r)[j] for r in runs[lb]) for j in range(3)] for lb in runs}
+            rows.append((n, med))
+    print(f"{'n':>4} {'old hub':>8} {'new hub':>8} {'new/old':>7} {'old py':>7} {'new py':>7} {'old rec':>8} "
+          f"{'new rec':>8} {'new/old':>7}   (cores, median of the rounds; py = the hub's Python threads)")
+    for n, m in rows:
+        o, w = m["old"], m["new"]
+        print(f"{n:>4} {o[0]:8.3f} {w[0]:8.3f} {w[0] / o[0]:7.3f} {o[1]:7.3f} {w[1]:7.3f} {o[2]:8.3f} {w[2]:8.3f} "
+              f"{w[2] / o[2]:7.3f}")
+    print(f"# loadavg at end {os.getloadavg()[0]:.2f}")
     return 0
 
 

@@ -44,7 +44,8 @@ Side by side, `--trees OLD NEW [--rounds 3]` (either case): each size is run wit
 `swarm-sitl` (its tree first on sys.path), alternating, `--rounds` times, driven by the same load
 generator (this file's); the table gives per tree the median SITL CPU seconds per sim second (whole
 process and main thread) and NEW / OLD of the medians and of the best runs. OLD OLD measures the
-noise band. Run it under /work/heavy.lock: the ratios only mean something from one run.
+noise band. `--ab REF` is `--trees <REF in a detached git worktree> <this tree>` (the worktree is
+removed afterwards). Run it under /work/heavy.lock: the ratios only mean something from one run.
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -368,7 +370,7 @@ def main_trees(a) -> int:
 
     sizes = [int(x) for x in a.sizes.split(",")]
     case = "zenoh (sensors on a router)" if a.zenoh else "MAVLink only"
-    print(f"# swarm-sitl side by side, {case}: OLD {a.trees[0]}  NEW {a.trees[1]}; {a.rate:g} Hz setpoints and "
+    print(f"# swarm-sitl side by side, {case}: OLD {a.ab or a.trees[0]}  NEW {a.trees[1]}; {a.rate:g} Hz setpoints and "
           f"telemetry per vehicle; window {a.window:g} s after {a.warmup:g} s; {a.rounds} alternating rounds; "
           f"loadavg at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print("# CPU = SITL CPU seconds per sim second (whole process / main thread), median of the rounds")
@@ -451,6 +453,7 @@ def main(argv=None) -> int:
     ap.add_argument("--sitl-arg", action="append", default=[],
                     help="--zenoh: extra swarm-sitl argument (repeatable), e.g. --sitl-arg=--no-sensor-batching")
     ap.add_argument("--trees", nargs=2, metavar=("OLD", "NEW"), help="two source trees' SITL side by side")
+    ap.add_argument("--ab", metavar="REF", help="--trees with the code at git REF (a temporary worktree) as OLD, this tree as NEW")
     ap.add_argument("--rounds", type=int, default=3, help="--trees: alternating rounds per size")
     ap.add_argument("--loadgen", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--attitude", action="store_true", help=argparse.SUPPRESS)
@@ -461,6 +464,13 @@ def main(argv=None) -> int:
     if a.loadgen:
         print(json.dumps(loadgen(a.base, a.n, a.rate, a.warmup, a.window, a.sitl_pid, a.attitude)), flush=True)
         return 0
+    if a.ab:
+        from ref_tree import ref_worktree
+
+        with ref_worktree(a.ab) as old:
+            a.trees = [str(old), str(ROOT)]
+            a.sizes = a.sizes or ("32" if a.zenoh else "100,200")
+            return main_trees(a)
     if a.trees:
         a.sizes = a.sizes or ("32" if a.zenoh else "100,200")
         return main_trees(a)
