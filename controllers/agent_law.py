@@ -33,6 +33,7 @@ full-attitude inputs), and `agent_velocity_r3s1` returns (v_level, yaw_rate).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -45,6 +46,10 @@ __all__ = [
     "AgentInputs",
     "AGENT_LAWS",
     "agent_velocity",
+    "agent_velocity_small",
+    "agent_velocity_edges",
+    "rotate",
+    "rotate_t",
     "agent_velocity_r3s1",
     "agent_inputs_from_state",
     "level_inputs",
@@ -242,16 +247,126 @@ def _distance_sums(x: AgentInputs, k_dist: float) -> tuple[np.ndarray, np.ndarra
     return f_out, f_in
 
 
+def agent_velocity_small(inputs: AgentInputs, law: str = "gradient", k_bearing: float = 1.0,
+                         k_distance: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """`agent_velocity` in plain floats (`agent_velocity_edges` on the rows of `inputs`). Equal
+    to `agent_velocity` to round-off. -> (v_body (3,), w_body (3,))."""
+    x = inputs
+    out = list(zip(x.b_out.tolist(), x.r_out.tolist(), x.bstar_out.tolist()))
+    dout = list(zip(x.b_dist_out.tolist(), x.r_dist_out.tolist(), x.dstar_out.tolist()))
+    inn = list(zip(x.R_in.tolist(), x.b_in.tolist(), x.r_in.tolist(), x.bstar_in.tolist()))
+    din = list(zip(x.R_dist_in.tolist(), x.b_dist_in.tolist(), x.r_dist_in.tolist(), x.dstar_in.tolist()))
+    v, w = agent_velocity_edges(law, k_bearing, k_distance, x.R_i.tolist(), out, dout, inn, din)
+    return np.array(v), np.array(w)
+
+
+def agent_velocity_edges(law: str, k_bearing: float, k_distance: float, R_i: list, out, dout, inn,
+                         din) -> tuple[list, list]:
+    """Agent i's body-frame command for `law` from its edges in Python floats, edge by edge: the
+    same terms as `agent_velocity` (law_terms.project3 / cross3 / distance_factor), summed in the
+    same grouping. An agent has a handful of edges, where numpy's per-call cost is most of the
+    time. Equal to `agent_velocity` to round-off.
+
+    R_i: R_i as nested lists (3 x 3); out: (b_ij, r_ij, b*_ij) per out bearing edge; dout:
+    (b_ij, r_ij, d*_ij) per out distance edge; inn: (R_j rows, b_ji, r_ji, b*_ji) per in bearing
+    edge; din: (R_j rows, b_ji, r_ji, d*_ji) per in distance edge; vectors 3-sequences in the
+    frames of AgentInputs. -> (v_body, w_body) as 3-lists.
+    """
+    spec = LAW_SPECS.get(law)
+    if spec is None:
+        raise ValueError(f"unknown law {law!r}; expected one of {tuple(LAW_SPECS)}")
+    k_pos, k_rot, k_dist = T.gains(spec, k_bearing, k_distance)
+    if spec.seed_printed:
+        # the seed's Eq. (4) / (20) as printed: bearing terms from the world pbar_ij = R_i b_ij
+        # and the body b*_ij, rotated by R_i^T once summed; its distance terms stay world vectors
+        v_world, w_world = _tail_sums_edges(spec, [(rotate(R_i, b), r, bs) for b, r, bs in out], k_pos, k_rot)
+        v_body, w_body = rotate_t(R_i, v_world), rotate_t(R_i, w_world)
+        if dout or din:
+            f_out, f_in_world = _distance_sums_edges(dout, din, k_dist)
+            f = rotate(R_i, f_out)
+            v_body = [v_body[c] + (f[c] + f_in_world[c]) for c in range(3)]
+        return v_body, w_body
+    v_body, w_body = _tail_sums_edges(spec, out, k_pos, k_rot)
+    v_world = None  # head terms, world frame
+    if spec.head_terms and inn:
+        # -sum_j R_j g_ji, g_ji in the body of j
+        a0 = a1 = a2 = 0.0
+        for R_j, b, r, bs in inn:
+            g0, g1, g2 = T.project3(b, bs)
+            if spec.needs_range:
+                s = spec.edge_scale(1.0 / r if r else math.inf)
+                g0, g1, g2 = g0 * s, g1 * s, g2 * s
+            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R_j
+            a0 += r00 * g0 + r01 * g1 + r02 * g2
+            a1 += r10 * g0 + r11 * g1 + r12 * g2
+            a2 += r20 * g0 + r21 * g1 + r22 * g2
+        v_world = [-k_pos * a0, -k_pos * a1, -k_pos * a2]
+    if dout or din:
+        f_out, f_in_world = _distance_sums_edges(dout, din, k_dist)
+        v_body = [v_body[c] + f_out[c] for c in range(3)]
+        v_world = f_in_world if v_world is None else [v_world[c] + f_in_world[c] for c in range(3)]
+    if v_world is not None:
+        u = rotate_t(R_i, v_world)
+        v_body = [v_body[0] + u[0], v_body[1] + u[1], v_body[2] + u[2]]
+    return v_body, w_body
+
+
+def rotate(R: list, v) -> list:
+    """R v for R as nested lists (3 x 3) and a 3-sequence of floats."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    x, y, z = v
+    return [r00 * x + r01 * y + r02 * z, r10 * x + r11 * y + r12 * z, r20 * x + r21 * y + r22 * z]
+
+
+def rotate_t(R: list, v) -> list:
+    """R^T v for R as nested lists (3 x 3) and a 3-sequence of floats."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    x, y, z = v
+    return [r00 * x + r10 * y + r20 * z, r01 * x + r11 * y + r21 * z, r02 * x + r12 * y + r22 * z]
+
+
+def _tail_sums_edges(spec, out, k_pos: float, k_rot: float) -> tuple[list, list]:
+    """`_tail_sums` edge by edge: out (b, r, b*) with b in the frame of b*. -> (3-list, 3-list)."""
+    v0 = v1 = v2 = w0 = w1 = w2 = 0.0
+    for b, r, bs in out:
+        g0, g1, g2 = T.project3(b, bs)
+        if spec.needs_range:
+            s = spec.edge_scale(1.0 / r if r else math.inf)
+            g0, g1, g2 = g0 * s, g1 * s, g2 * s
+        v0, v1, v2 = v0 + g0, v1 + g1, v2 + g2
+        h0, h1, h2 = T.cross3(b, bs)
+        w0, w1, w2 = w0 + h0, w1 + h1, w2 + h2
+    return [v0 * k_pos, v1 * k_pos, v2 * k_pos], [w0 * k_rot, w1 * k_rot, w2 * k_rot]
+
+
+def _distance_sums_edges(dout, din, k_dist: float) -> tuple[list, list]:
+    """`_distance_sums` edge by edge. -> (3-list [body of i], 3-list [world])."""
+    f0 = f1 = f2 = 0.0
+    for b, r, ds in dout:
+        c = T.distance_factor(r * r, ds, k_dist) * r
+        f0, f1, f2 = f0 + c * b[0], f1 + c * b[1], f2 + c * b[2]
+    a0 = a1 = a2 = 0.0
+    for R_j, b, r, ds in din:
+        c = T.distance_factor(r * r, ds, k_dist) * r
+        u0, u1, u2 = c * b[0], c * b[1], c * b[2]
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R_j
+        a0 += r00 * u0 + r01 * u1 + r02 * u2
+        a1 += r10 * u0 + r11 * u1 + r12 * u2
+        a2 += r20 * u0 + r21 * u1 + r22 * u2
+    return [f0, f1, f2], [-a0, -a1, -a2]
+
+
 def agent_velocity_r3s1(inputs: AgentInputs, law: str = "gradient", k_bearing: float = 1.0,
-                        k_distance: float = 1.0) -> tuple[np.ndarray, float]:
+                        k_distance: float = 1.0, small: bool = False) -> tuple[np.ndarray, float]:
     """R^3 x S^1 reduction: (v_level (3,) [level frame of i], yaw_rate [rad/s, about NED down]).
 
     `inputs` must be level-frame inputs: R_i, R_in, R_dist_in yaw-only (Rz(psi)), bearings and
     targets in the yaw-aligned level frames (see `level_inputs`; targets from
     `controllers.laws.level_bearing_targets`). The yaw rate is the e3 component of the SE(3)
-    rotation term at yaw-only attitudes, d phi / d psi_i = e3 . grad_eps_i phi.
+    rotation term at yaw-only attitudes, d phi / d psi_i = e3 . grad_eps_i phi. small: evaluated
+    by `agent_velocity_small`.
     """
-    v_level, w_level = agent_velocity(inputs, law, k_bearing, k_distance)
+    v_level, w_level = (agent_velocity_small if small else agent_velocity)(inputs, law, k_bearing, k_distance)
     return v_level, float(w_level[2])
 
 

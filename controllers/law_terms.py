@@ -20,10 +20,12 @@ and the body-frame b*_ij (its frame mixing), rotated by R_i^T once summed, with 
 sign on g and the sign of ascent on f (`gains`), f a world vector added to the body velocity
 unrotated.
 
-The three evaluating paths differ only in how they gather each edge's inputs and sum the terms
-per agent: controllers.laws `_kernel` (component-major arrays, one np.bincount per component),
-`_small_kernel` (row-major arrays, dense incidence products) and controllers.agent_law
-`agent_velocity` (one agent's own edges). Layouts: `axis` names the axis of the 3 vector
+The evaluating paths differ only in how they gather each edge's inputs and sum the terms per
+agent: controllers.laws `_kernel` (component-major arrays, one np.bincount per component),
+`_small_kernel` (row-major arrays, dense incidence products), controllers.agent_law
+`agent_velocity` (one agent's own edges) and `agent_velocity_small` (the same edges in plain
+floats, `project3` / `cross3`: an agent has a handful of edges, where numpy's per-call cost
+exceeds the arithmetic). Layouts: `axis` names the axis of the 3 vector
 components, 0 for component-major (3, m) arrays, -1 for row-major (m, 3); `out` / `dot_out` / `tmp`
 take caller buffers (the bincount kernel passes its scratch workspace, see edge_arrays.py).
 """
@@ -37,6 +39,7 @@ from .law_registry import LawSpec
 __all__ = [
     "gains", "edge_gain",
     "dot", "project", "cross", "outer", "cross_of_outer", "distance_factor",
+    "project3", "cross3",
 ]
 
 _ONES3 = np.ones(3)
@@ -140,3 +143,20 @@ def distance_factor(u_sq: np.ndarray, d_star: np.ndarray, gain) -> np.ndarray:
     gain of `gains` (per edge with a weight, `edge_gain`). The gradient: -grad_{p_i} 1/2 (|u|^2/2 - d*^2/2)^2 = -c u, opposite at j.
     """
     return (0.5 * gain) * (u_sq - d_star * d_star)
+
+
+# ------------------------------------------------------------------ one edge in plain floats
+
+def project3(b, bstar) -> tuple[float, float, float]:
+    """P(b) b* = b* - b (b . b*) of one edge, for unit b: 3-sequences of floats -> 3 floats."""
+    b0, b1, b2 = b
+    s0, s1, s2 = bstar
+    d = b0 * s0 + b1 * s1 + b2 * s2
+    return s0 - b0 * d, s1 - b1 * d, s2 - b2 * d
+
+
+def cross3(a, b) -> tuple[float, float, float]:
+    """a x b of one edge: 3-sequences of floats -> 3 floats (the components of `_CROSS`)."""
+    a0, a1, a2 = a
+    b0, b1, b2 = b
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0

@@ -59,6 +59,8 @@ __all__ = [
     "min_separation_filter",
     "geofence_filter",
     "apply_limits",
+    "rigid_body_command",
+    "multirotor_command",
     "rigid_body_setpoint",
     "multirotor_setpoint",
     "hold_setpoint",
@@ -139,7 +141,11 @@ def earth_yaw_rate(R_ned_body: np.ndarray, w_body: np.ndarray) -> float:
 def saturate_norm(x: np.ndarray, limit: float) -> tuple[np.ndarray, bool]:
     """x * min(1, limit / |x|): direction kept. -> (x_sat, saturated). limit may be inf."""
     x = np.asarray(x, dtype=float)
-    nrm = math.sqrt(float(x @ x))
+    if x.shape == (3,):
+        x0, x1, x2 = x.tolist()
+        nrm = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    else:
+        nrm = math.sqrt(float(x @ x))
     if not math.isfinite(nrm):
         return np.zeros_like(x), True  # a NaN/inf command never reaches the wire
     if nrm > limit:
@@ -156,11 +162,11 @@ def min_separation_filter(v_ned: np.ndarray, dir_ned: np.ndarray, r: np.ndarray,
     Sequential projections onto several half-spaces can re-open an earlier one; after a few
     passes a still-violated set gives v = 0. -> (v, active).
     """
-    v = np.asarray(v_ned, dtype=float).copy()
+    if len(r) == 0:
+        return np.array(v_ned, dtype=float), False
+    v = np.array(v_ned, dtype=float)
     d = np.asarray(dir_ned, dtype=float).reshape(-1, 3)
     r = np.asarray(r, dtype=float).reshape(-1)
-    if len(r) == 0:
-        return v, False
     near = d[r < min_separation_m]  # NaN compares False: unknown ranges are ignored
     if len(near) == 0:
         return v, False
@@ -184,11 +190,13 @@ def geofence_filter(v_ned: np.ndarray, p_ned: np.ndarray | None, box_min, box_ma
     v = np.asarray(v_ned, dtype=float)
     if box_min is None or box_max is None or p_ned is None:
         return v, False
-    p = np.asarray(p_ned, dtype=float)
-    out = ((p >= np.asarray(box_max, dtype=float)) & (v > 0)) | ((p <= np.asarray(box_min, dtype=float)) & (v < 0))
-    if not np.any(out):
+    # three components: plain floats (NaN compares False either way, as in the array form)
+    vs = v.tolist()
+    out = [(float(pk) >= float(hi) and vk > 0) or (float(pk) <= float(lo) and vk < 0)
+           for vk, pk, lo, hi in zip(vs, p_ned, box_min, box_max)]
+    if not any(out):
         return v, False
-    return np.where(out, 0.0, v), True
+    return np.array([0.0 if o else vk for o, vk in zip(out, vs)]), True
 
 
 def apply_limits(v_ned: np.ndarray, p_ned, dir_ned, r, min_separation_m: float, box_min, box_max) -> tuple[np.ndarray, int]:
@@ -209,23 +217,22 @@ def apply_limits(v_ned: np.ndarray, p_ned, dir_ned, r, min_separation_m: float, 
 
 # ------------------------------------------------------------------ setpoints
 
-def rigid_body_setpoint(R_ned_body: np.ndarray, v_body: np.ndarray, w_body: np.ndarray, max_speed: float,
-                        max_rate: float, p_ned=None, dir_ned=np.zeros((0, 3)), r=np.zeros(0),
-                        min_separation_m: float = 0.0, box_min=None, box_max=None) -> Setpoint:
-    """Rigid-body mode: saturate |v_body|, |w_body|; v_ned = R v_body; limits on v_ned."""
+def rigid_body_command(R_ned_body: np.ndarray, v_body: np.ndarray, w_body: np.ndarray, max_speed: float,
+                       max_rate: float) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Rigid-body mode before the limits: saturate |v_body|, |w_body|; v_ned = R v_body.
+    -> (v_ned (3,), w_body (3,) saturated, saturated)."""
     v_b, sat_v = saturate_norm(v_body, max_speed)
     w_b, sat_w = saturate_norm(w_body, max_rate)
-    v_ned, flags = apply_limits(velocity_ned_from_body(np.asarray(R_ned_body, float), v_b), p_ned, dir_ned, r,
-                                min_separation_m, box_min, box_max)
-    if sat_v or sat_w:
-        flags |= FLAG_SATURATED
-    return Setpoint(v_ned=v_ned, yaw_rate=None, w_body=w_b, flags=flags)
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R_ned_body, float).tolist()
+    x, y, z = v_b.tolist()
+    v_ned = np.array([r00 * x + r01 * y + r02 * z, r10 * x + r11 * y + r12 * z, r20 * x + r21 * y + r22 * z])
+    return v_ned, w_b, sat_v or sat_w
 
 
-def multirotor_setpoint(psi: float, v_level: np.ndarray, yaw_rate: float, max_speed: float, max_rate: float,
-                        p_ned=None, dir_ned=np.zeros((0, 3)), r=np.zeros(0), min_separation_m: float = 0.0,
-                        box_min=None, box_max=None) -> Setpoint:
-    """Multirotor mode: saturate |v_level| and |psi_dot|; v_ned = Rz(psi) v_level; limits on v_ned."""
+def multirotor_command(psi: float, v_level: np.ndarray, yaw_rate: float, max_speed: float,
+                       max_rate: float) -> tuple[np.ndarray, float, bool]:
+    """Multirotor mode before the limits: saturate |v_level| and |psi_dot|; v_ned = Rz(psi) v_level.
+    -> (v_ned (3,), yaw rate, saturated)."""
     v_l, sat_v = saturate_norm(v_level, max_speed)
     yr = float(yaw_rate)
     sat_w = False
@@ -233,10 +240,27 @@ def multirotor_setpoint(psi: float, v_level: np.ndarray, yaw_rate: float, max_sp
         yr, sat_w = 0.0, True
     elif abs(yr) > max_rate:
         yr, sat_w = math.copysign(max_rate, yr), True
-    v_ned, flags = apply_limits(so3.yaw_matrix(float(psi)) @ v_l, p_ned, dir_ned, r, min_separation_m, box_min, box_max)
-    if sat_v or sat_w:
-        flags |= FLAG_SATURATED
-    return Setpoint(v_ned=v_ned, yaw_rate=yr, w_body=None, flags=flags)
+    c, s = math.cos(float(psi)), math.sin(float(psi))
+    x, y, z = v_l.tolist()
+    return np.array([c * x - s * y, s * x + c * y, z]), yr, sat_v or sat_w
+
+
+def rigid_body_setpoint(R_ned_body: np.ndarray, v_body: np.ndarray, w_body: np.ndarray, max_speed: float,
+                        max_rate: float, p_ned=None, dir_ned=np.zeros((0, 3)), r=np.zeros(0),
+                        min_separation_m: float = 0.0, box_min=None, box_max=None) -> Setpoint:
+    """Rigid-body mode: saturate |v_body|, |w_body|; v_ned = R v_body; limits on v_ned."""
+    v_ned, w_b, sat = rigid_body_command(R_ned_body, v_body, w_body, max_speed, max_rate)
+    v_ned, flags = apply_limits(v_ned, p_ned, dir_ned, r, min_separation_m, box_min, box_max)
+    return Setpoint(v_ned=v_ned, yaw_rate=None, w_body=w_b, flags=flags | (FLAG_SATURATED if sat else 0))
+
+
+def multirotor_setpoint(psi: float, v_level: np.ndarray, yaw_rate: float, max_speed: float, max_rate: float,
+                        p_ned=None, dir_ned=np.zeros((0, 3)), r=np.zeros(0), min_separation_m: float = 0.0,
+                        box_min=None, box_max=None) -> Setpoint:
+    """Multirotor mode: saturate |v_level| and |psi_dot|; v_ned = Rz(psi) v_level; limits on v_ned."""
+    v_ned, yr, sat = multirotor_command(psi, v_level, yaw_rate, max_speed, max_rate)
+    v_ned, flags = apply_limits(v_ned, p_ned, dir_ned, r, min_separation_m, box_min, box_max)
+    return Setpoint(v_ned=v_ned, yaw_rate=yr, w_body=None, flags=flags | (FLAG_SATURATED if sat else 0))
 
 
 def hold_setpoint(mode: str, flags: int = 0) -> Setpoint:

@@ -57,6 +57,33 @@ def test_agent_velocity_equals_stacked_row(law, with_distance, seed):
         _assert_row_equal(wi, w[i])
 
 
+@pytest.mark.parametrize("law", LAW_NAMES + ["range_squared"])
+@pytest.mark.parametrize("with_distance", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_agent_velocity_small_equals_agent_velocity(law, with_distance, seed):
+    """The plain-float path (the agent's tick) equals the vectorized one to round-off, every law
+    (and a registered one scaling by 1/r^2), with dropped edges (some agents have none of a kind)."""
+    from controllers import law_registry
+
+    if law == "range_squared":
+        law_registry.register(law_registry.LawSpec("range_squared", range_exponent=2))
+    try:
+        p, R, be, bt, de, dt = _random_problem(seed, with_distance=with_distance)
+        keep = np.random.default_rng(seed + 10).random(len(be)) < 0.7
+        for i in range(len(p)):
+            x = agent_law.agent_inputs_from_state(p, R, be[keep], bt[keep], de, dt, i=i)
+            v, w = agent_law.agent_velocity(x, law, k_bearing=1.3, k_distance=0.7)
+            vs, ws = agent_law.agent_velocity_small(x, law, k_bearing=1.3, k_distance=0.7)
+            assert vs.shape == ws.shape == (3,)
+            _assert_row_equal(vs, v)
+            _assert_row_equal(ws, w)
+            rv, rr = agent_law.agent_velocity_r3s1(x, law, 1.3, 0.7, small=True), agent_law.agent_velocity_r3s1(x, law, 1.3, 0.7)
+            _assert_row_equal(rv[0], rr[0])
+            _assert_row_equal(np.array([rv[1]]), np.array([rr[1]]))
+    finally:
+        law_registry.unregister("range_squared")
+
+
 @pytest.mark.parametrize("law", LAW_NAMES)
 @pytest.mark.parametrize("with_distance", [False, True])
 def test_agent_velocity_r3s1_equals_stacked_row(law, with_distance):

@@ -12,13 +12,14 @@ the bearings were measured in: the camera's exposure attitude when the Camera ca
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
 
 from controllers import law_registry, so3
-from controllers.agent_law import AgentInputs, agent_velocity, agent_velocity_r3s1, level_inputs
+from controllers.agent_law import (AgentInputs, agent_velocity_edges, agent_velocity_r3s1, level_inputs,
+                                   rotate, rotate_t)
 from controllers.laws import level_bearing_targets
 from controllers.scenario import Scenario
 
@@ -61,6 +62,15 @@ class AgentTables:
     share_dstar: np.ndarray
     neighbours: tuple[int, ...]
 
+    def __post_init__(self) -> None:
+        for v in vars(self).values():  # edge tables reach the law's inputs without a copy
+            if isinstance(v, np.ndarray):
+                v.flags.writeable = False
+        # the ids and targets as Python ints and floats too: the tick gathers and sums in floats
+        for name in ("out_ids", "dist_out_ids", "in_ids", "dist_in_ids", "share_ids", "bstar_out", "dstar_out",
+                     "bstar_in", "dstar_in"):
+            object.__setattr__(self, f"{name}_list", tuple(getattr(self, name).tolist()))
+
     @classmethod
     def from_scenario(cls, sc: Scenario, i: int) -> "AgentTables":
         be, de = sc.bearing_edges.astype(np.intp), sc.distance_edges.astype(np.intp).reshape(-1, 2)
@@ -89,47 +99,57 @@ class AgentTables:
                    neighbours=neighbours)
 
 
-@dataclass
 class TickResult:
-    """One tick: the setpoint and what produced it (for State, tests and events)."""
+    """One tick: the setpoint and what produced it (for State, tests and events). `inputs`: the
+    law's AgentInputs (built on first access; None for a hold)."""
 
-    setpoint: sp.Setpoint
-    inputs: AgentInputs | None
-    v_body_cmd: np.ndarray  # law after limits, body FRD of i (NaN when held without attitude)
-    w_body_cmd: np.ndarray
-    max_bearing_error: float
-    dropped: int  # expected measurements missing this tick
-    hold_reason: str = ""  # "" | "stale" | "no attitude" | ...
+    __slots__ = ("setpoint", "v_body_cmd", "w_body_cmd", "max_bearing_error", "dropped", "hold_reason", "_law")
 
+    def __init__(self, setpoint: sp.Setpoint, law: "_Law | None", v_body_cmd: np.ndarray, w_body_cmd: np.ndarray,
+                 max_bearing_error: float, dropped: int, hold_reason: str = "") -> None:
+        self.setpoint = setpoint
+        self._law = law
+        self.v_body_cmd = v_body_cmd  # law after limits, body FRD of i (NaN when held without attitude)
+        self.w_body_cmd = w_body_cmd
+        self.max_bearing_error = max_bearing_error
+        self.dropped = dropped  # expected measurements missing this tick
+        self.hold_reason = hold_reason  # "" | "stale" | "no attitude" | ...
 
-def _lookup(n: int, ids: np.ndarray) -> np.ndarray:
-    """idx[j] = position of j in ids, -1 if absent. (n,) int."""
-    idx = np.full(n, -1, dtype=np.intp)
-    ok = (ids >= 0) & (ids < n)
-    idx[ids[ok]] = np.flatnonzero(ok)
-    return idx
+    @property
+    def inputs(self) -> AgentInputs | None:
+        return None if self._law is None else self._law.inputs()
 
 
 _NAN3 = np.full(3, np.nan)
+_EMPTY_IDS = np.zeros(0, dtype=np.intp)
 _EMPTY_DIR = np.zeros((0, 3))
 _EMPTY_R = np.zeros(0)
+_EMPTY_R33 = np.zeros((0, 3, 3))
+for _a in (_NAN3, _EMPTY_IDS, _EMPTY_DIR, _EMPTY_R, _EMPTY_R33):
+    _a.flags.writeable = False  # shared: never mutated
 
 
-def quat_to_matrix(q) -> np.ndarray:
-    """Unit quaternion w, x, y, z (body -> NED, normalized here) -> R (3, 3). Scalar fast path of
-    controllers.so3.quat_wxyz_to_matrix (same formulas) for one quaternion per message."""
+def quat_to_rows(q) -> list:
+    """Unit quaternion w, x, y, z (body -> NED, normalized here) -> R as nested lists (3 x 3):
+    the formulas of controllers.so3.quat_wxyz_to_matrix for one quaternion, in floats."""
     w, x, y, z = (float(c) for c in q)
     s = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
     w, x, y, z = w * s, x * s, y * s, z * s
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    """Unit quaternion w, x, y, z (body -> NED, normalized here) -> R (3, 3) (`quat_to_rows`)."""
+    return np.array(quat_to_rows(q))
 
 
 @dataclass(frozen=True)
 class ShareEntry:
     """Neighbour j's Share reduced to its edge toward i: R_j (3, 3) body -> NED, b = b_ji
-    [body of j], r = r_ji (NaN: none), flags EDGE_BEARING | EDGE_DISTANCE, t_meas sim s."""
+    [body of j], r = r_ji (NaN: none), flags EDGE_BEARING | EDGE_DISTANCE, t_meas sim s;
+    R_rows, b_list: R_j and b_ji as Python floats (what the tick sums)."""
 
     j: int
     t_meas: float
@@ -137,51 +157,49 @@ class ShareEntry:
     b: np.ndarray
     r: float
     flags: int
+    R_rows: list = field(default=None, repr=False, compare=False)
+    b_list: list = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.R_rows is None:
+            object.__setattr__(self, "R_rows", np.asarray(self.R_j, float).tolist())
+        if self.b_list is None:
+            object.__setattr__(self, "b_list", np.asarray(self.b, float).tolist())
 
 
 class OwnEdges(NamedTuple):
-    """i's out-edges measured by its own Camera and Range (rows kept: the measured ones).
+    """i's out-edges measured by its own Camera and Range (the measured ones), in Python floats.
 
-    out_ids (a,), b_out (a, 3) b_ij [body of i], r_out (a,) m (NaN: none), bstar_out (a, 3);
-    dout_ids (c,), b_dout (c, 3), r_dout (c,), dstar_out (c,): distance edges; dropped: edges
-    missing a measurement; have (a0,) mask over the table's out-edges; near_b (k, 3), near_r (k,):
-    bearings and ranges of neighbours closer than min_separation_m."""
+    out: [(b_ij [body of i], r_ij m (NaN: none), b*_ij)] per kept bearing edge, out_ids its j;
+    dout: [(b_ij, r_ij, d*_ij)] per kept distance edge, dout_ids; have, dhave: the kept rows of the
+    table's out-edges; dropped: edges missing a measurement; near: [(b_ij, r_ij)] of neighbours
+    closer than min_separation_m (by j). Vectors are 3-lists."""
 
-    out_ids: np.ndarray
-    b_out: np.ndarray
-    r_out: np.ndarray
-    bstar_out: np.ndarray
-    dout_ids: np.ndarray
-    b_dout: np.ndarray
-    r_dout: np.ndarray
-    dstar_out: np.ndarray
+    out: list
+    out_ids: list
+    dout: list
+    dout_ids: list
+    have: list
+    dhave: list
     dropped: int
-    have: np.ndarray
-    near_b: np.ndarray
-    near_r: np.ndarray
+    near: list
 
 
 class InEdges(NamedTuple):
-    """i's in-edges from its neighbours' Shares (rows kept: the shared ones).
+    """i's in-edges from its neighbours' Shares (the shared ones), in Python floats.
 
-    in_ids (h,), b_in (h, 3) b_ji [body of j], r_in (h,), bstar_in (h, 3), R_in (h, 3, 3) R_j;
-    din_ids (g,), b_din, r_din, dstar_in, R_din: distance edges; dropped; have (h0,) mask over the
-    table's in-edges; near_ned (k, 3) R_j b_ji (direction i -> j, NED), near_r (k,)."""
+    inn: [(R_j rows, b_ji [body of j], r_ji, b*_ji)] per kept bearing edge, in_ids its j; din:
+    [(R_j rows, b_ji, r_ji, d*_ji)] per kept distance edge, din_ids; have, dhave: kept rows of the
+    table's in-edges; dropped; near: [(R_j b_ji (direction i -> j, NED), r_ji)]."""
 
-    in_ids: np.ndarray
-    b_in: np.ndarray
-    r_in: np.ndarray
-    bstar_in: np.ndarray
-    R_in: np.ndarray
-    din_ids: np.ndarray
-    b_din: np.ndarray
-    r_din: np.ndarray
-    dstar_in: np.ndarray
-    R_din: np.ndarray
+    inn: list
+    in_ids: list
+    din: list
+    din_ids: list
+    have: list
+    dhave: list
     dropped: int
-    have: np.ndarray
-    near_ned: np.ndarray
-    near_r: np.ndarray
+    near: list
 
 
 class Inputs(NamedTuple):
@@ -196,13 +214,13 @@ class Inputs(NamedTuple):
 
 class _CameraIndex(NamedTuple):
     camera: Camera | None
-    cidx: np.ndarray  # (n,) row of j in camera.b_body, -1 if absent
-    b_body: np.ndarray
+    row: dict  # j -> row of j in camera.b_body (absent: not measured)
+    b_rows: list  # camera.b_body as 3-lists
 
 
 class _RangeIndex(NamedTuple):
     rng: Range | None
-    r_of: np.ndarray  # (n + 1,) own range to j, NaN if none
+    r_of: dict  # j -> own range to j (absent: none)
 
 
 class _OwnCache(NamedTuple):
@@ -216,12 +234,43 @@ class _InCache(NamedTuple):
     edges: InEdges
 
 
-class _LawCache(NamedTuple):
-    own: OwnEdges
-    inn: InEdges
-    R_i: np.ndarray
-    law_out: tuple
-    max_bearing_error: float
+class _Law:
+    """One law run: its edge tables, attitude, the command before the limits (v_ned, w_body or
+    yaw rate, saturated), min-separation directions and the AgentInputs (built when asked for)."""
+
+    __slots__ = ("core", "own", "inn", "R_i", "R_rows", "command", "dir_ned", "r_sep", "max_bearing_error",
+                 "dropped", "_inputs")
+
+    def __init__(self, core: "AgentCore", own: OwnEdges, inn: InEdges, R_i: np.ndarray) -> None:
+        self.core, self.own, self.inn, self.R_i = core, own, inn, R_i
+        self.R_rows = R_i.tolist()
+        self.dropped = own.dropped + inn.dropped
+        self._inputs = None
+        # min-separation: own ranges (direction -R_i b_ij toward j) and ranges shared by heads
+        if own.near or inn.near:
+            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self.R_rows
+            d = [[-(r00 * x + r01 * y + r02 * z), -(r10 * x + r11 * y + r12 * z), -(r20 * x + r21 * y + r22 * z)]
+                 for (x, y, z), _ in own.near] + [u for u, _ in inn.near]
+            self.dir_ned = np.array(d)
+            self.r_sep = np.array([r for _, r in own.near] + [r for _, r in inn.near])
+        else:
+            self.dir_ned, self.r_sep = _EMPTY_DIR, _EMPTY_R
+
+    def inputs(self) -> AgentInputs:
+        """The AgentInputs of this run (arrays, built once)."""
+        if self._inputs is None:
+            own, inn, tab = self.own, self.inn, self.core.tab
+            self._inputs = AgentInputs(
+                tab.i, self.R_i,
+                np.array(own.out_ids, dtype=np.intp), _rows3([e[0] for e in own.out]), np.array([e[1] for e in own.out]),
+                _rows3([e[2] for e in own.out]),
+                np.array(own.dout_ids, dtype=np.intp), _rows3([e[0] for e in own.dout]),
+                np.array([e[1] for e in own.dout]), np.array([e[2] for e in own.dout]),
+                np.array(inn.in_ids, dtype=np.intp), _rows3([e[1] for e in inn.inn]), np.array([e[2] for e in inn.inn]),
+                _rows3([e[3] for e in inn.inn]), _rows33([e[0] for e in inn.inn]),
+                np.array(inn.din_ids, dtype=np.intp), _rows3([e[1] for e in inn.din]),
+                np.array([e[2] for e in inn.din]), np.array([e[3] for e in inn.din]), _rows33([e[0] for e in inn.din]))
+        return self._inputs
 
 
 class AgentCore:
@@ -229,7 +278,8 @@ class AgentCore:
 
     Every message is treated as immutable: the edge tables of a Camera, a Range and a set of
     Share entries are built once per message (a fill tick reuses them), and the law's output
-    is reused while its inputs are the same objects."""
+    is reused while its inputs are the same objects. An agent has a handful of edges: the
+    tick gathers and sums them in Python floats (controllers.agent_law.agent_velocity_edges)."""
 
     def __init__(self, sc: Scenario, i: int, mode: str = "rigid-body", law: str | None = None,
                  max_speed: float | None = None, max_rate: float | None = None,
@@ -253,8 +303,8 @@ class AgentCore:
         self._rng: _RangeIndex | None = None
         self._own: _OwnCache | None = None
         self._in: _InCache | None = None
-        self._law: _LawCache | None = None
-        self._edges: tuple[OwnEdges, InEdges] | None = None  # of the last build_inputs
+        self._law: _Law | None = None
+        self._edges: tuple[OwnEdges, InEdges] | None = None  # of the last tick
         self.out_of_formation: frozenset[int] = frozenset()  # peers a flight goes on without (swarm_bridge.flight)
 
     # ------------------------------------------------------------------ inputs
@@ -265,8 +315,10 @@ class AgentCore:
             k = share.ids.tolist().index(self.i)
         except ValueError:
             return None
-        return ShareEntry(j=int(share.agent), t_meas=float(share.t_meas), R_j=quat_to_matrix(share.q_ned_body),
-                          b=share.b_body[k].copy(), r=float(share.r_m[k]), flags=int(share.flags[k]))
+        R_rows = quat_to_rows(share.q_ned_body)
+        b = share.b_body[k].copy()
+        return ShareEntry(j=int(share.agent), t_meas=float(share.t_meas), R_j=np.array(R_rows), b=b,
+                          r=float(share.r_m[k]), flags=int(share.flags[k]), R_rows=R_rows, b_list=b.tolist())
 
     def build_inputs(self, R_i: np.ndarray, camera: Camera | None, rng: Range | None, shares: dict) -> Inputs:
         """Map bus messages onto AgentInputs (full attitude, body frames).
@@ -275,57 +327,56 @@ class AgentCore:
         The edge tables of the own measurements and of the shares are rebuilt only when those
         messages change (a fill tick reuses both).
         """
-        own = self._own_edges(camera, rng)
-        inn = self._in_edges(self._entries(shares))
-        self._edges = (own, inn)
-        inputs = AgentInputs(self.i, R_i, own.out_ids, own.b_out, own.r_out, own.bstar_out, own.dout_ids, own.b_dout,
-                             own.r_dout, own.dstar_out, inn.in_ids, inn.b_in, inn.r_in, inn.bstar_in, inn.R_in,
-                             inn.din_ids, inn.b_din, inn.r_din, inn.dstar_in, inn.R_din)
-        # min-separation: own ranges (direction -R_i b_ij toward j) and ranges shared by heads
-        if len(own.near_r) or len(inn.near_r):
-            dir_ned = np.concatenate([-(own.near_b @ R_i.T), inn.near_ned])
-            r_sep = np.concatenate([own.near_r, inn.near_r])
-        else:
-            dir_ned, r_sep = _EMPTY_DIR, _EMPTY_R
-        return Inputs(inputs, own.dropped + inn.dropped, dir_ned, r_sep)
+        law = _Law(self, self._own_edges(camera, rng), self._in_edges(self._entries(shares)), np.asarray(R_i, float))
+        return Inputs(law.inputs(), law.dropped, law.dir_ned, law.r_sep)
 
     def _entries(self, shares: dict) -> tuple:
         """The neighbours' share entries about i, in neighbour order (None: missing)."""
         out = []
+        oof = self.out_of_formation
         for j in self.tab.neighbours:
-            e = shares.get(j) if j not in self.out_of_formation else None
+            e = shares.get(j) if j not in oof else None
             if e is not None and not isinstance(e, ShareEntry):
                 e = self.share_entry(e)
             out.append(e)
         return tuple(out)
 
     def _own_edges(self, camera: Camera | None, rng: Range | None) -> OwnEdges:
-        """Out-edge arrays from i's own Camera and Range, cached per message pair."""
+        """Out-edge tables from i's own Camera and Range, cached per message pair."""
         c = self._own
         if c is not None and c.camera is camera and c.rng is rng:
             return c.edges
-        tab, n = self.tab, self.tab.n
+        tab = self.tab
         cam = self._camera_index(camera)
-        cidx, cam_b = cam.cidx, cam.b_body
+        row, b_rows = cam.row, cam.b_rows
         r_of = self._range_of(rng)
-        pc = cidx[tab.out_ids]
-        have = pc >= 0
-        b_out = cam_b[np.maximum(pc, 0)]
-        r_out = r_of[tab.out_ids]
-        if self.needs_range:
-            have &= ~np.isnan(r_out)
-        pd = cidx[tab.dist_out_ids]
-        hd = (pd >= 0) & ~np.isnan(r_of[tab.dist_out_ids])
-        dropped = int(len(have) - np.count_nonzero(have) + len(hd) - np.count_nonzero(hd))
-        near = np.flatnonzero((r_of[:n] < self.min_separation_m) & (cidx >= 0))
-        out = OwnEdges(tab.out_ids[have], b_out[have], r_out[have], tab.bstar_out[have],
-                       tab.dist_out_ids[hd], cam_b[pd[hd]], r_of[tab.dist_out_ids[hd]], tab.dstar_out[hd],
-                       dropped, have, cam_b[cidx[near]], r_of[near])
-        self._own = _OwnCache(camera, rng, out)
-        return out
+        nan, needs_range = math.nan, self.needs_range
+        out, out_ids, have = [], [], []
+        for k, (j, bs) in enumerate(zip(tab.out_ids_list, tab.bstar_out_list)):
+            pc = row.get(j)
+            if pc is None:
+                continue
+            r = r_of.get(j, nan)
+            if needs_range and r != r:
+                continue
+            out.append((b_rows[pc], r, bs))
+            out_ids.append(j)
+            have.append(k)
+        dout, dout_ids, dhave = [], [], []
+        for k, (j, ds) in enumerate(zip(tab.dist_out_ids_list, tab.dstar_out_list)):
+            pc, r = row.get(j), r_of.get(j, nan)
+            if pc is not None and r == r:
+                dout.append((b_rows[pc], r, ds))
+                dout_ids.append(j)
+                dhave.append(k)
+        dropped = len(tab.out_ids_list) - len(out) + len(tab.dist_out_ids_list) - len(dout)
+        near = [(b_rows[row[j]], r_of[j]) for j in sorted(r_of) if r_of[j] < self.min_separation_m and j in row]
+        edges = OwnEdges(out, out_ids, dout, dout_ids, have, dhave, dropped, near)
+        self._own = _OwnCache(camera, rng, edges)
+        return edges
 
     def _in_edges(self, ent: tuple) -> InEdges:
-        """In-edge arrays from the neighbours' share entries, cached while the entries are the
+        """In-edge tables from the neighbours' share entries, cached while the entries are the
         same objects (the cache holds them, so identity cannot be reused)."""
         c = self._in
         if c is not None and len(c.entries) == len(ent) and all(a is b for a, b in zip(c.entries, ent)):
@@ -334,20 +385,25 @@ class AgentCore:
         got = [e for e in ent if e is not None]
         by_bear = {e.j: e for e in got if e.flags & EDGE_BEARING and (not self.needs_range or e.r == e.r)}
         by_dist = {e.j: e for e in got if e.flags & EDGE_DISTANCE and e.r == e.r}
-        hi = np.array([int(j) in by_bear for j in tab.in_ids], dtype=bool)
-        hdi = np.array([int(j) in by_dist for j in tab.dist_in_ids], dtype=bool)
-        dropped = int(len(hi) - np.count_nonzero(hi) + len(hdi) - np.count_nonzero(hdi))
-        eb = [by_bear[int(j)] for j in tab.in_ids[hi]]
-        ed = [by_dist[int(j)] for j in tab.dist_in_ids[hdi]]
-        es = [e for e in got if e.r < self.min_separation_m]
-        out = InEdges(tab.in_ids[hi], np.array([e.b for e in eb]).reshape(-1, 3), np.array([e.r for e in eb]),
-                      tab.bstar_in[hi], np.array([e.R_j for e in eb]).reshape(-1, 3, 3),
-                      tab.dist_in_ids[hdi], np.array([e.b for e in ed]).reshape(-1, 3), np.array([e.r for e in ed]),
-                      tab.dstar_in[hdi], np.array([e.R_j for e in ed]).reshape(-1, 3, 3),
-                      dropped, hi, np.array([e.R_j @ e.b for e in es]).reshape(-1, 3),  # R_j b_ji: i -> j
-                      np.array([e.r for e in es]))
-        self._in = _InCache(ent, out)
-        return out
+        inn, in_ids, have = [], [], []
+        for k, (j, bs) in enumerate(zip(tab.in_ids_list, tab.bstar_in_list)):
+            e = by_bear.get(j)
+            if e is not None:
+                inn.append((e.R_rows, e.b_list, e.r, bs))
+                in_ids.append(j)
+                have.append(k)
+        din, din_ids, dhave = [], [], []
+        for k, (j, ds) in enumerate(zip(tab.dist_in_ids_list, tab.dstar_in_list)):
+            e = by_dist.get(j)
+            if e is not None:
+                din.append((e.R_rows, e.b_list, e.r, ds))
+                din_ids.append(j)
+                dhave.append(k)
+        dropped = len(tab.in_ids_list) - len(inn) + len(tab.dist_in_ids_list) - len(din)
+        near = [(rotate(e.R_rows, e.b_list), e.r) for e in got if e.r < self.min_separation_m]  # R_j b_ji: i -> j
+        edges = InEdges(inn, in_ids, din, din_ids, have, dhave, dropped, near)
+        self._in = _InCache(ent, edges)
+        return edges
 
     # ------------------------------------------------------------------ the tick
     def tick(self, R_i: np.ndarray | None, p_ned, camera: Camera | None, rng: Range | None,
@@ -359,60 +415,73 @@ class AgentCore:
             flags = sp.FLAG_HOLD | (sp.FLAG_STALE if stale else 0)
             return TickResult(sp.hold_setpoint(self.mode, flags), None, np.zeros(3), np.zeros(3), math.nan, 0, reason)
         R_i = np.asarray(R_i, dtype=float)
-        inputs, dropped, dir_ned, r_sep = self.build_inputs(R_i, camera, rng, shares)
-        lim = dict(p_ned=p_ned, dir_ned=dir_ned, r=r_sep, min_separation_m=self.min_separation_m,
-                   box_min=self.box_min, box_max=self.box_max)
-        # the law's output depends only on the messages and R_i: a fill tick (same camera, range,
-        # shares and exposure attitude, all treated as immutable) reuses it; limits run every tick
-        own, inn = self._edges
+        # the law's output and the command before the limits depend only on the messages and R_i:
+        # a fill tick (same camera, range, shares and exposure attitude, all treated as immutable)
+        # reuses them; the limits run every tick (they see the newest position)
+        own = self._own_edges(camera, rng)
+        inn = self._in_edges(self._entries(shares))
+        self._edges = (own, inn)
         c = self._law
-        if c is not None and c.own is own and c.inn is inn and c.R_i is R_i:
-            law_out, err = c.law_out, c.max_bearing_error
-        else:
-            if self.mode == "rigid-body":
-                law_out = agent_velocity(inputs, self.law, self.k_bearing, self.k_distance)
-                err_b, err_t = inputs.b_out, inputs.bstar_out
-            else:
-                lev = level_inputs(inputs, self.tab.bstar_out_level[own.have], self.tab.bstar_in_level[inn.have])
-                law_out = agent_velocity_r3s1(lev, self.law, self.k_bearing, self.k_distance)
-                err_b, err_t = lev.b_out, lev.bstar_out
-            err = float(np.sqrt(np.max(np.sum((err_b - err_t) ** 2, axis=1)))) if len(err_b) else math.nan
-            self._law = _LawCache(own, inn, R_i, law_out, err)
+        if c is None or c.own is not own or c.inn is not inn or c.R_i is not R_i:
+            c = self._law = self._run_law(R_i, own, inn)
+        v_ned, flags = sp.apply_limits(c.command[0], p_ned, c.dir_ned, c.r_sep, self.min_separation_m,
+                                       self.box_min, self.box_max)
+        if c.command[2]:
+            flags |= sp.FLAG_SATURATED
+        v_body_cmd = np.array(rotate_t(c.R_rows, v_ned.tolist()))
         if self.mode == "rigid-body":
-            v_body, w_body = law_out
-            setp = sp.rigid_body_setpoint(R_i, v_body, w_body, self.max_speed, self.max_rate, **lim)
-            w_cmd = setp.w_body
+            w_b = c.command[1]
+            setp = sp.Setpoint(v_ned=v_ned, yaw_rate=None, w_body=w_b, flags=flags)
+            w_cmd = w_b
         else:
-            v_level, yaw_rate = law_out
-            psi = float(so3.yaw_of(R_i))
-            setp = sp.multirotor_setpoint(psi, v_level, yaw_rate, self.max_speed, self.max_rate, **lim)
-            w_cmd = R_i[2] * setp.yaw_rate  # R_i^T e3 psi_dot: body rates of a pure yaw motion
-        return TickResult(setp, inputs, R_i.T @ setp.v_ned, w_cmd, err, dropped)
+            yr = c.command[1]
+            setp = sp.Setpoint(v_ned=v_ned, yaw_rate=yr, w_body=None, flags=flags)
+            w_cmd = R_i[2] * yr  # R_i^T e3 psi_dot: body rates of a pure yaw motion
+        return TickResult(setp, c, v_body_cmd, w_cmd, c.max_bearing_error, c.dropped)
+
+    def _run_law(self, R_i: np.ndarray, own: OwnEdges, inn: InEdges) -> _Law:
+        """The law on these edge tables and the command it gives before the limits."""
+        law = _Law(self, own, inn, R_i)
+        if self.mode == "rigid-body":
+            v_body, w_body = agent_velocity_edges(self.law, self.k_bearing, self.k_distance, law.R_rows, own.out,
+                                                  own.dout, inn.inn, inn.din)
+            err2 = max(((b0 - s0) ** 2 + (b1 - s1) ** 2 + (b2 - s2) ** 2 for (b0, b1, b2), _, (s0, s1, s2) in own.out),
+                       default=math.nan)
+            law.command = sp.rigid_body_command(R_i, v_body, w_body, self.max_speed, self.max_rate)
+        else:
+            tab = self.tab
+            lev = level_inputs(law.inputs(), tab.bstar_out_level[own.have], tab.bstar_in_level[inn.have])
+            v_level, yaw_rate = agent_velocity_r3s1(lev, self.law, self.k_bearing, self.k_distance, small=True)
+            d = lev.b_out - lev.bstar_out
+            err2 = float(np.max(np.sum(d * d, axis=1))) if len(d) else math.nan
+            law.command = sp.multirotor_command(float(so3.yaw_of(R_i)), v_level, yaw_rate, self.max_speed, self.max_rate)
+        law.max_bearing_error = math.sqrt(err2)
+        return law
 
     def _camera_index(self, camera: Camera | None) -> _CameraIndex:
-        """Row of each j in camera.b_body (or -1), computed once per message."""
+        """Row of each j in camera.b_body, computed once per message."""
         c = self._cam
         if c is not None and c.camera is camera:
             return c
         if camera is not None and len(camera.ids):
-            c = _CameraIndex(camera, _lookup(self.tab.n, camera.ids), camera.b_body)
-            if self.out_of_formation:  # a failed peer is no neighbour any more: its edges drop
-                c.cidx[list(self.out_of_formation)] = -1
+            row = {j: k for k, j in enumerate(camera.ids.tolist())}
+            for j in self.out_of_formation:  # a failed peer is no neighbour any more: its edges drop
+                row.pop(j, None)
+            c = _CameraIndex(camera, row, camera.b_body.tolist())
         else:
-            c = _CameraIndex(camera, np.full(self.tab.n, -1, np.intp), np.zeros((1, 3)))
+            c = _CameraIndex(camera, {}, [])
         self._cam = c
         return c
 
-    def _range_of(self, rng: Range | None) -> np.ndarray:
-        """r_of (n + 1,): own range to j, NaN if none (r_of[n] stays NaN); once per message."""
+    def _range_of(self, rng: Range | None) -> dict:
+        """j -> own range to j (ids outside 0..n-1 ignored); once per message."""
         c = self._rng
         if c is not None and c.rng is rng:
             return c.r_of
         n = self.tab.n
-        r_of = np.full(n + 1, np.nan)
+        r_of = {}
         if rng is not None and len(rng.ids):
-            ok = (rng.ids >= 0) & (rng.ids < n)
-            r_of[rng.ids[ok]] = rng.r_m[ok]
+            r_of = {j: r for j, r in zip(rng.ids.tolist(), rng.r_m.tolist()) if 0 <= j < n}
         self._rng = _RangeIndex(rng, r_of)
         return r_of
 
@@ -421,9 +490,22 @@ class AgentCore:
         tab = self.tab
         if camera is None or q_ned_body is None:
             return None
-        pc = self._camera_index(camera).cidx[tab.share_ids]
-        have = pc >= 0
-        r = self._range_of(rng)[tab.share_ids]
+        row = self._camera_index(camera).row
+        r_of = self._range_of(rng)
+        have = [k for k, j in enumerate(tab.share_ids_list) if j in row]
+        nan = math.nan
         return Share(agent=self.i, seq=seq, t_sim=t_sim, t_meas=camera.t_sim, q_ned_body=np.asarray(q_ned_body, float),
-                     ids=tab.share_ids[have], flags=tab.share_flags[have], b_body=camera.b_body[pc[have]],
-                     r_m=r[have], bstar_body=tab.share_bstar[have], dstar_m=tab.share_dstar[have])
+                     ids=tab.share_ids[have], flags=tab.share_flags[have],
+                     b_body=camera.b_body[[row[tab.share_ids_list[k]] for k in have]],
+                     r_m=np.array([r_of.get(tab.share_ids_list[k], nan) for k in have]),
+                     bstar_body=tab.share_bstar[have], dstar_m=tab.share_dstar[have])
+
+
+def _rows3(rows: list) -> np.ndarray:
+    """(k, 3) from k vectors ((0, 3) for none)."""
+    return np.array(rows, dtype=float) if rows else _EMPTY_DIR
+
+
+def _rows33(rows: list) -> np.ndarray:
+    """(k, 3, 3) from k matrices ((0, 3, 3) for none)."""
+    return np.array(rows, dtype=float) if rows else _EMPTY_R33
