@@ -2,9 +2,9 @@
 
 1. Latency, measurement published -> setpoint on the MAVLink wire: 8 agents at 50 Hz (the camera
    at 50 Hz, so every control tick is triggered by a fresh measurement). A UDP tap sits between
-   each agent and its SITL vehicle and stamps every SET_POSITION_TARGET_LOCAL_NED (#84) datagram
-   as it arrives; latency = tap arrival wall time - t_wall_pub of the newest Camera message of
-   that agent published before it (the SITL stamps t_wall_pub when it publishes). The agents' own
+   each agent and its SITL vehicle; the kernel stamps every SET_POSITION_TARGET_LOCAL_NED (#84)
+   datagram as it arrives at the tap's socket (SO_TIMESTAMPNS); latency = that arrival time -
+   t_wall_pub of the newest Camera message of that agent published before it (the SITL stamps t_wall_pub when it publishes). The agents' own
    State.loop_latency (send time - t_wall_pub of the camera message used) is printed beside it.
    Target: p99 < 5 ms.
 2. Largest real-time swarm: rehearsals at speedup 1 with n = 8, 16, 24, 32, ... vehicles (a
@@ -85,8 +85,13 @@ class MavlinkTap(threading.Thread):
 
     Agent i sends to 127.0.0.1:listen_base+i; the tap forwards from its own socket to the vehicle
     at 127.0.0.1:vehicle_base+i and relays the vehicle's replies back to the agent's address.
-    `arrivals[i]` collects time.time() of every #84 datagram from agent i.
+    `arrivals[i]` collects the wall time of every #84 datagram from agent i as the kernel stamped
+    it on arrival at the tap's socket (SO_TIMESTAMPNS: when the agent's send put it there, not
+    when this process got a core to read it).
     """
+
+    SO_TIMESTAMPNS = 35  # Linux <asm-generic/socket.h>; the control message type is the same number
+    _CMSG = socket.CMSG_SPACE(16)  # struct timespec
 
     def __init__(self, n: int, listen_base: int, vehicle_base: int):
         super().__init__(daemon=True)
@@ -102,6 +107,7 @@ class MavlinkTap(threading.Thread):
             d.bind(("127.0.0.1", listen_base + i))
             u = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             u.bind(("127.0.0.1", 0))
+            d.setsockopt(socket.SOL_SOCKET, self.SO_TIMESTAMPNS, 1)
             for s in (d, u):
                 s.setblocking(False)
             self.sel.register(d, selectors.EVENT_READ, ("down", i))
@@ -118,6 +124,13 @@ class MavlinkTap(threading.Thread):
             return data[5]
         return -1
 
+    def _kernel_time(self, anc) -> float:
+        for level, kind, data in anc:
+            if level == socket.SOL_SOCKET and kind == self.SO_TIMESTAMPNS and len(data) >= 16:
+                sec, nsec = struct.unpack_from("qq", data)
+                return sec + nsec * 1e-9
+        return time.time()
+
     def run(self) -> None:
         while not self._halt.is_set():
             for key, _ in self.sel.select(timeout=0.1):
@@ -125,13 +138,13 @@ class MavlinkTap(threading.Thread):
                 sock = key.fileobj
                 while True:
                     try:
-                        data, addr = sock.recvfrom(65536)
+                        data, anc, _, addr = sock.recvmsg(65536, self._CMSG)
                     except (BlockingIOError, InterruptedError):
                         break
                     except OSError:
                         break
                     if kind == "down":
-                        t = time.time()
+                        t = self._kernel_time(anc)
                         self.agent_addr[i] = addr
                         if self._msgid(data) == MSG_SET_POSITION_TARGET_LOCAL_NED:
                             self.arrivals[i].append(t)
@@ -182,7 +195,10 @@ def _percentiles_ms(x) -> tuple[float, float]:
 
 
 def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = False, stagger: bool = True,
-                  overrides: dict | None = None) -> dict:
+                  overrides: dict | None = None, raw: dict | None = None) -> dict:
+    """`raw` (a dict): also filled with the per-message data the figures come from: "hub"
+    [(agent, seq, t_wall_pub, t seen at the hub)], "arrivals" (per agent, #84 at the tap),
+    "t_from"/"t_to" (the window)."""
     scn = lattice_scenario(n, tmp / f"lat{n}-{stagger}.toml", camera_hz=50.0, control_hz=50.0, duration=seconds,
                            stagger=stagger)
     cfg = RehearsalConfig(scenario=str(scn), speedup=1.0, duration=seconds, record=record,
@@ -191,6 +207,7 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
     rh = TappedRehearsal(cfg)
     cam_pub: list[list[float]] = [[] for _ in range(n)]
     hub_delay: list[float] = []  # camera publish (SITL) -> seen at the hub's subscriber
+    hub_seen: list[tuple] = []
     lat_agent: list[float] = []
     arrivals_path = tmp / f"lat{n}-arrivals.json"
     try:
@@ -204,9 +221,11 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
         def on_cam(sample):  # header 8 bytes, then u16 agent, u16 count, u64 seq, f64 t_sim, f64 t_wall_pub
             b = sample.payload.to_bytes()
             try:
-                agent, _, _, _, t_pub = body.unpack_from(b, 8)
+                agent, _, seq, _, t_pub = body.unpack_from(b, 8)
+                t = time.time()
                 cam_pub[agent].append(t_pub)
-                hub_delay.append(time.time() - t_pub)
+                hub_delay.append(t - t_pub)
+                hub_seen.append((agent, seq, t_pub, t))
             except (struct.error, IndexError):
                 pass
 
@@ -221,6 +240,8 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
         rh.stop()  # the tap is a child too: stopped (SIGINT) with the others, writes its file
     summ = rh.summary()
     arrivals = json.loads(arrivals_path.read_text())
+    if raw is not None:
+        raw.update(hub=hub_seen, arrivals=arrivals, t_from=t_from, t_to=t_to)
     wire = []
     wire_by_agent = []
     for i in range(n):
