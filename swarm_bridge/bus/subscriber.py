@@ -12,6 +12,7 @@ from typing import Callable
 
 import zenoh
 
+from .batch_decode import decode_batch
 from .schema import Message, SchemaError, decode
 
 
@@ -58,6 +59,7 @@ class BusSubscriber(_Declared):
       polled yet: poll once more before closing when everything counts (the recorder does).
 
     `expect` (a message class or tuple of classes) rejects other types. `n` bounds agent ids.
+    `batch=True` (pull mode): each poll decodes what it pulled in one `decode_batch` call.
     Nothing raised escapes into zenoh: schema errors count in `rejected` (by SchemaError.reason
     in `rejected_by`, the last one in `last_error`), exceptions from `callback` in
     `callback_errors`. `received` counts decoded messages (all modes; in pull mode once polled).
@@ -78,6 +80,7 @@ class BusSubscriber(_Declared):
         direct: bool = False,
         pull: bool = False,
         capacity: int | None = None,
+        batch: bool = False,
     ) -> None:
         if pull and callback is not None:
             raise ValueError("BusSubscriber: pull=True takes no callback (poll() returns the messages)")
@@ -85,6 +88,9 @@ class BusSubscriber(_Declared):
         self.n = n
         self.expect = expect
         self.pull = bool(pull)
+        # pull mode: decode what one poll pulled with batch_decode.decode_batch (same messages,
+        # same rejections; cheaper per message for a reader of every message of a run)
+        self.batch = bool(batch)
         self.received = 0
         self.rejected = 0
         self.rejected_by: collections.Counter = collections.Counter()  # SchemaError.reason -> count
@@ -150,25 +156,53 @@ class BusSubscriber(_Declared):
             self.last_error = f"internal: {type(e).__name__}: {e}"
 
     # owner's thread (pull mode)
-    def _pull(self, out: list, limit: int | None) -> None:
-        """Decode up to `limit` queued samples (None: all) into `out`; counts as they decode."""
-        sub = self._sub
-        if sub is None:
-            return
+    def _take(self, limit: int | None) -> list:
+        """Up to `limit` raw samples zenoh has queued (None: all)."""
+        samples: list = []
+        if self._sub is None:
+            return samples
         try_recv = self._try_recv
-        k = 0
-        while limit is None or k < limit:
+        while limit is None or len(samples) < limit:
             try:
                 sample = try_recv()
             except Exception:  # undeclared / session closed meanwhile: nothing more to read
-                return
+                break
             if sample is None:
-                return
-            k += 1
+                break
+            samples.append(sample)
+        return samples
+
+    def _pull(self, out: list, limit: int | None) -> None:
+        """Decode up to `limit` queued samples (None: all) into `out`; counts as they decode."""
+        samples = self._take(limit)
+        if self.batch:
+            self._decode_batch(samples, out)
+            return
+        for sample in samples:
             got = self._decode(sample)
             if got is not None:
                 self.received += 1
                 out.append(got)
+
+    def _decode_batch(self, samples: list, out: list) -> None:
+        """_decode of every PUT sample of `samples` in one decode_batch call, into `out`."""
+        put = zenoh.SampleKind.PUT
+        samples = [s for s in samples if s.kind == put]
+        if not samples:
+            return
+        expect = self.expect
+        keys = [str(s.key_expr) for s in samples]
+        for got, key in zip(decode_batch([s.payload.to_bytes() for s in samples], self.n), keys):
+            if not isinstance(got, SchemaError) and expect is not None and not isinstance(got, expect):
+                got = SchemaError(f"{type(got).__name__}: unexpected message type on {key}", reason="type")
+            if isinstance(got, SchemaError):
+                with self._cond:
+                    self.rejected += 1
+                    self.rejected_by[got.reason] += 1
+                    self.last_error = f"{key}: {got}"
+                continue
+            self.received += 1
+            out.append((got, key))
 
     def poll(self, limit: int | None = None) -> list[tuple[Message, str]]:
         """Pull mode: decode what zenoh has queued (at most `limit` samples), oldest first.

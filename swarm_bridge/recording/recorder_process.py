@@ -24,6 +24,12 @@ from . import layout as L
 if TYPE_CHECKING:
     from .recorder import RecorderCore
 
+# The main loop's wait between drains of the subscribers. Each drain decodes what each subscriber
+# holds in one batch (bus/batch_decode.py), which costs less per message the more it holds
+# (tests/bench/bench_decode_batch.py): at 100 vehicles 50 ms gathers ~150 cameras and ~150
+# Shares. Nothing waits on the recorder; its file is written every write period.
+DRAIN_PERIOD_S = 0.05
+
 
 # ---------------------------------------------------------------- the process
 
@@ -152,7 +158,7 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
         for kind, key in topics:
             # pull mode: zenoh queues raw samples, the main loop decodes them in batches (no GIL
             # hand-off per message; zenoh's threads never wait for Python)
-            subs.append((kind, bus.BusSubscriber(sess, key, expect=_EXPECT[kind], n=n, pull=True)))
+            subs.append((kind, bus.BusSubscriber(sess, key, expect=_EXPECT[kind], n=n, pull=True, batch=True)))
         watcher = bus.LivelinessWatcher(
             sess, keys.alive_all(run_id),
             on_put=lambda key: inbox.append(("alive", (key, True, time.time()))),
@@ -191,7 +197,7 @@ def run_recorder(*, rrd: str | None = None, viewer: bool = False, serve_port: in
                 # flushing costs per call, not per row: flush less often when it gets expensive
                 period = max(flush_period_s, 4.0 * cost)
                 next_flush = time.monotonic() + period
-            stop.event.wait(0.01)
+            stop.event.wait(DRAIN_PERIOD_S)
         # in flight: keep draining until quiet (publishers may still be sending when we're told to stop)
         t_end = time.monotonic() + drain_max_s
         quiet_since = time.monotonic()

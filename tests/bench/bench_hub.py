@@ -32,6 +32,7 @@ import argparse
 import collections
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -258,7 +259,7 @@ def run_one(n: int, a, tmp: Path, py: str, tree: Path | None = None) -> dict:
         pids = {"hub": hub.pid, "recorder": first["recorder_pid"], "load": load.pid}
         spies = []
         if a.profile:  # py-spy (GIL samples only) on hub and recorder over the window: costs CPU itself
-            spy = str(Path(py).with_name("py-spy"))
+            spy = shutil.which("py-spy") or str(Path(py).with_name("py-spy"))
             for k in ("hub", "recorder"):
                 spies.append(subprocess.Popen([spy, "record", "-p", str(pids[k]), "-d", str(int(a.seconds)), "-r", "100",
                                                "--gil", "-f", "raw", "-o", f"{a.profile}/{k}{n}.raw"],
