@@ -33,7 +33,7 @@ except ImportError:  # pragma: no cover - the slow path still works
             crc = (crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)
         return crc & 0xFFFF
 
-__all__ = ["FAST_RX", "FastMsg", "ALL_IDS", "crc16", "pack_frame", "sign_frame", "frame_of", "split_frames",
+__all__ = ["FAST_RX", "FastMsg", "ALL_IDS", "crc16", "pack_frame", "sign_frame", "frame_of", "payload_84", "payload_82", "split_frames",
            "rx_spec", "message_from_fields"]
 
 # the header after the magic byte: len, incompat, compat, seq, sysid, compid, msgid (lo 16, hi 8); the
@@ -90,6 +90,20 @@ class FastMsg:
             raise ValueError(f"{cls.msgname}: wire order differs from declaration order")
 
 
+def payload_84(time_boot_ms: int, target_system: int, target_component: int, coordinate_frame: int, type_mask: int,
+               x: float, y: float, z: float, vx: float, vy: float, vz: float, yaw_rate: float) -> bytes:
+    """The full payload of #84 SET_POSITION_TARGET_LOCAL_NED (afx, afy, afz, yaw sent as 0)."""
+    return _SP84.unpacker.pack(time_boot_ms, x, y, z, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, yaw_rate, type_mask,
+                               target_system, target_component, coordinate_frame)
+
+
+def payload_82(time_boot_ms: int, target_system: int, target_component: int, type_mask: int, q, roll_rate: float,
+               pitch_rate: float, yaw_rate: float, thrust: float) -> bytes:
+    """The full payload of #82 SET_ATTITUDE_TARGET (q: w, x, y, z)."""
+    return _SP82.unpacker.pack(time_boot_ms, q[0], q[1], q[2], q[3], roll_rate, pitch_rate, yaw_rate, thrust,
+                               target_system, target_component, type_mask)
+
+
 def frame_of(msg, seq: int, sysid: int, compid: int) -> bytes | None:
     """The unsigned frame of a #84 or #82 message object (as setpoint_messages builds them), else None."""
     if type(msg) is _SP84:
@@ -98,9 +112,8 @@ def frame_of(msg, seq: int, sysid: int, compid: int) -> bytes | None:
             msg.yaw_rate, msg.type_mask, msg.target_system, msg.target_component, msg.coordinate_frame)
         return pack_frame(84, payload, seq, sysid, compid)
     if type(msg) is _SP82:
-        q = msg.q
-        payload = _SP82.unpacker.pack(msg.time_boot_ms, q[0], q[1], q[2], q[3], msg.body_roll_rate, msg.body_pitch_rate,
-                                      msg.body_yaw_rate, msg.thrust, msg.target_system, msg.target_component, msg.type_mask)
+        payload = payload_82(msg.time_boot_ms, msg.target_system, msg.target_component, msg.type_mask, msg.q,
+                             msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate, msg.thrust)
         return pack_frame(82, payload, seq, sysid, compid)
     return None
 

@@ -12,11 +12,13 @@ from __future__ import annotations
 from pymavlink.dialects.v20 import common as mavlink
 
 from .autopilot_profiles import PROFILES
+from .mavlink_fast import payload_82, payload_84
 from .setpoints import Setpoint
 
 __all__ = ["MAV_FRAME_LOCAL_NED", "TYPE_MASK_VELOCITY", "TYPE_MASK_VELOCITY_YAW_RATE",
            "TYPE_MASK_POSITION_VELOCITY_YAW_RATE", "ATTITUDE_IGNORE", "HOLD_THRUST", "position_target_message",
-           "position_velocity_target_message", "attitude_target_message", "setpoint_messages"]
+           "position_velocity_target_message", "attitude_target_message", "setpoint_messages",
+           "setpoint_payloads", "position_velocity_target_payload"]
 
 MAV_FRAME_LOCAL_NED = 1
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits are IGNORE flags.
@@ -69,3 +71,31 @@ def setpoint_messages(sp: Setpoint, time_boot_ms: int, target_system: int, targe
         msgs.append(attitude_target_message(time_boot_ms, target_system, target_component, sp.w_body,
                                             HOLD_THRUST.get(autopilot, 0.5)))
     return msgs
+
+
+def setpoint_payloads(sp: Setpoint, time_boot_ms: int, target_system: int, target_component: int,
+                      autopilot: str = "px4") -> list:
+    """`setpoint_messages` as (msg id, payload bytes) pairs, packed without message objects
+    (`MavPort.send_payloads` frames them): the same fields, the same bytes on the wire."""
+    tb = int(time_boot_ms) & 0xFFFFFFFF
+    vx, vy, vz = sp.v_ned.tolist() if hasattr(sp.v_ned, "tolist") else (float(x) for x in sp.v_ned)
+    if sp.yaw_rate is None:
+        out = [(84, payload_84(tb, target_system, target_component, MAV_FRAME_LOCAL_NED, TYPE_MASK_VELOCITY,
+                               0.0, 0.0, 0.0, vx, vy, vz, 0.0))]
+    else:
+        out = [(84, payload_84(tb, target_system, target_component, MAV_FRAME_LOCAL_NED, TYPE_MASK_VELOCITY_YAW_RATE,
+                               0.0, 0.0, 0.0, vx, vy, vz, float(sp.yaw_rate)))]
+    if sp.w_body is not None:
+        p, q, r = sp.w_body.tolist() if hasattr(sp.w_body, "tolist") else (float(x) for x in sp.w_body)
+        out.append((82, payload_82(tb, target_system, target_component, ATTITUDE_IGNORE, _Q_IDENTITY, p, q, r,
+                                   float(HOLD_THRUST.get(autopilot, 0.5)))))
+    return out
+
+
+def position_velocity_target_payload(time_boot_ms: int, target_system: int, target_component: int, p_ned, v_ned,
+                                     yaw_rate: float) -> tuple:
+    """`position_velocity_target_message` as a (msg id, payload bytes) pair."""
+    x, y, z = (float(c) for c in p_ned)
+    vx, vy, vz = (float(c) for c in v_ned)
+    return 84, payload_84(int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, MAV_FRAME_LOCAL_NED,
+                          TYPE_MASK_POSITION_VELOCITY_YAW_RATE, x, y, z, vx, vy, vz, float(yaw_rate))

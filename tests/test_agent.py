@@ -647,6 +647,46 @@ def test_send_batch_puts_both_setpoint_frames_in_one_datagram(signed):
         rx.close()
 
 
+def test_send_payloads_puts_the_bytes_send_batch_puts():
+    """The stream's message-free path (setpoint_payloads -> MavPort.send_payloads) sends the very
+    datagram send_batch sends for the same setpoint and sequence number, for every setpoint kind
+    and autopilot flavour; a signed link refuses it (pymavlink signs message objects)."""
+    import socket as _socket
+
+    from swarm_bridge import setpoint_messages as spm
+    from swarm_bridge import setpoints as sp
+    from swarm_bridge.mavlink_link import VehicleLink
+
+    rx = _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    rng = np.random.default_rng(4)
+    try:
+        with VehicleLink(f"udpout:127.0.0.1:{rx.getsockname()[1]}", source_system=3) as link:
+            kinds = [sp.rigid_body_setpoint(so3.exp(rng.normal(size=3)), rng.normal(size=3), rng.normal(size=3), 2.0, 1.0),
+                     sp.multirotor_setpoint(0.7, rng.normal(size=3), -0.4, 2.0, 1.0), sp.hold_setpoint("rigid-body")]
+            for setp in kinds:
+                for autopilot in ("px4", "ardupilot", "generic"):
+                    args = (setp, 4000123, 3, 1, autopilot)
+                    link.mav.seq = 250
+                    link.send_batch(spm.setpoint_messages(*args))
+                    want = rx.recv(65535)
+                    link.mav.seq = 250
+                    assert link.send_payloads(spm.setpoint_payloads(*args))
+                    assert rx.recv(65535) == want and link.mav.seq == (250 + len(spm.setpoint_messages(*args))) % 256
+            args = (99, 3, 1, rng.normal(size=3), rng.normal(size=3), 0.3)
+            link.mav.seq = 7
+            link.send_batch([spm.position_velocity_target_message(*args)])
+            want = rx.recv(65535)
+            link.mav.seq = 7
+            assert link.send_payloads([spm.position_velocity_target_payload(*args)]) and rx.recv(65535) == want
+        with VehicleLink(f"udpout:127.0.0.1:{rx.getsockname()[1]}", source_system=3, signing_key=os.urandom(32)) as link:
+            assert not link.send_payloads(spm.setpoint_payloads(kinds[0], 1, 3, 1))
+            assert link.port.sent == 0
+    finally:
+        rx.close()
+
+
 @pytest.mark.timeout(60)
 def test_agent_reengages_only_after_its_own_setpoint_gap(rig):
     """Agent stopped (SIGSTOP) 1.5 s: the vehicle's offboard loss drops it to POSCTL; the agent

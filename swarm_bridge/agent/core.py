@@ -492,12 +492,20 @@ class AgentCore:
             return None
         row = self._camera_index(camera).row
         r_of = self._range_of(rng)
-        have = [k for k, j in enumerate(tab.share_ids_list) if j in row]
+        ids = tab.share_ids_list
+        have = [k for k, j in enumerate(ids) if j in row]
+        rows = [row[ids[k]] for k in have]
         nan = math.nan
+        r_m = np.array([r_of.get(ids[k], nan) for k in have])
+        # the camera measured exactly the shared edges, in order (the sensors' usual message): its
+        # rows and the table's as they are (both read-only here), else the measured subset
+        b_body = camera.b_body if rows == list(range(len(camera.b_body))) else camera.b_body[rows]
+        if len(have) == len(ids):
+            return Share(agent=self.i, seq=seq, t_sim=t_sim, t_meas=camera.t_sim, q_ned_body=np.asarray(q_ned_body, float),
+                         ids=tab.share_ids, flags=tab.share_flags, b_body=b_body, r_m=r_m, bstar_body=tab.share_bstar,
+                         dstar_m=tab.share_dstar)
         return Share(agent=self.i, seq=seq, t_sim=t_sim, t_meas=camera.t_sim, q_ned_body=np.asarray(q_ned_body, float),
-                     ids=tab.share_ids[have], flags=tab.share_flags[have],
-                     b_body=camera.b_body[[row[tab.share_ids_list[k]] for k in have]],
-                     r_m=np.array([r_of.get(tab.share_ids_list[k], nan) for k in have]),
+                     ids=tab.share_ids[have], flags=tab.share_flags[have], b_body=b_body, r_m=r_m,
                      bstar_body=tab.share_bstar[have], dstar_m=tab.share_dstar[have])
 
 

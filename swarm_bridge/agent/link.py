@@ -56,6 +56,8 @@ class Link(Protocol):
     def heartbeat_due(self, now: float | None = None) -> None: ...
     def time_boot_ms(self) -> int: ...
     def send_batch(self, msgs) -> None: ...
+    # optional: send_payloads([(msg_id, payload bytes), ...]) -> bool, the same messages without
+    # message objects (VehicleLink; False: not on this link, e.g. signed: send_batch is used)
     def wait_heartbeat(self, timeout_s: float = 10.0, stop=None) -> str: ...
     def mode_is_offboard(self) -> bool: ...
     def mode_name(self) -> str: ...
@@ -90,11 +92,15 @@ class SetpointStream:
             mono = time.monotonic()
             dt = mono - self.mono_last if math.isfinite(self.mono_last) else 0.0
             p_sp = pi.step(setp.v_ned, link.tel.p_ned, dt * max(speedup, 1.0))
-            link.send_batch([spm.position_velocity_target_message(link.time_boot_ms(), link.target_system,
-                                                                  link.target_component, p_sp, setp.v_ned, setp.yaw_rate)])
+            args = (link.time_boot_ms(), link.target_system, link.target_component, p_sp, setp.v_ned, setp.yaw_rate)
+            send_payloads = getattr(link, "send_payloads", None)
+            if send_payloads is None or not send_payloads([spm.position_velocity_target_payload(*args)]):
+                link.send_batch([spm.position_velocity_target_message(*args)])
         else:
-            link.send_batch(spm.setpoint_messages(setp, link.time_boot_ms(), link.target_system, link.target_component,
-                                                  link.autopilot or "px4"))
+            args = (setp, link.time_boot_ms(), link.target_system, link.target_component, link.autopilot or "px4")
+            send_payloads = getattr(link, "send_payloads", None)
+            if send_payloads is None or not send_payloads(spm.setpoint_payloads(*args)):
+                link.send_batch(spm.setpoint_messages(*args))
         self.sent += 1
         mono = time.monotonic()
         t = t_sim if t_sim is not None else mono

@@ -15,7 +15,7 @@ import time
 from pymavlink.dialects.v20 import common as mavlink  # message classes, MAV_* constants
 
 from swarm_bridge.errors import UserError
-from swarm_bridge.mavlink_fast import frame_of
+from swarm_bridge.mavlink_fast import frame_of, pack_frame
 from swarm_bridge.mavlink_signing import use_verified_signing
 
 __all__ = ["use_mavlink2", "LinkError", "MavPort", "COMP_ID_ONBOARD_COMPUTER"]
@@ -108,6 +108,26 @@ class MavPort:
         mav.total_bytes_sent += len(buf)
         mav.file.write(buf)
         self.sent += len(frames)
+
+    def send_payloads(self, payloads) -> bool:
+        """`send_batch` for messages given as (msg id, full payload bytes) pairs (setpoint_messages'
+        `setpoint_payloads`): framed here, one write. False, and nothing sent, on a signed link
+        (pymavlink signs message objects: use send_batch)."""
+        if self.signing:
+            return False
+        mav = self.mav
+        seq, sysid, compid = mav.seq, mav.srcSystem, mav.srcComponent
+        frames = []
+        for msg_id, payload in payloads:
+            frames.append(pack_frame(msg_id, payload, seq, sysid, compid))
+            seq = (seq + 1) % 256
+        mav.seq = seq
+        buf = b"".join(frames)
+        mav.total_packets_sent += len(frames)
+        mav.total_bytes_sent += len(buf)
+        mav.file.write(buf)
+        self.sent += len(frames)
+        return True
 
     def send_heartbeat(self) -> None:
         self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,

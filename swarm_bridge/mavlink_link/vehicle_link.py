@@ -83,6 +83,9 @@ class VehicleLink(AbstractContextManager):
     def send_batch(self, msgs) -> None:
         self.port.send_batch(msgs)
 
+    def send_payloads(self, payloads) -> bool:
+        return self.port.send_payloads(payloads)
+
     def heartbeat_due(self, now: float | None = None) -> None:
         self.port.heartbeat_due(now)
 
