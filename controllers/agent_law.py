@@ -50,6 +50,8 @@ __all__ = [
     "agent_velocity_edges",
     "rotate",
     "rotate_t",
+    "yaw_rows",
+    "level_edges",
     "agent_velocity_r3s1",
     "agent_inputs_from_state",
     "level_inputs",
@@ -401,6 +403,35 @@ def level_inputs(inputs: AgentInputs, bstar_out_level: np.ndarray | None = None,
         x.in_ids, b_in, x.r_in, x.bstar_in if bstar_in_level is None else np.asarray(bstar_in_level, float), Rz_in,
         x.dist_in_ids, b_din, x.r_dist_in, x.dstar_in, Rz_din,
     )
+
+
+def yaw_rows(R: list) -> list:
+    """Rz(psi) as nested lists for psi = so3.yaw_of(R), R nested lists (3 x 3)."""
+    psi = math.atan2(R[1][0], R[0][0])
+    c, s = math.cos(psi), math.sin(psi)
+    return [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+
+
+def level_edges(R_i: list, out, dout, inn, din, bstar_out_level, bstar_in_level) -> tuple:
+    """`level_inputs` on the edge lists of `agent_velocity_edges`: b_level = Rz(psi)^T R b for
+    each measurer's own attitude R, attitudes Rz(psi); bstar_out_level / bstar_in_level: the
+    level-frame targets of the kept edges, in order. -> (Rz_i, out, dout, inn, din)."""
+    Rz_i = yaw_rows(R_i)
+
+    def lev(Rz, R, b):  # Rz^T R b
+        return rotate_t(Rz, rotate(R, b))
+
+    out_l = [(lev(Rz_i, R_i, b), r, bs) for (b, r, _), bs in zip(out, bstar_out_level)]
+    dout_l = [(lev(Rz_i, R_i, b), r, ds) for b, r, ds in dout]
+    inn_l = []
+    for (R_j, b, r, _), bs in zip(inn, bstar_in_level):
+        Rz_j = yaw_rows(R_j)
+        inn_l.append((Rz_j, lev(Rz_j, R_j, b), r, bs))
+    din_l = []
+    for R_j, b, r, ds in din:
+        Rz_j = yaw_rows(R_j)
+        din_l.append((Rz_j, lev(Rz_j, R_j, b), r, ds))
+    return Rz_i, out_l, dout_l, inn_l, din_l
 
 
 def agent_inputs_from_state(p, R, bearing_edges, bearing_targets, distance_edges=None,

@@ -80,6 +80,19 @@ def test_agent_velocity_small_equals_agent_velocity(law, with_distance, seed):
             rv, rr = agent_law.agent_velocity_r3s1(x, law, 1.3, 0.7, small=True), agent_law.agent_velocity_r3s1(x, law, 1.3, 0.7)
             _assert_row_equal(rv[0], rr[0])
             _assert_row_equal(np.array([rv[1]]), np.array([rr[1]]))
+            # the multirotor tick: level frames from the edge lists == level_inputs, then the law
+            bl_out, bl_in = x.bstar_out[:, ::-1].copy(), x.bstar_in[:, ::-1].copy()  # some other unit targets
+            lev = agent_law.level_inputs(x, bl_out, bl_in)
+            want_v, want_yaw = agent_law.agent_velocity_r3s1(lev, law, 1.3, 0.7)
+            edges = agent_law.level_edges(
+                x.R_i.tolist(), list(zip(x.b_out.tolist(), x.r_out.tolist(), x.bstar_out.tolist())),
+                list(zip(x.b_dist_out.tolist(), x.r_dist_out.tolist(), x.dstar_out.tolist())),
+                list(zip(x.R_in.tolist(), x.b_in.tolist(), x.r_in.tolist(), x.bstar_in.tolist())),
+                list(zip(x.R_dist_in.tolist(), x.b_dist_in.tolist(), x.r_dist_in.tolist(), x.dstar_in.tolist())),
+                bl_out.tolist(), bl_in.tolist())
+            got_v, got_w = agent_law.agent_velocity_edges(law, 1.3, 0.7, *edges)
+            _assert_row_equal(np.array(got_v), want_v)
+            _assert_row_equal(np.array([got_w[2]]), np.array([want_yaw]))
     finally:
         law_registry.unregister("range_squared")
 

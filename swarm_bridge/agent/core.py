@@ -18,8 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from controllers import law_registry, so3
-from controllers.agent_law import (AgentInputs, agent_velocity_edges, agent_velocity_r3s1, level_inputs,
-                                   rotate, rotate_t)
+from controllers.agent_law import AgentInputs, agent_velocity_edges, level_edges, rotate, rotate_t
 from controllers.laws import level_bearing_targets
 from controllers.scenario import Scenario
 
@@ -68,7 +67,7 @@ class AgentTables:
                 v.flags.writeable = False
         # the ids and targets as Python ints and floats too: the tick gathers and sums in floats
         for name in ("out_ids", "dist_out_ids", "in_ids", "dist_in_ids", "share_ids", "bstar_out", "dstar_out",
-                     "bstar_in", "dstar_in"):
+                     "bstar_in", "dstar_in", "bstar_out_level", "bstar_in_level"):
             object.__setattr__(self, f"{name}_list", tuple(getattr(self, name).tolist()))
 
     @classmethod
@@ -450,11 +449,14 @@ class AgentCore:
             law.command = sp.rigid_body_command(R_i, v_body, w_body, self.max_speed, self.max_rate)
         else:
             tab = self.tab
-            lev = level_inputs(law.inputs(), tab.bstar_out_level[own.have], tab.bstar_in_level[inn.have])
-            v_level, yaw_rate = agent_velocity_r3s1(lev, self.law, self.k_bearing, self.k_distance, small=True)
-            d = lev.b_out - lev.bstar_out
-            err2 = float(np.max(np.sum(d * d, axis=1))) if len(d) else math.nan
-            law.command = sp.multirotor_command(float(so3.yaw_of(R_i)), v_level, yaw_rate, self.max_speed, self.max_rate)
+            Rz_i, out, dout, inn_l, din = level_edges(law.R_rows, own.out, own.dout, inn.inn, inn.din,
+                                                      [tab.bstar_out_level_list[k] for k in own.have],
+                                                      [tab.bstar_in_level_list[k] for k in inn.have])
+            v_level, w_level = agent_velocity_edges(self.law, self.k_bearing, self.k_distance, Rz_i, out, dout, inn_l, din)
+            err2 = max(((b0 - s0) ** 2 + (b1 - s1) ** 2 + (b2 - s2) ** 2 for (b0, b1, b2), _, (s0, s1, s2) in out),
+                       default=math.nan)
+            psi = math.atan2(law.R_rows[1][0], law.R_rows[0][0])  # so3.yaw_of
+            law.command = sp.multirotor_command(psi, v_level, w_level[2], self.max_speed, self.max_rate)
         law.max_bearing_error = math.sqrt(err2)
         return law
 
