@@ -384,20 +384,8 @@ class AgentCore:
         got = [e for e in ent if e is not None]
         by_bear = {e.j: e for e in got if e.flags & EDGE_BEARING and (not self.needs_range or e.r == e.r)}
         by_dist = {e.j: e for e in got if e.flags & EDGE_DISTANCE and e.r == e.r}
-        inn, in_ids, have = [], [], []
-        for k, (j, bs) in enumerate(zip(tab.in_ids_list, tab.bstar_in_list)):
-            e = by_bear.get(j)
-            if e is not None:
-                inn.append((e.R_rows, e.b_list, e.r, bs))
-                in_ids.append(j)
-                have.append(k)
-        din, din_ids, dhave = [], [], []
-        for k, (j, ds) in enumerate(zip(tab.dist_in_ids_list, tab.dstar_in_list)):
-            e = by_dist.get(j)
-            if e is not None:
-                din.append((e.R_rows, e.b_list, e.r, ds))
-                din_ids.append(j)
-                dhave.append(k)
+        inn, in_ids, have = _shared_edges(by_bear, tab.in_ids_list, tab.bstar_in_list)
+        din, din_ids, dhave = _shared_edges(by_dist, tab.dist_in_ids_list, tab.dstar_in_list)
         dropped = len(tab.in_ids_list) - len(inn) + len(tab.dist_in_ids_list) - len(din)
         near = [(rotate(e.R_rows, e.b_list), e.r) for e in got if e.r < self.min_separation_m]  # R_j b_ji: i -> j
         edges = InEdges(inn, in_ids, din, din_ids, have, dhave, dropped, near)
@@ -509,6 +497,19 @@ class AgentCore:
         return Share(agent=self.i, seq=seq, t_sim=t_sim, t_meas=camera.t_sim, q_ned_body=np.asarray(q_ned_body, float),
                      ids=tab.share_ids[have], flags=tab.share_flags[have], b_body=b_body, r_m=r_m,
                      bstar_body=tab.share_bstar[have], dstar_m=tab.share_dstar[have])
+
+
+def _shared_edges(by_j: dict, ids: tuple, targets: tuple) -> tuple[list, list, list]:
+    """The table's in-edges (ids, their targets) that a share entry of `by_j` covers:
+    ([(R_j rows, b_ji, r_ji, target)], [j], [row in the table])."""
+    edges, kept, have = [], [], []
+    for k, (j, target) in enumerate(zip(ids, targets)):
+        e = by_j.get(j)
+        if e is not None:
+            edges.append((e.R_rows, e.b_list, e.r, target))
+            kept.append(j)
+            have.append(k)
+    return edges, kept, have
 
 
 def _rows3(rows: list) -> np.ndarray:

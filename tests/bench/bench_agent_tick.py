@@ -174,20 +174,20 @@ def worker(n: int, warm: int, cold: int, frames: int) -> dict:
     clock = time.thread_time_ns
     res: dict[str, float] = {}
 
+    def once(prepare, timed, k, gap_s) -> int:
+        """prepare(k) untimed, a gap_s sleep, then timed(k): its thread CPU ns."""
+        prepare(k)
+        if gap_s:
+            time.sleep(gap_s)
+        t0 = clock()
+        timed(k)
+        dt = clock() - t0
+        drain_vehicle()
+        return dt
+
     def run(name, prepare, timed, count, gap_s):
-        """prepare(k) untimed, then timed(k) thread-timed; gap_s sleep before each timed call."""
-        samples = []
-        for k in range(count + 5):
-            prepare(k)
-            if gap_s:
-                time.sleep(gap_s)
-            t0 = clock()
-            timed(k)
-            dt = clock() - t0
-            if k >= 5:
-                samples.append(dt)
-            drain_vehicle()
-        res[name] = _stats(samples)
+        """`once` count times (after 5 not counted): the median into res[name]."""
+        res[name] = _stats([once(prepare, timed, k, gap_s) for k in range(count + 5)][5:])
 
     # ---- core
     last = {}
@@ -278,17 +278,9 @@ def worker(n: int, warm: int, cold: int, frames: int) -> dict:
         law_s, fill_s = [], []
         for k in range(count + 5):
             for law, acc in ((True, law_s), (False, fill_s)):
-                feed(k, law)
-                if gap:
-                    time.sleep(gap)
-                t0 = clock()
-                step(k)
-                dt = clock() - t0
-                if k >= 5:
-                    acc.append(dt)
-                drain_vehicle()
-        res[f"step_law_{heat}"] = _stats(law_s)
-        res[f"step_fill_{heat}"] = _stats(fill_s)
+                acc.append(once(lambda k: feed(k, law), step, k, gap))
+        res[f"step_law_{heat}"] = _stats(law_s[5:])
+        res[f"step_fill_{heat}"] = _stats(fill_s[5:])
         res[f"step_ticks_{heat}"] = ticks["n"] / (2 * (count + 5))
     res["send_fill_warm"], res["send_fill_cold"] = res["send_law_warm"], res["send_law_cold"]
     res["poll_fill_warm"], res["poll_fill_cold"] = res["poll_law_warm"], res["poll_law_cold"]
