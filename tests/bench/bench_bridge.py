@@ -264,7 +264,8 @@ def bench_latency(tmp: Path, n: int = 8, seconds: float = 15.0, record: bool = F
             "bus_p50_ms": h50, "bus_p99_ms": h99, "loadavg": _loadavg(), "wire_p50_by_agent_ms": wire_by_agent,
             "setpoint_rate_hz": rate, "samples": len(wire),
             **{k: summ.get(k) for k in ("latency_steady_p50_ms", "latency_steady_p99_ms", "latency_startup_p50_ms",
-                                        "latency_startup_p99_ms", "failsafe_events")}}
+                                        "latency_startup_p99_ms", "failsafe_events", "recorder_lost",
+                                        "recorder_received")}}
 
 
 ZENOH_POOLS = ("rx", "tx", "app", "acc", "net")  # zenoh's runtime threads are named <pool>-<k>

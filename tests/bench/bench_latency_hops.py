@@ -142,7 +142,8 @@ def _worker(a) -> int:
     t = table(trace, raw)
     out = analyse(t)
     out.update(load=r["loadavg"], wire_p99_ms=r["wire_p99_ms"], steady_p99_ms=r.get("latency_steady_p99_ms"),
-               rate_hz=r["setpoint_rate_hz"])
+               rate_hz=r["setpoint_rate_hz"], failsafes=r.get("failsafe_events"), recorder_lost=r.get("recorder_lost"),
+               recorder_received=r.get("recorder_received"))
     print("RESULT " + json.dumps(out), flush=True)
     return 0
 
@@ -163,7 +164,8 @@ def _fmt(label: str, r: dict) -> list[str]:
         return [f"{label}: error: {r['error'].strip().splitlines()[-1] if r['error'].strip() else '?'}"]
     f = lambda v: " / ".join(f"{x:5.2f}" for x in v)  # noqa: E731
     lines = [f"{label}: {r['samples']} msgs, load {r['load']:.2f}, {r['rate_hz']:.1f} Hz/agent, tap wire p99 "
-             f"{r['wire_p99_ms']:.2f} ms, summary steady p99 {r['steady_p99_ms']}"]
+             f"{r['wire_p99_ms']:.2f} ms, summary steady p99 {r['steady_p99_ms']:.2f} ms, failsafes {r.get('failsafes')}, "
+             f"recorder lost {r.get('recorder_lost')} of {r.get('recorder_received')}"]
     lines.append("    p50 / p90 / p99 ms  " + "  ".join(f"{name} {f(r[name])}" for name, _, _ in HOPS))
     if "tail" in r:
         lines.append(f"    tail (pub>sent > p99, {r['tail_n']} msgs), mean ms: "
