@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from swarm_bridge.mavlink_fast import ALL_IDS, FastMsg, message_from_fields, pack_frame, rx_spec, sign_frame, split_frames
+from swarm_bridge.mavlink_fast import (
+    ALL_IDS, FastMsg, message_from_fields, pack_frame, pack_frames, rx_spec, sign_frame, split_frames)
 from swarm_bridge.mavlink_signing import SigningKeyError, derive_key, use_verified_signing
 
 __all__ = ["mavlink", "Codec", "ParseStats", "FastMsg", "SigningKeyError", "signing_timestamp_now", "FAST", "derive_key"]
@@ -125,6 +126,19 @@ class Codec:
             frame = sign_frame(frame, key, sg.link_id, sg.timestamp)
             sg.timestamp += 1
         return frame
+
+    @staticmethod
+    def encode_fast_many(fm: FastMsg, payloads, codecs: list) -> list[bytes]:
+        """codecs[k].encode_fast(fm, *payloads[k]) for every k, from the records `payloads` (m,)
+        of fm.dtype (wire values); unsigned codecs' frames are packed in one pack_frames call."""
+        mavs = [c.mav for c in codecs]
+        compids = {m.srcComponent for m in mavs}
+        if len(compids) != 1 or any(c._key is not None for c in codecs):  # signed: per codec
+            return [c.encode_fast(fm, *row) for c, row in zip(codecs, payloads.tolist())]
+        frames = pack_frames(fm.id, payloads, [m.seq for m in mavs], [m.srcSystem for m in mavs], compids.pop())
+        for m in mavs:
+            m.seq = (m.seq + 1) & 0xFF
+        return frames
 
     @staticmethod
     def _parse_fast(data: bytes):

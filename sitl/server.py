@@ -21,7 +21,7 @@
 from __future__ import annotations
 
 import errno
-import selectors
+import select
 import socket
 import time
 from dataclasses import dataclass
@@ -35,7 +35,7 @@ from .world import World, WorldConfig
 __all__ = ["Sitl", "SitlStats", "PortInUse", "MAX_DATAGRAM", "MAX_VEHICLES"]
 
 MAX_DATAGRAM = 1400  # bytes per telemetry datagram
-_DRAIN_MAX = 64  # datagrams read from one socket per wake-up (fairness across vehicles)
+_DRAIN_MAX = 64  # rounds of reads (one datagram per ready socket each) per wake-up
 # Longest wall-clock sleep between two reads of the sockets. At speedup >= 1 the physics period
 # (5 ms at 200 Hz) is shorter, so the sockets are read once per tick, right before the step: with
 # n vehicles each sending a few setpoint datagrams per period, waking up per datagram cost more
@@ -81,7 +81,8 @@ class Sitl:
         self.speedup = float(speedup)
         self.client_timeout = float(client_timeout)
         self.socks: list[socket.socket] = []
-        self.sel: selectors.BaseSelector | None = None
+        self.ep: select.epoll | None = None
+        self._fd_index: dict[int, int] = {}  # socket fd -> vehicle index
         self._stop = False
         self.stats = SitlStats()
         # behind by more than this (sim s): re-anchor the clock (slip) instead of running ticks back to
@@ -114,7 +115,7 @@ class Sitl:
 
     def bind(self) -> None:
         """Bind every vehicle's socket; on any failure close what was opened and raise PortInUse."""
-        sel = selectors.DefaultSelector()
+        ep = select.epoll()
         socks = []
         try:
             for i in range(self.world.n):
@@ -132,18 +133,19 @@ class Sitl:
                     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
                 except OSError:
                     pass
-                sel.register(s, selectors.EVENT_READ, i)
+                ep.register(s.fileno(), select.EPOLLIN)
         except BaseException:
             for s in socks:
                 s.close()
-            sel.close()
+            ep.close()
             raise
-        self.socks, self.sel = socks, sel
+        self.socks, self.ep = socks, ep
+        self._fd_index = {s.fileno(): i for i, s in enumerate(socks)}
 
     def close(self) -> None:
-        if self.sel is not None:
-            self.sel.close()
-            self.sel = None
+        if self.ep is not None:
+            self.ep.close()
+            self.ep = None
         for s in self.socks:
             s.close()
         self.socks = []
@@ -158,28 +160,37 @@ class Sitl:
 
     # -- I/O --------------------------------------------------------------------------------------
     def poll(self, timeout: float) -> None:
-        """Wait up to `timeout` s for datagrams, handle all that arrived, flush replies."""
-        events = self.sel.select(max(0.0, timeout))
+        """Wait up to `timeout` s for datagrams, handle all that arrived, flush replies.
+
+        Rounds of one datagram from each socket epoll reports readable (level-triggered), until
+        none is (at most _DRAIN_MAX rounds): a socket is read only when it holds a datagram, so no
+        read ends in EAGAIN (a raised BlockingIOError per socket costs more than the read), and
+        a flooded vehicle cannot starve the others."""
+        events = self.ep.poll(max(0.0, timeout))
         if not events:
             return
         now = time.monotonic()
         vehicles = self.fleet.vehicles
-        touched = []
-        for key, _ in events:
-            i = key.data
-            s = key.fileobj
-            v = vehicles[i]
-            for _ in range(_DRAIN_MAX):
+        socks = self.socks
+        index = self._fd_index
+        st = self.stats
+        poll = self.ep.poll
+        touched: dict[int, None] = {}  # vehicles with replies, in the order they got them
+        for _ in range(_DRAIN_MAX):
+            for fd, _ in events:
+                i = index[fd]
                 try:
-                    data, addr = s.recvfrom(65535)
-                except (BlockingIOError, InterruptedError):
-                    break
-                except OSError:
-                    break  # e.g. ICMP error reported on the socket: nothing to read
-                self.stats.rx_datagrams += 1
+                    data, addr = socks[i].recvfrom(65535)
+                except OSError:  # e.g. an ICMP error reported on the socket (it clears): nothing to read
+                    continue
+                st.rx_datagrams += 1
+                v = vehicles[i]
                 v.handle_datagram(data, addr, now)
-            if v.outbox:
-                touched.append(i)
+                if v.outbox:
+                    touched[i] = None
+            events = poll(0)
+            if not events:
+                break
         for i in touched:
             self._flush(i, now)
 

@@ -15,7 +15,7 @@ import numpy as np
 from controllers import geodesy, so3
 
 from .flight_modes import AUTO_LAND, AUTO_TAKEOFF
-from .mav import FAST, mavlink
+from .mav import FAST, Codec, mavlink
 
 if TYPE_CHECKING:
     from .fleet import Fleet
@@ -182,24 +182,35 @@ class Telemetry:
                 int(round(fl.home_lat[i] * 1e7)), int(round(fl.home_lon[i] * 1e7)),
                 int(round(fl.home_alt_m[i] * 1000)), x, y, z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, tu))
 
-    def _send_rows(self, msg_id: int, idx, rows: list, *tail) -> None:
-        """One frame of `msg_id` (fast-packed) per vehicle idx[k]: (time_boot_ms, *rows[k], *tail)."""
-        tb = self._time_boot_ms()
+    def _send_rows(self, msg_id: int, idx, rows: np.ndarray, *tail) -> None:
+        """One frame of `msg_id` per vehicle idx[k], of the wire values (time_boot_ms, *rows[k],
+        *tail); rows (len(idx), F). All of them packed in one Codec.encode_fast_many call."""
         fm = FAST[msg_id]
+        names = fm.dtype.names
+        F = rows.shape[1]
+        if 1 + F + len(tail) != len(names):
+            raise ValueError(f"message {msg_id}: {1 + F + len(tail)} values for {len(names)} fields")
+        rec = np.empty(len(idx), fm.dtype)
+        rec[names[0]] = self._time_boot_ms()
+        for j in range(F):
+            rec[names[1 + j]] = rows[:, j]
+        for name, x in zip(names[1 + F:], tail):
+            rec[name] = x
         vs = self.vehicles
-        for k, i in enumerate(idx.tolist()):
-            vs[i].send_fast(fm, tb, *rows[k], *tail)
+        idx = idx.tolist()
+        for i, frame in zip(idx, Codec.encode_fast_many(fm, rec, [vs[i].codec for i in idx])):
+            vs[i].outbox.append(frame)
 
     def _tm_attitude(self, idx) -> None:
         w = self.world
         roll, pitch, yaw = so3.matrix_to_euler_zyx(self.R_local_body(idx))
-        rows = np.column_stack([roll, pitch, yaw, w.w_body[idx]]).tolist()
+        rows = np.column_stack([roll, pitch, yaw, w.w_body[idx]])
         self._send_rows(30, idx, rows)
 
     def _tm_attitude_quaternion(self, idx) -> None:
         w = self.world
         q = so3.matrix_to_quat_wxyz(self.R_local_body(idx))
-        rows = np.column_stack([q, w.w_body[idx]]).tolist()  # q1..q4 = w, x, y, z; body rates
+        rows = np.column_stack([q, w.w_body[idx]])  # q1..q4 = w, x, y, z; body rates
         self._send_rows(31, idx, rows, 0.0, 0.0, 0.0, 0.0)  # no covariance
 
     def _tm_local_position_ned(self, idx) -> None:
@@ -209,9 +220,9 @@ class Telemetry:
             p = np.stack([geodesy.geodetic_to_ned(lat[i], lon[i], alt[i], fl.home_geo[i]) for i in idx])
             o = fl.origin
             v = np.stack([geodesy.ned_rotation(o.lat_deg, o.lon_deg, fl.home_geo[i]) @ w.v_ned[i] for i in idx])
-            rows = np.column_stack([p, v]).tolist()
+            rows = np.column_stack([p, v])
         else:
-            rows = np.column_stack([w.p_ned[idx], w.v_ned[idx]]).tolist()
+            rows = np.column_stack([w.p_ned[idx], w.v_ned[idx]])
         self._send_rows(32, idx, rows)
 
     def _tm_global_position_int(self, idx) -> None:
@@ -226,7 +237,7 @@ class Telemetry:
         vcm = np.clip(np.round(v_local * 100), -32767, 32767)
         _, _, yaw = so3.matrix_to_euler_zyx(self.R_local_body(idx))
         hdg = np.round(np.degrees(yaw) * 100) % 36000
-        rows = np.column_stack(cols + [vcm, hdg]).astype(np.int64).tolist()
+        rows = np.column_stack(cols + [vcm, hdg]).astype(np.int64)
         self._send_rows(33, idx, rows)
 
     def one_shot(self, msg_id: int):

@@ -19,8 +19,10 @@ from __future__ import annotations
 
 import hashlib
 import operator
+import re
 import struct
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 try:  # pymavlink's own fast CRC (a dependency of pymavlink)
@@ -33,8 +35,8 @@ except ImportError:  # pragma: no cover - the slow path still works
             crc = (crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)
         return crc & 0xFFFF
 
-__all__ = ["FAST_RX", "FastMsg", "ALL_IDS", "crc16", "pack_frame", "sign_frame", "frame_of", "payload_84", "payload_82", "split_frames",
-           "rx_spec", "message_from_fields"]
+__all__ = ["FAST_RX", "FastMsg", "ALL_IDS", "crc16", "pack_frame", "pack_frames", "payload_dtype", "sign_frame",
+           "frame_of", "payload_84", "payload_82", "split_frames", "rx_spec", "message_from_fields"]
 
 # the header after the magic byte: len, incompat, compat, seq, sysid, compid, msgid (lo 16, hi 8); the
 # CRC covers exactly these bytes, the payload and the crc_extra byte, so it is one call over one buffer
@@ -68,6 +70,43 @@ def pack_frame(msg_id: int, payload: bytes, seq: int, sysid: int, compid: int, i
     return b"\xfd" + covered + _CRC.pack(crc16(covered + CRC_EXTRA[msg_id]))
 
 
+_NP_CODE = {"B": "u1", "b": "i1", "H": "<u2", "h": "<i2", "I": "<u4", "i": "<i4", "Q": "<u8", "q": "<i8",
+            "f": "<f4", "d": "<f8"}
+
+
+def payload_dtype(unpacker: struct.Struct) -> np.dtype:
+    """The packed numpy record of a payload struct (little-endian, wire order, arrays flattened):
+    one field `v<k>` per wire value, so a record's bytes are unpacker.pack(*values)'s."""
+    fmt = unpacker.format.lstrip("<")
+    codes = [c for num, c in re.findall(r"(\d*)([a-zA-Z])", fmt) for _ in range(int(num) if num else 1)]
+    dt = np.dtype([(f"v{k}", _NP_CODE[c]) for k, c in enumerate(codes)])
+    if dt.itemsize != unpacker.size:
+        raise ValueError(f"payload {unpacker.format!r}: unsupported layout")
+    return dt
+
+
+def pack_frames(msg_id: int, payloads: np.ndarray, seqs: list, sysids: list, compid: int) -> list[bytes]:
+    """pack_frame(msg_id, payloads[k].tobytes(), seqs[k], sysids[k], compid) (unsigned) for every
+    record of `payloads` (m,) (payload_dtype of the message), byte for byte: the trailing zeros of
+    all payloads are found at once, and each frame costs one header pack and one CRC call."""
+    m = len(payloads)
+    L = payloads.dtype.itemsize
+    u8 = payloads.view(np.uint8).reshape(m, L)
+    nz = u8 != 0
+    # MAVLink 2 truncation: up to the last nonzero byte, the first byte never cut
+    length = np.where(nz.any(axis=1), L - np.argmax(nz[:, ::-1], axis=1), 1).tolist()
+    raw = payloads.tobytes()
+    extra = CRC_EXTRA[msg_id]
+    lo, hi = msg_id & 0xFFFF, msg_id >> 16
+    head, crc = _HEADER_AFTER_MAGIC.pack, _CRC.pack
+    out = []
+    for k in range(m):
+        n = length[k]
+        covered = head(n, 0, 0, seqs[k], sysids[k], compid, lo, hi) + raw[k * L:k * L + n]
+        out.append(b"\xfd" + covered + crc(crc16(covered + extra)))
+    return out
+
+
 def sign_frame(frame: bytes, key: bytes, link_id: int, timestamp: int) -> bytes:
     """A frame packed with incompat = 1, signed: + link_id, timestamp (48 bits, 10 us units since
     2015-01-01), signature = SHA-256(key + frame + link_id + timestamp)[:6]."""
@@ -86,6 +125,7 @@ class FastMsg:
         self.id = cls.id
         self.crc_extra = CRC_EXTRA[cls.id]
         self.payload = cls.unpacker  # struct.Struct of the full MAVLink 2 payload, wire order
+        self.dtype = payload_dtype(cls.unpacker)  # the same payload as a numpy record (pack_frames)
         if list(cls.orders) != list(range(len(cls.orders))):
             raise ValueError(f"{cls.msgname}: wire order differs from declaration order")
 

@@ -107,3 +107,52 @@ def test_junk_is_left_to_pymavlink():
     # a stray magic byte starts a bogus "frame" over the next one: nothing bogus is taken (CRC)
     fast, rest, bad = split_frames(frames[0] + b"\xfd\x05" + frames[1], _WANTED)
     assert [f[3] for f in fast] == [split_frames(frames[0], _WANTED)[0][0][3]]
+
+
+def test_frames_packed_at_once_are_pymavlinks_bytes():
+    """pack_frames (the SITL's telemetry of all vehicles at one rate) and Codec.encode_fast_many
+    give pymavlink's frames: random fields, zero tails (truncated), all-zero payloads, seq wrap;
+    signed codecs fall back to one signed frame each."""
+    from sitl.mav import FAST, Codec
+    from swarm_bridge.mavlink_fast import pack_frames, payload_dtype
+
+    rng = np.random.default_rng(11)
+    for msg_id, cls in ((30, mavlink.MAVLink_attitude_message), (31, mavlink.MAVLink_attitude_quaternion_message),
+                        (32, mavlink.MAVLink_local_position_ned_message), (33, mavlink.MAVLink_global_position_int_message)):
+        dt = payload_dtype(cls.unpacker)
+        assert dt == FAST[msg_id].dtype and dt.itemsize == cls.unpacker.size
+        m = 50
+        rec = np.zeros(m, dt)
+        for j, name in enumerate(dt.names):
+            kind = dt[name].kind
+            if kind == "f":
+                rec[name] = rng.normal(size=m) * 10.0
+            else:
+                info = np.iinfo(dt[name])
+                rec[name] = rng.integers(max(info.min, -2**31), min(info.max, 2**31 - 1), m)
+            rec[name][rng.random(m) < 0.3] = 0  # zero tails on some rows
+        rec[3] = np.zeros((), dt)  # an all-zero payload keeps its first byte
+        seqs = [(250 + k) % 256 for k in range(m)]
+        sysids = [1 + k for k in range(m)]
+        got = pack_frames(msg_id, rec, seqs, sysids, 1)
+        for k, row in enumerate(rec.tolist()):
+            msg = cls(*cls.unpacker.unpack(cls.unpacker.pack(*row))[:len(cls.fieldnames)]) if msg_id != 31 else cls(
+                *row[:8], list(row[8:12]))
+            assert got[k] == msg.pack(_mav(sysids[k], 1, seqs[k])), (msg_id, k)
+        codecs = [Codec(1 + k, 1) for k in range(m)]
+        for c, s in zip(codecs, seqs):
+            c.mav.seq = s
+        ref = [Codec(1 + k, 1) for k in range(m)]
+        for c, s in zip(ref, seqs):
+            c.mav.seq = s
+        assert Codec.encode_fast_many(FAST[msg_id], rec, codecs) == [
+            c.encode_fast(FAST[msg_id], *row) for c, row in zip(ref, rec.tolist())]
+        assert [c.mav.seq for c in codecs] == [c.mav.seq for c in ref]
+    key = bytes(range(32))
+    signed = [Codec(5, 1, key), Codec(6, 1, key)]
+    ref = [Codec(5, 1, key), Codec(6, 1, key)]
+    for a, b in zip(signed, ref):
+        b.mav.signing.timestamp = a.mav.signing.timestamp
+    rec = np.zeros(2, FAST[32].dtype)
+    rec["v1"] = 1.5
+    assert Codec.encode_fast_many(FAST[32], rec, signed) == [c.encode_fast(FAST[32], *row) for c, row in zip(ref, rec.tolist())]
