@@ -31,7 +31,7 @@ import sys
 from dataclasses import asdict
 
 from controllers.scenario import LIMITS, POSITION_LIMIT_M
-from swarm_bridge.cli_args import Parser, non_negative, number, parse_origin, positive
+from swarm_bridge.cli_args import Parser, integer, non_negative, number, parse_origin, positive
 from swarm_bridge.errors import UserError
 from swarm_bridge.procs import stop_on_signals
 from swarm_bridge import autopilot_profiles
@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="when more than S sim seconds behind, slip the clock instead of catching up (default: catch up)")
     p.add_argument("--clock-hz", type=positive(10000.0), default=100.0, metavar="HZ",
                    help="sim Clock messages per sim second on the bus (default 100)")
+    p.add_argument("--camera-group", type=integer(1, 254), default=1, metavar="K",
+                   help="cameras of each K consecutive vehicles share one shutter phase (the agents one process "
+                        "hosts: it then wakes once per exposure for all of them); default 1: every camera its own")
     p.add_argument("--zenoh-connect", nargs="+", action="extend", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-config", metavar="FILE")
     p.add_argument("--run-id", default="run")
@@ -203,7 +206,8 @@ def _main(argv: list[str]) -> int:
                     pub = SensorPublisher.open(scenario, connect=list(args.zenoh_connect), config_file=args.zenoh_config,
                                                run_id=args.run_id, seed=args.seed, speedup=args.speedup,
                                                clock_hz=args.clock_hz, batch_bursts=not args.no_sensor_batching,
-                                               cameras=not args.no_sensors, clock=not args.no_clock)
+                                               cameras=not args.no_sensors, clock=not args.no_clock,
+                                               camera_group=args.camera_group)
                 except (UserError, ValueError) as e:  # BusError is a UserError
                     raise UserError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
                 sitl.world.tick_hooks.append(pub.on_tick)

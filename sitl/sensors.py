@@ -48,7 +48,8 @@ class SensorPublisher:
     def __init__(self, scenario, session=None, run_id: str = "default", seed: int = 0, *,
                  speedup: float = 1.0, clock_hz: float = 100.0,
                  sink: Callable[[str, bytes], None] | None = None, own_session: bool = False,
-                 batch_bursts: bool = True, cameras: bool = True, clock: bool = True) -> None:
+                 batch_bursts: bool = True, cameras: bool = True, clock: bool = True,
+                 camera_group: int = 1) -> None:
         if session is None and sink is None:
             raise ValueError("SensorPublisher needs a zenoh session or a sink")
         self.scenario = scenario
@@ -66,9 +67,11 @@ class SensorPublisher:
         self._session = session
         self._own_session = own_session
         self._sink = sink
-        # per agent a: samples on the grid t0 + phase_a + k * period; phase_a = a / n * period
-        # with [sensors] stagger (free-running cameras, the default), else 0 (every shutter at once)
-        self.grid = CameraGrid(self.n, scenario.sensors.rate_hz, bool(getattr(scenario.sensors, "stagger", True)))
+        # per agent a: samples on the grid t0 + phase_a + k * period; phase_a = a // camera_group
+        # spread over the period with [sensors] stagger (free-running cameras, the default), else 0
+        # (every shutter at once)
+        self.grid = CameraGrid(self.n, scenario.sensors.rate_hz, bool(getattr(scenario.sensors, "stagger", True)),
+                               camera_group)
         self.samples = 0  # sample instants (one burst of cameras + ranges each)
         self._next_clock = -math.inf
         self._clock_seq = 0
@@ -121,7 +124,7 @@ class SensorPublisher:
     def open(cls, scenario, connect: Sequence[str] = (), config_file=None, run_id: str = "default",
              seed: int = 0, *, mode: str | None = None, listen: Sequence[str] = (), speedup: float = 1.0,
              clock_hz: float = 100.0, fast_lease: bool = False, batch_bursts: bool = True,
-             cameras: bool = True, clock: bool = True) -> "SensorPublisher":
+             cameras: bool = True, clock: bool = True, camera_group: int = 1) -> "SensorPublisher":
         """Open an own zenoh session (client mode when `connect` is given and no mode/file says
         otherwise) and return a publisher that closes it on `close()`. BusError on failure."""
         from swarm_bridge.bus.session import open_session
@@ -131,7 +134,7 @@ class SensorPublisher:
         session = open_session(mode, listen=listen, connect=connect, config_file=config_file, fast_lease=fast_lease)
         try:
             return cls(scenario, session, run_id, seed, speedup=speedup, clock_hz=clock_hz, own_session=True,
-                       batch_bursts=batch_bursts, cameras=cameras, clock=clock)
+                       batch_bursts=batch_bursts, cameras=cameras, clock=clock, camera_group=camera_group)
         except BaseException:
             session.close()
             raise

@@ -119,7 +119,9 @@ class ChildArgs:
                           "--speedup", repr(float(c.speedup)), "--seed", str(c.seed), "--stats",
                           *self.bus_args("sensors"),
                           *(["--max-catchup", repr(float(c.sitl_max_catchup_s))] if c.sitl_max_catchup_s else []),
-                          "--clock-hz", repr(float(c.sitl_clock_hz)), *c.extra_sitl_args)
+                          "--clock-hz", repr(float(c.sitl_clock_hz)),
+                          *(["--camera-group", str(c.agents_per_process)] if c.agents_per_process > 1 else []),
+                          *c.extra_sitl_args)
         if on_ground_about is not None:
             argv += ["--on-ground", "--local-frame", "home", "--no-sensors", "--no-clock",
                      f"--origin={origin_text(on_ground_about)}"]

@@ -41,6 +41,8 @@ def test_agent_argv_alone_and_hosted(tmp_path):
     argv = hosted.agent(3, lambda j: stub_url(14000, j))
     assert _flag(argv, "--ids") == ["2-3"]
     assert _flag(argv, "--mavlink") == ["udpout:127.0.0.1:14002", "udpout:127.0.0.1:14003"]
+    # the cameras of the vehicles one process hosts share a shutter (one wake-up per exposure)
+    assert _flag(hosted.sitl(15000), "--camera-group") == ["2"] and "--camera-group" not in a.sitl(15000)
 
 
 def test_flight_argv_carry_the_origin(tmp_path):

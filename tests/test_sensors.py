@@ -46,9 +46,9 @@ class Capture:
         return [it for it in self.items if isinstance(it[2], cls)]
 
 
-def run(sc, p, R, duration: float, dt: float = 0.005, seed: int = 0, clock_hz: float = 200.0):
+def run(sc, p, R, duration: float, dt: float = 0.005, seed: int = 0, clock_hz: float = 200.0, camera_group: int = 1):
     cap = Capture()
-    pub = SensorPublisher(sc, run_id=RUN, seed=seed, sink=cap, clock_hz=clock_hz)
+    pub = SensorPublisher(sc, run_id=RUN, seed=seed, sink=cap, clock_hz=clock_hz, camera_group=camera_group)
     for k in range(int(round(duration / dt)) + 1):
         cap.t_tick = k * dt
         pub.on_tick(k * dt, p, R)
@@ -463,6 +463,27 @@ def test_staggered_cameras_spread_over_a_period_and_keep_the_rate():
         lo, hi = ref.bounds[m.agent], ref.bounds[m.agent + 1]
         np.testing.assert_array_equal(m.ids, ref.j[lo:hi])
         np.testing.assert_allclose(m.b_body, b_all[lo:hi], atol=1e-12)
+
+
+def test_camera_groups_share_a_shutter_and_spread_the_groups():
+    """camera_group K: vehicles a // K share one phase, the ceil(n / K) groups spread over the
+    period; each vehicle still samples at exactly the rate."""
+    sc = scenario(rate_hz=25.0, stagger=True)
+    n, period, dt, k = sc.n, 1.0 / 25.0, 0.005, 3
+    p, R = poses(sc)
+    cap, pub = run(sc, p, R, duration=1.0, dt=dt, camera_group=k)
+    cams = [m for _, _, m in cap.of(Camera)]
+    n_groups = -(-n // k)
+    for a in range(n):
+        t_a = np.array([m.t_sim for m in cams if m.agent == a])
+        grid = (a // k) / n_groups * period + np.arange(len(t_a)) * period
+        assert np.all(t_a >= grid - 1e-9) and np.all(t_a < grid + dt - 1e-9)
+        assert abs(len(t_a) - 1.0 / period) <= 1
+    first = {a: min(m.t_sim for m in cams if m.agent == a) for a in range(n)}
+    for a in range(n):
+        assert (first[a] == first[a - a % k]), "a group shares its shutter"
+    assert len(set(first.values())) == n_groups
+    assert pub.stats["sample_instants"] == len({m.t_sim for m in cams})
 
 
 def test_stagger_is_on_by_default_and_read_from_the_scenario():

@@ -150,15 +150,19 @@ class SensorModel:
 
 class CameraGrid:
     """Each agent's exposure grid: agent a exposes at t0 + phase_a + k / rate_hz, phase_a =
-    a / n / rate_hz with `stagger` (free-running cameras spread over a period), else 0
-    (synchronized shutters). `start(t0)`, then per loop `due(t)` (agents whose next exposure is
+    g(a) / G / rate_hz with `stagger` (free-running cameras spread over a period), else 0
+    (synchronized shutters). g(a) = a // group, G = ceil(n / group): with group > 1 the cameras of
+    each `group` consecutive vehicles share a shutter (the vehicles whose agents one process hosts,
+    so that process wakes once per exposure for all of them); group 1: every camera its own phase. `start(t0)`, then per loop `due(t)` (agents whose next exposure is
     at or before t), `points(due)` (those exposure times) and `advance(due, t)` (past t; grid
     points skipped because t jumped several are counted in `missed`). `seq` (n,): exposures taken."""
 
-    def __init__(self, n: int, rate_hz: float, stagger: bool = True) -> None:
+    def __init__(self, n: int, rate_hz: float, stagger: bool = True, group: int = 1) -> None:
         self.n = int(n)
         self.period = 1.0 / float(rate_hz)
-        self.phase = (np.arange(self.n) / self.n * self.period) if stagger else np.zeros(self.n)
+        group = max(1, int(group))
+        n_groups = -(-self.n // group)
+        self.phase = (np.arange(self.n) // group / n_groups * self.period) if stagger else np.zeros(self.n)
         self.t0: float | None = None
         self.next_a = np.zeros(self.n)  # (n,) time of each agent's next exposure
         self.k = np.zeros(self.n, dtype=np.int64)  # (n,) grid index of that exposure
