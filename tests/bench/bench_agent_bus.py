@@ -1,0 +1,443 @@
+"""An agent's bus traffic cost, per message and per agent tick, OLD vs NEW side by side in one run.
+
+Two measurements, each in a child process whose PYTHONPATH is the tree under test:
+
+1. micro: thread CPU per call (time.thread_time_ns, warm, best of 5 batches) of the schema's
+   decode of each message an agent receives (Clock; Camera and Range with the 31 entries of a
+   lattice32 agent's sensors; a neighbour's Share; a State), of the Share -> entry extraction
+   (`Inbox.on_share`: what the agent keeps of a neighbour's Share), and of the Share and State
+   publish (`Reporter.publish_share` / `publish_state` on a fake agent, payload built and encoded,
+   the put not included).
+2. host: a host of `--hosted` agents (ids 0..k-1 of a bench lattice of `--n`, as a rehearsal's
+   `agents_per_process` groups them) in a real `AgentHost` on `PerfectLink`s, against a world
+   process (this tree) that is the zenoh router on a free loopback port (scouting off) and
+   publishes what the SITL and the other agents would: the Clock at 100 Hz, each hosted agent's
+   Camera and Range at 30 Hz (staggered), the Shares of the agents not hosted at 30 Hz. The
+   hosted agents publish their own Shares and States. After every agent is in control, for
+   `--seconds`: thread CPU of the host's loop thread in the bus drains (`BusPort.drain`: after
+   each tick's send, and the Clock-only ones in each step), in the Share and State publishes, and
+   in total, per agent tick; the CPU of zenoh's threads in the host process; ticks per second.
+
+`--ab REF` runs both with the code at git REF (a detached worktree, removed afterwards) and with
+this tree, alternating the order each round, `--rounds` rounds; printed: each tree's median,
+NEW/OLD, and the noise OLD/OLD (the spread of OLD's rounds: max/min).
+
+    flock /work/heavy.lock timeout 900 python tests/bench/bench_agent_bus.py --ab REF [--rounds 3] \\
+        [--n 32] [--hosted 8] [--seconds 6] [--skip-host] [--skip-micro]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+sys.path.insert(0, str(HERE))
+
+CAMERA_HZ = 30.0
+CLOCK_HZ = 100.0
+
+
+def _scenario(n: int, tmp: Path):
+    from bench_bridge import lattice_scenario
+    from controllers.scenario import load_scenario
+
+    return load_scenario(str(lattice_scenario(n, tmp / f"lat{n}.toml", camera_hz=CAMERA_HZ, control_hz=50.0)))
+
+
+def _poses(sc):
+    """Static poses near the target (the law is nonzero): p (n, 3) NED, R (n, 3, 3), q (n, 4) w,x,y,z."""
+    import numpy as np
+
+    from controllers import so3
+
+    p, R = sc.initial_state(0)
+    R = np.array([so3.orthonormalize(r) for r in R])
+    q = np.array([so3.matrix_to_quat_wxyz(r) for r in R])
+    return p, R, q / np.linalg.norm(q, axis=1)[:, None]
+
+
+def _measurements(sc, p, R, i: int, seq: int, t: float):
+    """Agent i's Camera (with its exposure attitude) and Range of every other agent at t."""
+    import numpy as np
+
+    from controllers import so3
+    from swarm_bridge.bus.schema import Camera, Range
+
+    n = sc.n
+    ids = np.array([j for j in range(n) if j != i], dtype=np.int64)
+    u = p[i] - p[ids]
+    r = np.linalg.norm(u, axis=1)
+    b = (u / r[:, None]) @ R[i]  # b_ij = R_i^T (p_i - p_j) / r_ij [body of i]
+    q = so3.matrix_to_quat_wxyz(R[i])
+    cam = Camera(agent=i, seq=seq, t_sim=t, t_wall_pub=time.time(), ids=ids, b_body=b, std_rad=np.zeros(n - 1),
+                 q_ned_body=q / np.linalg.norm(q))
+    rng = Range(agent=i, seq=seq, t_sim=t, t_wall_pub=time.time(), ids=ids, r_m=r, std_m=np.zeros(n - 1))
+    return cam, rng
+
+
+# ------------------------------------------------------------------ micro (child, tree under test)
+
+def _per_call_us(f, calls: int = 2000, batches: int = 5) -> float:
+    f()
+    best = float("inf")
+    for _ in range(batches):
+        t0 = time.thread_time_ns()
+        for _ in range(calls):
+            f()
+        best = min(best, (time.thread_time_ns() - t0) / calls / 1e3)
+    return best
+
+
+class _FakeAgent:
+    """What Reporter.publish_share / publish_state read of an agent (a fake vehicle link)."""
+
+    def __init__(self, sc, i: int, p, q, inbox, core) -> None:
+        from types import SimpleNamespace
+
+        from swarm_bridge.agent.pacer import SimClock
+
+        self.i, self.core, self.inbox = i, core, inbox
+        self.payloads: list[bytes] = []
+        self.bus = SimpleNamespace(put_share=self.payloads.append, put_state=self.payloads.append)
+        tel = SimpleNamespace(q_ned_body=tuple(map(float, q[i])), p_ned=tuple(map(float, p[i])), heartbeats=1, armed=True)
+        self.link = SimpleNamespace(tel=tel, mode_name=lambda: "OFFBOARD", mode_is_offboard=lambda: True)
+        self.clock = SimClock()
+        self.stream = SimpleNamespace(sent=100)
+        self.opts = SimpleNamespace(mode="rigid-body")
+        self.rejected = self.stale_ticks = self.dropped = self.flags = 0
+        self._t = 1.0
+
+    def now_sim(self) -> float:
+        return self._t
+
+    def _p_ned(self):
+        return self.link.tel.p_ned
+
+
+def child_micro(n: int) -> dict:
+    import numpy as np
+
+    from swarm_bridge.agent.core import AgentCore
+    from swarm_bridge.agent.inbox import Inbox
+    from swarm_bridge.agent.pacer import Pacer, SimClock
+    from swarm_bridge.agent.reports import Reporter
+    from swarm_bridge.bus import keys
+    from swarm_bridge.bus.schema import Clock, State, decode
+
+    with tempfile.TemporaryDirectory() as tmp:
+        sc = _scenario(n, Path(tmp))
+    p, R, q = _poses(sc)
+    i = 0
+    core = AgentCore(sc, i)
+    j = int(core.tab.neighbours[0])  # a neighbour whose Share says something about i
+    core_j = AgentCore(sc, j)
+    cam_j, rng_j = _measurements(sc, p, R, j, 1, 1.0)
+    share_j = core_j.share_message(1, 1.0, q[j], cam_j, rng_j)
+    cam, rng = _measurements(sc, p, R, i, 1, 1.0)
+    payload = {"Clock": Clock(seq=1, t_sim=1.0, t_wall=time.time(), speedup=1.0).encode(),
+               "Camera": cam.encode(), "Range": rng.encode(), "Share": share_j.encode()}
+    inbox = Inbox(core, SimClock(), Pacer(0.02), 0.2, 0.2, lambda: None, lambda *a, **k: None)
+    agent = _FakeAgent(sc, i, p, q, inbox, core)
+    inbox.camera, inbox.rng = cam, rng
+    rep = Reporter(agent, 0.0, 0.0)
+    res = core.tick(R[i], p[i], cam, rng, {}, stale=False)
+    out: dict[str, float] = {}
+
+    def publish_share():
+        rep._shared_cam_seq = -1  # every call publishes (a new camera message each time)
+        rep.publish_share()
+
+    def publish_state():
+        rep.publish_state(res, 0.001, 0.02, cam, 1.0)
+
+    publish_state()
+    payload["State"] = agent.payloads[-1]
+    assert isinstance(decode(payload["State"], n), State)
+    for name, buf in payload.items():
+        out[f"decode {name}"] = _per_call_us(lambda buf=buf: decode(buf, n))
+    msg = decode(payload["Share"], n)
+    key = keys.share("bench", j)
+    out["Share -> entry (on_share)"] = _per_call_us(lambda: inbox.on_share(msg, key))
+    assert inbox.shares[j].j == j
+    out["publish Share (build+encode)"] = _per_call_us(publish_share)
+    out["publish State (build+encode)"] = _per_call_us(publish_state)
+    out["share entries"] = float(len(share_j.ids))
+    return out
+
+
+# ------------------------------------------------------------------ world (child, this tree)
+
+def child_world(n: int, hosted: int, run: str, endpoint: str) -> None:
+    """The router and what the SITL and the agents not hosted publish, until stdin closes."""
+    import threading
+
+    from swarm_bridge.agent.core import AgentCore
+    from swarm_bridge.bus import keys
+    from swarm_bridge.bus.offloop import stream_publisher
+    from swarm_bridge.bus.schema import Clock
+    from swarm_bridge.bus.session import open_session
+
+    with tempfile.TemporaryDirectory() as tmp:
+        sc = _scenario(n, Path(tmp))
+    p, R, q = _poses(sc)
+    session = open_session(mode="router", listen=[endpoint])
+    clock_pub = stream_publisher(session, keys.clock(run))
+    cams = {i: stream_publisher(session, keys.camera(run, i)) for i in range(hosted)}
+    rngs = {i: stream_publisher(session, keys.range_(run, i)) for i in range(hosted)}
+    shares = {j: (stream_publisher(session, keys.share(run, j)), AgentCore(sc, j)) for j in range(hosted, n)}
+    stop = threading.Event()
+    threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
+    print("ready", flush=True)
+    t0 = time.monotonic()
+    # events: (time since t0, kind, agent); cameras staggered over the period as the SITL's are
+    period = 1.0 / CAMERA_HZ
+    next_clock, seq_clock = 0.0, 0
+    next_cam = {i: (i / n) * period for i in range(n)}
+    seq = {i: 0 for i in range(n)}
+    try:
+        while not stop.is_set():
+            now = time.monotonic() - t0
+            if now >= next_clock:
+                seq_clock += 1
+                clock_pub.put(Clock(seq=seq_clock, t_sim=now, t_wall=time.time(), speedup=1.0).encode())
+                next_clock += 1.0 / CLOCK_HZ
+            for i in range(n):
+                if now < next_cam[i]:
+                    continue
+                seq[i] += 1
+                t = next_cam[i]
+                next_cam[i] += period
+                cam, rng = _measurements(sc, p, R, i, seq[i], t)
+                if i < hosted:
+                    rngs[i].put(rng.encode())
+                    cam.t_wall_pub = time.time()
+                    cams[i].put(cam.encode())
+                else:
+                    pub, core = shares[i]
+                    msg = core.share_message(seq[i], t, q[i], cam, rng)
+                    if msg is not None:
+                        pub.put(msg.encode())
+            wake = min(next_clock, min(next_cam.values()))
+            stop.wait(max(0.0, wake - (time.monotonic() - t0)))
+    finally:
+        session.close()
+
+
+# ------------------------------------------------------------------ host (child, tree under test)
+
+def _thread_cpu_s() -> dict[int, tuple[str, float]]:
+    """{tid: (name, CPU s)} of this process's threads (/proc, utime + stime)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                s = f.read()
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                name = f.read().strip()
+        except OSError:
+            continue
+        fields = s[s.rindex(")") + 2:].split()
+        out[int(tid)] = (name, (int(fields[11]) + int(fields[12])) / tick)
+    return out
+
+
+def child_host(n: int, hosted: int, run: str, endpoint: str, seconds: float) -> dict:
+    import threading
+
+    from swarm_bridge.agent import AgentOptions
+    from swarm_bridge.agent.fake_link import PerfectLink
+    from swarm_bridge.agent.host import AgentHost
+
+    with tempfile.TemporaryDirectory() as tmp:
+        sc = _scenario(n, Path(tmp))
+    p, R, _ = _poses(sc)
+    opts = [AgentOptions(scenario=sc, agent_id=i, mavlink_url="fake:", zenoh_connect=[endpoint], run_id=run, arm=True,
+                         hold_before_mode_s=0.2, hold_min_messages=3, connect_timeout_s=20.0) for i in range(hosted)]
+    still = lambda: 0.0  # noqa: E731  the vehicles stand still: the world is scripted
+    host = AgentHost(opts, zenoh_connect=[endpoint],
+                     links={i: PerfectLink(p[i], R[i], clock=still, system=i + 1) for i in range(hosted)})
+    acc = {"drain": 0, "drain_clock": 0, "share": 0, "state": 0}
+    counts = {"ticks": 0}
+    on = [False]
+
+    def timed(f, name, count_ticks=False):
+        def g(*a, **k):
+            if not on[0]:
+                return f(*a, **k)
+            t0 = time.thread_time_ns()
+            try:
+                return f(*a, **k)
+            finally:
+                part = name if not k.get("clock_only") else "drain_clock"
+                acc[part] += time.thread_time_ns() - t0
+                if count_ticks and part == "drain":
+                    counts["ticks"] += 1
+        return g
+
+    loop_tid = []
+    codes = {}
+
+    def run_host():
+        loop_tid.append(threading.get_native_id())
+        codes.update(host.run())
+
+    with host:
+        for a in host.agents:
+            a.bus.drain = timed(a.bus.drain, "drain", count_ticks=True)
+            a.reporter.publish_share = timed(a.reporter.publish_share, "share")
+            a.reporter.publish_state = timed(a.reporter.publish_state, "state")
+        th = threading.Thread(target=run_host, daemon=True)
+        th.start()
+        deadline = time.monotonic() + 60
+        while not all(a.ready for a in host.agents):
+            if time.monotonic() > deadline:
+                raise SystemExit("bench_agent_bus: agents not ready in 60 s")
+            time.sleep(0.05)
+        time.sleep(2.0)  # every agent's loop settled
+        py_tids = {t.native_id for t in threading.enumerate()}
+        c0 = _thread_cpu_s()
+        tl0 = c0[loop_tid[0]][1]
+        on[0] = True
+        w0 = time.monotonic()
+        time.sleep(seconds)
+        on[0] = False
+        wall = time.monotonic() - w0
+        c1 = _thread_cpu_s()
+        host.request_stop()
+        th.join(15)
+    ticks = max(1, counts["ticks"])
+    zenoh_s = sum(c1[t][1] - c0.get(t, ("", 0.0))[1] for t in c1 if t not in py_tids)
+    proc_s = sum(c1[t][1] - c0.get(t, ("", 0.0))[1] for t in c1)
+    return {
+        "ticks/s per agent": counts["ticks"] / wall / hosted,
+        "drain us/tick": acc["drain"] / ticks / 1e3,
+        "clock drain us/tick": acc["drain_clock"] / ticks / 1e3,
+        "Share publish us/tick": acc["share"] / ticks / 1e3,
+        "State publish us/tick": acc["state"] / ticks / 1e3,
+        "bus us/tick": (acc["drain"] + acc["drain_clock"] + acc["share"] + acc["state"]) / ticks / 1e3,
+        "loop thread us/tick": (c1[loop_tid[0]][1] - tl0) / ticks * 1e6,
+        "zenoh threads core": zenoh_s / wall,
+        "process core": proc_s / wall,
+        "exit codes ok": float(all(c == 0 for c in codes.values())),
+    }
+
+
+# ------------------------------------------------------------------ parent
+
+def _ref_tree(ref: str) -> Path:
+    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", ref], check=True, capture_output=True, text=True).stdout.strip()
+    path = Path(tempfile.mkdtemp(prefix="bus-ref-"))
+    path.rmdir()
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), sha], check=True, capture_output=True)
+    return path
+
+
+def _child(tree: Path, *args: str) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    r = subprocess.run([sys.executable, str(Path(__file__).resolve()), *args], env=env, capture_output=True, text=True,
+                       timeout=300)
+    if r.returncode != 0:
+        raise SystemExit(f"bench_agent_bus: child {args[0]} ({tree}) failed:\n{r.stderr[-3000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _table(title: str, names: list[str], results: dict[str, list[dict]], lower_is_better: bool = True) -> None:
+    labels = list(results)
+    print(f"\n{title}")
+    if len(labels) == 1:
+        lab = labels[0]
+        for k in results[lab][0]:
+            vals = [r[k] for r in results[lab]]
+            print(f"  {k:34s} {statistics.median(vals):10.3f}   rounds: {' '.join(f'{v:.3f}' for v in vals)}")
+        return
+    old, new = labels
+    print(f"  {'':34s} {names[0]:>10s} {names[1]:>10s}  NEW/OLD  OLD/OLD(max/min)")
+    for k in results[old][0]:
+        o = [r[k] for r in results[old]]
+        nv = [r[k] for r in results[new]]
+        mo, mn = statistics.median(o), statistics.median(nv)
+        ratio = mn / mo if mo else float("nan")
+        noise = max(o) / min(o) if min(o) > 0 else float("nan")
+        print(f"  {k:34s} {mo:10.3f} {mn:10.3f}  {ratio:7.3f}  {noise:7.3f}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=32)
+    ap.add_argument("--hosted", type=int, default=8)
+    ap.add_argument("--seconds", type=float, default=6.0)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--ab", metavar="REF")
+    ap.add_argument("--skip-host", action="store_true")
+    ap.add_argument("--skip-micro", action="store_true")
+    ap.add_argument("--child", choices=("micro", "world", "host"), help=argparse.SUPPRESS)
+    ap.add_argument("--run", help=argparse.SUPPRESS)
+    ap.add_argument("--endpoint", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.child == "micro":
+        print(json.dumps(child_micro(a.n)))
+        return 0
+    if a.child == "world":
+        child_world(a.n, a.hosted, a.run, a.endpoint)
+        return 0
+    if a.child == "host":
+        print(json.dumps(child_host(a.n, a.hosted, a.run, a.endpoint, a.seconds)))
+        return 0
+
+    from swarm_bridge.procs import free_tcp_endpoint
+
+    ref = _ref_tree(a.ab) if a.ab else None
+    trees = ([(a.ab[:10], ref)] if ref else []) + [("this", ROOT)]
+    names = [t[0] for t in trees]
+    print(f"bench_agent_bus: n={a.n}, {a.hosted} agents hosted, {a.rounds} rounds, trees: "
+          + ", ".join(f"{lab}={path}" for lab, path in trees), flush=True)
+    try:
+        if not a.skip_micro:
+            micro: dict[str, list[dict]] = {lab: [] for lab, _ in trees}
+            for r in range(a.rounds):
+                for lab, path in (trees if r % 2 == 0 else trees[::-1]):
+                    micro[lab].append(_child(path, "--child", "micro", "--n", str(a.n)))
+            _table("per message / per call, thread CPU us (best of 5 batches; median of rounds)", names, micro)
+        if not a.skip_host:
+            run = f"bab{os.getpid()}"
+            endpoint = free_tcp_endpoint()
+            world = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--child", "world", "--n", str(a.n),
+                                      "--hosted", str(a.hosted), "--run", run, "--endpoint", endpoint],
+                                     env=dict(os.environ, PYTHONPATH=str(ROOT)), stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True)
+            try:
+                if world.stdout.readline().strip() != "ready":
+                    raise SystemExit("bench_agent_bus: the world did not start")
+                host: dict[str, list[dict]] = {lab: [] for lab, _ in trees}
+                for r in range(a.rounds):
+                    for lab, path in (trees if r % 2 == 0 else trees[::-1]):
+                        got = _child(path, "--child", "host", "--n", str(a.n), "--hosted", str(a.hosted), "--run", run,
+                                     "--endpoint", endpoint, "--seconds", str(a.seconds))
+                        print(f"  round {r} {lab}: " + ", ".join(f"{k} {v:.3f}" for k, v in got.items()), flush=True)
+                        host[lab].append(got)
+                _table(f"host of {a.hosted} agents (n={a.n}), per agent tick (median of rounds)", names, host)
+            finally:
+                world.stdin.close()
+                try:
+                    world.wait(10)
+                except subprocess.TimeoutExpired:
+                    world.kill()
+                    world.wait(5)
+    finally:
+        if ref is not None:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(ref)], capture_output=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
