@@ -14,9 +14,9 @@ import numpy as np
 
 from .codes import MsgType, SchemaError
 from .wire import (
-    _HEADER,
-    _all_finite, _body, _check_count, _check_id, _check_id_list, _check_unit_flat, _f64, _f64s, _finite,
-    _pack_header, _u16, _u16s, _unit_q)
+    Decodes, _HEADER,
+    _all_finite, _check_count, _check_id, _check_id_list, _check_unit_flat, _columns, _f64, _finite,
+    _pack_header, _u16, _unit_q)
 
 
 # ------------------------------------------------------------------ Clock
@@ -25,7 +25,7 @@ _CLOCK = struct.Struct("<Qddd")
 
 
 @dataclass(slots=True)
-class Clock:
+class Clock(Decodes):
     """The sim clock. t_sim [s, sim], t_wall [s, unix] at publish, speedup [sim s / wall s]."""
 
     TYPE: ClassVar[MsgType] = MsgType.CLOCK
@@ -38,8 +38,7 @@ class Clock:
         return _pack_header(1, _CLOCK.size) + _CLOCK.pack(self.seq, self.t_sim, self.t_wall, self.speedup)
 
     @classmethod
-    def decode(cls, buf, n: int | None = None) -> "Clock":
-        body = _body(buf, cls)
+    def _decode_body(cls, body: memoryview, n: int | None) -> "Clock":
         if len(body) != _CLOCK.size:
             raise SchemaError(f"Clock: body is {len(body)} bytes, expected {_CLOCK.size}", reason="length")
         seq, t_sim, t_wall, speedup = _CLOCK.unpack_from(body, 0)
@@ -82,7 +81,7 @@ def _dec_meas_head(name: str, body: memoryview, n: int | None):
 
 
 @dataclass(slots=True)
-class Camera:
+class Camera(Decodes):
     """Agent `agent`'s camera at t_sim: ids (k,) observed agents j, b_body (k, 3) unit
     b_ij = R_i^T (p_i - p_j)/|p_i - p_j| in body FRD of i, std_rad (k,) angular 1-sigma;
     q_ned_body (4,) w,x,y,z: i's attitude R_i at the exposure, or None when the pipeline does
@@ -106,8 +105,7 @@ class Camera:
             _f64(self.b_body, (k, 3)).tobytes(), _f64(self.std_rad, (k,)).tobytes(), _u16(self.ids, k), q))
 
     @classmethod
-    def decode(cls, buf, n: int | None = None) -> "Camera":
-        body = _body(buf, cls)
+    def _decode_body(cls, body: memoryview, n: int | None) -> "Camera":
         agent, k, seq, t_sim, t_wall_pub = _dec_meas_head("Camera", body, n)
         q = None
         end = _MEAS.size + CAMERA_PAIR_BYTES * k
@@ -117,20 +115,22 @@ class Camera:
             q = np.array(qt)
             body = body[:end]
         _check_count("Camera", body, end, k)
-        v = _f64s(body, _MEAS.size, 4 * k)  # b (k*3), std (k)
-        if not _all_finite(v):
-            raise SchemaError("Camera.b/std: not finite")
-        _check_unit_flat("Camera.b", v, k)
-        if k and min(v[3 * k:]) < 0.0:
-            raise SchemaError("Camera.std: negative")
-        ids = _u16s(body, _MEAS.size + 32 * k, k)
-        _check_id_list("Camera.id", ids, n, agent)
+        if k:
+            v = _columns(k, 4, 1).unpack_from(body, _MEAS.size)  # b (k*3), std (k), ids (k)
+            fv = v[:4 * k]
+            if not _all_finite(fv):
+                raise SchemaError("Camera.b/std: not finite")
+            _check_unit_flat("Camera.b", fv, k)
+            if min(v[3 * k:4 * k]) < 0.0:
+                raise SchemaError("Camera.std: negative")
+            _check_id_list("Camera.id", v[4 * k:], n, agent)
         f = np.frombuffer(body, "<f8", 4 * k, _MEAS.size).copy()
-        return cls(agent, seq, t_sim, t_wall_pub, np.array(ids, dtype=np.int64), f[:3 * k].reshape(k, 3), f[3 * k:], q)
+        ids = np.frombuffer(body, "<u2", k, _MEAS.size + 32 * k).astype(np.int64)
+        return cls(agent, seq, t_sim, t_wall_pub, ids, f[:3 * k].reshape(k, 3), f[3 * k:], q)
 
 
 @dataclass(slots=True)
-class Range:
+class Range(Decodes):
     """Agent i's range sensor at t_sim: ids (k,), r_m (k,) metres, std_m (k,) 1-sigma metres."""
 
     TYPE: ClassVar[MsgType] = MsgType.RANGE
@@ -149,18 +149,19 @@ class Range:
             _f64(self.r_m, (k,)).tobytes(), _f64(self.std_m, (k,)).tobytes(), _u16(self.ids, k)))
 
     @classmethod
-    def decode(cls, buf, n: int | None = None) -> "Range":
-        body = _body(buf, cls)
+    def _decode_body(cls, body: memoryview, n: int | None) -> "Range":
         agent, k, seq, t_sim, t_wall_pub = _dec_meas_head("Range", body, n)
         _check_count("Range", body, _MEAS.size + RANGE_PAIR_BYTES * k, k)
-        v = _f64s(body, _MEAS.size, 2 * k)  # r (k), std (k)
-        if not _all_finite(v):
-            raise SchemaError("Range.r/std: not finite")
-        if k and min(v[:k]) <= 0.0:
-            raise SchemaError("Range.r: must be > 0")
-        if k and min(v[k:]) < 0.0:
-            raise SchemaError("Range.std: negative")
-        ids = _u16s(body, _MEAS.size + 16 * k, k)
-        _check_id_list("Range.id", ids, n, agent)
+        if k:
+            v = _columns(k, 2, 1).unpack_from(body, _MEAS.size)  # r (k), std (k), ids (k)
+            fv = v[:2 * k]
+            if not _all_finite(fv):
+                raise SchemaError("Range.r/std: not finite")
+            if min(v[:k]) <= 0.0:
+                raise SchemaError("Range.r: must be > 0")
+            if min(v[k:2 * k]) < 0.0:
+                raise SchemaError("Range.std: negative")
+            _check_id_list("Range.id", v[2 * k:], n, agent)
         f = np.frombuffer(body, "<f8", 2 * k, _MEAS.size).copy()
-        return cls(agent, seq, t_sim, t_wall_pub, np.array(ids, dtype=np.int64), f[:k], f[k:])
+        ids = np.frombuffer(body, "<u2", k, _MEAS.size + 16 * k).astype(np.int64)
+        return cls(agent, seq, t_sim, t_wall_pub, ids, f[:k], f[k:])

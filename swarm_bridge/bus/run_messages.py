@@ -16,7 +16,7 @@ import numpy as np
 
 from .codes import EventCode, Level, MsgType, SOURCE_SENSORS, SchemaError, UNIT_TOL
 from .wire import (
-    _body, _check_finite_arr, _check_id, _check_unit_rows, _enc_text, _f64, _finite, _not_inf,
+    Decodes, _check_finite_arr, _check_id, _check_unit_rows, _enc_text, _f64, _finite, _not_inf,
     _pack_header, _t3, _text)
 
 
@@ -27,7 +27,7 @@ _LEVELS = frozenset(int(x) for x in Level)
 
 
 @dataclass(slots=True)
-class Event:
+class Event(Decodes):
     """Something that happened. source: agent id, or SOURCE_SITL/-REHEARSAL/-RECORDER (<0)."""
 
     TYPE: ClassVar[MsgType] = MsgType.EVENT
@@ -44,8 +44,7 @@ class Event:
         return b"".join((_pack_header(6, _EVENT.size + len(text)), head, text))
 
     @classmethod
-    def decode(cls, buf, n: int | None = None) -> "Event":
-        body = _body(buf, cls)
+    def _decode_body(cls, body: memoryview, n: int | None) -> "Event":
         if len(body) < _EVENT.size:
             raise SchemaError(f"Event: body truncated ({len(body)} bytes < {_EVENT.size})", reason="length")
         source, level, reserved, code, L, t_sim, t_wall = _EVENT.unpack_from(body, 0)
@@ -68,7 +67,7 @@ _METRICS = struct.Struct("<QhH9d")  # 84 bytes
 
 
 @dataclass(slots=True)
-class Metrics:
+class Metrics(Decodes):
     """Formation metrics at t_sim (the rehearsal monitor's grid). NaN: not computable."""
 
     TYPE: ClassVar[MsgType] = MsgType.METRICS
@@ -89,8 +88,7 @@ class Metrics:
         return _pack_header(7, _METRICS.size) + body
 
     @classmethod
-    def decode(cls, buf, n: int | None = None) -> "Metrics":
-        body = _body(buf, cls)
+    def _decode_body(cls, body: memoryview, n: int | None) -> "Metrics":
         if len(body) != _METRICS.size:
             raise SchemaError(f"Metrics: body is {len(body)} bytes, expected {_METRICS.size}", reason="length")
         seq, worst, n_rep, *f = _METRICS.unpack_from(body, 0)
@@ -109,7 +107,7 @@ _FORM = struct.Struct("<HHHBB")  # 8 bytes
 
 
 @dataclass(slots=True)
-class Formation:
+class Formation(Decodes):
     """The target formation (queryable `formation` reply): p_target (n,3) NED m, q_target (n,4)
     w,x,y,z body FRD -> NED, bearing_edges (m,2), distance_edges (k,2), bearing_targets (m,3)
     unit body of i, distance_targets (k,) m, the scenario name and control law."""
@@ -152,8 +150,7 @@ class Formation:
         return _pack_header(8, len(body)) + body
 
     @classmethod
-    def decode(cls, buf, n: int | None = None) -> "Formation":
-        body = _body(buf, cls)
+    def _decode_body(cls, body: memoryview, n: int | None) -> "Formation":
         if len(body) < _FORM.size:
             raise SchemaError(f"Formation: body truncated ({len(body)} bytes < {_FORM.size})", reason="length")
         nn, m, k, la, lb = _FORM.unpack_from(body, 0)

@@ -162,4 +162,4 @@ _CLASSES: dict[MsgType, type] = {c.TYPE: c for c in (Clock, Camera, Range, Share
 def decode(buf, n: int | None = None) -> Message:
     """Decode any bus payload (bytes, memoryview or zenoh.ZBytes); SchemaError if malformed."""
     buf = _as_buffer(buf)
-    return _CLASSES[peek_type(buf)].decode(buf, n)
+    return _CLASSES[peek_type(buf)]._decode_body(memoryview(buf)[HEADER_SIZE:], n)

@@ -15,19 +15,20 @@ from typing import ClassVar
 import numpy as np
 
 from .codes import (
-    EDGE_DISTANCE, MODE_MULTIROTOR, MODE_UNKNOWN, MsgType, SchemaError, _STATE_FLAGS_ALL)
+    EDGE_BEARING, EDGE_DISTANCE, MODE_MULTIROTOR, MODE_UNKNOWN, MsgType, SchemaError, _STATE_FLAGS_ALL)
 from .wire import (
-    _all_finite, _body, _check_count, _check_id, _check_id_list, _check_unit_flat, _enc_text, _f64,
-    _f64s, _finite, _not_inf, _pack_header, _t3, _text, _u16, _u16s, _unit_q)
+    Decodes, _all_finite, _check_count, _columns, _check_id, _check_id_list, _check_unit_flat, _enc_text, _f64,
+    _finite, _not_inf, _pack_header, _t3, _text, _u16, _unit_q)
 
 
 # ------------------------------------------------------------------ Share
 
 _SHARE = struct.Struct("<HHQdd4d")  # 60 bytes
+_EDGE_FLAGS = frozenset((EDGE_BEARING, EDGE_DISTANCE, EDGE_BEARING | EDGE_DISTANCE))
 
 
 @dataclass(slots=True)
-class Share:
+class Share(Decodes):
     """What agent j (`agent`) shares for its neighbours' head terms.
 
     q_ned_body (4,) w,x,y,z attitude of j (body FRD -> NED); per out-edge (j, k) measured this
@@ -60,36 +61,36 @@ class Share:
             _u16(self.ids, k), _u16(self.flags, k)))
 
     @classmethod
-    def decode(cls, buf, n: int | None = None) -> "Share":
-        body = _body(buf, cls)
+    def _decode_body(cls, body: memoryview, n: int | None) -> "Share":
         if len(body) < _SHARE.size:
             raise SchemaError(f"Share: body truncated ({len(body)} bytes < {_SHARE.size})", reason="length")
-        agent, k, seq, t_sim, t_meas, *q = _SHARE.unpack_from(body, 0)
+        agent, k, seq, t_sim, t_meas, q0, q1, q2, q3 = _SHARE.unpack_from(body, 0)
+        q = (q0, q1, q2, q3)
         _check_id("Share.agent", agent, n)
-        if not (math.isfinite(t_sim) and math.isfinite(t_meas)):
+        if t_sim - t_sim != 0.0 or t_meas - t_meas != 0.0:  # NaN or inf
             raise SchemaError("Share.t_sim/t_meas: not finite")
         _unit_q("Share.q_ned_body", q)
         _check_count("Share", body, _SHARE.size + 68 * k, k)
-        v = _f64s(body, _SHARE.size, 8 * k)  # b (k*3), bstar (k*3), r (k), dstar (k)
-        u = _u16s(body, _SHARE.size + 64 * k, 2 * k)
-        ids, flags = u[:k], u[k:]
         if k:
+            # b (k*3), bstar (k*3), r (k), dstar (k), then ids (k), flags (k)
+            v = _columns(k, 8, 2).unpack_from(body, _SHARE.size)
             bb = v[:6 * k]
             if not _all_finite(bb):
                 raise SchemaError("Share.b/bstar: not finite")
             _check_unit_flat("Share.b|bstar", bb, 2 * k)  # rows 0..k-1 b, k..2k-1 bstar
-            for x in v[6 * k:]:  # r, dstar: NaN allowed (compares False), else finite > 0
+            for x in v[6 * k:8 * k]:  # r, dstar: NaN allowed (compares False), else finite > 0
                 if x <= 0.0 or x == math.inf:
                     raise SchemaError("Share.r/dstar: must be > 0 and finite, or NaN")
-            if not all(0 < fl <= 3 for fl in flags):
+            ids, flags = v[8 * k:9 * k], v[9 * k:]
+            if not _EDGE_FLAGS.issuperset(flags):
                 raise SchemaError("Share.flags: must be a nonzero combination of EDGE_BEARING (1) and EDGE_DISTANCE (2)")
-            for fl, dstar in zip(flags, v[7 * k:]):
+            for fl, dstar in zip(flags, v[7 * k:8 * k]):
                 if fl & EDGE_DISTANCE and dstar != dstar:
                     raise SchemaError("Share.dstar: a distance edge needs d*")
-        _check_id_list("Share.id", ids, n, agent)
+            _check_id_list("Share.id", ids, n, agent)
         f = np.frombuffer(body, "<f8", 8 * k, _SHARE.size).copy()
-        return cls(agent, seq, t_sim, t_meas, np.array(q, dtype=np.float64), np.array(ids, dtype=np.int64),
-                   np.array(flags, dtype=np.int64), f[:3 * k].reshape(k, 3), f[6 * k:7 * k],
+        u = np.frombuffer(body, "<u2", 2 * k, _SHARE.size + 64 * k).astype(np.int64)
+        return cls(agent, seq, t_sim, t_meas, np.array(q), u[:k], u[k:], f[:3 * k].reshape(k, 3), f[6 * k:7 * k],
                    f[3 * k:6 * k].reshape(k, 3), f[7 * k:])
 
 
@@ -103,7 +104,7 @@ _NAN4 = (math.nan,) * 4
 
 
 @dataclass(slots=True)
-class State:
+class State(Decodes):
     """Agent i's state for recording/monitoring (see the module docstring for units and frames).
 
     NaN in any float field except t_sim/t_wall means "not known yet"; flags is a STATE_* bitfield.
@@ -146,8 +147,7 @@ class State:
         return b"".join((_pack_header(5, _STATE_SIZE + len(mode)), head, floats, mode))
 
     @classmethod
-    def decode(cls, buf, n: int | None = None) -> "State":
-        body = _body(buf, cls)
+    def _decode_body(cls, body: memoryview, n: int | None) -> "State":
         if len(body) < _STATE_SIZE:
             raise SchemaError(f"State: body truncated ({len(body)} bytes < {_STATE_SIZE})", reason="length")
         agent, cmode, L, flags, seq, sent, rejected, stale, dropped = _STATE_I.unpack_from(body, 0)
@@ -179,7 +179,7 @@ POSE_STALE, POSE_EXTRAPOLATED = 1, 2
 
 
 @dataclass(slots=True)
-class Pose:
+class Pose(Decodes):
     """A vehicle's pose in the shared NED frame: p_ned (3,) m, q_ned_body (4,) w, x, y, z body
     FRD -> NED (unit), v_ned (3,) m/s at t_sim [s, bus clock]; flags POSE_STALE | POSE_EXTRAPOLATED."""
 
@@ -199,8 +199,7 @@ class Pose:
             *map(float, self.q_ned_body), *map(float, self.v_ned))
 
     @classmethod
-    def decode(cls, buf, n: int | None = None) -> "Pose":
-        body = _body(buf, cls)
+    def _decode_body(cls, body: memoryview, n: int | None) -> "Pose":
         if len(body) != _POSE.size:
             raise SchemaError(f"Pose: body is {len(body)} bytes, expected {_POSE.size}", reason="length")
         agent, flags, _reserved, seq, t_sim, t_wall, *f = _POSE.unpack_from(body, 0)

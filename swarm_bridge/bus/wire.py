@@ -59,6 +59,17 @@ def _body(buf, cls) -> memoryview:
     return memoryview(buf)[HEADER_SIZE:]
 
 
+class Decodes:
+    """A message's `Cls.decode(buf, n=None)`: the header checked for `Cls`, then the class's
+    `_decode_body(body, n)` (which `schema.decode` calls directly once it has read the type)."""
+
+    __slots__ = ()
+
+    @classmethod
+    def decode(cls, buf, n: int | None = None):
+        return cls._decode_body(_body(buf, cls), n)
+
+
 # ------------------------------------------------------------------ validation helpers
 
 def _finite(name: str, *vals: float) -> None:
@@ -129,30 +140,20 @@ def _check_id_list(name: str, ids: tuple | list, n: int | None, self_id: int) ->
         raise SchemaError(f"{name}: entry refers to the sender itself ({self_id})")
 
 
-_F64S: dict[int, struct.Struct] = {}
-_U16S: dict[int, struct.Struct] = {}
-
-
 _STRUCT_CACHE_MAX = 256  # counts from the wire: cache the small ones, build larger ones per call
+_COLUMNS: dict[tuple[int, int, int], struct.Struct] = {}
 
 
-def _structs(cache: dict, code: str, count: int) -> struct.Struct:
-    s = cache.get(count)
+def _columns(k: int, f64_per_entry: int, u16_per_entry: int) -> struct.Struct:
+    """The struct of k entries' columns, stored column by column: f64_per_entry * k doubles,
+    then u16_per_entry * k u16 (one unpack for a message's whole entry list)."""
+    key = (k, f64_per_entry, u16_per_entry)
+    s = _COLUMNS.get(key)
     if s is None:
-        s = struct.Struct(f"<{count}{code}")
-        if count <= _STRUCT_CACHE_MAX:
-            cache[count] = s
+        s = struct.Struct(f"<{f64_per_entry * k}d{u16_per_entry * k}H")
+        if k <= _STRUCT_CACHE_MAX:
+            _COLUMNS[key] = s
     return s
-
-
-def _f64s(body: memoryview, offset: int, count: int) -> tuple:
-    """`count` f64 at body[offset:] as Python floats: the validators below run on these,
-    because numpy's per-call cost dominates at k <= 10 entries."""
-    return _structs(_F64S, "d", count).unpack_from(body, offset)
-
-
-def _u16s(body: memoryview, offset: int, count: int) -> tuple:
-    return _structs(_U16S, "H", count).unpack_from(body, offset)
 
 
 def _all_finite(v: tuple) -> bool:
@@ -160,14 +161,22 @@ def _all_finite(v: tuple) -> bool:
     return s - s == 0.0 or all(map(math.isfinite, v))
 
 
+_UNIT2_LO, _UNIT2_HI = 1.0 - 2.0 * UNIT_TOL, 1.0 + 2.0 * UNIT_TOL  # |b|^2 bounds
+
+
 def _check_unit_flat(name: str, v: tuple | list, rows: int) -> None:
     """v: 3 * rows finite floats, row-major (x, y, z): every row unit length within UNIT_TOL
     (|b|^2 - 1 ~ 2 (|b| - 1))."""
-    tol2 = 2.0 * UNIT_TOL
-    for k in range(rows):
+    it = iter(v[:3 * rows] if len(v) > 3 * rows else v)
+    for x, y, z in zip(it, it, it):
+        if not _UNIT2_LO <= x * x + y * y + z * z <= _UNIT2_HI:
+            break
+    else:
+        return
+    for k in range(rows):  # name the first row that is not unit
         x, y, z = v[3 * k:3 * k + 3]
         nrm2 = x * x + y * y + z * z
-        if not -tol2 <= nrm2 - 1.0 <= tol2:
+        if not _UNIT2_LO <= nrm2 <= _UNIT2_HI:
             raise SchemaError(f"{name}[{k}]: not unit length (|b|^2 = {nrm2:.9g})")
 
 

@@ -18,9 +18,12 @@ Two measurements, each in a child process whose PYTHONPATH is the tree under tes
    each tick's send, and the Clock-only ones in each step), in the Share and State publishes, and
    in total, per agent tick; the CPU of zenoh's threads in the host process; ticks per second.
 
-`--ab REF` runs both with the code at git REF (a detached worktree, removed afterwards) and with
-this tree, alternating the order each round, `--rounds` rounds; printed: each tree's median,
-NEW/OLD, and the noise OLD/OLD (the spread of OLD's rounds: max/min).
+`--ab REF` runs both with the code at git REF (a detached worktree, removed afterwards) = OLD and
+with this tree = NEW. micro: both trees imported into one process (each under an alias), every
+case timed tree after tree, 40 rounds, the minimum per tree; OLD is imported twice, and the second
+copy over the first is the noise OLD/OLD. host: a child process per tree and round, the order
+alternating each round, `--rounds` rounds; printed: each tree's median, NEW/OLD, and the noise
+(OLD's rounds max/min).
 
     flock /work/heavy.lock timeout 900 python tests/bench/bench_agent_bus.py --ab REF [--rounds 3] \\
         [--n 32] [--hosted 8] [--seconds 6] [--skip-host] [--skip-micro]
@@ -53,31 +56,44 @@ def _scenario(n: int, tmp: Path):
     return load_scenario(str(lattice_scenario(n, tmp / f"lat{n}.toml", camera_hz=CAMERA_HZ, control_hz=50.0)))
 
 
-def _poses(sc):
-    """Static poses near the target (the law is nonzero): p (n, 3) NED, R (n, 3, 3), q (n, 4) w,x,y,z."""
+def _quat_wxyz(R):
+    """Unit quaternion w, x, y, z of a rotation matrix (scipy, independent of the trees)."""
     import numpy as np
+    from scipy.spatial.transform import Rotation
 
-    from controllers import so3
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    q = np.array([w, x, y, z])
+    return q / np.linalg.norm(q)
+
+
+def _poses(sc):
+    """The scenario's initial poses (the law is nonzero): p (n, 3) NED, R (n, 3, 3) orthonormal,
+    q (n, 4) w,x,y,z unit."""
+    import numpy as np
 
     p, R = sc.initial_state(0)
-    R = np.array([so3.orthonormalize(r) for r in R])
-    q = np.array([so3.matrix_to_quat_wxyz(r) for r in R])
-    return p, R, q / np.linalg.norm(q, axis=1)[:, None]
+    q = np.array([_quat_wxyz(r) for r in R])
+    from scipy.spatial.transform import Rotation
+
+    R = np.array([Rotation.from_quat([x, y, z, w]).as_matrix() for w, x, y, z in q])
+    return p, R, q
 
 
-def _measurements(sc, p, R, i: int, seq: int, t: float):
-    """Agent i's Camera (with its exposure attitude) and Range of every other agent at t."""
+def _measurements(sc, p, R, i: int, seq: int, t: float, schema=None):
+    """Agent i's Camera (with its exposure attitude) and Range of every other agent at t
+    (schema: the bus schema module to build them with; default this process's)."""
     import numpy as np
 
-    from controllers import so3
-    from swarm_bridge.bus.schema import Camera, Range
+    if schema is None:
+        from swarm_bridge.bus import schema
+    Camera, Range = schema.Camera, schema.Range
 
     n = sc.n
     ids = np.array([j for j in range(n) if j != i], dtype=np.int64)
     u = p[i] - p[ids]
     r = np.linalg.norm(u, axis=1)
     b = (u / r[:, None]) @ R[i]  # b_ij = R_i^T (p_i - p_j) / r_ij [body of i]
-    q = so3.matrix_to_quat_wxyz(R[i])
+    q = _quat_wxyz(R[i])
     cam = Camera(agent=i, seq=seq, t_sim=t, t_wall_pub=time.time(), ids=ids, b_body=b, std_rad=np.zeros(n - 1),
                  q_ned_body=q / np.linalg.norm(q))
     rng = Range(agent=i, seq=seq, t_sim=t, t_wall_pub=time.time(), ids=ids, r_m=r, std_m=np.zeros(n - 1))
@@ -86,24 +102,18 @@ def _measurements(sc, p, R, i: int, seq: int, t: float):
 
 # ------------------------------------------------------------------ micro (child, tree under test)
 
-def _per_call_us(f, calls: int = 2000, batches: int = 5) -> float:
-    f()
-    best = float("inf")
-    for _ in range(batches):
-        t0 = time.thread_time_ns()
-        for _ in range(calls):
-            f()
-        best = min(best, (time.thread_time_ns() - t0) / calls / 1e3)
-    return best
+def _batch_us(f, calls: int) -> float:
+    t0 = time.thread_time_ns()
+    for _ in range(calls):
+        f()
+    return (time.thread_time_ns() - t0) / calls / 1e3
 
 
 class _FakeAgent:
     """What Reporter.publish_share / publish_state read of an agent (a fake vehicle link)."""
 
-    def __init__(self, sc, i: int, p, q, inbox, core) -> None:
+    def __init__(self, i: int, p, q, inbox, core, SimClock) -> None:
         from types import SimpleNamespace
-
-        from swarm_bridge.agent.pacer import SimClock
 
         self.i, self.core, self.inbox = i, core, inbox
         self.payloads: list[bytes] = []
@@ -114,64 +124,102 @@ class _FakeAgent:
         self.stream = SimpleNamespace(sent=100)
         self.opts = SimpleNamespace(mode="rigid-body")
         self.rejected = self.stale_ticks = self.dropped = self.flags = 0
-        self._t = 1.0
 
     def now_sim(self) -> float:
-        return self._t
+        return 1.0
 
     def _p_ned(self):
         return self.link.tel.p_ned
 
 
-def child_micro(n: int) -> dict:
-    import numpy as np
+_PACKAGES = ("swarm_bridge", "controllers")
 
-    from swarm_bridge.agent.core import AgentCore
-    from swarm_bridge.agent.inbox import Inbox
-    from swarm_bridge.agent.pacer import Pacer, SimClock
-    from swarm_bridge.agent.reports import Reporter
-    from swarm_bridge.bus import keys
-    from swarm_bridge.bus.schema import Clock, State, decode
 
-    with tempfile.TemporaryDirectory() as tmp:
-        sc = _scenario(n, Path(tmp))
-    p, R, q = _poses(sc)
-    i = 0
-    core = AgentCore(sc, i)
-    j = int(core.tab.neighbours[0])  # a neighbour whose Share says something about i
-    core_j = AgentCore(sc, j)
-    cam_j, rng_j = _measurements(sc, p, R, j, 1, 1.0)
-    share_j = core_j.share_message(1, 1.0, q[j], cam_j, rng_j)
-    cam, rng = _measurements(sc, p, R, i, 1, 1.0)
-    payload = {"Clock": Clock(seq=1, t_sim=1.0, t_wall=time.time(), speedup=1.0).encode(),
-               "Camera": cam.encode(), "Range": rng.encode(), "Share": share_j.encode()}
-    inbox = Inbox(core, SimClock(), Pacer(0.02), 0.2, 0.2, lambda: None, lambda *a, **k: None)
-    agent = _FakeAgent(sc, i, p, q, inbox, core)
-    inbox.camera, inbox.rng = cam, rng
-    rep = Reporter(agent, 0.0, 0.0)
-    res = core.tick(R[i], p[i], cam, rng, {}, stale=False)
-    out: dict[str, float] = {}
+def _unload(alias: str) -> None:
+    """Move the imported project packages out of the way (under `alias.`): the next import of
+    them reads the next tree; what was imported keeps working (its globals stay bound)."""
+    for key in [k for k in sys.modules if k.split(".")[0] in _PACKAGES]:
+        sys.modules[f"{alias}.{key}"] = sys.modules.pop(key)
 
-    def publish_share():
-        rep._shared_cam_seq = -1  # every call publishes (a new camera message each time)
-        rep.publish_share()
 
-    def publish_state():
+def _micro_cases(tree: Path, scenario_path: Path, hosted: int, alias: str) -> dict:
+    """The per-call cases on `tree`'s modules (imported here, then moved aside)."""
+    import importlib
+
+    sys.path.insert(0, str(tree))
+    try:
+        m = {name: importlib.import_module(name) for name in (
+            "controllers.scenario", "swarm_bridge.agent.core", "swarm_bridge.agent.inbox", "swarm_bridge.agent.pacer",
+            "swarm_bridge.agent.reports", "swarm_bridge.agent.bus_port", "swarm_bridge.bus.keys",
+            "swarm_bridge.bus.schema")}
+        sc = m["controllers.scenario"].load_scenario(str(scenario_path))
+        p, R, q = _poses(sc)
+        AgentCore, keys, schema = m["swarm_bridge.agent.core"].AgentCore, m["swarm_bridge.bus.keys"], m["swarm_bridge.bus.schema"]
+        Inbox, pacer, Reporter = m["swarm_bridge.agent.inbox"].Inbox, m["swarm_bridge.agent.pacer"], m["swarm_bridge.agent.reports"].Reporter
+        n, decode = sc.n, schema.decode
+        cores = [AgentCore(sc, i) for i in range(n)]
+        # the hosted agents (0..hosted-1) that take neighbour j's Share: a host handles each Share once
+        takers = {j: [i for i in range(hosted) if j in set(map(int, cores[i].tab.neighbours))] for j in range(n)}
+        j = max(takers, key=lambda j: (len(takers[j]), -j))
+        cam_j, rng_j = _measurements(sc, p, R, j, 1, 1.0, schema)
+        share_j = cores[j].share_message(1, 1.0, q[j], cam_j, rng_j)
+        i = takers[j][0]
+        cam, rng = _measurements(sc, p, R, i, 1, 1.0, schema)
+        payload = {"Clock": schema.Clock(seq=1, t_sim=1.0, t_wall=time.time(), speedup=1.0).encode(),
+                   "Camera": cam.encode(), "Range": rng.encode(), "Share": share_j.encode()}
+        inboxes = [Inbox(cores[a], pacer.SimClock(), pacer.Pacer(0.02), 0.2, 0.2, lambda: None, lambda *x, **k: None)
+                   for a in takers[j]]
+        agent = _FakeAgent(i, p, q, inboxes[0], cores[i], pacer.SimClock)
+        agent.inbox.camera, agent.inbox.rng = cam, rng
+        rep = Reporter(agent, 0.0, 0.0)
+        res = cores[i].tick(R[i], p[i], cam, rng, {}, stale=False)
         rep.publish_state(res, 0.001, 0.02, cam, 1.0)
+        payload["State"] = agent.payloads[-1]
+        key = keys.share("bench", j)
+        # what a host does with one neighbour's Share for the hosted agents that take it:
+        # Subscriptions' per-key digest (if the tree has one), then each agent's handler
+        prepare = getattr(m["swarm_bridge.agent.bus_port"], "SHARE_DIGEST", None)
 
-    publish_state()
-    payload["State"] = agent.payloads[-1]
-    assert isinstance(decode(payload["State"], n), State)
-    for name, buf in payload.items():
-        out[f"decode {name}"] = _per_call_us(lambda buf=buf: decode(buf, n))
-    msg = decode(payload["Share"], n)
-    key = keys.share("bench", j)
-    out["Share -> entry (on_share)"] = _per_call_us(lambda: inbox.on_share(msg, key))
-    assert inbox.shares[j].j == j
-    out["publish Share (build+encode)"] = _per_call_us(publish_share)
-    out["publish State (build+encode)"] = _per_call_us(publish_state)
-    out["share entries"] = float(len(share_j.ids))
-    return out
+        def share_for_takers():
+            msg = decode(payload["Share"], n)
+            if prepare is not None:
+                msg = prepare(msg, key)
+            for ib in inboxes:
+                ib.on_share(msg, key)
+
+        def publish_share():
+            rep._shared_cam_seq = -1  # every call publishes (a new camera message each time)
+            rep.publish_share()
+
+        cases = {f"decode {name}": (lambda buf=buf: decode(buf, n)) for name, buf in payload.items()}
+        cases[f"Share -> entries of its {len(inboxes)} hosted takers"] = share_for_takers
+        cases["publish Share (build+encode)"] = publish_share
+        cases["publish State (build+encode)"] = lambda: rep.publish_state(res, 0.001, 0.02, cam, 1.0)
+        share_for_takers()
+        assert all(ib.shares[j].j == j for ib in inboxes)
+        return cases
+    finally:
+        sys.path.pop(0)
+        _unload(alias)
+
+
+def child_micro(n: int, hosted: int, trees: list[Path], rounds: int = 40, calls: int = 300) -> dict:
+    """Every case of every tree in this one process, alternating tree by tree each round; a
+    figure is the minimum over rounds (time the scheduler gave to others is not counted).
+    -> {tree index: {case: us}}"""
+    from bench_bridge import lattice_scenario
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-agent-bus-"))
+    path = lattice_scenario(n, tmp / f"lat{n}.toml", camera_hz=CAMERA_HZ, control_hz=50.0)
+    _unload("_setup")
+    cases = [_micro_cases(t, path, hosted, f"_tree{ti}") for ti, t in enumerate(trees)]
+    best = [{k: float("inf") for k in c} for c in cases]
+    for r in range(rounds):
+        order = range(len(trees)) if r % 2 == 0 else reversed(range(len(trees)))
+        for ti in order:
+            for k, f in cases[ti].items():
+                best[ti][k] = min(best[ti][k], _batch_us(f, calls))
+    return {str(ti): b for ti, b in enumerate(best)}
 
 
 # ------------------------------------------------------------------ world (child, this tree)
@@ -351,7 +399,7 @@ def _child(tree: Path, *args: str) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def _table(title: str, names: list[str], results: dict[str, list[dict]], lower_is_better: bool = True) -> None:
+def _table(title: str, names: list[str], results: dict[str, list[dict]]) -> None:
     labels = list(results)
     print(f"\n{title}")
     if len(labels) == 1:
@@ -361,7 +409,7 @@ def _table(title: str, names: list[str], results: dict[str, list[dict]], lower_i
             print(f"  {k:34s} {statistics.median(vals):10.3f}   rounds: {' '.join(f'{v:.3f}' for v in vals)}")
         return
     old, new = labels
-    print(f"  {'':34s} {names[0]:>10s} {names[1]:>10s}  NEW/OLD  OLD/OLD(max/min)")
+    print(f"  {'':34s} {names[0]:>10s} {names[1]:>10s}  NEW/OLD  noise (OLD max/min)")
     for k in results[old][0]:
         o = [r[k] for r in results[old]]
         nv = [r[k] for r in results[new]]
@@ -383,9 +431,10 @@ def main() -> int:
     ap.add_argument("--child", choices=("micro", "world", "host"), help=argparse.SUPPRESS)
     ap.add_argument("--run", help=argparse.SUPPRESS)
     ap.add_argument("--endpoint", help=argparse.SUPPRESS)
+    ap.add_argument("--trees", nargs="+", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child == "micro":
-        print(json.dumps(child_micro(a.n)))
+        print(json.dumps(child_micro(a.n, a.hosted, [Path(t) for t in a.trees])))
         return 0
     if a.child == "world":
         child_world(a.n, a.hosted, a.run, a.endpoint)
@@ -403,11 +452,19 @@ def main() -> int:
           + ", ".join(f"{lab}={path}" for lab, path in trees), flush=True)
     try:
         if not a.skip_micro:
-            micro: dict[str, list[dict]] = {lab: [] for lab, _ in trees}
-            for r in range(a.rounds):
-                for lab, path in (trees if r % 2 == 0 else trees[::-1]):
-                    micro[lab].append(_child(path, "--child", "micro", "--n", str(a.n)))
-            _table("per message / per call, thread CPU us (best of 5 batches; median of rounds)", names, micro)
+            # OLD is loaded twice (OLD, NEW, OLD again): the second copy's figures over the first's
+            # are the noise of this comparison (the same code, another place in the process)
+            paths = [str(path) for _, path in trees] + ([str(trees[0][1])] if len(trees) > 1 else [])
+            got = _child(ROOT, "--child", "micro", "--n", str(a.n), "--hosted", str(a.hosted), "--trees", *paths)
+            print("\nper call, thread CPU us: the trees in one process, alternating, min over 40 rounds")
+            if len(trees) == 1:
+                for k, v in got["0"].items():
+                    print(f"  {k:44s} {v:9.2f}")
+            else:
+                print(f"  {'':44s} {names[0]:>10s} {names[1]:>10s}  NEW/OLD  OLD/OLD")
+                for k, v in got["0"].items():
+                    nv, ov = got["1"][k], got["2"][k]
+                    print(f"  {k:44s} {v:10.2f} {nv:10.2f}  {nv / v:7.3f}  {ov / v:7.3f}")
         if not a.skip_host:
             run = f"bab{os.getpid()}"
             endpoint = free_tcp_endpoint()
