@@ -20,7 +20,7 @@ Two measurements, each in a child process whose PYTHONPATH is the tree under tes
 
 `--ab REF` runs both with the code at git REF (a detached worktree, removed afterwards) = OLD and
 with this tree = NEW. micro: both trees imported into one process (each under an alias), every
-case timed tree after tree, 40 rounds, the minimum per tree; OLD is imported twice, and the second
+case timed tree after tree (100 calls), 200 rounds, the minimum per tree; OLD is imported twice, and the second
 copy over the first is the noise OLD/OLD. host: a child process per tree and round, the order
 alternating each round, `--rounds` rounds; printed: each tree's median, NEW/OLD, and the noise
 (OLD's rounds max/min).
@@ -203,7 +203,7 @@ def _micro_cases(tree: Path, scenario_path: Path, hosted: int, alias: str) -> di
         _unload(alias)
 
 
-def child_micro(n: int, hosted: int, trees: list[Path], rounds: int = 40, calls: int = 300) -> dict:
+def child_micro(n: int, hosted: int, trees: list[Path], rounds: int = 200, calls: int = 100) -> dict:
     """Every case of every tree in this one process, alternating tree by tree each round; a
     figure is the minimum over rounds (time the scheduler gave to others is not counted).
     -> {tree index: {case: us}}"""
@@ -456,7 +456,7 @@ def main() -> int:
             # are the noise of this comparison (the same code, another place in the process)
             paths = [str(path) for _, path in trees] + ([str(trees[0][1])] if len(trees) > 1 else [])
             got = _child(ROOT, "--child", "micro", "--n", str(a.n), "--hosted", str(a.hosted), "--trees", *paths)
-            print("\nper call, thread CPU us: the trees in one process, alternating, min over 40 rounds")
+            print("\nper call, thread CPU us: the trees in one process, alternating, min over 200 rounds of 100 calls")
             if len(trees) == 1:
                 for k, v in got["0"].items():
                     print(f"  {k:44s} {v:9.2f}")
