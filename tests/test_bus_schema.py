@@ -14,7 +14,7 @@ from controllers.scenario import load_scenario
 from swarm_bridge.bus import keys
 from swarm_bridge.bus.schema import (
     EDGE_DISTANCE, HEADER_SIZE, SCHEMA_VERSION, STATE_ARMED, STATE_HOLD, Camera, Clock,
-    Event, EventCode, Formation, Level, Metrics, Range, SchemaError, Share, State, decode, peek_type,
+    Event, EventCode, Formation, Level, Metrics, Range, SchemaError, Share, ShareColumns, State, decode, peek_type,
 )
 
 N = 12  # agent ids in [0, N)
@@ -401,3 +401,45 @@ def test_fuzzed_payloads_raise_only_schema_error(which, flips, cut, junk):
     except SchemaError:
         return
     decode(msg.encode(), N)  # whatever was accepted re-encodes to a valid payload
+
+
+def _columns_match(full: Share, cols: ShareColumns) -> None:
+    k = len(full.ids)
+    assert (cols.agent, cols.seq, cols.count) == (full.agent, full.seq, k)
+    assert struct.pack("<6d", cols.t_sim, cols.t_meas, *cols.q_ned_body) == struct.pack(
+        "<6d", full.t_sim, full.t_meas, *full.q_ned_body)
+    for e, i in enumerate(full.ids.tolist()):
+        assert cols.row(i) == e
+        assert np.array_equal(np.array(cols.b_of(e)), full.b_body[e])
+        assert struct.pack("<d", cols.r_of(e)) == struct.pack("<d", full.r_m[e])
+        assert cols.flags_of(e) == full.flags[e]
+    assert cols.row(full.agent) == -1 and cols.row(N + 5) == -1
+
+
+@SETTINGS
+@given(shares())
+def test_share_columns_read_what_share_decodes(msg):
+    buf = msg.encode()
+    _columns_match(Share.decode(buf, N), ShareColumns.decode(buf, N))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), max_size=6), st.integers(0, 10**6),
+       st.binary(max_size=16))
+def test_share_columns_reject_exactly_what_share_rejects(flips, cut, junk):
+    """A corrupted Share: ShareColumns.decode accepts it iff Share.decode does, with the same
+    error (message and reason) and the same fields."""
+    share = samples()[3]
+    assert isinstance(share, Share)
+    buf = bytearray(share.encode())
+    for pos_, val in flips:
+        buf[pos_ % len(buf)] = val
+    buf = bytes(buf[: max(cut % (len(buf) + 1), 0)]) + junk if cut % 3 == 0 else bytes(buf)
+    try:
+        full = Share.decode(buf, N)
+    except SchemaError as e:
+        with pytest.raises(SchemaError) as ei:
+            ShareColumns.decode(buf, N)
+        assert (str(ei.value), ei.value.reason) == (str(e), e.reason)
+        return
+    _columns_match(full, ShareColumns.decode(buf, N))

@@ -10,8 +10,10 @@ measurement -> setpoint path.
 `Subscriptions` is one process's set of subscribers, one per key expression however many of the
 process's agents want it (the Clock, a neighbour's Share two hosted agents both need): a message
 is decoded once and handed to each agent that subscribed to its key at that agent's own drain,
-and each agent's handler keeps only what is its own (swarm_bridge.agent.inbox). A lone agent has
-a set of its own.
+and each agent's handler keeps only what is its own (swarm_bridge.agent.inbox). A neighbour's
+Share is decoded without arrays (`ShareColumns`, the same checks) and digested once per process
+(`ShareDigest`: sender checked against the key, R_j): each agent then cuts its one entry from it.
+A lone agent has a set of its own.
 """
 
 from __future__ import annotations
@@ -20,8 +22,8 @@ import threading
 import time
 
 from ..bus import keys
-from ..bus.schema import Camera, Clock, Event, Level, Range, Share, State
-from .inbox import Inbox
+from ..bus.schema import Camera, Clock, Event, Level, Range, ShareColumns, State
+from .inbox import Inbox, ShareDigest
 
 __all__ = ["Subscriptions", "BusPort"]
 
@@ -38,11 +40,13 @@ class _Slot:
 
 class _Shared:
     """One subscriber and a slot per agent that wants its key. A pull subscriber is decoded once
-    for all of them; each agent is handed the messages at its own drain (`poll(slot)`), oldest
-    first, exactly when it would poll a subscriber of its own."""
+    for all of them (and `digest(msg, key)` run once per message: what every agent's handler
+    reads of it, None to drop it); each agent is handed the messages at its own drain
+    (`poll(slot)`), oldest first, exactly when it would poll a subscriber of its own."""
 
-    def __init__(self) -> None:
+    def __init__(self, digest=None) -> None:
         self.sub = None
+        self.digest = digest
         self.slots: list[_Slot] = []
         self.lock = threading.Lock()  # hosted agents in their start-up drain from their own threads
 
@@ -53,6 +57,9 @@ class _Shared:
     def poll(self, slot: _Slot) -> None:
         with self.lock:
             got = self.sub.poll()
+            if got and self.digest is not None:
+                digest = self.digest
+                got = [(d, key) for d, key in ((digest(msg, key), key) for msg, key in got) if d is not None]
             if got and len(self.slots) > 1:
                 for s in self.slots:
                     if s is not slot:
@@ -77,18 +84,23 @@ class Subscriptions:
         self.n = n
         self._by_key: dict[str, _Shared] = {}
 
-    def add(self, key: str, expect, handler, direct: bool = False) -> tuple[_Shared, _Slot]:
+    def add(self, key: str, expect, handler, direct: bool = False, digest=None, decoder=None) -> tuple[_Shared, _Slot]:
         """Subscribe `handler(msg, key)` to `key`: a direct callback in zenoh's thread, or a pull
-        queue decoded at the owner's `poll(slot)`. The first handler of a key declares it."""
+        queue decoded at the owner's `poll(slot)`. The first handler of a key declares it.
+        expect: the message class; decoder: BusSubscriber's (e.g. ShareColumns.decode);
+        digest(msg, key) (pull only): run once per message for every handler of the key, which
+        gets its result (None: dropped)."""
         from ..bus.session import BusSubscriber
 
         s = self._by_key.get(key)
         if s is None:
-            s = self._by_key[key] = _Shared()
+            s = self._by_key[key] = _Shared(digest)
             if direct:
                 s.sub = BusSubscriber(self.session, key, s.dispatch, expect=expect, n=self.n, direct=True)
             else:
-                s.sub = BusSubscriber(self.session, key, expect=expect, n=self.n, pull=True)
+                s.sub = BusSubscriber(self.session, key, expect=expect, n=self.n, pull=True, decoder=decoder)
+        elif s.digest is not digest:
+            raise ValueError(f"Subscriptions: {key} is digested by {s.digest}, not {digest}")
         slot = _Slot(handler)
         s.slots.append(slot)
         return s, slot
@@ -134,8 +146,8 @@ class BusPort:
         self.reliable = ReliableSender(f"agent{i}-events")
         self.token = declare_token(session, keys.alive_agent(run_id, i))
 
-    def _add(self, key: str, expect, handler, direct: bool = False) -> tuple[_Shared, _Slot]:
-        shared, slot = self.subs.add(key, expect, handler, direct)
+    def _add(self, key: str, expect, handler, direct: bool = False, digest=None, decoder=None) -> tuple[_Shared, _Slot]:
+        shared, slot = self.subs.add(key, expect, handler, direct, digest, decoder)
         self._mine.append((key, slot))
         return shared, slot
 
@@ -145,7 +157,9 @@ class BusPort:
         self._add(keys.camera(run, i), Camera, inbox.on_camera, direct=True)
         self._pull_clock = [self._add(keys.clock(run), Clock, inbox.on_clock)]
         self._pull = self._pull_clock + [self._add(keys.range_(run, i), Range, inbox.on_range)]
-        self._pull += [self._add(keys.share(run, j), Share, inbox.on_share) for j in neighbours]
+        self._pull += [self._add(keys.share(run, j), ShareColumns, inbox.on_share, digest=ShareDigest.of,
+                                 decoder=ShareColumns.decode)
+                       for j in neighbours]
         self._pull += [self._add(keys.state(run, j), State, inbox.on_peer_state) for j in peers]
 
     @property

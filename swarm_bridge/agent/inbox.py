@@ -5,7 +5,8 @@ Only the camera, which starts a tick, is handled in zenoh's receiving thread (`o
 check, copy, wake); the other handlers run on the agent's thread when it drains the bus after a
 tick's send. Every handler checks that a message is this agent's (its id, its key): a process
 hosting several agents hands each message only to the agents subscribed to its key, and each of
-them keeps it only if it is its own.
+them keeps it only if it is its own. A neighbour's Share comes digested once per process
+(`ShareDigest`: its sender checked against its key), and each agent keeps the entry about itself.
 """
 
 from __future__ import annotations
@@ -15,13 +16,52 @@ import threading
 import time
 from typing import Callable
 
+import numpy as np
+
 from ..bus import keys
-from ..bus.schema import Camera, Clock, EventCode, Level, Range, Share, State
+from ..bus.schema import Camera, Clock, EventCode, Level, Range, ShareColumns, State
 from ..bus.timegate import ADOPTED, JUMP
-from .core import AgentCore, ShareEntry
+from .core import AgentCore, ShareEntry, quat_to_rows
 from .pacer import Pacer, SimClock
 
-__all__ = ["Inbox"]
+__all__ = ["Inbox", "ShareDigest"]
+
+
+class ShareDigest:
+    """Neighbour j's Share as a process reads it once for all the agents it hosts: j checked
+    against the key it came on, R_j (body FRD of j -> NED) computed once (read-only: every
+    hosted agent's entry holds the same one), and each agent's `entry(i)` cut from it on demand
+    (a Share is a handful of entries, one per out-edge of j)."""
+
+    __slots__ = ("msg", "j", "R_rows", "R_j", "b_rows")
+
+    def __init__(self, msg: ShareColumns) -> None:
+        self.msg = msg
+        self.j = msg.agent
+        rows = quat_to_rows(msg.q_ned_body)
+        self.R_rows = tuple(tuple(r) for r in rows)
+        self.R_j = np.array(rows)
+        self.R_j.flags.writeable = False
+        self.b_rows: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, msg: ShareColumns, key: str) -> "ShareDigest | None":
+        """The digest of a Share received on `key` (None: its sender is not the key's agent)."""
+        return cls(msg) if keys.agent_from_key(key) == msg.agent else None
+
+    def entry(self, i: int) -> ShareEntry | None:
+        """What agent i needs of it (None: j says nothing of i): ShareEntry of edge (j, i)."""
+        m = self.msg
+        e = m.row(i)
+        if e < 0:
+            return None
+        if self.b_rows is None:
+            k = m.count
+            self.b_rows = np.array(m.columns[:3 * k]).reshape(k, 3)
+            self.b_rows.flags.writeable = False
+        b = m.b_of(e)
+        return ShareEntry(j=self.j, t_meas=m.t_meas, R_j=self.R_j, b=self.b_rows[e], r=m.r_of(e), flags=m.flags_of(e),
+                          R_rows=self.R_rows, b_list=list(b))
 
 
 class Inbox:
@@ -69,12 +109,11 @@ class Inbox:
             with self.lock:
                 self.rng = msg
 
-    def on_share(self, msg: Share, key: str) -> None:
-        if keys.agent_from_key(key) == msg.agent:
-            entry = self.core.share_entry(msg)  # reduced here, off the tick's latency path
-            if entry is not None:
-                with self.lock:
-                    self.shares[msg.agent] = entry
+    def on_share(self, share: "ShareDigest", key: str) -> None:
+        entry = share.entry(self.i)  # reduced here, off the tick's latency path
+        if entry is not None:
+            with self.lock:
+                self.shares[share.j] = entry
 
     def on_peer_state(self, msg: State, key: str) -> None:
         if keys.agent_from_key(key) == msg.agent and msg.agent != self.i:

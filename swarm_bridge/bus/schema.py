@@ -121,6 +121,8 @@ API: each message is a dataclass with `.encode() -> bytes` and `Cls.decode(buf, 
 `decode(buf, n=None)` dispatches on msg_type. `n` (when known) bounds every agent id. Decoding
 raises SchemaError (one line naming the message and field) on anything malformed; encoding
 assumes well-formed input (shapes are checked by numpy/struct, values are not).
+`ShareColumns.decode(buf, n)` checks a Share exactly as `Share.decode` does and keeps its fields
+as Python values (no arrays: an agent reads one entry of each Share it receives).
 """
 
 from __future__ import annotations
@@ -129,7 +131,7 @@ from typing import Union
 
 __all__ = [
     "SCHEMA_VERSION", "MAGIC", "SchemaError", "MsgType", "EventCode", "Level",
-    "Clock", "Camera", "Range", "Share", "State", "Event", "Metrics", "Formation", "Pose",
+    "Clock", "Camera", "Range", "Share", "ShareColumns", "State", "Event", "Metrics", "Formation", "Pose",
     "POSE_STALE", "POSE_EXTRAPOLATED", "SOURCE_SENSORS",
     "Message", "decode", "peek_type",
     "EDGE_BEARING", "EDGE_DISTANCE",
@@ -150,7 +152,7 @@ from .codes import (
     SOURCE_SENSORS, SchemaError, MsgType, Level, EventCode)
 from .wire import HEADER_SIZE, _as_buffer, peek_type
 from .measurements import Clock, Camera, Range
-from .vehicle_messages import Share, State, POSE_STALE, POSE_EXTRAPOLATED, Pose
+from .vehicle_messages import Share, ShareColumns, State, POSE_STALE, POSE_EXTRAPOLATED, Pose
 from .run_messages import Event, Metrics, Formation
 
 # ------------------------------------------------------------------ dispatch

@@ -60,6 +60,8 @@ class BusSubscriber(_Declared):
 
     `expect` (a message class or tuple of classes) rejects other types. `n` bounds agent ids.
     `batch=True` (pull mode): each poll decodes what it pulled in one `decode_batch` call.
+    `decoder(payload, n)`: decode with one message type's decoder instead of the schema's
+    dispatch (e.g. `ShareColumns.decode`: the same checks, no arrays).
     Nothing raised escapes into zenoh: schema errors count in `rejected` (by SchemaError.reason
     in `rejected_by`, the last one in `last_error`), exceptions from `callback` in
     `callback_errors`. `received` counts decoded messages (all modes; in pull mode once polled).
@@ -81,9 +83,12 @@ class BusSubscriber(_Declared):
         pull: bool = False,
         capacity: int | None = None,
         batch: bool = False,
+        decoder: Callable[[bytes, int | None], Message] | None = None,
     ) -> None:
         if pull and callback is not None:
             raise ValueError("BusSubscriber: pull=True takes no callback (poll() returns the messages)")
+        if batch and decoder is not None:
+            raise ValueError("BusSubscriber: batch=True decodes with batch_decode (no decoder)")
         self.key_expr = key_expr
         self.n = n
         self.expect = expect
@@ -91,6 +96,9 @@ class BusSubscriber(_Declared):
         # pull mode: decode what one poll pulled with batch_decode.decode_batch (same messages,
         # same rejections; cheaper per message for a reader of every message of a run)
         self.batch = bool(batch)
+        # decoder(payload, n) instead of schema.decode: one message type's decode (its header
+        # checked: another type is a "type" rejection), e.g. ShareColumns.decode
+        self._decode_payload = decoder or decode
         self.received = 0
         self.rejected = 0
         self.rejected_by: collections.Counter = collections.Counter()  # SchemaError.reason -> count
@@ -118,7 +126,7 @@ class BusSubscriber(_Declared):
             return None
         key = str(sample.key_expr)
         try:
-            msg = decode(sample.payload.to_bytes(), self.n)
+            msg = self._decode_payload(sample.payload.to_bytes(), self.n)
             if self.expect is not None and not isinstance(msg, self.expect):
                 raise SchemaError(f"{type(msg).__name__}: unexpected message type on {key}", reason="type")
         except SchemaError as e:

@@ -62,36 +62,83 @@ class Share(Decodes):
 
     @classmethod
     def _decode_body(cls, body: memoryview, n: int | None) -> "Share":
-        if len(body) < _SHARE.size:
-            raise SchemaError(f"Share: body truncated ({len(body)} bytes < {_SHARE.size})", reason="length")
-        agent, k, seq, t_sim, t_meas, q0, q1, q2, q3 = _SHARE.unpack_from(body, 0)
-        q = (q0, q1, q2, q3)
-        _check_id("Share.agent", agent, n)
-        if t_sim - t_sim != 0.0 or t_meas - t_meas != 0.0:  # NaN or inf
-            raise SchemaError("Share.t_sim/t_meas: not finite")
-        _unit_q("Share.q_ned_body", q)
-        _check_count("Share", body, _SHARE.size + 68 * k, k)
-        if k:
-            # b (k*3), bstar (k*3), r (k), dstar (k), then ids (k), flags (k)
-            v = _columns(k, 8, 2).unpack_from(body, _SHARE.size)
-            bb = v[:6 * k]
-            if not _all_finite(bb):
-                raise SchemaError("Share.b/bstar: not finite")
-            _check_unit_flat("Share.b|bstar", bb, 2 * k)  # rows 0..k-1 b, k..2k-1 bstar
-            for x in v[6 * k:8 * k]:  # r, dstar: NaN allowed (compares False), else finite > 0
-                if x <= 0.0 or x == math.inf:
-                    raise SchemaError("Share.r/dstar: must be > 0 and finite, or NaN")
-            ids, flags = v[8 * k:9 * k], v[9 * k:]
-            if not _EDGE_FLAGS.issuperset(flags):
-                raise SchemaError("Share.flags: must be a nonzero combination of EDGE_BEARING (1) and EDGE_DISTANCE (2)")
-            for fl, dstar in zip(flags, v[7 * k:8 * k]):
-                if fl & EDGE_DISTANCE and dstar != dstar:
-                    raise SchemaError("Share.dstar: a distance edge needs d*")
-            _check_id_list("Share.id", ids, n, agent)
+        agent, seq, t_sim, t_meas, q, k, _ = _share_fields(body, n)
         f = np.frombuffer(body, "<f8", 8 * k, _SHARE.size).copy()
         u = np.frombuffer(body, "<u2", 2 * k, _SHARE.size + 64 * k).astype(np.int64)
         return cls(agent, seq, t_sim, t_meas, np.array(q), u[:k], u[k:], f[:3 * k].reshape(k, 3), f[6 * k:7 * k],
                    f[3 * k:6 * k].reshape(k, 3), f[7 * k:])
+
+
+@dataclass(slots=True)
+class ShareColumns(Decodes):
+    """A Share checked exactly as `Share.decode` checks it, its fields left as the Python values
+    the checks read (no arrays): for a consumer that reads one or two entries of each Share (an
+    agent keeps the entry about itself). q_ned_body (w, x, y, z) of the sender j; count k;
+    columns: b_jk (3k, row-major, body FRD of j), b*_jk (3k), r_jk (k), d*_jk (k), ids (k),
+    flags (k), in the wire's order (`row(i)`, `b_of(e)`, `r_of(e)`, `flags_of(e)`)."""
+
+    TYPE: ClassVar[MsgType] = MsgType.SHARE
+    agent: int
+    seq: int
+    t_sim: float
+    t_meas: float
+    q_ned_body: tuple
+    count: int
+    columns: tuple
+
+    @classmethod
+    def _decode_body(cls, body: memoryview, n: int | None) -> "ShareColumns":
+        return cls(*_share_fields(body, n))
+
+    def row(self, i: int) -> int:
+        """The entry about agent i, or -1 if j says nothing of i."""
+        k = self.count
+        try:
+            return self.columns.index(i, 8 * k, 9 * k) - 8 * k
+        except ValueError:
+            return -1
+
+    def b_of(self, e: int) -> tuple:
+        return self.columns[3 * e:3 * e + 3]
+
+    def r_of(self, e: int) -> float:
+        return self.columns[6 * self.count + e]
+
+    def flags_of(self, e: int) -> int:
+        return self.columns[9 * self.count + e]
+
+
+def _share_fields(body: memoryview, n: int | None) -> tuple:
+    """A Share's body checked (everything `Share.decode` promises) -> (agent, seq, t_sim, t_meas,
+    q (4 floats), k, columns): the k entries' b (3k), bstar (3k), r (k), dstar (k), ids (k),
+    flags (k) in one tuple, in the wire's order."""
+    if len(body) < _SHARE.size:
+        raise SchemaError(f"Share: body truncated ({len(body)} bytes < {_SHARE.size})", reason="length")
+    agent, k, seq, t_sim, t_meas, q0, q1, q2, q3 = _SHARE.unpack_from(body, 0)
+    q = (q0, q1, q2, q3)
+    _check_id("Share.agent", agent, n)
+    if t_sim - t_sim != 0.0 or t_meas - t_meas != 0.0:  # NaN or inf
+        raise SchemaError("Share.t_sim/t_meas: not finite")
+    _unit_q("Share.q_ned_body", q)
+    _check_count("Share", body, _SHARE.size + 68 * k, k)
+    if not k:
+        return agent, seq, t_sim, t_meas, q, 0, ()
+    v = _columns(k, 8, 2).unpack_from(body, _SHARE.size)
+    bb = v[:6 * k]
+    if not _all_finite(bb):
+        raise SchemaError("Share.b/bstar: not finite")
+    _check_unit_flat("Share.b|bstar", bb, 2 * k)  # rows 0..k-1 b, k..2k-1 bstar
+    for x in v[6 * k:8 * k]:  # r, dstar: NaN allowed (compares False), else finite > 0
+        if x <= 0.0 or x == math.inf:
+            raise SchemaError("Share.r/dstar: must be > 0 and finite, or NaN")
+    flags = v[9 * k:]
+    if not _EDGE_FLAGS.issuperset(flags):
+        raise SchemaError("Share.flags: must be a nonzero combination of EDGE_BEARING (1) and EDGE_DISTANCE (2)")
+    for fl, dstar in zip(flags, v[7 * k:8 * k]):
+        if fl & EDGE_DISTANCE and dstar != dstar:
+            raise SchemaError("Share.dstar: a distance edge needs d*")
+    _check_id_list("Share.id", v[8 * k:9 * k], n, agent)
+    return agent, seq, t_sim, t_meas, q, k, v
 
 
 # ------------------------------------------------------------------ State

@@ -176,14 +176,15 @@ def _micro_cases(tree: Path, scenario_path: Path, hosted: int, alias: str) -> di
         rep.publish_state(res, 0.001, 0.02, cam, 1.0)
         payload["State"] = agent.payloads[-1]
         key = keys.share("bench", j)
-        # what a host does with one neighbour's Share for the hosted agents that take it:
-        # Subscriptions' per-key digest (if the tree has one), then each agent's handler
-        prepare = getattr(m["swarm_bridge.agent.bus_port"], "SHARE_DIGEST", None)
+        # what a host does with one neighbour's Share for the hosted agents that take it: its
+        # decode, the digest once per process where the tree has one, then each agent's handler
+        digest = getattr(m["swarm_bridge.agent.inbox"], "ShareDigest", None)
+        decode_share = schema.ShareColumns.decode if digest is not None else decode
 
         def share_for_takers():
-            msg = decode(payload["Share"], n)
-            if prepare is not None:
-                msg = prepare(msg, key)
+            msg = decode_share(payload["Share"], n)
+            if digest is not None:
+                msg = digest.of(msg, key)
             for ib in inboxes:
                 ib.on_share(msg, key)
 
