@@ -14,7 +14,7 @@ from controllers.scenario import load_scenario
 from swarm_bridge.bus import keys
 from swarm_bridge.bus.schema import (
     EDGE_DISTANCE, HEADER_SIZE, SCHEMA_VERSION, STATE_ARMED, STATE_HOLD, Camera, Clock,
-    Event, EventCode, Formation, Level, Metrics, Range, SchemaError, Share, ShareColumns, State, decode, peek_type,
+    Event, EventCode, Formation, Level, Metrics, Range, SchemaError, Share, ShareColumns, ShareEncoder, State, decode, peek_type,
 )
 
 N = 12  # agent ids in [0, N)
@@ -443,3 +443,19 @@ def test_share_columns_reject_exactly_what_share_rejects(flips, cut, junk):
         assert (str(ei.value), ei.value.reason) == (str(e), e.reason)
         return
     _columns_match(full, ShareColumns.decode(buf, N))
+
+
+@SETTINGS
+@given(shares())
+def test_share_encoder_gives_share_encode_bytes(msg):
+    enc = ShareEncoder()
+    assert enc.encode(msg) == msg.encode()
+    # the table's columns again (same objects), new measurements: cached columns, same bytes
+    k = len(msg.ids)
+    again = Share(msg.agent, (msg.seq + 1) % 2**64, msg.t_sim + 1.0, msg.t_meas, msg.q_ned_body, msg.ids, msg.flags,
+                  unit_rows(k + 7, k), msg.r_m * 2.0, msg.bstar_body, msg.dstar_m)
+    assert enc.encode(again) == again.encode()
+    # other columns (a subset of the edges measured): encoded anew
+    other = Share(msg.agent, msg.seq, msg.t_sim, msg.t_meas, msg.q_ned_body, msg.ids[:k // 2], msg.flags[:k // 2],
+                  msg.b_body[:k // 2], msg.r_m[:k // 2], msg.bstar_body[:k // 2], msg.dstar_m[:k // 2])
+    assert enc.encode(other) == other.encode()

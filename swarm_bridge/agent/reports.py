@@ -11,11 +11,10 @@ from __future__ import annotations
 import math
 import time
 
-import numpy as np
-
 from .. import setpoints as sp
 from ..bus.schema import (
-    MODE_MULTIROTOR, MODE_RIGID_BODY, STATE_ARMED, STATE_OFFBOARD, STATE_STALE, Camera, EventCode, Level, State,
+    MODE_MULTIROTOR, MODE_RIGID_BODY, STATE_ARMED, STATE_OFFBOARD, STATE_STALE, Camera, EventCode, Level, ShareEncoder,
+    State,
 )
 from .core import TickResult
 
@@ -26,6 +25,21 @@ _EDGES = (("stale", STATE_STALE, EventCode.STALE, Level.WARNING),
           ("min_separation", sp.FLAG_MIN_SEPARATION, EventCode.MIN_SEPARATION, Level.WARNING),
           ("geofence", sp.FLAG_GEOFENCE, EventCode.GEOFENCE, Level.WARNING),
           ("offboard", STATE_OFFBOARD, EventCode.MODE_CHANGE, Level.INFO))
+
+
+_NAN3 = (math.nan,) * 3
+_NAN4 = (math.nan,) * 4
+
+
+def _unit(q) -> tuple:
+    """q / |q| for a 4-sequence of floats (w, x, y, z); all NaN if |q| is 0 or not finite
+    (what the receivers' unit-norm check then rejects, or reads as "not known" in a State)."""
+    w, x, y, z = (float(c) for c in q)
+    nrm = math.sqrt(w * w + x * x + y * y + z * z)
+    if not 0.0 < nrm < math.inf:
+        return _NAN4
+    s = 1.0 / nrm
+    return (w * s, x * s, y * s, z * s)
 
 
 class Reporter:
@@ -42,6 +56,7 @@ class Reporter:
         self._t_state = -math.inf  # sim time of the last State published, and its flags
         self._state_flags = -1
         self._active: dict[str, bool] = {}
+        self._share_encoder = ShareEncoder()
 
     def flags_and_events(self, sp_flags: int, stale: bool) -> None:
         """The agent's State flags from the tick's setpoint and its vehicle; an Event per edge."""
@@ -92,13 +107,12 @@ class Reporter:
             return
         self._shared_cam_seq = cam.seq
         self._t_share_cam = cam.t_sim
-        qa = np.asarray(q, dtype=float)
-        qa = qa / np.linalg.norm(qa)  # float32 on the MAVLink wire: renormalize to the schema's 1e-6
-        msg = a.core.share_message(self.seq_share, a.now_sim(), qa, cam, rng)
+        # float32 on the MAVLink wire: renormalize to the schema's 1e-6
+        msg = a.core.share_message(self.seq_share, a.now_sim(), _unit(q), cam, rng)
         if msg is None:
             return
         self.seq_share += 1
-        a.bus.put_share(msg.encode())
+        a.bus.put_share(self._share_encoder.encode(msg))
 
     def publish_state(self, res: TickResult | None, latency: float = math.nan, period: float = math.nan,
                       cam: Camera | None = None, t: float | None = None) -> None:
@@ -106,25 +120,25 @@ class Reporter:
         a = self.a
         link = a.link
         tel = link.tel if link is not None else None
-        q = np.full(4, np.nan)
+        q = _NAN4
         if tel is not None and tel.q_ned_body is not None:
-            q = np.asarray(tel.q_ned_body, float)
-            q = q / np.linalg.norm(q)
+            q = _unit(tel.q_ned_body)
+        # every field given: encode() reads floats from any 3- or 4-sequence, no arrays are made
+        if res is not None:
+            s = res.setpoint
+            cmd = (res.v_body_cmd, res.w_body_cmd, s.v_ned, s.yaw_rate if s.yaw_rate is not None else math.nan,
+                   s.w_body if s.w_body is not None else _NAN3, res.max_bearing_error)
+        else:
+            cmd = (_NAN3, _NAN3, _NAN3, math.nan, _NAN3, math.nan)
         st = State(agent=a.i, seq=self.seq_state, t_sim=a.now_sim() if a.clock.seen else 0.0, t_wall=time.time(),
                    t_meas=cam.t_sim if cam is not None else math.nan,
-                   p_ned=np.asarray(a._p_ned() if tel is not None and tel.p_ned is not None else (math.nan,) * 3, float),
-                   q_ned_body=q, setpoints_sent=a.stream.sent, rejected=a.rejected,
+                   p_ned=a._p_ned() if tel is not None and tel.p_ned is not None else _NAN3,
+                   q_ned_body=q, v_body_cmd=cmd[0], w_body_cmd=cmd[1], sp_v_ned=cmd[2], sp_yaw_rate=cmd[3],
+                   sp_body_rates=cmd[4], max_bearing_error=cmd[5], setpoints_sent=a.stream.sent, rejected=a.rejected,
                    stale=a.stale_ticks, dropped=a.dropped, flags=a.flags,
                    control_mode=MODE_MULTIROTOR if a.opts.mode == "multirotor" else MODE_RIGID_BODY,
                    flight_mode=link.mode_name() if link is not None and link.tel.heartbeats else "",
                    loop_latency=latency, loop_period=period)
-        if res is not None:
-            s = res.setpoint
-            st.v_body_cmd, st.w_body_cmd = res.v_body_cmd, res.w_body_cmd
-            st.sp_v_ned = s.v_ned
-            st.sp_yaw_rate = s.yaw_rate if s.yaw_rate is not None else math.nan
-            st.sp_body_rates = s.w_body if s.w_body is not None else np.full(3, np.nan)
-            st.max_bearing_error = res.max_bearing_error
         self.seq_state += 1
         if a.bus is not None:
             a.bus.put_state(st.encode())

@@ -131,7 +131,7 @@ from typing import Union
 
 __all__ = [
     "SCHEMA_VERSION", "MAGIC", "SchemaError", "MsgType", "EventCode", "Level",
-    "Clock", "Camera", "Range", "Share", "ShareColumns", "State", "Event", "Metrics", "Formation", "Pose",
+    "Clock", "Camera", "Range", "Share", "ShareColumns", "ShareEncoder", "State", "Event", "Metrics", "Formation", "Pose",
     "POSE_STALE", "POSE_EXTRAPOLATED", "SOURCE_SENSORS",
     "Message", "decode", "peek_type",
     "EDGE_BEARING", "EDGE_DISTANCE",
@@ -152,7 +152,7 @@ from .codes import (
     SOURCE_SENSORS, SchemaError, MsgType, Level, EventCode)
 from .wire import HEADER_SIZE, _as_buffer, peek_type
 from .measurements import Clock, Camera, Range
-from .vehicle_messages import Share, ShareColumns, State, POSE_STALE, POSE_EXTRAPOLATED, Pose
+from .vehicle_messages import Share, ShareColumns, ShareEncoder, State, POSE_STALE, POSE_EXTRAPOLATED, Pose
 from .run_messages import Event, Metrics, Formation
 
 # ------------------------------------------------------------------ dispatch

@@ -69,6 +69,33 @@ class Share(Decodes):
                    f[3 * k:6 * k].reshape(k, 3), f[7 * k:])
 
 
+class ShareEncoder:
+    """`Share.encode` for one sender (same bytes), its table's columns encoded once: b*, d*, ids
+    and flags come from the sender's formation table, the same array objects from one Share to
+    the next while the same edges are measured; only the header, b and r are new per message.
+    It holds the arrays it encoded (so their identity cannot be reused), whose content must not
+    change (a table's does not)."""
+
+    __slots__ = ("_arrays", "_head", "_bstar", "_tail")
+
+    def __init__(self) -> None:
+        self._arrays: tuple = ()
+
+    def encode(self, m: Share) -> bytes:
+        arrays = (m.bstar_body, m.dstar_m, m.ids, m.flags)
+        k = len(m.ids)
+        c = self._arrays
+        if not c or c[0] is not arrays[0] or c[1] is not arrays[1] or c[2] is not arrays[2] or c[3] is not arrays[3]:
+            self._arrays = arrays
+            self._head = _pack_header(4, _SHARE.size + 68 * k)
+            self._bstar = _f64(m.bstar_body, (k, 3)).tobytes()
+            self._tail = _f64(m.dstar_m, (k,)).tobytes() + _u16(m.ids, k) + _u16(m.flags, k)
+        q = m.q_ned_body
+        return b"".join((
+            self._head, _SHARE.pack(m.agent, k, m.seq, m.t_sim, m.t_meas, float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+            _f64(m.b_body, (k, 3)).tobytes(), self._bstar, _f64(m.r_m, (k,)).tobytes(), self._tail))
+
+
 @dataclass(slots=True)
 class ShareColumns(Decodes):
     """A Share checked exactly as `Share.decode` checks it, its fields left as the Python values

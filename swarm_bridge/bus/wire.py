@@ -55,7 +55,7 @@ def _body(buf, cls) -> memoryview:
     buf = _as_buffer(buf)
     t = peek_type(buf)
     if t != cls.TYPE:
-        raise SchemaError(f"{cls.__name__}: payload is a {t.name.title()} message", reason="type")
+        raise SchemaError(f"{cls.TYPE.name.title()}: payload is a {t.name.title()} message", reason="type")
     return memoryview(buf)[HEADER_SIZE:]
 
 
