@@ -99,7 +99,7 @@ class Subscriptions:
                 s.sub = BusSubscriber(self.session, key, s.dispatch, expect=expect, n=self.n, direct=True)
             else:
                 s.sub = BusSubscriber(self.session, key, expect=expect, n=self.n, pull=True, decoder=decoder)
-        elif s.digest is not digest:
+        elif s.digest != digest:
             raise ValueError(f"Subscriptions: {key} is digested by {s.digest}, not {digest}")
         slot = _Slot(handler)
         s.slots.append(slot)
