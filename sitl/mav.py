@@ -23,16 +23,17 @@ from dataclasses import dataclass, field
 from pymavlink.dialects.v20 import common as mavlink
 
 from swarm_bridge.mavlink_fast import (
-    ALL_IDS, FastMsg, message_from_fields, pack_frame, pack_frames, rx_spec, sign_frame, split_frames)
+    ALL_IDS, FastMsg, pack_frame, pack_frames, rx_record_class, sign_frame, split_frames)
 from swarm_bridge.mavlink_signing import SigningKeyError, derive_key, use_verified_signing
 
 __all__ = ["mavlink", "Codec", "ParseStats", "FastMsg", "SigningKeyError", "signing_timestamp_now", "FAST", "derive_key"]
 
 # receive fast path (the hot setpoint inputs): msg id -> (payload struct, crc_extra byte) for
-# split_frames, and msg id -> how the message object is built (rx_spec)
+# split_frames, and msg id -> the record type its frames are read into (rx_record_class)
 _RX_CLASSES = (mavlink.MAVLink_set_position_target_local_ned_message, mavlink.MAVLink_set_attitude_target_message)
 _FAST_RX = {c.id: (c.unpacker, bytes((c.crc_extra,))) for c in _RX_CLASSES}
-_RX_SPEC = {c.id: rx_spec(c) for c in _RX_CLASSES}
+_RX_RECORD = {c.id: rx_record_class(c) for c in _RX_CLASSES}
+_new_tuple = tuple.__new__
 
 FAST = {c.id: FastMsg(c) for c in (
     mavlink.MAVLink_attitude_message, mavlink.MAVLink_attitude_quaternion_message,
@@ -142,10 +143,11 @@ class Codec:
 
     @staticmethod
     def _parse_fast(data: bytes):
-        """Every frame of `data` if all are unsigned MAVLink 2 frames of _FAST_RX types; "crc" if
-        a single-frame datagram fails its CRC (dropped, as pymavlink drops it); None otherwise
-        (pymavlink parses the datagram: also when one frame of several is corrupt, so the good
-        ones are kept exactly as it keeps them)."""
+        """Every frame of `data` if all are unsigned MAVLink 2 frames of _FAST_RX types, as
+        records (`mavlink_fast.rx_record_class`: the fields and header pymavlink's decode gives);
+        "crc" if a single-frame datagram fails its CRC (dropped, as pymavlink drops it); None
+        otherwise (pymavlink parses the datagram: also when one frame of several is corrupt, so
+        the good ones are kept exactly as it keeps them)."""
         starts: list[int] = []
         fast, rest, bad = split_frames(data, ALL_IDS, _FAST_RX, starts)
         if rest:
@@ -153,14 +155,12 @@ class Codec:
         if bad:
             return "crc" if bad == 1 and not fast else None
         if len(fast) == 1:  # the common datagram: one #84
-            (msg_id, _, _, fields), = fast
-            return [message_from_fields(_RX_SPEC[msg_id], fields, data, 0)]
+            (msg_id, sysid, compid, fields), = fast
+            return [_new_tuple(_RX_RECORD[msg_id], fields + (data[4], sysid, compid))]
         if not fast:
             return None
-        out = []
-        for (msg_id, _, _, fields), k in zip(fast, starts):
-            out.append(message_from_fields(_RX_SPEC[msg_id], fields, data, k))
-        return out
+        return [_new_tuple(_RX_RECORD[msg_id], fields + (data[k + 4], sysid, compid))
+                for (msg_id, sysid, compid, fields), k in zip(fast, starts)]
 
     def parse_datagram(self, data: bytes) -> list:
         """Decode every whole frame of one datagram; drop and count the rest. Never raises."""

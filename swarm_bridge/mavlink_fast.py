@@ -36,7 +36,8 @@ except ImportError:  # pragma: no cover - the slow path still works
         return crc & 0xFFFF
 
 __all__ = ["FAST_RX", "FastMsg", "ALL_IDS", "crc16", "pack_frame", "pack_frames", "payload_dtype", "sign_frame",
-           "frame_of", "payload_84", "payload_82", "split_frames", "rx_spec", "message_from_fields"]
+           "frame_of", "payload_84", "payload_82", "split_frames",
+           "rx_record_class"]
 
 # the header after the magic byte: len, incompat, compat, seq, sysid, compid, msgid (lo 16, hi 8); the
 # CRC covers exactly these bytes, the payload and the crc_extra byte, so it is one call over one buffer
@@ -158,33 +159,35 @@ def frame_of(msg, seq: int, sysid: int, compid: int) -> bytes | None:
     return None
 
 
-def rx_spec(cls) -> tuple:
-    """How `message_from_fields` builds a `cls` from its unpacked wire tuple t, as pymavlink's
-    decode does: per declared field at wire index tip with length L: t[tip] if L == 1, else
-    list(t[tip:tip + L]).
-    -> (cls, arrays, pick): arrays = ((tip, L), ...) of the array fields, whose lists are appended
-    to t; pick(t + lists) gives the constructor's arguments in declared order."""
+def rx_record_class(cls) -> type:
+    """A light stand-in for `cls` (a pymavlink message class) on the receive fast path: a tuple
+    subclass of the frame's unpacked wire fields + (seq, sysid, compid), read by the same names
+    (scalars: the wire value; arrays: a list, as pymavlink's decode gives) and the message
+    methods the SITL and its tests use (get_type, get_msgId, get_srcSystem, get_srcComponent,
+    get_seq, get_header, to_dict). Built per frame with one tuple construction, where a pymavlink
+    object costs a constructor and a header object (~3 us). Read-only."""
     if any(f.startswith("char") for f in cls.fieldtypes):
         raise ValueError(f"{cls.msgname}: char fields are not supported by the receive fast path")
     lengths = cls.lengths
-    layout = [(sum(lengths[:o]), lengths[o]) for o in cls.orders]
-    arrays = tuple((tip, L) for tip, L in layout if L > 1)
-    n_flat, idx = sum(lengths), []
-    for tip, L in layout:
-        idx.append(tip if L == 1 else n_flat + arrays.index((tip, L)))
-    pick = operator.itemgetter(*idx) if len(idx) > 1 else (lambda t: (t[idx[0]],))
-    return cls, arrays, pick
-
-
-def message_from_fields(spec: tuple, t: tuple, data: bytes, k: int):
-    """The pymavlink message object of the frame at data[k:] (fields `t` from split_frames), with
-    the header pymavlink's parser would give it (unsigned: the constructor's _signed = False)."""
-    cls, arrays, pick = spec
-    for tip, L in arrays:
-        t += (list(t[tip:tip + L]),)
-    m = cls(*pick(t))
-    m._header = _Header(cls.id, 0, data[k + 3], data[k + 1], data[k + 4], data[k + 5], data[k + 6])
-    return m
+    n_flat = sum(lengths)
+    attrs: dict = {"__slots__": (), "id": cls.id, "msgname": cls.msgname, "fieldnames": cls.fieldnames}
+    for name, o in zip(cls.fieldnames, cls.orders):
+        tip, L = sum(lengths[:o]), lengths[o]
+        if L == 1:
+            attrs[name] = property(operator.itemgetter(tip))
+        else:
+            attrs[name] = property(lambda t, a=tip, b=tip + L: list(t[a:b]))
+    seq, src, comp = (operator.itemgetter(n_flat + j) for j in range(3))
+    names, msg_id, msgname = tuple(cls.fieldnames), cls.id, cls.msgname
+    attrs.update(
+        get_type=lambda t: msgname,
+        get_msgId=lambda t: msg_id,
+        get_seq=seq, get_srcSystem=src, get_srcComponent=comp,
+        get_header=lambda t: _Header(msg_id, 0, 0, 0, seq(t), src(t), comp(t)),
+        to_dict=lambda t: {"mavpackettype": msgname, **{k: getattr(t, k) for k in names}},
+        __repr__=lambda t: f"{msgname} {dict((k, getattr(t, k)) for k in names)}",
+    )
+    return type(cls.msgname.lower() + "_record", (tuple,), attrs)
 
 
 def split_frames(data: bytes, wanted, fast_rx: dict = FAST_RX, starts: list | None = None) -> tuple[list, bytes, int]:
