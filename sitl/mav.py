@@ -169,7 +169,7 @@ class Codec:
         st.datagrams += 1
         # Fast path: a datagram of unsigned setpoint frames only (the hot input: an agent sends
         # #84, or #84 + #82 back to back): the same checks as pymavlink's decode (length, CRC with
-        # crc_extra), a third of the cost. Anything else goes to pymavlink whole.
+        # crc_extra), read into records (no message objects). Anything else goes to pymavlink whole.
         if self._key is None:
             fast = self._parse_fast(data)
             if fast is not None:

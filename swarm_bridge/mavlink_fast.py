@@ -45,7 +45,6 @@ _HEADER_AFTER_MAGIC = struct.Struct("<BBBBBBHB")
 _CRC = struct.Struct("<H")
 _SP84 = mavlink.MAVLink_set_position_target_local_ned_message
 _SP82 = mavlink.MAVLink_set_attitude_target_message
-_Header = mavlink.MAVLink_header
 CRC_EXTRA = {msg_id: bytes((cls.crc_extra,)) for msg_id, cls in mavlink.mavlink_map.items()}
 
 # messages the agent's link reads here: msg id -> (payload struct, crc_extra byte)
@@ -164,7 +163,7 @@ def rx_record_class(cls) -> type:
     subclass of the frame's unpacked wire fields + (seq, sysid, compid), read by the same names
     (scalars: the wire value; arrays: a list, as pymavlink's decode gives) and the message
     methods the SITL and its tests use (get_type, get_msgId, get_srcSystem, get_srcComponent,
-    get_seq, get_header, to_dict). Built per frame with one tuple construction, where a pymavlink
+    get_seq, to_dict). Built per frame with one tuple construction, where a pymavlink
     object costs a constructor and a header object (~3 us). Read-only."""
     if any(f.startswith("char") for f in cls.fieldtypes):
         raise ValueError(f"{cls.msgname}: char fields are not supported by the receive fast path")
@@ -177,13 +176,11 @@ def rx_record_class(cls) -> type:
             attrs[name] = property(operator.itemgetter(tip))
         else:
             attrs[name] = property(lambda t, a=tip, b=tip + L: list(t[a:b]))
-    seq, src, comp = (operator.itemgetter(n_flat + j) for j in range(3))
     names, msg_id, msgname = tuple(cls.fieldnames), cls.id, cls.msgname
     attrs.update(
         get_type=lambda t: msgname,
         get_msgId=lambda t: msg_id,
-        get_seq=seq, get_srcSystem=src, get_srcComponent=comp,
-        get_header=lambda t: _Header(msg_id, 0, 0, 0, seq(t), src(t), comp(t)),
+        get_seq=lambda t: t[n_flat], get_srcSystem=lambda t: t[n_flat + 1], get_srcComponent=lambda t: t[n_flat + 2],
         to_dict=lambda t: {"mavpackettype": msgname, **{k: getattr(t, k) for k in names}},
         __repr__=lambda t: f"{msgname} {dict((k, getattr(t, k)) for k in names)}",
     )
