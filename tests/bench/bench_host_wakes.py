@@ -2,6 +2,7 @@
 
     python tests/bench/bench_host_wakes.py [--window 6]            # this tree only
     python tests/bench/bench_host_wakes.py --ab REF [--rounds 2]   # REF (a git revision) vs this tree
+    python tests/bench/bench_host_wakes.py --shutters-ab           # free-running cameras vs one shutter
 
 A publisher process (this tree's code) runs a zenoh peer on a free loopback port and sends what a
 SITL's sensors send for the 8 vehicles one process hosts with `--camera-group 8`: at 30 Hz one
@@ -45,8 +46,10 @@ CLOCK_EVERY = 3  # frames per Clock (10 Hz)
 
 # ------------------------------------------------------------------ the publisher (this tree)
 
-def publish(endpoint: str, run: str, scen: str) -> None:
-    """Until stdin closes: the 8 hosted vehicles' Range + Camera bursts at 30 Hz, Clock at 10 Hz."""
+def publish(endpoint: str, run: str, scen: str, shutters: str = "one") -> None:
+    """Until stdin closes: the 8 hosted vehicles' Range + Camera at 30 Hz, Clock at 10 Hz.
+    shutters "one": one burst per exposure (--camera-group 8); "free": vehicle i exposes at
+    phase i / 32 of the period (free-running cameras of the 32, group 1)."""
     import threading
 
     import numpy as np
@@ -88,6 +91,9 @@ def publish(endpoint: str, run: str, scen: str) -> None:
             clock.put(Clock(seq=k, t_sim=t, t_wall=time.time(), speedup=1.0).encode())
         # one shutter: every vehicle's message of this exposure put back to back
         for i, (rng, cam) in enumerate(out):
+            if shutters == "free":
+                stop.wait(max(0.0, t0 + (k + i / N) / CAMERA_HZ - time.monotonic()))
+                rng.t_sim = cam.t_sim = t + i / N / CAMERA_HZ
             rngs[i].put(rng.encode())
             cam.t_wall_pub = time.time()
             cams[i].put(cam.encode())
@@ -238,7 +244,9 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="an AgentHost class attribute for this tree's runs (e.g. BURST_WAIT_S=0.0005)")
     ap.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
-    ap.add_argument("--publish", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--shutters-ab", action="store_true",
+                    help="instead of trees: this tree with free-running cameras (OLD) vs one shutter (NEW)")
+    ap.add_argument("--publish", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.publish:
         publish(*args.publish)
@@ -262,31 +270,37 @@ def main() -> None:
     host_attrs = {k: float(v) for k, v in (a.split("=", 1) for a in args.set)}
     with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
         scen = lattice_scenario(N, Path(tmp) / "lattice.toml", camera_hz=CAMERA_HZ)
-        trees = [("NEW", TREE)]
-        if args.ab:
+        pubs = {}
+        for shutters in (("free", "one") if args.shutters_ab else ("one",)):
+            endpoint, run = free_tcp_endpoint(), f"wakes{os.getpid()}{shutters}"
+            pubs[shutters] = (endpoint, run, subprocess.Popen(
+                [sys.executable, str(HERE / "bench_host_wakes.py"), "--publish", endpoint, run, str(scen), shutters],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(TREE))))
+        trees = [("NEW", TREE, "one")]
+        if args.shutters_ab:
+            trees = [("OLD", TREE, "free"), ("NEW", TREE, "one"), ("OLD2", TREE, "free")]
+        elif args.ab:
             old = stack.enter_context(ref_worktree(args.ab))
-            trees = [("OLD", old), ("NEW", TREE), ("OLD2", old)]
-        endpoint = free_tcp_endpoint()
-        run = f"wakes{os.getpid()}"
-        pub = subprocess.Popen([sys.executable, str(HERE / "bench_host_wakes.py"), "--publish", endpoint, run,
-                                str(scen)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                               env=dict(os.environ, PYTHONPATH=str(TREE)))
+            trees = [("OLD", old, "one"), ("NEW", TREE, "one"), ("OLD2", old, "one")]
         try:
-            if pub.stdout.readline().strip() != "ready":
-                raise SystemExit("bench_host_wakes: the publisher did not start")
-            got: dict[str, list[dict]] = {label: [] for label, _ in trees}
+            for _, _, pub in pubs.values():
+                if pub.stdout.readline().strip() != "ready":
+                    raise SystemExit("bench_host_wakes: the publisher did not start")
+            got: dict[str, list[dict]] = {label: [] for label, _, _ in trees}
             for r in range(args.rounds):
-                for label, tree in trees:
+                for label, tree, shutters in trees:
                     attrs = host_attrs if label == "NEW" else {}
+                    endpoint, run, _ = pubs[shutters]
                     got[label].append(_run_tree(Path(tree), endpoint, run, scen, args.window, attrs))
                     print(f"round {r + 1} {label}: " + json.dumps(got[label][-1]), file=sys.stderr, flush=True)
         finally:
-            pub.stdin.close()
-            try:
-                pub.wait(10)
-            except subprocess.TimeoutExpired:
-                pub.kill()
-                pub.wait()
+            for _, _, pub in pubs.values():
+                pub.stdin.close()
+                try:
+                    pub.wait(10)
+                except subprocess.TimeoutExpired:
+                    pub.kill()
+                    pub.wait()
     med = {label: {f: statistics.median(x[f] for x in rows) for f in FIELDS} for label, rows in got.items()}
     noise = {}
     if "OLD2" in got:  # OLD ran before and after NEW: their ratio is the noise of two runs of one tree
@@ -295,7 +309,8 @@ def main() -> None:
         med["OLD"] = {f: statistics.median(x[f] for x in olds) for f in FIELDS}
         del med["OLD2"]
     print(f"host of {HOSTED} agents, lattice n={N}, one shutter for the 8 cameras at {CAMERA_HZ:g} Hz, "
-          f"control 50 Hz; {args.window:g} s x {args.rounds} rounds (medians)")
+          f"control 50 Hz; {args.window:g} s x {args.rounds} rounds (medians)"
+          + ("; OLD: free-running cameras, NEW: one shutter, same tree" if args.shutters_ab else ""))
     labels = list(med)
     print(f"{'':28s}" + "".join(f"{lb:>12s}" for lb in labels) + ("    NEW/OLD    OLD/OLD" if len(labels) == 2 else ""))
     for f in FIELDS:
