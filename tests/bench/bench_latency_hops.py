@@ -55,16 +55,9 @@ COLS = ("pub", "hub", "cb", "step", "tick", "sent", "wire")
 
 
 def _parse_kv(spec: str) -> dict:
-    out = {}
-    for p in filter(None, spec.split(";")):
-        k, sep, v = p.partition("=")
-        if not sep:
-            raise SystemExit(f"--variant: {p!r} is not KEY=VALUE")
-        try:
-            out[k] = json.loads(v)
-        except ValueError:
-            out[k] = v
-    return out
+    from bench_scale import _overrides
+
+    return _overrides(filter(None, spec.split(";")), "--variant")
 
 
 def table(trace_dir: Path, raw: dict) -> np.ndarray:

@@ -52,12 +52,13 @@ KINDS = ("agents", "sitl", "sensors", "hub", "monitor", "recorder")
 LATENCY_TARGET_MS = 2.0
 
 
-def _overrides(pairs: list[str]) -> dict:
+def _overrides(pairs, flag: str = "--rehearsal-arg") -> dict:
+    """KEY=VALUE pairs -> {KEY: VALUE}, VALUE parsed as JSON when it parses."""
     out = {}
     for p in pairs:
         k, sep, v = p.partition("=")
         if not sep:
-            raise SystemExit(f"--rehearsal-arg {p!r}: expected KEY=VALUE")
+            raise SystemExit(f"{flag} {p!r}: expected KEY=VALUE")
         try:
             out[k] = json.loads(v)
         except ValueError:
