@@ -48,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controllers import so3
+from controllers.agent_law import rotate
 
 __all__ = [
     "Setpoint",
@@ -223,9 +224,7 @@ def rigid_body_command(R_ned_body: np.ndarray, v_body: np.ndarray, w_body: np.nd
     -> (v_ned (3,), w_body (3,) saturated, saturated)."""
     v_b, sat_v = saturate_norm(v_body, max_speed)
     w_b, sat_w = saturate_norm(w_body, max_rate)
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R_ned_body, float).tolist()
-    x, y, z = v_b.tolist()
-    v_ned = np.array([r00 * x + r01 * y + r02 * z, r10 * x + r11 * y + r12 * z, r20 * x + r21 * y + r22 * z])
+    v_ned = np.array(rotate(np.asarray(R_ned_body, float).tolist(), v_b.tolist()))
     return v_ned, w_b, sat_v or sat_w
 
 

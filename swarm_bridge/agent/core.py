@@ -247,9 +247,7 @@ class _Law:
         self._inputs = None
         # min-separation: own ranges (direction -R_i b_ij toward j) and ranges shared by heads
         if own.near or inn.near:
-            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self.R_rows
-            d = [[-(r00 * x + r01 * y + r02 * z), -(r10 * x + r11 * y + r12 * z), -(r20 * x + r21 * y + r22 * z)]
-                 for (x, y, z), _ in own.near] + [u for u, _ in inn.near]
+            d = [[-c for c in rotate(self.R_rows, b)] for b, _ in own.near] + [u for u, _ in inn.near]
             self.dir_ned = np.array(d)
             self.r_sep = np.array([r for _, r in own.near] + [r for _, r in inn.near])
         else:
