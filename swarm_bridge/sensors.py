@@ -371,16 +371,19 @@ class GroundSensors:
             self._read_links(max(0.0, wait))
             self._t_rx[self.counts["telemetry"] != before] = self.now()
             now = self.now()
-            if clock_period is not None and now >= next_clock:
-                self._put(self._clock_key, Clock(now, o.speedup, self._clock_seq, time.time()).encode())
-                self._clock_seq += 1
-                next_clock = (math.floor(now / clock_period + 1e-9) + 1) * clock_period
             if self.origin is not None:
                 self._measure(now)
                 self._deliver(now)
                 if now >= next_pose:
                     self._publish_poses(now)
                     next_pose = (math.floor(now / pose_period + 1e-9) + 1) * pose_period
+            # the Clock goes after the measurements due by `now`: an agent judges its camera's age
+            # against the newest Clock, and after a late loop a Clock sent first would make the
+            # exposures still in this burst look stale for a moment (a STALE failsafe edge)
+            if clock_period is not None and now >= next_clock:
+                self._put(self._clock_key, Clock(now, o.speedup, self._clock_seq, time.time()).encode())
+                self._clock_seq += 1
+                next_clock = (math.floor(now / clock_period + 1e-9) + 1) * clock_period
             if now >= next_stats:
                 self.event(EventCode.GENERIC, "counters " + json.dumps(self.stats(), separators=(",", ":")))
                 next_stats = now + o.stats_period_s

@@ -31,12 +31,13 @@ CAMERA_HZ = 10.0  # 5 control slots per camera period: the Shares of k - 1 are d
 
 class ScriptedWorld:
     """Poses p(k) = p0 + (p* - p0) min(1, k / 40), R(k) = R0 exp(hat(0.01 k e_z)) at frame k
-    (10 Hz, real time); each frame: Clock, then every agent's Camera and Range, into every run."""
+    (10 Hz, real time); each frame: Clock (unless `clock` is False: a field bus, wall time), then
+    every agent's Camera and Range, into every run."""
 
-    def __init__(self, sc, runs: list[str]) -> None:
+    def __init__(self, sc, runs: list[str], clock: bool = True) -> None:
         from swarm_bridge.bus.session import declare_publisher, free_tcp_endpoint, open_session
 
-        self.sc, self.runs = sc, runs
+        self.sc, self.runs, self.clock = sc, runs, clock
         self.endpoint = free_tcp_endpoint()
         self.session = open_session(mode="peer", listen=[self.endpoint])
         self.p0, self.R0 = sc.initial_state(0)
@@ -75,7 +76,8 @@ class ScriptedWorld:
                              Range(agent=i, seq=k, t_sim=t, t_wall_pub=0.0, ids=ids, r_m=r, std_m=np.zeros(len(ids)))))
             for run in self.runs:
                 clock, cams, rngs = self.pub[run]
-                clock.put(Clock(seq=k, t_sim=t, t_wall=time.time(), speedup=1.0).encode())
+                if self.clock:
+                    clock.put(Clock(seq=k, t_sim=t, t_wall=time.time(), speedup=1.0).encode())
                 for i, (cam, rng) in enumerate(msgs):
                     rngs[i].put(rng.encode())
                     cam.t_wall_pub = time.time()
@@ -306,3 +308,53 @@ def test_auto_agents_per_process():
     groups = agent_groups(10, 4)
     assert groups == [[0, 1, 2, 3], [4, 5, 6, 7], [8, 9]]
     assert [child_name(g) for g in agent_groups(5, 4)] == ["agents0-3", "agent4"]
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("clock", [True, False], ids=["sim-clock", "wall-clock"])
+def test_a_long_collection_at_loop_entry_is_not_a_stale_failsafe(monkeypatch, clock):
+    """The collection before the control loop holds the GIL (here 0.4 s, longer than the 0.17 s
+    staleness bound): the camera callbacks queued meanwhile have not run when the loop starts.
+    The agent must let them in before its first tick, so no tick is stale and no STALE edge is
+    raised; the world kept publishing throughout."""
+    import ctypes
+    import gc
+
+    from swarm_bridge.agent import controller
+
+    sc = load_scenario("tetra4")
+    run = f"gcstall{time.monotonic_ns() % 10**9}"
+    world = ScriptedWorld(sc, [run], clock=clock)
+    agent = Agent(_opts(sc, 0, world, run), link=PerfectLink(world.p0[0], world.R0[0], clock=lambda: 0.0, system=1))
+    assert agent.inbox.stale_after < 0.4
+    stalls = []
+    collect = gc.collect
+
+    def collect_holding_the_gil(*args):
+        stalls.append(time.monotonic())
+        ctypes.PyDLL(None).usleep(400_000)  # a PyDLL call keeps the GIL
+        return collect(*args)
+
+    monkeypatch.setattr(controller.gc, "collect", collect_holding_the_gil)
+    codes = {}
+
+    def lone():
+        with agent:
+            codes[0] = agent.run()
+
+    t = threading.Thread(target=lone, daemon=True)
+    try:
+        t.start()
+        time.sleep(0.5)
+        world.start()
+        deadline = time.monotonic() + 30
+        while not agent.ready:
+            assert time.monotonic() < deadline and t.is_alive(), "agent not ready"
+            time.sleep(0.05)
+        time.sleep(1.0)
+    finally:
+        agent.request_stop()
+        t.join(10)
+        world.close()
+    assert stalls and codes == {0: 0}
+    assert agent.stale_ticks == 0, agent.stale_ticks

@@ -169,11 +169,23 @@ def test_bearings_from_stub_telemetry_match_the_truth_within_quantization():
                 assert abs(rr - r_true[k]) <= 2 * dp
     # every agent measured every neighbour, all the time: nothing stale after the start
     assert sum(st["stale"]) <= sc.n * 2, st
-    assert all(len(m.ids) == 4 or m.agent != 4 for m in cams)
+    # once every vehicle's telemetry is in (each has been measured), agent 4 sees all four others
+    t_all = max(min(m.t_sim for m in cams if m.agent == i) for i in range(sc.n))
+    partial = [(m.t_sim, m.ids.tolist()) for m in cams if m.agent == 4 and m.t_sim > t_all and len(m.ids) != 4]
+    assert not partial, partial[:5]
     poses = [m for _, m in sink.of(Pose)]
     assert poses and all(m.flags == 0 for m in poses[-sc.n:])
     clocks = [m for _, m in sink.of(Clock)]
     assert len(clocks) > 100 and all(a.t_sim < b.t_sim for a, b in zip(clocks, clocks[1:]))
+    # a Clock(T) follows every camera due by T (exposure + hold): an agent judging its camera's age
+    # against the newest Clock never sees one of those still in flight
+    t_clock, late = -math.inf, []
+    for _, m in sink.of((Clock, Camera)):
+        if isinstance(m, Clock):
+            t_clock = m.t_sim
+        elif m.t_sim + opts.hold_s + max(sc.sensors.latency_s, 0.0) <= t_clock - 1e-9:
+            late.append((m.agent, m.t_sim, t_clock))
+    assert not late, late[:5]
 
 
 def test_a_stalled_vehicle_is_not_measured_and_the_counters_show_it():

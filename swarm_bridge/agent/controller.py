@@ -353,10 +353,26 @@ class Agent(Scoped):
         # full collections stay short inside the loop (p99 latency)
         gc.collect()
         gc.freeze()
+        self._catch_up()
         if self.host is None:
             run_alone(self)
         else:
             self.host.control(self)
+
+    def _catch_up(self) -> None:
+        """Hold (20 Hz) until the own camera is fresh again, for at most its staleness bound.
+
+        The collection before the loop holds the GIL for up to a few hundred ms on a loaded
+        machine; the camera callbacks queued meanwhile have not run yet, so without this the
+        first tick would judge fresh measurements stale and raise a STALE failsafe edge."""
+        inbox = self.inbox
+        t_end = time.monotonic() + inbox.stale_after / max(self.clock.speedup, 1.0)
+        t_hold = -math.inf
+        while inbox.stale() and time.monotonic() < t_end:
+            if time.monotonic() - t_hold >= self._hold_gap():
+                self._send_hold()
+                t_hold = time.monotonic()
+            self._service(wait_s=min(0.01, max(0.0, t_end - time.monotonic())))
 
     def step(self) -> None:
         """Non-blocking: drain the link (every 0.1 s) and the Clock, check heartbeat and stop
