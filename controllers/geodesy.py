@@ -31,12 +31,13 @@ Shapes: lat, lon, alt broadcast together ((...,)); positions (..., 3).
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 __all__ = ["WGS84_A", "WGS84_F", "Geodetic", "geodetic_to_ecef", "ecef_to_geodetic", "R_ned_ecef",
-           "geodetic_to_ned", "ned_to_geodetic", "ned_rotation"]
+           "geodetic_to_ned", "ned_to_geodetic", "ned_rotation", "ned_point_and_rotation"]
 
 WGS84_A = 6378137.0  # m, equatorial radius
 WGS84_F = 1.0 / 298.257223563  # flattening
@@ -152,3 +153,28 @@ def ned_rotation(lat_deg, lon_deg, origin: Geodetic) -> np.ndarray:
     `origin`: R_ned_ecef(origin) R_ned_ecef(lat, lon)^T. Identity at the origin."""
     R_here = R_ned_ecef(lat_deg, lon_deg)
     return np.einsum("ij,...kj->...ik", _origin_frame(origin)[0], R_here)
+
+
+@functools.lru_cache(maxsize=64)
+def _origin_frame_floats(origin: Geodetic) -> tuple[tuple, tuple]:
+    """`_origin_frame` as float tuples: (R_ned_ecef rows, ECEF position)."""
+    R, x = _origin_frame(origin)
+    return tuple(tuple(r) for r in R.tolist()), tuple(x.tolist())
+
+
+def ned_point_and_rotation(lat_deg: float, lon_deg: float, alt_m: float, origin: Geodetic) -> tuple[tuple, list]:
+    """One point in Python floats: -> (p_ned (3,) = geodetic_to_ned, R_origin_here (3 x 3 nested)
+    = ned_rotation), the same formulas in the same order (equal to them to round-off), the
+    trigonometry shared: what a per-message telemetry conversion needs without numpy's per-call
+    cost on (3,) arrays."""
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = R0 = _origin_frame_floats(origin)[0]
+    x0, y0, z0 = _origin_frame_floats(origin)[1]
+    phi, lam = math.radians(lat_deg), math.radians(lon_deg)
+    h = float(alt_m)
+    sp, cp, sl, cl = math.sin(phi), math.cos(phi), math.sin(lam), math.cos(lam)
+    N = WGS84_A / math.sqrt(1.0 - _E2 * sp * sp)
+    dx, dy, dz = (N + h) * cp * cl - x0, (N + h) * cp * sl - y0, (N * (1.0 - _E2) + h) * sp - z0
+    p = (a0 * dx + a1 * dy + a2 * dz, b0 * dx + b1 * dy + b2 * dz, c0 * dx + c1 * dy + c2 * dz)
+    # R_ned_ecef(here) rows; R_origin_here = R0 R_here^T
+    here = ((-sp * cl, -sp * sl, cp), (-sl, cl, 0.0), (-cp * cl, -cp * sl, -sp))
+    return p, [[r0 * e0 + r1 * e1 + r2 * e2 for e0, e1, e2 in here] for r0, r1, r2 in R0]

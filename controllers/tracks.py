@@ -21,11 +21,16 @@ w, x, y, z.
 
 from __future__ import annotations
 
+import bisect
+import math
+
 import numpy as np
 
 from . import so3
+from .so3_rows import exp_rows, matmul_rows, quat_to_rows, rows_to_quat
 
-__all__ = ["INTERPOLATED", "EXTRAPOLATED", "UNAVAILABLE", "bracket", "lerp", "slerp", "extrapolate_q"]
+__all__ = ["INTERPOLATED", "EXTRAPOLATED", "UNAVAILABLE", "bracket", "lerp", "slerp", "extrapolate_q",
+           "bracket_one", "slerp_one", "extrapolate_q_one"]
 
 INTERPOLATED, EXTRAPOLATED, UNAVAILABLE = 0, 1, 2
 
@@ -82,3 +87,52 @@ def extrapolate_q(q: np.ndarray, w_body: np.ndarray, dt: np.ndarray) -> np.ndarr
     """R_k exp(hat(w_body dt)) as a quaternion: q (n, 4) w, x, y, z, w_body (n, 3) rad/s FRD, dt (n,) s."""
     R = so3.quat_wxyz_to_matrix(q) @ so3.exp(np.asarray(w_body, float) * np.asarray(dt, float)[:, None])
     return so3.matrix_to_quat_wxyz(R)
+
+
+# ---------------------------------------------------------------- one track, in Python floats
+# The same rules for one vehicle's track held as an ascending list of sample times (no empty
+# slots): what a caller sampling a few vehicles at a time uses, numpy's per-call cost on (n,)
+# arrays being larger than the arithmetic (equal to the functions above to round-off).
+
+def bracket_one(ts: list, t_q: float, max_gap: float, max_extrapolation: float) -> tuple[int, float, int]:
+    """ts: ascending sample times (a list, possibly empty), t_q -> (k, s, status) as `bracket`
+    for one row: k the last sample at or before t_q (-1: none), s in [0, 1] (INTERPOLATED) or
+    dt = t_q - ts[k] (EXTRAPOLATED) or 0 (UNAVAILABLE)."""
+    k = bisect.bisect_right(ts, t_q) - 1
+    if k < 0:
+        return k, 0.0, UNAVAILABLE
+    t_k = ts[k]
+    dt = t_q - t_k
+    if dt == 0.0:
+        return k, 0.0, INTERPOLATED
+    if k < len(ts) - 1:
+        gap = ts[k + 1] - t_k
+        if gap <= max_gap:
+            return k, (dt / gap if gap > 0 and math.isfinite(gap) else dt), INTERPOLATED
+    if dt <= max_extrapolation:
+        return k, dt, EXTRAPOLATED
+    return k, 0.0, UNAVAILABLE
+
+
+def slerp_one(q0, q1, s: float) -> tuple[float, float, float, float]:
+    """`slerp` of one pair of unit quaternions w, x, y, z (sequences of floats), s in [0, 1]."""
+    a0, a1, a2, a3 = q0
+    b0, b1, b2, b3 = q1
+    d = a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3
+    if d < 0:
+        b0, b1, b2, b3, d = -b0, -b1, -b2, -b3, -d
+    theta = math.acos(min(max(d, -1.0), 1.0))
+    sin_t = math.sin(theta)
+    if sin_t < 1e-9:  # (nearly) the same rotation: the linear blend is exact to round-off
+        w0, w1 = 1.0 - s, s
+    else:
+        w0, w1 = math.sin((1.0 - s) * theta) / sin_t, math.sin(s * theta) / sin_t
+    q = (w0 * a0 + w1 * b0, w0 * a1 + w1 * b1, w0 * a2 + w1 * b2, w0 * a3 + w1 * b3)
+    nq = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return q[0] / nq, q[1] / nq, q[2] / nq, q[3] / nq
+
+
+def extrapolate_q_one(q, w_body, dt: float) -> tuple[float, float, float, float]:
+    """`extrapolate_q` for one quaternion: R_k exp(hat(w_body dt)) as w, x, y, z (w >= 0)."""
+    wx, wy, wz = w_body
+    return rows_to_quat(matmul_rows(quat_to_rows(q), exp_rows((wx * dt, wy * dt, wz * dt))))

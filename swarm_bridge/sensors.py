@@ -31,8 +31,10 @@ from typing import Callable
 
 import numpy as np
 
-from controllers import geodesy, so3, tracks
+from controllers import geodesy, tracks
+from controllers.agent_law import rotate
 from controllers.geodesy import Geodetic
+from controllers.so3_rows import matmul_rows, quat_normalized, quat_to_rows, rows_to_quat
 
 from .bus import keys
 from .bus.schema import (
@@ -117,7 +119,7 @@ class GroundSensors:
         self._ever_fresh = np.zeros(n, dtype=bool)
         self._clock_seq = 0
         self._pose_seq = np.zeros(n, dtype=np.int64)
-        self._R_origin_local = np.full((n, 3, 3), np.nan)  # each vehicle's local NED -> shared NED
+        self._R_origin_local: list[list | None] = [None] * n  # each vehicle's local NED -> shared NED (3 x 3 rows)
         self._t_rx = np.full(n, -np.inf)  # bus time of each vehicle's newest telemetry receipt
         self.counts = {
             "exposures": np.zeros(n, dtype=np.int64),  # camera grid points of each agent
@@ -131,6 +133,9 @@ class GroundSensors:
         self.published = 0
         self.publish_errors = 0
         self.last_error: str | None = None
+        # each observer and the vehicles it observes (its sensor pairs' targets)
+        m = self.model
+        self._observed = [frozenset([a, *m.j[m.bounds[a]:m.bounds[a + 1]].tolist()]) for a in range(n)]
         self._cam_keys = [keys.camera(o.run_id, a) for a in range(n)]
         self._rng_keys = [keys.range_(o.run_id, a) for a in range(n)]
         self._pose_keys = [keys.pose(o.run_id, a) for a in range(n)]
@@ -248,20 +253,19 @@ class GroundSensors:
             if m.lat == 0 and m.lon == 0:
                 self.counts["no_fix"][i] += 1
                 return
-            lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3
-            p = geodesy.geodetic_to_ned(lat, lon, alt, self.origin)
-            self._R_origin_local[i] = geodesy.ned_rotation(lat, lon, self.origin)
-            v = self._R_origin_local[i] @ np.array([m.vx, m.vy, m.vz], dtype=float) * 0.01
-            tr.push_position(i, t_s, p, v)
+            p, R = geodesy.ned_point_and_rotation(m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3, self.origin)
+            self._R_origin_local[i] = R
+            v = rotate(R, (float(m.vx), float(m.vy), float(m.vz)))
+            tr.push_position(i, t_s, p, (v[0] * 0.01, v[1] * 0.01, v[2] * 0.01))
         else:
-            if not np.isfinite(self._R_origin_local[i, 0, 0]):
+            R_ol = self._R_origin_local[i]
+            if R_ol is None:
                 return  # no position yet: its local NED is not known
-            q = np.array([m.q1, m.q2, m.q3, m.q4], dtype=float)
-            nq = float(np.linalg.norm(q))
-            if not (math.isfinite(nq) and abs(nq - 1.0) < 1e-3):
+            q = quat_normalized((m.q1, m.q2, m.q3, m.q4))
+            if q is None:
                 return
-            R = self._R_origin_local[i] @ so3.quat_wxyz_to_matrix(q / nq)
-            tr.push_attitude(i, t_s, so3.matrix_to_quat_wxyz(R), (m.rollspeed, m.pitchspeed, m.yawspeed))
+            tr.push_attitude(i, t_s, rows_to_quat(matmul_rows(R_ol, quat_to_rows(q))),
+                             (float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed)))
         self.counts["telemetry"][i] += 1
 
     def _read_links(self, wait_s: float) -> None:
@@ -297,7 +301,7 @@ class GroundSensors:
     def _expose(self, due: np.ndarray, t_s: float, now: float) -> None:
         o = self.opts
         c = self.counts
-        p, R, _q, _v, status = self.tracks.at(t_s, self.max_gap, o.max_extrapolation_s)
+        status = np.array(self.tracks.status_at(t_s, self.max_gap, o.max_extrapolation_s))
         fresh = (status != tracks.UNAVAILABLE) & (now - self._t_rx <= o.stale_after_s)
         self._set_fresh(fresh)
         c["exposures"][due] += 1
@@ -306,6 +310,9 @@ class GroundSensors:
         c["extrapolated"][obs[status[obs] == tracks.EXTRAPOLATED]] += 1
         if len(obs):
             c["measured"][obs] += 1
+            # poses only of the observers and the vehicles they observe: the model reads no other
+            rows = sorted(set().union(*(self._observed[a] for a in obs.tolist())))
+            p, R, _q, _v, _ = self.tracks.at(t_s, self.max_gap, o.max_extrapolation_s, rows=rows)
             cams, rngs = self.model.sample_wire(t_s, p, R, self.grid.seq[obs].tolist(), agents=obs, valid=fresh)
             self._queue.append((t_s + max(self.latency, 0.0), obs.tolist(), cams, rngs))
 
@@ -331,16 +338,15 @@ class GroundSensors:
     def _publish_poses(self, now: float) -> None:
         o = self.opts
         t = now - o.hold_s
-        p, _R, q, v, status = self.tracks.at(t, self.max_gap, o.max_extrapolation_s)
-        newest = self.tracks.newest()
-        for i in np.flatnonzero(np.isfinite(newest)).tolist():
-            if status[i] == tracks.UNAVAILABLE:
-                # the last known pose, flagged stale
-                p_i, q_i, v_i = self.tracks.p[i, -1], self.tracks.q[i, -1], self.tracks.v[i, -1]
-                flags, t_i = POSE_STALE, float(min(self.tracks.ts_p[i, -1], self.tracks.ts_q[i, -1]))
+        tr = self.tracks
+        for i in np.flatnonzero(np.isfinite(tr.newest())).tolist():
+            status, p_i, q_i, v_i = tr.pose(i, t, self.max_gap, o.max_extrapolation_s)
+            if status == tracks.UNAVAILABLE:
+                p_i, q_i, v_i, t_i = tr.last(i)  # the last known pose, flagged stale
+                flags = POSE_STALE
             else:
-                p_i, q_i, v_i, t_i = p[i], q[i], v[i], t
-                flags = POSE_EXTRAPOLATED if status[i] == tracks.EXTRAPOLATED else 0
+                t_i = t
+                flags = POSE_EXTRAPOLATED if status == tracks.EXTRAPOLATED else 0
             self._put(self._pose_keys[i], Pose(i, int(self._pose_seq[i]), t_i, time.time(), p_i, q_i, v_i, flags).encode())
             self._pose_seq[i] += 1
 

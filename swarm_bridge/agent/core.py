@@ -21,6 +21,7 @@ from controllers import law_registry, so3
 from controllers.agent_law import AgentInputs, agent_velocity_edges, level_edges, rotate, rotate_t
 from controllers.laws import level_bearing_targets
 from controllers.scenario import Scenario
+from controllers.so3_rows import quat_to_rows
 
 from .. import setpoints as sp
 from ..bus.schema import EDGE_BEARING, EDGE_DISTANCE, Camera, Range, Share
@@ -126,17 +127,6 @@ _EMPTY_R = np.zeros(0)
 _EMPTY_R33 = np.zeros((0, 3, 3))
 for _a in (_NAN3, _EMPTY_IDS, _EMPTY_DIR, _EMPTY_R, _EMPTY_R33):
     _a.flags.writeable = False  # shared: never mutated
-
-
-def quat_to_rows(q) -> list:
-    """Unit quaternion w, x, y, z (body -> NED, normalized here) -> R as nested lists (3 x 3):
-    the formulas of controllers.so3.quat_wxyz_to_matrix for one quaternion, in floats."""
-    w, x, y, z = (float(c) for c in q)
-    s = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w * s, x * s, y * s, z * s
-    return [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
 
 
 def quat_to_matrix(q) -> np.ndarray:
