@@ -40,7 +40,8 @@ import numpy as np
 
 from . import so3
 
-__all__ = ["SensorSpec", "sensor_pairs", "geometry", "perturb_bearings", "measure", "exposure_quats", "MIN_RANGE_M"]
+__all__ = ["SensorSpec", "sensor_pairs", "geometry", "perturb_bearings", "measure", "exposure_quats", "MIN_RANGE_M",
+           "measure_floats"]
 
 MIN_RANGE_M = 1e-6  # keeps noisy ranges > 0 (the bus schema rejects r <= 0)
 
@@ -127,3 +128,44 @@ def exposure_quats(R_ned_body: np.ndarray) -> np.ndarray:
     w, x, y, z, w >= 0, exactly unit in f64 (the schema's 1e-6 holds)."""
     q = so3.matrix_to_quat_wxyz(R_ned_body)
     return q / np.sqrt(np.einsum("ki,ki->k", q, q))[:, None]
+
+
+def measure_floats(p_ned, R_ned_body, ii: list, jj: list, spec: SensorSpec, rng: np.random.Generator):
+    """`measure` in Python floats for a few pairs (the same draws from `rng`, the same formulas;
+    equal to it to round-off): p_ned[i] (3,) and R_ned_body[i] (3 x 3 nested) indexable by the
+    vehicle ids in ii, jj (lists). -> lists (b_body (P,) of (3,), r_m, camera_ok, range_ok,
+    in_range, in_view)."""
+    P = len(ii)
+    n_b = rng.standard_normal((P, 3)).tolist()
+    drop_b = rng.random(P).tolist()
+    n_r = rng.standard_normal(P).tolist()
+    drop_r = rng.random(P).tolist()
+    sigma, sigma_m, cos_half, max_r, dropout = spec.sigma_rad, spec.sigma_m, spec.cos_half_fov, spec.max_range_m, spec.dropout
+    bs, rs, cam_ok, rng_ok, in_range, in_view = [], [], [], [], [], []
+    for k in range(P):
+        pi, pj = p_ned[ii[k]], p_ned[jj[k]]
+        u0, u1, u2 = pi[0] - pj[0], pi[1] - pj[1], pi[2] - pj[2]  # u_ij = p_i - p_j
+        r = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+        coincident = r < 1e-12
+        r_safe = 1.0 if coincident else r
+        u0, u1, u2 = u0 / r_safe, u1 / r_safe, u2 / r_safe
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = R_ned_body[ii[k]]
+        b0, b1, b2 = a00 * u0 + a10 * u1 + a20 * u2, a01 * u0 + a11 * u1 + a21 * u2, a02 * u0 + a12 * u1 + a22 * u2
+        if sigma > 0.0:  # perturb_bearings
+            n0, n1, n2 = n_b[k]
+            d = n0 * b0 + n1 * b1 + n2 * b2
+            t0, t1, t2 = sigma * (n0 - d * b0), sigma * (n1 - d * b1), sigma * (n2 - d * b2)
+            ang = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+            c, sc = math.cos(ang), (math.sin(ang) / ang if ang > 0.0 else 1.0)
+            b0, b1, b2 = c * b0 + sc * t0, c * b1 + sc * t1, c * b2 + sc * t2
+            nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+            b0, b1, b2 = b0 / nb, b1 / nb, b2 / nb
+        bs.append((b0, b1, b2))
+        rs.append(max(r + sigma_m * n_r[k], MIN_RANGE_M) if sigma_m > 0.0 else r)
+        ok_r = r <= max_r and not coincident
+        ok_v = -b0 >= cos_half
+        in_range.append(ok_r)
+        in_view.append(ok_v)
+        cam_ok.append(ok_r and ok_v and drop_b[k] >= dropout)
+        rng_ok.append(ok_r and drop_r[k] >= dropout)
+    return bs, rs, cam_ok, rng_ok, in_range, in_view

@@ -45,6 +45,8 @@ from .errors import UserError
 from .telemetry_clock import OFFSET_WINDOW_S, BootClock, PoseTracks
 from .telemetry_link import _MSG_ATTQ, _MSG_GPI, _MSG_HOME, GCS_COMPID, GCS_SYSID, TelemetryLink  # noqa: F401
 
+_I3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
 __all__ = ["SensorsOptions", "GroundSensors", "BootClock", "PoseTracks", "TelemetryLink", "OFFSET_WINDOW_S"]
 
 
@@ -92,6 +94,8 @@ class GroundSensors:
     """The `swarm-bridge sensors` process. `with GroundSensors(opts) as gs: gs.run()`;
     `request_stop()` (signal handlers) ends `run()` on the normal path; `stats()` the counters."""
 
+    SERVICE_PERIOD_S = 0.02  # wall s between the links' heartbeat / request checks (and opening tries)
+
     def __init__(self, opts: SensorsOptions) -> None:
         opts.check()
         self.opts = o = opts
@@ -115,20 +119,21 @@ class GroundSensors:
         self._token = None
         self._reliable = None  # ReliableSender of the Events (start() makes it)
         self._queue: collections.deque = collections.deque()
-        self._fresh = np.zeros(n, dtype=bool)
-        self._ever_fresh = np.zeros(n, dtype=bool)
+        self._fresh = [False] * n
+        self._ever_fresh = [False] * n
         self._clock_seq = 0
         self._pose_seq = np.zeros(n, dtype=np.int64)
         self._R_origin_local: list[list | None] = [None] * n  # each vehicle's local NED -> shared NED (3 x 3 rows)
-        self._t_rx = np.full(n, -np.inf)  # bus time of each vehicle's newest telemetry receipt
+        self._t_rx = [-math.inf] * n  # bus time of each vehicle's newest telemetry receipt
+        self._fds: dict[int, int] = {}  # the open links' sockets: fd -> vehicle
         self.counts = {
-            "exposures": np.zeros(n, dtype=np.int64),  # camera grid points of each agent
-            "measured": np.zeros(n, dtype=np.int64),  # exposures published (the vehicle fresh)
-            "stale": np.zeros(n, dtype=np.int64),  # exposures skipped: no pose / stale telemetry
-            "extrapolated": np.zeros(n, dtype=np.int64),  # exposures whose own pose was extrapolated
-            "telemetry": np.zeros(n, dtype=np.int64),  # GLOBAL_POSITION_INT + ATTITUDE_QUATERNION used
-            "no_fix": np.zeros(n, dtype=np.int64),  # GLOBAL_POSITION_INT without a position (lat = lon = 0)
-            "before_origin": np.zeros(n, dtype=np.int64),  # telemetry before the shared origin was known
+            "exposures": [0] * n,  # camera grid points of each agent
+            "measured": [0] * n,  # exposures published (the vehicle fresh)
+            "stale": [0] * n,  # exposures skipped: no pose / stale telemetry
+            "extrapolated": [0] * n,  # exposures whose own pose was extrapolated
+            "telemetry": [0] * n,  # GLOBAL_POSITION_INT + ATTITUDE_QUATERNION used
+            "no_fix": [0] * n,  # GLOBAL_POSITION_INT without a position (lat = lon = 0)
+            "before_origin": [0] * n,  # telemetry before the shared origin was known
         }
         self.published = 0
         self.publish_errors = 0
@@ -218,7 +223,7 @@ class GroundSensors:
         self.published += 1
 
     def stats(self) -> dict:
-        c = {k: v.tolist() for k, v in self.counts.items()}
+        c = {k: list(v) for k, v in self.counts.items()}
         return {"origin": None if self.origin is None else [self.origin.lat_deg, self.origin.lon_deg, self.origin.alt_m],
                 **c, "model": dict(self.model.counts), "missed_exposures": self.grid.missed,
                 "out_of_order": self.tracks.out_of_order.tolist(),
@@ -269,21 +274,49 @@ class GroundSensors:
         self.counts["telemetry"][i] += 1
 
     def _read_links(self, wait_s: float) -> None:
-        fds = [fd for fd in (lk.fileno() for lk in self.links) if fd is not None]
-        if wait_s > 0:
-            if fds:
-                try:
-                    select.select(fds, [], [], wait_s)
-                except (OSError, ValueError):
-                    time.sleep(min(wait_s, 0.01))
-            else:
+        """Wait up to wait_s for telemetry, then read the links that have some, in rounds until
+        none has (a burst of all vehicles' datagrams is read whole before measuring, also when
+        the wait ended on its first datagram). A link's poll reads until pymavlink has no complete
+        message left, so a link whose socket is not readable has nothing waiting. Vehicles with
+        telemetry used get the receipt time `_t_rx`."""
+        fds = self._fds
+        if not fds:
+            if wait_s > 0:
                 self._stop.wait(wait_s)
-        for i, lk in enumerate(self.links):
-            msgs = lk.poll()
-            if msgs:
-                t_recv = self.now()
-                for m in msgs:
-                    self._on_message(i, m, t_recv)
+            return
+        got = set()
+        telemetry = self.counts["telemetry"]
+        timeout = max(wait_s, 0.0)
+        for _ in range(4):
+            try:
+                ready = select.select(list(fds), [], [], timeout)[0]
+            except (OSError, ValueError):  # a socket closed under us: read every link once
+                time.sleep(min(timeout, 0.01))
+                ready = list(fds)
+            if not ready:
+                break
+            for fd in ready:
+                i = fds[fd]
+                msgs = self.links[i].poll()
+                if msgs:
+                    t_recv = self.now()
+                    before = telemetry[i]
+                    for m in msgs:
+                        self._on_message(i, m, t_recv)
+                    if telemetry[i] != before:
+                        got.add(i)
+            timeout = 0.0
+        if got:
+            t = self.now()
+            for i in got:
+                self._t_rx[i] = t
+
+    def _service_links(self, now: float) -> None:
+        """Open the links not open yet, heartbeats and stream requests; the readable fds."""
+        for lk in self.links:
+            if lk.open(now):
+                lk.service(now)
+        self._fds = {fd: i for i, fd in enumerate(lk.fileno() for lk in self.links) if fd is not None}
 
     # ------------------------------------------------------------------ measurements out
     def _measure(self, now: float) -> None:
@@ -295,36 +328,52 @@ class GroundSensors:
             due = g.due(g.next + 1e-12)
             t_s = float(g.points(due).min())
             due = due[g.points(due) <= t_s + 1e-9]
-            self._expose(due, t_s, now)
+            self._expose(due.tolist(), t_s, now)
             g.advance(due, t_s)
 
-    def _expose(self, due: np.ndarray, t_s: float, now: float) -> None:
+    def _expose(self, due: list, t_s: float, now: float) -> None:
         o = self.opts
         c = self.counts
-        status = np.array(self.tracks.status_at(t_s, self.max_gap, o.max_extrapolation_s))
-        fresh = (status != tracks.UNAVAILABLE) & (now - self._t_rx <= o.stale_after_s)
+        tr = self.tracks
+        status = tr.status_at(t_s, self.max_gap, o.max_extrapolation_s)
+        stale_after = o.stale_after_s
+        fresh = [st != tracks.UNAVAILABLE and now - t_rx <= stale_after for st, t_rx in zip(status, self._t_rx)]
         self._set_fresh(fresh)
-        c["exposures"][due] += 1
-        obs = due[fresh[due]]
-        c["stale"][due[~fresh[due]]] += 1
-        c["extrapolated"][obs[status[obs] == tracks.EXTRAPOLATED]] += 1
-        if len(obs):
-            c["measured"][obs] += 1
+        obs = []
+        for a in due:
+            c["exposures"][a] += 1
+            if fresh[a]:
+                obs.append(a)
+                c["measured"][a] += 1
+                if status[a] == tracks.EXTRAPOLATED:
+                    c["extrapolated"][a] += 1
+            else:
+                c["stale"][a] += 1
+        if obs:
             # poses only of the observers and the vehicles they observe: the model reads no other
-            rows = sorted(set().union(*(self._observed[a] for a in obs.tolist())))
-            p, R, _q, _v, _ = self.tracks.at(t_s, self.max_gap, o.max_extrapolation_s, rows=rows)
-            cams, rngs = self.model.sample_wire(t_s, p, R, self.grid.seq[obs].tolist(), agents=obs, valid=fresh)
-            self._queue.append((t_s + max(self.latency, 0.0), obs.tolist(), cams, rngs))
+            p, R = {}, {}
+            for i in set().union(*(self._observed[a] for a in obs)):
+                if fresh[i]:
+                    _, p[i], q, _v = tr.pose(i, t_s, self.max_gap, o.max_extrapolation_s)
+                    R[i] = quat_to_rows(q)
+                else:  # nobody's entry (valid False): any finite pose
+                    p[i], R[i] = (0.0, 0.0, 0.0), _I3
+            seq = self.grid.seq
+            cams, rngs = self.model.sample_wire_floats(t_s, p, R, [int(seq[a]) for a in obs], obs, fresh)
+            self._queue.append((t_s + max(self.latency, 0.0), obs, cams, rngs))
 
-    def _set_fresh(self, fresh: np.ndarray) -> None:
-        changed = np.flatnonzero(fresh != self._fresh)
-        for i in changed.tolist():
-            if fresh[i]:
+    def _set_fresh(self, fresh: list) -> None:
+        if fresh == self._fresh:
+            return
+        for i, (now_fresh, was) in enumerate(zip(fresh, self._fresh)):
+            if now_fresh == was:
+                continue
+            if now_fresh:
                 self.event(EventCode.RESUMED, f"vehicle {i}: telemetry fresh, measured")
             elif self._ever_fresh[i]:
                 self.event(EventCode.STALE, f"vehicle {i}: telemetry stale, not measured", Level.WARNING)
-        self._ever_fresh |= fresh
-        self._fresh = fresh.copy()
+            self._ever_fresh[i] = self._ever_fresh[i] or now_fresh
+        self._fresh = fresh
 
     def _deliver(self, now: float) -> None:
         q = self._queue
@@ -355,27 +404,27 @@ class GroundSensors:
         o = self.opts
         clock_period = None if o.clock_hz is None else 1.0 / o.clock_hz
         pose_period = 1.0 / o.pose_hz
-        next_clock = next_pose = 0.0
+        next_clock = next_pose = next_service = 0.0
         next_stats = o.stats_period_s
         t_end = math.inf if o.duration_s is None else o.duration_s
         while not self._stop.is_set():
             now = self.now()
             if now >= t_end:
                 break
-            for lk in self.links:
-                if lk.open(now):
-                    lk.service(now)
-            deadlines = [next_pose, next_stats, t_end, now + 0.02]
+            if now >= next_service:
+                self._service_links(now)
+                next_service = now + self.SERVICE_PERIOD_S * o.speedup
+            deadlines = [next_stats, t_end, next_service]
             if clock_period is not None:
                 deadlines.append(next_clock)
-            if self.grid.next is not None:
-                deadlines.append(self.grid.next + o.hold_s)
-            if self._queue:
-                deadlines.append(self._queue[0][0])
+            if self.origin is not None:  # no measurements nor poses before the shared frame is known
+                deadlines.append(next_pose)
+                if self.grid.next is not None:
+                    deadlines.append(self.grid.next + o.hold_s)
+                if self._queue:
+                    deadlines.append(self._queue[0][0])
             wait = (min(deadlines) - now) / o.speedup
-            before = self.counts["telemetry"].copy()
             self._read_links(max(0.0, wait))
-            self._t_rx[self.counts["telemetry"] != before] = self.now()
             now = self.now()
             if self.origin is not None:
                 self._measure(now)

@@ -6,6 +6,7 @@ exposures GroundSensors publishes against SensorModel.sample_wire on the numpy p
 
 from __future__ import annotations
 
+import dataclasses
 import types
 
 import numpy as np
@@ -141,9 +142,12 @@ def _attq(boot_ms, q, w):
                                  q4=q[3], rollspeed=w[0], pitchspeed=w[1], yawspeed=w[2])
 
 
-@pytest.fixture
-def sensors():
+@pytest.fixture(params=["exact", "noisy"])
+def sensors(request):
     sc = load_scenario("pyramid5")
+    if request.param == "noisy":  # every branch of the model: noise, field of view, max range, dropout
+        sc = dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, bearing_noise_deg=0.5, range_noise_m=0.02,
+                                                                 fov_deg=150.0, max_range_m=3.0, dropout=0.1))
     sink = []
     origin = Geodetic(47.397742, 8.545594, 488.0)
     opts = SensorsOptions(scenario=sc, vehicles={i: f"udpout:127.0.0.1:{9 + i}" for i in range(sc.n)}, origin=origin,
@@ -209,7 +213,7 @@ def test_exposures_equal_sample_wire_on_the_numpy_poses(sensors):
         real_expose(due, t_s, now)
         if len(gs._queue) > n_q:
             _, obs, cams, rngs = gs._queue[-1]
-            fresh = (st != tracks.UNAVAILABLE) & (now - gs._t_rx <= gs.opts.stale_after_s)
+            fresh = (st != tracks.UNAVAILABLE) & (now - np.array(gs._t_rx) <= gs.opts.stale_after_s)
             ref = ref_model.sample_wire(t_s, p, R, gs.grid.seq[obs].tolist(), agents=np.array(obs), valid=fresh)
             captured.append((cams, rngs, ref))
 
@@ -237,3 +241,6 @@ def test_exposures_equal_sample_wire_on_the_numpy_poses(sensors):
                 assert isinstance(m, Range)
                 np.testing.assert_allclose(m.r_m, r.r_m, rtol=0, atol=TOL)
     assert gs.model.counts == ref_model.counts
+    if gs.model.spec.dropout > 0:
+        c = ref_model.counts
+        assert min(c["camera_out_of_view"], c["out_of_range"], c["camera_dropped"], c["range_dropped"]) > 0, c

@@ -10,11 +10,14 @@ Used by the stub's truth sensors (sitl/sensors.py) and the ground station's tele
 
 from __future__ import annotations
 
+import math
+import struct
 
 import numpy as np
 
 from controllers import measurement
 from controllers.measurement import exposure_quats, sensor_pairs
+from controllers.so3_rows import rows_to_quat
 
 from .measurements import CAMERA_PAIR_BYTES, MEAS_BODY, MEAS_PREFIX, RANGE_PAIR_BYTES, T_WALL
 from .schema import MAGIC, SCHEMA_VERSION, Camera, MsgType, Range
@@ -22,6 +25,7 @@ from .schema import MAGIC, SCHEMA_VERSION, Camera, MsgType, Range
 __all__ = ["SensorModel", "CameraGrid", "T_WALL"]
 
 _PREFIX, _T_WALL = MEAS_PREFIX, T_WALL
+_Q4 = struct.Struct("<4d")
 _PAIR_BYTES = {MsgType.CAMERA: CAMERA_PAIR_BYTES, MsgType.RANGE: RANGE_PAIR_BYTES}
 
 
@@ -45,6 +49,8 @@ class SensorModel:
         self.counts = {"samples": 0, "camera_out_of_view": 0, "out_of_range": 0, "camera_dropped": 0, "range_dropped": 0}
         self._std_b = _T_WALL.pack(float(self.sigma_rad))  # one f64 of every Camera std column
         self._std_r = _T_WALL.pack(float(self.sigma_m))
+        # the pairs and each observer's slice of them as ints (the float path)
+        self._i_list, self._j_list, self._bounds_list = self.i.tolist(), self.j.tolist(), self.bounds.tolist()
 
     def pairs_of(self, agents: np.ndarray) -> np.ndarray:
         """Indices of the pairs observed by `agents` (sorted ids), in pair order. -> (P',) int"""
@@ -103,6 +109,51 @@ class SensorModel:
         ext = [q[32 * m:32 * m + 32] for m in range(len(agents))]
         return (self._wire(MsgType.CAMERA, agents, seqs, t_sim, cam_ok, b, 3, self._std_b, jj, sub_bounds, ext),
                 self._wire(MsgType.RANGE, agents, seqs, t_sim, rng_ok, r, 1, self._std_r, jj, sub_bounds))
+
+    def sample_wire_floats(self, t_sim: float, p_ned, R_ned_body, seqs: list, agents: list, valid):
+        """`sample_wire` (agents given, `valid` given) in Python floats, for a few observers at a
+        time: the same draws, counts and payloads (bearings, ranges and attitudes equal to round-
+        off; tests/test_pose_tracks_floats.py). p_ned[i] (3,) and R_ned_body[i] (3 x 3 nested)
+        indexable by vehicle id (only the observers' and their observed vehicles' are read);
+        agents sorted ids, seqs one per agent; valid[i] bool."""
+        b, i_all, j_all = self._bounds_list, self._i_list, self._j_list
+        ii, jj, ends = [], [], []
+        for a in agents:
+            ii += i_all[b[a]:b[a + 1]]
+            jj += j_all[b[a]:b[a + 1]]
+            ends.append(len(ii))
+        bs, rs, cam_ok, rng_ok, in_range, in_view = measurement.measure_floats(p_ned, R_ned_body, ii, jj, self.spec, self.rng)
+        pair_ok = [bool(valid[i]) and bool(valid[j]) for i, j in zip(ii, jj)]
+        P, P_ok = len(ii), sum(pair_ok)
+        c = self.counts
+        c["samples"] += 1
+        c["stale_pairs"] = c.get("stale_pairs", 0) + P - P_ok
+        in_range = [x and ok for x, ok in zip(in_range, pair_ok)]
+        cam_ok = [x and ok for x, ok in zip(cam_ok, pair_ok)]
+        rng_ok = [x and ok for x, ok in zip(rng_ok, pair_ok)]
+        c["out_of_range"] += P_ok - sum(in_range)
+        c["camera_out_of_view"] += sum(r and not v for r, v in zip(in_range, in_view))
+        c["camera_dropped"] += sum(r and v and not k for r, v, k in zip(in_range, in_view, cam_ok))
+        c["range_dropped"] += sum(r and not k for r, k in zip(in_range, rng_ok))
+        cams, rngs = [], []
+        pack, lo = _PREFIX.pack, 0
+        for m, a in enumerate(agents):
+            hi = ends[m]
+            w, x, y, z = rows_to_quat(R_ned_body[a])
+            s = math.sqrt(w * w + x * x + y * y + z * z)  # exposure_quats: exactly unit in f64
+            tail = _Q4.pack(w / s, x / s, y / s, z / s)
+            kc = [k for k in range(lo, hi) if cam_ok[k]]
+            vals = struct.pack(f"<{3 * len(kc)}d", *(v for k in kc for v in bs[k]))
+            ids = struct.pack(f"<{len(kc)}H", *(jj[k] for k in kc))
+            cams.append((pack(MAGIC, SCHEMA_VERSION, MsgType.CAMERA, MEAS_BODY + CAMERA_PAIR_BYTES * len(kc) + len(tail),
+                              int(a), len(kc), seqs[m], t_sim), b"".join((vals, self._std_b * len(kc), ids, tail))))
+            kr = [k for k in range(lo, hi) if rng_ok[k]]
+            vals = struct.pack(f"<{len(kr)}d", *(rs[k] for k in kr))
+            ids = struct.pack(f"<{len(kr)}H", *(jj[k] for k in kr))
+            rngs.append((pack(MAGIC, SCHEMA_VERSION, MsgType.RANGE, MEAS_BODY + RANGE_PAIR_BYTES * len(kr), int(a), len(kr),
+                              seqs[m], t_sim), b"".join((vals, self._std_r * len(kr), ids))))
+            lo = hi
+        return cams, rngs
 
     def _wire(self, msg_type: int, agents, seqs: list, t_sim: float, ok: np.ndarray, values: np.ndarray, width: int,
               std_bytes: bytes, jj: np.ndarray, bounds: np.ndarray, ext: list[bytes] | None = None) -> list[tuple[bytes, bytes]]:

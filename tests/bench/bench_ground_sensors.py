@@ -7,8 +7,9 @@ as in a flight (50 Hz GLOBAL_POSITION_INT + ATTITUDE_QUATERNION per vehicle, 30 
 cameras) and publishes on a real zenoh router in this process, which counts its Camera messages.
 Rounds alternate the trees (ABBA...), each a fresh stub + sensors pair; a round measures the
 sensors process's CPU (d(utime + stime) / d(wall) from /proc) after a warm-up. Printed per size
-and tree: CPU % of a core (mean and range over rounds), cameras/s, CPU per exposure, and the
-ratio NEW/OLD.
+and tree: CPU % of a core (mean and range over rounds), cameras/s received (n x 30 when every
+vehicle is fresh; the share of stale exposures comes from the process's --json counters), CPU
+per published camera, and the ratio NEW/OLD.
 
     .venv/bin/python tests/bench/bench_ground_sensors.py [--ab REF] [--sizes 4,16] [--rounds 2] [--seconds 10]
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -112,7 +114,7 @@ def one_round(tree: Path, scen: str, n: int, hub, ep: str, warmup: float, second
                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
             procs.append(sitl)
             assert sitl.stdout.readline().startswith("swarm-sitl: ready")
-            argv = [sys.executable, "-m", "swarm_bridge.cli", "sensors", scen, "--zenoh-connect", ep, "--run-id", run]
+            argv = [sys.executable, "-m", "swarm_bridge.cli", "sensors", scen, "--zenoh-connect", ep, "--run-id", run, "--json"]
             for i in range(n):
                 argv += ["--vehicle", f"{i}=udpout:127.0.0.1:{base + i}"]
             gs = subprocess.Popen(argv, cwd=tree, env=dict(os.environ, PYTHONPATH=str(tree)), stdout=subprocess.PIPE,
@@ -125,9 +127,13 @@ def one_round(tree: Path, scen: str, n: int, hub, ep: str, warmup: float, second
             time.sleep(seconds)
             c1, dt = cpu_s(gs.pid), time.monotonic() - t0
             cams = len(sub.drain())
+            os.killpg(gs.pid, signal.SIGTERM)
+            out = gs.communicate(timeout=20)[0].strip().splitlines()
+            st = json.loads(out[-1]) if out else {}
     finally:
         _stop(procs)
-    return {"cpu": (c1 - c0) / dt, "cams": cams / dt}
+    stale = sum(st.get("stale", [0])) / max(1, sum(st.get("exposures", [0])))
+    return {"cpu": (c1 - c0) / dt, "cams": cams / dt, "stale": stale}
 
 
 def main() -> None:
@@ -155,10 +161,10 @@ def main() -> None:
                 for label in (order if r % 2 == 0 else order[::-1]):
                     res = one_round(trees[label], scen, n, hub, ep, a.warmup, a.seconds)
                     results.setdefault((n, label), []).append(res)
-                    print(f"  n={n:3d} {label} round {r}: CPU {100 * res['cpu']:5.1f} % core, cameras {res['cams']:6.1f}/s",
-                          flush=True)
+                    print(f"  n={n:3d} {label} round {r}: CPU {100 * res['cpu']:5.1f} % core, cameras {res['cams']:6.1f}/s "
+                          f"(of {n * 30}/s), stale exposures {100 * res['stale']:.1f} % of the run's", flush=True)
         print(f"load average {os.getloadavg()[0]:.2f}")
-        print(f"{'n':>4} {'tree':4} {'CPU % core':>18} {'cameras/s':>10} {'CPU us/exposure':>16}")
+        print(f"{'n':>4} {'tree':4} {'CPU % core':>18} {'cameras/s':>10} {'CPU us/camera':>16}")
         for n in sizes:
             per_exp = {}
             for label in trees:
