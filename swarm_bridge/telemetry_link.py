@@ -5,12 +5,26 @@ sees it: GLOBAL_POSITION_INT, ATTITUDE_QUATERNION and HOME_POSITION at the rates
 from __future__ import annotations
 
 import math
+import time
 
+from .mavlink_fast import rx_record_class, split_frames
 from .mavlink_link import mavlink, use_mavlink2
 
 
 GCS_SYSID, GCS_COMPID = 255, 190  # MAVLink's usual ground-station ids (QGroundControl, MAVSDK)
 _MSG_GPI, _MSG_ATTQ, _MSG_HOME = 33, 31, 242
+# the two streams read at 50 Hz per vehicle, read without pymavlink's objects on UDP links: msg id ->
+# (payload struct, crc_extra byte) for split_frames, and the record type (rx_record_class: the
+# fields and header pymavlink's decode gives, by the same names)
+_FAST_CLASSES = (mavlink.MAVLink_global_position_int_message, mavlink.MAVLink_attitude_quaternion_message)
+_FAST_RX = {c.id: (c.unpacker, bytes((c.crc_extra,))) for c in _FAST_CLASSES}
+_RX_RECORD = {c.id: rx_record_class(c) for c in _FAST_CLASSES}
+_new_tuple = tuple.__new__
+# the other messages this link reads (HEARTBEAT, COMMAND_ACK, HOME_POSITION): frames of any other id
+# are skipped before their CRC and decode
+_WANTED = frozenset({0, 77, _MSG_HOME})
+
+
 class TelemetryLink:
     """One vehicle's MAVLink link, as a ground station (255/190): 1 Hz HEARTBEAT (MAV_TYPE_GCS),
     streams asked for with MAV_CMD_SET_MESSAGE_INTERVAL (re-asked until acknowledged, and again when
@@ -24,6 +38,7 @@ class TelemetryLink:
         self.url = url
         self.rates_hz = dict(rates_hz)
         self.conn = None
+        self._udp = None  # the socket of a UDP link (read datagram by datagram)
         self.target_system = 0
         self.target_component = 0
         self.acked: set[int] = set()
@@ -47,9 +62,11 @@ class TelemetryLink:
             return False
         self._t_open_try = now
         try:
-            self.conn = use_mavlink2().mavlink_connection(self.url, source_system=GCS_SYSID, source_component=GCS_COMPID,
+            mavutil = use_mavlink2()
+            self.conn = mavutil.mavlink_connection(self.url, source_system=GCS_SYSID, source_component=GCS_COMPID,
                                                    dialect="common", autoreconnect=False)
             self.conn.mav.robust_parsing = True
+            self._udp = self.conn.port if isinstance(self.conn, mavutil.mavudp) else None
             self.open_error = None
         except Exception as e:  # refused TCP, bad URL: pymavlink raises bare OS / Value errors
             self.open_error = f"{type(e).__name__}: {e}"
@@ -67,6 +84,7 @@ class TelemetryLink:
             except Exception:
                 pass
             self.conn = None
+            self._udp = None
 
     def service(self, now: float) -> None:
         """Heartbeat and (re)requests; call every loop (cheap when nothing is due)."""
@@ -100,9 +118,18 @@ class TelemetryLink:
             pass  # a TCP peer gone or a UDP port not there yet: the heartbeat retries
 
     def poll(self) -> list:
+        """Everything pending, decoded (the vehicle's messages; HEARTBEATs, COMMAND_ACKs and
+        BAD_DATA are handled here). UDP links are read datagram by datagram: the unsigned
+        GLOBAL_POSITION_INT / ATTITUDE_QUATERNION frames (the 50 Hz streams) into records
+        (mavlink_fast: pymavlink's length and CRC checks, the same fields by the same names), the
+        HEARTBEAT / COMMAND_ACK / HOME_POSITION frames and anything unparseable by pymavlink,
+        before the records of the same datagram; frames of other messages are skipped unread."""
         out = []
         c = self.conn
         if c is None:
+            return out
+        if self._udp is not None:
+            self._poll_udp(c, out)
             return out
         for _ in range(10000):
             try:
@@ -111,29 +138,60 @@ class TelemetryLink:
                 break
             if m is None:
                 break
-            t = m.get_type()
-            if t == "BAD_DATA":
-                self.bad_data += 1
-                continue
-            self.received += 1
-            if t == "HEARTBEAT":
-                if m.autopilot == mavlink.MAV_AUTOPILOT_INVALID or m.type == mavlink.MAV_TYPE_GCS:
-                    continue  # a GCS or companion on a shared link, not the vehicle
-                if not self.target_system:
-                    self.target_system, self.target_component = m.get_srcSystem(), m.get_srcComponent()
-                continue
-            if self.target_system and m.get_srcSystem() != self.target_system:
-                continue
-            if t == "COMMAND_ACK" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and m.result == 0:
-                # an ACK does not say which message: count the requests acknowledged in order
-                pending = [k for k in self.rates_hz if k not in self.acked]
-                if pending:
-                    self.acked.add(pending[0])
-                continue
-            if t == "HOME_POSITION":
-                self.home_seen = True
-            msg_id = m.get_msgId()
-            if msg_id in self._count:
-                self._count[msg_id] += 1
-            out.append(m)
+            self._accept(m, out)
         return out
+
+    def _poll_udp(self, c, out: list) -> None:
+        sock, server, mav = self._udp, c.udp_server, c.mav
+        for _ in range(10000):
+            try:
+                data, addr = sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # ECONNREFUSED from an earlier send to a port not up yet, etc.
+                break
+            if server:  # udpin: replies go to every client heard (as mavudp.recv does)
+                c.clients.add(addr)
+                c.clients_last_alive[addr] = time.time()
+            starts: list[int] = []
+            fast, rest, bad = split_frames(data, _WANTED, _FAST_RX, starts)
+            self.bad_data += bad  # a 50 Hz frame with a bad CRC (pymavlink's BAD_DATA)
+            if rest:  # HEARTBEAT, COMMAND_ACK, HOME_POSITION or what did not parse: pymavlink's, first
+                try:
+                    msgs = mav.parse_buffer(rest) or ()
+                except Exception:  # robust_parsing returns BAD_DATA; anything else is counted too
+                    self.bad_data += 1
+                    mav.buf = bytearray()
+                    mav.buf_index = 0
+                    msgs = ()
+                for m in msgs:
+                    self._accept(m, out)
+            for (msg_id, sysid, compid, fields), k in zip(fast, starts):
+                self._accept(_new_tuple(_RX_RECORD[msg_id], fields + (data[k + 4], sysid, compid)), out)
+
+    def _accept(self, m, out: list) -> None:
+        t = m.get_type()
+        if t == "BAD_DATA":
+            self.bad_data += 1
+            return
+        self.received += 1
+        if t == "HEARTBEAT":
+            if m.autopilot == mavlink.MAV_AUTOPILOT_INVALID or m.type == mavlink.MAV_TYPE_GCS:
+                return  # a GCS or companion on a shared link, not the vehicle
+            if not self.target_system:
+                self.target_system, self.target_component = m.get_srcSystem(), m.get_srcComponent()
+            return
+        if self.target_system and m.get_srcSystem() != self.target_system:
+            return
+        if t == "COMMAND_ACK" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and m.result == 0:
+            # an ACK does not say which message: count the requests acknowledged in order
+            pending = [k for k in self.rates_hz if k not in self.acked]
+            if pending:
+                self.acked.add(pending[0])
+            return
+        if t == "HOME_POSITION":
+            self.home_seen = True
+        msg_id = m.get_msgId()
+        if msg_id in self._count:
+            self._count[msg_id] += 1
+        out.append(m)

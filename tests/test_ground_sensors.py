@@ -366,3 +366,53 @@ def test_pose_message_round_trip_and_validation():
             decode(bad.encode(), 5)
     with pytest.raises(SchemaError):
         decode(buf[:-1], 5)
+
+
+def test_telemetry_link_udp_fast_path_reads_what_pymavlink_reads():
+    """GLOBAL_POSITION_INT / ATTITUDE_QUATERNION frames are read into records (mavlink_fast),
+    HEARTBEAT / COMMAND_ACK / HOME_POSITION by pymavlink (first in their datagram), others skipped:
+    the same messages, fields and counts as pymavlink's parser."""
+    import socket
+
+    from swarm_bridge.mavlink_link import use_mavlink2
+
+    mavutil = use_mavlink2()
+    mav = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    gpi = mav.global_position_int_encode(1234, 473977420, 85455940, 488123, 1500, -20, 35, -7, 9000)
+    attq = mav.attitude_quaternion_encode(1240, 0.9, 0.1, -0.2, 0.37, 0.01, -0.02, 0.5)
+    attq_zero = mav.attitude_quaternion_encode(1260, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # trailing zeros cut
+    att = mav.attitude_encode(1250, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0)  # not read: skipped
+    home = mav.home_position_encode(473977420, 85455940, 488000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)
+    hb = mav.heartbeat_encode(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4)
+    frames = {name: m.pack(mav) for name, m in (("gpi", gpi), ("attq", attq), ("attq0", attq_zero), ("hb", hb),
+                                                           ("att", att), ("home", home))}
+    bad = bytearray(frames["gpi"])
+    bad[-1] ^= 0xFF
+    datagrams = [frames["gpi"], frames["gpi"] + frames["attq"], frames["hb"] + frames["gpi"], frames["attq0"], bytes(bad),
+                 frames["attq"] + bytes(bad), frames["att"] + frames["home"] + frames["gpi"]]
+    base = free_udp_base(1)
+    link = TelemetryLink(f"udpin:127.0.0.1:{base}", {33: 50.0, 31: 50.0})
+    assert link.open(0.0) and link._udp is not None
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        got = []
+        for d in datagrams:
+            tx.sendto(d, ("127.0.0.1", base))
+            deadline = time.monotonic() + 2.0
+            before = (len(got), link.bad_data, link.received)
+            while (len(got), link.bad_data, link.received) == before and time.monotonic() < deadline:
+                got += link.poll()
+                time.sleep(0.002)
+    finally:
+        tx.close()
+        link.close()
+    ref = mavutil.mavlink.MAVLink(None)
+    ref.robust_parsing = True
+    read = ("GLOBAL_POSITION_INT", "ATTITUDE_QUATERNION", "HOME_POSITION")
+    want = [m for d in datagrams for m in ref.parse_buffer(d) or () if m.get_type() in read]
+    assert link.bad_data == 2 and link.received == len(want) + 1  # + the HEARTBEAT
+    assert [m.get_type() for m in got] == [m.get_type() for m in want] and len(got) == 8
+    for m, r in zip(got, want):
+        assert (m.get_msgId(), m.get_srcSystem(), m.get_srcComponent()) == (r.get_msgId(), r.get_srcSystem(), r.get_srcComponent())
+        assert {k: getattr(m, k) for k in r.fieldnames} == {k: getattr(r, k) for k in r.fieldnames}
+    assert any(type(m).__module__ != type(want[0]).__module__ for m in got)  # the fast path was taken
