@@ -38,7 +38,10 @@ def _wait_gone(pid: int, timeout: float = 5.0) -> bool:
 
 
 def test_ready_line_and_sigint_stop(tmp_path):
+    # Python raises KeyboardInterrupt only if SIGINT was not ignored when it started (a test run
+    # launched in the background by a non-interactive shell ignores it): install the handler
     code = ("import signal, sys, time\n"
+            "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
             "print('hello: ready', flush=True)\n"
             "try:\n    time.sleep(60)\nexcept KeyboardInterrupt:\n    print('bye', flush=True); sys.exit(0)\n")
     with Supervisor(tmp_path) as sup:
