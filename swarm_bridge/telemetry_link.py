@@ -39,6 +39,8 @@ class TelemetryLink:
         self.rates_hz = dict(rates_hz)
         self.conn = None
         self._udp = None  # the socket of a UDP link (read datagram by datagram)
+        self._tcp = None  # the socket of a TCP link (read as a byte stream, frames split here)
+        self._tail = b""  # a TCP link's bytes of a frame not complete yet
         self.target_system = 0
         self.target_component = 0
         self.acked: set[int] = set()
@@ -67,6 +69,8 @@ class TelemetryLink:
                                                    dialect="common", autoreconnect=False)
             self.conn.mav.robust_parsing = True
             self._udp = self.conn.port if isinstance(self.conn, mavutil.mavudp) else None
+            self._tcp = self.conn.port if isinstance(self.conn, mavutil.mavtcp) else None
+            self._tail = b""
             self.open_error = None
         except Exception as e:  # refused TCP, bad URL: pymavlink raises bare OS / Value errors
             self.open_error = f"{type(e).__name__}: {e}"
@@ -84,7 +88,7 @@ class TelemetryLink:
             except Exception:
                 pass
             self.conn = None
-            self._udp = None
+            self._udp = self._tcp = None
 
     def service(self, now: float) -> None:
         """Heartbeat and (re)requests; call every loop (cheap when nothing is due)."""
@@ -119,7 +123,9 @@ class TelemetryLink:
 
     def poll(self) -> list:
         """Everything pending, decoded (the vehicle's messages; HEARTBEATs, COMMAND_ACKs and
-        BAD_DATA are handled here). UDP links are read datagram by datagram: the unsigned
+        BAD_DATA are handled here). UDP links are read datagram by datagram, TCP links as a stream
+        cut into whole frames (a partial one kept for the next read; from a byte that does not
+        start a MAVLink 2 frame on, pymavlink's parser reads until it holds nothing): the unsigned
         GLOBAL_POSITION_INT / ATTITUDE_QUATERNION frames (the 50 Hz streams) into records
         (mavlink_fast: pymavlink's length and CRC checks, the same fields by the same names), the
         HEARTBEAT / COMMAND_ACK / HOME_POSITION frames and anything unparseable by pymavlink,
@@ -130,6 +136,9 @@ class TelemetryLink:
             return out
         if self._udp is not None:
             self._poll_udp(c, out)
+            return out
+        if self._tcp is not None:
+            self._poll_tcp(c, out)
             return out
         for _ in range(10000):
             try:
@@ -153,21 +162,64 @@ class TelemetryLink:
             if server:  # udpin: replies go to every client heard (as mavudp.recv does)
                 c.clients.add(addr)
                 c.clients_last_alive[addr] = time.time()
-            starts: list[int] = []
-            fast, rest, bad = split_frames(data, _WANTED, _FAST_RX, starts)
-            self.bad_data += bad  # a 50 Hz frame with a bad CRC (pymavlink's BAD_DATA)
-            if rest:  # HEARTBEAT, COMMAND_ACK, HOME_POSITION or what did not parse: pymavlink's, first
+            self._frames(data, mav, out)
+
+    def _poll_tcp(self, c, out: list) -> None:
+        mav = c.mav
+        for _ in range(10000):
+            try:
+                data = self._tcp.recv(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # reset by the peer: as recv_msg, the next poll tries again
+                break
+            if not data:  # EOF: pymavlink's handling (it reconnects)
                 try:
-                    msgs = mav.parse_buffer(rest) or ()
-                except Exception:  # robust_parsing returns BAD_DATA; anything else is counted too
-                    self.bad_data += 1
-                    mav.buf = bytearray()
-                    mav.buf_index = 0
-                    msgs = ()
-                for m in msgs:
-                    self._accept(m, out)
-            for (msg_id, sysid, compid, fields), k in zip(fast, starts):
-                self._accept(_new_tuple(_RX_RECORD[msg_id], fields + (data[k + 4], sysid, compid)), out)
+                    c.handle_eof()
+                except OSError:
+                    pass
+                self._tcp, self._tail = c.port, b""
+                break
+            if mav.buf_len():  # pymavlink holds part of a frame: it reads on until it holds none
+                self._parse(mav, data, out)
+                continue
+            buf = self._tail + data if self._tail else data
+            k, n = 0, len(buf)
+            while k + 10 <= n and buf[k] == 0xFD:  # whole MAVLink 2 frames
+                size = 12 + buf[k + 1] + (13 if buf[k + 2] & 1 else 0)
+                if k + size > n:
+                    break
+                k += size
+            if k < n and buf[k] != 0xFD:  # not a MAVLink 2 frame start: pymavlink from there
+                self._tail, tail_for_pymavlink = b"", buf[k:]
+            else:
+                self._tail, tail_for_pymavlink = buf[k:], b""
+            if k:
+                self._frames(buf[:k], mav, out)
+            if tail_for_pymavlink:
+                self._parse(mav, tail_for_pymavlink, out)
+
+    def _frames(self, data: bytes, mav, out: list) -> None:
+        """Whole frames: the 50 Hz streams into records, HEARTBEAT / COMMAND_ACK / HOME_POSITION and
+        what does not parse through pymavlink (first), others skipped."""
+        starts: list[int] = []
+        fast, rest, bad = split_frames(data, _WANTED, _FAST_RX, starts)
+        self.bad_data += bad  # a 50 Hz frame with a bad CRC (pymavlink's BAD_DATA)
+        if rest:
+            self._parse(mav, rest, out)
+        for (msg_id, sysid, compid, fields), k in zip(fast, starts):
+            self._accept(_new_tuple(_RX_RECORD[msg_id], fields + (data[k + 4], sysid, compid)), out)
+
+    def _parse(self, mav, data: bytes, out: list) -> None:
+        try:
+            msgs = mav.parse_buffer(data) or ()
+        except Exception:  # robust_parsing returns BAD_DATA; anything else is counted too
+            self.bad_data += 1
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            return
+        for m in msgs:
+            self._accept(m, out)
 
     def _accept(self, m, out: list) -> None:
         t = m.get_type()

@@ -368,12 +368,9 @@ def test_pose_message_round_trip_and_validation():
         decode(buf[:-1], 5)
 
 
-def test_telemetry_link_udp_fast_path_reads_what_pymavlink_reads():
-    """GLOBAL_POSITION_INT / ATTITUDE_QUATERNION frames are read into records (mavlink_fast),
-    HEARTBEAT / COMMAND_ACK / HOME_POSITION by pymavlink (first in their datagram), others skipped:
-    the same messages, fields and counts as pymavlink's parser."""
-    import socket
-
+def _telemetry_frames():
+    """Frames pymavlink packs (system 1): the 50 Hz streams, one with trailing zeros, a HEARTBEAT,
+    a HOME_POSITION, an ATTITUDE (not read) and a GLOBAL_POSITION_INT with a bad CRC."""
     from swarm_bridge.mavlink_link import use_mavlink2
 
     mavutil = use_mavlink2()
@@ -385,34 +382,101 @@ def test_telemetry_link_udp_fast_path_reads_what_pymavlink_reads():
     home = mav.home_position_encode(473977420, 85455940, 488000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)
     hb = mav.heartbeat_encode(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4)
     frames = {name: m.pack(mav) for name, m in (("gpi", gpi), ("attq", attq), ("attq0", attq_zero), ("hb", hb),
-                                                           ("att", att), ("home", home))}
+                                                ("att", att), ("home", home))}
     bad = bytearray(frames["gpi"])
     bad[-1] ^= 0xFF
-    datagrams = [frames["gpi"], frames["gpi"] + frames["attq"], frames["hb"] + frames["gpi"], frames["attq0"], bytes(bad),
-                 frames["attq"] + bytes(bad), frames["att"] + frames["home"] + frames["gpi"]]
-    base = free_udp_base(1)
-    link = TelemetryLink(f"udpin:127.0.0.1:{base}", {33: 50.0, 31: 50.0})
-    assert link.open(0.0) and link._udp is not None
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        got = []
-        for d in datagrams:
-            tx.sendto(d, ("127.0.0.1", base))
-            deadline = time.monotonic() + 2.0
-            before = (len(got), link.bad_data, link.received)
-            while (len(got), link.bad_data, link.received) == before and time.monotonic() < deadline:
-                got += link.poll()
-                time.sleep(0.002)
-    finally:
-        tx.close()
-        link.close()
+    frames["bad"] = bytes(bad)
+    return mavutil, frames
+
+
+def _same_as_pymavlink(mavutil, link, got, stream: bytes, n_msgs: int, n_bad: int):
     ref = mavutil.mavlink.MAVLink(None)
     ref.robust_parsing = True
     read = ("GLOBAL_POSITION_INT", "ATTITUDE_QUATERNION", "HOME_POSITION")
-    want = [m for d in datagrams for m in ref.parse_buffer(d) or () if m.get_type() in read]
-    assert link.bad_data == 2 and link.received == len(want) + 1  # + the HEARTBEAT
-    assert [m.get_type() for m in got] == [m.get_type() for m in want] and len(got) == 8
+    parsed = ref.parse_buffer(stream) or ()
+    want = [m for m in parsed if m.get_type() in read]
+    if n_bad is None:  # a stream: as many BAD_DATA as pymavlink's parser of it reports
+        n_bad = sum(m.get_type() == "BAD_DATA" for m in parsed)
+        assert n_bad > 0
+    # every message the link returned, + the HEARTBEAT it keeps; other types only where pymavlink
+    # read the stream (the fast path skips them unread)
+    assert link.bad_data == n_bad and link.received == len(got) + 1
+    # the 50 Hz streams in stream order; HOME_POSITION may come ahead of them within one read
+    got = [m for m in got if m.get_type() in read[:2]] + [m for m in got if m.get_type() == read[2]]
+    want = [m for m in want if m.get_type() in read[:2]] + [m for m in want if m.get_type() == read[2]]
+    assert [m.get_type() for m in got] == [m.get_type() for m in want] and len(got) == n_msgs
     for m, r in zip(got, want):
         assert (m.get_msgId(), m.get_srcSystem(), m.get_srcComponent()) == (r.get_msgId(), r.get_srcSystem(), r.get_srcComponent())
         assert {k: getattr(m, k) for k in r.fieldnames} == {k: getattr(r, k) for k in r.fieldnames}
     assert any(type(m).__module__ != type(want[0]).__module__ for m in got)  # the fast path was taken
+
+
+def _poll_until(link, got, before_fn, timeout=2.0):
+    deadline = time.monotonic() + timeout
+    before = before_fn()
+    while before_fn() == before and time.monotonic() < deadline:
+        got += link.poll()
+        time.sleep(0.002)
+
+
+def test_telemetry_link_udp_fast_path_reads_what_pymavlink_reads():
+    """GLOBAL_POSITION_INT / ATTITUDE_QUATERNION frames are read into records (mavlink_fast),
+    HEARTBEAT / COMMAND_ACK / HOME_POSITION by pymavlink (first in their datagram), others skipped:
+    the same messages, fields and counts as pymavlink's parser."""
+    import socket
+
+    mavutil, f = _telemetry_frames()
+    datagrams = [f["gpi"], f["gpi"] + f["attq"], f["hb"] + f["gpi"], f["attq0"], f["bad"], f["attq"] + f["bad"],
+                 f["att"] + f["home"] + f["gpi"]]
+    base = free_udp_base(1)
+    link = TelemetryLink(f"udpin:127.0.0.1:{base}", {33: 50.0, 31: 50.0})
+    assert link.open(0.0) and link._udp is not None
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    got = []
+    try:
+        for d in datagrams:
+            tx.sendto(d, ("127.0.0.1", base))
+            _poll_until(link, got, lambda: (len(got), link.bad_data, link.received))
+    finally:
+        tx.close()
+        link.close()
+    _same_as_pymavlink(mavutil, link, got, b"".join(datagrams), 8, 2)
+
+
+def test_telemetry_link_tcp_stream_cut_anywhere_reads_what_pymavlink_reads():
+    """A TCP link's stream in chunks cut at every kind of place (inside a header, a payload, a
+    CRC), with a MAVLink 1 frame and garbage bytes that pymavlink resynchronizes over: the same
+    messages and fields as pymavlink's parser of the whole stream."""
+    import socket
+
+    mavutil, f = _telemetry_frames()
+    mav1 = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    mav1.WIRE_PROTOCOL_VERSION = "1.0"
+    v1 = mavutil.mavlink.MAVLink_attitude_message(1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(mav1, force_mavlink1=True)
+    stream = b"".join([f["hb"], f["gpi"], f["attq"], f["att"], f["attq0"], f["home"], v1, b"\x00\x13\x37", f["gpi"],
+                       f["attq"], f["gpi"], f["attq"], f["attq0"]] + [f["gpi"], f["attq"]] * 20)
+    rng = np.random.default_rng(5)
+    cuts = sorted(set(rng.integers(1, len(stream), 60).tolist()) | {3, 11, 40})
+    chunks = [stream[a:b] for a, b in zip([0, *cuts], [*cuts, len(stream)])]
+    srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    link = TelemetryLink(f"tcp:127.0.0.1:{srv.getsockname()[1]}", {33: 50.0, 31: 50.0})
+    got = []
+    try:
+        assert link.open(0.0) and link._tcp is not None
+        peer, _ = srv.accept()
+        peer.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        for c in chunks:
+            peer.sendall(c)
+            time.sleep(0.001)
+            got += link.poll()
+        deadline = time.monotonic() + 2.0
+        while len(got) < 5 + 4 + 40 and time.monotonic() < deadline:
+            got += link.poll()
+            time.sleep(0.002)
+        peer.close()
+    finally:
+        link.close()
+        srv.close()
+    _same_as_pymavlink(mavutil, link, got, stream, 5 + 4 + 40, None)
