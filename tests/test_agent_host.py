@@ -313,11 +313,12 @@ def test_auto_agents_per_process():
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("clock", [True, False], ids=["sim-clock", "wall-clock"])
 def test_a_long_collection_at_loop_entry_is_not_a_stale_failsafe(monkeypatch, clock):
-    """The collection before the control loop holds the GIL (here 0.4 s, longer than the 0.17 s
-    staleness bound): the camera callbacks queued meanwhile have not run when the loop starts.
-    The agent must let them in before its first tick, so no tick is stale and no STALE edge is
-    raised; the world kept publishing throughout."""
+    """The collection before the control loop holds the GIL (here 0.6 s, twice the staleness
+    bound of 0.3 s, which leaves the 10 Hz world 0.2 s of jitter): the camera callbacks queued
+    meanwhile have not run when the loop starts. The agent must let them in before its first
+    tick, so no tick is stale and no STALE edge is raised; the world kept publishing throughout."""
     import ctypes
+    import dataclasses
     import gc
 
     from swarm_bridge.agent import controller
@@ -325,14 +326,15 @@ def test_a_long_collection_at_loop_entry_is_not_a_stale_failsafe(monkeypatch, cl
     sc = load_scenario("tetra4")
     run = f"gcstall{time.monotonic_ns() % 10**9}"
     world = ScriptedWorld(sc, [run], clock=clock)
-    agent = Agent(_opts(sc, 0, world, run), link=PerfectLink(world.p0[0], world.R0[0], clock=lambda: 0.0, system=1))
-    assert agent.inbox.stale_after < 0.4
+    opts = dataclasses.replace(_opts(sc, 0, world, run), stale_after_s=0.3)
+    agent = Agent(opts, link=PerfectLink(world.p0[0], world.R0[0], clock=lambda: 0.0, system=1))
+    assert agent.inbox.stale_after == 0.3
     stalls = []
     collect = gc.collect
 
     def collect_holding_the_gil(*args):
         stalls.append(time.monotonic())
-        ctypes.PyDLL(None).usleep(400_000)  # a PyDLL call keeps the GIL
+        ctypes.PyDLL(None).usleep(600_000)  # a PyDLL call keeps the GIL
         return collect(*args)
 
     monkeypatch.setattr(controller.gc, "collect", collect_holding_the_gil)
