@@ -41,6 +41,7 @@ import numpy as np
 from . import law_terms as T
 from . import so3
 from .law_registry import LAW_SPECS
+from .so3_rows import rotate, rotate_t  # noqa: F401  (agent_law.rotate is what callers import)
 
 __all__ = [
     "AgentInputs",
@@ -311,20 +312,6 @@ def agent_velocity_edges(law: str, k_bearing: float, k_distance: float, R_i: lis
         u = rotate_t(R_i, v_world)
         v_body = [v_body[0] + u[0], v_body[1] + u[1], v_body[2] + u[2]]
     return v_body, w_body
-
-
-def rotate(R: list, v) -> list:
-    """R v for R as nested lists (3 x 3) and a 3-sequence of floats."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
-    x, y, z = v
-    return [r00 * x + r01 * y + r02 * z, r10 * x + r11 * y + r12 * z, r20 * x + r21 * y + r22 * z]
-
-
-def rotate_t(R: list, v) -> list:
-    """R^T v for R as nested lists (3 x 3) and a 3-sequence of floats."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
-    x, y, z = v
-    return [r00 * x + r10 * y + r20 * z, r01 * x + r11 * y + r21 * z, r02 * x + r12 * y + r22 * z]
 
 
 def _tail_sums_edges(spec, out, k_pos: float, k_rot: float) -> tuple[list, list]:

@@ -167,8 +167,8 @@ def ned_point_and_rotation(lat_deg: float, lon_deg: float, alt_m: float, origin:
     = ned_rotation), the same formulas in the same order (equal to them to round-off), the
     trigonometry shared: what a per-message telemetry conversion needs without numpy's per-call
     cost on (3,) arrays."""
-    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = R0 = _origin_frame_floats(origin)[0]
-    x0, y0, z0 = _origin_frame_floats(origin)[1]
+    R0, (x0, y0, z0) = _origin_frame_floats(origin)
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = R0
     phi, lam = math.radians(lat_deg), math.radians(lon_deg)
     h = float(alt_m)
     sp, cp, sl, cl = math.sin(phi), math.cos(phi), math.sin(lam), math.cos(lam)

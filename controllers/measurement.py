@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import so3
+from .so3_rows import rotate_t
 
 __all__ = ["SensorSpec", "sensor_pairs", "geometry", "perturb_bearings", "measure", "exposure_quats", "MIN_RANGE_M",
            "measure_floats"]
@@ -149,8 +150,7 @@ def measure_floats(p_ned, R_ned_body, ii: list, jj: list, spec: SensorSpec, rng:
         coincident = r < 1e-12
         r_safe = 1.0 if coincident else r
         u0, u1, u2 = u0 / r_safe, u1 / r_safe, u2 / r_safe
-        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = R_ned_body[ii[k]]
-        b0, b1, b2 = a00 * u0 + a10 * u1 + a20 * u2, a01 * u0 + a11 * u1 + a21 * u2, a02 * u0 + a12 * u1 + a22 * u2
+        b0, b1, b2 = rotate_t(R_ned_body[ii[k]], (u0, u1, u2))  # b_ij = R_i^T u_ij
         if sigma > 0.0:  # perturb_bearings
             n0, n1, n2 = n_b[k]
             d = n0 * b0 + n1 * b1 + n2 * b2

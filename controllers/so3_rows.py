@@ -4,16 +4,31 @@ single quaternion or matrix, where numpy's per-call cost on (4,) and (3, 3) arra
 
 Rotations are nested lists (3 x 3), body FRD -> world NED (`x_world = R x_body`); quaternions
 w, x, y, z (body -> world); rotation vectors (3,) body frame. Each function equals its so3
-counterpart to round-off (tests/test_so3_rows.py).
+counterpart to round-off (tests/test_pose_tracks_floats.py).
 """
 
 from __future__ import annotations
 
 import math
 
-__all__ = ["quat_to_rows", "rows_to_quat", "matmul_rows", "matmul_rows_t", "exp_rows", "quat_normalized"]
+__all__ = ["I3", "rotate", "rotate_t", "quat_to_rows", "rows_to_quat", "matmul_rows", "exp_rows", "quat_normalized"]
 
 _SMALL_ANGLE = 1e-4  # so3._SMALL_ANGLE: below it the series of sin t / t, (1 - cos t) / t^2
+I3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+def rotate(R, v) -> list:
+    """R v for R as nested lists (3 x 3) and a 3-sequence of floats."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    x, y, z = v
+    return [r00 * x + r01 * y + r02 * z, r10 * x + r11 * y + r12 * z, r20 * x + r21 * y + r22 * z]
+
+
+def rotate_t(R, v) -> list:
+    """R^T v for R as nested lists (3 x 3) and a 3-sequence of floats."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    x, y, z = v
+    return [r00 * x + r10 * y + r20 * z, r01 * x + r11 * y + r21 * z, r02 * x + r12 * y + r22 * z]
 
 
 def quat_normalized(q) -> tuple[float, float, float, float] | None:
@@ -69,11 +84,6 @@ def matmul_rows(A, B) -> list:
     (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = B
     return [[a0 * b00 + a1 * b10 + a2 * b20, a0 * b01 + a1 * b11 + a2 * b21, a0 * b02 + a1 * b12 + a2 * b22]
             for a0, a1, a2 in A]
-
-
-def matmul_rows_t(A, B) -> list:
-    """A B^T for two nested-list 3 x 3 matrices."""
-    return [[a0 * b0 + a1 * b1 + a2 * b2 for b0, b1, b2 in B] for a0, a1, a2 in A]
 
 
 def exp_rows(w) -> list:

@@ -32,9 +32,8 @@ from typing import Callable
 import numpy as np
 
 from controllers import geodesy, tracks
-from controllers.agent_law import rotate
 from controllers.geodesy import Geodetic
-from controllers.so3_rows import matmul_rows, quat_normalized, quat_to_rows, rows_to_quat
+from controllers.so3_rows import I3, matmul_rows, quat_normalized, quat_to_rows, rotate, rows_to_quat
 
 from .bus import keys
 from .bus.schema import (
@@ -45,7 +44,6 @@ from .errors import UserError
 from .telemetry_clock import OFFSET_WINDOW_S, BootClock, PoseTracks
 from .telemetry_link import _MSG_ATTQ, _MSG_GPI, _MSG_HOME, GCS_COMPID, GCS_SYSID, TelemetryLink  # noqa: F401
 
-_I3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
 __all__ = ["SensorsOptions", "GroundSensors", "BootClock", "PoseTracks", "TelemetryLink", "OFFSET_WINDOW_S"]
 
@@ -357,7 +355,7 @@ class GroundSensors:
                     _, p[i], q, _v = tr.pose(i, t_s, self.max_gap, o.max_extrapolation_s)
                     R[i] = quat_to_rows(q)
                 else:  # nobody's entry (valid False): any finite pose
-                    p[i], R[i] = (0.0, 0.0, 0.0), _I3
+                    p[i], R[i] = (0.0, 0.0, 0.0), I3
             seq = self.grid.seq
             cams, rngs = self.model.sample_wire_floats(t_s, p, R, [int(seq[a]) for a in obs], obs, fresh)
             self._queue.append((t_s + max(self.latency, 0.0), obs, cams, rngs))

@@ -10,7 +10,7 @@ import math
 import numpy as np
 
 from controllers import tracks
-from controllers.so3_rows import quat_to_rows
+from controllers.so3_rows import I3, quat_to_rows
 
 
 OFFSET_WINDOW_S = 5.0  # s of receipts over which the boot-clock offset is the minimum
@@ -139,7 +139,7 @@ class PoseTracks:
         status = self.status_at(t[0], max_gap, max_extrapolation) if np.ndim(t_q) == 0 else \
             [self.pose(i, t[i], max_gap, max_extrapolation)[0] for i in range(n)]
         P, Q, V = [_ZERO3] * n, [_QI] * n, [_ZERO3] * n
-        Rs = [_I3] * n
+        Rs = [I3] * n
         for i in rows:
             if status[i] != tracks.UNAVAILABLE:
                 _, P[i], Q[i], V[i] = self.pose(i, t[i], max_gap, max_extrapolation)
@@ -171,4 +171,3 @@ class PoseTracks:
 
 _ZERO3 = (0.0, 0.0, 0.0)
 _QI = (1.0, 0.0, 0.0, 0.0)
-_I3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))

@@ -121,8 +121,9 @@ def test_so3_rows_equal_so3():
         np.testing.assert_allclose(so3_rows.quat_to_rows(q[k] * 1.5), R[k], rtol=0, atol=TOL)
         np.testing.assert_allclose(so3_rows.rows_to_quat(R[k].tolist()), so3.matrix_to_quat_wxyz(R[k]), rtol=0, atol=TOL)
         np.testing.assert_allclose(so3_rows.matmul_rows(R[k].tolist(), R[k - 1].tolist()), R[k] @ R[k - 1], rtol=0, atol=TOL)
-        np.testing.assert_allclose(so3_rows.matmul_rows_t(R[k].tolist(), R[k - 1].tolist()), R[k] @ R[k - 1].T,
-                                   rtol=0, atol=TOL)
+        u = rng.normal(size=3)
+        np.testing.assert_allclose(so3_rows.rotate(R[k].tolist(), u.tolist()), R[k] @ u, rtol=0, atol=TOL)
+        np.testing.assert_allclose(so3_rows.rotate_t(R[k].tolist(), u.tolist()), R[k].T @ u, rtol=0, atol=TOL)
         w = rng.normal(size=3) * [1e-6, 1e-5, 1e-4, 0.1, 1.0, 3.0][k % 6]  # both sides of the series switch
         np.testing.assert_allclose(so3_rows.exp_rows(w), so3.exp(w), rtol=0, atol=TOL)
     # the 180-degree rotations: each diagonal branch of Shepperd's method
