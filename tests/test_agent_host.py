@@ -157,7 +157,7 @@ def test_hosted_agents_produce_the_setpoints_they_produce_alone():
         while not all(a.ready for a in alone + host.agents):
             assert time.monotonic() < deadline, "agents not ready"
             time.sleep(0.05)
-        t_end = time.monotonic() + 4.0  # 40 frames in control
+        t_end = time.monotonic() + 6.0  # 60 frames in control
         while time.monotonic() < t_end:
             time.sleep(0.1)
     finally:
@@ -172,7 +172,8 @@ def test_hosted_agents_produce_the_setpoints_they_produce_alone():
     compared = 0
     for i in range(sc.n):
         # camera ticks on the same inputs in both runs (most of them: a tick differs only when a
-        # process was stalled past a Share's arrival), every neighbour's Share among them
+        # process was stalled past a Share's arrival), every neighbour's Share among them; half
+        # of the ~60 frames in control, so a loaded machine stalling a run for 2-3 s still passes
         common = sorted(k for k in set(got_alone[i]) & set(got_hosted[i]) if len(k[1]) == len(alone[i].core.tab.neighbours))
         assert len(common) >= 30, (i, len(common), len(got_alone[i]), len(got_hosted[i]))
         for k in common:
