@@ -34,6 +34,7 @@ from controllers.scenario import LIMITS, POSITION_LIMIT_M
 from swarm_bridge.cli_args import Parser, integer, non_negative, number, parse_origin, positive
 from swarm_bridge.errors import UserError
 from swarm_bridge.procs import stop_on_signals
+from swarm_bridge.realtime import PRIORITY_RANGE, realtime
 from swarm_bridge import autopilot_profiles
 
 __all__ = ["main", "build_parser"]
@@ -63,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-group", type=integer(1, 254), default=1, metavar="K",
                    help="cameras of each K consecutive vehicles share one shutter phase (the agents one process "
                         "hosts: it then wakes once per exposure for all of them); default 1: every camera its own")
+    p.add_argument("--rt-priority", type=integer(*PRIORITY_RANGE), default=None, metavar="N",
+                   help="run SCHED_FIFO at priority N (1..99): the physics and the sensors' puts never wait behind "
+                        "normal processes for a core; needs root or ulimit -r >= N")
     p.add_argument("--zenoh-connect", nargs="+", action="extend", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-config", metavar="FILE")
     p.add_argument("--run-id", default="run")
@@ -157,6 +161,7 @@ def _main(argv: list[str]) -> int:
     if not 0 < args.base_port < 65536:
         raise UserError(f"--base-port must be in 1..65535, got {args.base_port}")
     push = _parse_push(args.push)
+    realtime(args.rt_priority, "swarm-sitl")  # before the bus session opens: zenoh's threads inherit it
 
     from controllers.scenario import ScenarioError, load_scenario
 

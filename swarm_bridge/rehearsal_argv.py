@@ -86,6 +86,9 @@ class ChildArgs:
         self._bus_configs[role] = str(path)
         return str(path)
 
+    def rt_args(self) -> list[str]:
+        return [] if self.cfg.rt_priority is None else ["--rt-priority", str(self.cfg.rt_priority)]
+
     # ------------------------------------------------------------ children
     def agent(self, i: int, url_of: Callable[[int], str]) -> list[str]:
         """The process of agent i's group: `swarm-bridge agent --id I`, or `--ids A-B` for a host;
@@ -100,14 +103,16 @@ class ChildArgs:
             who = ["--id", str(i), "--mavlink", url_of(i), *self.bus_args(f"agent-{i}")]
         return child_argv("swarm-bridge", "agent", "--scenario", self.scenario_arg, *who,
                           "--mode", self.cfg.airframe, "--arm",
-                          "--connect-timeout", repr(float(self.cfg.ready_timeout) + 30.0), *self.cfg.extra_agent_args)
+                          "--connect-timeout", repr(float(self.cfg.ready_timeout) + 30.0), *self.rt_args(),
+                          *self.cfg.extra_agent_args)
 
     def flight_agent(self, i: int, url: str, origin: Geodetic) -> list[str]:
         """Agent i flying the whole mission (swarm_bridge.flight) from the ground, about `origin`."""
         return child_argv("swarm-bridge", "agent", "--scenario", self.scenario_arg, "--id", str(i),
                           "--mavlink", url, *self.bus_args(f"agent-{i}"), "--mode", self.cfg.airframe,
                           "--flight", f"--origin={origin_text(origin)}",
-                          "--connect-timeout", repr(float(self.cfg.ready_timeout)), *self.cfg.extra_agent_args)
+                          "--connect-timeout", repr(float(self.cfg.ready_timeout)), *self.rt_args(),
+                          *self.cfg.extra_agent_args)
 
     def sitl(self, base_port: int, on_ground_about: Geodetic | None = None) -> list[str]:
         """The stub SITL; `on_ground_about`: playing a real autopilot the way it runs (on the
@@ -121,7 +126,7 @@ class ChildArgs:
                           *(["--max-catchup", repr(float(c.sitl_max_catchup_s))] if c.sitl_max_catchup_s else []),
                           "--clock-hz", repr(float(c.sitl_clock_hz)),
                           *(["--camera-group", str(c.agents_per_process)] if c.agents_per_process > 1 else []),
-                          *c.extra_sitl_args)
+                          *self.rt_args(), *c.extra_sitl_args)
         if on_ground_about is not None:
             argv += ["--on-ground", "--local-frame", "home", "--no-sensors", "--no-clock",
                      f"--origin={origin_text(on_ground_about)}"]

@@ -18,6 +18,7 @@ from controllers.law_registry import LAW_SPECS
 from controllers.scenario import Scenario
 from swarm_bridge import autopilot_profiles
 from swarm_bridge.errors import UserError
+from swarm_bridge.realtime import PRIORITY_RANGE
 
 
 AUTOPILOTS = autopilot_profiles.NAMES
@@ -81,6 +82,9 @@ class RehearsalConfig:
     zenoh_config: str | None = None  # a zenoh json5 file every session starts from (hub: router, children: client)
     keep_state_log: bool = False  # keep every State's receipt in state_log / all_states (benches)
     extra_sitl_args: tuple[str, ...] = ()
+    # SCHED_FIFO priority (swarm_bridge.realtime) of the latency path: the agents, the SITL and the
+    # hub's router threads (not the monitor, the recorder or the sensors of a flight). None: normal
+    rt_priority: int | None = None
 
 
 def _toml_value(v: Any) -> str:
@@ -136,6 +140,9 @@ def check_config(cfg: RehearsalConfig) -> None:
         raise UserError(f"--duration {cfg.duration!r}: must be a positive number of sim seconds")
     if cfg.until_converged_s is not None and not _positive(cfg.until_converged_s):
         raise UserError(f"--until-converged {cfg.until_converged_s!r}: must be a positive number of sim seconds")
+    if cfg.rt_priority is not None and not (isinstance(cfg.rt_priority, int)
+                                            and PRIORITY_RANGE[0] <= cfg.rt_priority <= PRIORITY_RANGE[1]):
+        raise UserError(f"--rt-priority {cfg.rt_priority!r}: must be an integer in {PRIORITY_RANGE[0]}..{PRIORITY_RANGE[1]}")
     from swarm_bridge.bus.security import AUTH_MODES
 
     if cfg.bus_auth not in AUTH_MODES:

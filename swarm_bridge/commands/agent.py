@@ -26,6 +26,7 @@ from controllers.scenario import load_scenario
 from ..cli_args import Parser, check_run_id, integer, parse_origin, positive
 from ..errors import UserError
 from ..procs import stop_on_signals
+from ..realtime import PRIORITY_RANGE, realtime
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -64,6 +65,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--origin", metavar="LAT,LON,ALT", default=None,
                    help="shared NED origin of a flight (degrees, metres AMSL): positions on the bus are about it "
                         "(default: this vehicle's home)")
+    p.add_argument("--rt-priority", type=integer(*PRIORITY_RANGE), default=None, metavar="N",
+                   help="run SCHED_FIFO at priority N (1..99) so the camera -> setpoint path never waits behind normal processes for a core; needs root or ulimit -r >= N (docs/performance.md)")
     p.add_argument("--px4-velocity-only", action="store_true",
                    help="PX4 flights: velocity-only setpoints (type_mask 1479) instead of the integrated position "
                         "with velocity feed-forward (1472); for comparison")
@@ -103,6 +106,7 @@ def main(argv: list[str]) -> int:
     if args.ids is not None and link_key is not None and len(ids) > 1:
         raise UserError("--vehicle-key-file: one vehicle's key; with --ids give the fleet secret (--signing-key-file)")
     origin = parse_origin(args.origin)
+    realtime(args.rt_priority, "swarm-bridge agent")  # before the sessions open: zenoh's threads inherit it
     opts = [AgentOptions(scenario=sc, agent_id=i, mavlink_url=url,
                          zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, run_id=args.run_id,
                          mode=args.mode, law=args.law, arm=args.arm, signing_key=key, link_signing_key=link_key,

@@ -20,6 +20,7 @@ from swarm_bridge import autopilot_profiles
 from swarm_bridge.cli_args import Parser, integer, number, port, positive
 from swarm_bridge.errors import UserError
 from swarm_bridge.procs import stop_on_signals
+from swarm_bridge.realtime import PRIORITY_RANGE
 
 
 UNTIL_CONVERGED_HOLD_S = 3.0
@@ -76,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="bus security: mtls (default: per-run CA and certificates, access control per "
                          "process), usrpwd (per-process passwords, same access control), none (open bus, "
                          "or --zenoh-config's own settings); see docs/security.md")
+    ap.add_argument("--rt-priority", type=integer(*PRIORITY_RANGE), default=None, metavar="N",
+                    help="run the latency path SCHED_FIFO at priority N (1..99): the agents, the SITL and the hub's "
+                         "router threads; needs root or ulimit -r >= N (docs/performance.md)")
     ap.add_argument("--zenoh-config", metavar="FILE", default=None,
                     help="zenoh json5 config every bus session starts from (the hub runs it as a router, "
                          "the children as clients); --bus-auth mtls/usrpwd replace its TLS, auth and ACL")
@@ -148,7 +152,8 @@ def main(argv: list[str]) -> int:
         scenario=args.scenario, duration=args.duration, until_converged_s=args.until_converged, speedup=args.speedup, rrd=args.rrd,
         record=not args.no_record, viewer=args.viewer, serve_port=args.serve, autopilot=args.autopilot, airframe=args.airframe, law=args.law,
         run_dir=args.run_dir, run_id=args.run_id, seed=args.seed, table_stream=table_stream,
-        bus_auth=args.bus_auth, zenoh_config=args.zenoh_config, agents_per_process=_resolve_k(args))
+        bus_auth=args.bus_auth, zenoh_config=args.zenoh_config, agents_per_process=_resolve_k(args),
+        rt_priority=args.rt_priority)
     with stop_on_signals() as stop:
         if args.sitl_binary:  # real autopilots: the whole flight
             from swarm_bridge.flight_rehearsal import flight_rehearsal_from_args

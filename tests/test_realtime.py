@@ -1,0 +1,196 @@
+"""SCHED_FIFO for the latency path (swarm_bridge.realtime, `--rt-priority`): the policy reaches
+the threads started afterwards, a refusal is one line and a normal-priority run, and a rehearsal
+puts its agents, its SITL and its hub's router threads (not the hub's own Python) in it.
+
+Each case runs in a child process, so the test runner's own scheduling never changes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from child_procs import communicate_and_stop
+
+ROOT = Path(__file__).resolve().parents[1]
+SCHED_OTHER, SCHED_FIFO = 0, 1  # /proc/<pid>/task/<tid>/stat field 41
+
+
+def _run(code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+
+
+# the child may not raise its priority: no real-time rlimit, and not root (root keeps
+# CAP_SYS_NICE whatever the rlimit); after the imports, which a nobody may not be able to read
+UNPRIVILEGED = """
+import resource
+resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+if os.geteuid() == 0:
+    os.setgid(65534)
+    os.setuid(65534)
+"""
+
+
+def _permitted() -> bool:
+    return _run("import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5))").returncode == 0
+
+
+PROBE = """
+import os, threading, sys
+from swarm_bridge.realtime import realtime, realtime_threads
+
+def policy_of_new_thread():
+    out = []
+    t = threading.Thread(target=lambda: out.append(os.sched_getscheduler(threading.get_native_id())))
+    t.start(); t.join()
+    return out[0]
+
+{body}
+"""
+
+
+def test_realtime_puts_every_thread_of_the_process_in_sched_fifo():
+    if not _permitted():  # the refusal path is what this machine can show; test_refused_... covers it
+        r = _run(PROBE.format(body="print(realtime(7, 'probe'))"))
+        assert r.stdout.split() == ["False"] and "probe: --rt-priority 7: not permitted" in r.stderr
+        return
+    r = _run(PROBE.format(body="""
+go, tid = threading.Event(), []
+before = threading.Thread(target=lambda: (tid.append(threading.get_native_id()), go.wait()))
+before.start()
+while not tid:
+    pass
+print(realtime(None, 'probe'), os.sched_getscheduler(0))
+print(realtime(7, 'probe'), os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, policy_of_new_thread(),
+      os.sched_getscheduler(tid[0]))
+go.set()
+"""))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["False", str(os.SCHED_OTHER), "True", str(os.SCHED_FIFO), "7", str(os.SCHED_FIFO),
+                                str(os.SCHED_FIFO)]
+    assert r.stderr == ""
+
+
+def test_realtime_threads_gives_the_caller_its_policy_back():
+    if not _permitted():
+        r = _run(PROBE.format(body="""
+with realtime_threads(7, 'probe') as ok:
+    print(ok, policy_of_new_thread())
+"""))
+        assert r.stdout.split() == ["False", str(os.SCHED_OTHER)] and r.stderr.count("\n") == 1
+        return
+    r = _run(PROBE.format(body="""
+with realtime_threads(7, 'probe') as ok:
+    print(ok, os.sched_getscheduler(0), policy_of_new_thread())
+print(os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, policy_of_new_thread())
+with realtime_threads(None, 'probe') as ok:
+    print(ok, policy_of_new_thread())
+"""))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["True", str(os.SCHED_FIFO), str(os.SCHED_FIFO),
+                                str(os.SCHED_OTHER), "0", str(os.SCHED_OTHER), "False", str(os.SCHED_OTHER)]
+
+
+def test_refused_realtime_is_one_line_and_a_normal_priority_run():
+    r = _run(PROBE.format(body=UNPRIVILEGED + """
+print(realtime(10, 'swarm-bridge agent'), os.sched_getscheduler(0), policy_of_new_thread())
+"""))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["False", str(os.SCHED_OTHER), str(os.SCHED_OTHER)]
+    assert r.stderr.splitlines() == ["swarm-bridge agent: --rt-priority 10: not permitted (needs CAP_SYS_NICE or "
+                                     "ulimit -r >= the priority); running at normal priority"]
+
+
+def _descendants(pid: int) -> set[int]:
+    kids: dict[int, list[int]] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                ppid = int(Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            kids.setdefault(ppid, []).append(int(d))
+    out, todo = set(), [pid]
+    while todo:
+        for c in kids.get(todo.pop(), []):
+            out.add(c)
+            todo.append(c)
+    return out
+
+
+def _policies(pid: int) -> dict[str, int]:
+    """{thread name: policy} of a process's threads (a name that repeats keeps the highest)."""
+    out: dict[str, int] = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except OSError:
+            continue
+        name = stat[stat.index("(") + 1:stat.rindex(")")]
+        policy = int(stat.rsplit(")", 1)[1].split()[38])
+        out[f"{name}" if tid != str(pid) else "<main>"] = max(out.get(name, 0), policy)
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+@pytest.mark.timeout(180)
+def test_rehearse_rt_priority_runs_agents_sitl_and_router_threads_sched_fifo(tmp_path):
+    """`swarm-bridge rehearse tetra4 --rt-priority 5`: while it runs, every agent process and the
+    SITL have every thread SCHED_FIFO, the rehearse process has FIFO router threads and a normal
+    main thread, the recorder is normal; the run converges as without it."""
+    permitted = _permitted()
+    proc = subprocess.Popen([sys.executable, "-m", "swarm_bridge.cli", "rehearse", "tetra4", "--rt-priority", "5",
+                             "--until-converged", "1", "--json", "--quiet", "--run-dir", str(tmp_path / "run"),
+                             "--rrd", str(tmp_path / "r.rrd")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(ROOT),
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)), start_new_session=True)
+    seen: dict[str, dict[str, int]] = {}
+    try:
+        deadline = time.monotonic() + 60
+        while proc.poll() is None and time.monotonic() < deadline and not seen:
+            time.sleep(0.2)
+            logs = [f.read_text(errors="replace") for f in (tmp_path / "run").glob("*.log")]
+            if sum(": ready" in t and "swarm-bridge agent" in t for t in logs) < 4:
+                continue  # every agent in control: every process past its start-up
+            for pid in _descendants(proc.pid):
+                cmd = _cmdline(pid)
+                kind = "agent" if " agent " in cmd else "sitl" if "swarm-sitl" in cmd or "sitl.cli" in cmd else \
+                    "record" if " record " in cmd else None
+                if kind:
+                    seen[f"{kind}{pid}"] = _policies(pid)
+            seen["rehearse"] = _policies(proc.pid)
+        out, err = communicate_and_stop(proc, timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    summary = json.loads(out)
+    assert summary["converged"] and summary["failsafe_events"] == 0
+    assert [sum(k.startswith(w) for k in seen) for w in ("agent", "sitl", "record")] == [4, 1, 1], seen
+    want = SCHED_FIFO if permitted else SCHED_OTHER
+    for kind, threads in seen.items():
+        if kind.startswith(("agent", "sitl")):
+            assert set(threads.values()) == {want}, (kind, threads)
+        elif kind.startswith("record"):
+            assert set(threads.values()) == {SCHED_OTHER}, (kind, threads)
+    hub = seen["rehearse"]
+    assert hub["<main>"] == SCHED_OTHER
+    assert (want in hub.values()) and (SCHED_OTHER in hub.values()), hub
+    if not permitted:
+        assert "swarm-bridge rehearse: --rt-priority 5: not permitted" in err
