@@ -20,9 +20,19 @@ import sys
 from contextlib import contextmanager
 from typing import Iterator
 
-__all__ = ["PRIORITY_RANGE", "realtime", "realtime_threads"]
+__all__ = ["PRIORITY_RANGE", "BASE_RANGE", "SITL_STAGE", "HUB_STAGE", "AGENT_STAGE", "pipeline_priority", "realtime", "realtime_threads"]
 
 PRIORITY_RANGE = (1, 99)  # SCHED_FIFO's static priorities on Linux
+# a rehearsal's camera -> setpoint path, in order: each stage preempts the one before it, so a
+# message already made is carried on before the next one is made (the SITL's next tick waits
+# for the agent's send, not the other way round)
+SITL_STAGE, HUB_STAGE, AGENT_STAGE = 0, 1, 2
+BASE_RANGE = (PRIORITY_RANGE[0], PRIORITY_RANGE[1] - AGENT_STAGE)
+
+
+def pipeline_priority(base: int | None, stage: int) -> int | None:
+    """The SCHED_FIFO priority of `stage` of a rehearsal run at `--rt-priority base` (None: none)."""
+    return None if base is None else base + stage
 
 
 def realtime(priority: int | None, who: str) -> bool:

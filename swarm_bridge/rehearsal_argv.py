@@ -12,6 +12,7 @@ from controllers.geodesy import Geodetic
 from controllers.scenario import Scenario, load_scenario
 
 from .agent_hosts import agent_groups
+from .realtime import AGENT_STAGE, SITL_STAGE, pipeline_priority
 from .rehearsal_children import child_argv
 from .rehearsal_config import RehearsalConfig, dump_toml, scenario_toml
 
@@ -86,8 +87,11 @@ class ChildArgs:
         self._bus_configs[role] = str(path)
         return str(path)
 
-    def rt_args(self) -> list[str]:
-        return [] if self.cfg.rt_priority is None else ["--rt-priority", str(self.cfg.rt_priority)]
+    def rt_args(self, stage: int) -> list[str]:
+        """--rt-priority of a process `stage` steps down the camera -> setpoint path (SITL 0,
+        agents 2: swarm_bridge.realtime.pipeline_priority)."""
+        prio = pipeline_priority(self.cfg.rt_priority, stage)
+        return [] if prio is None else ["--rt-priority", str(prio)]
 
     # ------------------------------------------------------------ children
     def agent(self, i: int, url_of: Callable[[int], str]) -> list[str]:
@@ -103,7 +107,7 @@ class ChildArgs:
             who = ["--id", str(i), "--mavlink", url_of(i), *self.bus_args(f"agent-{i}")]
         return child_argv("swarm-bridge", "agent", "--scenario", self.scenario_arg, *who,
                           "--mode", self.cfg.airframe, "--arm",
-                          "--connect-timeout", repr(float(self.cfg.ready_timeout) + 30.0), *self.rt_args(),
+                          "--connect-timeout", repr(float(self.cfg.ready_timeout) + 30.0), *self.rt_args(AGENT_STAGE),
                           *self.cfg.extra_agent_args)
 
     def flight_agent(self, i: int, url: str, origin: Geodetic) -> list[str]:
@@ -111,7 +115,7 @@ class ChildArgs:
         return child_argv("swarm-bridge", "agent", "--scenario", self.scenario_arg, "--id", str(i),
                           "--mavlink", url, *self.bus_args(f"agent-{i}"), "--mode", self.cfg.airframe,
                           "--flight", f"--origin={origin_text(origin)}",
-                          "--connect-timeout", repr(float(self.cfg.ready_timeout)), *self.rt_args(),
+                          "--connect-timeout", repr(float(self.cfg.ready_timeout)), *self.rt_args(AGENT_STAGE),
                           *self.cfg.extra_agent_args)
 
     def sitl(self, base_port: int, on_ground_about: Geodetic | None = None) -> list[str]:
@@ -126,7 +130,7 @@ class ChildArgs:
                           *(["--max-catchup", repr(float(c.sitl_max_catchup_s))] if c.sitl_max_catchup_s else []),
                           "--clock-hz", repr(float(c.sitl_clock_hz)),
                           *(["--camera-group", str(c.agents_per_process)] if c.agents_per_process > 1 else []),
-                          *self.rt_args(), *c.extra_sitl_args)
+                          *self.rt_args(SITL_STAGE), *c.extra_sitl_args)
         if on_ground_about is not None:
             argv += ["--on-ground", "--local-frame", "home", "--no-sensors", "--no-clock",
                      f"--origin={origin_text(on_ground_about)}"]

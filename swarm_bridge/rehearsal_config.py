@@ -18,7 +18,7 @@ from controllers.law_registry import LAW_SPECS
 from controllers.scenario import Scenario
 from swarm_bridge import autopilot_profiles
 from swarm_bridge.errors import UserError
-from swarm_bridge.realtime import PRIORITY_RANGE
+from swarm_bridge.realtime import BASE_RANGE
 
 
 AUTOPILOTS = autopilot_profiles.NAMES
@@ -141,8 +141,8 @@ def check_config(cfg: RehearsalConfig) -> None:
     if cfg.until_converged_s is not None and not _positive(cfg.until_converged_s):
         raise UserError(f"--until-converged {cfg.until_converged_s!r}: must be a positive number of sim seconds")
     if cfg.rt_priority is not None and not (isinstance(cfg.rt_priority, int)
-                                            and PRIORITY_RANGE[0] <= cfg.rt_priority <= PRIORITY_RANGE[1]):
-        raise UserError(f"--rt-priority {cfg.rt_priority!r}: must be an integer in {PRIORITY_RANGE[0]}..{PRIORITY_RANGE[1]}")
+                                            and BASE_RANGE[0] <= cfg.rt_priority <= BASE_RANGE[1]):
+        raise UserError(f"--rt-priority {cfg.rt_priority!r}: must be an integer in {BASE_RANGE[0]}..{BASE_RANGE[1]}")
     from swarm_bridge.bus.security import AUTH_MODES
 
     if cfg.bus_auth not in AUTH_MODES:

@@ -17,7 +17,7 @@ from swarm_bridge.bus import keys
 from swarm_bridge.bus import schema as S
 
 from .rehearsal_children import _file_scheme
-from .realtime import realtime_threads
+from .realtime import HUB_STAGE, pipeline_priority, realtime_threads
 from .rehearsal_config import RehearsalConfig, RehearsalError
 
 
@@ -80,7 +80,7 @@ class Hub:
             ep = scheme + procs.free_tcp_endpoint()[3:]
             try:
                 # the router's threads real-time with the rest of the latency path; the monitor not
-                with _zenoh_runtime(self.cfg.hub_zenoh_runtime), realtime_threads(self.cfg.rt_priority, "swarm-bridge rehearse"):
+                with _zenoh_runtime(self.cfg.hub_zenoh_runtime), realtime_threads(pipeline_priority(self.cfg.rt_priority, HUB_STAGE), "swarm-bridge rehearse"):
                     self.session = open_session(mode="router", listen=[ep], config_file=self.cfg.zenoh_config,
                                                 fast_lease=True, overrides=overrides)
                 self.endpoint = ep

@@ -124,9 +124,10 @@ def _descendants(pid: int) -> set[int]:
     return out
 
 
-def _policies(pid: int) -> dict[str, int]:
-    """{thread name: policy} of a process's threads (a name that repeats keeps the highest)."""
-    out: dict[str, int] = {}
+def _policies(pid: int) -> dict[str, tuple[int, int]]:
+    """{thread name: (policy, real-time priority)} of a process's threads (a name that repeats
+    keeps the highest)."""
+    out: dict[str, tuple[int, int]] = {}
     try:
         tids = os.listdir(f"/proc/{pid}/task")
     except OSError:
@@ -137,8 +138,10 @@ def _policies(pid: int) -> dict[str, int]:
         except OSError:
             continue
         name = stat[stat.index("(") + 1:stat.rindex(")")]
-        policy = int(stat.rsplit(")", 1)[1].split()[38])
-        out[f"{name}" if tid != str(pid) else "<main>"] = max(out.get(name, 0), policy)
+        fields = stat.rsplit(")", 1)[1].split()  # from field 3 (state) on
+        got = (int(fields[38]), int(fields[37]))
+        key = name if tid != str(pid) else "<main>"
+        out[key] = max(out.get(key, got), got)
     return out
 
 
@@ -151,9 +154,9 @@ def _cmdline(pid: int) -> str:
 
 @pytest.mark.timeout(180)
 def test_rehearse_rt_priority_runs_agents_sitl_and_router_threads_sched_fifo(tmp_path):
-    """`swarm-bridge rehearse tetra4 --rt-priority 5`: while it runs, every agent process and the
-    SITL have every thread SCHED_FIFO, the rehearse process has FIFO router threads and a normal
-    main thread, the recorder is normal; the run converges as without it."""
+    """`swarm-bridge rehearse tetra4 --rt-priority 5`: while it runs, every thread of the SITL is
+    SCHED_FIFO 5 and of every agent process 7, the rehearse process has router threads at 6 and a
+    normal main thread, the recorder is normal; the run converges as without it."""
     permitted = _permitted()
     proc = subprocess.Popen([sys.executable, "-m", "swarm_bridge.cli", "rehearse", "tetra4", "--rt-priority", "5",
                              "--until-converged", "1", "--json", "--quiet", "--run-dir", str(tmp_path / "run"),
@@ -183,14 +186,14 @@ def test_rehearse_rt_priority_runs_agents_sitl_and_router_threads_sched_fifo(tmp
     summary = json.loads(out)
     assert summary["converged"] and summary["failsafe_events"] == 0
     assert [sum(k.startswith(w) for k in seen) for w in ("agent", "sitl", "record")] == [4, 1, 1], seen
-    want = SCHED_FIFO if permitted else SCHED_OTHER
+    normal = (SCHED_OTHER, 0)
+    fifo = (lambda prio: (SCHED_FIFO, prio)) if permitted else (lambda prio: normal)
     for kind, threads in seen.items():
-        if kind.startswith(("agent", "sitl")):
+        want = {"agent": fifo(7), "sitl": fifo(5), "record": normal}.get(kind.rstrip("0123456789"))
+        if want is not None:
             assert set(threads.values()) == {want}, (kind, threads)
-        elif kind.startswith("record"):
-            assert set(threads.values()) == {SCHED_OTHER}, (kind, threads)
     hub = seen["rehearse"]
-    assert hub["<main>"] == SCHED_OTHER
-    assert (want in hub.values()) and (SCHED_OTHER in hub.values()), hub
+    assert hub["<main>"] == normal
+    assert fifo(6) in hub.values() and set(hub.values()) <= {fifo(6), normal}, hub
     if not permitted:
         assert "swarm-bridge rehearse: --rt-priority 5: not permitted" in err

@@ -20,7 +20,7 @@ from swarm_bridge import autopilot_profiles
 from swarm_bridge.cli_args import Parser, integer, number, port, positive
 from swarm_bridge.errors import UserError
 from swarm_bridge.procs import stop_on_signals
-from swarm_bridge.realtime import PRIORITY_RANGE
+from swarm_bridge.realtime import BASE_RANGE
 
 
 UNTIL_CONVERGED_HOLD_S = 3.0
@@ -77,9 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="bus security: mtls (default: per-run CA and certificates, access control per "
                          "process), usrpwd (per-process passwords, same access control), none (open bus, "
                          "or --zenoh-config's own settings); see docs/security.md")
-    ap.add_argument("--rt-priority", type=integer(*PRIORITY_RANGE), default=None, metavar="N",
-                    help="run the latency path SCHED_FIFO at priority N (1..99): the agents, the SITL and the hub's "
-                         "router threads; needs root or ulimit -r >= N (docs/performance.md)")
+    ap.add_argument("--rt-priority", type=integer(*BASE_RANGE), default=None, metavar="N",
+                    help="run the camera -> setpoint path SCHED_FIFO: the SITL at priority N (1..97), the hub's "
+                         "router threads at N + 1, the agents at N + 2; needs root or ulimit -r >= N + 2 "
+                         "(docs/performance.md)")
     ap.add_argument("--zenoh-config", metavar="FILE", default=None,
                     help="zenoh json5 config every bus session starts from (the hub runs it as a router, "
                          "the children as clients); --bus-auth mtls/usrpwd replace its TLS, auth and ACL")
