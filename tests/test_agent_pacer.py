@@ -66,3 +66,29 @@ def test_pacer_waits_for_the_next_slot_boundary_in_sim_time_and_holds_on_a_stall
     assert p.due(10, False, clock_seen=True, clock_quiet_s=0.6, mono=100.01) == ("", 10)
     assert p.due(10, False, clock_seen=True, clock_quiet_s=0.6, mono=100.021) == ("wall", 10)
     assert p.wait_s(0.2, 1.0, clock_seen=True, clock_quiet_s=0.6, mono=100.005) == pytest.approx(0.015)
+
+
+def test_pacer_next_periods_camera_in_a_ticked_slot_takes_the_next_slot_at_once():
+    """Sim time leading the stamps by about half a period puts two cameras in one now-slot: the
+    second ticks at once in the next slot, at most one slot ahead, and a camera faster than the
+    control rate still waits (the setpoint rate holds)."""
+    P = 0.02
+    p = Pacer(P)
+    p.anchor(0.0)
+    # camera 10 (stamp 0.20) seen at now 0.2101 (slot 11): it ticks slot 11
+    assert p.camera_slot(p.slot(0.2101), 0.20) == 11
+    p.take(11)
+    p.tick_done(1.0, t_camera=0.20)
+    # camera 11 (stamp 0.22) seen at now 0.2205, still slot 11: the next slot now, not at 0.23
+    assert p.slot(0.2205) == 11 and p.camera_slot(11, 0.22) == 12
+    assert p.due(12, camera_ready=True, clock_seen=True, clock_quiet_s=0.0, mono=1.02) == ("camera", 12)
+    p.take(12)
+    p.tick_done(1.02, t_camera=0.22)
+    assert p.due(p.slot(0.2305), camera_ready=False, clock_seen=True, clock_quiet_s=0.0, mono=1.03) == ("", 12)  # no fill owed
+    # never two slots ahead of now
+    assert p.camera_slot(11, 0.24) is None
+    # a camera half a period after the last (a 100 Hz camera) waits for its slot
+    assert p.camera_slot(12, 0.23) is None
+    assert p.camera_slot(13, 0.23) == 13
+    # the stamp spacing that counts as the next period's camera: 3/4 of a period
+    assert p.camera_slot(12, 0.22 + 0.74 * P) is None and p.camera_slot(12, 0.22 + 0.76 * P) == 13

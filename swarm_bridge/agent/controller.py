@@ -384,11 +384,13 @@ class Agent(Scoped):
             self.flight.check()
         clock, pacer, cam = self.clock, self.pacer, self.inbox.camera
         s = pacer.slot(self.now_sim() if clock.seen else time.monotonic())
-        ready = cam is not None and cam.seq != self._used_cam_seq and s > pacer.last_slot and not self.inbox.stale()
+        s_cam = None
+        if cam is not None and cam.seq != self._used_cam_seq and not self.inbox.stale():
+            s_cam = pacer.camera_slot(s, cam.t_sim)
         mono = time.monotonic()
-        reason, slot = pacer.due(s, ready, clock.seen, clock.quiet_s(mono), mono)
+        reason, slot = pacer.due(s if s_cam is None else s_cam, s_cam is not None, clock.seen, clock.quiet_s(mono), mono)
         if reason:
-            self.pacer.take(slot)
+            pacer.take(slot)
             self._tick()
             if not self.ready:
                 self.ready = True
@@ -447,7 +449,7 @@ class Agent(Scoped):
             self._used_cam_seq = cam.seq
             self.dropped += res.dropped  # counted once per camera message, not again on fill ticks
         mono = time.monotonic()
-        period = self.pacer.tick_done(mono)
+        period = self.pacer.tick_done(mono, cam.t_sim if new_camera and not stale else None)
         if stale:
             self.stale_ticks += 1
         self.reporter.flags_and_events(res.setpoint.flags, stale)

@@ -85,6 +85,9 @@ class Pacer:
     slot; the caller calls `take(slot)`, ticks and calls `tick_done(mono)`; `wait_s(...)` is how long it may wait."""
 
     STALL_S = 0.5  # a sim clock quiet this long: hold setpoints keep flowing on the wall clock
+    # camera stamps at least this many periods apart are two control periods' cameras (free-running
+    # cameras at the control rate: 1 period apart; a camera twice as fast: 0.5)
+    NEXT_CAMERA_PERIODS = 0.75
 
     def __init__(self, period: float) -> None:
         self.period = float(period)
@@ -92,6 +95,7 @@ class Pacer:
         self.last_slot = -(1 << 62)  # the last slot that ticked
         self.owed_fill = False
         self.t_tick_mono = -math.inf  # when the last tick ran
+        self.t_camera = -math.inf  # the stamp of the last camera that ticked
 
     def anchor(self, t: float) -> None:
         """Centre the grid on the first camera (later calls change nothing)."""
@@ -102,9 +106,23 @@ class Pacer:
         t_ref = self.t_ref if self.t_ref is not None else 0.0
         return math.floor((t - t_ref) / self.period + 0.5)
 
+    def camera_slot(self, s: int, t_camera: float) -> int | None:
+        """The slot a fresh camera (stamp t_camera) ticks in at now-slot s; None: it waits.
+
+        Its own slot s if that has not ticked. If the last camera ticked in s, this one is the
+        next period's when its stamp is NEXT_CAMERA_PERIODS after that one's: it takes slot s + 1
+        at once (at most one slot ahead of now). Sim time from the Clocks runs a few ms ahead of
+        the camera stamps at times; near a slot boundary that puts two cameras in one slot, and
+        without this the second would wait up to a period for the next boundary."""
+        if s > self.last_slot:
+            return s
+        if s == self.last_slot and t_camera - self.t_camera >= self.NEXT_CAMERA_PERIODS * self.period:
+            return s + 1
+        return None
+
     def due(self, s: int, camera_ready: bool, clock_seen: bool, clock_quiet_s: float, mono: float) -> tuple[str, int]:
-        """s: the slot of now; camera_ready: a camera message not used yet, fresh, and s not
-        ticked. -> (reason, slot): reason "" when nothing is due."""
+        """s: the slot of now (or camera_slot's for a camera); camera_ready: a camera message not
+        used yet, fresh, with a slot (camera_slot). -> (reason, slot): reason "" when nothing is due."""
         if camera_ready:
             # slot s-1 went unticked (this process was late to see the clock): its tick follows
             # right after this one, so the rate holds while the camera keeps its latency
@@ -124,8 +142,11 @@ class Pacer:
         """The caller ticks `slot` now."""
         self.last_slot = slot
 
-    def tick_done(self, mono: float) -> float:
-        """The tick ran at `mono`. -> wall seconds since the previous one (NaN: the first)."""
+    def tick_done(self, mono: float, t_camera: float | None = None) -> float:
+        """The tick ran at `mono` (on a new camera stamped t_camera). -> wall seconds since the
+        previous one (NaN: the first)."""
+        if t_camera is not None:
+            self.t_camera = t_camera
         period = mono - self.t_tick_mono if math.isfinite(self.t_tick_mono) else math.nan
         self.t_tick_mono = mono
         return period
