@@ -361,3 +361,52 @@ def test_a_long_collection_at_loop_entry_is_not_a_stale_failsafe(monkeypatch, cl
         world.close()
     assert stalls and codes == {0: 0}
     assert agent.stale_ticks == 0, agent.stale_ticks
+
+
+@pytest.mark.timeout(60)
+def test_a_host_collects_once_at_loop_entry_so_agents_in_control_do_not_stall(monkeypatch):
+    """Each hosted agent reaching its control loop would collect and freeze the process's objects,
+    holding the GIL (here 0.6 s, twice the staleness bound): every agent already in control
+    would stall each time, long enough to go stale. The host collects for the first one only."""
+    import ctypes
+    import dataclasses
+    import gc
+
+    sc = load_scenario("tetra4")
+    run = f"gconce{time.monotonic_ns() % 10**9}"
+    world = ScriptedWorld(sc, [run])
+    host = AgentHost([dataclasses.replace(_opts(sc, i, world, run), stale_after_s=0.3) for i in range(sc.n)],
+                     zenoh_connect=[world.endpoint],
+                     links={i: PerfectLink(world.p0[i], world.R0[i], clock=lambda: 0.0, system=i + 1) for i in range(sc.n)})
+    stalls = []
+    collect = gc.collect
+
+    def collect_holding_the_gil(*args):
+        stalls.append(time.monotonic())
+        ctypes.PyDLL(None).usleep(600_000)  # a PyDLL call keeps the GIL
+        return collect(*args)
+
+    monkeypatch.setattr(gc, "collect", collect_holding_the_gil)
+    codes = {}
+
+    def hosted():
+        with host:
+            codes.update(host.run())
+
+    t = threading.Thread(target=hosted, daemon=True)
+    try:
+        t.start()
+        time.sleep(0.5)
+        world.start()
+        deadline = time.monotonic() + 30
+        while not all(a.ready for a in host.agents):
+            assert time.monotonic() < deadline and t.is_alive(), "agents not ready"
+            time.sleep(0.05)
+        time.sleep(1.5)
+    finally:
+        host.request_stop()
+        t.join(10)
+        world.close()
+    assert codes == {i: 0 for i in range(sc.n)}
+    assert len(stalls) == 1
+    assert [a.stale_ticks for a in host.agents] == [0] * sc.n

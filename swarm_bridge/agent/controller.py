@@ -350,9 +350,12 @@ class Agent(Scoped):
     def _control_loop(self) -> None:
         """The control loop: this agent's own (`run_alone`) or its host's, until an exception."""
         # everything allocated so far (imports, sessions, tables) leaves the GC's generations:
-        # full collections stay short inside the loop (p99 latency)
-        gc.collect()
-        gc.freeze()
+        # full collections stay short inside the loop (p99 latency). A host does it once
+        if self.host is None:
+            gc.collect()
+            gc.freeze()
+        else:
+            self.host.freeze_once()
         self._catch_up()
         if self.host is None:
             run_alone(self)

@@ -15,6 +15,7 @@ its agent's messages), and one wake-up pipe, so a camera message wakes the proce
 
 from __future__ import annotations
 
+import gc
 import math
 import select
 import threading
@@ -68,6 +69,7 @@ class AgentHost(Scoped):
         self._loop: list[_InLoop] = []
         self._stop = threading.Event()
         self.codes: dict[int, int | None] = {}
+        self._frozen = False
 
     def start(self) -> None:
         """Every agent's vehicle link (a bad URL fails first), one bus session for all, then
@@ -93,6 +95,18 @@ class AgentHost(Scoped):
         self.waker.set()
 
     # an agent's thread, from Agent._control_loop
+    def freeze_once(self) -> None:
+        """The first agent to reach its control loop collects and freezes the process's objects;
+        the others skip it. A full collection holds the GIL (hundreds of ms for a host of 25 on a
+        loaded machine): one per agent would stall the agents already in control once each time,
+        long enough for STALE edges."""
+        with self._lock:
+            if self._frozen:
+                return
+            self._frozen = True
+        gc.collect()
+        gc.freeze()
+
     def control(self, agent: Agent) -> None:
         """Hand `agent` to the host's loop; returns (or raises) when it leaves the loop the way
         `run_alone` would: Stopped, HeartbeatLost, a link or flight failure from its step()."""
