@@ -311,6 +311,24 @@ def test_auto_agents_per_process():
     assert [child_name(g) for g in agent_groups(5, 4)] == ["agents0-3", "agent4"]
 
 
+def _stall_collections(monkeypatch, hold_s: float) -> list[float]:
+    """Every gc.collect() holds the GIL for hold_s first (a PyDLL call keeps it), as a full
+    collection of a big process on a loaded machine does. -> the monotonic times of the calls."""
+    import ctypes
+    import gc
+
+    stalls: list[float] = []
+    collect = gc.collect
+
+    def collect_holding_the_gil(*args):
+        stalls.append(time.monotonic())
+        ctypes.PyDLL(None).usleep(int(hold_s * 1e6))
+        return collect(*args)
+
+    monkeypatch.setattr(gc, "collect", collect_holding_the_gil)
+    return stalls
+
+
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("clock", [True, False], ids=["sim-clock", "wall-clock"])
 def test_a_long_collection_at_loop_entry_is_not_a_stale_failsafe(monkeypatch, clock):
@@ -318,11 +336,7 @@ def test_a_long_collection_at_loop_entry_is_not_a_stale_failsafe(monkeypatch, cl
     bound of 0.3 s, which leaves the 10 Hz world 0.2 s of jitter): the camera callbacks queued
     meanwhile have not run when the loop starts. The agent must let them in before its first
     tick, so no tick is stale and no STALE edge is raised; the world kept publishing throughout."""
-    import ctypes
     import dataclasses
-    import gc
-
-    from swarm_bridge.agent import controller
 
     sc = load_scenario("tetra4")
     run = f"gcstall{time.monotonic_ns() % 10**9}"
@@ -330,15 +344,7 @@ def test_a_long_collection_at_loop_entry_is_not_a_stale_failsafe(monkeypatch, cl
     opts = dataclasses.replace(_opts(sc, 0, world, run), stale_after_s=0.3)
     agent = Agent(opts, link=PerfectLink(world.p0[0], world.R0[0], clock=lambda: 0.0, system=1))
     assert agent.inbox.stale_after == 0.3
-    stalls = []
-    collect = gc.collect
-
-    def collect_holding_the_gil(*args):
-        stalls.append(time.monotonic())
-        ctypes.PyDLL(None).usleep(600_000)  # a PyDLL call keeps the GIL
-        return collect(*args)
-
-    monkeypatch.setattr(controller.gc, "collect", collect_holding_the_gil)
+    stalls = _stall_collections(monkeypatch, 0.6)
     codes = {}
 
     def lone():
@@ -368,9 +374,7 @@ def test_a_host_collects_once_at_loop_entry_so_agents_in_control_do_not_stall(mo
     """Each hosted agent reaching its control loop would collect and freeze the process's objects,
     holding the GIL (here 0.6 s, twice the staleness bound): every agent already in control
     would stall each time, long enough to go stale. The host collects for the first one only."""
-    import ctypes
     import dataclasses
-    import gc
 
     sc = load_scenario("tetra4")
     run = f"gconce{time.monotonic_ns() % 10**9}"
@@ -378,15 +382,7 @@ def test_a_host_collects_once_at_loop_entry_so_agents_in_control_do_not_stall(mo
     host = AgentHost([dataclasses.replace(_opts(sc, i, world, run), stale_after_s=0.3) for i in range(sc.n)],
                      zenoh_connect=[world.endpoint],
                      links={i: PerfectLink(world.p0[i], world.R0[i], clock=lambda: 0.0, system=i + 1) for i in range(sc.n)})
-    stalls = []
-    collect = gc.collect
-
-    def collect_holding_the_gil(*args):
-        stalls.append(time.monotonic())
-        ctypes.PyDLL(None).usleep(600_000)  # a PyDLL call keeps the GIL
-        return collect(*args)
-
-    monkeypatch.setattr(gc, "collect", collect_holding_the_gil)
+    stalls = _stall_collections(monkeypatch, 0.6)
     codes = {}
 
     def hosted():
