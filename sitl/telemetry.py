@@ -110,6 +110,8 @@ class Telemetry:
         for s in np.nonzero(due_all.any(axis=1))[0]:
             due = np.nonzero(due_all[s])[0]
             iv = self.interval[s, due]
+            on = iv > 0  # a stream another thread turned off since due_all was read (tests do)
+            due, iv = due[on], iv[on]
             self.next_due[s, due] = (tick // iv + 1) * iv
             idx = due[self.fleet.has_client[due]]
             if len(idx):
