@@ -76,17 +76,18 @@ class Hub:
         elif self.cfg.zenoh_config is not None:
             scheme = _file_scheme(self.cfg.zenoh_config)
         last: Exception | None = None
-        for _ in range(5):
-            ep = scheme + procs.free_tcp_endpoint()[3:]
-            try:
-                # the router's threads real-time with the rest of the latency path; the monitor not
-                with _zenoh_runtime(self.cfg.hub_zenoh_runtime), realtime_threads(pipeline_priority(self.cfg.rt_priority, HUB_STAGE), "swarm-bridge rehearse"):
+        # the router's threads real-time with the rest of the latency path; the monitor not
+        rt_priority = pipeline_priority(self.cfg.rt_priority, HUB_STAGE)
+        with _zenoh_runtime(self.cfg.hub_zenoh_runtime), realtime_threads(rt_priority, "swarm-bridge rehearse"):
+            for _ in range(5):
+                ep = scheme + procs.free_tcp_endpoint()[3:]
+                try:
                     self.session = open_session(mode="router", listen=[ep], config_file=self.cfg.zenoh_config,
                                                 fast_lease=True, overrides=overrides)
-                self.endpoint = ep
-                break
-            except BusError as e:  # the port was taken between probe and bind: try another
-                last = e
+                    self.endpoint = ep
+                    break
+                except BusError as e:  # the port was taken between probe and bind: try another
+                    last = e
         if self.session is None:
             raise RehearsalError(f"cannot open the zenoh hub: {last}")
         # pull mode: zenoh queues the raw samples; the monitor loop decodes them in batches, so

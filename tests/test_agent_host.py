@@ -329,6 +329,32 @@ def _stall_collections(monkeypatch, hold_s: float) -> list[float]:
     return stalls
 
 
+def _run_in_control(world, runner, agents, run, hold_s: float) -> dict:
+    """`with runner: run()` in a thread; the world starts once the sessions are up, and the
+    run is stopped hold_s after every agent is in control. -> what run() returned."""
+    codes: dict = {}
+
+    def body():
+        with runner:
+            codes.update(run())
+
+    t = threading.Thread(target=body, daemon=True)
+    try:
+        t.start()
+        time.sleep(0.5)
+        world.start()
+        deadline = time.monotonic() + 30
+        while not all(a.ready for a in agents):
+            assert time.monotonic() < deadline and t.is_alive(), "agents not ready"
+            time.sleep(0.05)
+        time.sleep(hold_s)
+    finally:
+        runner.request_stop()
+        t.join(10)
+        world.close()
+    return codes
+
+
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("clock", [True, False], ids=["sim-clock", "wall-clock"])
 def test_a_long_collection_at_loop_entry_is_not_a_stale_failsafe(monkeypatch, clock):
@@ -345,26 +371,7 @@ def test_a_long_collection_at_loop_entry_is_not_a_stale_failsafe(monkeypatch, cl
     agent = Agent(opts, link=PerfectLink(world.p0[0], world.R0[0], clock=lambda: 0.0, system=1))
     assert agent.inbox.stale_after == 0.3
     stalls = _stall_collections(monkeypatch, 0.6)
-    codes = {}
-
-    def lone():
-        with agent:
-            codes[0] = agent.run()
-
-    t = threading.Thread(target=lone, daemon=True)
-    try:
-        t.start()
-        time.sleep(0.5)
-        world.start()
-        deadline = time.monotonic() + 30
-        while not agent.ready:
-            assert time.monotonic() < deadline and t.is_alive(), "agent not ready"
-            time.sleep(0.05)
-        time.sleep(1.0)
-    finally:
-        agent.request_stop()
-        t.join(10)
-        world.close()
+    codes = _run_in_control(world, agent, [agent], lambda: {0: agent.run()}, 1.0)
     assert stalls and codes == {0: 0}
     assert agent.stale_ticks == 0, agent.stale_ticks
 
@@ -383,26 +390,7 @@ def test_a_host_collects_once_at_loop_entry_so_agents_in_control_do_not_stall(mo
                      zenoh_connect=[world.endpoint],
                      links={i: PerfectLink(world.p0[i], world.R0[i], clock=lambda: 0.0, system=i + 1) for i in range(sc.n)})
     stalls = _stall_collections(monkeypatch, 0.6)
-    codes = {}
-
-    def hosted():
-        with host:
-            codes.update(host.run())
-
-    t = threading.Thread(target=hosted, daemon=True)
-    try:
-        t.start()
-        time.sleep(0.5)
-        world.start()
-        deadline = time.monotonic() + 30
-        while not all(a.ready for a in host.agents):
-            assert time.monotonic() < deadline and t.is_alive(), "agents not ready"
-            time.sleep(0.05)
-        time.sleep(1.5)
-    finally:
-        host.request_stop()
-        t.join(10)
-        world.close()
+    codes = _run_in_control(world, host, host.agents, host.run, 1.5)
     assert codes == {i: 0 for i in range(sc.n)}
     assert len(stalls) == 1
     assert [a.stale_ticks for a in host.agents] == [0] * sc.n

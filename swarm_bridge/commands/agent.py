@@ -66,7 +66,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="shared NED origin of a flight (degrees, metres AMSL): positions on the bus are about it "
                         "(default: this vehicle's home)")
     p.add_argument("--rt-priority", type=integer(*PRIORITY_RANGE), default=None, metavar="N",
-                   help="run SCHED_FIFO at priority N (1..99) so the camera -> setpoint path never waits behind normal processes for a core; needs root or ulimit -r >= N (docs/performance.md)")
+                   help="run SCHED_FIFO at priority N (1..99) so the camera -> setpoint path never waits behind "
+                        "normal processes for a core; needs root or ulimit -r >= N (docs/rehearsal.md)")
     p.add_argument("--px4-velocity-only", action="store_true",
                    help="PX4 flights: velocity-only setpoints (type_mask 1479) instead of the integrated position "
                         "with velocity feed-forward (1472); for comparison")
