@@ -87,7 +87,7 @@ class Rehearsal(procs.StartStop):
         from swarm_bridge.bus import security
 
         roles = security.roles(n) + [security.host_role(g) for g in self.args.groups if len(g) > 1]
-        self.bus = Hub(cfg, self.run_id, self.run_dir, n, roles)
+        self.bus = Hub(cfg, self.run_id, self.run_dir, n, roles, host_zids=list(self.args.host_zids.values()))
         # multirotor: the formation lives in R^3 x S^1 (level-frame bearings), as simulate --mode r3s1
         self.monitor = RehearsalMonitor(self.scenario, cfg, self.bus, "r3s1" if cfg.airframe == "multirotor" else "se3")
         self.agents = AgentProcesses(self.args.groups, lambda i: self.args.agent(i, self.mavlink_url), cfg.ready_timeout)

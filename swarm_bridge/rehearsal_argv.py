@@ -57,6 +57,10 @@ class ChildArgs:
         self.hub_endpoint: str | None = None
         self.creds = None  # RunCredentials of this run's bus (None: bus_auth "none")
         self.recorder_zid: str | None = None  # the recorder's zenoh id (the hub batches towards it)
+        from swarm_bridge.bus.session import make_zid
+
+        # each agent host's zenoh id (the hub batches towards them), keyed by its first agent
+        self.host_zids: dict[int, str] = {g[0]: make_zid() for g in self.groups if len(g) > 1} if cfg.hosts_batched else {}
         self._bus_configs: dict[str, str] = {}  # role -> its client config file
 
     # ------------------------------------------------------------ bus
@@ -103,6 +107,8 @@ class ChildArgs:
 
             who = ["--ids", f"{ids[0]}-{ids[-1]}", *(a for j in ids for a in ("--mavlink", url_of(j))),
                    *self.bus_args(host_role(ids))]
+            if ids[0] in self.host_zids:
+                who += ["--zenoh-id", self.host_zids[ids[0]]]
         else:
             who = ["--id", str(i), "--mavlink", url_of(i), *self.bus_args(f"agent-{i}")]
         return child_argv("swarm-bridge", "agent", "--scenario", self.scenario_arg, *who,

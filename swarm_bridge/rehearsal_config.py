@@ -70,6 +70,9 @@ class RehearsalConfig:
     # the hub forwards to the recorder without the express flag (batched: fewer frames, less CPU
     # on both sides per message; the recorder needs throughput, not latency). Agents unaffected.
     recorder_batched: bool = True
+    # ... and to each process hosting several agents (DROP kept): its many express frames, one
+    # per message, would otherwise overflow the router's queue towards it in a busy moment
+    hosts_batched: bool = True
     agent_start_retries: int = 2  # restarts of an agent whose lifecycle failed (exit 1 before ready)
     agents_per_process: int = 1  # k agents hosted per process (swarm_bridge.agent_hosts); 1: one per vehicle
     table_stream: Any = None  # None: no live table; else a text stream

@@ -40,10 +40,14 @@ class Hub:
     """One run's router session. `open()` binds it (creating the run's credentials first with
     bus security); `poll()` yields what its subscriptions decoded; `close()` never raises.
 
-    roles: the bus roles the run's credentials are made for (bus_auth other than "none")."""
+    roles: the bus roles the run's credentials are made for (bus_auth other than "none");
+    host_zids: the zenoh ids of the processes hosting several agents (the hub batches towards
+    them, DROP kept: `batch_towards`)."""
 
-    def __init__(self, cfg: RehearsalConfig, run_id: str, run_dir: Path, n: int, roles: list[str]):
+    def __init__(self, cfg: RehearsalConfig, run_id: str, run_dir: Path, n: int, roles: list[str],
+                 host_zids: list[str] = ()):
         self.cfg = cfg
+        self.host_zids = list(host_zids)
         self.run_id = run_id
         self.run_dir = run_dir
         self.n = n
@@ -62,9 +66,15 @@ class Hub:
                                               open_session)
 
         overrides = {}
+        run_keys = f"{keys.prefix(self.run_id)}/**"
+        rules = []
         if self.cfg.record and self.cfg.recorder_batched:
             self.recorder_zid = make_zid()
-            overrides["qos/network"] = batch_towards([self.recorder_zid], f"{keys.prefix(self.run_id)}/**")
+            rules += batch_towards([self.recorder_zid], run_keys)
+        if self.host_zids:
+            rules += batch_towards(self.host_zids, run_keys, block=False, rule_id="batch_towards_hosts")
+        if rules:
+            overrides["qos/network"] = rules
         scheme = "tcp"
         if self.cfg.bus_auth != "none":
             from swarm_bridge.bus import security

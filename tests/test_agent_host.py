@@ -257,6 +257,25 @@ def test_agent_cli_hosts_several_agents_against_the_sitl(tmp_path):
         hub.close()
 
 
+def test_a_host_session_takes_the_zenoh_id_given():
+    """`--zenoh-id` (what a router's per-peer QoS rules name: the rehearsal's hub batches
+    towards each host) is the id of the host's one session, which all its agents use."""
+    from swarm_bridge.bus.session import make_zid
+
+    sc = load_scenario("tetra4")
+    run = f"zid{time.monotonic_ns() % 10**9}"
+    world = ScriptedWorld(sc, [run])
+    zid = make_zid()
+    host = AgentHost([_opts(sc, i, world, run) for i in range(2)], zenoh_connect=[world.endpoint], zenoh_id=zid,
+                     links={i: PerfectLink(world.p0[i], world.R0[i], clock=lambda: 0.0, system=i + 1) for i in range(2)})
+    try:
+        with host:
+            assert str(host.session.info.zid()) == zid
+            assert all(a.bus.session is host.session for a in host.agents)
+    finally:
+        world.close()
+
+
 @pytest.mark.timeout(200)
 def test_rehearse_hosts_agents_per_process_and_converges(tmp_path):
     """`swarm-bridge rehearse tetra4 --agents-per-process 2` (mutual TLS, the hosts' own
@@ -394,3 +413,30 @@ def test_a_host_collects_once_at_loop_entry_so_agents_in_control_do_not_stall(mo
     assert codes == {i: 0 for i in range(sc.n)}
     assert len(stalls) == 1
     assert [a.stale_ticks for a in host.agents] == [0] * sc.n
+
+
+def test_waker_writes_one_byte_per_wait_and_never_loses_a_wake():
+    """A host's 25 camera callbacks per exposure each call `Waker.set()`: only the first since
+    the last `clear()` writes to the pipe (a syscall, and a GIL release and re-acquire in zenoh's
+    thread); every set after a clear makes the next select() return."""
+    import os
+    import select
+
+    from swarm_bridge.agent.controller import Waker
+
+    w = Waker()
+    try:
+        for _ in range(25):
+            w.set()
+        assert os.read(w.r, 4096) == b"x"  # one byte for 25 wakes
+        w.set()  # pending: it was never cleared, so no second byte
+        with pytest.raises(BlockingIOError):
+            os.read(w.r, 4096)
+        w.clear()
+        for _ in range(3):
+            w.set()
+            assert select.select([w.fileno()], [], [], 0.0)[0] == [w.fileno()]
+            w.clear()
+            assert select.select([w.fileno()], [], [], 0.0)[0] == []
+    finally:
+        w.close()

@@ -110,3 +110,21 @@ def test_no_class_of_the_rehearsal_has_more_than_20_methods(module):
                  for k, v in vars(b).items() if inspect.isfunction(v) or isinstance(v, (property, staticmethod,
                                                                                         classmethod))}
         assert len(names) <= MAX_METHODS, f"{module}.{cls.__name__}: {len(names)} methods"
+
+
+def test_hosts_get_zenoh_ids_the_hub_batches_towards(tmp_path):
+    """Each process hosting several agents gets a zenoh id of its own (`--zenoh-id`), and the
+    hub's rule batching towards them names exactly those ids and keeps the publishers' DROP;
+    a lone agent gets none, and `hosts_batched=False` turns it off."""
+    from swarm_bridge.bus.session import batch_towards
+
+    hosted = _args(tmp_path, agents_per_process=2)
+    url = lambda j: stub_url(14000, j)  # noqa: E731
+    zids = [_flag(hosted.agent(i, url), "--zenoh-id") for i in (0, 2)]
+    assert zids == [[hosted.host_zids[0]], [hosted.host_zids[2]]] and zids[0] != zids[1]
+    assert "--zenoh-id" not in _args(tmp_path).agent(0, url)
+    assert "--zenoh-id" not in _args(tmp_path, agents_per_process=2, hosts_batched=False).agent(0, url)
+    hosts, recorder = batch_towards(list(hosted.host_zids.values()), block=False), batch_towards(["ab"])
+    assert hosts[0]["zids"] == list(hosted.host_zids.values())
+    assert hosts[0]["overwrite"] == {"express": False}  # congestion control: the publisher's
+    assert recorder[0]["overwrite"] == {"express": False, "congestion_control": "block"}

@@ -61,21 +61,28 @@ class Waker:
         self.r, self.w = os.pipe()
         os.set_blocking(self.r, False)
         os.set_blocking(self.w, False)
+        self._pending = False  # a byte is in the pipe: the next set() before clear() writes none
 
     def fileno(self) -> int:
         return self.r
 
     def set(self) -> None:
+        if self._pending:
+            return
+        self._pending = True
         try:
             os.write(self.w, b"x")
         except (BlockingIOError, OSError):
             pass
 
     def clear(self) -> None:
+        # read, then re-arm: a set() in between writes nothing, and the caller looks at what it
+        # signalled right after clear() anyway
         try:
             os.read(self.r, 4096)
         except (BlockingIOError, OSError):
             pass
+        self._pending = False
 
     def close(self) -> None:
         for fd in (self.r, self.w):
@@ -95,6 +102,7 @@ class AgentOptions:
     mavlink_url: str
     zenoh_connect: list[str] = field(default_factory=list)
     zenoh_config: str | None = None
+    zenoh_id: str | None = None  # the session's zenoh id (a router's per-peer QoS rules name it)
     run_id: str = "default"
     mode: str = "rigid-body"
     law: str | None = None
@@ -252,7 +260,7 @@ class Agent(Scoped):
 
             mode = "client" if o.zenoh_connect and o.zenoh_config is None else None
             session = open_session(mode=mode, connect=o.zenoh_connect, config_file=o.zenoh_config,
-                                   connect_timeout_s=10.0 if mode == "client" else None)
+                                   connect_timeout_s=10.0 if mode == "client" else None, zid=o.zenoh_id)
             subs, owns = None, True
         try:
             self.bus = BusPort(run, i, session, subs or Subscriptions(session, n), owns_session=owns)
@@ -489,7 +497,7 @@ class Agent(Scoped):
                     summary = (f"; latency p50 {np.percentile(lat, 50) * 1e3:.2f} ms p99 "
                                f"{np.percentile(lat, 99) * 1e3:.2f} ms over {len(lat)}")
                 text = (f"stopped: {self.stream.sent} setpoints, {self.rejected} rejected, "
-                        f"{self.stale_ticks} stale ticks{summary}")
+                        f"{self.stale_ticks} stale ticks, {self.inbox.cameras_missed} cameras missed{summary}")
                 self.event(EventCode.STOPPED, text)
                 print(f"swarm-bridge agent {self.i}: {text}", file=sys.stderr, flush=True)
         finally:

@@ -48,18 +48,19 @@ class _InLoop:
 
 class AgentHost(Scoped):
     """k agents in one process. options: one AgentOptions per agent (same scenario and run id);
-    links: {agent id: Link} to use instead of opening `mavlink_url` (tests)."""
+    links: {agent id: Link} to use instead of opening `mavlink_url` (tests); zenoh_id: the
+    session's zenoh id (a router's per-peer QoS rules name it)."""
 
     MAX_WAIT_S = 0.05  # the loop also looks for agents entering or leaving it this often
 
     def __init__(self, options: list[AgentOptions], zenoh_connect=(), zenoh_config: str | None = None,
-                 links: dict | None = None) -> None:
+                 links: dict | None = None, zenoh_id: str | None = None) -> None:
         if not options:
             raise ValueError("AgentHost: no agents")
         ids = [o.agent_id for o in options]
         if len(set(ids)) != len(ids):
             raise ValueError(f"AgentHost: agent ids repeat: {ids}")
-        self.zenoh_connect, self.zenoh_config = list(zenoh_connect), zenoh_config
+        self.zenoh_connect, self.zenoh_config, self.zenoh_id = list(zenoh_connect), zenoh_config, zenoh_id
         self.waker = Waker()
         self.session = None
         self.subs: Subscriptions | None = None
@@ -82,7 +83,7 @@ class AgentHost(Scoped):
                 a._own_link = True
         mode = "client" if self.zenoh_connect and self.zenoh_config is None else None
         self.session = open_session(mode=mode, connect=self.zenoh_connect, config_file=self.zenoh_config,
-                                    connect_timeout_s=10.0 if mode == "client" else None)
+                                    connect_timeout_s=10.0 if mode == "client" else None, zid=self.zenoh_id)
         self.subs = Subscriptions(self.session, self.agents[0].opts.scenario.n)
         for a in self.agents:
             a.start()

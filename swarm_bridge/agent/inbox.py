@@ -88,6 +88,7 @@ class Inbox:
         self.peer_states: dict[int, tuple[int, float]] = {}  # j -> (State flags, monotonic receipt)
         self.cam_recv_mono = -math.inf
         self.time_jumps = 0  # Clocks / camera stamps dropped as time jumps (counted in State.rejected)
+        self.cameras_missed = 0  # own Camera seq numbers never received (lost upstream or on the bus)
 
     # zenoh thread
     def on_camera(self, msg: Camera, key: str) -> None:
@@ -98,6 +99,9 @@ class Inbox:
             self.time_jumps += 1  # an exposure far ahead of the sim clock: dropped, not adopted as "now"
             return
         with self.lock:
+            last = self.camera
+            if last is not None and msg.seq > last.seq + 1:
+                self.cameras_missed += msg.seq - last.seq - 1
             self.camera = msg
             self.cam_recv_mono = time.monotonic()
             self.pacer.anchor(msg.t_sim if clock.seen else self.cam_recv_mono)

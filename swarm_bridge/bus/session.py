@@ -168,15 +168,20 @@ def make_zid() -> str:
     return f"{secrets.randbits(127) | (1 << 127):x}"
 
 
-def batch_towards(zids: Sequence[str], key_expr: str = "**") -> list[dict]:
+def batch_towards(zids: Sequence[str], key_expr: str = "**", block: bool = True,
+                  rule_id: str = "batch_towards") -> list[dict]:
     """`qos/network` rules for a router: PUTs on `key_expr` it forwards to the sessions `zids`
     lose the express flag, so they travel in batches (several messages per write and per
-    read on both sides) instead of one frame each, and are BLOCK: for a recorder on the
-    router's machine, which needs throughput and every message (streaming data is DROP
-    elsewhere: a recorder that falls behind for a moment must not lose it; it queues).
+    read on both sides) instead of one frame each. block=True also makes them BLOCK: for a
+    recorder on the router's machine, which needs throughput and every message (streaming data
+    is DROP elsewhere: a recorder that falls behind for a moment must not lose it; it queues).
+    block=False keeps each publisher's congestion control: for processes hosting many agents,
+    whose express frames, one per message, would fill the router's queue towards them (16
+    batches) within milliseconds of a busy moment and be dropped.
     Publishers and every other route keep their own QoS."""
-    return [{"id": "batch_towards", "zids": list(zids), "messages": ["put"], "flows": ["egress"],
-             "key_exprs": [key_expr], "overwrite": {"express": False, "congestion_control": "block"}}]
+    overwrite = {"express": False, **({"congestion_control": "block"} if block else {})}
+    return [{"id": rule_id, "zids": list(zids), "messages": ["put"], "flows": ["egress"],
+             "key_exprs": [key_expr], "overwrite": overwrite}]
 
 
 # ------------------------------------------------------------------ publishing

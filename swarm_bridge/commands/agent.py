@@ -42,6 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="EP",
                    help="zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
     p.add_argument("--zenoh-config", metavar="FILE", help="zenoh json5 config (TLS, auth, ACL)")
+    p.add_argument("--zenoh-id", metavar="HEX", help="this process's zenoh id (a router's per-peer QoS rules name it)")
     p.add_argument("--run-id", default="default", help="bus key prefix sb/<run-id>/")
     p.add_argument("--mode", choices=("rigid-body", "multirotor"), default="rigid-body")
     keys = p.add_mutually_exclusive_group()
@@ -109,7 +110,8 @@ def main(argv: list[str]) -> int:
     origin = parse_origin(args.origin)
     realtime(args.rt_priority, "swarm-bridge agent")  # before the sessions open: zenoh's threads inherit it
     opts = [AgentOptions(scenario=sc, agent_id=i, mavlink_url=url,
-                         zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, run_id=args.run_id,
+                         zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, zenoh_id=args.zenoh_id,
+                         run_id=args.run_id,
                          mode=args.mode, law=args.law, arm=args.arm, signing_key=key, link_signing_key=link_key,
                          heartbeat_timeout_s=args.heartbeat_timeout, reengage=not args.no_reengage,
                          connect_timeout_s=args.connect_timeout, flight=args.flight, origin=origin,
@@ -120,7 +122,8 @@ def main(argv: list[str]) -> int:
         for o in opts:
             if not 0 <= o.agent_id < sc.n:
                 raise UserError(f"--ids {o.agent_id}: scenario {sc.name} has agents 0..{sc.n - 1}")
-        runner = AgentHost(opts, zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config)
+        runner = AgentHost(opts, zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config,
+                           zenoh_id=args.zenoh_id)
     with stop_on_signals(runner.request_stop), runner:
         if args.ids is None:
             return runner.run()
