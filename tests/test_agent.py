@@ -216,6 +216,7 @@ class UdpinVehicle:
         self.armed = False
         self.heartbeat = True
         self.t_setpoint = -math.inf  # PX4's offboard loss: no setpoint for 1 s in OFFBOARD -> POSCTL
+        self.deny_offboard = 0  # refuse this many more OFFBOARD requests (DENIED, as PX4 without a fresh stream)
         self.log: list[tuple[float, str, object]] = []  # (monotonic, type, msg)
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
@@ -256,7 +257,10 @@ class UdpinVehicle:
         if t == "COMMAND_LONG":
             result = mavlink.MAV_RESULT_ACCEPTED
             if m.command == mavlink.MAV_CMD_DO_SET_MODE:
-                if int(m.param1) & 1 and int(m.param2) == 6:
+                if int(m.param1) & 1 and int(m.param2) == 6 and self.deny_offboard > 0:
+                    self.deny_offboard -= 1
+                    result = mavlink.MAV_RESULT_DENIED
+                elif int(m.param1) & 1 and int(m.param2) == 6:
                     self.custom_mode = PX4_OFFBOARD
                 else:
                     result = mavlink.MAV_RESULT_DENIED
@@ -690,7 +694,8 @@ def test_send_payloads_puts_the_bytes_send_batch_puts():
 @pytest.mark.timeout(60)
 def test_agent_reengages_only_after_its_own_setpoint_gap(rig):
     """Agent stopped (SIGSTOP) 1.5 s: the vehicle's offboard loss drops it to POSCTL; the agent
-    sees its own gap and asks for OFFBOARD again. A mode change without a gap (a pilot) stays."""
+    sees its own gap and asks for OFFBOARD again, and once more after the vehicle refused the
+    first request. A mode change without a gap (a pilot) stays."""
     tmp_path, f, vehicle, feed, run_id, procs = rig
     proc = _start_agent(tmp_path, f, vehicle, feed, run_id)
     procs.append(proc)
@@ -700,11 +705,16 @@ def test_agent_reengages_only_after_its_own_setpoint_gap(rig):
     try:
         _wait(lambda: vehicle.custom_mode == PX4_POSCTL, 5, "offboard loss on the vehicle")
         time.sleep(0.3)
+        vehicle.deny_offboard = 1
     finally:
         os.killpg(proc.pid, signal.SIGCONT)
-    _wait(lambda: len(vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE)) > n_mode and vehicle.custom_mode == PX4_OFFBOARD,
-          10, "re-engaged OFFBOARD")
-    _wait(lambda: any("re-engage 1/" in e.text for e in feed.events), 5, "re-engage event")
+    _wait(lambda: len(vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE)) == n_mode + 2 and vehicle.custom_mode == PX4_OFFBOARD,
+          10, "re-engaged OFFBOARD at the second request")
+    _wait(lambda: any("re-engage 2/" in e.text for e in feed.events), 5, "re-engage events")
+    texts = [e.text for e in feed.events if "re-engage" in e.text]
+    assert texts[:2] == ["re-engage 1/5: mode request failed (2)", "re-engage 2/5: mode request accepted"], texts
+    t1, t2 = (t for t, _ in vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE)[n_mode:])
+    assert t2 - t1 >= 0.9  # 1 s of flowing setpoints between the requests
     # a pilot switches to POSCTL while setpoints keep flowing: respected
     time.sleep(2.0)
     n_mode = len(vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE))

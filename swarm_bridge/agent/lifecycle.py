@@ -127,8 +127,10 @@ class Commander:
 
     def maybe_reengage(self) -> None:
         """The vehicle left OFFBOARD/GUIDED right after *our* setpoint stream paused (this process
-        was starved): once setpoints have flowed again for 1 s, ask for the mode again. A mode
-        change without such a gap (a pilot, a GCS) is respected and only reported."""
+        was starved): once setpoints have flowed again for 1 s, ask for the mode again, and after
+        a refusal (PX4 denies OFFBOARD when the stream paused again meanwhile) 1 s later again, up
+        to REENGAGE_MAX requests. A mode change without such a gap (a pilot, a GCS) is respected
+        and only reported."""
         a = self.a
         link = a.link
         if self.mono_dropped is None or not a.opts.reengage:
@@ -147,6 +149,8 @@ class Commander:
         except LinkError as e:
             res = str(e)
         ok = res == mavlink.MAV_RESULT_ACCEPTED
+        if not ok:
+            self.mono_dropped = time.monotonic()  # still ours to re-engage: the next try in 1 s
         a.event(EventCode.MODE_CHANGE, f"re-engage {self.reengaged}/{self.REENGAGE_MAX}: mode request "
                 f"{'accepted' if ok else f'failed ({res})'}", Level.WARNING)
 
