@@ -131,7 +131,8 @@ class BusPort:
     session and subs are the process's (a host shares them among its agents); `owns_session`:
     close the session with the port (a lone agent)."""
 
-    def __init__(self, run_id: str, i: int, session, subs: Subscriptions, owns_session: bool = False) -> None:
+    def __init__(self, run_id: str, i: int, session, subs: Subscriptions, owns_session: bool = False,
+                 express: bool = True) -> None:
         from ..bus.offloop import ReliableSender, stream_publisher
         from ..bus.session import declare_publisher, declare_token
 
@@ -140,8 +141,8 @@ class BusPort:
         self._mine: list[tuple[str, _Slot]] = []  # (key, slot) this agent registered
         self._pull: list[tuple[_Shared, _Slot]] = []
         self._pull_clock: list[tuple[_Shared, _Slot]] = []
-        self.pubs = {"share": stream_publisher(session, keys.share(run_id, i)),
-                     "state": stream_publisher(session, keys.state(run_id, i)),
+        self.pubs = {"share": stream_publisher(session, keys.share(run_id, i), express=express),
+                     "state": stream_publisher(session, keys.state(run_id, i), express=express),
                      "event": declare_publisher(session, keys.event(run_id, i))}
         self.reliable = ReliableSender(f"agent{i}-events")
         self.token = declare_token(session, keys.alive_agent(run_id, i))

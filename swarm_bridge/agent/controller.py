@@ -263,7 +263,8 @@ class Agent(Scoped):
                                    connect_timeout_s=10.0 if mode == "client" else None, zid=o.zenoh_id)
             subs, owns = None, True
         try:
-            self.bus = BusPort(run, i, session, subs or Subscriptions(session, n), owns_session=owns)
+            self.bus = BusPort(run, i, session, subs or Subscriptions(session, n), owns_session=owns,
+                               express=self.host is None)
         except BaseException:
             if owns:
                 session.close()
