@@ -67,6 +67,12 @@ __all__ = [
 ]
 
 
+def _left_offboard_armed(flags_before: int, flags_now: int) -> bool:
+    """A State pair where the vehicle left OFFBOARD / GUIDED and stayed armed."""
+    both = flags_before & flags_now
+    return bool(flags_before & FLAGS["OFFBOARD"]) and not flags_now & FLAGS["OFFBOARD"] and bool(both & FLAGS["ARMED"])
+
+
 class MonitorCore:
     """Pure grid sampler and link accounting. No I/O, no clocks: everything comes in as samples."""
 
@@ -102,6 +108,7 @@ class MonitorCore:
         self._failsafe_mask = sum(FLAGS[f] for f in FAILSAFE_FLAGS)
         self.failsafe_events = 0
         self.failsafe_by_agent = np.zeros(self.n, dtype=np.int64)
+        self.offboard_exits = 0
         self.event_warnings = 0
         self.latencies_s = array("d")  # compact: one State each, for the whole run
         # steady state begins once every agent has reported a State in control (OFFBOARD, not HOLD):
@@ -198,6 +205,8 @@ class MonitorCore:
             k = bin(rising).count("1")
             self.failsafe_events += k
             self.failsafe_by_agent[i] += k
+        if not first and _left_offboard_armed(self._last_flags[i], int(s.flags)):
+            self.offboard_exits += 1
         self._last_flags[i] = int(s.flags)
         if not self.steady and (int(s.flags) & _IN_CONTROL_MASK) == FLAGS["OFFBOARD"]:
             self._in_control[i] = True
@@ -312,7 +321,8 @@ class MonitorCore:
         steady_p50, steady_p99 = _percentiles_ms(lat[k:])
         startup_p50, startup_p99 = _percentiles_ms(lat[:k])
         return LinkFigures(
-            **{name: int(x) for name, x in zip(LINK_COUNTERS, tot)}, failsafe_events=int(self.failsafe_events), event_warnings=self.event_warnings,
+            **{name: int(x) for name, x in zip(LINK_COUNTERS, tot)}, failsafe_events=int(self.failsafe_events),
+            offboard_exits=self.offboard_exits, event_warnings=self.event_warnings,
             latency_p50_ms=float(np.percentile(lat, 50) * 1e3) if lat.size else math.nan,
             latency_p99_ms=float(np.percentile(lat, 99) * 1e3) if lat.size else math.nan,
             latency_steady_p50_ms=steady_p50, latency_steady_p99_ms=steady_p99,

@@ -90,6 +90,9 @@ class MetricsRow:
 @dataclass
 class LinkFigures(LinkCounters):
     failsafe_events: int = 0
+    # vehicles that left OFFBOARD / GUIDED while armed: the autopilot's own failsafe (offboard
+    # loss), a pilot or GCS, or a flight's landing
+    offboard_exits: int = 0
     event_warnings: int = 0
     latency_p50_ms: float = math.nan
     latency_p99_ms: float = math.nan
@@ -107,6 +110,7 @@ class LinkFigures(LinkCounters):
             "measurements_dropped": self.measurements_dropped,
             "payloads_rejected": self.payloads_rejected,
             "failsafe_events": self.failsafe_events,
+            "offboard_exits": self.offboard_exits,
             "latency_p50_ms": _json_float(self.latency_p50_ms),
             "latency_p99_ms": _json_float(self.latency_p99_ms),
             "latency_steady_p50_ms": _json_float(self.latency_steady_p50_ms),

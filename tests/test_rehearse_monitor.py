@@ -143,6 +143,31 @@ def test_link_counters_survive_a_restart_and_failsafes_count_rising_edges(cube8)
     assert lf.latency_p99_ms == pytest.approx(np.percentile([1, 2, 3, 4], 99))
 
 
+def test_a_vehicle_leaving_offboard_while_armed_is_counted(cube8):
+    """offboard_exits: a State without OFFBOARD after one with it, the vehicle still armed (the
+    autopilot's offboard-loss failsafe, a pilot's mode switch); entering OFFBOARD, disarming,
+    and an agent's first State are not exits. It is in the summary's JSON fields."""
+    core = MonitorCore(cube8, grid_dt=0.1)
+    p, R = cube8.p_target, cube8.R_target
+    armed, off = FLAGS["ARMED"], FLAGS["OFFBOARD"]
+
+    def feed(i, t, flags):
+        core.on_state(AgentSample(agent=i, t_sim=t, p_ned=p[i], R_ned_body=R[i], flags=flags))
+
+    feed(0, 0.0, 0)
+    feed(0, 0.1, off)  # OFFBOARD before arming
+    feed(0, 0.2, off | armed)
+    feed(0, 0.3, armed)  # left OFFBOARD, armed: 1
+    feed(0, 0.4, off | armed)  # re-engaged
+    feed(0, 0.5, off)  # disarmed in OFFBOARD: not an exit
+    feed(1, 0.1, armed)  # first State of agent 1 without OFFBOARD: not an exit
+    feed(1, 0.2, off | armed)
+    feed(1, 0.3, armed | FLAGS["HOLD"])  # 2
+    lf = core.link()
+    assert lf.offboard_exits == 2 and lf.failsafe_events == 0
+    assert lf.as_dict()["offboard_exits"] == 2
+
+
 def test_nonfinite_or_foreign_states_are_rejected(cube8):
     core = MonitorCore(cube8)
     p, R = cube8.p_target, cube8.R_target

@@ -110,13 +110,13 @@ def _fmt(v) -> str:
 def print_summary(summary: dict, stream, title: str = "rehearsal") -> None:
     keys = ("converged", "time_to_converge", "bearing_error", "distance_error", "shape_error", "cost",
             "scale_initial", "scale_final", "centroid_drift", "steps", "wall_time_s", "setpoints_sent",
-            "measurements_dropped", "payloads_rejected", "failsafe_events", "latency_steady_p50_ms",
+            "measurements_dropped", "payloads_rejected", "failsafe_events", "offboard_exits", "latency_steady_p50_ms",
             "latency_steady_p99_ms", "latency_startup_p99_ms", "ended_converged", "landed", "phase_times_s",
             "cpu_per_vehicle", "sensors", "origin")
     print(f"{title} {summary.get('scenario')} (n={summary.get('n')}, law {summary.get('law')}, "
           f"{summary.get('autopilot')}, {summary.get('airframe')}, speedup {summary.get('speedup')}):", file=stream)
     for k in keys:
-        if k in summary or k in keys[:19]:
+        if k in summary or k in keys[:20]:
             print(f"  {k:22s} {_fmt(summary.get(k))}", file=stream)
     for k, v in summary.items():
         if k.startswith("recorder_"):
