@@ -217,6 +217,7 @@ class UdpinVehicle:
         self.heartbeat = True
         self.t_setpoint = -math.inf  # PX4's offboard loss: no setpoint for 1 s in OFFBOARD -> POSCTL
         self.deny_offboard = 0  # refuse this many more OFFBOARD requests (DENIED, as PX4 without a fresh stream)
+        self.ignore_offboard = 0  # leave this many more OFFBOARD requests unanswered (no COMMAND_ACK)
         self.log: list[tuple[float, str, object]] = []  # (monotonic, type, msg)
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
@@ -254,6 +255,9 @@ class UdpinVehicle:
             self.log.append((time.monotonic(), t, m))
         if t == "SET_POSITION_TARGET_LOCAL_NED":
             self.t_setpoint = time.monotonic()
+        if t == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_DO_SET_MODE and self.ignore_offboard > 0:
+            self.ignore_offboard -= 1
+            return
         if t == "COMMAND_LONG":
             result = mavlink.MAV_RESULT_ACCEPTED
             if m.command == mavlink.MAV_CMD_DO_SET_MODE:
@@ -724,6 +728,34 @@ def test_agent_reengages_only_after_its_own_setpoint_gap(rig):
     time.sleep(1.5)
     assert len(vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE)) == n_mode
     assert vehicle.custom_mode == PX4_POSCTL and proc.poll() is None
+
+
+@pytest.mark.timeout(60)
+def test_agent_keeps_streaming_while_its_reengage_request_waits(rig):
+    """The vehicle leaves the agent's first re-engage request unanswered: the control loop does
+    not wait for the COMMAND_ACK (its setpoints keep flowing at the control rate), sends the
+    request again 1.5 s later (confirmation 1), and the vehicle is back in OFFBOARD."""
+    tmp_path, f, vehicle, feed, run_id, procs = rig
+    proc = _start_agent(tmp_path, f, vehicle, feed, run_id)
+    procs.append(proc)
+    _wait(lambda: "swarm-bridge agent 0: ready" in _log(tmp_path) or proc.poll() is not None, 30, "ready line")
+    n_mode = len(vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE))
+    os.killpg(proc.pid, signal.SIGSTOP)
+    try:
+        _wait(lambda: vehicle.custom_mode == PX4_POSCTL, 5, "offboard loss on the vehicle")
+        vehicle.ignore_offboard = 1
+    finally:
+        os.killpg(proc.pid, signal.SIGCONT)
+    _wait(lambda: vehicle.custom_mode == PX4_OFFBOARD, 10, "re-engaged OFFBOARD")
+    (t1, m1), (t2, m2) = vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE)[n_mode:n_mode + 2]
+    assert (m1.confirmation, m2.confirmation) == (0, 1) and 1.4 <= t2 - t1 <= 2.5
+    during = [(t, m) for t, m in vehicle.setpoints(t1) if t <= t2]
+    sent = [t for t, _ in during]
+    assert len(sent) >= 20 and max(b - a for a, b in zip(sent, sent[1:])) < 0.25, "the stream paused"
+    # the law's setpoints, not hold setpoints streamed by a loop waiting for the ACK
+    moving = [m for _, m in during if math.hypot(m.vx, m.vy, m.vz) > 1e-3]
+    assert len(moving) >= 0.8 * len(during), (len(moving), len(during))
+    _wait(lambda: any("re-engage 1/5: mode request accepted" in e.text for e in feed.events), 5, "re-engage event")
 
 
 @pytest.mark.timeout(60)

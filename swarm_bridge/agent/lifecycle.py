@@ -61,11 +61,14 @@ class Commander:
     """Commands to agent `a`'s vehicle while its setpoint stream and bus keep going."""
 
     REENGAGE_MAX = 5
+    ACK_TIMEOUT_S = 1.5  # a re-engage request unanswered this long is sent again (3 sends in all)
+    ACK_SENDS = 3
 
     def __init__(self, agent) -> None:
         self.a = agent
         self.reengaged = 0
         self.mono_dropped: float | None = None  # when the vehicle left OFFBOARD/GUIDED after our gap
+        self.request: tuple[float, int] | None = None  # the re-engage request in flight: (sent, sends)
 
     def stream_hold(self, duration_s: float, min_msgs: int) -> None:
         """Hold setpoints (and Shares) for duration_s and at least min_msgs of them."""
@@ -130,9 +133,14 @@ class Commander:
         was starved): once setpoints have flowed again for 1 s, ask for the mode again, and after
         a refusal (PX4 denies OFFBOARD when the stream paused again meanwhile) 1 s later again, up
         to REENGAGE_MAX requests. A mode change without such a gap (a pilot, a GCS) is respected
-        and only reported."""
+        and only reported. Called every control step, it never waits: the request goes out and
+        its COMMAND_ACK is read at a later step (a loop that waited for it would starve its own
+        stream, and in a host every other agent's)."""
         a = self.a
         link = a.link
+        if self.request is not None:
+            self._check_request(link)
+            return
         if self.mono_dropped is None or not a.opts.reengage:
             return
         if link.mode_is_offboard():
@@ -140,19 +148,42 @@ class Commander:
             return
         if time.monotonic() - max(self.mono_dropped, a.stream.mono_gap) < 1.0 or self.reengaged >= self.REENGAGE_MAX:
             return
-        from ..mavlink_link import LinkError, mavlink
-
         self.reengaged += 1
         self.mono_dropped = None
+        self._send_request(link, 1)
+
+    def _send_request(self, link, sends: int) -> None:
+        from ..mavlink_link import LinkError
+
         try:
-            res = self.command(link.request_offboard, "mode")
+            link.send_offboard_request(confirmation=sends - 1)
         except LinkError as e:
-            res = str(e)
+            self._request_done(str(e))
+            return
+        self.request = (time.monotonic(), sends)
+
+    def _check_request(self, link) -> None:
+        from ..mavlink_link import mavlink
+
+        t_sent, sends = self.request
+        ack = link.tel.acks.get(mavlink.MAV_CMD_DO_SET_MODE)
+        if ack is not None and ack[1] >= t_sent:
+            self._request_done(ack[0])
+        elif time.monotonic() - t_sent >= self.ACK_TIMEOUT_S:
+            if sends < self.ACK_SENDS:
+                self._send_request(link, sends + 1)
+            else:
+                self._request_done(f"no COMMAND_ACK after {sends} tries")
+
+    def _request_done(self, res) -> None:
+        from ..mavlink_link import mavlink
+
+        self.request = None
         ok = res == mavlink.MAV_RESULT_ACCEPTED
         if not ok:
             self.mono_dropped = time.monotonic()  # still ours to re-engage: the next try in 1 s
-        a.event(EventCode.MODE_CHANGE, f"re-engage {self.reengaged}/{self.REENGAGE_MAX}: mode request "
-                f"{'accepted' if ok else f'failed ({res})'}", Level.WARNING)
+        self.a.event(EventCode.MODE_CHANGE, f"re-engage {self.reengaged}/{self.REENGAGE_MAX}: mode request "
+                     f"{'accepted' if ok else f'failed ({res})'}", Level.WARNING)
 
 
 class Startup(Phases):

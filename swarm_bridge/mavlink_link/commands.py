@@ -87,6 +87,14 @@ class Commands:
         """DO_SET_MODE to the offboard mode (PX4 param2 = 6 OFFBOARD, ArduPilot param2 = 4 GUIDED)."""
         return self.set_mode(self.receiver.profile.offboard_mode, between=between)
 
+    def send_offboard_request(self, confirmation: int = 0) -> None:
+        """That DO_SET_MODE sent without waiting: its COMMAND_ACK lands in `tel.acks` at a later
+        poll (a control loop must not stop for it)."""
+        rx = self.receiver
+        p = list(rx.profile.set_mode_params(rx.profile.offboard_mode))
+        self.port.mav.command_long_send(rx.target_system, rx.target_component, mavlink.MAV_CMD_DO_SET_MODE,
+                                        confirmation, *(p + [0.0] * (7 - len(p))))
+
     def arm(self, arm: bool = True, between=None) -> int:
         """MAV_CMD_COMPONENT_ARM_DISARM (400), param1 1 arm / 0 disarm. -> MAV_RESULT."""
         return self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0,), between=between)

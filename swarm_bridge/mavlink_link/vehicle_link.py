@@ -116,5 +116,8 @@ class VehicleLink(AbstractContextManager):
     def request_offboard(self, between=None) -> int:
         return self.commands.request_offboard(between)
 
+    def send_offboard_request(self, confirmation: int = 0) -> None:
+        self.commands.send_offboard_request(confirmation)
+
     def arm(self, arm: bool = True, between=None) -> int:
         return self.commands.arm(arm, between)
