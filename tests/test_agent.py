@@ -695,11 +695,10 @@ def test_send_payloads_puts_the_bytes_send_batch_puts():
         rx.close()
 
 
-@pytest.mark.timeout(60)
-def test_agent_reengages_only_after_its_own_setpoint_gap(rig):
-    """Agent stopped (SIGSTOP) 1.5 s: the vehicle's offboard loss drops it to POSCTL; the agent
-    sees its own gap and asks for OFFBOARD again, and once more after the vehicle refused the
-    first request. A mode change without a gap (a pilot) stays."""
+def _ready_then_offboard_lost(rig, vehicle_then):
+    """Agent 0 started and ready, then stopped (SIGSTOP) until its vehicle's offboard loss drops
+    it to POSCTL; `vehicle_then(vehicle)` runs before the agent continues. -> (proc, DO_SET_MODE
+    commands the vehicle had before the stop)."""
     tmp_path, f, vehicle, feed, run_id, procs = rig
     proc = _start_agent(tmp_path, f, vehicle, feed, run_id)
     procs.append(proc)
@@ -708,10 +707,24 @@ def test_agent_reengages_only_after_its_own_setpoint_gap(rig):
     os.killpg(proc.pid, signal.SIGSTOP)
     try:
         _wait(lambda: vehicle.custom_mode == PX4_POSCTL, 5, "offboard loss on the vehicle")
-        time.sleep(0.3)
-        vehicle.deny_offboard = 1
+        vehicle_then(vehicle)
     finally:
         os.killpg(proc.pid, signal.SIGCONT)
+    return proc, n_mode
+
+
+@pytest.mark.timeout(60)
+def test_agent_reengages_only_after_its_own_setpoint_gap(rig):
+    """Agent stopped (SIGSTOP) 1.5 s: the vehicle's offboard loss drops it to POSCTL; the agent
+    sees its own gap and asks for OFFBOARD again, and once more after the vehicle refused the
+    first request. A mode change without a gap (a pilot) stays."""
+    vehicle, feed = rig[2], rig[3]
+
+    def deny_one(v):
+        time.sleep(0.3)
+        v.deny_offboard = 1
+
+    proc, n_mode = _ready_then_offboard_lost(rig, deny_one)
     _wait(lambda: len(vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE)) == n_mode + 2 and vehicle.custom_mode == PX4_OFFBOARD,
           10, "re-engaged OFFBOARD at the second request")
     _wait(lambda: any("re-engage 2/" in e.text for e in feed.events), 5, "re-engage events")
@@ -735,17 +748,8 @@ def test_agent_keeps_streaming_while_its_reengage_request_waits(rig):
     """The vehicle leaves the agent's first re-engage request unanswered: the control loop does
     not wait for the COMMAND_ACK (its setpoints keep flowing at the control rate), sends the
     request again 1.5 s later (confirmation 1), and the vehicle is back in OFFBOARD."""
-    tmp_path, f, vehicle, feed, run_id, procs = rig
-    proc = _start_agent(tmp_path, f, vehicle, feed, run_id)
-    procs.append(proc)
-    _wait(lambda: "swarm-bridge agent 0: ready" in _log(tmp_path) or proc.poll() is not None, 30, "ready line")
-    n_mode = len(vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE))
-    os.killpg(proc.pid, signal.SIGSTOP)
-    try:
-        _wait(lambda: vehicle.custom_mode == PX4_POSCTL, 5, "offboard loss on the vehicle")
-        vehicle.ignore_offboard = 1
-    finally:
-        os.killpg(proc.pid, signal.SIGCONT)
+    vehicle, feed = rig[2], rig[3]
+    _, n_mode = _ready_then_offboard_lost(rig, lambda v: setattr(v, "ignore_offboard", 1))
     _wait(lambda: vehicle.custom_mode == PX4_OFFBOARD, 10, "re-engaged OFFBOARD")
     (t1, m1), (t2, m2) = vehicle.commands(mavlink.MAV_CMD_DO_SET_MODE)[n_mode:n_mode + 2]
     assert (m1.confirmation, m2.confirmation) == (0, 1) and 1.4 <= t2 - t1 <= 2.5

@@ -32,10 +32,9 @@ class Commands:
         Returns MAV_RESULT; raises LinkError when no ACK arrives after all retries.
         """
         rx, port = self.receiver, self.port
-        p = list(params) + [0.0] * (7 - len(params))
         for attempt in range(retries):
             t_sent = time.monotonic()
-            port.mav.command_long_send(rx.target_system, rx.target_component, command, attempt, *p)
+            self.send_command_long(command, params, attempt)
             while time.monotonic() - t_sent < timeout_s:
                 rx.poll(wait_s=0.02)
                 if between is not None:
@@ -45,6 +44,12 @@ class Commands:
                     return ack[0]
                 port.heartbeat_due()
         raise LinkError(f"command {command}: no COMMAND_ACK after {retries} tries")
+
+    def send_command_long(self, command: int, params: tuple[float, ...] = (), confirmation: int = 0) -> None:
+        """One COMMAND_LONG to the vehicle, params padded with zeros to 7; no wait."""
+        rx = self.receiver
+        p = list(params) + [0.0] * (7 - len(params))
+        self.port.mav.command_long_send(rx.target_system, rx.target_component, command, confirmation, *p)
 
     def set_param(self, name: str, value: float, param_type: int, timeout_s: float = 1.0, retries: int = 3) -> float:
         """PARAM_SET and wait for the vehicle's PARAM_VALUE echo. -> the value it reports.
@@ -90,10 +95,8 @@ class Commands:
     def send_offboard_request(self, confirmation: int = 0) -> None:
         """That DO_SET_MODE sent without waiting: its COMMAND_ACK lands in `tel.acks` at a later
         poll (a control loop must not stop for it)."""
-        rx = self.receiver
-        p = list(rx.profile.set_mode_params(rx.profile.offboard_mode))
-        self.port.mav.command_long_send(rx.target_system, rx.target_component, mavlink.MAV_CMD_DO_SET_MODE,
-                                        confirmation, *(p + [0.0] * (7 - len(p))))
+        profile = self.receiver.profile
+        self.send_command_long(mavlink.MAV_CMD_DO_SET_MODE, profile.set_mode_params(profile.offboard_mode), confirmation)
 
     def arm(self, arm: bool = True, between=None) -> int:
         """MAV_CMD_COMPONENT_ARM_DISARM (400), param1 1 arm / 0 disarm. -> MAV_RESULT."""
