@@ -35,6 +35,7 @@ for example `--rehearsal-arg recorder_nice=0`.
 
 from __future__ import annotations
 
+import contextlib
 import argparse
 import json
 import math
@@ -105,14 +106,21 @@ def _run_worker(tree: Path, kind: str, a, n: int = 0) -> dict:
     return {"error": (p.stderr or p.stdout)[-800:], "n": n}
 
 
-def _ref_tree(ref: str) -> Path:
+@contextlib.contextmanager
+def _ref_tree(ref: str):
+    """REF's code in a detached git worktree for the run (removed afterwards, unless it was there)."""
     sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", ref], capture_output=True, text=True,
                          check=True).stdout.strip()
     path = Path(tempfile.gettempdir()) / f"bench-scale-ref-{sha[:12]}"
-    if not path.exists():
+    made = not path.exists()
+    if made:
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), sha], check=True,
                        capture_output=True)
-    return path
+    try:
+        yield path
+    finally:
+        if made:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], capture_output=True)
 
 
 def _swarm_line(label: str, r: dict) -> str:
@@ -160,9 +168,13 @@ def main(argv=None) -> int:
     os.environ.setdefault("HOME", tempfile.mkdtemp())
     if a.worker:
         return _worker(a)
-    trees = [("HEAD", ROOT)]
-    if a.ab:
-        trees = [(a.ab[:10], _ref_tree(a.ab)), ("this", ROOT)]
+    if not a.ab:
+        return _measure(a, [("HEAD", ROOT)])
+    with _ref_tree(a.ab) as ref:
+        return _measure(a, [(a.ab[:10], ref), ("this", ROOT)])
+
+
+def _measure(a, trees: list[tuple[str, Path]]) -> int:
     results: dict = {"swarm": [], "latency": []}
     load = Path("/proc/loadavg").read_text().split()[0]
     print(f"# bench_scale: {os.cpu_count()} cores, load average {load} at start; trees: "
