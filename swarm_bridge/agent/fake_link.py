@@ -145,8 +145,7 @@ class PerfectLink:
         return self.command_long(CMD_DO_SET_MODE, (1.0, 6.0), between=between)
 
     def send_offboard_request(self, confirmation: int = 0) -> None:
-        self.offboard = True
-        self.tel.acks[CMD_DO_SET_MODE] = (MAV_RESULT_ACCEPTED, time.monotonic())
+        self.command_long(CMD_DO_SET_MODE, (1.0, 6.0))  # it answers at once: the ACK is in tel.acks
 
     def arm(self, arm: bool = True, between=None) -> int:
         return self.command_long(CMD_ARM_DISARM, (1.0 if arm else 0.0,), between=between)
