@@ -28,7 +28,6 @@ Summary = controllers.metrics.summarize over exactly the Metrics rows published 
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import threading
@@ -50,7 +49,7 @@ from .rehearsal_children import (  # noqa: F401
     parse_recorder_counts, parse_sitl_stats, sitl_figures)
 from .rehearsal_config import (  # noqa: F401
     AIRFRAMES, AUTOPILOTS, LAWS, ZENOH_RUNTIME_LEAN, RehearsalConfig, RehearsalError, check_config, dump_toml,
-    open_run_dir, scenario_toml)
+    open_run_dir, scenario_toml, with_overrides)
 from .rehearsal_hub import Hub, _zenoh_runtime  # noqa: F401
 from .rehearsal_monitoring import RehearsalMonitor
 from .rehearsal_params import set_vehicle_params, vehicle_params
@@ -71,9 +70,7 @@ class Rehearsal(procs.StartStop):
         self.cfg = cfg
         self.stop_event = stop_event or threading.Event()
         self.scenario = load_scenario(cfg.scenario)
-        if cfg.law is not None:
-            self.scenario = self.scenario.with_overrides(
-                control=dataclasses.replace(self.scenario.control, law=cfg.law))
+        self.scenario = with_overrides(cfg, self.scenario)
         self.duration = float(cfg.duration if cfg.duration is not None else self.scenario.sim.duration)
         self.run_id = cfg.run_id or f"rh{os.getpid()}-{int(time.time() * 1000) % 100000000}"
         try:
@@ -299,6 +296,8 @@ class Rehearsal(procs.StartStop):
         out["scenario"] = self.scenario.name
         out["n"] = self.scenario.n
         out["law"] = self.scenario.control.law
+        out["control_hz"] = self.scenario.control.rate_hz
+        out["camera_hz"] = self.scenario.sensors.rate_hz
         out["autopilot"] = self.cfg.autopilot
         out["airframe"] = self.cfg.airframe
         out["speedup"] = self.cfg.speedup

@@ -14,18 +14,21 @@ from controllers.scenario import Scenario, load_scenario
 from .agent_hosts import agent_groups
 from .realtime import AGENT_STAGE, SITL_STAGE, pipeline_priority
 from .rehearsal_children import child_argv
-from .rehearsal_config import RehearsalConfig, dump_toml, scenario_toml
+from .rehearsal_config import RehearsalConfig, dump_toml, scenario_overrides, scenario_toml
 
 
 def scenario_file(cfg: RehearsalConfig, scenario: Scenario, run_dir: Path) -> str:
-    """The scenario argument for children: as given, or a TOML with the --law override applied."""
-    if cfg.law is None:
+    """The scenario argument for children: as given, or a TOML with the command line's overrides
+    (--law, --control-hz, --camera-hz) applied."""
+    over = scenario_overrides(cfg)
+    if not over:
         return cfg.scenario
     from controllers.scenario import tomllib  # tomli on Python 3.10
 
     doc = tomllib.loads(scenario_toml(scenario))
-    doc.setdefault("control", {})["law"] = cfg.law
-    path = run_dir / f"{scenario.name}-{cfg.law}.toml"
+    for table, kv in over.items():
+        doc.setdefault(table, {}).update(kv)
+    path = run_dir / f"{scenario.name}-overrides.toml"
     path.write_text(dump_toml(doc))
     load_scenario(path)  # the children must parse it exactly as we do
     return str(path)

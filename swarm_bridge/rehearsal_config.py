@@ -5,6 +5,7 @@ for the children, and `RehearsalError`.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -48,6 +49,8 @@ class RehearsalConfig:
     autopilot: str = "px4"
     airframe: str = "rigid-body"
     law: str | None = None
+    control_hz: float | None = None  # override [control] rate_hz
+    camera_hz: float | None = None  # override [sensors] rate_hz (cameras and ranges)
     run_dir: str | None = None
     run_id: str | None = None
     seed: int = 0
@@ -124,6 +127,29 @@ def scenario_toml(scn: Scenario) -> str:
     return Path(scn.source).read_text()
 
 
+MAX_RATE_HZ = 1000.0  # --control-hz / --camera-hz
+
+
+def scenario_overrides(cfg: RehearsalConfig) -> dict[str, dict[str, Any]]:
+    """{TOML table: {key: value}} of what --law, --control-hz and --camera-hz override."""
+    out: dict[str, dict[str, Any]] = {}
+    if cfg.law is not None:
+        out.setdefault("control", {})["law"] = cfg.law
+    if cfg.control_hz is not None:
+        out.setdefault("control", {})["rate_hz"] = float(cfg.control_hz)
+    if cfg.camera_hz is not None:
+        out.setdefault("sensors", {})["rate_hz"] = float(cfg.camera_hz)
+    return out
+
+
+def with_overrides(cfg: RehearsalConfig, scn: Scenario) -> Scenario:
+    """The scenario with the command line's overrides applied (the same ones the children's
+    TOML gets: `scenario_overrides`)."""
+    over = scenario_overrides(cfg)
+    parts = {table: dataclasses.replace(getattr(scn, table), **kv) for table, kv in over.items()}
+    return scn.with_overrides(**parts) if parts else scn
+
+
 def _positive(value: Any) -> bool:
     return value > 0 and math.isfinite(value)
 
@@ -137,6 +163,9 @@ def check_config(cfg: RehearsalConfig) -> None:
         raise UserError(f"--airframe {cfg.airframe!r}: one of {', '.join(AIRFRAMES)}")
     if cfg.law is not None and cfg.law not in LAWS:
         raise UserError(f"--law {cfg.law!r}: one of {', '.join(LAWS)}")
+    for flag, hz in (("--control-hz", cfg.control_hz), ("--camera-hz", cfg.camera_hz)):
+        if hz is not None and not (_positive(hz) and hz <= MAX_RATE_HZ):
+            raise UserError(f"{flag} {hz!r}: must be a rate in Hz, above 0 and at most {MAX_RATE_HZ:g}")
     if not _positive(cfg.speedup):
         raise UserError(f"--speedup {cfg.speedup!r}: must be a positive number")
     if cfg.duration is not None and not _positive(cfg.duration):

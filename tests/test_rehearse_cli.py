@@ -17,6 +17,9 @@ from swarm_bridge.rehearsal_params import vehicle_params
     (["rehearse", "cube8", "--duration", "-1", "--no-record"], "--duration"),
     (["rehearse", "cube8", "--rrd", "/nonexistent-dir/x.rrd"], "--rrd"),
     (["rehearse", "cube8", "--run-id", "a/b", "--no-record"], "--run-id"),
+    (["rehearse", "cube8", "--control-hz", "0", "--no-record"], "--control-hz"),
+    (["rehearse", "cube8", "--camera-hz", "inf", "--no-record"], "--camera-hz"),
+    (["rehearse", "cube8", "--camera-hz", "-5", "--no-record"], "--camera-hz"),
 ])
 def test_user_errors_exit_2_with_one_line(argv, needle, capsys, tmp_path):
     code = cli_main(argv + ["--run-dir", str(tmp_path)])
@@ -28,6 +31,7 @@ def test_user_errors_exit_2_with_one_line(argv, needle, capsys, tmp_path):
 @pytest.mark.parametrize("argv, needle", [
     (["rehearse", "--autopilot", "inav"], "--autopilot"),
     (["rehearse", "--speedup", "fast"], "--speedup"),
+    (["rehearse", "--control-hz", "fast"], "--control-hz"),
     (["rehearse", "--bogus"], "--bogus"),
 ])
 def test_bad_flags_are_one_line_exit_2(argv, needle, capsys):
@@ -48,6 +52,22 @@ def test_law_override_writes_an_equivalent_scenario(tmp_path):
     np.testing.assert_array_equal(a.initial_state()[0], b.initial_state()[0])
     # without an override the children get the name itself
     assert Rehearsal(RehearsalConfig("cube8", record=False, run_dir=str(tmp_path))).scenario_arg == "cube8"
+
+
+def test_rate_overrides_reach_the_children_and_the_summary(tmp_path):
+    rh = Rehearsal(RehearsalConfig("lattice100", control_hz=40.0, camera_hz=12.5, law="gradient", record=False,
+                                   run_dir=str(tmp_path)))
+    a, b = load_scenario("lattice100"), load_scenario(rh.scenario_arg)
+    assert (b.control.rate_hz, b.sensors.rate_hz, b.control.law) == (40.0, 12.5, "gradient")
+    assert (rh.scenario.control.rate_hz, rh.scenario.sensors.rate_hz) == (40.0, 12.5)
+    # nothing else moved: the other rates and the rest of both tables
+    assert (b.control.share_rate_hz, b.control.state_rate_hz) == (a.control.share_rate_hz, a.control.state_rate_hz)
+    assert b.sensors.stagger == a.sensors.stagger and b.sensors.latency_s == a.sensors.latency_s
+    np.testing.assert_array_equal(a.bearing_edges, b.bearing_edges)
+    # the agents and the SITL are given the override file, not the built-in name
+    rh.args.hub_endpoint = "tcp/127.0.0.1:7447"
+    assert rh.scenario_arg in rh.args.agent(0, lambda i: f"udpout:127.0.0.1:{14540 + i}")
+    assert rh.scenario_arg in rh.args.sitl(14540)
 
 
 def test_dump_toml_roundtrips_every_value_kind(tmp_path):

@@ -62,6 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--law", "--agents-law", dest="law", default=None,
                     choices=law_registry.names(),
                     help="override the scenario's control law")
+    ap.add_argument("--control-hz", type=float, default=None, metavar="HZ",
+                    help="override the scenario's [control] rate_hz (every agent's setpoint rate)")
+    ap.add_argument("--camera-hz", type=float, default=None, metavar="HZ",
+                    help="override the scenario's [sensors] rate_hz (every camera and range)")
     ap.add_argument("--run-dir", default=None, help="directory for per-process logs (default: a new temp dir)")
     ap.add_argument("--run-id", default=None, help="bus run id, key prefix sb/<run-id>/ (default: a fresh one)")
     ap.add_argument("--seed", type=integer(0, 2**63 - 1), default=0, help="sensor noise seed passed to the SITL")
@@ -152,6 +156,7 @@ def main(argv: list[str]) -> int:
     cfg = RehearsalConfig(
         scenario=args.scenario, duration=args.duration, until_converged_s=args.until_converged, speedup=args.speedup, rrd=args.rrd,
         record=not args.no_record, viewer=args.viewer, serve_port=args.serve, autopilot=args.autopilot, airframe=args.airframe, law=args.law,
+        control_hz=args.control_hz, camera_hz=args.camera_hz,
         run_dir=args.run_dir, run_id=args.run_id, seed=args.seed, table_stream=table_stream,
         bus_auth=args.bus_auth, zenoh_config=args.zenoh_config, agents_per_process=_resolve_k(args),
         rt_priority=args.rt_priority)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from swarm_bridge.errors import UserError
 
-UNSUPPORTED = ("law", "viewer", "serve", "until_converged")
+UNSUPPORTED = ("law", "control_hz", "camera_hz", "viewer", "serve", "until_converged")
 
 
 def main_hosts(args) -> int:
