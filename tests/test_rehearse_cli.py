@@ -90,3 +90,26 @@ def test_vehicle_params_before_flight(autopilot, airframe, speedup, want, tmp_pa
     rh = Rehearsal(RehearsalConfig("tetra4", autopilot=autopilot, airframe=airframe, speedup=speedup,
                                    record=False, run_dir=str(tmp_path)))
     assert vehicle_params(rh.cfg) == want
+
+
+@pytest.mark.parametrize("argv, want", [
+    (["lattice100"], "auto"),  # the default: hosted above 16 vehicles
+    (["cube8"], 1),
+    (["lattice100", "--agents-per-process", "1"], 1),
+    (["lattice100", "--agents-per-process", "10"], 10),
+    (["lattice100", "--sitl-binary", "/nonexistent/arducopter"], 1),  # a whole flight: one per process
+    (["MISSION"], 1),
+])
+def test_agents_per_process_defaults_to_auto_and_one_for_a_flight(argv, want, tmp_path):
+    import os
+
+    from swarm_bridge.agent_hosts import auto_k
+    from swarm_bridge.commands.rehearse import _resolve_k, build_parser
+
+    mission = tmp_path / "lattice-mission.toml"
+    mission.write_text(scenario_toml(load_scenario("lattice100")) + "\n[mission]\ntakeoff = true\n")
+    args = build_parser().parse_args([str(mission) if a == "MISSION" else a for a in argv])
+    cores = len(os.sched_getaffinity(0))
+    assert _resolve_k(args) == (auto_k(100, cores) if want == "auto" else want)
+    if want == "auto":
+        assert _resolve_k(args) > 1

@@ -69,10 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--run-dir", default=None, help="directory for per-process logs (default: a new temp dir)")
     ap.add_argument("--run-id", default=None, help="bus run id, key prefix sb/<run-id>/ (default: a fresh one)")
     ap.add_argument("--seed", type=integer(0, 2**63 - 1), default=0, help="sensor noise seed passed to the SITL")
-    ap.add_argument("--agents-per-process", type=_agents_per_process, default=1, metavar="K|auto",
+    ap.add_argument("--agents-per-process", type=_agents_per_process, default="auto", metavar="K|auto",
                     help="host K agents in each agent process (each still its own agent: own link, measurements, "
-                         "Share, State); auto: one per process up to 16 vehicles, else two processes per core "
-                         "(default 1; docs/rehearsal.md)")
+                         "Share, State); auto (the default): one per process up to 16 vehicles, else two processes "
+                         "per core; one per process with --hosts, --sitl-binary or a [mission] (docs/rehearsal.md)")
     ap.add_argument("--quiet", action="store_true", help="no live table")
     ap.add_argument("--hosts", type=int, metavar="K", default=None,
                     help="spread the run over a ground station and K agent hosts, built as network "
@@ -142,7 +142,7 @@ def print_summary(summary: dict, stream, title: str = "rehearsal") -> None:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    if args.agents_per_process != 1 and (args.hosts is not None or args.sitl_binary):
+    if args.agents_per_process not in (1, "auto") and (args.hosts is not None or args.sitl_binary):
         raise UserError("--agents-per-process: one agent per process with --hosts and --sitl-binary")
     if args.hosts is not None:
         from swarm_bridge.commands.rehearse_hosts import main_hosts
@@ -179,15 +179,21 @@ def main(argv: list[str]) -> int:
 
 
 def _resolve_k(args) -> int:
-    """--agents-per-process: auto from the swarm size and this machine's cores."""
+    """--agents-per-process: auto from the swarm size and this machine's cores (one per process
+    for a whole flight: real autopilots, or a scenario with a [mission])."""
     if args.agents_per_process != "auto":
         return args.agents_per_process
+    if args.hosts is not None or args.sitl_binary:
+        return 1
     import os
 
     from controllers.scenario import load_scenario
     from swarm_bridge.agent_hosts import auto_k
 
-    return auto_k(load_scenario(args.scenario).n, len(os.sched_getaffinity(0)))
+    sc = load_scenario(args.scenario)
+    if sc.mission.takeoff:
+        return 1
+    return auto_k(sc.n, len(os.sched_getaffinity(0)))
 
 
 def run_through(rh, errors: tuple[type[BaseException], ...]) -> str | None:

@@ -16,7 +16,9 @@ Two measurements, each in a child process whose PYTHONPATH is the tree under tes
    hosted agents publish their own Shares and States. After every agent is in control, for
    `--seconds`: thread CPU of the host's loop thread in the bus drains (`BusPort.drain`: after
    each tick's send, and the Clock-only ones in each step), in the Share and State publishes, and
-   in total, per agent tick; the CPU of zenoh's threads in the host process; ticks per second.
+   in total, per agent tick; the CPU of zenoh's threads in the host process; ticks per second;
+   the share of ticks that held on stale data (the law did not run: a bench run with many of
+   them measured the hold path).
 
 `--ab REF` runs both with the code at git REF (a detached worktree, removed afterwards) = OLD and
 with this tree = NEW. micro: both trees imported into one process (each under an alias), every
@@ -242,7 +244,15 @@ def child_world(n: int, hosted: int, run: str, endpoint: str) -> None:
     clock_pub = stream_publisher(session, keys.clock(run))
     cams = {i: stream_publisher(session, keys.camera(run, i)) for i in range(hosted)}
     rngs = {i: stream_publisher(session, keys.range_(run, i)) for i in range(hosted)}
-    shares = {j: (stream_publisher(session, keys.share(run, j)), AgentCore(sc, j)) for j in range(hosted, n)}
+    # only the Shares a hosted agent takes (j's Share names one of them): at n = 100 the others
+    # would cost this process more than it has, and it would fall behind (stale cameras, holds)
+    shares = {}
+    for j in range(hosted, n):
+        core = AgentCore(sc, j)
+        if any(int(k) < hosted for k in core.tab.share_ids):
+            shares[j] = (stream_publisher(session, keys.share(run, j)), core)
+    # the vehicles stand still: each agent's measurements are computed once, restamped per put
+    meas = {i: _measurements(sc, p, R, i, 0, 0.0) for i in list(range(hosted)) + list(shares)}
     stop = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
     print("ready", flush=True)
@@ -250,8 +260,8 @@ def child_world(n: int, hosted: int, run: str, endpoint: str) -> None:
     # events: (time since t0, kind, agent); cameras staggered over the period as the SITL's are
     period = 1.0 / CAMERA_HZ
     next_clock, seq_clock = 0.0, 0
-    next_cam = {i: (i / n) * period for i in range(n)}
-    seq = {i: 0 for i in range(n)}
+    next_cam = {i: (i / n) * period for i in meas}
+    seq = {i: 0 for i in meas}
     try:
         while not stop.is_set():
             now = time.monotonic() - t0
@@ -259,14 +269,17 @@ def child_world(n: int, hosted: int, run: str, endpoint: str) -> None:
                 seq_clock += 1
                 clock_pub.put(Clock(seq=seq_clock, t_sim=now, t_wall=time.time(), speedup=1.0).encode())
                 next_clock += 1.0 / CLOCK_HZ
-            for i in range(n):
+            for i in meas:
                 if now < next_cam[i]:
                     continue
                 seq[i] += 1
                 t = next_cam[i]
                 next_cam[i] += period
-                cam, rng = _measurements(sc, p, R, i, seq[i], t)
+                cam, rng = meas[i]
+                cam.seq = rng.seq = seq[i]
+                cam.t_sim = rng.t_sim = t
                 if i < hosted:
+                    rng.t_wall_pub = time.time()
                     rngs[i].put(rng.encode())
                     cam.t_wall_pub = time.time()
                     cams[i].put(cam.encode())
@@ -356,12 +369,14 @@ def child_host(n: int, hosted: int, run: str, endpoint: str, seconds: float) -> 
         py_tids = {t.native_id for t in threading.enumerate()}
         c0 = _thread_cpu_s()
         tl0 = c0[loop_tid[0]][1]
+        stale0 = sum(a.stale_ticks for a in host.agents), sum(a.stream.sent for a in host.agents)
         on[0] = True
         w0 = time.monotonic()
         time.sleep(seconds)
         on[0] = False
         wall = time.monotonic() - w0
         c1 = _thread_cpu_s()
+        stale1 = sum(a.stale_ticks for a in host.agents), sum(a.stream.sent for a in host.agents)
         host.request_stop()
         th.join(15)
     ticks = max(1, counts["ticks"])
@@ -377,6 +392,7 @@ def child_host(n: int, hosted: int, run: str, endpoint: str, seconds: float) -> 
         "loop thread us/tick": (c1[loop_tid[0]][1] - tl0) / ticks * 1e6,
         "zenoh threads core": zenoh_s / wall,
         "process core": proc_s / wall,
+        "stale ticks %": 100.0 * (stale1[0] - stale0[0]) / max(1, stale1[1] - stale0[1]),
         "exit codes ok": float(all(c == 0 for c in codes.values())),
     }
 
