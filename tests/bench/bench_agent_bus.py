@@ -12,7 +12,8 @@ Two measurements, each in a child process whose PYTHONPATH is the tree under tes
    `agents_per_process` groups them) in a real `AgentHost` on `PerfectLink`s, against a world
    process (this tree) that is the zenoh router on a free loopback port (scouting off) and
    publishes what the SITL and the other agents would: the Clock at 100 Hz, each hosted agent's
-   Camera and Range at 30 Hz (staggered), the Shares of the agents not hosted at 30 Hz. The
+   Camera and Range at 30 Hz (each `--hosted` consecutive ids on one shutter, as the rehearsal's
+   SITL opens them for its hosts), the Shares the hosted agents take at 30 Hz. The
    hosted agents publish their own Shares and States. After every agent is in control, for
    `--seconds`: thread CPU of the host's loop thread in the bus drains (`BusPort.drain`: after
    each tick's send, and the Clock-only ones in each step), in the Share and State publishes, and
@@ -257,10 +258,12 @@ def child_world(n: int, hosted: int, run: str, endpoint: str) -> None:
     threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
     print("ready", flush=True)
     t0 = time.monotonic()
-    # events: (time since t0, kind, agent); cameras staggered over the period as the SITL's are
     period = 1.0 / CAMERA_HZ
     next_clock, seq_clock = 0.0, 0
-    next_cam = {i: (i / n) * period for i in meas}
+    # the rehearsal's `--camera-group K` for hosts of K: each K consecutive ids share a shutter
+    # (sitl CameraGrid), so the host wakes once per exposure for all its agents
+    groups = -(-n // hosted)
+    next_cam = {i: (i // hosted) / groups * period for i in meas}
     seq = {i: 0 for i in meas}
     try:
         while not stop.is_set():
@@ -329,10 +332,9 @@ def child_host(n: int, hosted: int, run: str, endpoint: str, seconds: float) -> 
     host = AgentHost(opts, zenoh_connect=[endpoint],
                      links={i: PerfectLink(p[i], R[i], clock=still, system=i + 1) for i in range(hosted)})
     acc = {"drain": 0, "drain_clock": 0, "share": 0, "state": 0}
-    counts = {"ticks": 0}
     on = [False]
 
-    def timed(f, name, count_ticks=False):
+    def timed(f, name):
         def g(*a, **k):
             if not on[0]:
                 return f(*a, **k)
@@ -342,8 +344,6 @@ def child_host(n: int, hosted: int, run: str, endpoint: str, seconds: float) -> 
             finally:
                 part = name if not k.get("clock_only") else "drain_clock"
                 acc[part] += time.thread_time_ns() - t0
-                if count_ticks and part == "drain":
-                    counts["ticks"] += 1
         return g
 
     loop_tid = []
@@ -355,7 +355,7 @@ def child_host(n: int, hosted: int, run: str, endpoint: str, seconds: float) -> 
 
     with host:
         for a in host.agents:
-            a.bus.drain = timed(a.bus.drain, "drain", count_ticks=True)
+            a.bus.drain = timed(a.bus.drain, "drain")
             a.reporter.publish_share = timed(a.reporter.publish_share, "share")
             a.reporter.publish_state = timed(a.reporter.publish_state, "state")
         th = threading.Thread(target=run_host, daemon=True)
@@ -379,11 +379,11 @@ def child_host(n: int, hosted: int, run: str, endpoint: str, seconds: float) -> 
         stale1 = sum(a.stale_ticks for a in host.agents), sum(a.stream.sent for a in host.agents)
         host.request_stop()
         th.join(15)
-    ticks = max(1, counts["ticks"])
+    ticks = max(1, stale1[1] - stale0[1])  # setpoints sent: one per tick
     zenoh_s = sum(c1[t][1] - c0.get(t, ("", 0.0))[1] for t in c1 if t not in py_tids)
     proc_s = sum(c1[t][1] - c0.get(t, ("", 0.0))[1] for t in c1)
     return {
-        "ticks/s per agent": counts["ticks"] / wall / hosted,
+        "ticks/s per agent": ticks / wall / hosted,
         "drain us/tick": acc["drain"] / ticks / 1e3,
         "clock drain us/tick": acc["drain_clock"] / ticks / 1e3,
         "Share publish us/tick": acc["share"] / ticks / 1e3,
