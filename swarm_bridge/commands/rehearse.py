@@ -29,8 +29,9 @@ UNTIL_CONVERGED_HOLD_S = 3.0
 def build_parser() -> argparse.ArgumentParser:
     ap = Parser(
         prog="swarm-bridge rehearse",
-        description="Rehearse a scenario: SITL world with its sensors, one `swarm-bridge agent` process per "
-                    "vehicle over zenoh + MAVLink, the recorder, a live table and a summary. "
+        description="Rehearse a scenario: SITL world with its sensors, one `swarm-bridge agent` per vehicle "
+                    "(one process each up to 16 vehicles, above that several per process) over zenoh + MAVLink, "
+                    "the recorder, a live table and a summary. "
                     "Exit 0 only if the formation converged.")
     ap.add_argument("scenario", nargs="?", default="cube8", help="built-in name or TOML path (default cube8)")
     ap.add_argument("--duration", type=number(*LIMITS["duration"]), default=None,
