@@ -67,10 +67,16 @@ __all__ = [
 ]
 
 
+# the agent's own way out of OFFBOARD / GUIDED: a flight's landing, or the stop at a run's end
+_OWN_EXIT = FLAGS["LANDING"] | FLAGS["LANDED"] | FLAGS["STOPPING"]
+
+
 def _left_offboard_armed(flags_before: int, flags_now: int) -> bool:
-    """A State pair where the vehicle left OFFBOARD / GUIDED and stayed armed."""
+    """A State pair where the vehicle left OFFBOARD / GUIDED and stayed armed, not because its
+    agent landed it or stopped."""
     both = flags_before & flags_now
-    return bool(flags_before & FLAGS["OFFBOARD"]) and not flags_now & FLAGS["OFFBOARD"] and bool(both & FLAGS["ARMED"])
+    return (bool(flags_before & FLAGS["OFFBOARD"]) and not flags_now & FLAGS["OFFBOARD"] and bool(both & FLAGS["ARMED"])
+            and not flags_now & _OWN_EXIT)
 
 
 class MonitorCore:

@@ -146,7 +146,8 @@ def test_link_counters_survive_a_restart_and_failsafes_count_rising_edges(cube8)
 def test_a_vehicle_leaving_offboard_while_armed_is_counted(cube8):
     """offboard_exits: a State without OFFBOARD after one with it, the vehicle still armed (the
     autopilot's offboard-loss failsafe, a pilot's mode switch); entering OFFBOARD, disarming,
-    and an agent's first State are not exits. It is in the summary's JSON fields."""
+    an agent's first State, and the agent's own landing or stop are not exits. It is in the
+    summary's JSON fields."""
     core = MonitorCore(cube8, grid_dt=0.1)
     p, R = cube8.p_target, cube8.R_target
     armed, off = FLAGS["ARMED"], FLAGS["OFFBOARD"]
@@ -163,6 +164,11 @@ def test_a_vehicle_leaving_offboard_while_armed_is_counted(cube8):
     feed(1, 0.1, armed)  # first State of agent 1 without OFFBOARD: not an exit
     feed(1, 0.2, off | armed)
     feed(1, 0.3, armed | FLAGS["HOLD"])  # 2
+    # the agent's own landing (AUTO.LAND / LAND while still armed) and its stop are not exits
+    feed(2, 0.0, off | armed | FLAGS["FORMATION"])
+    feed(2, 0.1, armed | FLAGS["LANDING"])
+    feed(3, 0.0, off | armed)
+    feed(3, 0.1, armed | FLAGS["HOLD"] | FLAGS["STOPPING"])
     lf = core.link()
     assert lf.offboard_exits == 2 and lf.failsafe_events == 0
     assert lf.as_dict()["offboard_exits"] == 2
