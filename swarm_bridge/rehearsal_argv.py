@@ -150,7 +150,8 @@ class ChildArgs:
         link urls[i], in one NED frame about `origin`. prefix: a different command (tests)."""
         vehicles = [a for i, url in enumerate(urls) for a in ("--vehicle", f"{i}={url}")]
         return [*(prefix or child_argv("swarm-bridge", "sensors")), self.scenario_arg, *vehicles,
-                f"--origin={origin_text(origin)}", *self.bus_args("sensors"), "--seed", str(self.cfg.seed)]
+                f"--origin={origin_text(origin)}", *self.bus_args("sensors"), "--seed", str(self.cfg.seed),
+                *self.rt_args(SITL_STAGE)]  # the cameras' source, as the stub's sensors are
 
     def recorder(self) -> list[str]:
         extra = (["--viewer"] if self.cfg.viewer else []) + (

@@ -102,6 +102,7 @@ def test_fly_bad_input_is_one_line(tmp_path):
         (["tetra4", *four[:-2], "--vehicle", "3=serial:/dev/ttyS9"], 2, "give its --sensor-link 3=URL"),
         (["tetra4", *four, "--sensor-link", "5=tcp:127.0.0.1:9"], 2, "--sensor-link 5: no --vehicle 5"),
         (["tetra4", *four, "--origin", "91,0,0"], 2, "--origin"),
+        (["tetra4", *four, "--rt-priority", "98"], 2, "--rt-priority"),
         # nothing listens on these ports: one line naming the vehicle, exit 1
         (["tetra4", *four, "--connect-timeout", "1"], 1, "--vehicle 0 (tcp:127.0.0.1:1): cannot connect within 1 s"),
     ]

@@ -340,6 +340,7 @@ def test_sensors_cli_against_a_stub_process_on_zenoh():
     ([*sum((["--vehicle", f"{i}=udpout:127.0.0.1:{1 + i}"] for i in range(5)), []), "--origin", "home:9"], "no such vehicle"),
     ([*sum((["--vehicle", f"{i}=udpout:127.0.0.1:{1 + i}"] for i in range(5)), []), "--origin", "1,2"], "--origin"),
     ([*sum((["--vehicle", f"{i}=udpout:127.0.0.1:{1 + i}"] for i in range(5)), []), "--hold-s", "-1"], "--hold-s"),
+    ([*sum((["--vehicle", f"{i}=udpout:127.0.0.1:{1 + i}"] for i in range(5)), []), "--rt-priority", "0"], "--rt-priority"),
 ])
 def test_bad_input_is_one_line_exit_2(argv, msg):
     r = subprocess.run([sys.executable, "-m", "swarm_bridge.cli", "sensors", "pyramid5", *argv],

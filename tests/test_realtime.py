@@ -197,3 +197,46 @@ def test_rehearse_rt_priority_runs_agents_sitl_and_router_threads_sched_fifo(tmp
     assert fifo(6) in hub.values() and set(hub.values()) <= {fifo(6), normal}, hub
     if not permitted:
         assert "swarm-bridge rehearse: --rt-priority 5: not permitted" in err
+
+
+@pytest.mark.timeout(240)
+def test_a_stub_flight_runs_its_ground_sensors_and_agents_sched_fifo(tmp_path):
+    """A whole flight (`rehearse` of tetra4 with `[mission] takeoff = true`, against the stub)
+    at `--rt-priority 5`: `swarm-bridge sensors`, the flight's camera source, is SCHED_FIFO 5 in
+    every thread and every agent 7; the flight itself runs as without it."""
+    from importlib import resources
+
+    permitted = _permitted()
+    scenario = tmp_path / "tetra4-takeoff.toml"
+    scenario.write_text(resources.files("controllers").joinpath("scenarios", "tetra4.toml").read_text()
+                        + "\n[mission]\ntakeoff = true\n")
+    proc = subprocess.Popen([sys.executable, "-m", "swarm_bridge.cli", "rehearse", str(scenario), "--airframe", "multirotor",
+                             "--rt-priority", "5", "--duration", "5", "--json", "--quiet", "--no-record",
+                             "--run-dir", str(tmp_path / "run")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(ROOT),
+                            env=dict(os.environ, PYTHONPATH=str(ROOT), HOME=str(tmp_path)), start_new_session=True)
+    seen: dict[str, dict[str, int]] = {}
+    try:
+        deadline = time.monotonic() + 90
+        while proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.5)
+            kinds = {pid: ("agent" if " agent " in cmd else "sensors" if " sensors " in cmd else None)
+                     for pid in _descendants(proc.pid) for cmd in [_cmdline(pid)]}
+            if sorted(k for k in kinds.values() if k) == ["agent"] * 4 + ["sensors"]:
+                time.sleep(1.0)  # past their start-up: the policy is set before their sessions open
+                seen = {f"{k}{pid}": _policies(pid) for pid, k in kinds.items() if k}
+                break
+        out, err = communicate_and_stop(proc, timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert [sum(k.startswith(w) for k in seen) for w in ("agent", "sensors")] == [4, 1], (seen, err[-2000:])
+    fifo = (lambda prio: (SCHED_FIFO, prio)) if permitted else (lambda prio: (SCHED_OTHER, 0))
+    for kind, threads in seen.items():
+        want = fifo(7) if kind.startswith("agent") else fifo(5)
+        assert set(threads.values()) == {want}, (kind, threads)
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert proc.returncode == 0 and summary["landed"] and summary["failsafe_events"] == 0, (summary, err[-2000:])
+    if not permitted:  # said once, in the sensors' own log
+        logs = "".join(f.read_text(errors="replace") for f in (tmp_path / "run").glob("*.log"))
+        assert "swarm-bridge sensors: --rt-priority 5: not permitted" in logs

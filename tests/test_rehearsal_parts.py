@@ -57,6 +57,15 @@ def test_flight_argv_carry_the_origin(tmp_path):
     sensors = a.sensors(urls, ORIGIN, prefix=["sensors-cmd"])
     assert sensors[:2] == ["sensors-cmd", "tetra4"]
     assert _flag(sensors, "--vehicle") == [f"{i}={u}" for i, u in enumerate(urls)]
+    assert "--rt-priority" not in sensors + agent
+
+
+def test_flight_rt_priority_reaches_the_ground_sensors_and_the_agents(tmp_path):
+    """The ground sensors are a flight's camera source: the SITL's stage of the ladder."""
+    a = _args(tmp_path, airframe="multirotor", rt_priority=10)
+    sensors = a.sensors(["udpout:127.0.0.1:15000"] * 4, ORIGIN, prefix=["sensors-cmd"])
+    assert _flag(sensors, "--rt-priority") == ["10"]
+    assert _flag(a.flight_agent(1, "udpout:127.0.0.1:14541", ORIGIN), "--rt-priority") == ["12"]
 
 
 def _state(i: int, flags: int, stale: int = 0) -> S.State:

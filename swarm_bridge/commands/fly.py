@@ -3,7 +3,7 @@ running (hardware, or SITL someone else started), each at whatever home it has.
 
     swarm-bridge fly pyramid5 --vehicle 0=tcp:127.0.0.1:5760 --vehicle 1=tcp:127.0.0.1:5770 ...
         [--sensor-link I=URL ...] [--origin LAT,LON,ALT] [--duration S | --until-converged [HOLD_S]]
-        [--connect-timeout S] [--json] [--rrd F | --no-record]
+        [--connect-timeout S] [--rt-priority N] [--json] [--rrd F | --no-record]
 
 Vehicle I's agent talks to it over URL; the ground-station sensors need a link of their own to
 every vehicle (an ArduCopter serial port takes one client): `--sensor-link I=URL`, by default
@@ -37,8 +37,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from controllers.geodesy import Geodetic
-from swarm_bridge.cli_args import Parser, positive
+from swarm_bridge.cli_args import Parser, integer, positive
 from swarm_bridge.errors import UserError
+from swarm_bridge.realtime import BASE_RANGE
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,6 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
                     default=None, metavar="HOLD_S",
                     help="land once the formation has stayed converged for HOLD_S seconds (default 3); "
                          "--duration stays the cap")
+    ap.add_argument("--rt-priority", type=integer(*BASE_RANGE), default=None, metavar="N",
+                    help="run the camera -> setpoint path SCHED_FIFO: the ground sensors at priority N (1..97), the "
+                         "hub's router threads at N + 1, the agents at N + 2; needs root or ulimit -r >= N + 2 "
+                         "(docs/performance.md)")
     return ap
 
 
@@ -246,7 +251,7 @@ def main(argv: list[str]) -> int:
     table_stream = None if args.quiet else (sys.stderr if args.json else sys.stdout)
     cfg = RehearsalConfig(scenario=args.scenario, duration=args.duration, until_converged_s=args.until_converged,
                           rrd=args.rrd, record=not args.no_record, airframe=args.airframe, run_dir=args.run_dir,
-                          run_id=args.run_id, seed=args.seed, table_stream=table_stream)
+                          run_id=args.run_id, seed=args.seed, table_stream=table_stream, rt_priority=args.rt_priority)
     origin = parse_origin(args.origin)
     with stop_on_signals() as stop:
         rh = FlightRehearsal(cfg, urls=urls, sensor_urls=sensor, origin=origin, stop_event=stop)

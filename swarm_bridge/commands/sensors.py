@@ -3,7 +3,7 @@
     swarm-bridge sensors SCENARIO --vehicle I=URL [--vehicle ...] [--origin LAT,LON,ALT | --origin home:I]
         [--zenoh-connect EP ...] [--zenoh-config F] [--run-id ID] [--seed N] [--speedup S]
         [--clock-hz HZ | --no-clock] [--telemetry-hz HZ] [--hold-s S] [--max-extrapolation-s S]
-        [--stale-after-s S] [--pose-hz HZ] [--duration S] [--json]
+        [--stale-after-s S] [--pose-hz HZ] [--duration S] [--rt-priority N] [--json]
 
 Every vehicle's pose comes over a MAVLink link of its own (URL: stub `udpout:127.0.0.1:BASE+I`,
 ArduCopter SITL `tcp:127.0.0.1:5762+10I`; PX4 SITL's shared GCS port is not supported yet); docs/bus.md
@@ -24,6 +24,7 @@ from controllers.scenario import load_scenario
 from ..cli_args import Parser, check_run_id, integer, non_negative, parse_origin, parse_vehicle_urls, positive
 from ..errors import UserError
 from ..procs import stop_on_signals
+from ..realtime import PRIORITY_RANGE, realtime
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -52,6 +53,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="a vehicle without telemetry for this long is stale: not measured, measures nothing (default 0.5)")
     p.add_argument("--pose-hz", type=positive(10000.0), default=10.0, help="Pose messages per second per vehicle (default 10)")
     p.add_argument("--duration", type=positive(), help="stop after this many bus seconds")
+    p.add_argument("--rt-priority", type=integer(*PRIORITY_RANGE), default=None, metavar="N",
+                   help="run SCHED_FIFO at priority N (1..99): the cameras' exposures never wait behind normal "
+                        "processes for a core; needs root or ulimit -r >= N (docs/performance.md)")
     p.add_argument("--json", action="store_true", help="print the counters as one JSON line at exit")
     return p
 
@@ -80,6 +84,7 @@ def main(argv: list[str]) -> int:
         pose_hz=args.pose_hz, duration_s=args.duration)
     if args.duration is not None and not args.duration > 0:
         raise UserError(f"--duration: must be > 0, got {args.duration:g}")
+    realtime(args.rt_priority, "swarm-bridge sensors")  # before the session opens: zenoh's threads inherit it
     gs = GroundSensors(opts)
     with stop_on_signals(gs.request_stop), gs:
         print(f"swarm-bridge sensors: ready n={sc.n}", flush=True)
