@@ -91,7 +91,7 @@ class MetricsRow:
 class LinkFigures(LinkCounters):
     failsafe_events: int = 0
     # vehicles that left OFFBOARD / GUIDED while armed: the autopilot's own failsafe (offboard
-    # loss), a pilot or GCS, or a flight's landing
+    # loss), a pilot or GCS; not the agent's own landing or stop (monitor._left_offboard_armed)
     offboard_exits: int = 0
     event_warnings: int = 0
     latency_p50_ms: float = math.nan
