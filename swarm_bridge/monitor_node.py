@@ -13,8 +13,12 @@ Outputs: one Metrics message per grid row on `sb/<run>/metrics` (what the record
 `review` reads back, so a recording of the run has `converged` true/false), Events on
 `sb/<run>/event/monitor` for agents lost and rejoined.
 
-`StateFeed` is the State bookkeeping shared with `swarm_bridge.rehearsal` (key/agent check,
-restarted agents' sequence offsets, the newest State per agent).
+`MonitorInputs` is what both monitors (this one and the rehearsal's in-process one,
+`swarm_bridge.rehearsal_monitoring`) do with the decoded messages: States through `StateFeed`
+(key/agent check, restarted agents' sequence offsets, the newest State per agent) into the
+core, Events counted, the Clock through a `TimeGate` (one forged Clock far ahead moves no
+Event's timestamp), each completed row published as a Metrics message, and the summary keys
+they share.
 
 Partition figures in the summary (sim time, from the published rows and the liveliness tokens):
 `reporting_gaps`: intervals during which fewer than n agents reported within the core's
@@ -30,9 +34,10 @@ from typing import Any
 
 from swarm_bridge.bus import keys
 from swarm_bridge.bus import schema as S
+from swarm_bridge.bus.timegate import JUMP, TimeGate
 from swarm_bridge.monitor import MetricsRow, MonitorCore, metrics_message, sample_from_state, summarize_rows
 
-__all__ = ["StateFeed", "BusMonitor", "core_summary", "reporting_gaps", "MONITOR_READY"]
+__all__ = ["StateFeed", "MonitorInputs", "BusMonitor", "core_summary", "reporting_gaps", "MONITOR_READY"]
 
 MONITOR_READY = "swarm-bridge monitor: ready"
 
@@ -109,7 +114,76 @@ def reporting_gaps(rows: list[MetricsRow], n: int) -> list[dict[str, float]]:
     return [{k: (round(v, 6) if isinstance(v, float) else v) for k, v in g.items()} for g in gaps]
 
 
-class BusMonitor:
+class MonitorInputs:
+    """A monitor's handling of the decoded bus messages (see the module docstring), whatever
+    session they came from. Subclasses send each row's payload (`_send_row`) and may see every
+    State the core took (`_on_state`) and the first row (`_on_first_row`)."""
+
+    def __init__(self, core: MonitorCore):
+        self.core = core
+        self.feed = StateFeed(core)
+        self.events: list[S.Event] = []
+        self.t_sim_clock = -math.inf  # the newest sim time of the Clock (the SITL's or the sensors')
+        self._clock_gate = TimeGate(core.time_gate.max_jump_s, confirm=3, sources=False)
+        self.t_first_row: float | None = None
+        self.metrics_published = 0
+
+    def handle(self, msg, key: str) -> None:
+        """One decoded State (-> the core; its completed rows published), Event or Clock."""
+        if isinstance(msg, S.State):
+            rows = self.feed.on_state(msg, key)
+            if rows is None:  # on another agent's key: counted
+                return
+            self._on_state(msg)
+            for row in rows:
+                self._publish_row(row)
+        elif isinstance(msg, S.Event):
+            self.events.append(msg)
+            self.core.on_event(msg.level)
+        elif isinstance(msg, S.Clock):
+            if self._clock_gate.check(msg.t_sim) != JUMP:
+                self.t_sim_clock = max(self.t_sim_clock, msg.t_sim)
+
+    def _on_state(self, msg: S.State) -> None:
+        pass
+
+    def _on_first_row(self) -> None:
+        pass
+
+    def _send_row(self, payload: bytes) -> None:
+        raise NotImplementedError
+
+    def _publish_row(self, row: MetricsRow) -> None:
+        if self.t_first_row is None:
+            self.t_first_row = row.t_sim
+            self._on_first_row()
+        self._send_row(metrics_message(row, self.metrics_published).encode())
+        self.metrics_published += 1
+
+    def event_time(self) -> float:
+        """The sim time stamped on the monitor's own Events (NaN before the first Clock)."""
+        return self.t_sim_clock if math.isfinite(self.t_sim_clock) else math.nan
+
+    def sim_elapsed(self) -> float:
+        """Sim seconds flown since the first row (0 before it); a time jump the grid skipped over
+        does not count."""
+        if self.t_first_row is None or not self.core.rows:
+            return 0.0
+        return self.core.rows[-1].t_sim - self.t_first_row - self.core.skipped_s
+
+    def monitor_summary(self) -> dict[str, Any]:
+        """core_summary and the keys every monitor adds: frame, start, duration, rows, time jumps."""
+        out = core_summary(self.core, self.feed)
+        out["metrics_mode"] = self.core.mode
+        out["t_control_start"] = self.t_first_row
+        out["sim_duration"] = round(self.sim_elapsed(), 6)
+        out["metrics_published"] = self.metrics_published
+        out["time_jumps"] = self.core.time_jumps + self._clock_gate.jumps  # timestamps dropped as jumps
+        out["time_jumps_adopted"] = len(self.core.jumps)
+        return out
+
+
+class BusMonitor(MonitorInputs):
     """MonitorCore + StateFeed on a bus session (see the module docstring). Context manager."""
 
     def __init__(self, session, run_id: str, scenario, grid_dt: float = 0.1, mode: str = "se3"):
@@ -120,12 +194,7 @@ class BusMonitor:
         self.run_id = keys.check_run_id(run_id)
         self.scenario = scenario
         self.n = int(scenario.n)
-        self.core = MonitorCore(scenario, grid_dt=grid_dt, mode=mode, quorum=scenario.mission.quorum)
-        self.feed = StateFeed(self.core)
-        self.events: list[S.Event] = []
-        self.t_sim_clock = -math.inf
-        self.t_first_row: float | None = None
-        self.metrics_published = 0
+        super().__init__(MonitorCore(scenario, grid_dt=grid_dt, mode=mode, quorum=scenario.mission.quorum))
         self.peer_lost: list[tuple[int, float]] = []  # (agent, sim time) token disappeared
         self.peer_joined: list[tuple[int, float]] = []  # (agent, sim time) token back after a loss
         self._ever_alive: set[int] = set()
@@ -159,23 +228,13 @@ class BusMonitor:
         self._liveliness()
         return handled
 
-    def handle(self, msg, key: str) -> None:
-        if isinstance(msg, S.State):
-            for row in self.feed.on_state(msg, key) or ():
-                self._publish_row(row)
-        elif isinstance(msg, S.Event):
-            self.events.append(msg)
-            self.core.on_event(msg.level)
-        elif isinstance(msg, S.Clock):
-            self.t_sim_clock = max(self.t_sim_clock, msg.t_sim)
-
     def _liveliness(self) -> None:
         while self._pending_live:
             kind, key = self._pending_live.pop(0)
             i = keys.agent_from_key(key) if "/alive/agent/" in key else None
             if i is None:
                 continue
-            t = self.t_sim_clock if math.isfinite(self.t_sim_clock) else math.nan
+            t = self.event_time()
             if kind == "put":
                 self._left_cleanly.discard(i)
                 if i in self._ever_alive and any(a == i for a, _ in self.peer_lost):
@@ -193,25 +252,15 @@ class BusMonitor:
         st = self.feed.last_state.get(i)
         return st is not None and bool(st.flags & S.STATE_STOPPING)
 
-    def _publish_row(self, row: MetricsRow) -> None:
-        if self.t_first_row is None:
-            self.t_first_row = row.t_sim
-        self._reliable.put(self._pub_metrics, metrics_message(row, self.metrics_published).encode())
-        self.metrics_published += 1
+    def _send_row(self, payload: bytes) -> None:
+        self._reliable.put(self._pub_metrics, payload)
 
     def emit(self, level: int, code: int, text: str) -> None:
         """An Event from the monitor (source SOURCE_REHEARSAL) on sb/<run>/event/monitor."""
-        t = self.t_sim_clock if math.isfinite(self.t_sim_clock) else math.nan
-        self._reliable.put(self._pub_event, S.Event(S.SOURCE_REHEARSAL, t, int(level), int(code), text,
+        self._reliable.put(self._pub_event, S.Event(S.SOURCE_REHEARSAL, self.event_time(), int(level), int(code), text,
                                                     time.time()).encode())
 
     # ------------------------------------------------------------ output
-
-    def sim_elapsed(self) -> float:
-        """Sim seconds since the first row (0 before it)."""
-        if self.t_first_row is None or not self.core.rows:
-            return 0.0
-        return self.core.rows[-1].t_sim - self.t_first_row
 
     @property
     def agents_alive(self) -> set[int]:
@@ -220,14 +269,10 @@ class BusMonitor:
         return {keys.agent_from_key(k) for k in set(self._watch.alive) if "/alive/agent/" in k}
 
     def summary(self) -> dict[str, Any]:
-        out = core_summary(self.core, self.feed)
+        out = self.monitor_summary()
         out["scenario"] = self.scenario.name
         out["n"] = self.n
         out["law"] = self.scenario.control.law
-        out["metrics_mode"] = self.core.mode
-        out["t_control_start"] = self.t_first_row
-        out["sim_duration"] = round(self.sim_elapsed(), 6)
-        out["metrics_published"] = self.metrics_published
         out["reporting_gaps"] = reporting_gaps(self.core.rows, self.n)
         out["peer_lost_events"] = len(self.peer_lost)
         out["peer_joined_events"] = len(self.peer_joined)

@@ -5,6 +5,9 @@
 - BusMonitor: States from client sessions become Metrics on sb/<run>/metrics, exactly the rows
   its MonitorCore computed; an agent's liveliness token that disappears is
   reported (agents_lost, a PEER_LOST Event); reporting gaps come from n_reporting.
+- BusMonitor and the rehearsal's monitor share their handling of States, Events and Clocks
+  (`MonitorInputs`): one forged Clock far ahead moves no Event's timestamp (3 in a row are a real
+  jump), and a whole-swarm time jump the grid skipped does not count in sim_duration.
 - `swarm-bridge monitor`: bad input is one line and exit 2.
 """
 
@@ -154,6 +157,44 @@ def test_bus_monitor_publishes_the_core_rows_and_reports_lost_agents(router):
     finally:
         for s in [mon_s, *ag_s]:
             s.close()
+
+
+def _clock(t, seq):
+    return S.Clock(t, 1.0, seq, time.time())
+
+
+def test_bus_monitor_gates_the_clock_and_does_not_count_a_skipped_jump(router):
+    from swarm_bridge.bus.session import open_session
+
+    ep, _hub = router
+    scn = load_scenario("tetra4")
+    s = open_session("client", connect=[ep])
+    try:
+        with BusMonitor(s, "mon2", scn, grid_dt=0.1) as mon:
+            key = lambda i: keys.state("mon2", i)  # noqa: E731
+            for k in range(11):  # 0 .. 1 s
+                mon.handle(_clock(0.1 * k, k), keys.clock("mon2"))
+                for i in range(scn.n):
+                    mon.handle(_state(scn, i, k, 0.1 * k), key(i))
+            assert mon.event_time() == pytest.approx(1.0)
+            mon.handle(_clock(1e5, 11), keys.clock("mon2"))  # one forged Clock: dropped, counted
+            assert mon.event_time() == pytest.approx(1.0)
+            assert mon.summary()["time_jumps"] == 1
+            for k in range(3):  # three in a row: the clock really jumped
+                mon.handle(_clock(100.0 + 0.1 * k, 12 + k), keys.clock("mon2"))
+            assert mon.event_time() == pytest.approx(100.2)
+            # the whole swarm jumps to t = 100 s and flies 1 s more: the grid skips the gap
+            for k in range(11):
+                for i in range(scn.n):
+                    mon.handle(_state(scn, i, 11 + k, 100.0 + 0.1 * k), key(i))
+            summary = mon.summary()
+        assert mon.core.skipped_s > 98.0
+        # rows 0 .. 1 s and 100 .. ~101 s: about 2 s flown, not the 100 s between them
+        assert summary["sim_duration"] == pytest.approx(mon.core.rows[-1].t_sim - mon.core.skipped_s)
+        assert 1.5 < summary["sim_duration"] < 2.5
+        assert summary["time_jumps_adopted"] == 1
+    finally:
+        s.close()
 
 
 def _wait_list(sub, k, timeout=5.0):
