@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 
 from controllers import so3
+from controllers.so3_rows import rows_to_quat
 
 __all__ = ["PerfectLink"]
 
@@ -56,6 +57,7 @@ class PerfectLink:
         self._t = clock()
         self._t_open = time.monotonic()
         self._lock = threading.Lock()  # a test's world thread reads the state while the agent sends
+        self._q_of = None  # the R tel.q_ned_body was computed from
         self._report()
 
     # ------------------------------------------------------------------ the vehicle
@@ -73,7 +75,9 @@ class PerfectLink:
     def _report(self) -> None:
         mono = time.monotonic()
         tel = self.tel
-        tel.q_ned_body = tuple(float(c) for c in so3.matrix_to_quat_wxyz(self._R))
+        if self._q_of is not self._R:  # the attitude moved: the scalar conversion (the vectorized one costs ~10x)
+            tel.q_ned_body = rows_to_quat(self._R.tolist())
+            self._q_of = self._R
         tel.p_ned = tuple(float(c) for c in self._p)
         tel.v_ned = tuple(float(c) for c in self._v_ned)
         tel.t_attitude = tel.t_position = tel.t_heartbeat = mono

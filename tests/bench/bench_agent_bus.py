@@ -11,7 +11,8 @@ Two measurements, each in a child process whose PYTHONPATH is the tree under tes
 2. host: a host of `--hosted` agents (ids 0..k-1 of a bench lattice of `--n`, as a rehearsal's
    `agents_per_process` groups them) in a real `AgentHost` on `PerfectLink`s, against a world
    process (this tree) that is the zenoh router on a free loopback port (scouting off) and
-   publishes what the SITL and the other agents would: the Clock at 100 Hz, each hosted agent's
+   publishes what the SITL and the other agents would: the Clock at 10 Hz (a rehearsal SITL's
+   `--clock-hz`, RehearsalConfig.sitl_clock_hz), each hosted agent's
    Camera and Range at 30 Hz (each `--hosted` consecutive ids on one shutter, as the rehearsal's
    SITL opens them for its hosts), the Shares the hosted agents take at 30 Hz. The
    hosted agents publish their own Shares and States. After every agent is in control, for
@@ -49,7 +50,7 @@ ROOT = HERE.parents[1]
 sys.path.insert(0, str(HERE))
 
 CAMERA_HZ = 30.0
-CLOCK_HZ = 100.0
+CLOCK_HZ = 10.0  # RehearsalConfig.sitl_clock_hz: what a rehearsal's agents get
 
 
 def _scenario(n: int, tmp: Path):
