@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from child_procs import communicate_and_stop
+import proc_stat
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHED_OTHER, SCHED_FIFO = 0, 1  # /proc/<pid>/task/<tid>/stat field 41
@@ -111,11 +112,9 @@ def _descendants(pid: int) -> set[int]:
     kids: dict[int, list[int]] = {}
     for d in os.listdir("/proc"):
         if d.isdigit():
-            try:
-                ppid = int(Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            kids.setdefault(ppid, []).append(int(d))
+            got = proc_stat.stat_of(f"/proc/{d}/stat")
+            if got is not None:
+                kids.setdefault(int(got[1][1]), []).append(int(d))  # field 4: ppid
     out, todo = set(), [pid]
     while todo:
         for c in kids.get(todo.pop(), []):
@@ -128,19 +127,9 @@ def _policies(pid: int) -> dict[str, tuple[int, int]]:
     """{thread name: (policy, real-time priority)} of a process's threads (a name that repeats
     keeps the highest)."""
     out: dict[str, tuple[int, int]] = {}
-    try:
-        tids = os.listdir(f"/proc/{pid}/task")
-    except OSError:
-        return out
-    for tid in tids:
-        try:
-            stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
-        except OSError:
-            continue
-        name = stat[stat.index("(") + 1:stat.rindex(")")]
-        fields = stat.rsplit(")", 1)[1].split()  # from field 3 (state) on
-        got = (int(fields[38]), int(fields[37]))
-        key = name if tid != str(pid) else "<main>"
+    for tid, (name, fields) in proc_stat.threads(pid).items():
+        got = (int(fields[38]), int(fields[37]))  # fields 41 and 40
+        key = name if tid != pid else "<main>"
         out[key] = max(out.get(key, got), got)
     return out
 

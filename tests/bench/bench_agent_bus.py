@@ -48,6 +48,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))  # tests/: proc_stat
 
 CAMERA_HZ = 30.0
 CLOCK_HZ = 10.0  # RehearsalConfig.sitl_clock_hz: what a rehearsal's agents get
@@ -302,19 +303,9 @@ def child_world(n: int, hosted: int, run: str, endpoint: str) -> None:
 
 def _thread_cpu_s() -> dict[int, tuple[str, float]]:
     """{tid: (name, CPU s)} of this process's threads (/proc, utime + stime)."""
-    tick = os.sysconf("SC_CLK_TCK")
-    out = {}
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            with open(f"/proc/self/task/{tid}/stat") as f:
-                s = f.read()
-            with open(f"/proc/self/task/{tid}/comm") as f:
-                name = f.read().strip()
-        except OSError:
-            continue
-        fields = s[s.rindex(")") + 2:].split()
-        out[int(tid)] = (name, (int(fields[11]) + int(fields[12])) / tick)
-    return out
+    from proc_stat import CLK_TCK, cpu_ticks, threads
+
+    return {tid: (name, cpu_ticks(f) / CLK_TCK) for tid, (name, f) in threads("self").items()}
 
 
 def child_host(n: int, hosted: int, run: str, endpoint: str, seconds: float) -> dict:

@@ -31,8 +31,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: proc_stat
 
 from bench_bridge import lattice_graph  # noqa: E402
+from proc_stat import process_cpu_s  # noqa: E402
 
 from swarm_bridge.bus.session import free_tcp_endpoint, open_session  # noqa: E402
 from swarm_bridge.rehearsal import ZENOH_RUNTIME_LEAN, _zenoh_runtime  # noqa: E402
@@ -136,11 +138,7 @@ def in_neighbours(n: int, k: int = 4) -> dict[int, list[int]]:
 
 def cpu_s(pid: int) -> float:
     """utime + stime of every thread of pid, seconds."""
-    ticks = 0
-    for tid in os.listdir(f"/proc/{pid}/task"):
-        f = open(f"/proc/{pid}/task/{tid}/stat").read().rsplit(")", 1)[1].split()
-        ticks += int(f[11]) + int(f[12])
-    return ticks / os.sysconf("SC_CLK_TCK")
+    return process_cpu_s(pid)
 
 
 def run_size(n: int, warmup: float, window: float) -> dict:

@@ -32,7 +32,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: proc_stat
 
+from proc_stat import process_cpu_s  # noqa: E402
 from ref_tree import ref_worktree  # noqa: E402
 from sitl.testing import free_udp_base  # noqa: E402
 from swarm_bridge.bus import keys  # noqa: E402
@@ -62,9 +64,7 @@ rate_hz = 30.0
 """
 
 
-def cpu_s(pid: int) -> float:
-    f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+cpu_s = process_cpu_s
 
 
 def scenario_for(n: int, tmp: Path) -> str:

@@ -41,7 +41,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: proc_stat
 ROOT = Path(__file__).resolve().parents[2]
+
+from proc_stat import CLK_TCK, cpu_ticks, threads  # noqa: E402
 
 HUB = r"""
 import json, signal, sys, threading, time
@@ -198,28 +201,15 @@ for s in sink_sessions:
 
 
 def snap(pid: int) -> dict[str, tuple[str, int]]:
-    out = {}
-    try:
-        tids = os.listdir(f"/proc/{pid}/task")
-    except OSError:
-        return out
-    for tid in tids:
-        try:
-            st = open(f"/proc/{pid}/task/{tid}/stat").read()
-        except OSError:
-            continue
-        name = st[st.index("(") + 1:st.rindex(")")]
-        f = st.rsplit(")", 1)[1].split()
-        out[tid] = (name + ("*" if tid == str(pid) else ""), int(f[11]) + int(f[12]))
-    return out
+    """{str(tid): (name, CPU ticks)} of pid's threads (the main thread's name marked *)."""
+    return {str(tid): (name + ("*" if tid == pid else ""), cpu_ticks(f)) for tid, (name, f) in threads(pid).items()}
 
 
 def threads_cpu(a: dict, b: dict, secs: float) -> collections.Counter:
     """cores per thread name (main thread marked *) between two snaps."""
-    hz = os.sysconf("SC_CLK_TCK")
     agg = collections.Counter()
     for tid, (name, t) in b.items():
-        agg[name] += (t - a.get(tid, (name, 0))[1]) / hz / secs
+        agg[name] += (t - a.get(tid, (name, 0))[1]) / CLK_TCK / secs
     return agg
 
 

@@ -67,22 +67,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: proc_stat
 
-CLK_TCK = os.sysconf("SC_CLK_TCK")
+from proc_stat import CLK_TCK, cpu_ticks, process_cpu_s, stat_of  # noqa: E402
 
-
-def proc_cpu_s(pid: int) -> float:
-    """utime + stime of a process in seconds (from /proc/<pid>/stat)."""
-    with open(f"/proc/{pid}/stat") as f:
-        rest = f.read().rsplit(")", 1)[1].split()
-    return (int(rest[11]) + int(rest[12])) / CLK_TCK  # fields 14 and 15 of stat
+proc_cpu_s = process_cpu_s
 
 
 def thread_cpu_s(pid: int, tid: int) -> float:
     """utime + stime of one thread (the main thread: tid = pid) in seconds."""
-    with open(f"/proc/{pid}/task/{tid}/stat") as f:
-        rest = f.read().rsplit(")", 1)[1].split()
-    return (int(rest[11]) + int(rest[12])) / CLK_TCK
+    return cpu_ticks(stat_of(f"/proc/{pid}/task/{tid}/stat")[1]) / CLK_TCK
 
 
 def write_scenario(n: int, path: Path) -> None:
