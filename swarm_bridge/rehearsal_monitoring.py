@@ -26,7 +26,6 @@ class RehearsalMonitor(MonitorInputs):
     def __init__(self, scenario: Scenario, cfg: RehearsalConfig, hub: Hub, mode: str):
         super().__init__(MonitorCore(scenario, grid_dt=cfg.grid_dt, mode=mode, quorum=scenario.mission.quorum))
         self.hub = hub
-        self.mode = mode
         self.table = LiveTable(cfg.table_stream, period_s=cfg.table_period_s) if cfg.table_stream is not None else None
         self.last_state: dict[int, S.State] = self.feed.last_state
         # (receipt wall time, agent, setpoints_sent, t_sim) and (state t_wall, loop_latency) per State

@@ -75,7 +75,7 @@ class PerfectLink:
     def _report(self) -> None:
         mono = time.monotonic()
         tel = self.tel
-        if self._q_of is not self._R:  # the attitude moved: the scalar conversion (the vectorized one costs ~10x)
+        if self._q_of is not self._R:  # the attitude moved (this runs at every poll: the scalar conversion)
             tel.q_ned_body = rows_to_quat(self._R.tolist())
             self._q_of = self._R
         tel.p_ned = tuple(float(c) for c in self._p)
