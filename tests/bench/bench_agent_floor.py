@@ -136,9 +136,7 @@ def in_neighbours(n: int, k: int = 4) -> dict[int, list[int]]:
     return {i: sorted(j for j, h in edges if h == i) for i in range(n)}
 
 
-def cpu_s(pid: int) -> float:
-    """utime + stime of every thread of pid, seconds."""
-    return process_cpu_s(pid)
+cpu_s = process_cpu_s  # utime + stime of every thread of pid, seconds
 
 
 def run_size(n: int, warmup: float, window: float) -> dict:
